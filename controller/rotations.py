@@ -1,0 +1,117 @@
+"""Rotation helpers: the one place that defines quaternion order and SO(3) maps.
+
+Quaternions are [w, x, y, z] (scalar first), unit norm, and q_WB rotates body-frame
+vectors into the world frame: v_W = R(q_WB) @ v_B.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def rot_x(angle_rad: float) -> np.ndarray:
+    """R_X(angle): (3, 3) rotation about x."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_y(angle_rad: float) -> np.ndarray:
+    """R_Y(angle): (3, 3) rotation about y."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rot_z(angle_rad: float) -> np.ndarray:
+    """R_Z(angle): (3, 3) rotation about z."""
+    c, s = math.cos(angle_rad), math.sin(angle_rad)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def hat(v: np.ndarray) -> np.ndarray:
+    """[v]^: (3,) -> (3, 3) skew-symmetric matrix with hat(a) @ b == cross(a, b)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def vee(m: np.ndarray) -> np.ndarray:
+    """[M]v: (3, 3) skew-symmetric -> (3,), the inverse of hat."""
+    return np.array([m[2, 1], m[0, 2], m[1, 0]])
+
+
+def so3_exp(phi: np.ndarray) -> np.ndarray:
+    """exp([phi]^) for a rotation vector phi (3,) [rad] -> (3, 3) rotation (Rodrigues)."""
+    angle = float(np.linalg.norm(phi))
+    k = hat(phi)
+    if angle < 1e-9:
+        return np.eye(3) + k + 0.5 * (k @ k)
+    return np.eye(3) + (math.sin(angle) / angle) * k + ((1.0 - math.cos(angle)) / angle**2) * (k @ k)
+
+
+def so3_log(r: np.ndarray) -> np.ndarray:
+    """log of a rotation (3, 3) -> rotation vector (3,) [rad], angle in [0, pi]."""
+    cos_angle = min(1.0, max(-1.0, 0.5 * (np.trace(r) - 1.0)))
+    angle = math.acos(cos_angle)
+    if angle < 1e-9:
+        return vee(r - r.T) * 0.5
+    if math.pi - angle < 1e-6:
+        # Near pi the antisymmetric part vanishes; take the axis from the symmetric part.
+        b = 0.5 * (r + np.eye(3))
+        axis = b[int(np.argmax(np.diag(b)))]
+        axis = axis / np.linalg.norm(axis)
+        return axis * angle
+    return vee(r - r.T) * (angle / (2.0 * math.sin(angle)))
+
+
+def quat_to_rot(q: np.ndarray) -> np.ndarray:
+    """Unit quaternion [w, x, y, z] (4,) -> rotation matrix (3, 3)."""
+    w, x, y, z = q
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def rot_to_quat(r: np.ndarray) -> np.ndarray:
+    """Rotation matrix (3, 3) -> unit quaternion [w, x, y, z] (4,) with w >= 0 (Shepperd)."""
+    tr = np.trace(r)
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s, (r[1, 0] - r[0, 1]) / s])
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = np.array([(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s, (r[0, 2] + r[2, 0]) / s])
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = np.array([(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s, (r[1, 2] + r[2, 1]) / s])
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = np.array([(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s, (r[1, 2] + r[2, 1]) / s, 0.25 * s])
+    q = q / np.linalg.norm(q)
+    return -q if q[0] < 0.0 else q
+
+
+def quat_multiply(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product a * b of [w, x, y, z] quaternions: R(a*b) = R(a) @ R(b)."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return np.array([
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ])
+
+
+def euler_rpy_to_rot(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.ndarray:
+    """Roll/pitch/yaw (the paper's eta, footnote 7) -> R = R_Z(yaw) R_Y(pitch) R_X(roll)."""
+    return rot_z(yaw_rad) @ rot_y(pitch_rad) @ rot_x(roll_rad)
+
+
+def rot_to_euler_rpy(r: np.ndarray) -> np.ndarray:
+    """R = R_Z(yaw) R_Y(pitch) R_X(roll) -> [roll, pitch, yaw] (3,) [rad]."""
+    pitch = math.asin(max(-1.0, min(1.0, -r[2, 0])))
+    roll = math.atan2(r[2, 1], r[2, 2])
+    yaw = math.atan2(r[1, 0], r[0, 0])
+    return np.array([roll, pitch, yaw])

@@ -1,0 +1,151 @@
+"""Value types at the firmware's boundary: commands, setpoints, results, events and the
+state snapshot the vehicle hands to telemetry and publishing.
+
+Everything here is in the internal frames (world W: x north, y west, z up; body B: x
+forward, y left, z up) and SI units; MAVLink's NED/FRD conversion happens in gcs_bridge.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class FlightMode(enum.Enum):
+    """PX4-style modes this vehicle flies (names as PX4 shows them)."""
+
+    HOLD = "HOLD"            # AUTO.LOITER: hold position and attitude
+    POSITION = "POSITION"    # POSCTL without sticks: the same as HOLD
+    TAKEOFF = "TAKEOFF"      # AUTO.TAKEOFF: climb to the take-off altitude, then HOLD
+    LAND = "LAND"            # AUTO.LAND: descend, touch down, disarm after COM_DISARM_LAND
+    OFFBOARD = "OFFBOARD"    # follow streamed setpoints
+
+
+class LandedState(enum.Enum):
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class Outcome(enum.Enum):
+    """Result of a command (mirrors MAV_RESULT so the bridge maps it one to one)."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+    IN_PROGRESS = 5
+
+
+@dataclass(frozen=True)
+class CommandResult:
+    outcome: Outcome
+    reason: str = ""        # for a person: why it was refused (goes into STATUSTEXT)
+
+    @property
+    def accepted(self) -> bool:
+        return self.outcome is Outcome.ACCEPTED
+
+
+ACCEPTED = CommandResult(Outcome.ACCEPTED)
+
+
+class Severity(enum.IntEnum):
+    """Event severity (same numbers as MAV_SEVERITY)."""
+
+    EMERGENCY = 0
+    ALERT = 1
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+    DEBUG = 7
+
+
+class EventKind(enum.Enum):
+    ARMED = "armed"
+    DISARMED = "disarmed"
+    MODE_CHANGED = "mode_changed"
+    REFUSED = "refused"          # a command or setpoint refused, with the reason
+    FAILSAFE = "failsafe"
+    FAULT = "fault"
+    LANDED = "landed"
+    TAKEOFF = "takeoff"
+    INFO = "info"
+
+
+@dataclass(frozen=True)
+class Event:
+    time_us: int
+    kind: EventKind
+    severity: Severity
+    text: str
+
+
+class SetpointFrame(enum.Enum):
+    WORLD = "world"          # LOCAL_NED: absolute, in the local frame
+    BODY = "body"            # BODY_NED: position offsets and velocities in the heading frame
+
+
+@dataclass(frozen=True)
+class PositionSetpoint:
+    """A (partial) position target. A field is used only where its *_valid mask is True."""
+
+    position_W_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    position_valid: tuple[bool, bool, bool] = (False, False, False)
+    velocity_W_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    velocity_valid: tuple[bool, bool, bool] = (False, False, False)
+    acceleration_W_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    acceleration_valid: tuple[bool, bool, bool] = (False, False, False)
+    yaw_rad: float | None = None         # about world z (up), 0 = north
+    yaw_rate_radps: float | None = None
+    frame: SetpointFrame = SetpointFrame.WORLD
+
+
+@dataclass(frozen=True)
+class AttitudeSetpoint:
+    """An attitude target. q_WB given -> track it; omega_B_radps entries given -> feed forward.
+
+    thrust_B: a body-frame force command, normalised to -1..1 of VEH_MASS*VEH_GRAVITY*2;
+    used (force mode: no position hold) only when set and no position setpoint is fresh.
+    """
+
+    q_WB: np.ndarray | None = None                      # (4,) [w, x, y, z]
+    omega_B_radps: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    omega_valid: tuple[bool, bool, bool] = (False, False, False)
+    thrust_B: np.ndarray | None = None                  # (3,) normalised body force
+
+
+@dataclass(frozen=True)
+class VehicleSnapshot:
+    """What the vehicle shows the outside world after a tick (truth = estimate here)."""
+
+    time_us: int
+    armed: bool
+    mode: FlightMode
+    landed_state: LandedState
+    failsafe: bool
+    prearm_ok: bool
+    prearm_reason: str
+    p_W_m: np.ndarray              # (3,) position [m; W]
+    v_W_mps: np.ndarray            # (3,) velocity [m/s; W]
+    a_W_mps2: np.ndarray           # (3,) acceleration [m/s^2; W]
+    q_WB: np.ndarray               # (4,) attitude [w, x, y, z]
+    omega_B_radps: np.ndarray      # (3,) body rates [rad/s; B]
+    specific_force_B_mps2: np.ndarray   # (3,) accelerometer reading [m/s^2; B]
+    p_d_W_m: np.ndarray            # (3,) reference position [m; W]
+    v_d_W_mps: np.ndarray          # (3,) reference velocity [m/s; W]
+    a_d_W_mps2: np.ndarray         # (3,) reference acceleration [m/s^2; W]
+    q_d_WB: np.ndarray             # (4,) reference attitude
+    omega_d_radps: np.ndarray      # (3,) reference angular velocity [rad/s; desired frame]
+    rotor_speed_radps: np.ndarray  # (4,) signed rotor speeds (plant)
+    tilt_rad: np.ndarray           # (4,) tilt angles alpha (plant)
+    outputs_us: np.ndarray         # (8,) actuator outputs, 1-4 ESCs, 5-8 tilt servos [us]
+    saturation_count: int
+    late_ticks: int
+    overruns: int

@@ -1,0 +1,203 @@
+"""The one parameter table: name, default, unit, range and description of every parameter.
+
+The plant, the controller's model and the MAVLink parameter protocol all read this table.
+Names follow PX4 where PX4 has the same parameter (COM_*, MIS_*, PWM_MAIN_*), so that
+clients that write PX4 names work. The plant differs from the controller's model only
+through the SIM_*_SCALE parameters (model mismatch on purpose).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import numpy as np
+
+from controller.vehicle_model import VehicleModel
+
+
+class ParameterError(ValueError):
+    """A parameter name that does not exist, or a value outside its range."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str           # at most 16 characters (MAVLink param_id)
+    default: float
+    unit: str
+    min: float
+    max: float
+    description: str
+    is_int: bool = False
+    live: bool = True   # False: takes effect at the next start only
+
+
+def _float(name, default, unit, lo, hi, description, live=True) -> ParamSpec:
+    return ParamSpec(name, float(default), unit, float(lo), float(hi), description, False, live)
+
+
+def _int(name, default, unit, lo, hi, description, live=True) -> ParamSpec:
+    return ParamSpec(name, float(default), unit, float(lo), float(hi), description, True, live)
+
+
+def _mixer_specs() -> list[ParamSpec]:
+    specs = []
+    for i in range(1, 9):
+        what = f"ESC {i}" if i <= 4 else f"tilt servo {i - 4}"
+        specs += [
+            _int(f"PWM_MAIN_MIN{i}", 1000, "us", 800, 1400, f"Output {i} ({what}): pulse at the low end of its range"),
+            _int(f"PWM_MAIN_MAX{i}", 2000, "us", 1600, 2200, f"Output {i} ({what}): pulse at the high end of its range"),
+            _int(f"PWM_MAIN_TRIM{i}", 1500, "us", 1200, 1800,
+                 f"Output {i} ({what}): pulse at zero angle (servos; unused by ESCs)"),
+        ]
+    specs.append(_int("PWM_MAIN_REV", 0, "", 0, 255, "Bitmask: bit i-1 set reverses output i"))
+    return specs
+
+
+PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
+    # Vehicle (DESIGN.md, default vehicle)
+    _float("VEH_MASS", 0.97, "kg", 0.1, 10.0, "Total mass m of body and propeller groups"),
+    _float("VEH_GRAVITY", 9.81, "m/s^2", 9.7, 9.9, "Gravity g"),
+    _float("VEH_KF", 1.94e-5, "N s^2", 1e-7, 1e-3, "Thrust coefficient k_f, eq (4)"),
+    _float("VEH_KM", 2.69e-7, "N m s^2", 1e-9, 1e-4, "Drag-torque coefficient k_m, eq (2)"),
+    _float("VEH_ARM_L", 0.29, "m", 0.05, 2.0, "Arm length L (body centre to tilt axis origin)"),
+    _float("VEH_IBXX", 0.027, "kg m^2", 1e-4, 10.0, "Body inertia I_B, xx"),
+    _float("VEH_IBYY", 0.026, "kg m^2", 1e-4, 10.0, "Body inertia I_B, yy"),
+    _float("VEH_IBZZ", 0.047, "kg m^2", 1e-4, 10.0, "Body inertia I_B, zz"),
+    _float("VEH_IPXX", 3.5e-5, "kg m^2", 0.0, 1e-2, "Propeller-group inertia I_P, xx (tilt axis)"),
+    _float("VEH_IPYY", 3.5e-5, "kg m^2", 0.0, 1e-2, "Propeller-group inertia I_P, yy"),
+    _float("VEH_IPZZ", 6e-5, "kg m^2", 0.0, 1e-2, "Propeller-group inertia I_P, zz (spin axis)"),
+    # Rotor speeds (the paper, Fig. 4)
+    _float("MOT_W_MIN", 120.0, "rad/s", 10.0, 1000.0, "Lowest rotor speed in flight (h(w) barrier)"),
+    _float("MOT_W_REST", 350.0, "rad/s", 20.0, 1500.0, "Rest rotor speed (minimum of h(w))"),
+    _float("MOT_W_MAX", 650.0, "rad/s", 30.0, 2000.0, "Highest rotor speed in flight (h(w) barrier)"),
+    _float("MOT_W_IDLE", 150.0, "rad/s", 10.0, 1000.0, "Rotor speed when armed on the ground"),
+    _float("MOT_SPINUP_T", 1.5, "s", 0.2, 10.0, "Time to ramp the rotors from idle to hover speed at take-off"),
+    # Actuators
+    _float("ESC_W_MAX_HW", 700.0, "rad/s", 50.0, 3000.0, "Rotor speed at full ESC command (PWM_MAIN_MAX)"),
+    _float("ESC_TAU", 0.03, "s", 0.0, 0.5, "ESC/motor first-order time constant (0 = ideal)"),
+    _float("SRV_TAU", 0.05, "s", 0.0, 0.5, "Tilt-servo first-order time constant (0 = ideal)"),
+    _float("SRV_RATE_MAX", 8.0, "rad/s", 0.1, 100.0, "Tilt-servo rate limit"),
+    _int("SRV_ANG_LIM_EN", 0, "", 0, 1, "1: clamp tilt angles to SRV_ANG_MIN..SRV_ANG_MAX"),
+    _float("SRV_ANG_MIN", -math.pi, "rad", -2 * math.pi, 0.0, "Lowest tilt angle when limited"),
+    _float("SRV_ANG_MAX", math.pi, "rad", 0.0, 2 * math.pi, "Highest tilt angle when limited"),
+    _float("SRV_RAD_PER_US", math.pi / 500.0, "rad/us", 1e-4, 0.1, "Tilt-servo gain: angle per microsecond from trim"),
+    # Controller, eqs (15), (17), (18), (19)
+    _float("CTL_KP1", 7.5, "1/s", 0.0, 100.0, "K_p1: position loop gain on the acceleration error, eq (15)"),
+    _float("CTL_KP2", 18.75, "1/s^2", 0.0, 1000.0, "K_p2: position loop gain on the velocity error, eq (15)"),
+    _float("CTL_KP3", 15.62, "1/s^3", 0.0, 10000.0, "K_p3: position loop gain on the position error, eq (15)"),
+    _float("CTL_KW1", 7.5, "1/s", 0.0, 100.0, "K_w1: attitude loop gain on the angular-acceleration error, eq (17)"),
+    _float("CTL_KW2", 18.75, "1/s^2", 0.0, 1000.0, "K_w2: attitude loop gain on the angular-velocity error, eq (17)"),
+    _float("CTL_KW3", 15.62, "1/s^3", 0.0, 10000.0, "K_w3: attitude loop gain on the orientation error, eq (17)"),
+    _float("CTL_KH", 3.0e4, "rad^4/s^5", 0.0, 1e7, "k_H: step size of the null-space gradient term, eq (19)"),
+    _float("CTL_KH1", 1.0, "", 0.0, 1e3, "k_h1: weight of h(w) below rest speed, eq (18)"),
+    _float("CTL_KH2", 10.0, "s^2/rad^2", 0.0, 1e3, "k_h2: weight of h(w) above rest speed, eq (18)"),
+    _int("CTL_COMP", 0, "", 0, 1, "1: feed forward the propeller groups' gyroscopic and reaction torques"),
+    # Reference generation
+    _float("REF_VEL_MAX", 1.0, "m/s", 0.05, 20.0, "Largest speed of planned motions"),
+    _float("REF_ACC_MAX", 1.0, "m/s^2", 0.05, 20.0, "Largest acceleration of planned motions"),
+    _float("REF_ANGVEL_MAX", 1.0, "rad/s", 0.05, 20.0, "Largest angular speed of planned motions"),
+    _float("REF_ANGACC_MAX", 0.5, "rad/s^2", 0.05, 50.0, "Largest angular acceleration of planned motions"),
+    _float("REF_POS_MAX", 500.0, "m", 1.0, 1e5, "Setpoints farther than this from home are refused"),
+    # Commander (PX4 names)
+    _float("MIS_TAKEOFF_ALT", 2.5, "m", 0.2, 100.0, "Default take-off altitude above home"),
+    _float("RTL_RETURN_ALT", 30.0, "m", 0.0, 150.0, "Return altitude (accepted for client compatibility)"),
+    _float("COM_OF_LOSS_T", 1.0, "s", 0.2, 60.0, "Offboard setpoint loss timeout, then hold"),
+    _int("COM_OBL_RC_ACT", 0, "", 0, 5, "Action on offboard loss (only 0, position hold, is implemented)"),
+    _float("COM_DISARM_LAND", 2.0, "s", -1.0, 20.0, "Disarm this long after landing (-1: never)"),
+    _float("COM_DISARM_PRFLT", 10.0, "s", -1.0, 60.0, "Disarm this long after arming without take-off (-1: never)"),
+    _float("LNDMC_Z_VEL_MAX", 0.3, "m/s", 0.05, 5.0, "Landing descent speed"),
+    # The loop
+    _int("SYS_LOOP_HZ", 1000, "Hz", 250, 2000, "Tick rate of the emulated microcontroller", live=False),
+    # The simulated world (plant only)
+    _float("SIM_MASS_SCALE", 1.0, "", 0.5, 2.0, "Plant mass = VEH_MASS x this (model mismatch)"),
+    _float("SIM_IB_SCALE", 1.0, "", 0.5, 2.0, "Plant I_B = VEH_IB* x this (model mismatch)"),
+    _float("SIM_KF_SCALE", 1.0, "", 0.5, 2.0, "Plant k_f = VEH_KF x this (model mismatch)"),
+    _float("SIM_HOME_LAT", 47.397742, "deg", -90.0, 90.0, "Geodetic latitude of the local origin"),
+    _float("SIM_HOME_LON", 8.545594, "deg", -180.0, 180.0, "Geodetic longitude of the local origin"),
+    _float("SIM_HOME_ALT", 488.0, "m", -500.0, 9000.0, "Altitude (AMSL) of the local origin"),
+] + _mixer_specs())
+
+SPECS_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}
+if any(len(s.name) > 16 for s in PARAM_SPECS):
+    raise RuntimeError("a parameter name is longer than MAVLink's 16 characters")
+
+
+class ParameterTable:
+    """Current values of every parameter, range-checked, with change listeners."""
+
+    def __init__(self, overrides: dict[str, float] | None = None) -> None:
+        self._values = {s.name: s.default for s in PARAM_SPECS}
+        self._listeners: list[Callable[[str, float], None]] = []
+        for name, value in (overrides or {}).items():
+            self.set(name, value)
+
+    def __getitem__(self, name: str) -> float:
+        try:
+            return self._values[name]
+        except KeyError:
+            raise ParameterError(f"unknown parameter {name!r}") from None
+
+    def __iter__(self) -> Iterator[ParamSpec]:
+        return iter(PARAM_SPECS)
+
+    def __len__(self) -> int:
+        return len(PARAM_SPECS)
+
+    @staticmethod
+    def spec(name: str) -> ParamSpec:
+        try:
+            return SPECS_BY_NAME[name]
+        except KeyError:
+            raise ParameterError(f"unknown parameter {name!r}") from None
+
+    @staticmethod
+    def index(name: str) -> int:
+        return PARAM_SPECS.index(ParameterTable.spec(name))
+
+    def set(self, name: str, value: float) -> float:
+        """Set a parameter after checking its range; returns the stored value."""
+        spec = self.spec(name)
+        value = float(value)
+        if not math.isfinite(value):
+            raise ParameterError(f"{name}: {value} is not a finite number")
+        if spec.is_int:
+            value = float(round(value))
+        if not spec.min <= value <= spec.max:
+            raise ParameterError(f"{name}: {value:g} outside [{spec.min:g}, {spec.max:g}] {spec.unit}")
+        self._values[name] = value
+        for listener in self._listeners:
+            listener(name, value)
+        return value
+
+    def subscribe(self, listener: Callable[[str, float], None]) -> None:
+        """Call listener(name, value) after every successful set."""
+        self._listeners.append(listener)
+
+    def as_dict(self) -> dict[str, float]:
+        return dict(self._values)
+
+    def vehicle_model(self) -> VehicleModel:
+        """The controller's model of the vehicle."""
+        v = self._values
+        return VehicleModel(
+            mass_kg=v["VEH_MASS"], gravity_mps2=v["VEH_GRAVITY"], k_f_Ns2=v["VEH_KF"], k_m_Nms2=v["VEH_KM"],
+            arm_length_m=v["VEH_ARM_L"],
+            I_B_kgm2=np.diag([v["VEH_IBXX"], v["VEH_IBYY"], v["VEH_IBZZ"]]),
+            I_P_kgm2=np.diag([v["VEH_IPXX"], v["VEH_IPYY"], v["VEH_IPZZ"]]),
+            rotor_speed_min_radps=v["MOT_W_MIN"], rotor_speed_rest_radps=v["MOT_W_REST"],
+            rotor_speed_max_radps=v["MOT_W_MAX"],
+        )
+
+    def plant_model(self) -> VehicleModel:
+        """The simulated vehicle: the controller's model times the SIM_*_SCALE mismatches."""
+        v = self._values
+        model = self.vehicle_model()
+        return VehicleModel(
+            mass_kg=model.mass_kg * v["SIM_MASS_SCALE"], gravity_mps2=model.gravity_mps2,
+            k_f_Ns2=model.k_f_Ns2 * v["SIM_KF_SCALE"], k_m_Nms2=model.k_m_Nms2,
+            arm_length_m=model.arm_length_m, I_B_kgm2=model.I_B_kgm2 * v["SIM_IB_SCALE"],
+            I_P_kgm2=model.I_P_kgm2, rotor_speed_min_radps=model.rotor_speed_min_radps,
+            rotor_speed_rest_radps=model.rotor_speed_rest_radps, rotor_speed_max_radps=model.rotor_speed_max_radps,
+        )

@@ -1,0 +1,115 @@
+"""The dynamic feedback-linearizing law, eqs (13), (15)-(17), with the null-space term (19).
+
+Pure function of plain values: the dynamic extension w and the commanded tilt angles are
+state handed in and out (ControllerState), so the law can be stepped, reset and tested alone.
+The accelerations fed back in (15) and (17) come from the control model (7) evaluated on
+the controller's own w and alpha, as the paper suggests below eq (17): no accelerometer
+differentiation is needed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from controller import model as cm
+from controller import nullspace
+from controller.trajectory import ReferenceSample
+from controller.vehicle_model import VehicleModel
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Gains of eqs (15), (17), (18), (19); defaults are the paper's ((s + 2.5)^3)."""
+
+    k_p1: float = 7.5
+    k_p2: float = 18.75
+    k_p3: float = 15.62
+    k_w1: float = 7.5
+    k_w2: float = 18.75
+    k_w3: float = 15.62
+    k_h: float = 3.0e4
+    k_h1: float = 1.0
+    k_h2: float = 10.0
+
+
+@dataclass
+class ControllerState:
+    """The law's internal state: w (4,) [rad^2/s^2] and commanded tilts alpha (4,) [rad]."""
+
+    w: np.ndarray
+    alpha_rad: np.ndarray = field(default_factory=lambda: np.zeros(4))
+
+    @staticmethod
+    def hover(model: VehicleModel) -> "ControllerState":
+        return ControllerState(w=model.hover_w(), alpha_rad=np.zeros(4))
+
+    def copy(self) -> "ControllerState":
+        return ControllerState(self.w.copy(), self.alpha_rad.copy())
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the law feeds back: the vehicle's position, velocity, attitude and body rates."""
+
+    p_W_m: np.ndarray
+    v_W_mps: np.ndarray
+    R_WB: np.ndarray
+    omega_B_radps: np.ndarray
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    w_dot: np.ndarray               # (4,) dynamic-extension input [rad^2/s^3]
+    tilt_rate_radps: np.ndarray     # (4,) w_alpha, commanded tilt rates [rad/s]
+    jerk_ref_W_mps3: np.ndarray     # (3,) pdddot_r of eq (15)
+    omega_ddot_ref_radps3: np.ndarray  # (3,) omegaddot_r of eq (17)
+    e_p_W_m: np.ndarray             # (3,) p_d - p
+    e_R_rad: np.ndarray             # (3,) eq (16)
+    H: float                        # eq (18)
+    sigma_min_A: float              # smallest singular value of A
+
+
+def orientation_error(R_WB: np.ndarray, R_WD: np.ndarray) -> np.ndarray:
+    """e_R = 1/2 [R_WB^T R_d - R_d^T R_WB]v, eq (16): (3,) [rad]."""
+    m = R_WB.T @ R_WD - R_WD.T @ R_WB
+    return 0.5 * np.array([m[2, 1], m[0, 2], m[1, 0]])
+
+
+def compute(model: VehicleModel, gains: Gains, state: ControllerState, meas: Measurement,
+            ref: ReferenceSample, torque_disturbance_B_Nm: np.ndarray | None = None,
+            torque_disturbance_rate_B_Nms: np.ndarray | None = None) -> ControlOutput:
+    """One evaluation of the law (13).
+
+    torque_disturbance_*: optional feedforward of body torques the control model (7)
+    neglects (the propeller groups' gyroscopic and reaction torques) and their rate; None
+    is the paper's law.
+    """
+    a_W, omega_dot_B = cm.accelerations(model, meas.R_WB, state.alpha_rad, state.w)
+    i_b_inv = np.linalg.inv(model.I_B_kgm2)
+    if torque_disturbance_B_Nm is not None:
+        omega_dot_B = omega_dot_B + i_b_inv @ torque_disturbance_B_Nm
+    e_p = ref.p_W_m - meas.p_W_m
+    e_R = orientation_error(meas.R_WB, ref.R_WD)
+    jerk_r = (ref.j_W_mps3 + gains.k_p1 * (ref.a_W_mps2 - a_W)             # eq (15)
+              + gains.k_p2 * (ref.v_W_mps - meas.v_W_mps) + gains.k_p3 * e_p)
+    omega_ddot_r = (ref.omega_ddot_D_radps3 + gains.k_w1 * (ref.omega_dot_D_radps2 - omega_dot_B)   # eq (17)
+                    + gains.k_w2 * (ref.omega_D_radps - meas.omega_B_radps) + gains.k_w3 * e_R)
+    if torque_disturbance_rate_B_Nms is not None:
+        omega_ddot_r = omega_ddot_r - i_b_inv @ torque_disturbance_rate_B_Nms
+    A = cm.decoupling_matrix(model, meas.R_WB, state.alpha_rad, state.w)
+    b = cm.drift(model, meas.R_WB, state.alpha_rad, state.w, meas.omega_B_radps)
+    A_pinv = A.T @ np.linalg.inv(A @ A.T)       # A has full row rank while every w_i != 0
+    z = nullspace.null_space_step(state.w, model, gains.k_h, gains.k_h1, gains.k_h2)
+    u = A_pinv @ (np.concatenate([jerk_r, omega_ddot_r]) - b) + (np.eye(8) - A_pinv @ A) @ z   # eq (13)
+    return ControlOutput(
+        w_dot=u[:4], tilt_rate_radps=u[4:], jerk_ref_W_mps3=jerk_r, omega_ddot_ref_radps3=omega_ddot_r,
+        e_p_W_m=e_p, e_R_rad=e_R, H=nullspace.cost(state.w, model, gains.k_h1, gains.k_h2),
+        sigma_min_A=float(np.linalg.svd(A, compute_uv=False)[-1]),
+    )
+
+
+def integrate(state: ControllerState, out: ControlOutput, dt_s: float) -> ControllerState:
+    """Advance the dynamic extension and the commanded tilts by one step (explicit Euler)."""
+    return ControllerState(w=state.w + out.w_dot * dt_s, alpha_rad=state.alpha_rad + out.tilt_rate_radps * dt_s)

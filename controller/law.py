@@ -16,7 +16,7 @@ import numpy as np
 from controller import model as cm
 from controller import nullspace
 from controller.trajectory import ReferenceSample
-from controller.vehicle_model import VehicleModel
+from controller.vehicle_model import SPIN_DIRECTION, VehicleModel
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,12 @@ class ControlOutput:
     e_p_W_m: np.ndarray             # (3,) p_d - p
     e_R_rad: np.ndarray             # (3,) eq (16)
     H: float                        # eq (18)
-    sigma_min_A: float              # smallest singular value of A
+    sigma_min_A: float              # smallest singular value of A S (A in the scaled inputs)
+
+
+def _input_scale(model: VehicleModel) -> np.ndarray:
+    """S = diag(w_rest^2 I_4, I_4): (8,), the scale of [w_dot; w_alpha] in the pseudo-inverse."""
+    return np.concatenate([np.full(4, model.rotor_speed_rest_radps**2), np.ones(4)])
 
 
 def orientation_error(R_WB: np.ndarray, R_WD: np.ndarray) -> np.ndarray:
@@ -100,16 +105,33 @@ def compute(model: VehicleModel, gains: Gains, state: ControllerState, meas: Mea
         omega_ddot_r = omega_ddot_r - i_b_inv @ torque_disturbance_rate_B_Nms
     A = cm.decoupling_matrix(model, meas.R_WB, state.alpha_rad, state.w)
     b = cm.drift(model, meas.R_WB, state.alpha_rad, state.w, meas.omega_B_radps)
-    A_pinv = A.T @ np.linalg.inv(A @ A.T)       # A has full row rank while every w_i != 0
+    # Eq (13) with the pseudo-inverse taken in scaled inputs (w_dot / w_rest^2, w_alpha): the
+    # plain one depends on the units of w and, in rad^2/s^2, buys vertical jerk by tilting the
+    # arms 1e10 times more readily than by changing speed, driving the tilts far from zero
+    # in hover. A S (S A_s^+) = I and the projector stays a null-space projector of A.
+    scale = _input_scale(model)
+    A_s = A * scale
+    A_s_pinv = A_s.T @ np.linalg.inv(A_s @ A_s.T)       # A has full row rank while every w_i != 0
     z = nullspace.null_space_step(state.w, model, gains.k_h, gains.k_h1, gains.k_h2)
-    u = A_pinv @ (np.concatenate([jerk_r, omega_ddot_r]) - b) + (np.eye(8) - A_pinv @ A) @ z   # eq (13)
+    u = scale * (A_s_pinv @ (np.concatenate([jerk_r, omega_ddot_r]) - b)
+                 + (np.eye(8) - A_s_pinv @ A_s) @ (z / scale))                                   # eq (13)
     return ControlOutput(
         w_dot=u[:4], tilt_rate_radps=u[4:], jerk_ref_W_mps3=jerk_r, omega_ddot_ref_radps3=omega_ddot_r,
         e_p_W_m=e_p, e_R_rad=e_R, H=nullspace.cost(state.w, model, gains.k_h1, gains.k_h2),
-        sigma_min_A=float(np.linalg.svd(A, compute_uv=False)[-1]),
+        sigma_min_A=float(np.linalg.svd(A_s, compute_uv=False)[-1]),
     )
 
 
-def integrate(state: ControllerState, out: ControlOutput, dt_s: float) -> ControllerState:
-    """Advance the dynamic extension and the commanded tilts by one step (explicit Euler)."""
-    return ControllerState(w=state.w + out.w_dot * dt_s, alpha_rad=state.alpha_rad + out.tilt_rate_radps * dt_s)
+def integrate(state: ControllerState, out: ControlOutput, dt_s: float, model: VehicleModel) -> tuple[ControllerState, int]:
+    """Advance the dynamic extension and the commanded tilts by one step (explicit Euler).
+
+    Keeps every rotor at or above w_min (Proposition 1: A loses rank when a rotor stops):
+    a w_i that would fall below it is held there. Returns the new state and how many were held.
+    """
+    w = state.w + out.w_dot * dt_s
+    w_floor = model.rotor_speed_min_radps**2
+    low = np.abs(w) < w_floor
+    held = int(low.sum())
+    if held:
+        w[low] = SPIN_DIRECTION[low] * w_floor
+    return ControllerState(w=w, alpha_rad=state.alpha_rad + out.tilt_rate_radps * dt_s), held

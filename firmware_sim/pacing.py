@@ -1,0 +1,81 @@
+"""Pacing policies around Vehicle.step(): lockstep (as fast as possible) or paced to a clock.
+
+The vehicle never reads a clock; pacing is the only place that does, and the clock and the
+sleep are injected so the policy itself can be tested.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Callable
+
+import numpy as np
+
+from firmware_sim.vehicle import Vehicle
+
+
+def run_lockstep(vehicle: Vehicle, duration_s: float) -> None:
+    """Advance the vehicle by duration_s of simulated time, as fast as the machine allows."""
+    vehicle.step(int(round(duration_s * vehicle.tick_hz)))
+
+
+def run_until(vehicle: Vehicle, condition: Callable[[], bool], timeout_s: float) -> bool:
+    """Lockstep until condition() holds (checked every tick) or timeout_s simulated seconds pass."""
+    for _ in range(int(round(timeout_s * vehicle.tick_hz))):
+        if condition():
+            return True
+        vehicle.step()
+    return condition()
+
+
+class RealtimePacer:
+    """Runs ticks at wall-clock time x speed.
+
+    A tick that starts later than its slot by more than `late_threshold_us` is late; a tick
+    that starts after the next tick's slot has already begun is an overrun. Both are counted
+    in vehicle.counters. The pacer never skips ticks to catch up: simulated time stays exact,
+    and lateness shows up in the counters instead.
+    """
+
+    def __init__(self, vehicle: Vehicle, speed: float = 1.0, clock_ns: Callable[[], int] = time.monotonic_ns,
+                 sleep_s: Callable[[float], None] = time.sleep, late_threshold_us: float = 500.0,
+                 keep_lateness: int = 0) -> None:
+        if not speed > 0.0:
+            raise ValueError("speed must be > 0")
+        self.vehicle = vehicle
+        self.speed = speed
+        self._clock_ns = clock_ns
+        self._sleep_s = sleep_s
+        self._late_threshold_us = late_threshold_us
+        self._lateness_us = np.zeros(keep_lateness)
+        self.lateness_count = 0
+
+    @property
+    def lateness_us(self) -> np.ndarray:
+        """Lateness of the recorded ticks [us] (the first keep_lateness ticks of the run)."""
+        return self._lateness_us[: min(self.lateness_count, len(self._lateness_us))]
+
+    def run(self, stop: Callable[[], bool], max_ticks: int | None = None) -> None:
+        """Tick until stop() returns True (checked between ticks) or max_ticks ticks ran."""
+        v = self.vehicle
+        period_ns = v.dt_us * 1000.0 / self.speed
+        start_ns = self._clock_ns()
+        n = 0
+        spin_ns = 200_000     # busy-wait the last 0.2 ms: sleep() is too coarse for 1 kHz
+        while not stop() and (max_ticks is None or n < max_ticks):
+            slot_ns = start_ns + n * period_ns
+            now = self._clock_ns()
+            if slot_ns - now > spin_ns:
+                self._sleep_s((slot_ns - now - spin_ns) * 1e-9)
+            while self._clock_ns() < slot_ns:
+                pass
+            late_us = (self._clock_ns() - slot_ns) * 1e-3
+            if self.lateness_count < len(self._lateness_us):
+                self._lateness_us[self.lateness_count] = late_us
+            self.lateness_count += 1
+            if late_us > self._late_threshold_us:
+                v.counters["late_ticks"] += 1
+            if late_us * 1000.0 > period_ns:
+                v.counters["overruns"] += 1
+            v.step()
+            n += 1

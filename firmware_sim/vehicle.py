@@ -1,0 +1,669 @@
+"""The emulated flight-controller board: one fixed-rate tick and the vehicle logic around it.
+
+Tick order (each tick advances the simulated clock by 1e6 / SYS_LOOP_HZ microseconds):
+  1. inputs: commands and setpoints were applied when they arrived (between ticks, from the
+     tasks of the previous tick), so every input takes effect at a tick boundary;
+  2. vehicle logic: offboard freshness and loss failsafe, take-off, landing detection,
+     auto-disarm;
+  3. reference: the sample of the reference generator at this tick's time;
+  4. controller: the feedback-linearizing law (13) while flying; a rotor-speed ramp during
+     spin-up and spin-down, where A is singular or about to be (Proposition 1);
+  5. mixer: 4 rotor speeds + 4 tilts -> 8 quantized PWM outputs; saturation fed back into
+     the law's state (anti-windup);
+  6. actuator models: ESCs and tilt servos driven by what the outputs stand for;
+  7. plant: the multi-body model advances one tick;
+  8. state out: the clock advances, then the registered tasks (telemetry, publishing, link
+     polling) run at their integer divisors of the tick rate.
+The estimator is perfect: the law sees the plant's true state.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from typing import Callable
+
+import numpy as np
+
+from controller import law as spec_law
+from controller.feedforward import NeglectedTorqueFeedforward
+from controller.law_fast import FastLaw
+from controller.rotations import quat_to_rot, rot_to_quat, rot_z
+from controller.trajectory import MotionLimits, ReferenceSample, Retargetable
+from controller.vehicle_model import SPIN_DIRECTION
+from firmware_sim.actuators import EscBank, ServoBank
+from firmware_sim.api import (ACCEPTED, AttitudeSetpoint, CommandResult, Event, EventKind, FlightMode,
+                              LandedState, Outcome, PositionSetpoint, SetpointFrame, Severity, VehicleSnapshot)
+from firmware_sim.mixer import Mixer, MixerOutput
+from firmware_sim.params import ParameterError, ParameterTable
+from firmware_sim.plant import Plant, PlantState, PropellerInputs
+from firmware_sim.plant_fast import FastPlant
+
+FORCE_DISARM_MAGIC = 21196
+
+
+class Phase(enum.Enum):
+    """What drives the rotors, beneath the flight mode."""
+
+    DISARMED = "disarmed"      # outputs at their disarmed values, rotors stopped
+    IDLE = "idle"              # armed on the ground: rotors at MOT_W_IDLE, tilts at zero
+    SPINUP = "spinup"          # ramp from idle to hover speed, then hand over to the law
+    FLYING = "flying"          # the feedback-linearizing law
+    SPINDOWN = "spindown"      # after touchdown: ramp from the law's speeds back to idle
+
+
+# Landing: the reference descends this far below the ground so that contact is certain.
+_LAND_TARGET_BELOW_GROUND_M = 0.5
+_LANDED_SPEED_MPS = 0.05          # touchdown: vertical speed below this ...
+_LANDED_LAG_M = 0.1               # ... while the reference is this far below the vehicle ...
+_LANDED_TIME_S = 0.2              # ... for this long
+_SPINDOWN_TIME_S = 0.5
+_TAKEOFF_DONE_M = 0.05            # take-off complete within this of the take-off altitude
+_MAX_LEVEL_TILT_RAD = math.radians(10.0)    # pre-arm: attitude within this of level
+_UNIT_QUAT_TOLERANCE = 1e-3
+
+
+def _smoothstep(x: float) -> float:
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+class Vehicle:
+    """One emulated vehicle: board, actuators and plant, stepped tick by tick."""
+
+    def __init__(self, params: ParameterTable | None = None, system_id: int = 1,
+                 fast: bool = True, ground: bool = True) -> None:
+        self.params = params or ParameterTable()
+        self.system_id = system_id
+        self.tick_hz = int(self.params["SYS_LOOP_HZ"])
+        if 1_000_000 % self.tick_hz:
+            raise ValueError(f"SYS_LOOP_HZ = {self.tick_hz} does not divide one second in whole microseconds")
+        self.dt_us = 1_000_000 // self.tick_hz
+        self.dt_s = self.dt_us * 1e-6
+        self.time_us = 0
+        self.tick_index = 0
+        self._fast = fast
+        self._tasks: list[tuple[int, Callable[[int], None]]] = []
+        self._listeners: list[Callable[[Event], None]] = []
+        self.events: deque[Event] = deque(maxlen=1000)
+        self.counters: dict[str, int] = {"ticks": 0, "saturations": 0, "refusals": 0, "late_ticks": 0,
+                                         "overruns": 0, "failsafes": 0, "rotor_min_clamps": 0}
+        plant_cls = FastPlant if fast else Plant
+        self._plant = plant_cls(self.params.plant_model(), PlantState(), ground=ground)
+        self._esc = EscBank(self.params)
+        self._servo = ServoBank(self.params)
+        self._mixer = Mixer(self.params)
+        self._mix = MixerOutput()
+        self._inputs = PropellerInputs()
+        self._load_params()
+        self.params.subscribe(self._on_param_changed)
+
+        self.mode = FlightMode.HOLD
+        self.phase = Phase.DISARMED
+        self.failsafe = False
+        self._law_state = spec_law.ControllerState.hover(self._model)
+        self._last_out: spec_law.ControlOutput | None = None
+        self._ref = self._new_reference(self._plant.state)
+        self._ref_sample = self._ref.sample(0.0)
+        self._phase_start_us = 0
+        self._armed_at_us: int | None = None
+        self._landed_at_us: int | None = 0
+        self._took_off = False
+        self._landing_candidate_us: int | None = None
+        self._takeoff_altitude_m = 0.0
+        self._spin_from = np.zeros(4)
+        self._tilt_from = np.zeros(4)
+        self._rotor_cmd = np.zeros(4)
+        self._tilt_cmd = np.zeros(4)
+        self._feedforward = NeglectedTorqueFeedforward(self.dt_s)
+        self._pos_sp: PositionSetpoint | None = None
+        self._pos_sp_us: int | None = None
+        self._att_sp: AttitudeSetpoint | None = None
+        self._att_sp_us: int | None = None
+        self._snapshot: VehicleSnapshot | None = None
+        self._apply_outputs()
+
+    # ----------------------------------------------------------------- configuration
+
+    def _load_params(self) -> None:
+        p = self.params
+        self._model = p.vehicle_model()
+        self._gains = spec_law.Gains(k_p1=p["CTL_KP1"], k_p2=p["CTL_KP2"], k_p3=p["CTL_KP3"], k_w1=p["CTL_KW1"],
+                                     k_w2=p["CTL_KW2"], k_w3=p["CTL_KW3"], k_h=p["CTL_KH"], k_h1=p["CTL_KH1"],
+                                     k_h2=p["CTL_KH2"])
+        self._law = FastLaw(self._model, self._gains) if self._fast else None
+        self._plant_model = p.plant_model()
+
+    def _on_param_changed(self, name: str, value: float) -> None:
+        self._load_params()
+        self._plant.model = self._plant_model
+        self._esc.reload()
+        self._servo.reload()
+        self._mixer.reload()
+
+    def set_parameter(self, name: str, value: float) -> float:
+        """Set a parameter live (range-checked); SYS_LOOP_HZ takes effect at the next start."""
+        spec = self.params.spec(name)
+        if name.startswith(("VEH_", "SIM_")) and self.phase is not Phase.DISARMED and name not in (
+                "SIM_HOME_LAT", "SIM_HOME_LON", "SIM_HOME_ALT"):
+            raise ParameterError(f"{name}: the vehicle's physics can only change while disarmed")
+        stored = self.params.set(name, value)
+        if not spec.live:
+            self._emit(EventKind.INFO, Severity.NOTICE, f"{name} takes effect after restart")
+        return stored
+
+    def add_task(self, rate_hz: float, fn: Callable[[int], None]) -> None:
+        """Run fn(time_us) after every tick whose index is a multiple of tick_hz / rate_hz."""
+        divisor = self.tick_hz / rate_hz if rate_hz > 0 else 0.0
+        if rate_hz <= 0 or abs(divisor - round(divisor)) > 1e-9 or round(divisor) < 1:
+            raise ValueError(f"task rate {rate_hz} Hz is not an integer divisor of the {self.tick_hz} Hz tick")
+        self._tasks.append((int(round(divisor)), fn))
+
+    def add_event_listener(self, fn: Callable[[Event], None]) -> None:
+        self._listeners.append(fn)
+
+    def inject_fault(self, kind: str, index: int, value: float | None = None) -> CommandResult:
+        """Actuator faults: "motor_stop", "thrust_scale" (value = k_f factor), "servo_stuck"
+        (value = angle [rad], None = where it is), "clear"."""
+        if kind == "motor_stop":
+            self._esc.set_fault(index, stopped=True)
+        elif kind == "thrust_scale":
+            self._esc.set_fault(index, thrust_scale=float(value if value is not None else 0.0))
+        elif kind == "servo_stuck":
+            self._servo.set_stuck(index, float(self._servo.tilt_rad[index] if value is None else value))
+        elif kind == "clear":
+            self._esc.clear_faults()
+            for i in range(4):
+                self._servo.set_stuck(i, None)
+            self._emit(EventKind.FAULT, Severity.NOTICE, "actuator faults cleared")
+            return ACCEPTED
+        else:
+            return CommandResult(Outcome.UNSUPPORTED, f"unknown fault kind {kind!r}")
+        self._emit(EventKind.FAULT, Severity.CRITICAL, "fault: " + "; ".join(self._esc.faults + self._servo.faults))
+        return ACCEPTED
+
+    # ----------------------------------------------------------------- events
+
+    def _emit(self, kind: EventKind, severity: Severity, text: str) -> None:
+        event = Event(self.time_us, kind, severity, text)
+        self.events.append(event)
+        for fn in self._listeners:
+            fn(event)
+
+    def _refuse(self, outcome: Outcome, reason: str) -> CommandResult:
+        self.counters["refusals"] += 1
+        self._emit(EventKind.REFUSED, Severity.WARNING, reason)
+        return CommandResult(outcome, reason)
+
+    # ----------------------------------------------------------------- commands
+
+    @property
+    def armed(self) -> bool:
+        return self.phase is not Phase.DISARMED
+
+    @property
+    def in_air(self) -> bool:
+        return self.phase is Phase.FLYING or (self.phase is not Phase.DISARMED and not self._plant.on_ground)
+
+    def prearm_check(self) -> str:
+        """'' when the vehicle may arm, else the reason it may not."""
+        p = self.params
+        if not p["MOT_W_MIN"] < p["MOT_W_REST"] < p["MOT_W_MAX"] <= p["ESC_W_MAX_HW"]:
+            return "rotor speeds: need MOT_W_MIN < MOT_W_REST < MOT_W_MAX <= ESC_W_MAX_HW"
+        hover = self._model.hover_rotor_speed_radps
+        if not p["MOT_W_MIN"] < hover < p["MOT_W_MAX"]:
+            return f"hover speed {hover:.0f} rad/s outside MOT_W_MIN..MOT_W_MAX"
+        if not self._plant.on_ground:
+            return "not on the ground"
+        faults = self._esc.faults + self._servo.faults
+        if faults:
+            return "actuator fault: " + "; ".join(faults)
+        R = quat_to_rot(self._plant.state.q_WB)
+        if math.acos(min(1.0, R[2, 2])) > _MAX_LEVEL_TILT_RAD:
+            return "attitude not level"
+        return ""
+
+    def arm(self, force: bool = False) -> CommandResult:
+        if self.armed:
+            return ACCEPTED
+        reason = self.prearm_check()
+        if reason and not force:
+            return self._refuse(Outcome.DENIED, f"Arming denied: {reason}")
+        self.phase = Phase.IDLE
+        self._armed_at_us = self.time_us
+        self._landed_at_us = None
+        self._took_off = False
+        self.failsafe = False
+        self._emit(EventKind.ARMED, Severity.INFO, "Armed" + (" (forced)" if force else ""))
+        return ACCEPTED
+
+    def disarm(self, force: bool = False) -> CommandResult:
+        if not self.armed:
+            return ACCEPTED
+        if self.phase in (Phase.SPINUP, Phase.FLYING, Phase.SPINDOWN) and not force:
+            return self._refuse(Outcome.DENIED, "Disarming denied: in flight (land first, or force)")
+        self._do_disarm("Disarmed" + (" (forced)" if force else ""))
+        return ACCEPTED
+
+    def _do_disarm(self, text: str) -> None:
+        self.phase = Phase.DISARMED
+        self._armed_at_us = None
+        if self.mode in (FlightMode.LAND, FlightMode.TAKEOFF, FlightMode.OFFBOARD):
+            self.mode = FlightMode.HOLD
+        self._emit(EventKind.DISARMED, Severity.INFO, text)
+
+    def set_mode(self, mode: FlightMode) -> CommandResult:
+        if mode is self.mode:
+            return ACCEPTED
+        if mode is FlightMode.OFFBOARD and not self._offboard_ready():
+            return self._refuse(Outcome.TEMPORARILY_REJECTED,
+                                "Offboard denied: no setpoints streaming (send setpoints first)")
+        if mode is FlightMode.TAKEOFF:
+            return self.takeoff(None)
+        if mode is FlightMode.LAND:
+            return self.land()
+        self._enter_mode(mode)
+        return ACCEPTED
+
+    def takeoff(self, altitude_m: float | None = None) -> CommandResult:
+        altitude = self.params["MIS_TAKEOFF_ALT"] if altitude_m is None or not math.isfinite(altitude_m) else altitude_m
+        if not 0.2 <= altitude <= self.params["REF_POS_MAX"]:
+            return self._refuse(Outcome.DENIED, f"Takeoff denied: altitude {altitude:g} m out of range")
+        if not self.armed:
+            return self._refuse(Outcome.TEMPORARILY_REJECTED, "Takeoff denied: arm first")
+        self._takeoff_altitude_m = altitude
+        self._enter_mode(FlightMode.TAKEOFF)
+        if self.phase is Phase.FLYING:
+            self._retarget_position(np.array([*self._ref.target_position[:2], altitude]))
+        return ACCEPTED
+
+    def land(self) -> CommandResult:
+        self._enter_mode(FlightMode.LAND)
+        return ACCEPTED
+
+    def _enter_mode(self, mode: FlightMode) -> None:
+        previous = self.mode
+        self.mode = mode
+        if mode in (FlightMode.HOLD, FlightMode.POSITION) and self.phase is Phase.FLYING:
+            self._hold_here()
+        if mode is FlightMode.LAND and self.phase is Phase.FLYING:
+            target = self._plant.state.p_W_m.copy()
+            target[2] = -_LAND_TARGET_BELOW_GROUND_M
+            self._ref.set_limits(v_max_mps=self.params["LNDMC_Z_VEL_MAX"])
+            self._retarget_position(target)
+            self._landing_candidate_us = None
+        if mode is not FlightMode.LAND:
+            self._ref.set_limits(v_max_mps=self.params["REF_VEL_MAX"])
+        self._emit(EventKind.MODE_CHANGED, Severity.INFO, f"Mode {previous.value} -> {mode.value}")
+
+    # ----------------------------------------------------------------- setpoints
+
+    def _offboard_ready(self) -> bool:
+        return self._fresh(self._pos_sp_us) or self._fresh(self._att_sp_us)
+
+    def _fresh(self, stamp_us: int | None) -> bool:
+        return stamp_us is not None and self.time_us - stamp_us <= self.params["COM_OF_LOSS_T"] * 1e6
+
+    def set_position_setpoint(self, sp: PositionSetpoint) -> CommandResult:
+        """Validate and store a position target; used in OFFBOARD, proof of life in every mode."""
+        reason = self._check_position_setpoint(sp)
+        if reason:
+            return self._refuse(Outcome.DENIED, f"Setpoint refused: {reason}")
+        self._pos_sp, self._pos_sp_us = sp, self.time_us
+        if self.mode is FlightMode.OFFBOARD and self.phase is Phase.FLYING:
+            self._apply_position_setpoint()
+        return ACCEPTED
+
+    def _check_position_setpoint(self, sp: PositionSetpoint) -> str:
+        fields = ((sp.position_W_m, sp.position_valid, "position"), (sp.velocity_W_mps, sp.velocity_valid, "velocity"),
+                  (sp.acceleration_W_mps2, sp.acceleration_valid, "acceleration"))
+        if not any(any(valid) for _, valid, _ in fields) and sp.yaw_rad is None and sp.yaw_rate_radps is None:
+            return "every field ignored"
+        for values, valid, what in fields:
+            values = np.asarray(values, dtype=float)
+            if values.shape != (3,):
+                return f"{what} needs 3 values"
+            if not all(math.isfinite(v) for v, ok in zip(values, valid) if ok):
+                return f"{what} not finite"
+        for value, what in ((sp.yaw_rad, "yaw"), (sp.yaw_rate_radps, "yaw rate")):
+            if value is not None and not math.isfinite(value):
+                return f"{what} not finite"
+        p_max = self.params["REF_POS_MAX"]
+        if any(ok and abs(v) > p_max for v, ok in zip(sp.position_W_m, sp.position_valid)):
+            return f"position beyond REF_POS_MAX = {p_max:g} m"
+        v_limit = 4.0 * self.params["REF_VEL_MAX"]
+        if any(ok and abs(v) > v_limit for v, ok in zip(sp.velocity_W_mps, sp.velocity_valid)):
+            return f"velocity beyond {v_limit:g} m/s"
+        a_limit = 4.0 * self.params["REF_ACC_MAX"]
+        if any(ok and abs(v) > a_limit for v, ok in zip(sp.acceleration_W_mps2, sp.acceleration_valid)):
+            return f"acceleration beyond {a_limit:g} m/s^2"
+        if sp.yaw_rate_radps is not None and abs(sp.yaw_rate_radps) > 4.0 * self.params["REF_ANGVEL_MAX"]:
+            return "yaw rate beyond limits"
+        return ""
+
+    def set_attitude_setpoint(self, sp: AttitudeSetpoint) -> CommandResult:
+        """Validate and store an attitude target (tracked while fresh, independently of position)."""
+        reason = self._check_attitude_setpoint(sp)
+        if reason:
+            return self._refuse(Outcome.DENIED, f"Attitude setpoint refused: {reason}")
+        self._att_sp, self._att_sp_us = sp, self.time_us
+        if self.mode is FlightMode.OFFBOARD and self.phase is Phase.FLYING:
+            self._apply_attitude_setpoint()
+        return ACCEPTED
+
+    def _check_attitude_setpoint(self, sp: AttitudeSetpoint) -> str:
+        if sp.q_WB is None and not any(sp.omega_valid) and sp.thrust_B is None:
+            return "every field ignored"
+        if sp.q_WB is not None:
+            q = np.asarray(sp.q_WB, dtype=float)
+            if q.shape != (4,) or not np.all(np.isfinite(q)):
+                return "quaternion not finite"
+            if abs(float(np.linalg.norm(q)) - 1.0) > _UNIT_QUAT_TOLERANCE:
+                return f"quaternion not unit (norm {float(np.linalg.norm(q)):.4f})"
+        if not all(math.isfinite(v) for v, ok in zip(sp.omega_B_radps, sp.omega_valid) if ok):
+            return "body rates not finite"
+        rate_limit = 4.0 * self.params["REF_ANGVEL_MAX"]
+        if any(ok and abs(v) > rate_limit for v, ok in zip(sp.omega_B_radps, sp.omega_valid)):
+            return f"body rate beyond {rate_limit:g} rad/s"
+        if sp.thrust_B is not None:
+            t = np.asarray(sp.thrust_B, dtype=float)
+            if t.shape != (3,) or not np.all(np.isfinite(t)) or np.any(np.abs(t) > 1.0):
+                return "thrust_body must be 3 finite values in -1..1"
+        return ""
+
+    def _apply_position_setpoint(self) -> None:
+        sp = self._pos_sp
+        t = self._t()
+        now = self._ref_sample
+        yaw_now = math.atan2(self._ref.target_orientation[1, 0], self._ref.target_orientation[0, 0])
+        if sp.frame is SetpointFrame.BODY:
+            heading = rot_z(yaw_now)
+            base = self._plant.state.p_W_m
+            position = base + heading @ np.asarray(sp.position_W_m, dtype=float)
+            velocity = heading @ np.asarray(sp.velocity_W_mps, dtype=float)
+            acceleration = heading @ np.asarray(sp.acceleration_W_mps2, dtype=float)
+        else:
+            position = np.asarray(sp.position_W_m, dtype=float)
+            velocity = np.asarray(sp.velocity_W_mps, dtype=float)
+            acceleration = np.asarray(sp.acceleration_W_mps2, dtype=float)
+        streams = any(sp.velocity_valid) or any(sp.acceleration_valid)
+        if streams:
+            p = np.where(sp.position_valid, position, now.p_W_m)
+            v = np.where(sp.velocity_valid, velocity, 0.0)
+            a = np.where(sp.acceleration_valid, acceleration, 0.0)
+            self._ref.stream_position(t, p, v, a)
+        elif any(sp.position_valid):
+            self._retarget_position(np.where(sp.position_valid, position, self._ref.target_position))
+        if not self._fresh(self._att_sp_us):
+            if sp.yaw_rad is not None:
+                self._retarget_orientation(rot_z(sp.yaw_rad))
+            elif sp.yaw_rate_radps is not None:
+                self._ref.stream_orientation(t, now.R_WD, np.array([0.0, 0.0, sp.yaw_rate_radps]))
+
+    def _apply_attitude_setpoint(self) -> None:
+        sp = self._att_sp
+        t = self._t()
+        if sp.q_WB is not None:
+            q = np.asarray(sp.q_WB, dtype=float)
+            R = quat_to_rot(q / np.linalg.norm(q))
+            if any(sp.omega_valid):
+                self._ref.stream_orientation(t, R, np.where(sp.omega_valid, sp.omega_B_radps, 0.0))
+            else:
+                self._retarget_orientation(R)
+        elif any(sp.omega_valid):
+            self._ref.stream_orientation(t, self._ref_sample.R_WD, np.where(sp.omega_valid, sp.omega_B_radps, 0.0))
+        if sp.thrust_B is not None and not self._fresh(self._pos_sp_us):
+            # Force mode: the body-frame force (normalised to twice the weight) drives the
+            # translational reference directly; the law tracks the resulting motion.
+            m = self._model
+            force_B = np.asarray(sp.thrust_B, dtype=float) * 2.0 * m.mass_kg * m.gravity_mps2
+            a = quat_to_rot(self._plant.state.q_WB) @ force_B / m.mass_kg - np.array([0.0, 0.0, m.gravity_mps2])
+            now = self._ref_sample
+            self._ref.stream_position(t, now.p_W_m, now.v_W_mps, a)
+
+    # ----------------------------------------------------------------- reference helpers
+
+    def _t(self) -> float:
+        return self.time_us * 1e-6
+
+    def _new_reference(self, state: PlantState) -> Retargetable:
+        p = self.params
+        R = quat_to_rot(state.q_WB)
+        limits = MotionLimits(v_max_mps=p["REF_VEL_MAX"], a_max_mps2=p["REF_ACC_MAX"],
+                              w_max_radps=p["REF_ANGVEL_MAX"], wdot_max_radps2=p["REF_ANGACC_MAX"])
+        return Retargetable(ReferenceSample.at_rest(state.p_W_m.copy(), R), limits, self.time_us * 1e-6)
+
+    def _retarget_position(self, target_W_m: np.ndarray) -> None:
+        if np.max(np.abs(target_W_m - self._ref.target_position)) > 1e-6:
+            self._ref.retarget_position(self._t(), target_W_m)
+
+    def _retarget_orientation(self, R_target: np.ndarray) -> None:
+        if np.max(np.abs(R_target - self._ref.target_orientation)) > 1e-9:
+            self._ref.retarget_orientation(self._t(), R_target)
+
+    def _hold_here(self) -> None:
+        """Brake the reference smoothly and hold position and attitude where it stops."""
+        self._ref.hold_position(self._t())
+        self._ref.hold_orientation(self._t())
+
+    # ----------------------------------------------------------------- the tick
+
+    def step(self, ticks: int = 1) -> None:
+        """Run `ticks` ticks of the loop."""
+        for _ in range(ticks):
+            self._tick()
+
+    def _tick(self) -> None:
+        self._update_logic()
+        self._ref_sample = self._ref.sample(self._t())
+        self._run_controller()
+        self._apply_outputs()
+        self._plant.step(self._inputs, self.dt_s)
+        self.time_us += self.dt_us
+        self.tick_index += 1
+        self.counters["ticks"] += 1
+        self._snapshot = None
+        for divisor, fn in self._tasks:
+            if self.tick_index % divisor == 0:
+                fn(self.time_us)
+
+    def _update_logic(self) -> None:
+        now = self.time_us
+        if self.mode is FlightMode.OFFBOARD and not self._offboard_ready():
+            self.counters["failsafes"] += 1
+            self.failsafe = True
+            self._emit(EventKind.FAILSAFE, Severity.CRITICAL,
+                       f"Offboard setpoints lost for {self.params['COM_OF_LOSS_T']:g} s: holding position")
+            self._enter_mode(FlightMode.HOLD)
+        if self.phase is Phase.IDLE:
+            if self.mode is FlightMode.TAKEOFF or (self.mode is FlightMode.OFFBOARD and self._offboard_wants_air()):
+                self._start_phase(Phase.SPINUP)
+            elif self._landed_at_us is not None:
+                limit = self.params["COM_DISARM_LAND"]
+                if limit >= 0 and now - self._landed_at_us >= limit * 1e6:
+                    self._do_disarm("Disarmed after landing")
+            elif self._armed_at_us is not None:
+                limit = self.params["COM_DISARM_PRFLT"]
+                if limit >= 0 and now - self._armed_at_us >= limit * 1e6:
+                    self._do_disarm(f"Disarmed: no take-off within {limit:g} s of arming")
+        elif self.phase is Phase.SPINUP:
+            if now - self._phase_start_us >= self.params["MOT_SPINUP_T"] * 1e6:
+                self._hand_over_to_law()
+        elif self.phase is Phase.FLYING:
+            self._flying_logic(now)
+        elif self.phase is Phase.SPINDOWN:
+            if now - self._phase_start_us >= _SPINDOWN_TIME_S * 1e6:
+                self.phase = Phase.IDLE
+                self._landed_at_us = now
+                self._emit(EventKind.LANDED, Severity.INFO, "Landed")
+
+    def _offboard_wants_air(self) -> bool:
+        if self._fresh(self._pos_sp_us) and self._pos_sp is not None:
+            sp = self._pos_sp
+            if sp.position_valid[2] and sp.position_W_m[2] > 0.2:
+                return True
+            if sp.velocity_valid[2] and sp.velocity_W_mps[2] > 0.05:
+                return True
+        return False
+
+    def _flying_logic(self, now: int) -> None:
+        p = self._plant.state.p_W_m
+        if self.mode is FlightMode.TAKEOFF:
+            if abs(p[2] - self._takeoff_altitude_m) < _TAKEOFF_DONE_M and self._ref.is_settled(self._t()):
+                self._emit(EventKind.TAKEOFF, Severity.INFO, f"Takeoff complete at {p[2]:.2f} m")
+                self._enter_mode(FlightMode.HOLD)
+        elif self.mode is FlightMode.LAND:
+            lag = p[2] - self._ref_sample.p_W_m[2]
+            v_z = self._plant.state.v_W_mps[2]
+            if abs(v_z) < _LANDED_SPEED_MPS and lag > _LANDED_LAG_M and p[2] < 0.2:
+                if self._landing_candidate_us is None:
+                    self._landing_candidate_us = now
+                elif now - self._landing_candidate_us >= _LANDED_TIME_S * 1e6:
+                    self._start_phase(Phase.SPINDOWN)
+            else:
+                self._landing_candidate_us = None
+
+    def _start_phase(self, phase: Phase) -> None:
+        self.phase = phase
+        self._phase_start_us = self.time_us
+        self._spin_from = self._rotor_cmd.copy()
+        self._tilt_from = self._tilt_cmd.copy()
+        if phase is Phase.SPINUP:
+            self._took_off = True
+            self._landed_at_us = None
+
+    def _hand_over_to_law(self) -> None:
+        """Spin-up done: the law starts from the speeds the ramp reached, at rest where we are."""
+        self.phase = Phase.FLYING
+        self._law_state = spec_law.ControllerState(w=self._rotor_cmd * np.abs(self._rotor_cmd),
+                                                   alpha_rad=self._tilt_cmd.copy())
+        self._last_out = None
+        self._feedforward.reset()
+        self._ref = self._new_reference(self._plant.state)
+        if self.mode is FlightMode.TAKEOFF:
+            target = self._plant.state.p_W_m.copy()
+            target[2] = self._takeoff_altitude_m
+            self._retarget_position(target)
+        elif self.mode is FlightMode.OFFBOARD:
+            if self._fresh(self._pos_sp_us):
+                self._apply_position_setpoint()
+            if self._fresh(self._att_sp_us):
+                self._apply_attitude_setpoint()
+
+    def _run_controller(self) -> None:
+        phase = self.phase
+        if phase is Phase.FLYING:
+            self._run_law()
+            return
+        w_idle = self.params["MOT_W_IDLE"] * SPIN_DIRECTION
+        elapsed_s = (self.time_us - self._phase_start_us) * 1e-6
+        if phase is Phase.DISARMED:
+            self._rotor_cmd[:] = 0.0
+            self._tilt_cmd[:] = 0.0
+        elif phase is Phase.IDLE:
+            self._rotor_cmd[:] = w_idle
+            self._tilt_cmd[:] = 0.0
+        elif phase is Phase.SPINUP:
+            x = _smoothstep(elapsed_s / self.params["MOT_SPINUP_T"])
+            hover = self._model.hover_rotor_speed_radps * SPIN_DIRECTION
+            self._rotor_cmd[:] = self._spin_from + x * (hover - self._spin_from)
+            self._tilt_cmd[:] = (1.0 - x) * self._tilt_from
+        elif phase is Phase.SPINDOWN:
+            x = _smoothstep(elapsed_s / _SPINDOWN_TIME_S)
+            self._rotor_cmd[:] = self._spin_from + x * (w_idle - self._spin_from)
+            self._tilt_cmd[:] = (1.0 - x) * self._tilt_from
+
+    def _run_law(self) -> None:
+        state = self._plant.state
+        meas = spec_law.Measurement(state.p_W_m, state.v_W_mps, quat_to_rot(state.q_WB), state.omega_B_radps)
+        disturbance = rate = None
+        if self.params["CTL_COMP"]:
+            disturbance, rate = self._feedforward.update(self._model, self._law_state, self._last_out, meas)
+        if self._law is not None:
+            out = self._law.compute(self._law_state, meas, self._ref_sample, disturbance, rate)
+        else:
+            out = spec_law.compute(self._model, self._gains, self._law_state, meas, self._ref_sample, disturbance, rate)
+        self._last_out = out
+        ls, held = spec_law.integrate(self._law_state, out, self.dt_s, self._model)
+        self.counters["rotor_min_clamps"] += held
+        self._law_state = ls
+        self._rotor_cmd[:] = np.sign(ls.w) * np.sqrt(np.abs(ls.w))
+        self._tilt_cmd[:] = ls.alpha_rad
+
+    def _apply_outputs(self) -> None:
+        """Mixer, saturation feedback, actuator models."""
+        if self.phase is Phase.DISARMED:
+            self._mix.outputs_us[:] = self._mixer.disarmed_outputs()
+            self._mix.saturated[:] = False
+            self._mix.rotor_speed_radps[:], self._mix.tilt_rad[:] = self._mixer.to_physical(self._mix.outputs_us)
+        else:
+            self._mixer.to_outputs(self._rotor_cmd, self._tilt_cmd, out=self._mix)
+            if self._mix.saturated.any():
+                self.counters["saturations"] += int(self._mix.saturated.sum())
+                if self.phase is Phase.FLYING:
+                    # Anti-windup: the law continues from what the outputs can deliver.
+                    sat_rotor = self._mix.saturated[:4]
+                    speed = self._mix.rotor_speed_radps
+                    self._law_state.w[sat_rotor] = (speed * np.abs(speed))[sat_rotor]
+                    sat_tilt = self._mix.saturated[4:]
+                    self._law_state.alpha_rad[sat_tilt] = self._mix.tilt_rad[sat_tilt]
+        self._esc.step(self._mix.rotor_speed_radps, self.dt_s)
+        self._servo.step(self._mix.tilt_rad, self.dt_s)
+        inp = self._inputs
+        inp.rotor_speed_radps = self._esc.rotor_speed_radps
+        inp.rotor_accel_radps2 = self._esc.rotor_accel_radps2
+        inp.thrust_scale = self._esc.thrust_scale
+        inp.tilt_rad = self._servo.tilt_rad
+        inp.tilt_rate_radps = self._servo.tilt_rate_radps
+        inp.tilt_accel_radps2 = self._servo.tilt_accel_radps2
+
+    # ----------------------------------------------------------------- state out
+
+    def snapshot(self) -> VehicleSnapshot:
+        """The state after the last tick (cached until the next tick)."""
+        if self._snapshot is None:
+            self._snapshot = self._make_snapshot()
+        return self._snapshot
+
+    def _landed_state(self) -> LandedState:
+        if self.phase is Phase.SPINUP or (self.mode is FlightMode.TAKEOFF and self.phase is Phase.FLYING):
+            return LandedState.TAKEOFF
+        if self.phase is Phase.FLYING and self.mode is FlightMode.LAND:
+            return LandedState.LANDING
+        if self.phase is Phase.FLYING:
+            return LandedState.IN_AIR
+        return LandedState.ON_GROUND
+
+    def _make_snapshot(self) -> VehicleSnapshot:
+        s = self._plant.state
+        ref = self._ref_sample
+        reason = self.prearm_check() if not self.armed else ""
+        return VehicleSnapshot(
+            time_us=self.time_us, armed=self.armed, mode=self.mode, landed_state=self._landed_state(),
+            failsafe=self.failsafe, prearm_ok=not reason, prearm_reason=reason,
+            p_W_m=s.p_W_m.copy(), v_W_mps=s.v_W_mps.copy(), a_W_mps2=np.array(self._plant.a_W_mps2),
+            q_WB=s.q_WB.copy(), omega_B_radps=s.omega_B_radps.copy(),
+            specific_force_B_mps2=np.array(self._plant.specific_force_B_mps2),
+            p_d_W_m=ref.p_W_m.copy(), v_d_W_mps=ref.v_W_mps.copy(), a_d_W_mps2=ref.a_W_mps2.copy(),
+            q_d_WB=rot_to_quat(ref.R_WD), omega_d_radps=ref.omega_D_radps.copy(),
+            rotor_speed_radps=np.array(self._esc.rotor_speed_radps), tilt_rad=np.array(self._servo.tilt_rad),
+            outputs_us=self._mix.outputs_us.copy(), saturation_count=self.counters["saturations"],
+            late_ticks=self.counters["late_ticks"], overruns=self.counters["overruns"],
+        )
+
+    @property
+    def internals(self) -> dict:
+        """Law internals after the last tick (for publishing and tests)."""
+        out = self._last_out
+        ls = self._law_state
+        return {
+            "w": ls.w.copy(), "tilt_cmd_rad": ls.alpha_rad.copy(),
+            "w_dot": out.w_dot.copy() if out is not None else np.zeros(4),
+            "tilt_rate_cmd_radps": out.tilt_rate_radps.copy() if out is not None else np.zeros(4),
+            "H": out.H if out is not None else 0.0,
+            "sigma_min_A": out.sigma_min_A if out is not None else 0.0,
+            "e_p_W_m": out.e_p_W_m.copy() if out is not None else np.zeros(3),
+            "e_R_rad": out.e_R_rad.copy() if out is not None else np.zeros(3),
+            "reference": self._ref_sample, "phase": self.phase.value,
+        }

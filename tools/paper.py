@@ -1,0 +1,164 @@
+"""`tiltquad paper`: the paper's two simulations on the full plant, figures and metrics.
+
+Simulation 1 (0.94 pi about X_B, null-space term on and off) and simulation 2 (the square
+V1..V5), each with ideal actuators and with the default ESC/servo lags, and again with the
+feedforward of the torques the control model neglects (suffix _comp).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from controller.rotations import rot_to_euler_rpy
+from controller.trajectory import paper_simulation_1, paper_simulation_2
+from firmware_sim.params import ParameterTable
+from firmware_sim.trajectory_flight import IDEAL_ACTUATORS, FlightLog, fly_trajectory
+
+HELP = "reproduce the paper's simulations 1 and 2 on the full plant (figures + metrics)"
+
+METRICS = ("max_e_p_m", "rms_e_p_m", "max_e_R_rad", "rms_e_R_rad", "final_e_p_m", "final_e_R_rad",
+           "mean_H", "mean_norm_w", "min_rotor_speed_radps", "max_rotor_speed_radps", "min_sigma_A")
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("out/paper"), help="folder for the PNG figures")
+    parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    parser.add_argument("--no-figures", action="store_true", help="skip drawing the figures")
+    parser.add_argument("--no-comp", action="store_true", help="skip the _comp runs")
+
+
+def metrics(log: FlightLog) -> dict[str, float]:
+    """The summary of one run (errors as vector norms)."""
+    e_p = np.linalg.norm(log.e_p_W_m, axis=1)
+    e_R = np.linalg.norm(log.e_R_rad, axis=1)
+    speeds = np.abs(log.rotor_speed_radps)
+    return {
+        "max_e_p_m": float(e_p.max()), "rms_e_p_m": float(np.sqrt(np.mean(e_p**2))),
+        "max_e_R_rad": float(e_R.max()), "rms_e_R_rad": float(np.sqrt(np.mean(e_R**2))),
+        "final_e_p_m": float(e_p[-1]), "final_e_R_rad": float(e_R[-1]),
+        "mean_H": float(np.mean(log.H)), "mean_norm_w": float(np.mean(log.norm_w)),
+        "min_rotor_speed_radps": float(speeds.min()), "max_rotor_speed_radps": float(speeds.max()),
+        "min_sigma_A": float(log.sigma_min_A.min()),
+    }
+
+
+def run_all(include_comp: bool = True) -> dict[str, FlightLog]:
+    """Every run of the reproduction, by name (sim1_null_on_ideal, ..., sim2_lag_comp)."""
+    sims = {"sim1_null_on": (paper_simulation_1(), None), "sim1_null_off": (paper_simulation_1(), 0.0),
+            "sim2": (paper_simulation_2(), None)}
+    logs: dict[str, FlightLog] = {}
+    for comp in ((False, True) if include_comp else (False,)):
+        for name, (trajectory, k_h) in sims.items():
+            for actuators in ("ideal", "lag"):
+                overrides = dict(IDEAL_ACTUATORS) if actuators == "ideal" else {}
+                if k_h is not None:
+                    overrides["CTL_KH"] = k_h
+                run = f"{name}_{actuators}" + ("_comp" if comp else "")
+                logs[run] = fly_trajectory(trajectory, ParameterTable(overrides), compensate=comp)
+    return logs
+
+
+def draw_figures(logs: dict[str, FlightLog], out: Path) -> list[Path]:
+    """Figures like the paper's Fig. 5, 6(a-f) and 9(a-d), as PNG files."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+
+    def save(fig, name):
+        path = out / name
+        fig.tight_layout()
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+
+    for act in ("ideal", "lag"):
+        on, off = logs[f"sim1_null_on_{act}"], logs[f"sim1_null_off_{act}"]
+        theta = np.array([rot_to_euler_rpy(R)[0] for R in on.R_WD[::10]])
+        fig, ax = plt.subplots(figsize=(6, 3))
+        ax.plot(on.t_s[::10], np.unwrap(theta))
+        ax.set(xlabel="t [s]", ylabel="theta [rad]", title="Fig. 5: theta(t), simulation 1")
+        save(fig, f"fig5_theta_{act}.png")
+
+        fig, axes = plt.subplots(3, 2, figsize=(11, 9))
+        axes[0, 0].plot(on.t_s, on.H, "r--", label="with z (i)")
+        axes[0, 0].plot(off.t_s, off.H, "b-", label="without z (ii)")
+        axes[0, 0].set(ylabel="H(w)", title="6(a) H(w)")
+        axes[0, 1].plot(on.t_s, on.norm_w, "r--", label="with z (i)")
+        axes[0, 1].plot(off.t_s, off.norm_w, "b-", label="without z (ii)")
+        axes[0, 1].set(ylabel="||w|| [rad^2/s^2]", title="6(b) ||w||")
+        for ax in axes[0]:
+            ax.legend()
+        axes[1, 0].plot(on.t_s, on.tilt_rad)
+        axes[1, 0].set(ylabel="alpha [rad]", title="6(c) tilt angles, with z (i)")
+        axes[1, 1].plot(off.t_s, off.tilt_rad)
+        axes[1, 1].set(ylabel="alpha [rad]", title="6(d) tilt angles, without z (ii)")
+        axes[2, 0].plot(on.t_s, on.e_p_W_m)
+        axes[2, 0].set(ylabel="e_p [m]", title="6(e) position error, with z (i)")
+        axes[2, 1].plot(on.t_s, on.e_R_rad)
+        axes[2, 1].set(ylabel="e_R [rad]", title="6(f) orientation error, with z (i)")
+        for ax in axes.flat:
+            ax.set_xlabel("t [s]")
+            ax.grid(True, alpha=0.3)
+        save(fig, f"fig6_sim1_{act}.png")
+
+        sq = logs[f"sim2_{act}"]
+        eta = np.array([rot_to_euler_rpy(R) for R in sq.R_WD])
+        fig, axes = plt.subplots(2, 2, figsize=(11, 6))
+        axes[0, 0].plot(sq.t_s, sq.p_d_W_m)
+        axes[0, 0].set(ylabel="p_d [m]", title="9(a) desired position x, y, z")
+        axes[0, 1].plot(sq.t_s, eta)
+        axes[0, 1].set(ylabel="eta_d [rad]", title="9(b) desired roll, pitch, yaw")
+        axes[1, 0].plot(sq.t_s, sq.e_p_W_m)
+        axes[1, 0].set(ylabel="e_p [m]", title="9(c) position error")
+        axes[1, 1].plot(sq.t_s, sq.e_R_rad)
+        axes[1, 1].set(ylabel="e_R [rad]", title="9(d) orientation error")
+        for ax in axes.flat:
+            ax.set_xlabel("t [s]")
+            ax.grid(True, alpha=0.3)
+        save(fig, f"fig9_sim2_{act}.png")
+    return written
+
+
+def format_table(table: dict[str, dict[str, float]]) -> str:
+    short = ("max_e_p_m", "rms_e_p_m", "max_e_R_rad", "final_e_p_m", "final_e_R_rad", "mean_H", "mean_norm_w",
+             "min_rotor_speed_radps", "max_rotor_speed_radps", "min_sigma_A")
+    width = max(len(name) for name in table)
+    lines = ["run".ljust(width) + "".join(f"{k:>13.13}" for k in short)]
+    for name, row in table.items():
+        lines.append(name.ljust(width) + "".join(f"{row[k]:>13.4g}" for k in short))
+    return "\n".join(lines)
+
+
+def comp_summary(table: dict[str, dict[str, float]]) -> dict[str, float]:
+    """How much the feedforward cuts the RMS errors, per run with a _comp twin."""
+    cuts = {}
+    for name in table:
+        twin = f"{name}_comp"
+        if twin in table:
+            for key in ("rms_e_p_m", "rms_e_R_rad"):
+                base = table[name][key]
+                cuts[f"{name}:{key}"] = 1.0 - table[twin][key] / base if base > 0 else math.nan
+    return cuts
+
+
+def run(args: argparse.Namespace) -> int:
+    logs = run_all(include_comp=not args.no_comp)
+    table = {name: metrics(log) for name, log in logs.items()}
+    if args.json:
+        print(json.dumps(table, indent=2))
+        return 0
+    print(format_table(table))
+    for key, cut in comp_summary(table).items():
+        print(f"feedforward cuts {key} by {100 * cut:.0f} %")
+    if not args.no_figures:
+        for path in draw_figures(logs, args.out):
+            print(f"wrote {path}")
+    return 0

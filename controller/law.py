@@ -2,9 +2,11 @@
 
 Pure function of plain values: the dynamic extension w and the commanded tilt angles are
 state handed in and out (ControllerState), so the law can be stepped, reset and tested alone.
-The accelerations fed back in (15) and (17) come from the control model (7) evaluated on
-the controller's own w and alpha, as the paper suggests below eq (17): no accelerometer
-differentiation is needed.
+The accelerations fed back in (15) and (17) come, as the paper suggests below eq (17), from
+the control model (7) evaluated on the controller's own w and alpha, unless the measurement
+carries measured ones. With model accelerations a constant unmodelled acceleration d turns
+into a static error K_1 d / K_3 (the K_1 term cannot see it); measured accelerations put d
+inside the loop, where it is rejected. The firmware feeds its IMU's (CTL_ACC_FB).
 """
 
 from __future__ import annotations
@@ -53,10 +55,12 @@ class ControllerState:
 class Measurement:
     """What the law feeds back: the vehicle's position, velocity, attitude and body rates."""
 
-    p_W_m: np.ndarray
-    v_W_mps: np.ndarray
-    R_WB: np.ndarray
-    omega_B_radps: np.ndarray
+    p_W_m: np.ndarray                           # (3,) [m; W]
+    v_W_mps: np.ndarray                         # (3,) [m/s; W]
+    R_WB: np.ndarray                            # (3, 3)
+    omega_B_radps: np.ndarray                   # (3,) [rad/s; B]
+    a_W_mps2: np.ndarray | None = None          # (3,) measured acceleration [m/s^2; W]
+    omega_dot_B_radps2: np.ndarray | None = None  # (3,) measured angular acceleration [rad/s^2; B]
 
 
 @dataclass(frozen=True)
@@ -83,26 +87,26 @@ def orientation_error(R_WB: np.ndarray, R_WD: np.ndarray) -> np.ndarray:
 
 
 def compute(model: VehicleModel, gains: Gains, state: ControllerState, meas: Measurement,
-            ref: ReferenceSample, torque_disturbance_B_Nm: np.ndarray | None = None,
-            torque_disturbance_rate_B_Nms: np.ndarray | None = None) -> ControlOutput:
+            ref: ReferenceSample, torque_disturbance_B_Nm: np.ndarray | None = None) -> ControlOutput:
     """One evaluation of the law (13).
 
-    torque_disturbance_*: optional feedforward of body torques the control model (7)
-    neglects (the propeller groups' gyroscopic and reaction torques) and their rate; None
-    is the paper's law.
+    torque_disturbance_B_Nm: optional feedforward (3,) [N m; B] of the body torques the
+    control model (7) neglects, added to its angular acceleration; None is the paper's law.
     """
     a_W, omega_dot_B = cm.accelerations(model, meas.R_WB, state.alpha_rad, state.w)
     i_b_inv = np.linalg.inv(model.I_B_kgm2)
     if torque_disturbance_B_Nm is not None:
         omega_dot_B = omega_dot_B + i_b_inv @ torque_disturbance_B_Nm
+    if meas.a_W_mps2 is not None:
+        a_W = meas.a_W_mps2
+    if meas.omega_dot_B_radps2 is not None:
+        omega_dot_B = meas.omega_dot_B_radps2
     e_p = ref.p_W_m - meas.p_W_m
     e_R = orientation_error(meas.R_WB, ref.R_WD)
     jerk_r = (ref.j_W_mps3 + gains.k_p1 * (ref.a_W_mps2 - a_W)             # eq (15)
               + gains.k_p2 * (ref.v_W_mps - meas.v_W_mps) + gains.k_p3 * e_p)
     omega_ddot_r = (ref.omega_ddot_D_radps3 + gains.k_w1 * (ref.omega_dot_D_radps2 - omega_dot_B)   # eq (17)
                     + gains.k_w2 * (ref.omega_D_radps - meas.omega_B_radps) + gains.k_w3 * e_R)
-    if torque_disturbance_rate_B_Nms is not None:
-        omega_ddot_r = omega_ddot_r - i_b_inv @ torque_disturbance_rate_B_Nms
     A = cm.decoupling_matrix(model, meas.R_WB, state.alpha_rad, state.w)
     b = cm.drift(model, meas.R_WB, state.alpha_rad, state.w, meas.omega_B_radps)
     # Eq (13) with the pseudo-inverse taken in scaled inputs (w_dot / w_rest^2, w_alpha): the

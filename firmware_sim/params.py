@@ -94,6 +94,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("CTL_KH1", 1.0, "", 0.0, 1e3, "k_h1: weight of h(w) below rest speed, eq (18)"),
     _float("CTL_KH2", 10.0, "s^2/rad^2", 0.0, 1e3, "k_h2: weight of h(w) above rest speed, eq (18)"),
     _int("CTL_COMP", 0, "", 0, 1, "1: feed forward the propeller groups' gyroscopic and reaction torques"),
+    _int("CTL_ACC_FB", 1, "", 0, 1, "Acceleration fed back in eqs (15), (17): 0 the control model's, 1 measured (IMU)"),
     # Reference generation
     _float("REF_VEL_MAX", 1.0, "m/s", 0.05, 20.0, "Largest speed of planned motions"),
     _float("REF_ACC_MAX", 1.0, "m/s^2", 0.05, 20.0, "Largest acceleration of planned motions"),
@@ -117,6 +118,13 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("SIM_HOME_LAT", 47.397742, "deg", -90.0, 90.0, "Geodetic latitude of the local origin"),
     _float("SIM_HOME_LON", 8.545594, "deg", -180.0, 180.0, "Geodetic longitude of the local origin"),
     _float("SIM_HOME_ALT", 488.0, "m", -500.0, 9000.0, "Altitude (AMSL) of the local origin"),
+    # State on zenoh (gcs_bridge/zenoh_publisher.py): per-topic rates, each a divisor of SYS_LOOP_HZ, 0 = off
+    _int("ZN_RATE_STATE", 100, "Hz", 0, 2000, "zenoh: rate of truth and estimate", live=False),
+    _int("ZN_RATE_REF", 100, "Hz", 0, 2000, "zenoh: rate of setpoint and reference", live=False),
+    _int("ZN_RATE_CTRL", 100, "Hz", 0, 2000, "zenoh: rate of the controller internals", live=False),
+    _int("ZN_RATE_ACT", 100, "Hz", 0, 2000, "zenoh: rate of the actuator outputs", live=False),
+    _int("ZN_RATE_STATUS", 10, "Hz", 0, 2000, "zenoh: rate of mode, arming and counters", live=False),
+    _int("ZN_RATE_LINK", 1, "Hz", 0, 2000, "zenoh: rate of the link statistics", live=False),
 ] + _mixer_specs())
 
 SPECS_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}

@@ -130,13 +130,13 @@ class Plant:
         new.q_WB /= np.linalg.norm(new.q_WB)
         self.a_W_mps2 = k1[1]
         if self.ground:
-            self._apply_ground(new, inputs)
+            self._apply_ground(s0, new, inputs)
         R_WB = quat_to_rot(new.q_WB)
         self.specific_force_B_mps2 = R_WB.T @ (self.a_W_mps2 + np.array([0.0, 0.0, self.model.gravity_mps2]))
         self.state = new
         return new
 
-    def _apply_ground(self, state: PlantState, inputs: PropellerInputs) -> None:
+    def _apply_ground(self, before: PlantState, state: PlantState, inputs: PropellerInputs) -> None:
         """A rigid, level ground at z = 0: the vehicle rests on it until thrust carries it."""
         if state.p_W_m[2] > 0.0:
             self.on_ground = False
@@ -150,6 +150,7 @@ class Plant:
             w, x, y, z = state.q_WB
             yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
             state.q_WB[:] = [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
+            state.p_W_m[:2] = before.p_W_m[:2]
             state.v_W_mps[:] = 0.0
             state.omega_B_radps[:] = 0.0
             self.a_W_mps2 = np.zeros(3)

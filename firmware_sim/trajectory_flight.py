@@ -78,18 +78,25 @@ def fly_trajectory(trajectory: Trajectory, params: ParameterTable, fast: bool = 
                     np.zeros((n_log, 3)), np.zeros((n_log, 3)), np.zeros((n_log, 4)), np.zeros((n_log, 4)),
                     np.zeros((n_log, 4)), np.zeros(n_log), np.zeros(n_log))
     last = None
+    measured_acceleration = bool(params["CTL_ACC_FB"])
+    prev_v, prev_omega = np.zeros(3), np.zeros(3)
     for k in range(n_ticks):
         t = k * dt_s
         ref = trajectory.sample(t)
         s = plant.state
-        meas = spec_law.Measurement(s.p_W_m, s.v_W_mps, quat_to_rot(s.q_WB), s.omega_B_radps)
-        disturbance = rate = None
-        if feedforward is not None:
-            disturbance, rate = feedforward.update(model, state, last, meas)
-        if fast_law is not None:
-            out = fast_law.compute(state, meas, ref, disturbance, rate)
+        if measured_acceleration:
+            meas = spec_law.Measurement(s.p_W_m, s.v_W_mps, quat_to_rot(s.q_WB), s.omega_B_radps,
+                                        (s.v_W_mps - prev_v) / dt_s, (s.omega_B_radps - prev_omega) / dt_s)
         else:
-            out = spec_law.compute(model, gains, state, meas, ref, disturbance, rate)
+            meas = spec_law.Measurement(s.p_W_m, s.v_W_mps, quat_to_rot(s.q_WB), s.omega_B_radps)
+        prev_v, prev_omega = s.v_W_mps.copy(), s.omega_B_radps.copy()
+        disturbance = None
+        if feedforward is not None:
+            disturbance = feedforward.update(model, state, last, meas)
+        if fast_law is not None:
+            out = fast_law.compute(state, meas, ref, disturbance)
+        else:
+            out = spec_law.compute(model, gains, state, meas, ref, disturbance)
         if k % log_every == 0:
             i = k // log_every
             log.t_s[i] = t

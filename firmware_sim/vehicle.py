@@ -117,6 +117,8 @@ class Vehicle:
         self._rotor_cmd = np.zeros(4)
         self._tilt_cmd = np.zeros(4)
         self._feedforward = NeglectedTorqueFeedforward(self.dt_s)
+        self._prev_v_W_mps = np.zeros(3)
+        self._prev_omega_B_radps = np.zeros(3)
         self._pos_sp: PositionSetpoint | None = None
         self._pos_sp_us: int | None = None
         self._att_sp: AttitudeSetpoint | None = None
@@ -459,6 +461,7 @@ class Vehicle:
         self._ref_sample = self._ref.sample(self._t())
         self._run_controller()
         self._apply_outputs()
+        self._remember_rates()
         self._plant.step(self._inputs, self.dt_s)
         self.time_us += self.dt_us
         self.tick_index += 1
@@ -576,20 +579,31 @@ class Vehicle:
 
     def _run_law(self) -> None:
         state = self._plant.state
-        meas = spec_law.Measurement(state.p_W_m, state.v_W_mps, quat_to_rot(state.q_WB), state.omega_B_radps)
-        disturbance = rate = None
-        if self.params["CTL_COMP"]:
-            disturbance, rate = self._feedforward.update(self._model, self._law_state, self._last_out, meas)
-        if self._law is not None:
-            out = self._law.compute(self._law_state, meas, self._ref_sample, disturbance, rate)
+        if self.params["CTL_ACC_FB"]:
+            # The IMU's accelerations: velocity and gyro differenced over the last tick.
+            meas = spec_law.Measurement(state.p_W_m, state.v_W_mps, quat_to_rot(state.q_WB), state.omega_B_radps,
+                                        (state.v_W_mps - self._prev_v_W_mps) / self.dt_s,
+                                        (state.omega_B_radps - self._prev_omega_B_radps) / self.dt_s)
         else:
-            out = spec_law.compute(self._model, self._gains, self._law_state, meas, self._ref_sample, disturbance, rate)
+            meas = spec_law.Measurement(state.p_W_m, state.v_W_mps, quat_to_rot(state.q_WB), state.omega_B_radps)
+        disturbance = None
+        if self.params["CTL_COMP"]:
+            disturbance = self._feedforward.update(self._model, self._law_state, self._last_out, meas)
+        if self._law is not None:
+            out = self._law.compute(self._law_state, meas, self._ref_sample, disturbance)
+        else:
+            out = spec_law.compute(self._model, self._gains, self._law_state, meas, self._ref_sample, disturbance)
         self._last_out = out
         ls, held = spec_law.integrate(self._law_state, out, self.dt_s, self._model)
         self.counters["rotor_min_clamps"] += held
         self._law_state = ls
         self._rotor_cmd[:] = np.sign(ls.w) * np.sqrt(np.abs(ls.w))
         self._tilt_cmd[:] = ls.alpha_rad
+
+    def _remember_rates(self) -> None:
+        state = self._plant.state
+        self._prev_v_W_mps[:] = state.v_W_mps
+        self._prev_omega_B_radps[:] = state.omega_B_radps
 
     def _apply_outputs(self) -> None:
         """Mixer, saturation feedback, actuator models."""

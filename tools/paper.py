@@ -55,7 +55,8 @@ def run_all(include_comp: bool = True) -> dict[str, FlightLog]:
     for comp in ((False, True) if include_comp else (False,)):
         for name, (trajectory, k_h) in sims.items():
             for actuators in ("ideal", "lag"):
-                overrides = dict(IDEAL_ACTUATORS) if actuators == "ideal" else {}
+                # The paper's law: accelerations fed back from the control model.
+                overrides = {"CTL_ACC_FB": 0, **(IDEAL_ACTUATORS if actuators == "ideal" else {})}
                 if k_h is not None:
                     overrides["CTL_KH"] = k_h
                 run = f"{name}_{actuators}" + ("_comp" if comp else "")

@@ -1,0 +1,230 @@
+"""The emulated board through its Python API, in lockstep: modes, refusals, flights."""
+
+import math
+
+import numpy as np
+import pytest
+
+from controller.rotations import quat_to_rot, rot_to_quat, rot_x
+from firmware_sim.api import AttitudeSetpoint, EventKind, FlightMode, LandedState, Outcome, PositionSetpoint
+from firmware_sim.pacing import RealtimePacer, run_lockstep, run_until
+from firmware_sim.params import ParameterError, ParameterTable
+from firmware_sim.vehicle import Phase, Vehicle
+
+ALL = (True, True, True)
+
+
+def position_sp(p, yaw=None):
+    return PositionSetpoint(position_W_m=np.array(p, dtype=float), position_valid=ALL, yaw_rad=yaw)
+
+
+def airborne(altitude_m=2.0, **params) -> Vehicle:
+    v = Vehicle(ParameterTable(params))
+    assert v.arm().accepted
+    assert v.takeoff(altitude_m).accepted
+    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 15.0)
+    return v
+
+
+@pytest.fixture(scope="module")
+def flying() -> Vehicle:
+    return airborne()
+
+
+def test_starts_disarmed_on_the_ground_and_arms_to_idle():
+    v = Vehicle()
+    s = v.snapshot()
+    assert not s.armed and s.mode is FlightMode.HOLD and s.landed_state is LandedState.ON_GROUND and s.prearm_ok
+    np.testing.assert_array_equal(s.outputs_us[:4], 1000)
+    np.testing.assert_array_equal(s.outputs_us[4:], 1500)
+    assert v.arm().accepted
+    run_lockstep(v, 0.5)
+    s = v.snapshot()
+    assert v.phase is Phase.IDLE
+    np.testing.assert_allclose(np.abs(s.rotor_speed_radps), v.params["MOT_W_IDLE"], atol=1.0)
+    np.testing.assert_allclose(s.p_W_m, 0.0)
+
+
+def test_arming_refused_with_a_reason():
+    v = Vehicle()
+    v.inject_fault("motor_stop", 2)
+    result = v.arm()
+    assert result.outcome is Outcome.DENIED and "rotor 3" in result.reason
+    assert not v.armed
+    assert any(e.kind is EventKind.REFUSED and "Arming denied" in e.text for e in v.events)
+    assert v.arm(force=True).accepted
+
+
+def test_auto_disarm_ten_seconds_after_arming_without_takeoff():
+    v = Vehicle()
+    v.arm()
+    run_lockstep(v, 9.9)
+    assert v.armed
+    run_lockstep(v, 0.2)
+    assert not v.armed
+
+
+def test_offboard_refused_without_a_setpoint_stream():
+    v = Vehicle()
+    result = v.set_mode(FlightMode.OFFBOARD)
+    assert result.outcome is Outcome.TEMPORARILY_REJECTED and "setpoints" in result.reason
+    assert v.mode is FlightMode.HOLD
+
+
+def test_takeoff_refused_while_disarmed():
+    v = Vehicle()
+    assert v.takeoff(2.0).outcome is Outcome.TEMPORARILY_REJECTED
+
+
+@pytest.mark.parametrize("bad", [
+    position_sp([math.nan, 0, 2]),
+    position_sp([0, 0, 1e6]),
+    PositionSetpoint(),
+    PositionSetpoint(velocity_W_mps=np.array([100.0, 0, 0]), velocity_valid=ALL),
+])
+def test_bad_position_setpoints_are_refused_whole(flying, bad):
+    before = flying._ref.target_position
+    result = flying.set_position_setpoint(bad)
+    assert result.outcome is Outcome.DENIED and result.reason
+    np.testing.assert_array_equal(flying._ref.target_position, before)
+
+
+@pytest.mark.parametrize("q", [np.array([1.0, 0.1, 0, 0]), np.array([math.nan, 0, 0, 1.0]), np.array([1.0, 0, 0])])
+def test_bad_attitude_setpoints_are_refused(flying, q):
+    assert flying.set_attitude_setpoint(AttitudeSetpoint(q_WB=q)).outcome is Outcome.DENIED
+
+
+def test_physics_parameters_refused_in_flight_and_ranges_checked(flying):
+    with pytest.raises(ParameterError):
+        flying.set_parameter("VEH_MASS", 1.2)
+    with pytest.raises(ParameterError):
+        flying.set_parameter("CTL_KP1", -1.0)
+    assert flying.set_parameter("COM_OF_LOSS_T", 1.0) == 1.0
+
+
+def test_takeoff_hold_tilted_hover_square_path_land_and_disarm():
+    """The issue's headline flight, in lockstep through the Python API."""
+    v = airborne(1.5)
+    home = v.snapshot().p_W_m.copy()
+    assert abs(home[2] - 1.5) < 0.01
+
+    def stream_for(seconds, pos_sp, att_sp=None, check=None):
+        for _ in range(int(seconds * 50)):
+            v.set_position_setpoint(pos_sp)
+            if att_sp is not None:
+                v.set_attitude_setpoint(att_sp)
+            run_lockstep(v, 0.02)
+            if check is not None:
+                check()
+
+    hold = position_sp(home)
+    stream_for(0.2, hold)
+    assert v.set_mode(FlightMode.OFFBOARD).accepted
+    # Tilted hover: position held while rolled 30 deg.
+    q_roll = rot_to_quat(rot_x(math.radians(30)))
+    stream_for(6.0, hold, AttitudeSetpoint(q_WB=q_roll))
+    errors = []
+    stream_for(3.0, hold, AttitudeSetpoint(q_WB=q_roll),
+               check=lambda: errors.append(np.linalg.norm(v.snapshot().p_W_m - home)))
+    R = quat_to_rot(v.snapshot().q_WB)
+    assert math.degrees(math.atan2(R[2, 1], R[2, 2])) == pytest.approx(30.0, abs=0.5)
+    assert max(errors) < 0.01
+    # The paper's square, with its orientations, 1.5 m up.
+    from controller.trajectory import PAPER_SIM2_VERTICES
+    from controller.rotations import euler_rpy_to_rot
+    for p, eta in PAPER_SIM2_VERTICES[1:]:
+        target = home + np.array(p)
+        stream_for(14.0, position_sp(target), AttitudeSetpoint(q_WB=rot_to_quat(euler_rpy_to_rot(*eta))))
+        assert np.linalg.norm(v.snapshot().p_W_m - target) < 0.05
+    assert v.land().accepted
+    assert run_until(v, lambda: not v.armed, 30.0)
+    s = v.snapshot()
+    assert s.p_W_m[2] == 0.0 and s.landed_state is LandedState.ON_GROUND
+    assert v.counters["saturations"] == 0 and v.counters["late_ticks"] == 0
+    kinds = [e.kind for e in v.events]
+    assert EventKind.LANDED in kinds and kinds[-1] is EventKind.DISARMED
+
+
+def test_offboard_loss_holds_position_and_says_so():
+    v = airborne(1.0)
+    target = v.snapshot().p_W_m + np.array([0.5, 0.0, 0.0])
+    for _ in range(10):
+        v.set_position_setpoint(position_sp(target))
+        run_lockstep(v, 0.02)
+    assert v.set_mode(FlightMode.OFFBOARD).accepted
+    run_lockstep(v, 0.5)
+    # The ground station vanishes: one second later the vehicle holds where it is.
+    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 2.0)
+    assert v.failsafe
+    assert any(e.kind is EventKind.FAILSAFE and "holding" in e.text for e in v.events)
+    run_lockstep(v, 5.0)
+    p1 = v.snapshot().p_W_m.copy()
+    run_lockstep(v, 1.0)
+    np.testing.assert_allclose(v.snapshot().p_W_m, p1, atol=1e-3)
+
+
+def test_three_rotors_hold_the_pose_when_one_stops():
+    v = airborne(2.0)
+    v.inject_fault("motor_stop", 3)
+    assert any(e.kind is EventKind.FAULT and "rotor 4" in e.text for e in v.events)
+    run_lockstep(v, 3.0)
+    s = v.snapshot()
+    assert abs(s.p_W_m[2] - 2.0) < 0.5
+
+
+def test_lockstep_is_bit_identical():
+    def flight():
+        v = Vehicle()
+        v.arm()
+        v.takeoff(1.0)
+        run_lockstep(v, 4.0)
+        s = v.snapshot()
+        return np.concatenate([s.p_W_m, s.q_WB, s.rotor_speed_radps, s.tilt_rad, s.outputs_us])
+    np.testing.assert_array_equal(flight(), flight())
+
+
+def test_tasks_run_at_integer_divisors_after_the_tick():
+    v = Vehicle()
+    seen = []
+    v.add_task(250, seen.append)
+    with pytest.raises(ValueError):
+        v.add_task(300, seen.append)
+    run_lockstep(v, 0.01)
+    assert seen == [4000, 8000]
+
+
+@pytest.mark.parametrize("rate", [250, 500, 2000])
+def test_other_tick_rates(rate):
+    v = Vehicle(ParameterTable({"SYS_LOOP_HZ": rate}))
+    assert v.dt_us == 1_000_000 // rate
+    v.arm()
+    v.takeoff(1.0)
+    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 12.0)
+
+
+def test_realtime_pacer_counts_late_ticks_with_an_injected_clock():
+    v = Vehicle()
+    now = [0]
+
+    def clock():
+        return now[0]
+
+    def sleep(seconds):
+        now[0] += int(seconds * 1e9)
+
+    # A clock that jumps 3 ms on the 5th tick: that tick and the next are late.
+    def stop():
+        if v.tick_index == 5:
+            now[0] += 3_000_000
+        return False
+
+    pacer = RealtimePacer(v, clock_ns=lambda: clock(), sleep_s=sleep, keep_lateness=20)
+    original = v.step
+
+    def step(ticks=1):
+        original(ticks)
+        now[0] += 100_000      # each tick costs 0.1 ms of wall time
+    v.step = step
+    pacer.run(stop, max_ticks=20)
+    assert v.tick_index == 20
+    assert v.counters["late_ticks"] >= 1 and v.counters["overruns"] >= 1

@@ -31,7 +31,7 @@ class Gains:
     k_w1: float = 7.5
     k_w2: float = 18.75
     k_w3: float = 15.62
-    k_h: float = 3.0e4
+    k_h: float = 3.0e5
     k_h1: float = 1.0
     k_h2: float = 10.0
 

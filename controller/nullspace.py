@@ -4,8 +4,9 @@ h is a function of rotor speed |wbar_i| in rad/s, the axis of the paper's Fig. 4
 (w_min = 120, w_rest = 350, w_max = 650 rad/s). The law's state is w_i = wbar_i |wbar_i|
 (signed squares), so the gradient with respect to w uses the chain rule
 d|wbar|/dw = sign(w) / (2 |wbar|). Because that factor is about 1/700 at rest speed, a
-k_H of order 1 would do nothing measurable; CTL_KH in the parameter table is scaled so
-the term settles rotor speeds towards w_rest in about a second.
+k_H of order 1 would do nothing measurable; the default CTL_KH = 3e5 moves w by about
+30 %/s at 400 rad/s, enough to lower H(w) and ||w|| over the paper's manoeuvre (measured
+by `tiltquad paper`, asserted in tests/test_paper.py).
 """
 
 from __future__ import annotations

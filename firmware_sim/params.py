@@ -90,7 +90,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("CTL_KW1", 7.5, "1/s", 0.0, 100.0, "K_w1: attitude loop gain on the angular-acceleration error, eq (17)"),
     _float("CTL_KW2", 18.75, "1/s^2", 0.0, 1000.0, "K_w2: attitude loop gain on the angular-velocity error, eq (17)"),
     _float("CTL_KW3", 15.62, "1/s^3", 0.0, 10000.0, "K_w3: attitude loop gain on the orientation error, eq (17)"),
-    _float("CTL_KH", 3.0e4, "rad^4/s^5", 0.0, 1e7, "k_H: step size of the null-space gradient term, eq (19)"),
+    _float("CTL_KH", 3.0e5, "rad^4/s^5", 0.0, 1e7, "k_H: step size of the null-space gradient term, eq (19)"),
     _float("CTL_KH1", 1.0, "", 0.0, 1e3, "k_h1: weight of h(w) below rest speed, eq (18)"),
     _float("CTL_KH2", 10.0, "s^2/rad^2", 0.0, 1e3, "k_h2: weight of h(w) above rest speed, eq (18)"),
     _int("CTL_COMP", 0, "", 0, 1, "1: feed forward the propeller groups' gyroscopic and reaction torques"),

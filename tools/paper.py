@@ -1,8 +1,9 @@
 """`tiltquad paper`: the paper's two simulations on the full plant, figures and metrics.
 
 Simulation 1 (0.94 pi about X_B, null-space term on and off) and simulation 2 (the square
-V1..V5), each with ideal actuators and with the default ESC/servo lags, and again with the
-feedforward of the torques the control model neglects (suffix _comp).
+V1..V5), each with ideal actuators and with the default ESC/servo lags; then the same with
+the accelerations taken from the control model as the paper suggests (_model), and that
+with the neglected torques fed forward (_comp). See FAMILIES.
 """
 
 from __future__ import annotations
@@ -47,20 +48,35 @@ def metrics(log: FlightLog) -> dict[str, float]:
     }
 
 
+# Hover after the motion, so the errors can be seen to converge.
+HOVER_END_S = 5.0
+
+#: Run families: suffix -> (overrides, feed forward the neglected torques).
+#: "" the law with the accelerations of eqs (15), (17) measured (the firmware's IMU);
+#: "_model" the paper's sensorless suggestion below eq (17), accelerations from the model (7);
+#: "_comp" that, with the torques the model neglects fed forward.
+FAMILIES: dict[str, tuple[dict[str, float], bool]] = {
+    "": ({"CTL_ACC_FB": 1}, False),
+    "_model": ({"CTL_ACC_FB": 0}, False),
+    "_comp": ({"CTL_ACC_FB": 0}, True),
+}
+
+
 def run_all(include_comp: bool = True) -> dict[str, FlightLog]:
     """Every run of the reproduction, by name (sim1_null_on_ideal, ..., sim2_lag_comp)."""
-    sims = {"sim1_null_on": (paper_simulation_1(), None), "sim1_null_off": (paper_simulation_1(), 0.0),
-            "sim2": (paper_simulation_2(), None)}
+    sims = {"sim1_null_on": (paper_simulation_1(hover_end_s=HOVER_END_S), None),
+            "sim1_null_off": (paper_simulation_1(hover_end_s=HOVER_END_S), 0.0),
+            "sim2": (paper_simulation_2(hover_end_s=HOVER_END_S), None)}
     logs: dict[str, FlightLog] = {}
-    for comp in ((False, True) if include_comp else (False,)):
+    families = FAMILIES if include_comp else {"": FAMILIES[""]}
+    for suffix, (family_overrides, compensate) in families.items():
         for name, (trajectory, k_h) in sims.items():
             for actuators in ("ideal", "lag"):
-                # The paper's law: accelerations fed back from the control model.
-                overrides = {"CTL_ACC_FB": 0, **(IDEAL_ACTUATORS if actuators == "ideal" else {})}
+                overrides = {**family_overrides, **(IDEAL_ACTUATORS if actuators == "ideal" else {})}
                 if k_h is not None:
                     overrides["CTL_KH"] = k_h
-                run = f"{name}_{actuators}" + ("_comp" if comp else "")
-                logs[run] = fly_trajectory(trajectory, ParameterTable(overrides), compensate=comp)
+                logs[f"{name}_{actuators}{suffix}"] = fly_trajectory(trajectory, ParameterTable(overrides),
+                                                                     compensate=compensate)
     return logs
 
 
@@ -132,21 +148,21 @@ def format_table(table: dict[str, dict[str, float]]) -> str:
     short = ("max_e_p_m", "rms_e_p_m", "max_e_R_rad", "final_e_p_m", "final_e_R_rad", "mean_H", "mean_norm_w",
              "min_rotor_speed_radps", "max_rotor_speed_radps", "min_sigma_A")
     width = max(len(name) for name in table)
-    lines = ["run".ljust(width) + "".join(f"{k:>13.13}" for k in short)]
+    lines = ["run".ljust(width) + "".join(f"{k:>22}" for k in short)]
     for name, row in table.items():
-        lines.append(name.ljust(width) + "".join(f"{row[k]:>13.4g}" for k in short))
+        lines.append(name.ljust(width) + "".join(f"{row[k]:>22.4g}" for k in short))
     return "\n".join(lines)
 
 
 def comp_summary(table: dict[str, dict[str, float]]) -> dict[str, float]:
-    """How much the feedforward cuts the RMS errors, per run with a _comp twin."""
+    """How much the feedforward cuts the errors of the sensorless law (_comp against _model)."""
     cuts = {}
     for name in table:
-        twin = f"{name}_comp"
-        if twin in table:
-            for key in ("rms_e_p_m", "rms_e_R_rad"):
+        if name.endswith("_model") and name.replace("_model", "_comp") in table:
+            twin = table[name.replace("_model", "_comp")]
+            for key in ("max_e_p_m", "rms_e_p_m", "max_e_R_rad", "rms_e_R_rad"):
                 base = table[name][key]
-                cuts[f"{name}:{key}"] = 1.0 - table[twin][key] / base if base > 0 else math.nan
+                cuts[f"{name.removesuffix('_model')}:{key}"] = 1.0 - twin[key] / base if base > 0 else math.nan
     return cuts
 
 
@@ -154,11 +170,12 @@ def run(args: argparse.Namespace) -> int:
     logs = run_all(include_comp=not args.no_comp)
     table = {name: metrics(log) for name, log in logs.items()}
     if args.json:
-        print(json.dumps(table, indent=2))
+        print(json.dumps({"runs": table, "comp_cuts": comp_summary(table)}, indent=2))
         return 0
     print(format_table(table))
+    print("the feedforward (_comp) against the sensorless law (_model):")
     for key, cut in comp_summary(table).items():
-        print(f"feedforward cuts {key} by {100 * cut:.0f} %")
+        print(f"  cuts {key} by {100 * cut:.0f} %")
     if not args.no_figures:
         for path in draw_figures(logs, args.out):
             print(f"wrote {path}")

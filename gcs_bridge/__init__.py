@@ -1,0 +1,14 @@
+"""MAVLink over UDP for the emulated vehicle: the only package that knows MAVLink or NED/FRD.
+
+core      the sans-I/O bridge: datagrams in -> vehicle calls; vehicle state -> datagrams out
+udp       the thin UDP adapter, polled from a vehicle task; sitl: PX4 SITL's two links
+frames    the one NED/FRD conversion; geo: local <-> geodetic around the home origin
+codec     one MAVLink 2 channel (pymavlink's generated codec), signing, missing extensions
+setpoints, commands, param_protocol, telemetry, modes, ftp: one message family each
+"""
+
+import os
+
+# pymavlink picks its wire protocol when mavutil or a dialect is first imported: MAVLink 2
+# must be chosen before that happens anywhere in the process.
+os.environ["MAVLINK20"] = "1"

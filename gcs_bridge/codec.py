@@ -1,0 +1,195 @@
+"""One MAVLink 2 channel without I/O: datagrams in -> messages, messages -> datagrams.
+
+Wraps pymavlink's generated codec (its MAVLink class writing into a buffer), which keeps
+the sequence numbers and the signing state. Each UDP datagram is parsed on its own: a
+truncated frame is dropped at the end of its datagram instead of swallowing the next one.
+
+Also the two MAVLink 2 extension fields this project needs and the installed pymavlink's
+common.xml may lack: SET_ATTITUDE_TARGET.thrust_body[3] and TIMESYNC.target_system/
+target_component. Extensions travel after the base payload, so they are read from and
+written to the raw payload; the CRC_EXTRA covers base fields only and stays the same.
+"""
+
+from __future__ import annotations
+
+import enum
+import hashlib
+import struct
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pymavlink.dialects.v20 import common as mavlink   # after gcs_bridge/__init__ chose MAVLink 2
+
+MAV_COMP_ID_AUTOPILOT1 = 1
+SIGNATURE_KEY_BYTES = 32
+
+_V2_HEADER_BYTES = 10
+# Wire layout of the base fields (largest type first, as mavgen orders them).
+_SET_ATTITUDE_TARGET_BASE = struct.Struct("<I4fffffBBB")
+_TIMESYNC_BASE = struct.Struct("<qq")
+_SET_ATTITUDE_TARGET_BASE_BYTES = _SET_ATTITUDE_TARGET_BASE.size   # 39: then thrust_body
+_TIMESYNC_BASE_BYTES = _TIMESYNC_BASE.size                         # 16: then the targets
+_HAS_NATIVE_THRUST_BODY = "thrust_body" in mavlink.MAVLink_set_attitude_target_message.fieldnames
+_HAS_NATIVE_TIMESYNC_TARGET = "target_system" in mavlink.MAVLink_timesync_message.fieldnames
+
+
+class FrameError(enum.Enum):
+    """Why bytes did not decode to a message (the keys of the bridge's statistics)."""
+
+    BAD_CRC = "bad_crc"
+    BAD_PREFIX = "bad_prefix"            # bytes between frames that start no frame
+    MALFORMED = "malformed"              # wrong length, bad flags, undecodable payload
+    TRUNCATED = "truncated"              # a frame cut off at the end of its datagram
+    UNKNOWN_MESSAGE = "unknown_message"  # a message id outside the dialect
+
+
+@dataclass
+class Decoded:
+    """The result of one datagram: its messages in order, and what was wrong with the rest."""
+
+    messages: list = field(default_factory=list)
+    errors: list[FrameError] = field(default_factory=list)
+
+
+class _Sink:
+    """The file object the generated codec writes encoded frames into."""
+
+    def __init__(self) -> None:
+        self.frames: list[bytes] = []
+
+    def write(self, data: bytes) -> None:
+        self.frames.append(bytes(data))
+
+
+class Codec:
+    """Encoder and parser of one MAVLink channel (one sequence-number space)."""
+
+    def __init__(self, system_id: int, component_id: int = MAV_COMP_ID_AUTOPILOT1) -> None:
+        self._sink = _Sink()
+        self.mav = mavlink.MAVLink(self._sink, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+
+    def encode(self, msg: mavlink.MAVLink_message) -> bytes:
+        """One message -> one frame, with this channel's next sequence number (and signature)."""
+        self.mav.send(msg)
+        return self._sink.frames.pop()
+
+    def decode(self, data: bytes) -> Decoded:
+        """One datagram -> the messages in it and the errors met on the way."""
+        out = Decoded()
+        try:
+            parsed = self.mav.parse_buffer(data) or []
+        except (mavlink.MAVError, struct.error, ValueError, IndexError):
+            parsed = []
+            out.errors.append(FrameError.MALFORMED)
+        for msg in parsed:
+            if isinstance(msg, mavlink.MAVLink_bad_data):
+                out.errors.append(_classify(msg.reason))
+            elif isinstance(msg, mavlink.MAVLink_unknown):
+                out.errors.append(FrameError.UNKNOWN_MESSAGE)
+            else:
+                out.messages.append(msg)
+        if self.mav.buf_len() > 0:
+            out.errors.append(FrameError.TRUNCATED)
+        self._reset_parser()
+        return out
+
+    def enable_signing(self, key: bytes, timestamp_10us: int, link_id: int = 0) -> None:
+        """Sign every outgoing frame; incoming frames are all passed on, marked signed or not.
+
+        timestamp_10us: MAVLink's signing clock (10 us units since 2015-01-01 UTC); it must
+        not be far behind the clients' clocks or they drop our frames as replays.
+        """
+        if len(key) != SIGNATURE_KEY_BYTES:
+            raise ValueError(f"a MAVLink signing key has {SIGNATURE_KEY_BYTES} bytes, not {len(key)}")
+        signing = self.mav.signing
+        signing.secret_key = bytes(key)
+        signing.timestamp = int(timestamp_10us)
+        signing.link_id = link_id & 0xFF
+        signing.sign_outgoing = True
+        # The bridge decides per message type what an unsigned frame may do.
+        signing.allow_unsigned_callback = lambda _mav, _msg_id: True
+
+    @property
+    def signing_enabled(self) -> bool:
+        return self.mav.signing.secret_key is not None
+
+    def _reset_parser(self) -> None:
+        self.mav.buf = bytearray()
+        self.mav.buf_index = 0
+        self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+
+
+def _classify(reason: str) -> FrameError:
+    if "CRC" in reason:
+        return FrameError.BAD_CRC
+    if "prefix" in reason:
+        return FrameError.BAD_PREFIX
+    return FrameError.MALFORMED
+
+
+def signing_key_from_passphrase(passphrase: str) -> bytes:
+    """A 32-byte key from a passphrase, as MAVProxy's `signing setup` derives it (SHA-256)."""
+    return hashlib.sha256(passphrase.encode("utf-8")).digest()
+
+
+def signature_state(msg: mavlink.MAVLink_message) -> tuple[bool, bool]:
+    """(carries a signature, the signature checked out) of a decoded message."""
+    carried = bool(msg.get_header().incompat_flags & mavlink.MAVLINK_IFLAG_SIGNED)
+    return carried, bool(getattr(msg, "_signed", False))
+
+
+def _extension_bytes(msg: mavlink.MAVLink_message, base_bytes: int, size: int) -> bytes:
+    """The `size` payload bytes after the first `base_bytes` (zeros where MAVLink 2 trimmed them)."""
+    buf = msg.get_msgbuf()
+    if not buf or buf[0] != mavlink.PROTOCOL_MARKER_V2:
+        return bytes(size)
+    payload = bytes(buf[_V2_HEADER_BYTES:_V2_HEADER_BYTES + buf[1]])
+    return payload[base_bytes:base_bytes + size].ljust(size, b"\0")
+
+
+def thrust_body_of(msg: mavlink.MAVLink_set_attitude_target_message) -> np.ndarray:
+    """SET_ATTITUDE_TARGET.thrust_body (3,) [normalised; FRD], zeros when not sent."""
+    if _HAS_NATIVE_THRUST_BODY:
+        return np.asarray(msg.thrust_body, dtype=float)
+    return np.array(struct.unpack("<3f", _extension_bytes(msg, _SET_ATTITUDE_TARGET_BASE_BYTES, 12)), dtype=float)
+
+
+def timesync_target_of(msg: mavlink.MAVLink_timesync_message) -> tuple[int, int]:
+    """TIMESYNC (target_system, target_component); (0, 0) from senders that predate them."""
+    if _HAS_NATIVE_TIMESYNC_TARGET:
+        return int(msg.target_system), int(msg.target_component)
+    system, component = struct.unpack("<BB", _extension_bytes(msg, _TIMESYNC_BASE_BYTES, 2))
+    return system, component
+
+
+class SetAttitudeTarget(mavlink.MAVLink_set_attitude_target_message):
+    """SET_ATTITUDE_TARGET with the thrust_body extension, for clients (tests, examples)."""
+
+    def __init__(self, time_boot_ms: int, target_system: int, target_component: int, type_mask: int,
+                 q, body_roll_rate: float, body_pitch_rate: float, body_yaw_rate: float, thrust: float,
+                 thrust_body=(0.0, 0.0, 0.0)) -> None:
+        super().__init__(time_boot_ms, target_system, target_component, type_mask, q,
+                         body_roll_rate, body_pitch_rate, body_yaw_rate, thrust)
+        self.thrust_body = [float(v) for v in thrust_body]
+
+    def pack(self, mav: mavlink.MAVLink, force_mavlink1: bool = False) -> bytes:
+        base = _SET_ATTITUDE_TARGET_BASE.pack(self.time_boot_ms, *self.q, self.body_roll_rate,
+                                              self.body_pitch_rate, self.body_yaw_rate, self.thrust,
+                                              self.target_system, self.target_component, self.type_mask)
+        return self._pack(mav, self.crc_extra, base + struct.pack("<3f", *self.thrust_body), force_mavlink1)
+
+
+class Timesync(mavlink.MAVLink_timesync_message):
+    """TIMESYNC with the target_system/target_component extension."""
+
+    def __init__(self, tc1: int, ts1: int, target_system: int = 0, target_component: int = 0) -> None:
+        super().__init__(tc1, ts1)
+        self.target_system = target_system
+        self.target_component = target_component
+
+    def pack(self, mav: mavlink.MAVLink, force_mavlink1: bool = False) -> bytes:
+        base = _TIMESYNC_BASE.pack(self.tc1, self.ts1)
+        extension = struct.pack("<BB", self.target_system, self.target_component)
+        return self._pack(mav, self.crc_extra, base + extension, force_mavlink1)

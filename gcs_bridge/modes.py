@@ -1,0 +1,99 @@
+"""PX4's flight-mode encoding in HEARTBEAT.custom_mode and DO_SET_MODE, for this vehicle's modes.
+
+custom_mode = main << 16 | sub << 24 (PX4's px4_custom_mode.h). The vehicle has five of
+PX4's modes; requests for the others are refused with the list of what it does have.
+"""
+
+from __future__ import annotations
+
+import enum
+
+from firmware_sim.api import FlightMode
+
+
+class Px4MainMode(enum.IntEnum):
+    MANUAL = 1
+    ALTCTL = 2
+    POSCTL = 3
+    AUTO = 4
+    ACRO = 5
+    OFFBOARD = 6
+    STABILIZED = 7
+    RATTITUDE = 8
+
+
+class Px4AutoSubMode(enum.IntEnum):
+    READY = 1
+    TAKEOFF = 2
+    LOITER = 3          # shown as "Hold"
+    MISSION = 4
+    RTL = 5
+    LAND = 6
+    RTGS = 7
+    FOLLOW_TARGET = 8
+    PRECLAND = 9
+
+
+# MAV_MODE_FLAG bits of HEARTBEAT.base_mode
+MODE_FLAG_CUSTOM = 1
+MODE_FLAG_AUTO = 4
+MODE_FLAG_GUIDED = 8
+MODE_FLAG_STABILIZE = 16
+MODE_FLAG_MANUAL_INPUT = 64
+MODE_FLAG_SAFETY_ARMED = 128
+
+_PX4_OF_MODE: dict[FlightMode, tuple[int, int]] = {
+    FlightMode.HOLD: (Px4MainMode.AUTO, Px4AutoSubMode.LOITER),
+    FlightMode.POSITION: (Px4MainMode.POSCTL, 0),
+    FlightMode.TAKEOFF: (Px4MainMode.AUTO, Px4AutoSubMode.TAKEOFF),
+    FlightMode.LAND: (Px4MainMode.AUTO, Px4AutoSubMode.LAND),
+    FlightMode.OFFBOARD: (Px4MainMode.OFFBOARD, 0),
+}
+_MODE_OF_PX4 = {v: k for k, v in _PX4_OF_MODE.items()}
+
+# As pymavlink's px4_map and PX4's commander set them.
+_AUTO_FLAGS = MODE_FLAG_CUSTOM | MODE_FLAG_AUTO | MODE_FLAG_GUIDED | MODE_FLAG_STABILIZE
+_BASE_FLAGS: dict[FlightMode, int] = {
+    FlightMode.HOLD: _AUTO_FLAGS,
+    FlightMode.TAKEOFF: _AUTO_FLAGS,
+    FlightMode.LAND: _AUTO_FLAGS,
+    FlightMode.OFFBOARD: _AUTO_FLAGS,
+    FlightMode.POSITION: MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE | MODE_FLAG_MANUAL_INPUT | MODE_FLAG_GUIDED,
+}
+
+AVAILABLE = "HOLD, POSCTL, TAKEOFF, LAND, OFFBOARD"
+
+
+def custom_mode(mode: FlightMode) -> int:
+    """The vehicle's mode -> HEARTBEAT.custom_mode."""
+    main, sub = _PX4_OF_MODE[mode]
+    return int(main) << 16 | int(sub) << 24
+
+
+def base_mode(mode: FlightMode, armed: bool) -> int:
+    """The vehicle's mode and arming state -> HEARTBEAT.base_mode."""
+    return _BASE_FLAGS[mode] | (MODE_FLAG_SAFETY_ARMED if armed else 0)
+
+
+def split_custom_mode(custom: int) -> tuple[int, int]:
+    """HEARTBEAT/SET_MODE custom_mode -> (main, sub)."""
+    return (custom >> 16) & 0xFF, (custom >> 24) & 0xFF
+
+
+def mode_from_px4(main: int, sub: int) -> FlightMode | None:
+    """PX4 (main, sub) -> the vehicle's mode, or None if it has no such mode."""
+    return _MODE_OF_PX4.get((main, sub))
+
+
+def px4_mode_name(main: int, sub: int) -> str:
+    """A readable name of a PX4 mode, for refusal texts."""
+    try:
+        name = Px4MainMode(main).name
+    except ValueError:
+        return f"mode {main}/{sub}"
+    if main == Px4MainMode.AUTO:
+        try:
+            return f"AUTO.{Px4AutoSubMode(sub).name}"
+        except ValueError:
+            return f"AUTO.{sub}"
+    return name if sub == 0 else f"{name}.{sub}"

@@ -1,0 +1,90 @@
+"""The MAVLink parameter protocol over the firmware's one parameter table.
+
+Integer parameters travel as PX4 sends them: MAV_PARAM_TYPE_INT32 with the integer's bytes
+in the float field (PARAM_ENCODE_BYTEWISE, announced in AUTOPILOT_VERSION). Writes that
+carry an integer parameter as a plain float (a C cast, as pymavlink's param_set_send does
+by default) are recognised: the bytes of a small integer are a float too tiny for any
+real value, so the two encodings cannot be confused for this table's ranges.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+
+from firmware_sim.params import ParameterError, ParameterTable, ParamSpec
+from gcs_bridge.codec import mavlink
+
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+_SMALLEST_NORMAL_FLOAT32 = 2.0 ** -126
+_PARAM_ID_BYTES = 16
+
+
+def encode_value(spec: ParamSpec, value: float) -> tuple[float, int]:
+    """A table value -> (PARAM_VALUE.param_value, param_type)."""
+    if spec.is_int:
+        (as_float,) = struct.unpack("<f", struct.pack("<i", int(value)))
+        return as_float, MAV_PARAM_TYPE_INT32
+    return float(value), MAV_PARAM_TYPE_REAL32
+
+
+def decode_value(spec: ParamSpec, param_value: float, param_type: int) -> float:
+    """PARAM_SET.param_value -> the number meant (bytewise ints, C-cast ints and floats)."""
+    if spec.is_int and param_type != MAV_PARAM_TYPE_REAL32:
+        if param_value == 0.0 or not math.isfinite(param_value) or abs(param_value) < _SMALLEST_NORMAL_FLOAT32:
+            (as_int,) = struct.unpack("<i", struct.pack("<f", param_value))
+            return float(as_int)
+    return float(param_value)
+
+
+class ParamProtocol:
+    """PARAM_VALUE messages for the table, and PARAM_SET applied through the vehicle."""
+
+    def __init__(self, params: ParameterTable, set_parameter) -> None:
+        self._params = params
+        self._set_parameter = set_parameter       # the vehicle's validating setter
+        self._specs = list(params)
+        self._index = {spec.name: i for i, spec in enumerate(self._specs)}
+
+    @property
+    def count(self) -> int:
+        return len(self._specs)
+
+    def index_of(self, param_id: str) -> int | None:
+        return self._index.get(_clean_id(param_id))
+
+    def value_message(self, index: int) -> mavlink.MAVLink_param_value_message:
+        spec = self._specs[index]
+        value, param_type = encode_value(spec, self._params[spec.name])
+        return mavlink.MAVLink_param_value_message(spec.name.encode("ascii"), value, param_type, self.count, index)
+
+    def lookup(self, param_id: str, param_index: int) -> int:
+        """PARAM_REQUEST_READ's (id, index) -> index; ParameterError if there is no such parameter."""
+        if param_index >= 0:
+            if param_index >= self.count:
+                raise ParameterError(f"no parameter with index {param_index} (there are {self.count})")
+            return param_index
+        index = self._index.get(_clean_id(param_id))
+        if index is None:
+            raise ParameterError(f"unknown parameter {_clean_id(param_id)!r}")
+        return index
+
+    def set(self, param_id: str, param_value: float, param_type: int) -> int:
+        """Apply a PARAM_SET; returns the parameter's index. Raises ParameterError (with the reason)."""
+        name = _clean_id(param_id)
+        index = self._index.get(name)
+        if index is None:
+            raise ParameterError(f"unknown parameter {name!r}")
+        spec = self._specs[index]
+        self._set_parameter(name, decode_value(spec, param_value, param_type))
+        return index
+
+    def is_live(self, index: int) -> bool:
+        return self._specs[index].live
+
+
+def _clean_id(param_id: str | bytes) -> str:
+    if isinstance(param_id, bytes):
+        param_id = param_id.decode("ascii", errors="replace")
+    return param_id[:_PARAM_ID_BYTES].rstrip("\0").strip()

@@ -1,0 +1,128 @@
+"""SET_POSITION_TARGET_LOCAL_NED and SET_ATTITUDE_TARGET -> the firmware's setpoints.
+
+Pure functions: a message's fields in, a PositionSetpoint/AttitudeSetpoint in the internal
+frames out, or SetpointError with a reason a person can act on. The bridge checks form
+(frames, masks, finite numbers, unit quaternions, normalised ranges); the vehicle checks
+what it can fly (distances, speeds) and refuses the rest itself.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from firmware_sim.api import AttitudeSetpoint, PositionSetpoint, SetpointFrame
+from gcs_bridge import frames
+
+# MAV_FRAME values PX4 accepts in SET_POSITION_TARGET_LOCAL_NED.
+MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_BODY_NED = 8
+
+# POSITION_TARGET_TYPEMASK: a set bit means "ignore this field".
+POS_IGNORE_X, POS_IGNORE_Y, POS_IGNORE_Z = 1, 2, 4
+POS_IGNORE_VX, POS_IGNORE_VY, POS_IGNORE_VZ = 8, 16, 32
+POS_IGNORE_AX, POS_IGNORE_AY, POS_IGNORE_AZ = 64, 128, 256
+POS_FORCE_SET = 512
+POS_IGNORE_YAW = 1024
+POS_IGNORE_YAW_RATE = 2048
+POS_IGNORE_ALL = 0b110111111111          # every field ignored (FORCE_SET aside)
+
+# ATTITUDE_TARGET_TYPEMASK
+ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE = 1, 2, 4
+ATT_THRUST_BODY_SET = 32
+ATT_IGNORE_THROTTLE = 64
+ATT_IGNORE_ATTITUDE = 128
+
+#: A quaternion whose norm is farther from 1 than this is refused, not normalised:
+#: float32 round-off is about 1e-7, anything larger is a bug in the sender.
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
+class SetpointError(ValueError):
+    """A setpoint message the bridge refuses; str(error) says why."""
+
+
+def _axes(type_mask: int, bits: tuple[int, int, int]) -> tuple[bool, bool, bool]:
+    return tuple(not (type_mask & bit) for bit in bits)  # type: ignore[return-value]
+
+
+def _vector(values: tuple[float, float, float], used: tuple[bool, bool, bool], what: str) -> np.ndarray:
+    """The used components of a NED/FRD vector, flipped to W/B; unused ones are 0."""
+    out = np.zeros(3)
+    for i, (value, on) in enumerate(zip(values, used)):
+        if on:
+            if not math.isfinite(value):
+                raise SetpointError(f"{what}[{i}] is {value}")
+            out[i] = value
+    return frames.FLIP * out
+
+
+def position_setpoint(coordinate_frame: int, type_mask: int, position_ned: tuple[float, float, float],
+                      velocity_ned: tuple[float, float, float], acceleration_ned: tuple[float, float, float],
+                      yaw_ned_rad: float, yaw_rate_ned_radps: float) -> PositionSetpoint:
+    """SET_POSITION_TARGET_LOCAL_NED fields -> PositionSetpoint (W, or heading frame for BODY_NED)."""
+    if coordinate_frame == MAV_FRAME_LOCAL_NED:
+        frame = SetpointFrame.WORLD
+    elif coordinate_frame == MAV_FRAME_BODY_NED:
+        frame = SetpointFrame.BODY
+    else:
+        raise SetpointError(f"coordinate frame {coordinate_frame} unsupported: use LOCAL_NED (1) or BODY_NED (8)")
+    if (type_mask & POS_IGNORE_ALL) == POS_IGNORE_ALL:
+        raise SetpointError("type_mask ignores every field")
+    pos_used = _axes(type_mask, (POS_IGNORE_X, POS_IGNORE_Y, POS_IGNORE_Z))
+    vel_used = _axes(type_mask, (POS_IGNORE_VX, POS_IGNORE_VY, POS_IGNORE_VZ))
+    acc_used = _axes(type_mask, (POS_IGNORE_AX, POS_IGNORE_AY, POS_IGNORE_AZ))
+    if type_mask & POS_FORCE_SET and any(acc_used):
+        raise SetpointError("FORCE_SET (type_mask 512) unsupported: send accelerations")
+    yaw = None
+    if not type_mask & POS_IGNORE_YAW:
+        if not math.isfinite(yaw_ned_rad):
+            raise SetpointError(f"yaw is {yaw_ned_rad}")
+        yaw = frames.wrap_pi(frames.yaw_w_from_yaw_ned(yaw_ned_rad))
+    yaw_rate = None
+    if not type_mask & POS_IGNORE_YAW_RATE:
+        if not math.isfinite(yaw_rate_ned_radps):
+            raise SetpointError(f"yaw_rate is {yaw_rate_ned_radps}")
+        yaw_rate = frames.yaw_w_from_yaw_ned(yaw_rate_ned_radps)
+    return PositionSetpoint(
+        position_W_m=_vector(position_ned, pos_used, "position"), position_valid=pos_used,
+        velocity_W_mps=_vector(velocity_ned, vel_used, "velocity"), velocity_valid=vel_used,
+        acceleration_W_mps2=_vector(acceleration_ned, acc_used, "acceleration"), acceleration_valid=acc_used,
+        yaw_rad=yaw, yaw_rate_radps=yaw_rate, frame=frame,
+    )
+
+
+def attitude_setpoint(type_mask: int, q_ned_frd: tuple[float, float, float, float],
+                      body_rates_frd_radps: tuple[float, float, float], thrust: float,
+                      thrust_body_frd: np.ndarray) -> AttitudeSetpoint:
+    """SET_ATTITUDE_TARGET fields -> AttitudeSetpoint (q_WB, omega in B, thrust_B in B).
+
+    A scalar thrust is collective thrust along the body's up axis; thrust_body (type_mask
+    bit 32, which wins over the scalar) is a full body-frame force. Both are normalised to
+    VEH_MASS * VEH_GRAVITY * 2, so 0.5 carries the weight.
+    """
+    q_WB = None
+    if not type_mask & ATT_IGNORE_ATTITUDE:
+        q = np.asarray(q_ned_frd, dtype=float)
+        if not np.all(np.isfinite(q)):
+            raise SetpointError(f"quaternion has non-finite entries {q.tolist()}")
+        norm = float(np.linalg.norm(q))
+        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+            raise SetpointError(f"quaternion norm {norm:.4g} is not 1")
+        q_WB = frames.q_wb_from_q_ned_frd(q / norm)
+    rates_used = _axes(type_mask, (ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE))
+    omega_B = _vector(body_rates_frd_radps, rates_used, "body rate")
+    thrust_B = None
+    if type_mask & ATT_THRUST_BODY_SET:
+        tb = np.asarray(thrust_body_frd, dtype=float)
+        if not np.all(np.isfinite(tb)) or np.any(np.abs(tb) > 1.0):
+            raise SetpointError(f"thrust_body {tb.tolist()} outside -1..1")
+        thrust_B = frames.body_from_frd(tb)
+    elif not type_mask & ATT_IGNORE_THROTTLE:
+        if not (math.isfinite(thrust) and -1.0 <= thrust <= 1.0):
+            raise SetpointError(f"thrust {thrust} outside -1..1")
+        thrust_B = np.array([0.0, 0.0, float(thrust)])
+    if q_WB is None and not any(rates_used) and thrust_B is None:
+        raise SetpointError("type_mask ignores every field")
+    return AttitudeSetpoint(q_WB=q_WB, omega_B_radps=omega_B, omega_valid=rates_used, thrust_B=thrust_B)

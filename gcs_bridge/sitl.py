@@ -1,0 +1,51 @@
+"""PX4 SITL's link layout for vehicle instance i, and a bridge wired that way.
+
+Instance i is system i + 1 with two links: the GCS link listens on 18570 + i and sends to
+14550 (QGroundControl, MAVProxy), the API/offboard link listens on 14580 + i and sends to
+14540 + i (MAVSDK, offboard scripts). Loopback only unless another host is given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from gcs_bridge.core import BridgeCore, LinkConfig
+from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
+from gcs_bridge.udp import UdpBridge
+
+GCS_LOCAL_PORT = 18570
+GCS_REMOTE_PORT = 14550
+API_LOCAL_PORT = 14580
+API_REMOTE_PORT = 14540
+LOOPBACK = "127.0.0.1"
+
+
+@dataclass(frozen=True)
+class SitlPorts:
+    """Local (listen) and remote (send-to) UDP ports of the GCS and API links."""
+
+    gcs_local: int
+    gcs_remote: int
+    api_local: int
+    api_remote: int
+
+    @staticmethod
+    def for_instance(instance: int) -> "SitlPorts":
+        return SitlPorts(GCS_LOCAL_PORT + instance, GCS_REMOTE_PORT, API_LOCAL_PORT + instance,
+                         API_REMOTE_PORT + instance)
+
+
+def system_id_for_instance(instance: int) -> int:
+    return instance + 1
+
+
+def sitl_bridge(vehicle, ports: SitlPorts, host: str = LOOPBACK, remote_host: str = LOOPBACK,
+                link_clock_us=None) -> UdpBridge:
+    """A BridgeCore for `vehicle` with PX4 SITL's two links, on UDP sockets bound to `host`.
+
+    Not yet attached: call .attach(vehicle) to poll it from the loop.
+    """
+    links = [LinkConfig("gcs", GCS_LINK_RATES_HZ, (remote_host, ports.gcs_remote)),
+             LinkConfig("api", ONBOARD_LINK_RATES_HZ, (remote_host, ports.api_remote))]
+    core = BridgeCore(vehicle, links, link_clock_us=link_clock_us)
+    return UdpBridge(core, [(host, ports.gcs_local), (host, ports.api_local)])

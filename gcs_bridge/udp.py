@@ -1,0 +1,122 @@
+"""The UDP adapter: one non-blocking socket per link, polled from a vehicle task.
+
+Everything received is handed to the core between ticks, so every input takes effect at a
+tick boundary (and a lockstep run stays deterministic for a given arrival order). Work
+per poll is bounded: after `max_datagrams_per_poll` datagrams on a link, up to
+`max_drain_per_poll` more are read and dropped (counted as flood_dropped); the rest wait
+in the kernel. The loop never blocks on the network.
+"""
+
+from __future__ import annotations
+
+import logging
+import select
+import socket
+from typing import Sequence
+
+from gcs_bridge.core import BridgeCore
+
+log = logging.getLogger(__name__)
+
+MAX_DATAGRAM_BYTES = 65535
+RECEIVE_BUFFER_BYTES = 1 << 20
+
+
+class UdpBridge:
+    """Sockets bound to `binds[i]` (host, port) for link i of `core`; port 0 picks a free port."""
+
+    def __init__(self, core: BridgeCore, binds: Sequence[tuple[str, int]], *, max_datagrams_per_poll: int = 16,
+                 max_drain_per_poll: int = 256) -> None:
+        if len(binds) != len(core.links):
+            raise ValueError(f"{len(core.links)} links need {len(core.links)} addresses, got {len(binds)}")
+        self.core = core
+        self._max_datagrams = max_datagrams_per_poll
+        self._max_drain = max_drain_per_poll
+        self._sockets: list[socket.socket] = []
+        self._poller = select.poll()      # one cheap syscall per tick tells which sockets have data
+        self._index_of_fd: dict[int, int] = {}
+        try:
+            for host, port in binds:
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+                sock.setblocking(False)
+                self._sockets.append(sock)
+                sock.bind((host, port))
+                self._poller.register(sock, select.POLLIN)
+                self._index_of_fd[sock.fileno()] = len(self._sockets) - 1
+        except OSError:
+            self.close()
+            raise
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """The link statistics (see BridgeCore.stats)."""
+        return self.core.stats
+
+    @property
+    def local_addresses(self) -> list[tuple[str, int]]:
+        """(host, port) each link listens and sends on."""
+        return [s.getsockname()[:2] for s in self._sockets]
+
+    def attach(self, vehicle) -> None:
+        """Poll after every tick of the vehicle."""
+        vehicle.add_task(vehicle.tick_hz, self.poll)
+
+    def poll(self, time_us: int) -> None:
+        """Receive what has arrived, let the core run its tick, send what it produced."""
+        for fd, _events in self._poller.poll(0):
+            index = self._index_of_fd[fd]
+            self._receive(index, self._sockets[index])
+        try:
+            self.core.tick(time_us)
+        except Exception:       # a bug must not stop the vehicle: log it, count it, fly on
+            log.exception("bridge tick failed")
+            self.core.count("internal_errors")
+        self.flush()
+
+    def flush(self) -> None:
+        for index, address, frame in self.core.take_outgoing():
+            try:
+                self._sockets[index].sendto(frame, address)
+            except OSError:     # full buffer, unreachable host, refused port: drop, count
+                self.core.count("tx_errors")
+
+    def close(self) -> None:
+        for sock in self._sockets:
+            if sock.fileno() in self._index_of_fd:
+                self._poller.unregister(sock)
+            sock.close()
+        self._sockets = []
+        self._index_of_fd = {}
+
+    def __enter__(self) -> "UdpBridge":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _receive(self, index: int, sock: socket.socket) -> None:
+        for _ in range(self._max_datagrams):
+            try:
+                data, address = sock.recvfrom(MAX_DATAGRAM_BYTES)
+            except BlockingIOError:
+                return
+            except OSError:     # e.g. an ICMP error reported on the socket
+                continue
+            try:
+                self.core.receive(index, data, address[:2])
+            except Exception:
+                log.exception("bridge failed on a datagram from %s", address)
+                self.core.count("internal_errors")
+        dropped = 0
+        for _ in range(self._max_drain):
+            try:
+                sock.recvfrom(MAX_DATAGRAM_BYTES)
+            except BlockingIOError:
+                break
+            except OSError:
+                continue
+            dropped += 1
+        if dropped:
+            self.core.count("flood_dropped", dropped)
+            self.core.notice(f"{self.core.links[index].name} link flooded: dropping datagrams")

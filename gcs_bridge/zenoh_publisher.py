@@ -1,0 +1,253 @@
+"""The zenoh edge: publishes a vehicle's internal state from vehicle tasks.
+
+The controller and plant know nothing of this; it reads the vehicle's snapshot, internals and
+counters after a tick, encodes them with firmware_sim.telemetry_schema into preallocated
+buffers, and puts them on ``tiltquad/<system id>/<topic>``. Rates come from the ZN_RATE_*
+parameters (each a divisor of SYS_LOOP_HZ, 0 = off, read at attach). Events are published
+as they happen.
+
+Congestion policy, on purpose: a slow or absent subscriber must never stall the loop.
+  - Periodic topics: CongestionControl.DROP at priority DATA, batched. With nobody
+    subscribed a put is routed nowhere; with a subscriber that falls behind, the session's
+    transmit queue fills and the put drops the sample without waiting (the vehicle's session
+    config in tools/zenoh_config.py sets wait_before_drop = 0). A drop shows up at the
+    subscriber as a gap in that topic's sequence numbers.
+  - Events: also DROP (BLOCK would stall the loop for up to 5 s, then close the link), but
+    at priority INTERACTIVE_HIGH and express: their own queue, which the periodic flood cannot
+    fill, and sent at once rather than batched.
+zenoh does not tell a publisher that it dropped; the sequence numbers are how loss is seen.
+A put that raises is counted (zn_errors on the link topic) and the loop carries on.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable, Mapping
+
+import numpy as np
+import zenoh
+
+from controller.rotations import rot_to_quat
+from firmware_sim import telemetry_schema as ts
+from firmware_sim.api import Event, SetpointFrame
+from firmware_sim.mixer import Mixer
+
+#: Rate parameter -> the topics published together at that rate.
+RATE_GROUPS: dict[str, tuple[str, ...]] = {
+    "ZN_RATE_STATE": ("truth", "estimate"),
+    "ZN_RATE_REF": ("setpoint", "reference"),
+    "ZN_RATE_CTRL": ("controller",),
+    "ZN_RATE_ACT": ("actuators",),
+    "ZN_RATE_STATUS": ("status",),
+    "ZN_RATE_LINK": ("link",),
+}
+
+
+class ZenohPublisher:
+    """Publishes one vehicle's state on an open zenoh session (which the caller owns,
+    unless made with `open`)."""
+
+    def __init__(self, session: zenoh.Session, vehicle, *,
+                 link_stats: Callable[[], Mapping[str, int]] | None = None, owns_session: bool = False) -> None:
+        """vehicle: a firmware_sim Vehicle. link_stats: returns the MAVLink link's counters
+        (BridgeCore.stats); None for a vehicle without MAVLink (those fields are NaN)."""
+        self.session = session
+        self.vehicle = vehicle
+        self._link_stats = link_stats
+        self._owns_session = owns_session
+        self._closed = False
+        sid = vehicle.system_id
+        self._enc = {t.name: ts.SampleEncoder(t) for t in ts.TOPICS if not t.is_event}
+        self._pub = {
+            name: session.declare_publisher(ts.key_expr(sid, name), congestion_control=zenoh.CongestionControl.DROP,
+                                            priority=zenoh.Priority.DATA, express=False)
+            for name in self._enc
+        }
+        self._event_pub = session.declare_publisher(ts.key_expr(sid, "events"),
+                                                    congestion_control=zenoh.CongestionControl.DROP,
+                                                    priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+        self._event_seq = 0
+        self.samples = 0          # puts, all topics
+        self.errors = 0           # puts that raised
+        self._mixer = Mixer(vehicle.params)
+        vehicle.params.subscribe(self._on_param)
+        self._internals_us = -1
+        self._internals: dict = {}
+        self._setpoint_cache: tuple | None = None
+        self._fill: dict[str, Callable[[ts.SampleEncoder], None]] = {
+            "truth": self._fill_truth, "estimate": self._fill_estimate, "setpoint": self._fill_setpoint,
+            "reference": self._fill_reference, "controller": self._fill_controller,
+            "actuators": self._fill_actuators, "status": self._fill_status, "link": self._fill_link,
+        }
+
+    @classmethod
+    def open(cls, config: zenoh.Config, vehicle, *,
+             link_stats: Callable[[], Mapping[str, int]] | None = None) -> ZenohPublisher:
+        """Open a session with `config` (see tools/zenoh_config.py) owned by the publisher."""
+        return cls(zenoh.open(config), vehicle, link_stats=link_stats, owns_session=True)
+
+    def attach(self) -> dict[str, int]:
+        """Register the publishing tasks and the event listener; returns topic -> rate [Hz].
+
+        ValueError if a ZN_RATE_* does not divide the tick rate.
+        """
+        group_rates = {param: int(self.vehicle.params[param]) for param in RATE_GROUPS}
+        for param, rate in group_rates.items():       # all checked before any task is added
+            if rate and self.vehicle.tick_hz % rate:
+                raise ValueError(f"{param} = {rate} Hz does not divide SYS_LOOP_HZ = {self.vehicle.tick_hz} Hz")
+        rates: dict[str, int] = {}
+        for param, rate in group_rates.items():
+            if rate:
+                self.vehicle.add_task(rate, self._task(RATE_GROUPS[param]))
+                rates.update(dict.fromkeys(RATE_GROUPS[param], rate))
+        self.vehicle.add_event_listener(self._on_event)
+        return rates
+
+    def matching(self, topic: str) -> bool:
+        """Whether a subscriber for this topic is known to the session (zenoh's matching status)."""
+        pub = self._event_pub if topic == "events" else self._pub[topic]
+        return pub.matching_status.matching
+
+    def close(self) -> None:
+        """Stop publishing (the vehicle's tasks become no-ops) and release zenoh resources."""
+        if self._closed:
+            return
+        self._closed = True
+        for pub in (*self._pub.values(), self._event_pub):
+            pub.undeclare()
+        if self._owns_session:
+            self.session.close()
+
+    def __enter__(self) -> ZenohPublisher:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ----------------------------------------------------------------- publishing
+
+    def _task(self, topics: tuple[str, ...]) -> Callable[[int], None]:
+        pairs = [(self._enc[name], self._pub[name], self._fill[name]) for name in topics]
+
+        def publish(time_us: int) -> None:
+            if self._closed:
+                return
+            for enc, pub, fill in pairs:
+                fill(enc)
+                self._put(pub, enc.finish(time_us))
+        return publish
+
+    def _put(self, pub: zenoh.Publisher, payload: bytes | bytearray) -> None:
+        try:
+            pub.put(payload)
+            self.samples += 1
+        except zenoh.ZError:
+            self.errors += 1
+
+    def _on_event(self, event: Event) -> None:
+        if self._closed:
+            return
+        self._put(self._event_pub, ts.encode_event(self._event_seq, event.time_us, event.severity, event.kind,
+                                                   event.text))
+        self._event_seq += 1
+
+    def _on_param(self, name: str, value: float) -> None:
+        if name.startswith(("PWM_MAIN_", "ESC_", "SRV_")):
+            self._mixer.reload()
+
+    def _law(self) -> dict:
+        """The vehicle's internals, built once per tick however many topics need them."""
+        v = self.vehicle
+        if self._internals_us != v.time_us:
+            self._internals = v.internals
+            self._internals_us = v.time_us
+        return self._internals
+
+    # ----------------------------------------------------------------- fields
+    # Each fill writes the whole float64 area in one numpy call where it can: this runs inside
+    # the loop, and per-field assignments cost about 0.5 us each.
+
+    def _fill_truth(self, enc: ts.SampleEncoder) -> None:
+        s = self.vehicle.snapshot()
+        np.concatenate([getattr(s, name) for name in _TRUTH_FIELDS], out=enc.values)
+
+    def _fill_estimate(self, enc: ts.SampleEncoder) -> None:
+        # The estimator is perfect (firmware_sim/vehicle.py): the law sees the snapshot's state.
+        s = self.vehicle.snapshot()
+        np.concatenate([getattr(s, name) for name in _ESTIMATE_FIELDS], out=enc.values)
+
+    def _fill_setpoint(self, enc: ts.SampleEncoder) -> None:
+        v = self.vehicle
+        # The vehicle has no public accessor for its setpoints yet: read its private ones.
+        ref, pos, pos_us, att, att_us = v._ref, v._pos_sp, v._pos_sp_us, v._att_sp, v._att_sp_us
+        target_p, target_R = ref.target_position, ref.target_orientation
+        cache = self._setpoint_cache
+        if cache is None or cache[0] is not pos or cache[1] is not att or not np.array_equal(cache[2], target_R):
+            cache = self._setpoint_cache = (pos, att, target_R, self._setpoint_values(target_R, pos, att))
+        values = enc.values
+        values[:] = cache[3]
+        values[_SP_TARGET_P] = target_p
+        now_us = v.time_us
+        values[_SP_POS_AGE] = math.nan if pos is None else (now_us - pos_us) * 1e-6
+        values[_SP_ATT_AGE] = math.nan if att is None else (now_us - att_us) * 1e-6
+
+    @staticmethod
+    def _setpoint_values(target_R: np.ndarray, pos, att) -> np.ndarray:
+        """The setpoint topic's values that change only when a setpoint or target does."""
+        out = np.full(ts.TOPICS_BY_NAME["setpoint"].n_values, np.nan)
+        o = ts.TOPICS_BY_NAME["setpoint"].offsets
+        out[o["target_q_WB"]] = rot_to_quat(target_R)
+        if pos is not None:
+            out[o["pos_p_m"]] = np.where(pos.position_valid, pos.position_W_m, np.nan)
+            out[o["pos_v_mps"]] = np.where(pos.velocity_valid, pos.velocity_W_mps, np.nan)
+            out[o["pos_a_mps2"]] = np.where(pos.acceleration_valid, pos.acceleration_W_mps2, np.nan)
+            out[o["pos_yaw_rad"]] = math.nan if pos.yaw_rad is None else pos.yaw_rad
+            out[o["pos_yaw_rate_radps"]] = math.nan if pos.yaw_rate_radps is None else pos.yaw_rate_radps
+            out[o["pos_body_frame"]] = float(pos.frame is SetpointFrame.BODY)
+        if att is not None:
+            if att.q_WB is not None:
+                out[o["att_q_WB"]] = att.q_WB
+            out[o["att_omega_B_radps"]] = np.where(att.omega_valid, att.omega_B_radps, np.nan)
+            if att.thrust_B is not None:
+                out[o["att_thrust_B"]] = att.thrust_B
+        return out
+
+    def _fill_reference(self, enc: ts.SampleEncoder) -> None:
+        r = self._law()["reference"]
+        np.concatenate((r.p_W_m, r.v_W_mps, r.a_W_mps2, r.j_W_mps3, self.vehicle.snapshot().q_d_WB,
+                        r.omega_D_radps, r.omega_dot_D_radps2, r.omega_ddot_D_radps3), out=enc.values)
+
+    def _fill_controller(self, enc: ts.SampleEncoder) -> None:
+        law = self._law()
+        np.concatenate((law["w"], law["w_dot"], law["tilt_rate_cmd_radps"], law["tilt_cmd_rad"],
+                        (law["H"], law["sigma_min_A"]), law["e_p_W_m"], law["e_R_rad"]), out=enc.values)
+
+    def _fill_actuators(self, enc: ts.SampleEncoder) -> None:
+        s = self.vehicle.snapshot()
+        speed, tilt = self._mixer.to_physical(s.outputs_us)
+        np.concatenate((s.outputs_us, speed, tilt, s.rotor_speed_radps, s.tilt_rad), out=enc.values, casting="unsafe")
+
+    def _fill_status(self, enc: ts.SampleEncoder) -> None:
+        v = self.vehicle
+        s = v.snapshot()
+        c = v.counters
+        enc.values[:] = (float(s.armed), ts.mode_code(s.mode), ts.landed_state_code(s.landed_state),
+                         ts.PHASES.index(self._law()["phase"]), float(s.failsafe), float(s.prearm_ok),
+                         *(c[name] for name in _STATUS_COUNTERS))
+
+    def _fill_link(self, enc: ts.SampleEncoder) -> None:
+        stats = self._link_stats() if self._link_stats is not None else {}
+        enc.values[:] = [*(stats.get(name, math.nan) for name in ts.LINK_MAVLINK_STATS), self.samples, self.errors]
+
+
+def _names(topic: str) -> tuple[str, ...]:
+    return tuple(f.name for f in ts.TOPICS_BY_NAME[topic].fields)
+
+
+# Field orders the fills rely on; test_zenoh_publisher checks every field against the vehicle.
+_TRUTH_FIELDS = _names("truth")               # = VehicleSnapshot attribute names
+_ESTIMATE_FIELDS = _names("estimate")
+_STATUS_COUNTERS = _names("status")[6:]       # after armed, mode, landed_state, phase, failsafe, prearm_ok
+_SP_TARGET_P = ts.TOPICS_BY_NAME["setpoint"].offsets["target_p_W_m"]
+_SP_POS_AGE = ts.TOPICS_BY_NAME["setpoint"].offsets["pos_age_s"].start
+_SP_ATT_AGE = ts.TOPICS_BY_NAME["setpoint"].offsets["att_age_s"].start

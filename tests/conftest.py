@@ -1,0 +1,62 @@
+"""Shared test set-up: MAVLink 2 for pymavlink, and `tiltquad sim` as a process on free ports."""
+
+import os
+
+# Must precede the first import of pymavlink's mavutil or a dialect anywhere in the run.
+os.environ["MAVLINK20"] = "1"
+
+import signal  # noqa: E402
+import socket  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from dataclasses import dataclass  # noqa: E402
+
+import pytest  # noqa: E402
+
+
+def free_udp_ports(n):
+    """n UDP ports on loopback that were free a moment ago (tests must not use SITL's fixed ports)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind(("127.0.0.1", 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@dataclass
+class SimProcess:
+    proc: subprocess.Popen
+    gcs_port: int           # the vehicle's GCS link
+    gcs_remote: int         # where it sends GCS telemetry (a client listens here)
+    api_port: int
+    api_remote: int
+
+    def stop(self):
+        """Ctrl-C, as a person would; returns (exit code, everything it printed)."""
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+        out, _ = self.proc.communicate(timeout=20)
+        return self.proc.returncode, out
+
+
+@pytest.fixture
+def tiltquad_sim():
+    """A function starting `tiltquad sim` with extra arguments on free loopback ports."""
+    started = []
+
+    def start(*args):
+        gcs, gcs_remote, api, api_remote = free_udp_ports(4)
+        cmd = [sys.executable, "-m", "tools.cli", "sim", "--gcs-port", str(gcs), "--gcs-remote-port",
+               str(gcs_remote), "--api-port", str(api), "--api-remote-port", str(api_remote), "--no-zenoh", *args]
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        started.append(SimProcess(proc, gcs, gcs_remote, api, api_remote))
+        return started[-1]
+
+    yield start
+    for sim in started:
+        if sim.proc.poll() is None:
+            sim.proc.kill()
+            sim.proc.communicate()

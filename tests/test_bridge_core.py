@@ -1,0 +1,469 @@
+"""gcs_bridge.core against a real Vehicle, without sockets: bytes in, bytes out, lockstep."""
+
+import math
+import random
+
+import numpy as np
+import pytest
+
+from firmware_sim.api import FlightMode
+from firmware_sim.params import ParameterTable
+from firmware_sim.vehicle import Vehicle
+from gcs_bridge import modes
+from gcs_bridge.codec import Codec, SetAttitudeTarget, Timesync, mavlink, signing_key_from_passphrase
+from gcs_bridge.core import GCS_HEARTBEAT_LOSS_US, BridgeCore, LinkConfig
+from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
+
+M = mavlink
+GCS_REMOTE = ("127.0.0.1", 14550)
+API_REMOTE = ("127.0.0.1", 14540)
+NAN = float("nan")
+
+
+class Client:
+    """A ground station on one link: its own codec, and an inbox of what the vehicle sent it."""
+
+    def __init__(self, harness, link, address, system_id=255, component_id=190):
+        self.harness, self.link, self.address = harness, link, address
+        self.codec = Codec(system_id, component_id)
+        self.inbox = []
+
+    def send(self, msg):
+        self.harness.core.receive(self.link, self.codec.encode(msg), self.address)
+        self.harness.pump()
+
+    def send_raw(self, data):
+        self.harness.core.receive(self.link, data, self.address)
+        self.harness.pump()
+
+    def take(self, msg_type=None):
+        out = [m for m in self.inbox if msg_type is None or m.get_type() == msg_type]
+        self.inbox = [m for m in self.inbox if m not in out]
+        return out
+
+    def command(self, command, *params, target=(1, 1)):
+        p = list(params) + [0.0] * (7 - len(params))
+        self.send(M.MAVLink_command_long_message(*target, command, 0, *p))
+        acks = self.take("COMMAND_ACK")
+        assert [a.command for a in acks] == [command]
+        return acks[0]
+
+
+class Harness:
+    """A vehicle with a BridgeCore on PX4 SITL's two links; routes frames to client inboxes."""
+
+    def __init__(self, **params):
+        self.vehicle = Vehicle(ParameterTable(params))
+        self.core = BridgeCore(self.vehicle, [LinkConfig("gcs", GCS_LINK_RATES_HZ, GCS_REMOTE),
+                                              LinkConfig("api", ONBOARD_LINK_RATES_HZ, API_REMOTE)])
+        self.vehicle.add_task(self.vehicle.tick_hz, self.core.tick)
+        self.clients = {}
+        self.gcs = self.client(0, GCS_REMOTE)
+        self.api = self.client(1, API_REMOTE)
+
+    def client(self, link, address, **kw):
+        c = self.clients[(link, address)] = Client(self, link, address, **kw)
+        return c
+
+    def pump(self):
+        for link, address, frame in self.core.take_outgoing():
+            client = self.clients.get((link, address))
+            if client is not None:
+                client.inbox += client.codec.decode(frame).messages
+
+    def step(self, seconds):
+        ticks = int(round(seconds * self.vehicle.tick_hz))
+        for _ in range(ticks // 10):
+            self.vehicle.step(10)
+            self.pump()
+        self.vehicle.step(ticks % 10)
+        self.pump()
+
+    def fly_until(self, condition, timeout_s, stream=None, period_s=0.05):
+        """Step (calling stream() every period_s, like a client streaming setpoints) until condition()."""
+        for _ in range(int(timeout_s / period_s)):
+            if stream is not None:
+                stream()
+            self.step(period_s)
+            if condition():
+                return True
+        return False
+
+
+@pytest.fixture
+def h():
+    return Harness()
+
+
+def texts(client):
+    """The STATUSTEXTs a client received, chunks joined as MAVLink 2 readers join them."""
+    out, chunks = [], {}
+    for m in client.take("STATUSTEXT"):
+        if m.id == 0:
+            out.append(m.text)
+            continue
+        chunks.setdefault(m.id, []).append(m.text)
+        if len(m.text) < 50:
+            out.append("".join(chunks.pop(m.id)))
+    return out
+
+
+def test_heartbeat_identifies_a_px4_quadrotor(h):
+    h.step(0.01)
+    (hb,) = h.gcs.take("HEARTBEAT")
+    assert (hb.get_srcSystem(), hb.get_srcComponent()) == (1, 1)
+    assert (hb.type, hb.autopilot) == (M.MAV_TYPE_QUADROTOR, M.MAV_AUTOPILOT_PX4)
+    assert hb.custom_mode == modes.custom_mode(FlightMode.HOLD)
+    assert hb.base_mode & modes.MODE_FLAG_CUSTOM and not hb.base_mode & modes.MODE_FLAG_SAFETY_ARMED
+    assert hb.system_status == M.MAV_STATE_STANDBY
+    assert len(h.api.take("HEARTBEAT")) == 1
+
+
+def test_default_rates_on_the_simulated_clock(h):
+    h.step(1.0)
+    counts = {}
+    for client in (h.gcs, h.api):
+        for m in client.take():
+            counts[(client.link, m.get_type())] = counts.get((client.link, m.get_type()), 0) + 1
+    # One second of ticks spans both ends of the interval grid: n or n + 1 of each.
+    for key, rate in [((0, "ATTITUDE"), 50), ((1, "ATTITUDE"), 100), ((0, "HEARTBEAT"), 1),
+                      ((1, "HIGHRES_IMU"), 50), ((1, "LOCAL_POSITION_NED"), 30), ((1, "TIMESYNC"), 10)]:
+        assert counts[key] in (rate, rate + 1), key
+    assert (0, "HIGHRES_IMU") not in counts
+
+
+def test_telemetry_content_at_rest(h):
+    h.step(0.1)
+    (status,) = h.gcs.take("SYS_STATUS")
+    assert status.onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK
+    home = h.gcs.take("HOME_POSITION")[0]
+    assert home.latitude == round(47.397742e7) and home.altitude == 488000
+    gpi = h.gcs.take("GLOBAL_POSITION_INT")[-1]
+    assert abs(gpi.lat - home.latitude) <= 1 and abs(gpi.relative_alt) < 50
+    assert h.gcs.take("EXTENDED_SYS_STATE")[0].landed_state == M.MAV_LANDED_STATE_ON_GROUND
+    servo = h.gcs.take("SERVO_OUTPUT_RAW")[-1]
+    outputs = [getattr(servo, f"servo{i}_raw") for i in range(1, 9)]
+    assert all(800 <= v <= 2200 for v in outputs)
+    imu = h.api.take("HIGHRES_IMU")[-1]
+    assert imu.zacc == pytest.approx(-9.81, abs=0.05)          # FRD: at rest the accelerometer reads -g on z
+
+
+def test_every_command_is_acknowledged(h):
+    assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+    assert h.vehicle.armed
+    ack = h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
+    assert ack.result == M.MAV_RESULT_ACCEPTED and not h.vehicle.armed
+    assert (ack.target_system, ack.target_component) == (255, 190)
+    assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 7).result == M.MAV_RESULT_DENIED
+    assert any("param1" in t for t in texts(h.gcs))
+    assert h.gcs.command(M.MAV_CMD_DO_REPOSITION).result == M.MAV_RESULT_UNSUPPORTED
+    assert any("DO_REPOSITION unsupported" in t for t in texts(h.gcs))
+    # COMMAND_INT too, and NaN in unused parameters (as MAVSDK sends) means "unset".
+    h.gcs.send(M.MAVLink_command_int_message(1, 1, 0, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 1, NAN, NAN, NAN,
+                                             0, 0, NAN))
+    assert h.gcs.take("COMMAND_ACK")[0].result == M.MAV_RESULT_ACCEPTED and h.vehicle.armed
+
+
+def test_modes_and_refusals(h):
+    base = modes.MODE_FLAG_CUSTOM
+    ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.OFFBOARD, NAN)
+    assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
+    refusals = texts(h.gcs)
+    assert len(refusals) == 1 and "Offboard denied" in refusals[0]     # said once, by the vehicle
+    ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION)
+    assert ack.result == M.MAV_RESULT_DENIED
+    assert any("AUTO.MISSION not available" in t for t in texts(h.gcs))
+    assert h.gcs.command(M.MAV_CMD_DO_SET_MODE, 0, 3, 0).result == M.MAV_RESULT_DENIED
+    ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.POSCTL, 0)
+    assert ack.result == M.MAV_RESULT_ACCEPTED and h.vehicle.mode is FlightMode.POSITION
+    assert "Mode HOLD -> POSITION" in texts(h.gcs)
+    # The SET_MODE message is acknowledged as DO_SET_MODE.
+    h.gcs.send(M.MAVLink_set_mode_message(1, base, modes.custom_mode(FlightMode.HOLD)))
+    (ack,) = h.gcs.take("COMMAND_ACK")
+    assert (ack.command, ack.result) == (M.MAV_CMD_DO_SET_MODE, M.MAV_RESULT_ACCEPTED)
+    assert h.vehicle.mode is FlightMode.HOLD and "Mode POSITION -> HOLD" in texts(h.gcs)
+    h.step(1.0)
+    assert h.gcs.take("HEARTBEAT")[-1].custom_mode == modes.custom_mode(FlightMode.HOLD)
+
+
+def test_takeoff_altitude_is_amsl_as_on_px4(h):
+    assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 500.0).result == \
+        M.MAV_RESULT_TEMPORARILY_REJECTED       # not armed
+    h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 488.0 + 3.0).result == 0
+    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
+    assert h.gcs.take("LOCAL_POSITION_NED")[-1].z == pytest.approx(-3.0, abs=0.06)
+    # COMMAND_INT says which altitude it means by its frame.
+    def takeoff_int(frame, z):
+        h.gcs.send(M.MAVLink_command_int_message(1, 1, frame, M.MAV_CMD_NAV_TAKEOFF, 0, 0, NAN, 0, 0, NAN, 0, 0, z))
+        return h.gcs.take("COMMAND_ACK")[0].result
+    assert takeoff_int(M.MAV_FRAME_LOCAL_NED, 3.0) == M.MAV_RESULT_DENIED
+    assert takeoff_int(M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 3.5) == M.MAV_RESULT_ACCEPTED
+    assert not any("minimum" in t for t in texts(h.gcs))
+    # An altitude below home + MIS_TAKEOFF_ALT is raised to it, and the vehicle says so.
+    assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 10.0).result == 0
+    assert any("minimum takeoff altitude: 2.50 m" in t for t in texts(h.gcs))
+    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
+    assert h.gcs.take("LOCAL_POSITION_NED")[-1].z == pytest.approx(-2.5, abs=0.06)
+
+
+def test_message_intervals(h):
+    imu = M.MAVLINK_MSG_ID_HIGHRES_IMU
+    assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, imu, 1).result == 0      # 1 us -> one per tick
+    assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_ATTITUDE, -1).result == 0
+    h.gcs.take()
+    h.step(0.5)
+    assert len(h.gcs.take("HIGHRES_IMU")) == 500 and not h.gcs.take("ATTITUDE")
+    h.gcs.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, imu)
+    (interval,) = h.gcs.take("MESSAGE_INTERVAL")
+    assert (interval.message_id, interval.interval_us) == (imu, 1000)
+    h.gcs.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, 12345)
+    assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == 0                   # not available
+    assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 12345, 1000).result == M.MAV_RESULT_DENIED
+    assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, imu, NAN).result == M.MAV_RESULT_DENIED
+
+
+def test_requested_messages(h):
+    assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == 0
+    (version,) = h.api.take("AUTOPILOT_VERSION")
+    for bit in (M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT, M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
+                M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET, M.MAV_PROTOCOL_CAPABILITY_MAVLINK2):
+        assert version.capabilities & bit
+    assert h.api.command(M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1).result == 0
+    assert len(h.api.take("AUTOPILOT_VERSION")) == 1
+    assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION).result == 0
+    assert len(h.api.take("HOME_POSITION")) == 1
+    assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, 397).result == M.MAV_RESULT_UNSUPPORTED
+    # The origin follows SIM_HOME_*.
+    h.api.send(M.MAVLink_param_set_message(1, 1, b"SIM_HOME_ALT", 500.0, M.MAV_PARAM_TYPE_REAL32))
+    h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
+    assert h.api.take("HOME_POSITION")[0].altitude == 500_000
+
+
+def test_parameter_protocol(h):
+    table = h.vehicle.params
+    h.gcs.send(M.MAVLink_param_request_list_message(1, 1))
+    h.step(0.2)
+    values = h.gcs.take("PARAM_VALUE")
+    assert len(values) == len(table) and {v.param_index for v in values} == set(range(len(table)))
+    assert all(v.param_count == len(table) for v in values)
+    by_name = {v.param_id: v for v in values}
+    assert by_name["CTL_KP1"].param_value == pytest.approx(7.5)
+    assert by_name["PWM_MAIN_MIN1"].param_type == M.MAV_PARAM_TYPE_INT32
+    # Live edit within range: the vehicle's table changes and everyone hears of it.
+    h.gcs.send(M.MAVLink_param_set_message(1, 1, b"CTL_KP1", 8.0, M.MAV_PARAM_TYPE_REAL32))
+    assert h.gcs.take("PARAM_VALUE")[0].param_value == pytest.approx(8.0) and table["CTL_KP1"] == 8.0
+    assert h.api.take("PARAM_VALUE")[0].param_id == "CTL_KP1"
+    # Out of range: refused, the old value is repeated, a STATUSTEXT says why.
+    h.gcs.send(M.MAVLink_param_set_message(1, 1, b"CTL_KP1", 1e6, M.MAV_PARAM_TYPE_REAL32))
+    assert h.gcs.take("PARAM_VALUE")[0].param_value == pytest.approx(8.0)
+    assert any("outside" in t for t in texts(h.gcs))
+    h.gcs.send(M.MAVLink_param_set_message(1, 1, b"NO_SUCH_PARAM", 1.0, M.MAV_PARAM_TYPE_REAL32))
+    assert any("unknown parameter" in t for t in texts(h.gcs)) and not h.gcs.take("PARAM_VALUE")
+    h.gcs.send(M.MAVLink_param_set_message(1, 1, b"CTL_KP1", NAN, M.MAV_PARAM_TYPE_REAL32))
+    assert table["CTL_KP1"] == 8.0 and h.gcs.take("PARAM_VALUE")[0].param_value == pytest.approx(8.0)
+    # Reads by name and by index.
+    h.gcs.send(M.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1))
+    assert h.gcs.take("PARAM_VALUE")[0].param_value == pytest.approx(2.5)
+    h.gcs.send(M.MAVLink_param_request_read_message(1, 1, b"", 0))
+    assert h.gcs.take("PARAM_VALUE")[0].param_index == 0
+    h.gcs.send(M.MAVLink_param_request_read_message(1, 1, b"", 10_000))
+    assert not h.gcs.take("PARAM_VALUE") and h.core.stats["refused_params"] == 4
+
+
+def test_timesync_mission_and_ftp(h):
+    h.step(0.5)
+    h.api.take()
+    h.api.send(Timesync(0, 123456789, 1, 1))
+    (reply,) = h.api.take("TIMESYNC")
+    assert (reply.tc1, reply.ts1) == (h.vehicle.time_us * 1000, 123456789)
+    h.api.send(M.MAVLink_ping_message(42, 7, 0, 0))
+    (pong,) = h.api.take("PING")
+    assert (pong.time_usec, pong.seq, pong.target_system, pong.target_component) == (42, 7, 255, 190)
+    h.gcs.send(M.MAVLink_mission_request_list_message(1, 1, 0))
+    assert h.gcs.take("MISSION_COUNT")[0].count == 0
+    payload = list(bytes([0, 0, 0, 4, 16, 0, 0, 0, 0, 0, 0, 0]) + b"@PARAM/param.pck".ljust(239, b"\0"))
+    h.gcs.send(M.MAVLink_file_transfer_protocol_message(0, 1, 1, payload))
+    (ftp,) = h.gcs.take("FILE_TRANSFER_PROTOCOL")
+    assert ftp.payload[3] == 129 and (ftp.target_system, ftp.target_component) == (255, 190)
+
+
+def test_bad_input_is_counted_and_refused(h):
+    good = h.gcs.codec.encode(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+    h.gcs.send_raw(good[:-1] + bytes([good[-1] ^ 0xFF]))
+    h.gcs.send_raw(good[:9])
+    h.gcs.send_raw(b"\x00garbage")
+    frame = bytearray(h.gcs.codec.encode(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)))
+    frame[7:10] = (60000).to_bytes(3, "little")
+    h.gcs.send_raw(bytes(frame))
+    # Commands and setpoints for another system: ignored, counted, not acknowledged.
+    h.gcs.send(M.MAVLink_command_long_message(2, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
+    h.gcs.send(M.MAVLink_set_position_target_local_ned_message(0, 7, 1, 1, 0, 0, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
+    assert not h.gcs.take("COMMAND_ACK") and not h.vehicle.armed
+    # Setpoints with NaN, bad quaternions, bad frames: refused with a reason.
+    h.gcs.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0, NAN, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
+    h.gcs.send(M.MAVLink_set_attitude_target_message(0, 1, 1, 7, [2.0, 0, 0, 0], 0, 0, 0, 0.5))
+    h.gcs.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 5, 0, 0, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
+    h.gcs.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0, 0, 0, -1e6, 0, 0, 0, 0, 0, 0, 0, 0))
+    reasons = " | ".join(texts(h.gcs))
+    for words in ("position[0] is nan", "quaternion norm", "coordinate frame 5", "REF_POS_MAX"):
+        assert words in reasons
+    s = h.core.stats
+    assert (s["bad_crc"], s["truncated"], s["bad_prefix"], s["unknown_message"]) == (1, 1, 1, 1)
+    assert s["wrong_target"] == 2 and s["refused_setpoints"] == 4
+    h.step(0.1)
+    assert h.gcs.take("HEARTBEAT")          # still running
+
+
+def test_repeated_refusals_are_rate_limited(h):
+    for _ in range(50):
+        h.gcs.send(M.MAVLink_set_attitude_target_message(0, 1, 1, 7, [0.0, 0, 0, 0], 0, 0, 0, 0.5))
+    assert len(texts(h.gcs)) == 1
+    assert h.core.stats["refused_setpoints"] == 50 and h.core.stats["statustext_suppressed"] == 49
+
+
+def test_long_statustext_is_chunked(h):
+    h.core._statustext("x" * 120, 6)
+    h.pump()
+    chunks = h.gcs.take("STATUSTEXT")
+    assert [c.chunk_seq for c in chunks] == [0, 1, 2] and len({c.id for c in chunks}) == 1 and chunks[0].id
+    assert "".join(c.text for c in chunks) == "x" * 120
+
+
+def test_several_ground_stations(h):
+    other = h.client(0, ("127.0.0.1", 40001), system_id=254)
+    other.send(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+    h.step(1.0)
+    assert h.gcs.take("HEARTBEAT") and other.take("HEARTBEAT")
+    other.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert not h.gcs.take("COMMAND_ACK")            # the reply went to the sender only
+    assert "Armed" in texts(h.gcs)                  # the event went to everyone
+
+
+def test_ground_station_heartbeat_loss_is_noticed(h):
+    h.gcs.send(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+    h.step(GCS_HEARTBEAT_LOSS_US / 1e6 + 0.5)
+    assert h.core.stats["gcs_lost"] == 1
+    assert any("GCS lost" in t for t in texts(h.api))
+
+
+def test_signing_refuses_unsigned_commands(h):
+    key = signing_key_from_passphrase("secret")
+    h.core.enable_signing(key, timestamp_10us=10)
+    ack = h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert ack.result == M.MAV_RESULT_DENIED and not h.vehicle.armed
+    h.gcs.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0, 0, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
+    h.gcs.send(M.MAVLink_param_set_message(1, 1, b"CTL_KP1", 8.0, M.MAV_PARAM_TYPE_REAL32))
+    assert h.vehicle.params["CTL_KP1"] == 7.5 and h.core.stats["unsigned_refused"] == 3
+    # Telemetry still flows (and is signed); a client with the key is obeyed.
+    h.gcs.codec.enable_signing(key, timestamp_10us=100)
+    h.gcs.take()
+    h.step(0.1)
+    assert all(m.get_signed() for m in h.gcs.take())
+    assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED and h.vehicle.armed
+    wrong = h.client(0, ("127.0.0.1", 40002), system_id=250)
+    wrong.codec.enable_signing(signing_key_from_passphrase("guess"), timestamp_10us=100)
+    assert wrong.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == M.MAV_RESULT_DENIED
+    assert h.core.stats["bad_signature"] == 1 and h.vehicle.armed
+
+
+def position_target(n, e, d, yaw=0.0):
+    return M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 2552, n, e, d, 0, 0, 0, 0, 0, 0, yaw, 0)
+
+
+def test_offboard_position_and_attitude_tracked_independently():
+    """The fully actuated extension: hold a position while rolled 30 degrees; then fail safe."""
+    h = Harness()
+    target = (0.5, -0.5, -2.0)
+    roll = math.radians(30.0)
+    q = [math.cos(roll / 2), math.sin(roll / 2), 0.0, 0.0]      # NED/FRD: roll right 30 deg
+
+    def stream():
+        h.api.send(position_target(*target))
+        h.api.send(M.MAVLink_set_attitude_target_message(0, 1, 1, 7 | 64, q, 0, 0, 0, 0))
+
+    stream()
+    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
+    ack = h.api.command(M.MAV_CMD_DO_SET_MODE, modes.MODE_FLAG_CUSTOM, modes.Px4MainMode.OFFBOARD, 0)
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+
+    def settled():
+        pos = h.api.take("LOCAL_POSITION_NED")
+        att = h.api.take("ATTITUDE")
+        if not pos or not att:
+            return False
+        p, a = pos[-1], att[-1]
+        return (math.dist((p.x, p.y, p.z), target) < 0.05 and abs(a.roll - roll) < math.radians(1.0)
+                and abs(a.pitch) < 0.02)
+
+    assert h.fly_until(settled, timeout_s=15.0, stream=stream)
+    hb = h.api.take("HEARTBEAT")[-1]
+    assert hb.custom_mode == modes.custom_mode(FlightMode.OFFBOARD) and hb.base_mode & modes.MODE_FLAG_SAFETY_ARMED
+    # The ground station vanishes: after COM_OF_LOSS_T the vehicle holds where it is.
+    h.api.take()
+    h.step(1.5)
+    assert h.vehicle.mode is FlightMode.HOLD
+    assert any("Offboard setpoints lost" in t for t in texts(h.api))
+    assert h.api.take("HEARTBEAT")[-1].custom_mode == modes.custom_mode(FlightMode.HOLD)
+    h.step(1.0)
+    p = h.api.take("LOCAL_POSITION_NED")[-1]
+    assert math.dist((p.x, p.y, p.z), target) < 0.2
+    # In the air a disarm is refused unless forced.
+    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == M.MAV_RESULT_DENIED
+    assert any("in flight" in t for t in texts(h.api)) and h.vehicle.armed
+    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196).result == M.MAV_RESULT_ACCEPTED
+    assert not h.vehicle.armed
+
+
+def test_thrust_body_is_a_body_force():
+    """thrust_body with no position target: a force command (here: hover, then drift up)."""
+    h = Harness()
+    h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    h.api.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, NAN)
+    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
+    up = SetAttitudeTarget(0, 1, 1, 7 | 32, [1.0, 0, 0, 0], 0, 0, 0, 0, thrust_body=[0.0, 0.0, -0.55])
+    h.api.send(up)
+    h.api.command(M.MAV_CMD_DO_SET_MODE, modes.MODE_FLAG_CUSTOM, modes.Px4MainMode.OFFBOARD, 0)
+    z0 = h.vehicle.snapshot().p_W_m[2]
+    h.fly_until(lambda: False, timeout_s=1.0, stream=lambda: h.api.send(up))
+    snap = h.vehicle.snapshot()
+    assert snap.mode is FlightMode.OFFBOARD and snap.v_W_mps[2] > 0.3 and snap.p_W_m[2] > z0
+    np.testing.assert_allclose(snap.q_WB, [1, 0, 0, 0], atol=0.05)
+
+
+def random_value(rng, field_type, length):
+    """A value for a field of the given MAVLink type: edge cases and random ones."""
+    def one():
+        if field_type in ("float", "double"):
+            return rng.choice([NAN, math.inf, -math.inf, 0.0, -1.0, 1e30, -1e30, 1.0, 21196.0, rng.gauss(0, 1e3)])
+        bits = int(field_type.rstrip("_t").lstrip("u").replace("int", ""))
+        lo, hi = (0, 2 ** bits - 1) if field_type.startswith("u") else (-(2 ** (bits - 1)), 2 ** (bits - 1) - 1)
+        return rng.choice([lo, hi, 0, 1, rng.randint(lo, hi)])
+    if field_type == "char":
+        return bytes(rng.randrange(256) for _ in range(length or 1))
+    return [one() for _ in range(length)] if length else one()
+
+
+def test_fuzzed_messages_never_raise():
+    """Every message type the core handles, with extreme and random field values, to the vehicle."""
+    h = Harness()
+    rng = random.Random(3)
+    handled = [cls for msg_id, cls in M.mavlink_map.items() if msg_id in h.core._handlers]
+    for _ in range(40):
+        for cls in handled:
+            lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))
+            fields = {name: random_value(rng, kind, lengths[name])
+                      for name, kind in zip(cls.fieldnames, cls.fieldtypes)}
+            for name in ("target_system", "target_component"):
+                if name in fields and rng.random() < 0.8:
+                    fields[name] = 1                    # mostly for us, so the handlers run
+            try:
+                msg = cls(**fields)
+                frame = h.gcs.codec.encode(msg)
+            except Exception:
+                continue                                # the client-side codec could not pack it
+            h.gcs.send_raw(frame)
+        h.step(0.01)
+    assert h.core.stats["internal_errors"] == 0
+    h.step(0.1)
+    assert h.gcs.take("HEARTBEAT")

@@ -1,0 +1,115 @@
+"""gcs_bridge.telemetry.StreamScheduler, the parameter value encoding, modes and FTP."""
+
+import math
+import struct
+
+import pytest
+
+from firmware_sim.api import FlightMode
+from firmware_sim.params import PARAM_SPECS, ParameterTable
+from gcs_bridge import ftp, modes
+from gcs_bridge.param_protocol import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, decode_value, encode_value
+from gcs_bridge.telemetry import (ATTITUDE, GCS_LINK_RATES_HZ, HEARTBEAT, HIGHRES_IMU, LOCAL_POSITION_NED,
+                                  ONBOARD_LINK_RATES_HZ, StreamScheduler)
+
+TICK_US = 1000
+
+
+def run(scheduler, seconds, start_us=0):
+    counts = {}
+    for t in range(start_us, start_us + int(seconds * 1e6), TICK_US):
+        if t >= scheduler.next_due_us:
+            for msg_id in scheduler.pop_due(t):
+                counts[msg_id] = counts.get(msg_id, 0) + 1
+    return counts
+
+
+@pytest.mark.parametrize("rates", [GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ])
+def test_default_rates_hold_on_the_tick_grid(rates):
+    counts = run(StreamScheduler(rates, TICK_US), 10.0)
+    for msg_id, hz in rates.items():
+        assert abs(counts[msg_id] - 10 * hz) <= 1, (msg_id, counts[msg_id])
+
+
+def test_set_interval_stop_default_and_clamp():
+    s = StreamScheduler(GCS_LINK_RATES_HZ, TICK_US)
+    assert s.interval(ATTITUDE) == 20_000
+    assert s.set_interval(ATTITUDE, -1, 0) == -1 and s.interval(ATTITUDE) == -1
+    assert ATTITUDE not in run(s, 1.0)
+    assert s.set_interval(ATTITUDE, 0, 0) == 20_000
+    assert s.set_interval(HIGHRES_IMU, 100, 0) == TICK_US          # at most one per tick
+    counts = run(s, 1.0)
+    assert counts[HIGHRES_IMU] == 1000
+    assert s.set_interval(HIGHRES_IMU, 0, 0) == -1                 # no default on this link: off
+
+
+def test_next_due_is_the_earliest():
+    s = StreamScheduler({HEARTBEAT: 1.0, LOCAL_POSITION_NED: 10.0}, TICK_US)
+    assert s.next_due_us == 0
+    assert s.pop_due(0) == [HEARTBEAT, LOCAL_POSITION_NED]
+    assert s.next_due_us == 100_000
+    s.set_interval(LOCAL_POSITION_NED, -1, 0)
+    assert s.next_due_us == 1_000_000
+    s.set_interval(HEARTBEAT, -1, 0)
+    assert s.next_due_us == math.inf
+
+
+def test_streams_of_one_rate_share_ticks_whenever_requested():
+    s = StreamScheduler({}, TICK_US)
+    s.set_interval(LOCAL_POSITION_NED, 20_000, 3_000)
+    s.set_interval(ATTITUDE, 20_000, 17_000)
+    sent = {LOCAL_POSITION_NED: [], ATTITUDE: []}
+    for t in range(3_000, 200_000, TICK_US):
+        for msg_id in s.pop_due(t):
+            sent[msg_id].append(t)
+    assert sent[LOCAL_POSITION_NED] == sent[ATTITUDE] == list(range(20_000, 200_000, 20_000))
+
+
+def test_a_stall_resumes_without_a_burst():
+    s = StreamScheduler({LOCAL_POSITION_NED: 10.0}, TICK_US)
+    s.pop_due(0)
+    assert s.pop_due(5_000_000) == [LOCAL_POSITION_NED]       # five seconds late: one, not fifty
+    assert s.next_due_us == 5_100_000
+
+
+def test_param_values_encode_like_px4():
+    table = ParameterTable()
+    for spec in PARAM_SPECS:
+        value, param_type = encode_value(spec, table[spec.name])
+        if spec.is_int:
+            assert param_type == MAV_PARAM_TYPE_INT32
+            assert struct.unpack("<i", struct.pack("<f", value))[0] == int(table[spec.name])
+        else:
+            assert param_type == MAV_PARAM_TYPE_REAL32 and value == table[spec.name]
+        # What goes out comes back as the same number (float32 precision for floats).
+        assert decode_value(spec, struct.unpack("<f", struct.pack("<f", value))[0], param_type) == pytest.approx(
+            table[spec.name], rel=1e-6)
+
+
+def test_int_params_written_as_plain_floats():
+    spec = ParameterTable.spec("PWM_MAIN_MIN1")
+    assert decode_value(spec, 1100.0, MAV_PARAM_TYPE_INT32) == 1100.0     # pymavlink's default C cast
+    assert decode_value(spec, 1100.0, MAV_PARAM_TYPE_REAL32) == 1100.0
+    bytewise = struct.unpack("<f", struct.pack("<i", 1100))[0]
+    assert decode_value(spec, bytewise, MAV_PARAM_TYPE_INT32) == 1100.0
+
+
+def test_custom_modes_round_trip():
+    for mode in FlightMode:
+        main, sub = modes.split_custom_mode(modes.custom_mode(mode))
+        assert modes.mode_from_px4(main, sub) is mode
+    assert modes.custom_mode(FlightMode.OFFBOARD) == 6 << 16
+    assert modes.custom_mode(FlightMode.HOLD) == 4 << 16 | 3 << 24
+    assert modes.mode_from_px4(modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION) is None
+    assert modes.px4_mode_name(4, 4) == "AUTO.MISSION"
+    assert modes.base_mode(FlightMode.HOLD, armed=True) & modes.MODE_FLAG_SAFETY_ARMED
+
+
+def test_ftp_refuses_files_and_acknowledges_session_ends():
+    open_file = struct.pack("<HBBBBBBI", 7, 0, 4, 0, 0, 0, 0, 0) + b"@PARAM/param.pck"
+    reply = bytes(ftp.reply_payload(open_file))
+    seq, _session, opcode, size, req_opcode = struct.unpack_from("<HBBBB", reply)
+    assert (seq, opcode, size, req_opcode, reply[12]) == (8, ftp.OP_NAK, 1, 4, ftp.ERR_FILE_NOT_FOUND)
+    terminate = struct.pack("<HBBBBBBI", 9, 0, ftp.OP_TERMINATE_SESSION, 0, 0, 0, 0, 0)
+    assert bytes(ftp.reply_payload(terminate))[3] == ftp.OP_ACK
+    assert ftp.reply_payload(b"\x01\x02") is None

@@ -1,0 +1,99 @@
+"""gcs_bridge.udp: real loopback sockets, replies to the sender, bounded work under a flood."""
+
+import socket
+
+import pytest
+
+from firmware_sim.vehicle import Vehicle
+from gcs_bridge.codec import Codec, mavlink
+from gcs_bridge.core import BridgeCore, LinkConfig
+from gcs_bridge.telemetry import GCS_LINK_RATES_HZ
+from gcs_bridge.udp import UdpBridge
+
+M = mavlink
+LOOPBACK = "127.0.0.1"
+
+
+def client_socket():
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind((LOOPBACK, 0))
+    sock.settimeout(2.0)
+    return sock
+
+
+def receive_all(sock, codec):
+    """Everything that has arrived on sock, decoded."""
+    sock.setblocking(False)
+    out = []
+    try:
+        while True:
+            out += codec.decode(sock.recv(65535)).messages
+    except BlockingIOError:
+        pass
+    finally:
+        sock.settimeout(2.0)
+    return out
+
+
+@pytest.fixture
+def rig():
+    listener = client_socket()                      # the ground station at the default remote
+    vehicle = Vehicle()
+    core = BridgeCore(vehicle, [LinkConfig("gcs", GCS_LINK_RATES_HZ, listener.getsockname())])
+    bridge = UdpBridge(core, [(LOOPBACK, 0)], max_datagrams_per_poll=16, max_drain_per_poll=256)
+    bridge.attach(vehicle)
+    yield vehicle, bridge, listener
+    bridge.close()
+    listener.close()
+
+
+def test_telemetry_reaches_the_default_remote_and_commands_are_answered(rig):
+    vehicle, bridge, listener = rig
+    codec = Codec(255, 190)
+    vehicle.step(1)
+    assert any(m.get_type() == "HEARTBEAT" for m in receive_all(listener, codec))
+    listener.sendto(codec.encode(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)),
+                    bridge.local_addresses[0])
+    vehicle.step(1)
+    acks = [m for m in receive_all(listener, codec) if m.get_type() == "COMMAND_ACK"]
+    assert [(a.command, a.result) for a in acks] == [(400, 0)] and vehicle.armed
+
+
+def test_replies_go_to_the_sender(rig):
+    vehicle, bridge, listener = rig
+    other = client_socket()
+    codec = Codec(254, 190)
+    try:
+        other.sendto(codec.encode(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)),
+                     bridge.local_addresses[0])
+        vehicle.step(2)
+        theirs = receive_all(other, codec)
+        assert any(m.get_type() == "COMMAND_ACK" for m in theirs)
+        assert any(m.get_type() == "HEARTBEAT" for m in theirs) or any(m.get_type() == "ATTITUDE" for m in theirs)
+        assert not any(m.get_type() == "COMMAND_ACK" for m in receive_all(listener, Codec(255, 190)))
+    finally:
+        other.close()
+
+
+def test_a_flood_is_bounded_per_tick_and_counted(rig):
+    vehicle, bridge, listener = rig
+    codec = Codec(255, 190)
+    hb = codec.encode(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+    for i in range(1000):
+        listener.sendto(hb if i % 2 else b"\xfd\x09junk" * 3, bridge.local_addresses[0])
+    vehicle.step(1)
+    stats = bridge.core.stats
+    assert stats["rx_datagrams"] == 16 and stats["flood_dropped"] == 256
+    vehicle.step(10)
+    stats = bridge.core.stats
+    assert stats["rx_datagrams"] + stats["flood_dropped"] == 1000
+    assert stats["malformed"] + stats["truncated"] + stats["bad_prefix"] > 0
+    assert vehicle.time_us == 11 * vehicle.dt_us       # the loop went on
+    texts = [m.text for m in receive_all(listener, codec) if m.get_type() == "STATUSTEXT"]
+    assert texts.count("gcs link flooded: dropping datagrams") == 1     # said once, not per drop
+
+
+def test_ports_in_use_are_reported(rig):
+    vehicle, bridge, _ = rig
+    with pytest.raises(OSError):
+        UdpBridge(bridge.core, [bridge.local_addresses[0]])

@@ -1,0 +1,90 @@
+"""End to end over real UDP with MAVProxy, headless: connects, shows the PX4 mode, downloads the
+parameters, switches mode and arms."""
+
+import queue
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+from firmware_sim.params import PARAM_SPECS
+
+MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
+
+
+class Console:
+    """MAVProxy's stdin and stdout, line by line."""
+
+    def __init__(self, proc):
+        self.proc = proc
+        self.lines = queue.Queue()
+        self.seen = []
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def close(self):
+        """After the process ended: the reader has met end of file; close the pipes."""
+        self._reader.join(timeout=10)
+        self.proc.stdout.close()
+        if not self.proc.stdin.closed:
+            self.proc.stdin.close()
+
+    def _read(self):
+        for line in self.proc.stdout:
+            self.lines.put(line.rstrip("\n"))
+
+    def expect(self, text, timeout_s=30.0):
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                line = self.lines.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self.seen.append(line)
+            if text in line:
+                return line
+        raise AssertionError(f"MAVProxy never printed {text!r}; it printed:\n" + "\n".join(self.seen[-40:]))
+
+    def send(self, command):
+        self.proc.stdin.write(command + "\n")
+        self.proc.stdin.flush()
+
+
+def test_mavproxy_connects_downloads_parameters_and_arms(tiltquad_sim, tmp_path):
+    sim = tiltquad_sim("--status-interval", "0")
+    proc = subprocess.Popen([sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{sim.gcs_remote}",
+                             "--no-state"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    console = Console(proc)
+    try:
+        console.expect("Detected vehicle 1:1")
+        console.expect("Mode LOITER")                               # PX4's Hold, decoded by MAVProxy
+        console.expect(f"Received {len(PARAM_SPECS)} parameters")
+        console.send("param show MIS_TAKEOFF_ALT")
+        assert console.expect("MIS_TAKEOFF_ALT").split()[-1] == "2.5"
+        console.send("param show PWM_MAIN_MAX1")                    # an integer, PX4-encoded
+        assert console.expect("PWM_MAIN_MAX1").split()[-1] == "2000"
+        console.send("param set CTL_KP1 8")
+        for _ in range(10):                                         # the set is acknowledged asynchronously
+            console.send("param fetch CTL_KP1")
+            if float(console.expect("CTL_KP1 = ").split()[-1]) == 8.0:
+                break
+        else:
+            raise AssertionError("CTL_KP1 did not change")
+        # MAVProxy 1.8's `mode NAME` passes PX4's mode tuple where a number belongs and fails before
+        # sending anything; its raw command sender works: DO_SET_MODE, custom, POSCTL.
+        console.send("long DO_SET_MODE 1 3 0")
+        console.expect("Mode POSCTL")
+        console.send("arm throttle")
+        console.expect("COMPONENT_ARM_DISARM: ACCEPTED")
+        console.expect("ARMED")
+        proc.stdin.close()                                          # end of input: MAVProxy quits
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        console.close()
+        code, out = sim.stop()
+    assert code == 0, out

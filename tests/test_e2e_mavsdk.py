@@ -1,0 +1,75 @@
+"""End to end over real UDP with MAVSDK 4.x: connect, telemetry, arm, offboard, stop -> hold, land."""
+
+import asyncio
+
+from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
+from mavsdk.asyncio.plugins.param import ParamAsync
+from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
+
+TARGET = PositionNedYaw(1.0, 0.5, -2.0, 90.0)       # north, east, down [m], yaw [deg]
+
+
+async def first(generator, condition, timeout_s, what):
+    """The first item of a MAVSDK subscription that satisfies condition."""
+    async def scan():
+        async for item in generator:
+            if condition(item):
+                return item
+    try:
+        return await asyncio.wait_for(scan(), timeout_s)
+    except asyncio.TimeoutError:
+        raise AssertionError(f"timed out waiting for {what}") from None
+
+
+async def fly(port):
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await mavsdk.first_autopilot(timeout_s=30.0)
+        assert system is not None and await system.get_system_id() == 1
+        telemetry, action, offboard, param = (TelemetryAsync(system), ActionAsync(system),
+                                              OffboardAsync(system), ParamAsync(system))
+        health = await first(telemetry.subscribe_health(), lambda h: h.is_armable and h.is_home_position_ok,
+                             20, "armable and home")
+        assert health.is_global_position_ok and health.is_local_position_ok
+        home = await telemetry.home()
+        assert abs(home.latitude_deg - 47.397742) < 1e-6 and abs(home.absolute_altitude_m - 488.0) < 0.01
+        assert await telemetry.flight_mode() == FlightMode.HOLD
+        # PX4's parameter names through MAVSDK's own calls.
+        await action.set_takeoff_altitude(3.0)
+        assert abs(await param.get_param_float("MIS_TAKEOFF_ALT") - 3.0) < 1e-6
+        assert await param.get_param_int("PWM_MAIN_MIN1") == 1000
+
+        await action.arm()
+        await first(telemetry.subscribe_armed(), bool, 10, "armed")
+        await offboard.set_position_ned(TARGET)
+        await offboard.start()
+        await first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD, 10, "OFFBOARD")
+
+        def arrived(pv):
+            p = pv.position
+            return abs(p.north_m - 1.0) < 0.05 and abs(p.east_m - 0.5) < 0.05 and abs(p.down_m + 2.0) < 0.05
+        await first(telemetry.subscribe_position_velocity_ned(), arrived, 40, "the position target")
+        heading = await first(telemetry.subscribe_heading(), lambda h: abs(h.heading_deg - 90.0) < 2.0, 20,
+                              "heading 90 deg")
+        assert heading is not None
+        position = await telemetry.position()
+        assert abs(position.relative_altitude_m - 2.0) < 0.05
+
+        await offboard.stop()
+        await first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 10, "HOLD after stop")
+        await action.land()
+        await first(telemetry.subscribe_landed_state(), lambda s: s == LandedState.LANDING, 10, "landing")
+        await first(telemetry.subscribe_landed_state(), lambda s: s == LandedState.ON_GROUND, 60, "on the ground")
+        await first(telemetry.subscribe_armed(), lambda armed: not armed, 20, "disarmed after landing")
+
+
+def test_mavsdk_flies_the_vehicle(tiltquad_sim):
+    sim = tiltquad_sim("--speed", "2", "--status-interval", "0")
+    try:
+        asyncio.run(fly(sim.api_remote))
+    finally:
+        code, out = sim.stop()
+    assert code == 0, out

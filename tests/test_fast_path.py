@@ -1,0 +1,205 @@
+"""The compiled fast path (controller.law_fast, firmware_sim.plant_fast) against the specification
+(controller.law, firmware_sim.plant): single evaluations at random points, then a closed-loop flight."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from controller import law
+from controller import law_fast
+from controller.law_fast import FastLaw
+from controller.rotations import quat_to_rot, rot_to_quat, rot_x, so3_exp
+from controller.trajectory import ReferenceSample
+from controller.vehicle_model import SPIN_DIRECTION, VehicleModel
+from firmware_sim.plant import Plant, PlantState, PropellerInputs
+from firmware_sim.plant_fast import FastPlant
+
+MODEL = VehicleModel()
+GAINS = law.Gains()
+DT_S = 0.001
+
+
+def max_rel(actual, expected):
+    """Normwise relative difference max|a - e| / max|e|."""
+    return float(np.max(np.abs(np.asarray(actual) - np.asarray(expected))) / np.max(np.abs(expected)))
+
+
+def random_law_inputs(rng):
+    speeds = MODEL.hover_rotor_speed_radps * rng.uniform(0.55, 1.6, 4) * SPIN_DIRECTION
+    state = law.ControllerState(w=speeds * np.abs(speeds), alpha_rad=rng.uniform(-2.5, 2.5, 4))
+    meas = law.Measurement(rng.normal(size=3), rng.normal(size=3), so3_exp(rng.normal(size=3)), rng.normal(size=3))
+    ref = ReferenceSample(*(rng.normal(size=3) for _ in range(4)), so3_exp(rng.normal(size=3)),
+                          *(rng.normal(size=3) for _ in range(3)))
+    return state, meas, ref
+
+
+VARIANTS = ["paper", "torque_feedforward", "measured_a", "measured_a_and_omega_dot"]
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_law_matches_the_specification_at_random_states_and_references(variant):
+    rng = np.random.default_rng(VARIANTS.index(variant))
+    fast = FastLaw(MODEL, GAINS)
+    for _ in range(100):
+        state, meas, ref = random_law_inputs(rng)
+        torque = 0.02 * rng.normal(size=3) if variant != "paper" else None
+        if variant.startswith("measured"):
+            omega_dot = rng.normal(size=3) if variant == "measured_a_and_omega_dot" else None
+            meas = dataclasses.replace(meas, a_W_mps2=rng.normal(size=3), omega_dot_B_radps2=omega_dot)
+        spec = law.compute(MODEL, GAINS, state, meas, ref, torque)
+        out = fast.compute(state, meas, ref, torque)
+        for name in ("jerk_ref_W_mps3", "omega_ddot_ref_radps3", "e_p_W_m", "e_R_rad"):
+            assert max_rel(getattr(out, name), getattr(spec, name)) < 1e-9, name
+        assert abs(out.H - spec.H) <= 1e-9 * spec.H
+        assert abs(out.sigma_min_A - spec.sigma_min_A) <= 1e-9 * spec.sigma_min_A
+        assert max_rel(out.w_dot, spec.w_dot) < 1e-9
+        assert max_rel(out.tilt_rate_radps, spec.tilt_rate_radps) < 1e-9
+
+
+def test_law_refuses_where_A_loses_rank_like_the_specification():
+    state = law.ControllerState(w=np.zeros(4))
+    meas = law.Measurement(np.zeros(3), np.zeros(3), np.eye(3), np.zeros(3))
+    ref = ReferenceSample.at_rest(np.zeros(3), np.eye(3))
+    with pytest.raises(np.linalg.LinAlgError):
+        law.compute(MODEL, GAINS, state, meas, ref)
+    with pytest.raises(np.linalg.LinAlgError):
+        FastLaw(MODEL, GAINS).compute(state, meas, ref)
+
+
+def test_law_update_repacks_model_and_gains():
+    rng = np.random.default_rng(4)
+    state, meas, ref = random_law_inputs(rng)
+    fast = FastLaw(MODEL, GAINS)
+    before = fast.compute(state, meas, ref)
+    model = dataclasses.replace(MODEL, mass_kg=1.3, I_B_kgm2=np.diag([0.03, 0.02, 0.05]))
+    gains = dataclasses.replace(GAINS, k_p1=9.0, k_w3=20.0, k_h=1.0e4)
+    fast.update(model, gains)
+    spec = law.compute(model, gains, state, meas, ref)
+    out = fast.compute(state, meas, ref)
+    assert max_rel(out.jerk_ref_W_mps3, before.jerk_ref_W_mps3) > 1e-3
+    assert max_rel(out.jerk_ref_W_mps3, spec.jerk_ref_W_mps3) < 1e-9
+    assert max_rel(out.omega_ddot_ref_radps3, spec.omega_ddot_ref_radps3) < 1e-9
+    assert abs(out.sigma_min_A - spec.sigma_min_A) <= 1e-9 * spec.sigma_min_A
+
+
+def test_compute_arrays_writes_the_flat_layout_and_rejects_other_dtypes():
+    rng = np.random.default_rng(5)
+    state, meas, ref = random_law_inputs(rng)
+    fast = FastLaw(MODEL, GAINS)
+    expected = fast.compute(state, meas, ref)
+    x = np.concatenate([state.w, state.alpha_rad])
+    flat_meas, flat_ref = np.zeros(law_fast.N_MEAS), np.zeros(law_fast.N_REF)
+    law_fast.pack_measurement(meas, flat_meas)
+    law_fast.pack_reference(ref, flat_ref)
+    out = np.full(law_fast.N_OUT, np.nan)
+    fast.compute_arrays(x, flat_meas, flat_ref, np.zeros(law_fast.N_DIST), out)
+    np.testing.assert_array_equal(out[law_fast.O_W_DOT], expected.w_dot)
+    np.testing.assert_array_equal(out[law_fast.O_TILT_RATE], expected.tilt_rate_radps)
+    np.testing.assert_array_equal(out[law_fast.O_E_R], expected.e_R_rad)
+    assert out[law_fast.O_SIGMA_MIN] == expected.sigma_min_A
+    # Eagerly compiled for float64: another dtype is refused, never compiled inside the loop.
+    with pytest.raises(TypeError):
+        fast.compute_arrays(x.astype(np.float32), flat_meas, flat_ref, np.zeros(law_fast.N_DIST), out)
+
+
+def random_plant_state(rng):
+    return PlantState(np.array([*rng.normal(size=2), rng.uniform(-0.05, 0.1)]), rng.normal(size=3),
+                      rot_to_quat(so3_exp(rng.normal(size=3))), 2.0 * rng.normal(size=3))
+
+
+def random_inputs(rng, lifting=False):
+    """Random propeller motion; lifting: upright arms at high speed, thrust well above the weight."""
+    speed = rng.uniform(450.0, 650.0, 4) * SPIN_DIRECTION if lifting else rng.uniform(-650.0, 650.0, 4)
+    tilt = rng.uniform(-0.3, 0.3, 4) if lifting else rng.uniform(-3.0, 3.0, 4)
+    return PropellerInputs(rotor_speed_radps=speed, rotor_accel_radps2=500.0 * rng.normal(size=4),
+                           tilt_rad=tilt, tilt_rate_radps=2.0 * rng.normal(size=4),
+                           tilt_accel_radps2=5.0 * rng.normal(size=4),
+                           thrust_scale=np.ones(4) if lifting else rng.uniform(0.5, 1.0, 4))
+
+
+def test_plant_derivatives_and_wrench_match_the_specification():
+    rng = np.random.default_rng(6)
+    spec, fast = Plant(MODEL), FastPlant(MODEL)
+    for _ in range(300):
+        state, inputs = random_plant_state(rng), random_inputs(rng)
+        for a, b in zip(fast.derivatives(state, inputs), spec.derivatives(state, inputs)):
+            assert max_rel(a, b) < 1e-12
+        for a, b in zip(fast.wrench(inputs), spec.wrench(inputs)):
+            assert max_rel(a, b) < 1e-12
+
+
+def test_plant_steps_match_the_specification_in_the_air_and_on_the_ground():
+    rng = np.random.default_rng(7)
+    branches = {"air": 0, "resting": 0, "lifting": 0}
+    for k in range(300):
+        state, inputs = random_plant_state(rng), random_inputs(rng, lifting=k % 2 == 1)
+        on_ground = bool(rng.integers(2))
+        spec, fast = Plant(MODEL, state.copy()), FastPlant(MODEL, state.copy())
+        spec.on_ground = fast.on_ground = on_ground
+        new_spec, new_fast = spec.step(inputs, DT_S), fast.step(inputs, DT_S)
+        assert fast.on_ground == spec.on_ground
+        for name in ("p_W_m", "v_W_mps", "q_WB", "omega_B_radps"):
+            a, b = getattr(new_fast, name), getattr(new_spec, name)
+            assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.max(np.abs(b))), name
+        for name in ("a_W_mps2", "specific_force_B_mps2"):
+            a, b = getattr(fast, name), getattr(spec, name)
+            assert np.max(np.abs(a - b)) <= 1e-12 * max(1.0, np.max(np.abs(b))), name
+        if new_spec.p_W_m[2] > 0.0:
+            branches["air"] += 1
+        else:
+            branches["resting" if not np.any(new_spec.omega_B_radps) else "lifting"] += 1
+    assert min(branches.values()) > 10, branches
+
+
+def test_plant_state_semantics_follow_the_specification():
+    fast = FastPlant(MODEL, ground=False)
+    inputs = PropellerInputs(rotor_speed_radps=MODEL.hover_rotor_speed_radps * SPIN_DIRECTION * 1.01)
+    fast.state.p_W_m[:] = [0.1, 0.2, 1.0]                       # in-place edits reach the plant
+    held = fast.step(inputs, DT_S)
+    held_p = held.p_W_m.copy()
+    assert held_p[0] == 0.1 and held_p[2] > 1.0
+    fast.step(inputs, DT_S)
+    np.testing.assert_array_equal(held.p_W_m, held_p)          # a state handed out keeps its values
+    fast.state = PlantState(p_W_m=np.array([5.0, 0.0, 2.0]))    # a replaced state is picked up
+    assert fast.step(inputs, DT_S).p_W_m[0] == 5.0
+    fast.state.v_W_mps = np.array([1.0, 0.0, 0.0])              # so is a replaced array
+    assert fast.step(inputs, DT_S).p_W_m[0] == pytest.approx(5.0 + DT_S)
+    heavy = dataclasses.replace(MODEL, mass_kg=2.0)
+    fast.model = heavy                                          # a new model is repacked
+    spec = Plant(heavy, fast.state.copy(), ground=False)
+    np.testing.assert_allclose(fast.step(inputs, DT_S).v_W_mps, spec.step(inputs, DT_S).v_W_mps, rtol=0, atol=1e-12)
+
+
+def fly(compute, plant, ticks):
+    """Closed loop at 1 kHz: law -> dynamic extension -> ideal actuators -> plant; (p, R) per tick."""
+    state = law.ControllerState.hover(MODEL)
+    ref = ReferenceSample.at_rest(np.array([0.3, -0.2, 1.2]), rot_x(0.5))
+    tilt_rate = np.zeros(4)
+    positions, attitudes = np.empty((ticks, 3)), np.empty((ticks, 3, 3))
+    for k in range(ticks):
+        s = plant.state
+        out = compute(state, law.Measurement(s.p_W_m, s.v_W_mps, quat_to_rot(s.q_WB), s.omega_B_radps), ref)
+        state, _ = law.integrate(state, out, DT_S, MODEL)
+        speed = np.sign(state.w) * np.sqrt(np.abs(state.w))
+        plant.step(PropellerInputs(rotor_speed_radps=speed, rotor_accel_radps2=out.w_dot / (2.0 * np.abs(speed)),
+                                   tilt_rad=state.alpha_rad, tilt_rate_radps=out.tilt_rate_radps,
+                                   tilt_accel_radps2=(out.tilt_rate_radps - tilt_rate) / DT_S), DT_S)
+        tilt_rate = out.tilt_rate_radps
+        positions[k] = plant.state.p_W_m
+        attitudes[k] = quat_to_rot(plant.state.q_WB)
+    return positions, attitudes
+
+
+def test_closed_loop_flight_of_fast_path_follows_the_specification():
+    """10 s at 1 kHz from hover at 1 m towards p_d offset by (0.3, -0.2, 0.2) m with R_d = Rx(0.5)."""
+    ticks = 10_000
+    start = PlantState(p_W_m=np.array([0.0, 0.0, 1.0]))
+    p_spec, r_spec = fly(lambda s, m, r: law.compute(MODEL, GAINS, s, m, r), Plant(MODEL, start.copy()), ticks)
+    p_fast, r_fast = fly(FastLaw(MODEL, GAINS).compute, FastPlant(MODEL, start.copy()), ticks)
+    assert np.max(np.abs(p_spec[-1] - p_spec[0])) > 0.1              # it flew somewhere
+    assert np.max(np.abs(p_fast - p_spec)) < 1e-9
+    rotation_error = np.einsum("kji,kjl->kil", r_spec, r_fast)       # R_spec^T R_fast
+    skew = 0.5 * (rotation_error - rotation_error.transpose(0, 2, 1))
+    angle = np.linalg.norm(np.stack([skew[:, 2, 1], skew[:, 0, 2], skew[:, 1, 0]], axis=1), axis=1)   # sin(angle)
+    assert np.max(angle) < 1e-9

@@ -1,0 +1,87 @@
+"""The pytest harness end to end: a whole flight through MAVLink (pymavlink), recorded over
+zenoh by the harness; the recording has every topic, no sequence gap, and draws the figures.
+Also: failed tests keep their recording and print its path; passed tests do not."""
+
+import json
+import math
+
+import pytest
+
+from firmware_sim import telemetry_schema as ts
+from tools.plot import FIGURES, plot_recording
+from tools.pytest_plugin import Fault
+from tools.record import read_recording, read_report
+
+pytest_plugins = ("pytester",)
+
+MAV_RESULT_ACCEPTED = 0
+
+
+def altitude_m(link) -> float:
+    position = link.position_ned()
+    return -position[2] if position else math.nan
+
+
+@pytest.mark.tiltquad(lockstep=True)
+def test_a_whole_flight_through_mavlink_is_recorded(tiltquad_vehicle, tiltquad_link, tmp_path):
+    link = tiltquad_link
+    with link.stream_position(0.0, 0.0, -2.0, rate_hz=50) as stream:        # NED: 2 m up
+        link.wait_until(lambda l: stream.sent >= 5, 5.0, "setpoints streaming")
+        assert link.set_mode_offboard() == MAV_RESULT_ACCEPTED
+        assert link.arm() == MAV_RESULT_ACCEPTED
+        link.wait_until(lambda l: abs(altitude_m(l) - 2.0) < 0.1, 20.0, "at 2 m")
+        stream.update(1.0, 0.0, -2.0)
+        link.wait_until(lambda l: abs(l.position_ned()[0] - 1.0) < 0.1, 15.0, "1 m north")
+        assert link.mode == "OFFBOARD"
+    assert link.land() == MAV_RESULT_ACCEPTED
+    link.wait_until(lambda l: not l.armed, 40.0, "landed and disarmed")
+    report = tiltquad_vehicle.stop()
+
+    assert set(report.channels) == {f"tiltquad/1/{t.name}" for t in ts.TOPICS}
+    assert report.lossless, report.text()
+    assert report.channels["tiltquad/1/truth"].samples > 1000          # > 10 s at 100 Hz
+    assert json.loads(read_report(report.path)["tiltquad/1/truth"])["missing"] == 0
+    flight = read_recording(report.path)[1]
+    kinds = [e.kind for e in flight.events]
+    assert {"armed", "mode_changed", "landed", "disarmed"} <= set(kinds)
+    assert any("OFFBOARD" in e.text for e in flight.events)
+    z = flight.topics["truth"].fields["p_W_m"][:, 2]
+    assert z.max() == pytest.approx(2.0, abs=0.15) and z[-1] < 0.05
+    link_stats = flight.topics["link"].fields
+    assert link_stats["setpoints"][-1, 0] > 50 and link_stats["zn_errors"][-1, 0] == 0
+    paths = plot_recording(report.path, tmp_path / "figures")
+    assert sorted(p.stem for p in paths) == sorted(FIGURES)
+
+
+@pytest.mark.tiltquad(lockstep=True, params={"COM_DISARM_PRFLT": -1}, faults=[Fault("servo_stuck", 2, 0.3, 0.5)])
+def test_parameters_and_faults_reach_the_vehicle(tiltquad_vehicle, tiltquad_link):
+    link = tiltquad_link
+    link.wait_until(lambda l: l.sim_time_s > 1.0, 5.0, "past the fault time")
+    assert any("servo" in text for text in link.statustexts)          # the fault's event, as STATUSTEXT
+    assert link.arm() != MAV_RESULT_ACCEPTED                          # pre-arm: actuator fault
+    assert link.set_parameter("COM_DISARM_PRFLT", 5.0) == 5.0
+
+
+def test_a_failed_test_keeps_its_recording_and_prints_the_path(pytester):
+    pytester.makepyfile(
+        """
+        import pytest
+
+        @pytest.mark.tiltquad(lockstep=True)
+        def test_fails(tiltquad_link):
+            tiltquad_link.wait_until(lambda l: l.sim_time_s > 0.5, 5.0)
+            assert tiltquad_link.armed, "the script expected an armed vehicle"
+
+        def test_passes(tiltquad_launch):
+            vehicle = tiltquad_launch(lockstep=True)
+            vehicle.connect().wait_until(lambda l: l.sim_time_s > 0.2, 5.0)
+        """)
+    result = pytester.runpytest_subprocess("-p", "tiltquad", "--basetemp", str(pytester.path / "base"))
+    result.assert_outcomes(passed=1, failed=1)
+    lines = [line.strip() for line in result.outlines]
+    assert "the script expected an armed vehicle" in result.stdout.str()
+    kept = [line.split()[1] for line in lines if line.startswith("recording ") and line.endswith(".mcap)")]
+    assert len(kept) == 1 and "test_fails" in kept[0]
+    recording = read_recording(kept[0])
+    assert set(recording[1].topics) >= {"truth", "controller", "status"}
+    assert not list((pytester.path / "base").rglob("test_passes*.mcap"))

@@ -1,0 +1,240 @@
+"""The zenoh edge with a real Vehicle and real zenoh sessions on loopback: rates, contents,
+the non-blocking congestion policy, and a subscriber that is absent or stalled."""
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from firmware_sim import telemetry_schema as ts
+from firmware_sim.params import ParameterTable
+from firmware_sim.vehicle import Vehicle
+from gcs_bridge.zenoh_publisher import RATE_GROUPS, ZenohPublisher
+from tools.pytest_plugin import free_port
+from tools.record import ChannelStats
+from tools.zenoh_config import session_config, wait_connected
+
+WAIT_S = 10.0
+
+
+class Collector:
+    """Every sample a real subscriber received, decoded, per topic."""
+
+    def __init__(self, session: zenoh.Session, key: str = "tiltquad/**", gate: threading.Event | None = None):
+        self.samples: dict[str, list[ts.Sample]] = {}
+        self._gate = gate
+        self._lock = threading.Lock()
+        self.subscriber = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if self._gate is not None:
+            self._gate.wait()
+        decoded = ts.decode(sample.payload.to_bytes())
+        with self._lock:
+            self.samples.setdefault(str(sample.key_expr), []).append(decoded)
+
+    def count(self, key: str) -> int:
+        with self._lock:
+            return len(self.samples.get(key, []))
+
+    def wait_for(self, key: str, n: int, timeout_s: float = WAIT_S) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while self.count(key) < n:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(0.01)
+        return True
+
+
+@pytest.fixture
+def link():
+    """(vehicle-side session config, subscriber session) connected over loopback TCP."""
+    endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
+    with zenoh.open(session_config(connect=[endpoint])) as subscriber_session:
+        yield session_config(listen=[endpoint], vehicle=True), subscriber_session
+
+
+def publishing_vehicle(config, params=None, **kwargs):
+    vehicle = Vehicle(ParameterTable(params or {}), **kwargs)
+    return vehicle, ZenohPublisher.open(config, vehicle)
+
+
+def wait_matched(publisher: ZenohPublisher, subscriber_session, topics=tuple(t.name for t in ts.TOPICS)) -> None:
+    assert wait_connected(subscriber_session, WAIT_S)
+    deadline = time.monotonic() + WAIT_S
+    while not all(publisher.matching(t) for t in topics):
+        assert time.monotonic() < deadline, "the subscriber never became known to the publisher"
+        time.sleep(0.01)
+
+
+def test_topics_arrive_at_their_parameter_rates_with_consecutive_seq(link):
+    config, sub_session = link
+    vehicle, publisher = publishing_vehicle(config, {"ZN_RATE_STATE": 200, "ZN_RATE_STATUS": 20}, system_id=3)
+    with publisher:
+        collector = Collector(sub_session)
+        wait_matched(publisher, sub_session)
+        rates = publisher.attach()
+        assert rates == {"truth": 200, "estimate": 200, "setpoint": 100, "reference": 100, "controller": 100,
+                         "actuators": 100, "status": 20, "link": 1}
+        vehicle.step(vehicle.tick_hz)               # one simulated second
+        for topic, rate in rates.items():
+            key = f"tiltquad/3/{topic}"
+            assert collector.wait_for(key, rate), (topic, collector.count(key))
+            got = collector.samples[key]
+            assert [s.seq for s in got] == list(range(rate))
+            assert [s.time_us for s in got] == [(i + 1) * 1_000_000 // rate for i in range(rate)]
+            assert all(s.topic.name == topic for s in got)
+
+
+def test_samples_carry_the_vehicles_state_internals_and_outputs(link):
+    config, sub_session = link
+    vehicle, publisher = publishing_vehicle(config)
+    with publisher:
+        collector = Collector(sub_session)
+        wait_matched(publisher, sub_session)
+        publisher.attach()
+        assert vehicle.arm().accepted and vehicle.takeoff(1.5).accepted
+        vehicle.step(3000)                           # a publishing tick of every 100 Hz topic
+        snap, law, counters = vehicle.snapshot(), vehicle.internals, dict(vehicle.counters)
+        for topic in ("truth", "estimate", "setpoint", "reference", "controller", "actuators", "status"):
+            assert collector.wait_for(f"tiltquad/1/{topic}", 300 if topic != "status" else 30)
+
+        def last(topic):
+            sample = collector.samples[f"tiltquad/1/{topic}"][-1]
+            assert sample.time_us == snap.time_us
+            return sample.values
+
+        truth = last("truth")
+        for name in ("p_W_m", "v_W_mps", "q_WB", "omega_B_radps", "rotor_speed_radps", "tilt_rad"):
+            np.testing.assert_array_equal(truth[name], getattr(snap, name))
+        assert truth["p_W_m"][2] > 0.3                  # it is climbing: the numbers are not all zero
+        np.testing.assert_array_equal(last("estimate")["p_W_m"], snap.p_W_m)
+        controller = last("controller")
+        for name in ("w", "w_dot", "tilt_rate_cmd_radps", "tilt_cmd_rad", "e_p_W_m", "e_R_rad"):
+            np.testing.assert_array_equal(controller[name], law[name])
+        assert controller["H"][0] == law["H"] and controller["sigma_min_A"][0] == law["sigma_min_A"] > 0
+        reference = last("reference")
+        np.testing.assert_array_equal(reference["p_d_W_m"], snap.p_d_W_m)
+        np.testing.assert_array_equal(reference["j_d_W_mps3"], law["reference"].j_W_mps3)
+        np.testing.assert_array_equal(reference["q_d_WB"], snap.q_d_WB)
+        setpoint = last("setpoint")
+        np.testing.assert_allclose(setpoint["target_p_W_m"][2], 1.5)
+        assert np.all(np.isnan(setpoint["pos_p_m"])) and np.isnan(setpoint["att_age_s"][0])   # none sent
+        actuators = last("actuators")
+        np.testing.assert_array_equal(actuators["outputs_us"], snap.outputs_us)
+        speed_of_outputs = actuators["out_rotor_speed_radps"]
+        assert np.all(np.abs(np.abs(speed_of_outputs) - np.abs(snap.rotor_speed_radps)) < 30.0)
+        status = collector.samples["tiltquad/1/status"][-1]
+        assert status.scalar("armed") == 1.0 and ts.FLIGHT_MODES[int(status.scalar("mode"))] == "TAKEOFF"
+        assert ts.PHASES[int(status.scalar("phase"))] == "flying"
+        assert status.scalar("ticks") == counters["ticks"] == 3000
+
+
+def test_events_are_published_as_they_happen_with_their_own_sequence(link):
+    config, sub_session = link
+    vehicle, publisher = publishing_vehicle(config)
+    with publisher:
+        collector = Collector(sub_session, "tiltquad/1/events")
+        wait_matched(publisher, sub_session, ["events"])
+        publisher.attach()
+        vehicle.step(10)
+        vehicle.takeoff()                            # refused: not armed
+        vehicle.arm()
+        vehicle.step(10)
+        vehicle.disarm()
+        assert collector.wait_for("tiltquad/1/events", 3)
+        events = collector.samples["tiltquad/1/events"]
+        assert [e.seq for e in events] == [0, 1, 2]
+        assert [e.kind.value for e in events] == ["refused", "armed", "disarmed"]
+        assert "arm first" in events[0].text and events[0].time_us == 10_000
+        assert events[2].time_us == 20_000
+
+
+def test_state_at_the_tick_rate_arrives_without_a_missing_tick(link):
+    config, sub_session = link
+    rates = {name: 1000 for name in RATE_GROUPS}
+    vehicle, publisher = publishing_vehicle(config, rates)
+    with publisher:
+        collector = Collector(sub_session)
+        wait_matched(publisher, sub_session)
+        publisher.attach()
+        vehicle.arm()
+        vehicle.takeoff()
+        vehicle.step(2000)
+        for t in ts.TOPICS:
+            if t.is_event:
+                continue
+            key = f"tiltquad/1/{t.name}"
+            assert collector.wait_for(key, 2000), (key, collector.count(key))
+            stats = ChannelStats(key)
+            for s in collector.samples[key]:
+                stats.add(s.seq)
+            assert stats.samples == 2000 and stats.missing == 0 and stats.reordered == 0
+            assert [s.time_us for s in collector.samples[key]][:3] == [1000, 2000, 3000]
+
+
+def test_rate_zero_turns_a_topic_off_and_a_rate_must_divide_the_tick():
+    vehicle = Vehicle(ParameterTable({"ZN_RATE_CTRL": 0, "ZN_RATE_LINK": 0}))
+    with zenoh.open(session_config()) as session:
+        publisher = ZenohPublisher(session, vehicle)
+        rates = publisher.attach()
+        assert "controller" not in rates and "link" not in rates and rates["truth"] == 100
+        publisher.close()
+        bad = Vehicle(ParameterTable({"ZN_RATE_STATE": 300}))
+        publisher = ZenohPublisher(session, bad)
+        with pytest.raises(ValueError, match="ZN_RATE_STATE = 300 Hz does not divide SYS_LOOP_HZ = 1000"):
+            publisher.attach()
+        bad.step(100)
+        bad.arm()
+        assert publisher.samples == 0          # refused whole: no topic, no event
+        publisher.close()
+
+
+def test_with_no_subscriber_the_loop_runs_and_every_put_succeeds():
+    vehicle = Vehicle()
+    with zenoh.open(session_config(listen=[f"tcp/127.0.0.1:{free_port('tcp')}"], vehicle=True)) as session:
+        with ZenohPublisher(session, vehicle) as publisher:
+            publisher.attach()
+            vehicle.arm()
+            vehicle.step(1000)
+            assert publisher.samples == 6 * 100 + 10 + 1 + 1     # periodic topics + the arming event
+            assert publisher.errors == 0
+        vehicle.step(10)                                         # closed: the tasks are no-ops
+        assert publisher.samples == 612
+
+
+def test_a_stalled_subscriber_costs_samples_not_ticks():
+    """DROP: while the subscriber's callback is blocked the loop keeps ticking; the samples
+    that did not fit show up as a sequence gap once it resumes."""
+    endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
+    config = session_config(listen=[endpoint], vehicle=True)
+    sub_config = session_config(connect=[endpoint])
+    # Small kernel socket buffers on both ends (loopback autotuning may grow them to 32 MB), so
+    # that what a stalled subscriber leaves in flight is bounded by about 1.2 MB.
+    for conf, key in ((config, "so_sndbuf"), (sub_config, "so_rcvbuf")):
+        conf.insert_json5(f"transport/link/tcp/{key}", "65536")
+    vehicle, publisher = publishing_vehicle(config, {name: 1000 for name in RATE_GROUPS})
+    gate = threading.Event()
+    with publisher, zenoh.open(sub_config) as sub_session:
+        collector = Collector(sub_session, gate=gate)
+        wait_matched(publisher, sub_session)
+        publisher.attach()
+        vehicle.step(5000)          # ~9 MB for a subscriber that takes nothing
+        assert vehicle.counters["ticks"] == 5000
+        gate.set()
+        key = "tiltquad/1/truth"
+        previous = -1
+        while collector.count(key) != previous:      # let the backlog drain
+            previous = collector.count(key)
+            time.sleep(0.3)
+        vehicle.step(100)
+        assert collector.wait_for(key, previous + 100)
+        stats = ChannelStats(key)
+        for s in collector.samples[key]:
+            stats.add(s.seq)
+        assert stats.last_seq == 5099            # the newest samples came through ...
+        assert stats.missing > 0                 # ... and what was dropped is visible as a gap
+        assert stats.samples + stats.missing == 5100
+        assert publisher.errors == 0

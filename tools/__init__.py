@@ -1,0 +1,1 @@
+"""Command-line entry points, ground-control examples, recorder, plots and the benchmark."""

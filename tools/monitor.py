@@ -1,0 +1,184 @@
+"""`tiltquad monitor`: the live state of one or more vehicles in the terminal, from zenoh.
+
+Subscribes to tiltquad/** and redraws a text panel per vehicle: mode, arming, pose,
+reference and tracking errors, H(w) and the conditioning of A, rotors, tilts, the 8 outputs,
+link statistics, sequence gaps and the latest events. The zenoh callback only reads the
+header and keeps the newest payload per key; decoding happens when a frame is drawn.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+import zenoh
+
+from controller.rotations import quat_to_rot, rot_to_euler_rpy
+from firmware_sim import telemetry_schema as ts
+from tools import zenoh_config
+from tools.record import ChannelStats
+
+HELP = "show the live state of the vehicles on zenoh in the terminal"
+
+EVENTS_SHOWN = 6
+_CLEAR = "\x1b[H\x1b[J"
+
+
+@dataclass
+class VehicleView:
+    system_id: int
+    latest: dict[str, bytes] = field(default_factory=dict)           # topic -> newest payload
+    received_s: dict[str, float] = field(default_factory=dict)       # topic -> wall time it arrived
+    channels: dict[str, ChannelStats] = field(default_factory=dict)
+    events: deque = field(default_factory=lambda: deque(maxlen=EVENTS_SHOWN))
+
+    def sample(self, topic: str) -> ts.Sample | None:
+        payload = self.latest.get(topic)
+        return None if payload is None else ts.decode(payload)
+
+
+class LiveState:
+    """The newest sample of every topic of every vehicle seen, fed by a zenoh subscriber."""
+
+    def __init__(self, clock_s=time.monotonic) -> None:
+        self._clock_s = clock_s
+        self._lock = threading.Lock()
+        self.vehicles: dict[int, VehicleView] = {}
+        self.undecodable = 0
+
+    def add(self, key: str, payload: bytes) -> None:
+        try:
+            system_id, name = ts.parse_key(key)
+            _topic, seq, _time_us = ts.decode_header(payload)
+        except ts.SchemaError:
+            self.undecodable += 1
+            return
+        with self._lock:
+            view = self.vehicles.get(system_id)
+            if view is None:
+                view = self.vehicles[system_id] = VehicleView(system_id)
+            view.channels.setdefault(name, ChannelStats(key)).add(seq)
+            view.latest[name] = payload
+            view.received_s[name] = self._clock_s()
+            if name == "events":
+                view.events.append(payload)
+
+    def subscribe(self, session: zenoh.Session, key: str = f"{ts.KEY_ROOT}/**") -> zenoh.Subscriber:
+        return session.declare_subscriber(key, lambda s: self.add(str(s.key_expr), s.payload.to_bytes()))
+
+    def render(self) -> str:
+        """One frame of text for every vehicle seen so far."""
+        with self._lock:
+            views = [VehicleView(v.system_id, dict(v.latest), dict(v.received_s),
+                                 {k: ChannelStats(c.key, c.samples, c.first_seq, c.last_seq, c.missing, c.reordered)
+                                  for k, c in v.channels.items()}, deque(v.events))
+                     for _, v in sorted(self.vehicles.items())]
+        if not views:
+            return "waiting for tiltquad/** on zenoh ..."
+        now = self._clock_s()
+        return "\n\n".join(render_vehicle(v, now) for v in views)
+
+
+def _vec(values: np.ndarray, fmt: str = "{:8.3f}") -> str:
+    return " ".join("     nan" if not math.isfinite(x) else fmt.format(x) for x in values)
+
+
+def _deg(values: np.ndarray) -> str:
+    return _vec(np.degrees(values), "{:7.1f}")
+
+
+def render_vehicle(view: VehicleView, now_s: float) -> str:
+    lines = []
+    status, truth = view.sample("status"), view.sample("truth")
+    head = f"system {view.system_id}"
+    if status is not None:
+        mode = ts.FLIGHT_MODES[int(status.scalar("mode"))]
+        landed = ts.LANDED_STATES[int(status.scalar("landed_state"))]
+        phase = ts.PHASES[int(status.scalar("phase"))]
+        head += (f"  t {status.time_us / 1e6:9.2f} s  {'ARMED' if status.scalar('armed') else 'disarmed'} "
+                 f"{mode} {landed} ({phase}){'  FAILSAFE' if status.scalar('failsafe') else ''}"
+                 f"{'' if status.scalar('prearm_ok') else '  pre-arm checks fail'}")
+    stale = [t for t, at in view.received_s.items() if t != "events" and now_s - at > 2.0]
+    if stale:
+        head += f"  (no news for 2 s: {', '.join(sorted(stale))})"
+    lines.append(head)
+    if truth is not None:
+        rpy = rot_to_euler_rpy(quat_to_rot(truth.values["q_WB"]))
+        lines.append(f"  position  x y z  {_vec(truth.values['p_W_m'])} m    "
+                     f"velocity {_vec(truth.values['v_W_mps'])} m/s")
+        lines.append(f"  attitude  r p y  {_deg(rpy)} deg  rates    {_deg(truth.values['omega_B_radps'])} deg/s")
+        lines.append(f"  rotors           {_vec(truth.values['rotor_speed_radps'], '{:8.1f}')} rad/s   "
+                     f"tilts {_deg(truth.values['tilt_rad'])} deg")
+    ref = view.sample("reference")
+    if ref is not None:
+        rpy_d = rot_to_euler_rpy(quat_to_rot(ref.values["q_d_WB"]))
+        lines.append(f"  reference p_d    {_vec(ref.values['p_d_W_m'])} m    eta_d {_deg(rpy_d)} deg")
+    ctrl = view.sample("controller")
+    if ctrl is not None:
+        lines.append(f"  law       |e_p| {np.linalg.norm(ctrl.values['e_p_W_m']):.4f} m  "
+                     f"|e_R| {np.linalg.norm(ctrl.values['e_R_rad']):.4f} rad  H(w) {ctrl.scalar('H'):.4g}  "
+                     f"||w|| {np.linalg.norm(ctrl.values['w']):.4g}  sigma_min(A) {ctrl.scalar('sigma_min_A'):.3g}")
+    act = view.sample("actuators")
+    if act is not None:
+        out = act.values["outputs_us"]
+        lines.append(f"  outputs   ESC {_vec(out[:4], '{:5.0f}')} | servo {_vec(out[4:], '{:5.0f}')} us")
+    link = view.sample("link")
+    if link is not None:
+        v = link.values
+        bad = sum(v[k][0] for k in ("bad_crc", "bad_prefix", "malformed", "truncated", "unknown_message"))
+        refused = sum(v[k][0] for k in ("refused_commands", "refused_setpoints", "refused_params"))
+        mav = ("no MAVLink link" if not math.isfinite(v["rx_messages"][0]) else
+               f"MAVLink rx {v['rx_messages'][0]:.0f} tx {v['tx_datagrams'][0]:.0f} bad {bad:.0f} "
+               f"refused {refused:.0f} dropped {v['flood_dropped'][0]:.0f}")
+        lines.append(f"  link      {mav} | zenoh put {v['zn_samples'][0]:.0f} errors {v['zn_errors'][0]:.0f}")
+    missing = sum(c.missing for c in view.channels.values())
+    counts = " ".join(f"{name} {c.samples}" for name, c in sorted(view.channels.items()))
+    lines.append(f"  received  {counts}  | missing {missing}")
+    for payload in view.events:
+        e = ts.decode(payload)
+        lines.append(f"  event {e.time_us / 1e6:9.2f} s  {e.severity.name:8s} {e.kind.value:12s} {e.text}")
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--system-id", type=int, default=None, help="only this vehicle (default: all)")
+    parser.add_argument("--interval", type=float, default=0.5, help="redraw period [s]")
+    parser.add_argument("--once", action="store_true", help="print one frame once data arrives, then exit")
+    parser.add_argument("--timeout", type=float, default=10.0, help="with --once: give up after this long [s]")
+    zenoh_config.add_client_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    key = f"{ts.KEY_ROOT}/{args.system_id}/**" if args.system_id is not None else f"{ts.KEY_ROOT}/**"
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    state = LiveState()
+    interactive = sys.stdout.isatty() and not args.once
+    with zenoh.open(zenoh_config.client_config(args)) as session:
+        subscriber = state.subscribe(session, key)
+        try:
+            if args.once:
+                deadline = time.monotonic() + args.timeout
+                while not state.vehicles and time.monotonic() < deadline and not stop.is_set():
+                    stop.wait(0.05)
+                if not state.vehicles:
+                    print(f"tiltquad monitor: nothing on {key} within {args.timeout:g} s")
+                    return 1
+                stop.wait(args.interval)     # let every topic deliver once
+                print(state.render(), flush=True)
+                return 0
+            while not stop.is_set():
+                frame = state.render()
+                print((_CLEAR + frame) if interactive else frame + "\n", flush=True)
+                stop.wait(args.interval)
+        finally:
+            subscriber.undeclare()
+    return 0

@@ -1,0 +1,328 @@
+"""`tiltquad record`: the flight recorder. Subscribes to tiltquad/** and writes an MCAP file.
+
+Each key expression (tiltquad/<system id>/<topic>) becomes an MCAP channel; each topic has a
+JSON Schema (jsonschema encoding, JSON messages), so standard MCAP readers and viewers
+(Foxglove, `mcap` CLI, the mcap Python reader) open it without tiltquad. log_time and
+publish_time are the sample's simulated time; the MCAP sequence is the sample's own.
+
+Nothing is dropped between zenoh and the file: the subscriber's callback only appends the
+payload to a queue (cheap, so zenoh's receive thread never waits on the writer), and a
+writer thread decodes, converts to JSON and writes. Sequence gaps per channel are counted
+as they arrive; the report at the end, also stored in the file as metadata
+"tiltquad.recording", gives the samples per channel and every gap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from datetime import datetime
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import zenoh
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from firmware_sim import telemetry_schema as ts
+from tools import zenoh_config
+
+HELP = "record tiltquad/** from zenoh into an MCAP file (Ctrl-C stops)"
+
+MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+METADATA_NAME = "tiltquad.recording"
+_IDLE_SLEEP_S = 0.002
+_MAX_GAPS_LISTED = 20
+
+
+@dataclass
+class ChannelStats:
+    """What arrived on one key expression."""
+
+    key: str
+    samples: int = 0
+    first_seq: int | None = None
+    last_seq: int | None = None
+    missing: int = 0                 # samples skipped by forward jumps of seq
+    reordered: int = 0               # samples with a seq at or before the last one
+    gaps: list[tuple[int, int]] = field(default_factory=list)   # (seq before the gap, samples missing)
+
+    def add(self, seq: int) -> None:
+        self.samples += 1
+        if self.last_seq is None:
+            self.first_seq = self.last_seq = seq
+            return
+        jump = (seq - self.last_seq) % ts.SEQ_MODULO
+        if jump == 1:
+            self.last_seq = seq
+        elif 0 < jump < ts.SEQ_MODULO // 2:
+            self.missing += jump - 1
+            if len(self.gaps) < _MAX_GAPS_LISTED:
+                self.gaps.append((self.last_seq, jump - 1))
+            self.last_seq = seq
+        else:
+            self.reordered += 1
+
+
+@dataclass
+class RecordingReport:
+    path: Path
+    channels: dict[str, ChannelStats]
+    undecodable: int
+    wall_s: float
+
+    @property
+    def samples(self) -> int:
+        return sum(c.samples for c in self.channels.values())
+
+    @property
+    def missing(self) -> int:
+        return sum(c.missing for c in self.channels.values())
+
+    @property
+    def lossless(self) -> bool:
+        return self.missing == 0 and all(c.reordered == 0 for c in self.channels.values())
+
+    def text(self) -> str:
+        lines = [f"{self.path}: {self.samples} samples on {len(self.channels)} channels in {self.wall_s:.1f} s"]
+        for key in sorted(self.channels):
+            c = self.channels[key]
+            note = "" if not c.missing and not c.reordered else f"  MISSING {c.missing}, out of order {c.reordered}"
+            lines.append(f"  {key:28s} {c.samples:8d} samples  seq {c.first_seq}..{c.last_seq}{note}")
+            lines += [f"      gap after seq {after}: {n} missing" for after, n in c.gaps]
+        if self.undecodable:
+            lines.append(f"  {self.undecodable} payloads were not tiltquad samples of schema {ts.SCHEMA_VERSION}")
+        lines.append("  no sequence gap" if self.lossless else f"  LOST {self.missing} samples")
+        return "\n".join(lines)
+
+    def metadata(self) -> dict[str, str]:
+        out = {"schema_version": str(ts.SCHEMA_VERSION), "undecodable": str(self.undecodable),
+               "missing": str(self.missing)}
+        for key, c in self.channels.items():
+            out[key] = json.dumps({"samples": c.samples, "first_seq": c.first_seq, "last_seq": c.last_seq,
+                                   "missing": c.missing, "reordered": c.reordered, "gaps": c.gaps})
+        return out
+
+
+class Recorder:
+    """Records every tiltquad sample matching `key` seen by `session` into an MCAP file."""
+
+    def __init__(self, session: zenoh.Session, path: str | Path, *, key: str = f"{ts.KEY_ROOT}/**") -> None:
+        self.session = session
+        self.path = Path(path)
+        self.key = key
+        self._queue: deque[tuple[zenoh.KeyExpr, bytes]] = deque()
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._subscriber: zenoh.Subscriber | None = None
+        self.channels: dict[str, ChannelStats] = {}
+        self.undecodable = 0
+        self._started = 0.0
+        self._wall_s = 0.0
+        self._error: BaseException | None = None
+
+    def start(self) -> Recorder:
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="tiltquad recorder")
+        self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[str, int] = {}
+        self._started = time.monotonic()
+        self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
+        self._thread.start()
+        queue = self._queue
+        self._subscriber = self.session.declare_subscriber(
+            self.key, lambda sample: queue.append((sample.key_expr, sample.payload.to_bytes())))
+        return self
+
+    @property
+    def samples(self) -> int:
+        """Samples written so far (the writer may lag the network by a few)."""
+        return sum(c.samples for c in list(self.channels.values()))
+
+    @property
+    def backlog(self) -> int:
+        """Samples received but not yet written."""
+        return len(self._queue)
+
+    def stop(self) -> RecordingReport:
+        """Stop subscribing, write what is queued, finish the file, report."""
+        if self._subscriber is not None:
+            self._subscriber.undeclare()
+            self._subscriber = None
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+            self._wall_s = time.monotonic() - self._started
+            report = self.report()
+            self._writer.add_metadata(METADATA_NAME, report.metadata())
+            self._writer.finish()
+            self._file.close()
+            if self._error is not None:
+                raise RuntimeError(f"recorder failed writing {self.path}") from self._error
+        return self.report()
+
+    def report(self) -> RecordingReport:
+        return RecordingReport(self.path, dict(self.channels), self.undecodable,
+                               self._wall_s or time.monotonic() - self._started)
+
+    def __enter__(self) -> Recorder:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    # ----------------------------------------------------------------- writer thread
+
+    def _write_loop(self) -> None:
+        queue = self._queue
+        try:
+            while True:
+                try:
+                    key, payload = queue.popleft()
+                except IndexError:
+                    if self._stopping.is_set():
+                        return
+                    time.sleep(_IDLE_SLEEP_S)
+                    continue
+                self._write(str(key), payload)
+        except BaseException as exc:      # reported by stop(); the file is still finished
+            self._error = exc
+
+    def _write(self, key: str, payload: bytes) -> None:
+        try:
+            ts.parse_key(key)
+            sample = ts.decode(payload)
+        except ts.SchemaError:
+            self.undecodable += 1
+            return
+        channel_id = self._channel_ids.get(key)
+        if channel_id is None:
+            channel_id = self._channel(key, sample.topic)
+        self.channels[key].add(sample.seq)
+        t_ns = sample.time_us * 1000
+        data = json.dumps(ts.to_json_dict(sample), separators=(",", ":")).encode()
+        self._writer.add_message(channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=sample.seq)
+
+    def _channel(self, key: str, topic: ts.Topic) -> int:
+        schema_id = self._schema_ids.get(topic.name)
+        if schema_id is None:
+            schema_id = self._writer.register_schema(f"tiltquad.{topic.name}", SCHEMA_ENCODING,
+                                                     json.dumps(ts.json_schema(topic)).encode())
+            self._schema_ids[topic.name] = schema_id
+        system_id, _ = ts.parse_key(key)
+        channel_id = self._writer.register_channel(key, MESSAGE_ENCODING, schema_id, {
+            "system_id": str(system_id), "topic": topic.name, "schema_version": str(ts.SCHEMA_VERSION)})
+        self._channel_ids[key] = channel_id
+        self.channels[key] = ChannelStats(key)
+        return channel_id
+
+
+# --------------------------------------------------------------------- reading back
+
+
+@dataclass
+class TopicSeries:
+    """One channel of a recording as arrays: time [s] (n,), seq (n,), each field (n, size)."""
+
+    key: str
+    time_s: np.ndarray
+    seq: np.ndarray
+    fields: dict[str, np.ndarray]
+
+
+@dataclass
+class EventRecord:
+    time_s: float
+    seq: int
+    severity: int
+    kind: str
+    text: str
+
+
+@dataclass
+class VehicleRecording:
+    system_id: int
+    topics: dict[str, TopicSeries]
+    events: list[EventRecord]
+
+
+def iter_messages(path: str | Path) -> Iterator[tuple[str, dict]]:
+    """(channel topic, decoded JSON message) in log-time order, with any MCAP reader."""
+    with open(path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
+            yield channel.topic, json.loads(message.data)
+
+
+def read_recording(path: str | Path) -> dict[int, VehicleRecording]:
+    """Every vehicle in a recording: system id -> its topics as arrays and its events."""
+    rows: dict[str, list[dict]] = {}
+    for topic, msg in iter_messages(path):
+        rows.setdefault(topic, []).append(msg)
+    out: dict[int, VehicleRecording] = {}
+    for key, msgs in rows.items():
+        system_id, name = ts.parse_key(key)
+        rec = out.setdefault(system_id, VehicleRecording(system_id, {}, []))
+        if name == "events":
+            rec.events = [EventRecord(m["time_us"] * 1e-6, m["seq"], m["severity"], m["kind"], m["text"])
+                          for m in msgs]
+            continue
+        topic = ts.TOPICS_BY_NAME[name]
+        fields = {}
+        for f in topic.fields:
+            column = [m[f.name] for m in msgs] if f.size > 1 else [[m[f.name]] for m in msgs]
+            fields[f.name] = np.array(column, dtype=float).reshape(len(msgs), f.size)   # None (NaN) -> nan
+        rec.topics[name] = TopicSeries(key, np.array([m["time_us"] for m in msgs]) * 1e-6,
+                                       np.array([m["seq"] for m in msgs], dtype=np.int64), fields)
+    return out
+
+
+def read_report(path: str | Path) -> dict[str, str]:
+    """The recorder's own report stored in the file (metadata "tiltquad.recording")."""
+    with open(path, "rb") as f:
+        for record in make_reader(f).iter_metadata():
+            if record.name == METADATA_NAME:
+                return dict(record.metadata)
+    raise ValueError(f"{path}: no {METADATA_NAME} metadata (not finished by tiltquad record?)")
+
+
+# --------------------------------------------------------------------- command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("-o", "--out", default=None, help="MCAP file (default tiltquad-<date>-<time>.mcap)")
+    parser.add_argument("--system-id", type=int, default=None, help="record only this vehicle (default: all)")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds (wall clock)")
+    parser.add_argument("--progress", type=float, default=5.0, help="progress line period [s] (0: none)")
+    zenoh_config.add_client_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    path = Path(args.out or datetime.now().strftime("tiltquad-%Y%m%d-%H%M%S.mcap"))
+    key = f"{ts.KEY_ROOT}/{args.system_id}/**" if args.system_id is not None else f"{ts.KEY_ROOT}/**"
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *_: stop.set())
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    endpoints = args.connect or [zenoh_config.vehicle_endpoint(0)]
+    print(f"tiltquad record: {key} from {', '.join(endpoints + args.listen)} -> {path}", flush=True)
+    with zenoh.open(zenoh_config.client_config(args)) as session:
+        recorder = Recorder(session, path, key=key).start()
+        deadline = None if args.duration is None else time.monotonic() + args.duration
+        next_progress = time.monotonic() + args.progress
+        while not stop.is_set() and (deadline is None or time.monotonic() < deadline):
+            stop.wait(0.1)
+            if args.progress > 0 and time.monotonic() >= next_progress:
+                next_progress += args.progress
+                print(f"  {recorder.samples} samples on {len(recorder.channels)} channels", flush=True)
+        report = recorder.stop()
+    print(report.text(), flush=True)
+    return 0

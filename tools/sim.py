@@ -1,0 +1,220 @@
+"""`tiltquad sim`: one vehicle in real time (or faster), MAVLink on PX4 SITL's ports.
+
+Instance i is system i + 1; its GCS link listens on 18570 + i and sends to 14550, its
+API/offboard link listens on 14580 + i and sends to 14540 + i. Loopback only unless
+--address says otherwise. Prints where to connect, then a one-line status; Ctrl-C stops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from datetime import datetime, timezone
+
+from firmware_sim.pacing import RealtimePacer
+from firmware_sim.params import ParameterError, ParameterTable
+from firmware_sim.vehicle import Vehicle
+from gcs_bridge.codec import SIGNATURE_KEY_BYTES, signing_key_from_passphrase
+from gcs_bridge.sitl import LOOPBACK, SitlPorts, sitl_bridge, system_id_for_instance
+from tools import zenoh_config
+
+HELP = "run one vehicle with MAVLink on PX4 SITL's UDP ports (Ctrl-C stops)"
+
+STATUS_TASK_HZ = 10
+LOCKSTEP_BATCH_TICKS = 50
+_SIGNING_EPOCH = datetime(2015, 1, 1, tzinfo=timezone.utc).timestamp()
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--instance", type=int, default=0, help="vehicle instance i: system id i+1, ports +i")
+    pace = parser.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=1.0, help="real-time factor (default 1)")
+    pace.add_argument("--lockstep", action="store_true", help="run as fast as possible (deterministic ticks)")
+    parser.add_argument("--rate", type=int, default=None, help="loop rate SYS_LOOP_HZ [Hz] (default 1000)")
+    parser.add_argument("--address", default=LOOPBACK, help="address to listen on (default 127.0.0.1)")
+    parser.add_argument("--remote", default=LOOPBACK, help="host the links send telemetry to (default 127.0.0.1)")
+    for name, what in (("gcs-port", "GCS link listen"), ("gcs-remote-port", "GCS link send-to"),
+                       ("api-port", "API link listen"), ("api-remote-port", "API link send-to")):
+        parser.add_argument(f"--{name}", type=int, default=None, help=f"{what} port (default: PX4 SITL's; 0 = any)")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set a parameter")
+    parser.add_argument("--signing-key", default=None,
+                        help="turn MAVLink 2 signing on: 64 hex digits, or a passphrase (SHA-256, as MAVProxy)")
+    parser.add_argument("--fault", action="append", default=[], metavar="KIND:INDEX[=VALUE]@TIME_S",
+                        help="inject an actuator fault at a simulated time: motor_stop, thrust_scale (VALUE: "
+                             "k_f factor), servo_stuck (VALUE: angle [rad]); INDEX 0-3 (repeatable)")
+    parser.add_argument("--duration", type=float, default=None, help="stop after this much simulated time [s]")
+    parser.add_argument("--status-interval", type=float, default=1.0, help="status line period [s] (0: none)")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log link events (new peers, losses)")
+    zenoh_config.add_vehicle_arguments(parser)
+
+
+def parse_fault(text: str) -> tuple[int, str, int, float | None]:
+    """KIND:INDEX[=VALUE]@TIME_S -> (time [us], kind, index, value)."""
+    try:
+        what, at = text.rsplit("@", 1)
+        kind, rest = what.split(":", 1)
+        index, _, value = rest.partition("=")
+        return int(round(float(at) * 1e6)), kind, int(index), (float(value) if value else None)
+    except ValueError:
+        raise ValueError(f"--fault {text!r}: expected KIND:INDEX[=VALUE]@TIME_S") from None
+
+
+def schedule_faults(vehicle, faults: list[tuple[int, str, int, float | None]]) -> None:
+    """Inject each fault on the first tick at or after its time (one comparison per tick)."""
+    pending = sorted(faults, key=lambda f: f[0])
+    if not pending:
+        return
+
+    def check(time_us: int) -> None:
+        while pending and time_us >= pending[0][0]:
+            _, kind, index, value = pending.pop(0)
+            result = vehicle.inject_fault(kind, index, value)
+            if not result.accepted:
+                print(f"tiltquad sim: fault {kind}:{index} refused: {result.reason}", file=sys.stderr)
+
+    vehicle.add_task(vehicle.tick_hz, check)
+
+
+def signing_key(text: str) -> bytes:
+    """64 hex digits -> those 32 bytes; anything else -> SHA-256 of the passphrase."""
+    try:
+        key = bytes.fromhex(text)
+        if len(key) == SIGNATURE_KEY_BYTES:
+            return key
+    except ValueError:
+        pass
+    return signing_key_from_passphrase(text)
+
+
+def signing_timestamp_10us() -> int:
+    """MAVLink's signing clock now: 10 us units since 2015-01-01 UTC."""
+    return int((time.time() - _SIGNING_EPOCH) * 1e5)
+
+
+def make_params(args: argparse.Namespace) -> ParameterTable:
+    overrides: dict[str, float] = {}
+    for item in args.param:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise ParameterError(f"--param {item!r}: expected NAME=VALUE")
+        overrides[name.strip()] = float(value)
+    if args.rate is not None:
+        overrides["SYS_LOOP_HZ"] = args.rate
+    return ParameterTable(overrides)
+
+
+def status_line(vehicle, bridge) -> str:
+    snap = vehicle.snapshot()
+    s = bridge.core.stats
+    n, w, u = (float(c) + 0.0 for c in snap.p_W_m)      # + 0.0: no "-0.00"
+    bad = s["bad_crc"] + s["bad_prefix"] + s["malformed"] + s["truncated"] + s["unknown_message"]
+    refused = s["refused_commands"] + s["refused_setpoints"] + s["refused_params"] + s["unsigned_refused"]
+    peers = "/".join(str(len(link.peers)) for link in bridge.core.links)
+    return (f"t {snap.time_us / 1e6:8.1f} s | {'ARMED' if snap.armed else 'disarmed'} {snap.mode.value} "
+            f"{snap.landed_state.name}{' FAILSAFE' if snap.failsafe else ''} | N {n:6.2f} E {0.0 - w:6.2f} "
+            f"U {u:6.2f} m | peers {peers} rx {s['rx_messages']} tx {s['tx_datagrams']} bad {bad} "
+            f"refused {refused} dropped {s['flood_dropped']} | late {vehicle.counters['late_ticks']} "
+            f"overruns {vehicle.counters['overruns']}")
+
+
+def run(args: argparse.Namespace) -> int:
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
+    try:
+        if not args.speed > 0:
+            raise ValueError(f"--speed {args.speed:g}: must be > 0")
+        params = make_params(args)
+        faults = [parse_fault(f) for f in args.fault]
+        vehicle = Vehicle(params=params, system_id=system_id_for_instance(args.instance))
+    except (ParameterError, ValueError) as exc:
+        print(f"tiltquad sim: {exc}", file=sys.stderr)
+        return 2
+    default = SitlPorts.for_instance(args.instance)
+    ports = SitlPorts(
+        default.gcs_local if args.gcs_port is None else args.gcs_port,
+        default.gcs_remote if args.gcs_remote_port is None else args.gcs_remote_port,
+        default.api_local if args.api_port is None else args.api_port,
+        default.api_remote if args.api_remote_port is None else args.api_remote_port)
+    try:
+        bridge = sitl_bridge(vehicle, ports, host=args.address, remote_host=args.remote,
+                             link_clock_us=lambda: time.monotonic_ns() // 1000)
+    except OSError as exc:
+        print(f"tiltquad sim: cannot open the UDP ports ({exc}); is another instance running? "
+              f"try --instance {args.instance + 1}", file=sys.stderr)
+        return 1
+    if args.signing_key:
+        bridge.core.enable_signing(signing_key(args.signing_key), signing_timestamp_10us())
+    bridge.attach(vehicle)
+    schedule_faults(vehicle, faults)
+    publisher = None
+    if not args.no_zenoh:
+        from gcs_bridge.zenoh_publisher import ZenohPublisher
+        try:
+            publisher = ZenohPublisher.open(zenoh_config.vehicle_config(args, args.instance), vehicle,
+                                            link_stats=lambda: bridge.core.stats)
+            publisher.attach()
+        except Exception as exc:        # zenoh raises its own error types: port taken, bad endpoint
+            bridge.close()
+            if publisher is not None:
+                publisher.close()
+            print(f"tiltquad sim: cannot start zenoh ({exc}); --no-zenoh runs without it", file=sys.stderr)
+            return 1
+
+    stop_requested = False
+
+    def request_stop(_signum, _frame) -> None:
+        nonlocal stop_requested
+        stop_requested = True
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+
+    end_us = None if args.duration is None else int(args.duration * 1e6)
+
+    def stop() -> bool:
+        return stop_requested or (end_us is not None and vehicle.time_us >= end_us)
+
+    (gcs_host, gcs_port), (api_host, api_port) = bridge.local_addresses
+    pacing = "lockstep (as fast as possible)" if args.lockstep else f"real time x{args.speed:g}"
+    print(f"tiltquad sim: instance {args.instance}, system id {vehicle.system_id}, {vehicle.tick_hz} Hz loop, "
+          f"{pacing}{', signing on' if args.signing_key else ''}")
+    print(f"  GCS link: vehicle at udp {gcs_host}:{gcs_port}, sends to {args.remote}:{ports.gcs_remote}  "
+          f"(QGroundControl; mavproxy.py --master=udpin:{args.remote}:{ports.gcs_remote})")
+    print(f"  API link: vehicle at udp {api_host}:{api_port}, sends to {args.remote}:{ports.api_remote}  "
+          f"(MAVSDK udpin://{args.remote}:{ports.api_remote}; pymavlink udpin:{args.remote}:{ports.api_remote})")
+    print("  or send to the vehicle's address from anywhere (pymavlink udpout:HOST:PORT): it answers the sender")
+    if publisher is not None:
+        listen = args.zenoh_listen or [zenoh_config.vehicle_endpoint(args.instance)]
+        print(f"  zenoh: tiltquad/{vehicle.system_id}/... on {', '.join(listen)}"
+              f"{' -> ' + ', '.join(args.zenoh_connect) if args.zenoh_connect else ''}")
+    sys.stdout.flush()
+
+    interactive = sys.stdout.isatty()
+    last_status = [time.monotonic()]
+
+    def show_status(_time_us: int) -> None:
+        now = time.monotonic()
+        if args.status_interval > 0 and now - last_status[0] >= args.status_interval:
+            last_status[0] = now
+            line = status_line(vehicle, bridge)
+            print("\r" + line if interactive else line, end="" if interactive else "\n", flush=True)
+
+    vehicle.add_task(STATUS_TASK_HZ, show_status)
+    try:
+        if args.lockstep:
+            while not stop():
+                vehicle.step(LOCKSTEP_BATCH_TICKS)
+        else:
+            RealtimePacer(vehicle, speed=args.speed).run(stop)
+    finally:
+        bridge.close()
+        if publisher is not None:
+            publisher.close()
+    if interactive:
+        print()
+    print("tiltquad sim: stopped at " + status_line(vehicle, bridge))
+    print("  link statistics: " + " ".join(f"{k}={v}" for k, v in bridge.core.stats.items() if v), flush=True)
+    return 0

@@ -1,0 +1,126 @@
+"""Zenoh session configuration shared by the vehicle and the tools: endpoints, ports, options.
+
+Every config is explicit: multicast scouting is always off (a default zenoh config multicasts
+on the network), and endpoints are given, never discovered.
+
+Default scheme (one machine, no router to install):
+  - vehicle instance i (system id i+1) is a peer listening on tcp/127.0.0.1:7448+i;
+  - `tiltquad record` and `tiltquad monitor` are peers connecting to instance 0's endpoint
+    (or to every endpoint given with --connect, e.g. one per vehicle);
+  - `tiltquad router` is a router-mode session listening on tcp/0.0.0.0:7447, zenoh's
+    standard router port. For several hosts, run every side as a zenoh client of it:
+    vehicles with --zenoh-mode client --zenoh-connect tcp/<router host>:7447, tools with
+    --mode client --connect tcp/<router host>:7447. (A router does not forward between two
+    peers: zenoh peers mesh directly, which fails across hosts when they listen on loopback.)
+Peers keep retrying a connect endpoint that is not up yet (every 0.1 s growing to 1 s), so
+either side may start first.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from typing import Sequence
+
+import zenoh
+
+ROUTER_PORT = 7447
+VEHICLE_PORT_BASE = 7448
+LOOPBACK = "127.0.0.1"
+
+# The vehicle's transmit queue. Periodic topics are put with CongestionControl.DROP; when a
+# subscriber falls behind and the queue is full, a put drops at once instead of waiting
+# (zenoh's default waits up to 1 ms per put, a whole tick). 16 batches of 64 kB (the most
+# zenoh allows) give a stalled subscriber about 1 MB of slack before anything is lost.
+_VEHICLE_TX = {
+    "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 0,
+    "transport/link/tx/queue/size/data": 16,
+    "transport/link/tx/queue/size/interactive_high": 4,
+}
+#: A client waits this long at start for its router, then fails.
+CLIENT_CONNECT_TIMEOUT_MS = 10_000
+_CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5}
+
+
+def vehicle_endpoint(instance: int = 0, host: str = LOOPBACK) -> str:
+    """The endpoint vehicle `instance` listens on by default."""
+    return f"tcp/{host}:{VEHICLE_PORT_BASE + instance}"
+
+
+def router_endpoint(host: str = LOOPBACK) -> str:
+    return f"tcp/{host}:{ROUTER_PORT}"
+
+
+def session_config(*, mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (),
+                   vehicle: bool = False) -> zenoh.Config:
+    """A zenoh config with exactly these endpoints, multicast scouting off.
+
+    mode: "peer", "router" or "client" (a client talks through the one peer or router it
+    connects to, and does not listen).
+    vehicle: apply the vehicle's non-blocking transmit queue settings.
+    """
+    if mode not in ("peer", "router", "client"):
+        raise ValueError(f"zenoh mode {mode!r}: use peer, router or client")
+    if mode == "client" and (listen or not connect):
+        raise ValueError("a zenoh client does not listen, and needs an endpoint to connect to")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    conf.insert_json5("connect/retry", json.dumps(_CONNECT_RETRY))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if mode == "client":
+        conf.insert_json5("connect/timeout_ms", json.dumps(CLIENT_CONNECT_TIMEOUT_MS))
+    if vehicle:
+        for key, value in _VEHICLE_TX.items():
+            conf.insert_json5(key, json.dumps(value))
+    return conf
+
+
+def add_vehicle_arguments(parser: argparse.ArgumentParser) -> None:
+    """--zenoh-listen / --zenoh-connect / --no-zenoh for a command that runs a vehicle."""
+    group = parser.add_argument_group("zenoh (internal state on tiltquad/<system id>/...)")
+    group.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
+                       help=f"listen here (repeatable; default {vehicle_endpoint(0)} + instance)")
+    group.add_argument("--zenoh-connect", action="append", metavar="ENDPOINT", default=[],
+                       help="also connect here, e.g. a recorder that listens, or a router (repeatable)")
+    group.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                       help="client: talk only through the router given with --zenoh-connect (default peer)")
+    group.add_argument("--no-zenoh", action="store_true", help="do not publish on zenoh")
+
+
+def vehicle_config(args: argparse.Namespace, instance: int) -> zenoh.Config:
+    """The vehicle's session config from add_vehicle_arguments' options."""
+    if args.zenoh_mode == "client":
+        return session_config(mode="client", listen=args.zenoh_listen or [], connect=args.zenoh_connect,
+                              vehicle=True)
+    listen = args.zenoh_listen if args.zenoh_listen else [vehicle_endpoint(instance)]
+    return session_config(listen=listen, connect=args.zenoh_connect, vehicle=True)
+
+
+def add_client_arguments(parser: argparse.ArgumentParser) -> None:
+    """--connect / --listen for a tool that subscribes (recorder, monitor)."""
+    parser.add_argument("--connect", action="append", metavar="ENDPOINT",
+                        help=f"connect to a vehicle or router (repeatable; default {vehicle_endpoint(0)})")
+    parser.add_argument("--listen", action="append", metavar="ENDPOINT", default=[],
+                        help="also listen here, for vehicles that connect to this tool")
+    parser.add_argument("--mode", choices=("peer", "client"), default="peer",
+                        help="client: through the router given with --connect (default peer)")
+
+
+def client_config(args: argparse.Namespace) -> zenoh.Config:
+    connect = args.connect if args.connect else [vehicle_endpoint(0)]
+    return session_config(mode=args.mode, connect=connect, listen=args.listen)
+
+
+def wait_connected(session: zenoh.Session, timeout_s: float, poll_s: float = 0.02) -> bool:
+    """Wait (wall clock) until the session has a peer or router; True if it has one."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        info = session.info
+        if info.peers_zid() or info.routers_zid():
+            return True
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(poll_s)

@@ -14,7 +14,11 @@ $(STAMP): pyproject.toml
 	$(BIN)/pip install -q --no-deps mavproxy pyserial
 	touch $(STAMP)
 
+# The main job: `tiltquad sim` on the PX4 SITL ports and the ground-control demo flying it.
 run: $(STAMP)
+	MAVLINK20=1 $(BIN)/python -m tools.gcs_demo --start-sim
+
+paper: $(STAMP)
 	$(BIN)/tiltquad paper --out out/paper
 
 test: $(STAMP)

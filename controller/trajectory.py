@@ -725,6 +725,7 @@ class Retargetable:
         self._factors: list[_AxisFactor] = []
         self._r_target = self._r_base.copy()
         self._r_streaming = False
+        self._revision = 0
         self._rebuild_position()
         self._rebuild_orientation()
         p_rates = (initial.v_W_mps, initial.a_W_mps2, initial.j_W_mps3)
@@ -754,6 +755,23 @@ class Retargetable:
     @property
     def is_streaming_orientation(self) -> bool:
         return self._r_streaming
+
+    @property
+    def next_fold_s(self) -> float:
+        """The earliest time at which sampling folds a finished piece (inf: none pending).
+
+        Before it the structure, and so a packed copy of it (controller.trajectory_fast), is fixed.
+        """
+        return min(self._fold_p_s, self._fold_r_s)
+
+    @property
+    def revision(self) -> int:
+        """Increases with every change of the structure (a command, or a fold)."""
+        return self._revision
+
+    def fold(self, t_s: float) -> None:
+        """Fold what has finished by t_s into the bases, as sample(t_s) does first."""
+        self._fold(t_s)
 
     def is_settled(self, t_s: float) -> bool:
         """True when nothing streams and, from t_s on, the reference is within 1e-6 (m, rad, and per
@@ -1066,11 +1084,16 @@ class Retargetable:
                 rows.append(row)
         self._p_m = np.array(rows) if len(rows) > 1 else None
         self._p_rest = (_read_only(self._p_base), _ZERO3, _ZERO3, _ZERO3)
+        ends = [start + prof.duration_s for start, prof, _ in self._p_segments]
+        if self._p_piece is not None:
+            ends.append(self._p_piece.end_s)
+        self._fold_p_s = min(ends, default=math.inf)
         self._update_rest()
 
     def _rebuild_orientation(self) -> None:
         """Precompute R_base K, R_base K^2 of the first factor (and its linear map when alone)."""
         self._r_rest = (_read_only(self._r_base), _ZERO3, _ZERO3, _ZERO3)
+        self._fold_r_s = self._factors[0].fn.end_s if self._factors else math.inf
         if self._factors:
             f = self._factors[0]
             rk, rk2 = self._r_base @ f.k, self._r_base @ f.k2
@@ -1083,6 +1106,7 @@ class Retargetable:
         self._update_rest()
 
     def _update_rest(self) -> None:
+        self._revision += 1
         if self._p_m is None and not self._factors:
             self._rest = _rest_sample(self._p_base, self._r_base)
         else:

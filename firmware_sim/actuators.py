@@ -10,7 +10,8 @@ Rates and accelerations are averages over the last tick (change over dt), in ide
 exactly, which keeps the plant's reaction and gyroscopic torques consistent with the motion.
 
 The state arrays are read-only views that each step updates in place: copy them to keep
-a history.
+a history. Each bank keeps its whole state in one flat array (`state`, the layout of
+firmware_sim.tick_fast), so that the compiled tick can step it in place.
 """
 
 from __future__ import annotations
@@ -61,10 +62,13 @@ class EscBank:
 
     def __init__(self, params: ParameterTable) -> None:
         self._params = params
-        self._speed_radps = np.zeros(NUM_ROTORS)
-        self._accel_radps2 = np.zeros(NUM_ROTORS)
-        self._thrust_scale = np.ones(NUM_ROTORS)
-        self._stopped = np.zeros(NUM_ROTORS, dtype=bool)
+        # [speed (4), accel (4), thrust scale (4), stopped (4, 0/1)]
+        self.state = np.zeros(4 * NUM_ROTORS)
+        self._speed_radps = self.state[0:4]
+        self._accel_radps2 = self.state[4:8]
+        self._thrust_scale = self.state[8:12]
+        self._thrust_scale[:] = 1.0
+        self._stopped = self.state[12:16]
         self._target_radps = np.zeros(NUM_ROTORS)
         self.rotor_speed_radps = _read_only(self._speed_radps)
         """(4,) signed rotor speeds [rad/s] (spin axis of propeller i)"""
@@ -98,7 +102,7 @@ class EscBank:
         target = self._target_radps
         np.multiply(target_speed_radps, SPIN_DIRECTION, out=target)
         _clip_in_place(target, 0.0, self._w_max_radps)
-        np.copyto(target, 0.0, where=self._stopped)
+        np.copyto(target, 0.0, where=self._stopped != 0.0)
         target *= SPIN_DIRECTION
         # accel holds the change over the tick: (target - w)(1 - exp(-dt/tau)).
         accel = self._accel_radps2
@@ -142,11 +146,13 @@ class ServoBank:
 
     def __init__(self, params: ParameterTable) -> None:
         self._params = params
-        self._tilt_rad = np.zeros(NUM_ROTORS)
-        self._rate_radps = np.zeros(NUM_ROTORS)
-        self._accel_radps2 = np.zeros(NUM_ROTORS)
-        self._stuck = np.zeros(NUM_ROTORS, dtype=bool)
-        self._stuck_rad = np.zeros(NUM_ROTORS)           # the angle a stuck servo holds
+        # [tilt (4), rate (4), accel (4), stuck (4, 0/1), stuck angle (4)]
+        self.state = np.zeros(5 * NUM_ROTORS)
+        self._tilt_rad = self.state[0:4]
+        self._rate_radps = self.state[4:8]
+        self._accel_radps2 = self.state[8:12]
+        self._stuck = self.state[12:16]
+        self._stuck_rad = self.state[16:20]              # the angle a stuck servo holds
         self._target_rad = np.zeros(NUM_ROTORS)
         self._delta_rad = np.zeros(NUM_ROTORS)
         self.tilt_rad = _read_only(self._tilt_rad)
@@ -181,7 +187,7 @@ class ServoBank:
         _check_step(dt_s)
         target, delta = self._target_rad, self._delta_rad
         target[:] = target_tilt_rad
-        np.copyto(target, self._stuck_rad, where=self._stuck)
+        np.copyto(target, self._stuck_rad, where=self._stuck != 0.0)
         if self._limits_rad is not None:
             _clip_in_place(target, *self._limits_rad)
         np.subtract(target, self._tilt_rad, out=delta)

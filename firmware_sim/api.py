@@ -146,6 +146,21 @@ class VehicleSnapshot:
     rotor_speed_radps: np.ndarray  # (4,) signed rotor speeds (plant)
     tilt_rad: np.ndarray           # (4,) tilt angles alpha (plant)
     outputs_us: np.ndarray         # (8,) actuator outputs, 1-4 ESCs, 5-8 tilt servos [us]
+    output_rotor_speed_radps: np.ndarray  # (4,) signed rotor speeds outputs 1-4 stand for
+    output_tilt_rad: np.ndarray    # (4,) tilt angles outputs 5-8 stand for
+    output_saturated: np.ndarray   # (8,) bool, the command was beyond the output's range
     saturation_count: int
     late_ticks: int
     overruns: int
+
+
+@dataclass(frozen=True)
+class SetpointStatus:
+    """What the vehicle was last asked to do, and where its reference generator is headed."""
+
+    target_position_W_m: np.ndarray     # (3,) where the reference comes to rest (or streams to)
+    target_R_WD: np.ndarray             # (3, 3) the attitude it comes to rest at
+    position: PositionSetpoint | None   # the last accepted position setpoint
+    position_time_us: int | None        # when it arrived
+    attitude: AttitudeSetpoint | None   # the last accepted attitude setpoint
+    attitude_time_us: int | None

@@ -68,7 +68,7 @@ class RealtimePacer:
             if slot_ns - now > spin_ns:
                 self._sleep_s((slot_ns - now - spin_ns) * 1e-9)
             while self._clock_ns() < slot_ns:
-                pass
+                self._sleep_s(0.0)        # yields the processor, and lets an injected clock move
             late_us = (self._clock_ns() - slot_ns) * 1e-3
             if self.lateness_count < len(self._lateness_us):
                 self._lateness_us[self.lateness_count] = late_us

@@ -34,7 +34,8 @@ from controller.trajectory import MotionLimits, ReferenceSample, Retargetable
 from controller.vehicle_model import SPIN_DIRECTION
 from firmware_sim.actuators import EscBank, ServoBank
 from firmware_sim.api import (ACCEPTED, AttitudeSetpoint, CommandResult, Event, EventKind, FlightMode,
-                              LandedState, Outcome, PositionSetpoint, SetpointFrame, Severity, VehicleSnapshot)
+                              LandedState, Outcome, PositionSetpoint, SetpointFrame, SetpointStatus, Severity,
+                              VehicleSnapshot)
 from firmware_sim.mixer import Mixer, MixerOutput
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.plant import Plant, PlantState, PropellerInputs
@@ -62,6 +63,8 @@ _SPINDOWN_TIME_S = 0.5
 _TAKEOFF_DONE_M = 0.05            # take-off complete within this of the take-off altitude
 _MAX_LEVEL_TILT_RAD = math.radians(10.0)    # pre-arm: attitude within this of level
 _UNIT_QUAT_TOLERANCE = 1e-3
+_ROTOR_FAILED_FRACTION = 0.5      # ESC telemetry: a rotor below this fraction of its command ...
+_ROTOR_FAILED_TIME_S = 0.05       # ... for this long has failed
 
 
 def _smoothstep(x: float) -> float:
@@ -117,6 +120,8 @@ class Vehicle:
         self._rotor_cmd = np.zeros(4)
         self._tilt_cmd = np.zeros(4)
         self._feedforward = NeglectedTorqueFeedforward(self.dt_s)
+        self._rotor_failed = [False] * 4
+        self._rotor_slow_since_us: list[int | None] = [None] * 4
         self._prev_v_W_mps = np.zeros(3)
         self._prev_omega_B_radps = np.zeros(3)
         self._pos_sp: PositionSetpoint | None = None
@@ -297,6 +302,9 @@ class Vehicle:
             self._landing_candidate_us = None
         if mode is not FlightMode.LAND:
             self._ref.set_limits(v_max_mps=self.params["REF_VEL_MAX"])
+        if mode is FlightMode.OFFBOARD and self.phase is Phase.FLYING:
+            # Fly to the setpoints already streaming, not only to the next ones.
+            self._apply_fresh_setpoints()
         self._emit(EventKind.MODE_CHANGED, Severity.INFO, f"Mode {previous.value} -> {mode.value}")
 
     # ----------------------------------------------------------------- setpoints
@@ -373,6 +381,12 @@ class Vehicle:
             if t.shape != (3,) or not np.all(np.isfinite(t)) or np.any(np.abs(t) > 1.0):
                 return "thrust_body must be 3 finite values in -1..1"
         return ""
+
+    def _apply_fresh_setpoints(self) -> None:
+        if self._fresh(self._pos_sp_us):
+            self._apply_position_setpoint()
+        if self._fresh(self._att_sp_us):
+            self._apply_attitude_setpoint()
 
     def _apply_position_setpoint(self) -> None:
         sp = self._pos_sp
@@ -494,12 +508,39 @@ class Vehicle:
             if now - self._phase_start_us >= self.params["MOT_SPINUP_T"] * 1e6:
                 self._hand_over_to_law()
         elif self.phase is Phase.FLYING:
+            self._detect_rotor_failures(now)
             self._flying_logic(now)
         elif self.phase is Phase.SPINDOWN:
             if now - self._phase_start_us >= _SPINDOWN_TIME_S * 1e6:
                 self.phase = Phase.IDLE
                 self._landed_at_us = now
                 self._emit(EventKind.LANDED, Severity.INFO, "Landed")
+
+    def _detect_rotor_failures(self, now: int) -> None:
+        """ESC telemetry: a rotor far below its command for a while has failed.
+
+        Three rotors keep rank(A) = 6 (the paper's Appendix), but with this geometry they
+        cannot hold a level hover: without rotor 2 or 4 nothing balances the x force, without
+        1 or 3 nothing the y force. So the vehicle says so and lands at once.
+        """
+        speed = self._esc.rotor_speed_radps
+        for i in range(4):
+            if self._rotor_failed[i]:
+                continue
+            if abs(speed[i]) < _ROTOR_FAILED_FRACTION * abs(self._rotor_cmd[i]):
+                since = self._rotor_slow_since_us[i]
+                if since is None:
+                    self._rotor_slow_since_us[i] = now
+                elif now - since >= _ROTOR_FAILED_TIME_S * 1e6:
+                    self._rotor_failed[i] = True
+                    self.failsafe = True
+                    self.counters["failsafes"] += 1
+                    self._emit(EventKind.FAILSAFE, Severity.EMERGENCY,
+                               f"Rotor {i + 1} failed (ESC reports {abs(speed[i]):.0f} rad/s): landing")
+                    if self.mode is not FlightMode.LAND:
+                        self._enter_mode(FlightMode.LAND)
+            else:
+                self._rotor_slow_since_us[i] = None
 
     def _offboard_wants_air(self) -> bool:
         if self._fresh(self._pos_sp_us) and self._pos_sp is not None:
@@ -549,10 +590,7 @@ class Vehicle:
             target[2] = self._takeoff_altitude_m
             self._retarget_position(target)
         elif self.mode is FlightMode.OFFBOARD:
-            if self._fresh(self._pos_sp_us):
-                self._apply_position_setpoint()
-            if self._fresh(self._att_sp_us):
-                self._apply_attitude_setpoint()
+            self._apply_fresh_setpoints()
 
     def _run_controller(self) -> None:
         phase = self.phase
@@ -662,9 +700,17 @@ class Vehicle:
             p_d_W_m=ref.p_W_m.copy(), v_d_W_mps=ref.v_W_mps.copy(), a_d_W_mps2=ref.a_W_mps2.copy(),
             q_d_WB=rot_to_quat(ref.R_WD), omega_d_radps=ref.omega_D_radps.copy(),
             rotor_speed_radps=np.array(self._esc.rotor_speed_radps), tilt_rad=np.array(self._servo.tilt_rad),
-            outputs_us=self._mix.outputs_us.copy(), saturation_count=self.counters["saturations"],
+            outputs_us=self._mix.outputs_us.copy(), output_rotor_speed_radps=self._mix.rotor_speed_radps.copy(),
+            output_tilt_rad=self._mix.tilt_rad.copy(), output_saturated=self._mix.saturated.copy(),
+            saturation_count=self.counters["saturations"],
             late_ticks=self.counters["late_ticks"], overruns=self.counters["overruns"],
         )
+
+    @property
+    def setpoints(self) -> SetpointStatus:
+        """The last accepted setpoints, when they arrived, and the reference's targets."""
+        return SetpointStatus(self._ref.target_position, self._ref.target_orientation,
+                              self._pos_sp, self._pos_sp_us, self._att_sp, self._att_sp_us)
 
     @property
     def internals(self) -> dict:

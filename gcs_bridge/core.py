@@ -224,15 +224,21 @@ class BridgeCore:
 
     def tick(self, time_us: int) -> None:
         """After a vehicle tick: events, paced parameter values, link liveness, telemetry."""
-        self._flush_events()
-        for link in self.links:
+        # Runs after every tick of the 1 kHz loop: the path where nothing is due stays short.
+        if self._events:
+            self._flush_events()
+        links = self.links
+        for link in links:
             if link.param_queue:
                 self._drain_params(link)
         now_link = self._link_clock_us()
         if now_link >= self._next_liveness_us:
             self._next_liveness_us = now_link + _LIVENESS_CHECK_US
             self._check_liveness(now_link)
-        if time_us < min(link.scheduler.next_due_us for link in self.links):
+        for link in links:
+            if time_us >= link.scheduler.next_due_us:
+                break
+        else:
             return
         view = self.telemetry.view(self.vehicle.snapshot())
         built: dict[int, object] = {}
@@ -245,7 +251,9 @@ class BridgeCore:
 
     def take_outgoing(self) -> list[tuple[int, Address, bytes]]:
         """Datagrams to send since the last call: (link index, destination, frame)."""
-        out, self._outgoing = self._outgoing, []
+        out = self._outgoing
+        if out:
+            self._outgoing = []
         return out
 
     def autopilot_version(self) -> M.MAVLink_message:

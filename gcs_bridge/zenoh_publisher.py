@@ -30,7 +30,6 @@ import zenoh
 from controller.rotations import rot_to_quat
 from firmware_sim import telemetry_schema as ts
 from firmware_sim.api import Event, SetpointFrame
-from firmware_sim.mixer import Mixer
 
 #: Rate parameter -> the topics published together at that rate.
 RATE_GROUPS: dict[str, tuple[str, ...]] = {
@@ -69,8 +68,6 @@ class ZenohPublisher:
         self._event_seq = 0
         self.samples = 0          # puts, all topics
         self.errors = 0           # puts that raised
-        self._mixer = Mixer(vehicle.params)
-        vehicle.params.subscribe(self._on_param)
         self._internals_us = -1
         self._internals: dict = {}
         self._setpoint_cache: tuple | None = None
@@ -151,10 +148,6 @@ class ZenohPublisher:
                                                    event.text))
         self._event_seq += 1
 
-    def _on_param(self, name: str, value: float) -> None:
-        if name.startswith(("PWM_MAIN_", "ESC_", "SRV_")):
-            self._mixer.reload()
-
     def _law(self) -> dict:
         """The vehicle's internals, built once per tick however many topics need them."""
         v = self.vehicle
@@ -178,9 +171,9 @@ class ZenohPublisher:
 
     def _fill_setpoint(self, enc: ts.SampleEncoder) -> None:
         v = self.vehicle
-        # The vehicle has no public accessor for its setpoints yet: read its private ones.
-        ref, pos, pos_us, att, att_us = v._ref, v._pos_sp, v._pos_sp_us, v._att_sp, v._att_sp_us
-        target_p, target_R = ref.target_position, ref.target_orientation
+        sp = v.setpoints
+        pos, pos_us, att, att_us = sp.position, sp.position_time_us, sp.attitude, sp.attitude_time_us
+        target_p, target_R = sp.target_position_W_m, sp.target_R_WD
         cache = self._setpoint_cache
         if cache is None or cache[0] is not pos or cache[1] is not att or not np.array_equal(cache[2], target_R):
             cache = self._setpoint_cache = (pos, att, target_R, self._setpoint_values(target_R, pos, att))
@@ -224,8 +217,8 @@ class ZenohPublisher:
 
     def _fill_actuators(self, enc: ts.SampleEncoder) -> None:
         s = self.vehicle.snapshot()
-        speed, tilt = self._mixer.to_physical(s.outputs_us)
-        np.concatenate((s.outputs_us, speed, tilt, s.rotor_speed_radps, s.tilt_rad), out=enc.values, casting="unsafe")
+        np.concatenate((s.outputs_us, s.output_rotor_speed_radps, s.output_tilt_rad, s.rotor_speed_radps, s.tilt_rad),
+                       out=enc.values, casting="unsafe")
 
     def _fill_status(self, enc: ts.SampleEncoder) -> None:
         v = self.vehicle

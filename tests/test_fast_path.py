@@ -1,5 +1,7 @@
-"""The compiled fast path (controller.law_fast, firmware_sim.plant_fast) against the specification
-(controller.law, firmware_sim.plant): single evaluations at random points, then a closed-loop flight."""
+"""The compiled fast path (controller.law_fast, controller.trajectory_fast, firmware_sim.plant_fast,
+firmware_sim.tick_fast) against the specification (controller.law, controller.trajectory,
+firmware_sim.plant, firmware_sim.mixer, firmware_sim.actuators): single evaluations at random
+points, then closed-loop flights."""
 
 import dataclasses
 
@@ -7,13 +9,19 @@ import numpy as np
 import pytest
 
 from controller import law
-from controller import law_fast
+from controller import law_fast, trajectory_fast
 from controller.law_fast import FastLaw
 from controller.rotations import quat_to_rot, rot_to_quat, rot_x, so3_exp
-from controller.trajectory import ReferenceSample
+from controller.trajectory import (MotionLimits, ReferenceSample, Retargetable, Trajectory, Waypoint,
+                                   paper_simulation_1, paper_simulation_2)
 from controller.vehicle_model import SPIN_DIRECTION, VehicleModel
+from firmware_sim import tick_fast
+from firmware_sim.actuators import EscBank, ServoBank
+from firmware_sim.mixer import Mixer
+from firmware_sim.params import ParameterTable
 from firmware_sim.plant import Plant, PlantState, PropellerInputs
 from firmware_sim.plant_fast import FastPlant
+from firmware_sim.trajectory_flight import IDEAL_ACTUATORS, fly_trajectory
 
 MODEL = VehicleModel()
 GAINS = law.Gains()
@@ -203,3 +211,124 @@ def test_closed_loop_flight_of_fast_path_follows_the_specification():
     skew = 0.5 * (rotation_error - rotation_error.transpose(0, 2, 1))
     angle = np.linalg.norm(np.stack([skew[:, 2, 1], skew[:, 0, 2], skew[:, 1, 0]], axis=1), axis=1)   # sin(angle)
     assert np.max(angle) < 1e-9
+
+
+# ---- reference sampling, mixer, actuator models, the fused headless loop (firmware_sim.tick_fast) ----
+
+def flat_reference(sample):
+    out = np.zeros(law_fast.N_REF)
+    law_fast.pack_reference(sample, out)
+    return out
+
+
+def test_trajectory_sampler_matches_the_specification():
+    for trajectory in (paper_simulation_1(), paper_simulation_2(), Trajectory([Waypoint(np.ones(3), rot_x(0.3))],
+                                                                              MotionLimits(1.0, 1.0, 1.0, 1.0))):
+        program, out = trajectory_fast.pack_trajectory(trajectory), np.zeros(law_fast.N_REF)
+        for t in np.arange(-0.5, trajectory.duration_s + 0.5, 0.0173):
+            trajectory_fast.sample_trajectory(program, t, out)
+            np.testing.assert_allclose(out, flat_reference(trajectory.sample(t)), rtol=0, atol=1e-13)
+
+
+def test_retargetable_sampler_matches_the_specification_through_every_kind_of_change():
+    rng = np.random.default_rng(8)
+    ref = Retargetable(ReferenceSample.at_rest(np.zeros(3), np.eye(3)), MotionLimits(1.0, 1.0, 1.0, 0.5))
+    out, shapes = np.zeros(law_fast.N_REF), set()
+    for k in range(12_000):
+        t = k * DT_S
+        if k == 100:                # one attitude factor, from rest
+            ref.retarget_orientation(t, rot_x(0.2))
+        if k % 500 == 250:
+            what = k // 500 % 6
+            if what == 0:           # a retarget during a move: two segments at once
+                ref.retarget_position(t, rng.normal(size=3))
+                ref.retarget_position(t, rng.normal(size=3))
+            elif what == 1:         # and two attitude factors
+                ref.retarget_orientation(t, so3_exp(rng.normal(size=3)))
+                ref.retarget_orientation(t, so3_exp(rng.normal(size=3)))
+            elif what == 2:
+                ref.stream_position(t, rng.normal(size=3), rng.normal(size=3), rng.normal(size=3))
+            elif what == 3:
+                ref.stream_orientation(t, so3_exp(rng.normal(size=3)), rng.normal(size=3))
+            elif what == 4:
+                ref.retarget_pose(t, rng.normal(size=3), so3_exp(rng.normal(size=3)))
+            else:
+                ref.hold_position(t)
+                ref.hold_orientation(t)
+        if t >= ref.next_fold_s:
+            ref.fold(t)
+        program = trajectory_fast.pack_retargetable(ref)
+        assert t < program[0]
+        shapes.add((program[1] > 0, program[2], program[3], program[4]))
+        trajectory_fast.sample_retargetable(program, t, out)
+        expected = flat_reference(ref.sample(t))
+        np.testing.assert_allclose(out, expected, rtol=1e-12, atol=1e-12 * max(1.0, np.max(np.abs(expected))))
+    # at rest, a stream, segments, one and several attitude factors were all met
+    assert {s[0] for s in shapes} == {False, True} and {s[2] for s in shapes} >= {0, 1, 2}
+    assert {min(s[3], 2) for s in shapes} == {0, 1, 2}
+
+
+MIXER_CASES = [{}, {"PWM_MAIN_REV": 0b1010_0101, "SRV_ANG_LIM_EN": 1, "SRV_ANG_MIN": -0.7, "SRV_ANG_MAX": 2.5},
+               {"PWM_MAIN_MIN1": 1100, "PWM_MAIN_TRIM6": 1620, "SRV_RAD_PER_US": 0.004}]
+
+
+@pytest.mark.parametrize("overrides", MIXER_CASES)
+def test_mixer_kernel_matches_the_mixer_bit_for_bit(overrides):
+    mixer = Mixer(ParameterTable(overrides))
+    cal = tick_fast.pack_mixer(mixer)
+    rng = np.random.default_rng(9)
+    outputs, saturated, speed, tilt = np.zeros(8, dtype=np.int64), np.zeros(8, dtype=bool), np.zeros(4), np.zeros(4)
+    # random commands, whole and half pulses (rounding), beyond the ends, the wrong spin, NaN
+    commands = [(rng.uniform(-800, 800, 4), rng.uniform(-4, 4, 4)) for _ in range(300)]
+    commands += [(SPIN_DIRECTION * (0.7 * np.array([100.5, 200.5, 300.5, 1.5])), np.pi / 500 * np.array([0.5, 1.5, -0.5, 2.5])),
+                 (np.array([np.nan, 1.0, -1.0, np.nan]), np.array([np.nan, 0.0, np.nan, 1.0]))]
+    for rotor_cmd, tilt_cmd in commands:
+        expected = mixer.to_outputs(rotor_cmd, tilt_cmd)
+        n_sat = tick_fast.mixer_kernel(cal, rotor_cmd, tilt_cmd, outputs, saturated, speed, tilt)
+        np.testing.assert_array_equal(outputs, expected.outputs_us)
+        np.testing.assert_array_equal(saturated, expected.saturated)
+        np.testing.assert_array_equal(speed, expected.rotor_speed_radps)
+        np.testing.assert_array_equal(tilt, expected.tilt_rad)
+        assert n_sat == expected.saturated.sum()
+
+
+@pytest.mark.parametrize("overrides", [{}, IDEAL_ACTUATORS, {"SRV_ANG_LIM_EN": 1, "SRV_ANG_MIN": -0.3,
+                                                              "SRV_RATE_MAX": 2.0, "ESC_TAU": 0.01}])
+def test_actuator_kernels_match_the_banks_bit_for_bit_with_faults(overrides):
+    params = ParameterTable(overrides)
+    esc, servo = EscBank(params), ServoBank(params)
+    fast_esc, fast_servo = EscBank(params), ServoBank(params)
+    for bank in (esc, fast_esc):
+        bank.set_fault(1, stopped=True)
+        bank.set_fault(2, thrust_scale=0.5)
+    for bank in (servo, fast_servo):
+        bank.set_stuck(3, 0.2)
+    act, u = tick_fast.pack_actuators(fast_esc, fast_servo, DT_S), np.zeros(24)
+    rng = np.random.default_rng(10)
+    for k in range(400):
+        speeds, tilts = rng.uniform(-800, 800, 4), rng.uniform(-2, 2, 4)
+        esc.step(speeds, DT_S)
+        servo.step(tilts, DT_S)
+        tick_fast.actuators_kernel(act, fast_esc.state, fast_servo.state, speeds, tilts, u)
+        np.testing.assert_array_equal(fast_esc.state, esc.state)
+        np.testing.assert_array_equal(fast_servo.state, servo.state)
+    np.testing.assert_array_equal(u, np.concatenate([esc.rotor_speed_radps, esc.rotor_accel_radps2, servo.tilt_rad,
+                                                     servo.tilt_rate_radps, servo.tilt_accel_radps2,
+                                                     esc.thrust_scale]))
+
+
+@pytest.mark.parametrize("case", ["mixer_and_lags", "feedforward_model_accelerations", "ideal_actuators"])
+def test_headless_flight_on_the_fused_kernel_follows_the_specification_for_10_s(case):
+    overrides, kwargs = {"mixer_and_lags": ({}, {"with_mixer": True}),
+                         "feedforward_model_accelerations": ({"CTL_ACC_FB": 0}, {"compensate": True}),
+                         "ideal_actuators": (IDEAL_ACTUATORS, {})}[case]
+    trajectory, params = paper_simulation_2(), ParameterTable(overrides)
+    fast = fly_trajectory(trajectory, params, fast=True, duration_s=10.0, **kwargs)
+    spec = fly_trajectory(trajectory, params, fast=False, duration_s=10.0, **kwargs)
+    assert np.max(np.abs(spec.p_W_m[-1] - spec.p_W_m[0])) > 1.0         # it flew somewhere
+    assert np.max(np.abs(fast.p_W_m - spec.p_W_m)) < 1e-9
+    for name in ("e_R_rad", "e_p_W_m", "tilt_rad", "rotor_speed_radps"):
+        assert np.max(np.abs(getattr(fast, name) - getattr(spec, name))) < 1e-9, name
+    assert max_rel(fast.w, spec.w) < 1e-9 and max_rel(fast.H, spec.H) < 1e-9
+    assert max_rel(fast.sigma_min_A, spec.sigma_min_A) < 1e-9
+    assert (fast.saturations, fast.rotor_min_clamps) == (spec.saturations, spec.rotor_min_clamps)

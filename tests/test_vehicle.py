@@ -163,12 +163,13 @@ def test_offboard_loss_holds_position_and_says_so():
     np.testing.assert_allclose(v.snapshot().p_W_m, p1, atol=1e-3)
 
 
-def test_a_stopped_motor_is_reported():
+def test_a_stopped_motor_is_detected_reported_and_the_vehicle_lands():
     v = airborne(2.0)
     v.inject_fault("motor_stop", 3)
     assert any(e.kind is EventKind.FAULT and "rotor 4" in e.text for e in v.events)
-    run_lockstep(v, 0.5)
-    assert abs(v.snapshot().rotor_speed_radps[3]) < abs(v.snapshot().rotor_speed_radps[2])
+    run_lockstep(v, 0.2)
+    assert any(e.kind is EventKind.FAILSAFE and "Rotor 4 failed" in e.text for e in v.events)
+    assert v.mode is FlightMode.LAND and v.failsafe
 
 
 def test_lockstep_is_bit_identical():
@@ -209,7 +210,7 @@ def test_realtime_pacer_counts_late_ticks_with_an_injected_clock():
         return now[0]
 
     def sleep(seconds):
-        now[0] += int(seconds * 1e9)
+        now[0] += max(int(seconds * 1e9), 1000)
 
     # A clock that jumps 3 ms on the 5th tick: that tick and the next are late.
     def stop():

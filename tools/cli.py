@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, str] = {
     "plot": "tools.plot",
     "monitor": "tools.monitor",
     "router": "tools.router",
+    "bench": "tools.bench",
 }
 
 

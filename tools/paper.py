@@ -113,14 +113,17 @@ def draw_figures(logs: dict[str, FlightLog], out: Path) -> list[Path]:
         axes[0, 1].set(ylabel="||w|| [rad^2/s^2]", title="6(b) ||w||")
         for ax in axes[0]:
             ax.legend()
-        axes[1, 0].plot(on.t_s, on.tilt_rad)
+        alphas, xyz = [f"alpha_{i}" for i in range(1, 5)], ["x", "y", "z"]
+        axes[1, 0].plot(on.t_s, on.tilt_rad, label=alphas)
         axes[1, 0].set(ylabel="alpha [rad]", title="6(c) tilt angles, with z (i)")
-        axes[1, 1].plot(off.t_s, off.tilt_rad)
+        axes[1, 1].plot(off.t_s, off.tilt_rad, label=alphas)
         axes[1, 1].set(ylabel="alpha [rad]", title="6(d) tilt angles, without z (ii)")
-        axes[2, 0].plot(on.t_s, on.e_p_W_m)
+        axes[2, 0].plot(on.t_s, on.e_p_W_m, label=xyz)
         axes[2, 0].set(ylabel="e_p [m]", title="6(e) position error, with z (i)")
-        axes[2, 1].plot(on.t_s, on.e_R_rad)
+        axes[2, 1].plot(on.t_s, on.e_R_rad, label=xyz)
         axes[2, 1].set(ylabel="e_R [rad]", title="6(f) orientation error, with z (i)")
+        for ax in axes[1:].flat:
+            ax.legend(fontsize="small")
         for ax in axes.flat:
             ax.set_xlabel("t [s]")
             ax.grid(True, alpha=0.3)
@@ -129,15 +132,16 @@ def draw_figures(logs: dict[str, FlightLog], out: Path) -> list[Path]:
         sq = logs[f"sim2_{act}"]
         eta = np.array([rot_to_euler_rpy(R) for R in sq.R_WD])
         fig, axes = plt.subplots(2, 2, figsize=(11, 6))
-        axes[0, 0].plot(sq.t_s, sq.p_d_W_m)
+        axes[0, 0].plot(sq.t_s, sq.p_d_W_m, label=xyz)
         axes[0, 0].set(ylabel="p_d [m]", title="9(a) desired position x, y, z")
-        axes[0, 1].plot(sq.t_s, eta)
+        axes[0, 1].plot(sq.t_s, eta, label=["roll", "pitch", "yaw"])
         axes[0, 1].set(ylabel="eta_d [rad]", title="9(b) desired roll, pitch, yaw")
-        axes[1, 0].plot(sq.t_s, sq.e_p_W_m)
+        axes[1, 0].plot(sq.t_s, sq.e_p_W_m, label=xyz)
         axes[1, 0].set(ylabel="e_p [m]", title="9(c) position error")
-        axes[1, 1].plot(sq.t_s, sq.e_R_rad)
+        axes[1, 1].plot(sq.t_s, sq.e_R_rad, label=xyz)
         axes[1, 1].set(ylabel="e_R [rad]", title="9(d) orientation error")
         for ax in axes.flat:
+            ax.legend(fontsize="small")
             ax.set_xlabel("t [s]")
             ax.grid(True, alpha=0.3)
         save(fig, f"fig9_sim2_{act}.png")

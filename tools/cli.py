@@ -24,13 +24,17 @@ SUBCOMMANDS: dict[str, str] = {
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    parser = argparse.ArgumentParser(prog="tiltquad", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="tiltquad", description="MAVLink flight-stack emulator for the "
+                                     "quadrotor with tilting propellers (Ryll et al., ICRA 2012)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     wanted = argv[0] if argv and argv[0] in SUBCOMMANDS else None
     for name, module_name in SUBCOMMANDS.items():
         if name == wanted:
             module = importlib.import_module(module_name)
             module.add_arguments(sub.add_parser(name, help=module.HELP, description=module.HELP))
+        elif wanted is None:
+            # Listing the commands (--help, or a wrong one): say what each does.
+            sub.add_parser(name, help=importlib.import_module(module_name).HELP)
         else:
             sub.add_parser(name, add_help=False)
     args = parser.parse_args(argv)

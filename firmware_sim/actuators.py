@@ -62,21 +62,28 @@ class EscBank:
 
     def __init__(self, params: ParameterTable) -> None:
         self._params = params
-        # [speed (4), accel (4), thrust scale (4), stopped (4, 0/1)]
-        self.state = np.zeros(4 * NUM_ROTORS)
-        self._speed_radps = self.state[0:4]
-        self._accel_radps2 = self.state[4:8]
-        self._thrust_scale = self.state[8:12]
-        self._thrust_scale[:] = 1.0
-        self._stopped = self.state[12:16]
         self._target_radps = np.zeros(NUM_ROTORS)
+        state = np.zeros(4 * NUM_ROTORS)
+        state[8:12] = 1.0
+        self.use_storage(state)
+        self.reload()
+
+    def use_storage(self, state: np.ndarray) -> None:
+        """Keep the state in `state` (16,) float64 from now on (a view into the compiled tick's
+        buffer), starting from the present state: [speed (4), accel (4), thrust scale (4), stopped (4, 0/1)]."""
+        if hasattr(self, "state"):
+            state[:] = self.state
+        self.state = state
+        self._speed_radps = state[0:4]
+        self._accel_radps2 = state[4:8]
+        self._thrust_scale = state[8:12]
+        self._stopped = state[12:16]
         self.rotor_speed_radps = _read_only(self._speed_radps)
         """(4,) signed rotor speeds [rad/s] (spin axis of propeller i)"""
         self.rotor_accel_radps2 = _read_only(self._accel_radps2)
         """(4,) signed rotor accelerations [rad/s^2], mean over the last tick"""
         self.thrust_scale = _read_only(self._thrust_scale)
         """(4,) factor on k_f per rotor (propeller damage); 1 = healthy"""
-        self.reload()
 
     def reload(self) -> None:
         """Re-read ESC_TAU and ESC_W_MAX_HW (call after a change)."""
@@ -146,22 +153,29 @@ class ServoBank:
 
     def __init__(self, params: ParameterTable) -> None:
         self._params = params
-        # [tilt (4), rate (4), accel (4), stuck (4, 0/1), stuck angle (4)]
-        self.state = np.zeros(5 * NUM_ROTORS)
-        self._tilt_rad = self.state[0:4]
-        self._rate_radps = self.state[4:8]
-        self._accel_radps2 = self.state[8:12]
-        self._stuck = self.state[12:16]
-        self._stuck_rad = self.state[16:20]              # the angle a stuck servo holds
         self._target_rad = np.zeros(NUM_ROTORS)
         self._delta_rad = np.zeros(NUM_ROTORS)
+        self.use_storage(np.zeros(5 * NUM_ROTORS))
+        self.reload()
+
+    def use_storage(self, state: np.ndarray) -> None:
+        """Keep the state in `state` (20,) float64 from now on (a view into the compiled tick's
+        buffer), starting from the present state: [tilt (4), rate (4), accel (4), stuck (4, 0/1),
+        stuck angle (4)]."""
+        if hasattr(self, "state"):
+            state[:] = self.state
+        self.state = state
+        self._tilt_rad = state[0:4]
+        self._rate_radps = state[4:8]
+        self._accel_radps2 = state[8:12]
+        self._stuck = state[12:16]
+        self._stuck_rad = state[16:20]              # the angle a stuck servo holds
         self.tilt_rad = _read_only(self._tilt_rad)
         """(4,) tilt angles alpha_i [rad] about the arms (X_Pi)"""
         self.tilt_rate_radps = _read_only(self._rate_radps)
         """(4,) tilt rates [rad/s], mean over the last tick"""
         self.tilt_accel_radps2 = _read_only(self._accel_radps2)
         """(4,) tilt accelerations [rad/s^2]: change of the tilt rate over the last tick / dt"""
-        self.reload()
 
     def reload(self) -> None:
         """Re-read SRV_TAU, SRV_RATE_MAX and the angle limits (call after a change)."""

@@ -27,7 +27,7 @@ from numba import njit
 
 from controller import law_fast, model as control_model
 from controller.law_fast import law_kernel
-from controller.trajectory_fast import sample_trajectory
+from controller.trajectory_fast import sample_retargetable, sample_trajectory
 from controller.vehicle_model import SPIN_DIRECTION, VehicleModel
 from firmware_sim import plant_fast
 from firmware_sim.actuators import EscBank, ServoBank, _lag_decay

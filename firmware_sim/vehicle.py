@@ -28,6 +28,7 @@ import numpy as np
 
 from controller import law as spec_law
 from controller.feedforward import NeglectedTorqueFeedforward
+from controller import law_fast, trajectory_fast
 from controller.law_fast import FastLaw
 from controller.rotations import quat_to_rot, rot_to_quat, rot_z
 from controller.trajectory import MotionLimits, ReferenceSample, Retargetable
@@ -39,6 +40,7 @@ from firmware_sim.api import (ACCEPTED, AttitudeSetpoint, CommandResult, Event, 
 from firmware_sim.mixer import Mixer, MixerOutput
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.plant import Plant, PlantState, PropellerInputs
+from firmware_sim import plant_fast, tick_fast
 from firmware_sim.plant_fast import FastPlant
 
 FORCE_DISARM_MAGIC = 21196
@@ -130,6 +132,8 @@ class Vehicle:
         self._att_sp_us: int | None = None
         self._snapshot: VehicleSnapshot | None = None
         self._apply_outputs()
+        if fast:
+            self._init_fast()
 
     # ----------------------------------------------------------------- configuration
 
@@ -148,6 +152,8 @@ class Vehicle:
         self._esc.reload()
         self._servo.reload()
         self._mixer.reload()
+        if self._fast:
+            self._pack_fast_params()
 
     def set_parameter(self, name: str, value: float) -> float:
         """Set a parameter live (range-checked); SYS_LOOP_HZ takes effect at the next start."""
@@ -467,8 +473,9 @@ class Vehicle:
 
     def step(self, ticks: int = 1) -> None:
         """Run `ticks` ticks of the loop."""
+        tick = self._tick_fast if self._fast else self._tick
         for _ in range(ticks):
-            self._tick()
+            tick()
 
     def _tick(self) -> None:
         self._update_logic()
@@ -523,11 +530,11 @@ class Vehicle:
         cannot hold a level hover: without rotor 2 or 4 nothing balances the x force, without
         1 or 3 nothing the y force. So the vehicle says so and lands at once.
         """
-        speed = self._esc.rotor_speed_radps
+        speed, cmd = self._esc.rotor_speed_radps.tolist(), self._rotor_cmd.tolist()    # floats: once a tick
         for i in range(4):
             if self._rotor_failed[i]:
                 continue
-            if abs(speed[i]) < _ROTOR_FAILED_FRACTION * abs(self._rotor_cmd[i]):
+            if abs(speed[i]) < _ROTOR_FAILED_FRACTION * abs(cmd[i]):
                 since = self._rotor_slow_since_us[i]
                 if since is None:
                     self._rotor_slow_since_us[i] = now
@@ -670,6 +677,127 @@ class Vehicle:
         inp.tilt_rate_radps = self._servo.tilt_rate_radps
         inp.tilt_accel_radps2 = self._servo.tilt_accel_radps2
 
+    # ----------------------------------------------------------------- the compiled tick
+    #
+    # With fast=True, steps 3-7 of the tick run in one numba kernel (firmware_sim.tick_fast,
+    # the same arithmetic as the plain path below it). Everything it touches lives in one
+    # float64 buffer: the plant state, the law state, the actuator banks, the mixer's physical
+    # outputs, the commands and the reference sample are views into it, so the vehicle logic
+    # reads and writes them as on the plain path. What the logic replaces (a new law state at
+    # hand-over, a new reference, a new PlantState) is copied in before the next tick.
+
+    def _init_fast(self) -> None:
+        layout = tick_fast.VEHICLE_LAYOUT
+        self._f = f = np.zeros(tick_fast.N_VEHICLE)
+        self._iv = np.zeros(tick_fast.N_VEHICLE_INTS, dtype=np.int64)
+        self._iv[tick_fast.V_DT_US] = self.dt_us
+        self._iv[tick_fast.V_GROUND] = int(self._plant.ground)
+
+        def view(name: str) -> np.ndarray:
+            offset, size = layout[name]
+            return f[offset:offset + size]
+
+        self._fv = {name: view(name) for name in layout}
+        self._pack_fast_params()
+        x = self._fv["plant_x"]
+        plant_fast.pack_state(self._plant.state, x)
+        self._plant.state = plant_fast.state_view(x)
+        self._fast_plant_state = self._plant.state
+        aux = self._fv["plant_aux"]
+        aux[:3], aux[3:] = self._plant.a_W_mps2, self._plant.specific_force_B_mps2
+        self._plant.a_W_mps2, self._plant.specific_force_B_mps2 = aux[:3], aux[3:]
+        self._esc.use_storage(self._fv["esc"])
+        self._servo.use_storage(self._fv["servo"])
+        mix_speed, mix_tilt = self._fv["mix_speed"], self._fv["mix_tilt"]
+        mix_speed[:], mix_tilt[:] = self._mix.rotor_speed_radps, self._mix.tilt_rad
+        self._mix = MixerOutput(self._mix.outputs_us.copy(), self._mix.saturated.copy(), mix_speed, mix_tilt)
+        cmd = self._fv["cmd"]
+        cmd[:4], cmd[4:] = self._rotor_cmd, self._tilt_cmd
+        self._rotor_cmd, self._tilt_cmd = cmd[:4], cmd[4:]
+        law_x = self._fv["law_x"]
+        self._fast_law_state = spec_law.ControllerState(w=law_x[:4], alpha_rad=law_x[4:])
+        self._sync_law_state()
+        ref = self._fv["ref"]
+        law_fast.pack_reference(self._ref_sample, ref)
+        self._ref_sample = ReferenceSample(ref[0:3], ref[3:6], ref[6:9], ref[9:12], ref[12:21].reshape(3, 3),
+                                           ref[21:24], ref[24:27], ref[27:30])
+        out = self._fv["out"]
+        self._fast_out = spec_law.ControlOutput(out[law_fast.O_W_DOT], out[law_fast.O_TILT_RATE],
+                                                out[law_fast.O_JERK], out[law_fast.O_OMEGA_DDOT],
+                                                out[law_fast.O_E_P], out[law_fast.O_E_R], 0.0, 0.0)
+        self._prog = trajectory_fast.pack_retargetable(self._ref)
+        self._prog_ref, self._prog_revision = self._ref, self._ref.revision
+        # Load the compiled kernel now (zero ticks), not in the first tick of a real-time run.
+        tick_fast.vehicle_kernel(f, self._prog, self._iv, self._mix.outputs_us, self._mix.saturated, 0)
+
+    def _pack_fast_params(self) -> None:
+        fv = self._fv
+        fv["law_p"][:] = law_fast.pack_params(self._model, self._gains)
+        fv["plant_p"][:] = plant_fast.pack_params(self._plant_model)
+        fv["mix_cal"][:] = tick_fast.pack_mixer(self._mixer)
+        fv["act"][:] = tick_fast.pack_actuators(self._esc, self._servo, self.dt_s)
+        fv["ff"][:] = tick_fast.pack_feedforward(self._model, self.dt_s)
+        self._iv[tick_fast.V_ACC_FB] = int(self.params["CTL_ACC_FB"])
+        self._iv[tick_fast.V_COMPENSATE] = int(self.params["CTL_COMP"])
+
+    def _sync_law_state(self) -> None:
+        """A law state the logic made (hand-over) goes into the buffer; the views stay."""
+        fast = self._fast_law_state
+        if self._law_state is not fast:
+            fast.w[:] = self._law_state.w
+            fast.alpha_rad[:] = self._law_state.alpha_rad
+            self._law_state = fast
+
+    def _tick_fast(self) -> None:
+        self._update_logic()
+        if self._law_state is not self._fast_law_state:
+            self._sync_law_state()
+        if self._plant.state is not self._fast_plant_state:
+            x = self._fv["plant_x"]
+            plant_fast.pack_state(self._plant.state, x)
+            self._plant.state = self._fast_plant_state = plant_fast.state_view(x)
+        ref, t = self._ref, self._t()
+        if t >= ref.next_fold_s:
+            ref.fold(t)
+        if ref is not self._prog_ref or ref.revision != self._prog_revision:
+            self._prog = trajectory_fast.pack_retargetable(ref)
+            self._prog_ref, self._prog_revision = ref, ref.revision
+        iv = self._iv
+        phase = self.phase
+        if phase is Phase.FLYING:
+            iv[tick_fast.V_DRIVE] = tick_fast.DRIVE_LAW
+            if self._last_out is None:       # a fresh start of the law (hand-over)
+                ctrl = self._fv["ctrl"]
+                ctrl[tick_fast.C_HAS_LAST] = 0.0
+                ctrl[tick_fast.C_PREV_TILT_RATE:tick_fast.C_PREV_TILT_RATE + 4] = 0.0
+        elif phase is Phase.DISARMED:
+            iv[tick_fast.V_DRIVE] = tick_fast.DRIVE_DISARMED
+        else:
+            iv[tick_fast.V_DRIVE] = tick_fast.DRIVE_COMMANDS
+            self._run_controller()
+        iv[tick_fast.V_TIME_US] = self.time_us
+        iv[tick_fast.V_ON_GROUND] = self._plant.on_ground
+        tick_fast.vehicle_kernel(self._f, self._prog, iv, self._mix.outputs_us, self._mix.saturated, 1)
+        if iv[tick_fast.V_LOST_RANK]:
+            iv[tick_fast.V_LOST_RANK] = 0
+            raise np.linalg.LinAlgError("Singular matrix: A(alpha, w) has lost row rank")
+        if phase is Phase.FLYING:
+            self._last_out = self._fast_out
+        self._plant.on_ground = bool(iv[tick_fast.V_ON_GROUND])
+        if iv[tick_fast.V_SATURATIONS]:
+            self.counters["saturations"] += int(iv[tick_fast.V_SATURATIONS])
+            iv[tick_fast.V_SATURATIONS] = 0
+        if iv[tick_fast.V_CLAMPS]:
+            self.counters["rotor_min_clamps"] += int(iv[tick_fast.V_CLAMPS])
+            iv[tick_fast.V_CLAMPS] = 0
+        self.time_us += self.dt_us
+        self.tick_index += 1
+        self.counters["ticks"] += 1
+        self._snapshot = None
+        for divisor, fn in self._tasks:
+            if self.tick_index % divisor == 0:
+                fn(self.time_us)
+
     # ----------------------------------------------------------------- state out
 
     def snapshot(self) -> VehicleSnapshot:
@@ -688,6 +816,8 @@ class Vehicle:
         return LandedState.ON_GROUND
 
     def _make_snapshot(self) -> VehicleSnapshot:
+        if self._fast:
+            return self._make_snapshot_fast()
         s = self._plant.state
         ref = self._ref_sample
         reason = self.prearm_check() if not self.armed else ""
@@ -706,6 +836,31 @@ class Vehicle:
             late_ticks=self.counters["late_ticks"], overruns=self.counters["overruns"],
         )
 
+    def _make_snapshot_fast(self) -> VehicleSnapshot:
+        """_make_snapshot from the compiled tick's buffer: one copy, the fields views into it."""
+        f = self._f.copy()
+        layout = tick_fast.VEHICLE_LAYOUT
+
+        def part(name: str, start: int, stop: int) -> np.ndarray:
+            offset = layout[name][0]
+            return f[offset + start:offset + stop]
+
+        reason = self.prearm_check() if not self.armed else ""
+        return VehicleSnapshot(
+            time_us=self.time_us, armed=self.armed, mode=self.mode, landed_state=self._landed_state(),
+            failsafe=self.failsafe, prearm_ok=not reason, prearm_reason=reason,
+            p_W_m=part("plant_x", 0, 3), v_W_mps=part("plant_x", 3, 6), a_W_mps2=part("plant_aux", 0, 3),
+            q_WB=part("plant_x", 6, 10), omega_B_radps=part("plant_x", 10, 13),
+            specific_force_B_mps2=part("plant_aux", 3, 6),
+            p_d_W_m=part("ref", 0, 3), v_d_W_mps=part("ref", 3, 6), a_d_W_mps2=part("ref", 6, 9),
+            q_d_WB=rot_to_quat(part("ref", 12, 21).reshape(3, 3)), omega_d_radps=part("ref", 21, 24),
+            rotor_speed_radps=part("esc", 0, 4), tilt_rad=part("servo", 0, 4),
+            outputs_us=self._mix.outputs_us.copy(), output_rotor_speed_radps=part("mix_speed", 0, 4),
+            output_tilt_rad=part("mix_tilt", 0, 4), output_saturated=self._mix.saturated.copy(),
+            saturation_count=self.counters["saturations"],
+            late_ticks=self.counters["late_ticks"], overruns=self.counters["overruns"],
+        )
+
     @property
     def setpoints(self) -> SetpointStatus:
         """The last accepted setpoints, when they arrived, and the reference's targets."""
@@ -717,13 +872,23 @@ class Vehicle:
         """Law internals after the last tick (for publishing and tests)."""
         out = self._last_out
         ls = self._law_state
+        reference = self._ref_sample
+        h = sigma_min = 0.0
+        if out is not None:
+            h, sigma_min = out.H, out.sigma_min_A
+        if self._fast:
+            # The buffer's views change with every tick: hand out copies; H and sigma live there too.
+            r = self._fv["ref"].copy()
+            reference = ReferenceSample(r[0:3], r[3:6], r[6:9], r[9:12], r[12:21].reshape(3, 3), r[21:24], r[24:27],
+                                        r[27:30])
+            if out is not None:
+                h, sigma_min = float(self._fv["out"][law_fast.O_H]), float(self._fv["out"][law_fast.O_SIGMA_MIN])
         return {
             "w": ls.w.copy(), "tilt_cmd_rad": ls.alpha_rad.copy(),
             "w_dot": out.w_dot.copy() if out is not None else np.zeros(4),
             "tilt_rate_cmd_radps": out.tilt_rate_radps.copy() if out is not None else np.zeros(4),
-            "H": out.H if out is not None else 0.0,
-            "sigma_min_A": out.sigma_min_A if out is not None else 0.0,
+            "H": h, "sigma_min_A": sigma_min,
             "e_p_W_m": out.e_p_W_m.copy() if out is not None else np.zeros(3),
             "e_R_rad": out.e_R_rad.copy() if out is not None else np.zeros(3),
-            "reference": self._ref_sample, "phase": self.phase.value,
+            "reference": reference, "phase": self.phase.value,
         }

@@ -242,12 +242,21 @@ class BridgeCore:
             return
         view = self.telemetry.view(self.vehicle.snapshot())
         built: dict[int, object] = {}
-        for link in self.links:
+        telemetry = self.telemetry
+        for link in links:
             for msg_id in link.scheduler.pop_due(time_us):
-                msg = built.get(msg_id)
-                if msg is None:
-                    msg = built[msg_id] = self.telemetry.build(msg_id, view)
-                self._send(link, msg)
+                item = built.get(msg_id)
+                if item is None:
+                    # Unsigned, a streamed message is packed straight from its fields (pymavlink's
+                    # bytes, a third of the cost); signed, pymavlink signs the message object.
+                    item = None if self._signing else telemetry.payload(msg_id, view)
+                    if item is None:
+                        item = telemetry.build(msg_id, view)
+                    built[msg_id] = item
+                if type(item) is tuple:
+                    self._send_frame(link, frame_unsigned(link.codec.mav, *item))
+                else:
+                    self._send(link, item)
 
     def take_outgoing(self) -> list[tuple[int, Address, bytes]]:
         """Datagrams to send since the last call: (link index, destination, frame)."""
@@ -266,7 +275,9 @@ class BridgeCore:
 
     def _send(self, link: Link, msg, to: Address | None = None) -> None:
         """Encode on the link; to one address, or to every destination of the link."""
-        frame = link.codec.encode(msg)
+        self._send_frame(link, link.codec.encode(msg), to)
+
+    def _send_frame(self, link: Link, frame: bytes, to: Address | None = None) -> None:
         self._stats["tx_datagrams"] += 1
         self._stats["tx_bytes"] += len(frame)
         if to is not None:
@@ -535,6 +546,30 @@ class BridgeCore:
     def _frame_errors(self) -> int:
         s = self._stats
         return s["bad_crc"] + s["bad_prefix"] + s["malformed"] + s["truncated"]
+
+
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+_MCRF4XX = M.mcrf4xx        # fastcrc's CRC-16/MCRF4XX, which pymavlink uses when it is installed
+
+
+def _x25crc(data: bytes) -> int:
+    return _MCRF4XX(data, 0xFFFF) if _MCRF4XX is not None else M.x25crc(data).crc
+
+
+
+def frame_unsigned(mav: M.MAVLink, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
+    """What mav.send() writes for an unsigned MAVLink 2 message with this payload (trailing
+    zeros trimmed, the channel's sequence number, CRC with CRC_EXTRA), and its counters."""
+    body = payload.rstrip(b"\0") or payload[:1]
+    header = _V2_HEADER.pack(M.PROTOCOL_MARKER_V2, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent,
+                             msg_id & 0xFFFF, msg_id >> 16)
+    frame = header + body
+    frame += _CRC.pack(_x25crc(frame[1:] + bytes((crc_extra,))))
+    mav.seq = (mav.seq + 1) % 256
+    mav.total_packets_sent += 1
+    mav.total_bytes_sent += len(frame)
+    return frame
 
 
 def _home_of(params) -> GeoOrigin:

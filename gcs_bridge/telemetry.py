@@ -8,6 +8,7 @@ messages in NED/FRD (conversions through gcs_bridge.frames only).
 
 from __future__ import annotations
 
+import inspect
 import math
 from functools import cached_property
 from typing import Callable, Mapping
@@ -145,26 +146,12 @@ class NedView:
     def __init__(self, snap: VehicleSnapshot, origin: GeoOrigin) -> None:
         self.snap = snap
         self._origin = origin
-
-    @cached_property
-    def p(self) -> tuple[float, float, float]:
-        return frames.flipped(self.snap.p_W_m)
-
-    @cached_property
-    def v(self) -> tuple[float, float, float]:
-        return frames.flipped(self.snap.v_W_mps)
-
-    @cached_property
-    def q(self) -> list[float]:
-        return frames.q_ned_frd_from_q_wb(self.snap.q_WB).tolist()
-
-    @cached_property
-    def euler(self) -> tuple[float, float, float]:
-        return frames.euler_from_quaternion(self.q)
-
-    @cached_property
-    def omega(self) -> tuple[float, float, float]:
-        return frames.flipped(self.snap.omega_B_radps)
+        # What nearly every message needs, at once; the rest when first asked for.
+        self.p: tuple[float, float, float] = frames.flipped(snap.p_W_m)
+        self.v: tuple[float, float, float] = frames.flipped(snap.v_W_mps)
+        self.omega: tuple[float, float, float] = frames.flipped(snap.omega_B_radps)
+        self.q: list[float] = frames.q_ned_frd_from_q_wb(snap.q_WB).tolist()
+        self.euler: tuple[float, float, float] = frames.euler_from_quaternion(self.q)
 
     @cached_property
     def q_d(self) -> list[float]:
@@ -186,7 +173,8 @@ class TelemetryBuilder:
         self._params = params
         self.origin = origin
         self._comm_errors = comm_errors
-        self._build: dict[int, Callable[[NedView], M.MAVLink_message]] = {
+        # msg id -> the message's constructor arguments from a view
+        self._build: dict[int, Callable[[NedView], tuple]] = {
             HEARTBEAT: self.heartbeat, SYS_STATUS: self.sys_status, EXTENDED_SYS_STATE: self.extended_sys_state,
             ATTITUDE: self.attitude, ATTITUDE_QUATERNION: self.attitude_quaternion,
             LOCAL_POSITION_NED: self.local_position_ned, GLOBAL_POSITION_INT: self.global_position_int,
@@ -195,6 +183,9 @@ class TelemetryBuilder:
             ACTUATOR_OUTPUT_STATUS: self.actuator_output_status, HIGHRES_IMU: self.highres_imu,
             TIMESYNC: self.timesync_request,
         }
+        self._classes: dict[int, type] = {msg_id: M.mavlink_map[msg_id] for msg_id in self._build}
+        self._classes[TIMESYNC] = Timesync
+        self._packers = {msg_id: PayloadPacker(cls) for msg_id, cls in self._classes.items() if cls is not Timesync}
 
     @property
     def message_ids(self) -> frozenset[int]:
@@ -205,56 +196,59 @@ class TelemetryBuilder:
         return NedView(snap, self.origin)
 
     def build(self, msg_id: int, view: NedView) -> M.MAVLink_message:
-        return self._build[msg_id](view)
+        return self._classes[msg_id](*self._build[msg_id](view))
 
-    def heartbeat(self, view: NedView) -> M.MAVLink_message:
+    def payload(self, msg_id: int, view: NedView) -> tuple[int, int, bytes] | None:
+        """(message id, CRC extra, payload) of a streamed message, packed without the message
+        object; None for a message that packs itself (TIMESYNC's extension): use build()."""
+        packer = self._packers.get(msg_id)
+        if packer is None:
+            return None
+        return msg_id, packer.crc_extra, packer.payload(self._build[msg_id](view))
+
+    def heartbeat(self, view: NedView) -> tuple:
         snap = view.snap
         if snap.failsafe:
             state = MAV_STATE_CRITICAL
         else:
             state = MAV_STATE_ACTIVE if snap.armed else MAV_STATE_STANDBY
-        return M.MAVLink_heartbeat_message(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4,
-                                           modes.base_mode(snap.mode, snap.armed), modes.custom_mode(snap.mode),
-                                           state, MAVLINK_VERSION)
+        return (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, modes.base_mode(snap.mode, snap.armed),
+                modes.custom_mode(snap.mode), state, MAVLINK_VERSION)
 
-    def sys_status(self, view: NedView) -> M.MAVLink_message:
+    def sys_status(self, view: NedView) -> tuple:
         health = SENSORS_PRESENT if view.snap.prearm_ok else SENSORS_PRESENT & ~SENSOR_PREARM_CHECK
-        return M.MAVLink_sys_status_message(SENSORS_PRESENT, SENSORS_PRESENT, health, 0, 0xFFFF, -1, -1, 0,
-                                            min(self._comm_errors(), 0xFFFF), 0, 0, 0, 0)
+        return (SENSORS_PRESENT, SENSORS_PRESENT, health, 0, 0xFFFF, -1, -1, 0, min(self._comm_errors(), 0xFFFF),
+                0, 0, 0, 0)
 
-    def extended_sys_state(self, view: NedView) -> M.MAVLink_message:
-        return M.MAVLink_extended_sys_state_message(0, view.snap.landed_state.value)
+    def extended_sys_state(self, view: NedView) -> tuple:
+        return 0, view.snap.landed_state.value
 
-    def attitude(self, view: NedView) -> M.MAVLink_message:
-        return M.MAVLink_attitude_message(time_boot_ms(view.snap.time_us), *view.euler, *view.omega)
+    def attitude(self, view: NedView) -> tuple:
+        return (time_boot_ms(view.snap.time_us), *view.euler, *view.omega)
 
-    def attitude_quaternion(self, view: NedView) -> M.MAVLink_message:
-        return M.MAVLink_attitude_quaternion_message(time_boot_ms(view.snap.time_us), *view.q, *view.omega,
-                                                     [0.0] * 4)
+    def attitude_quaternion(self, view: NedView) -> tuple:
+        return (time_boot_ms(view.snap.time_us), *view.q, *view.omega, [0.0] * 4)
 
-    def local_position_ned(self, view: NedView) -> M.MAVLink_message:
-        return M.MAVLink_local_position_ned_message(time_boot_ms(view.snap.time_us), *view.p, *view.v)
+    def local_position_ned(self, view: NedView) -> tuple:
+        return (time_boot_ms(view.snap.time_us), *view.p, *view.v)
 
-    def global_position_int(self, view: NedView) -> M.MAVLink_message:
+    def global_position_int(self, view: NedView) -> tuple:
         lat, lon = view.lat_lon
         down = view.p[2]
         vx, vy, vz = view.v
         hdg_cdeg = int(round(math.degrees(view.euler[2]) * 100.0)) % 36000
-        return M.MAVLink_global_position_int_message(
-            time_boot_ms(view.snap.time_us), int(round(lat * 1e7)), int(round(lon * 1e7)),
-            int(round((self.origin.alt_m - down) * 1000.0)), int(round(-down * 1000.0)),
-            _int16(vx * 100.0), _int16(vy * 100.0), _int16(vz * 100.0), hdg_cdeg)
+        return (time_boot_ms(view.snap.time_us), int(round(lat * 1e7)), int(round(lon * 1e7)),
+                int(round((self.origin.alt_m - down) * 1000.0)), int(round(-down * 1000.0)),
+                _int16(vx * 100.0), _int16(vy * 100.0), _int16(vz * 100.0), hdg_cdeg)
 
-    def home_position(self, view: NedView) -> M.MAVLink_message:
+    def home_position(self, view: NedView) -> tuple:
         o = self.origin
-        return M.MAVLink_home_position_message(int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)),
-                                               int(round(o.alt_m * 1000.0)), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
-                                               0.0, 0.0, 0.0, view.snap.time_us)
+        return (int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)), int(round(o.alt_m * 1000.0)), 0.0, 0.0,
+                0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, view.snap.time_us)
 
-    def attitude_target(self, view: NedView) -> M.MAVLink_message:
-        return M.MAVLink_attitude_target_message(time_boot_ms(view.snap.time_us), 0, view.q_d,
-                                                 *frames.flipped(view.snap.omega_d_radps),
-                                                 float(self.reference_thrust_B(view)[2]))
+    def attitude_target(self, view: NedView) -> tuple:
+        return (time_boot_ms(view.snap.time_us), 0, view.q_d, *frames.flipped(view.snap.omega_d_radps),
+                float(self.reference_thrust_B(view)[2]))
 
     def reference_thrust_B(self, view: NedView) -> np.ndarray:
         """The body force the reference asks for, m (a_d + g), in B, normalised to 2 m g."""
@@ -262,36 +256,67 @@ class TelemetryBuilder:
         f_W = (view.snap.a_d_W_mps2 + np.array([0.0, 0.0, g])) / (2.0 * g)
         return view.R_d_WD.T @ f_W
 
-    def position_target_local_ned(self, view: NedView) -> M.MAVLink_message:
+    def position_target_local_ned(self, view: NedView) -> tuple:
         snap = view.snap
         yaw = frames.euler_from_quaternion(view.q_d)[2]
         yaw_rate = frames.yaw_ned_from_yaw_w((view.R_d_WD @ snap.omega_d_radps)[2])
-        return M.MAVLink_position_target_local_ned_message(
-            time_boot_ms(snap.time_us), 1, 0, *frames.flipped(snap.p_d_W_m), *frames.flipped(snap.v_d_W_mps),
-            *frames.flipped(snap.a_d_W_mps2), yaw, yaw_rate)
+        return (time_boot_ms(snap.time_us), 1, 0, *frames.flipped(snap.p_d_W_m), *frames.flipped(snap.v_d_W_mps),
+                *frames.flipped(snap.a_d_W_mps2), yaw, yaw_rate)
 
-    def servo_output_raw(self, view: NedView) -> M.MAVLink_message:
+    def servo_output_raw(self, view: NedView) -> tuple:
         snap = view.snap
         outputs = [min(0xFFFF, max(0, int(round(v)))) for v in snap.outputs_us[:OUTPUT_COUNT].tolist()]
-        return M.MAVLink_servo_output_raw_message(snap.time_us & 0xFFFFFFFF, 0, *outputs, *([0] * 8))
+        return (snap.time_us & 0xFFFFFFFF, 0, *outputs, *([0] * 8))
 
-    def actuator_output_status(self, view: NedView) -> M.MAVLink_message:
+    def actuator_output_status(self, view: NedView) -> tuple:
         snap = view.snap
         actuator = snap.outputs_us[:OUTPUT_COUNT].tolist() + [0.0] * (32 - OUTPUT_COUNT)
-        return M.MAVLink_actuator_output_status_message(snap.time_us, OUTPUT_COUNT, actuator)
+        return snap.time_us, OUTPUT_COUNT, actuator
 
-    def highres_imu(self, view: NedView) -> M.MAVLink_message:
+    def highres_imu(self, view: NedView) -> tuple:
         snap = view.snap
         R_NED_FRD = frames.r_ned_frd_from_r_wb(quat_to_rot(snap.q_WB))
         mag = (R_NED_FRD.T @ EARTH_FIELD_NED_GAUSS).tolist()
         alt_m = self.origin.alt_m - view.p[2]
         pressure_hpa = SEA_LEVEL_PRESSURE_HPA * (1.0 - 2.25577e-5 * alt_m) ** 5.25588
-        return M.MAVLink_highres_imu_message(snap.time_us, *frames.flipped(snap.specific_force_B_mps2),
-                                             *view.omega, *mag, pressure_hpa, 0.0, alt_m, AIR_TEMPERATURE_DEGC,
-                                             HIGHRES_IMU_ALL_FIELDS, 0)
+        return (snap.time_us, *frames.flipped(snap.specific_force_B_mps2), *view.omega, *mag, pressure_hpa, 0.0,
+                alt_m, AIR_TEMPERATURE_DEGC, HIGHRES_IMU_ALL_FIELDS, 0)
 
-    def timesync_request(self, view: NedView) -> M.MAVLink_message:
-        return Timesync(0, view.snap.time_us * 1000)
+    def timesync_request(self, view: NedView) -> tuple:
+        return 0, view.snap.time_us * 1000
+
+
+class PayloadPacker:
+    """One message type's MAVLink payload straight from its constructor arguments: the bytes the
+    generated pack() gives, without making the message object (a third of the cost)."""
+
+    def __init__(self, cls: type) -> None:
+        self.msg_id = cls.id
+        self.crc_extra = cls.crc_extra
+        self._pack = cls.unpacker.pack
+        # Wire order (largest type first) from constructor order; arrays are spread out.
+        self._plan = [(cls.fieldnames.index(name), cls.array_lengths[j])
+                      for j, name in enumerate(cls.ordered_fieldnames)]
+        self._scalar_order = None
+        if not any(n for _, n in self._plan):
+            self._scalar_order = [i for i, _ in self._plan]
+        # The constructor's defaults of the trailing (extension) fields.
+        parameters = list(inspect.signature(cls.__init__).parameters.values())[1:]
+        self._defaults = tuple(p.default for p in parameters)
+        self._n_fields = len(parameters)
+
+    def payload(self, args: tuple) -> bytes:
+        if len(args) < self._n_fields:
+            args = (*args, *self._defaults[len(args):])
+        if self._scalar_order is not None:
+            return self._pack(*[args[i] for i in self._scalar_order])
+        values = []
+        for i, n in self._plan:
+            if n:
+                values.extend(args[i][:n])
+            else:
+                values.append(args[i])
+        return self._pack(*values)
 
 
 def _int16(value: float) -> int:

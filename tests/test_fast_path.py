@@ -280,7 +280,8 @@ def test_mixer_kernel_matches_the_mixer_bit_for_bit(overrides):
     outputs, saturated, speed, tilt = np.zeros(8, dtype=np.int64), np.zeros(8, dtype=bool), np.zeros(4), np.zeros(4)
     # random commands, whole and half pulses (rounding), beyond the ends, the wrong spin, NaN
     commands = [(rng.uniform(-800, 800, 4), rng.uniform(-4, 4, 4)) for _ in range(300)]
-    commands += [(SPIN_DIRECTION * (0.7 * np.array([100.5, 200.5, 300.5, 1.5])), np.pi / 500 * np.array([0.5, 1.5, -0.5, 2.5])),
+    commands += [(SPIN_DIRECTION * (0.7 * np.array([100.5, 200.5, 300.5, 1.5])),
+                  np.pi / 500 * np.array([0.5, 1.5, -0.5, 2.5])),
                  (np.array([np.nan, 1.0, -1.0, np.nan]), np.array([np.nan, 0.0, np.nan, 1.0]))]
     for rotor_cmd, tilt_cmd in commands:
         expected = mixer.to_outputs(rotor_cmd, tilt_cmd)
@@ -332,3 +333,27 @@ def test_headless_flight_on_the_fused_kernel_follows_the_specification_for_10_s(
     assert max_rel(fast.w, spec.w) < 1e-9 and max_rel(fast.H, spec.H) < 1e-9
     assert max_rel(fast.sigma_min_A, spec.sigma_min_A) < 1e-9
     assert (fast.saturations, fast.rotor_min_clamps) == (spec.saturations, spec.rotor_min_clamps)
+
+
+def test_vehicle_on_the_compiled_tick_follows_the_specification_for_10_s():
+    """The firmware (vehicle logic, live reference, law, mixer, actuators, plant) armed on the ground, spun
+    up and flown in OFFBOARD to the paper's square (position and attitude setpoints at 50 Hz) for 10 s."""
+    from firmware_sim.vehicle import Vehicle
+    from tools.bench import fly_square_offboard
+
+    logs = {}
+    for fast in (True, False):
+        vehicle = Vehicle(ParameterTable(), fast=fast)
+        fly_square_offboard(vehicle)
+        rows = []
+        for _ in range(10_000):
+            vehicle.step()
+            s, internals = vehicle.snapshot(), vehicle.internals
+            rows.append(np.concatenate([s.p_W_m, s.v_W_mps, s.q_WB, s.omega_B_radps, s.rotor_speed_radps, s.tilt_rad,
+                                        s.outputs_us, s.p_d_W_m, s.q_d_WB, internals["w"] / 1e5,
+                                        [internals["H"] / 1e5, internals["sigma_min_A"]]]))
+        logs[fast] = (np.array(rows), dict(vehicle.counters), vehicle.phase, vehicle.mode)
+    (fast, fast_counters, *fast_state), (spec, spec_counters, *spec_state) = logs[True], logs[False]
+    assert fast_state == spec_state and fast_counters == spec_counters
+    assert spec[-1, 2] > 1.0                                        # it took off and flew
+    np.testing.assert_allclose(fast, spec, rtol=0, atol=1e-9)

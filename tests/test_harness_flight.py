@@ -48,7 +48,9 @@ def test_a_whole_flight_through_mavlink_is_recorded(tiltquad_vehicle, tiltquad_l
     z = flight.topics["truth"].fields["p_W_m"][:, 2]
     assert z.max() == pytest.approx(2.0, abs=0.15) and z[-1] < 0.05
     link_stats = flight.topics["link"].fields
-    assert link_stats["setpoints"][-1, 0] > 50 and link_stats["zn_errors"][-1, 0] == 0
+    # The stream is paced by the wall clock and the vehicle runs in lockstep, so how many
+    # arrive depends on the machine: at least the five sent before the switch to OFFBOARD.
+    assert link_stats["setpoints"][-1, 0] >= 5 and link_stats["zn_errors"][-1, 0] == 0
     paths = plot_recording(report.path, tmp_path / "figures")
     assert sorted(p.stem for p in paths) == sorted(FIGURES)
 

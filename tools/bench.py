@@ -193,7 +193,8 @@ def _headless_stages(trajectory, params, flight_s: float) -> dict[str, dict[str,
     acc_fb = bool(params["CTL_ACC_FB"])
     law_x = np.concatenate([SPIN_DIRECTION * model.rotor_speed_rest_radps**2, np.zeros(4)])
     ref, meas, dist = np.zeros(law_fast.N_REF), np.zeros(law_fast.N_MEAS), np.zeros(law_fast.N_DIST)
-    law_out, work, ctrl, cmd = np.zeros(law_fast.N_OUT), np.zeros(law_fast.N_WORK), np.zeros(tick_fast.N_CTRL), np.zeros(8)
+    law_out, work = np.zeros(law_fast.N_OUT), np.zeros(law_fast.N_WORK)
+    ctrl, cmd = np.zeros(tick_fast.N_CTRL), np.zeros(8)
     outputs, saturated = np.zeros(8, dtype=np.int64), np.zeros(8, dtype=bool)
     mix_speed, mix_tilt = np.zeros(4), np.zeros(4)
     u, x_new, aux, plant_work = (np.zeros(n) for n in (plant_fast.N_INPUTS, plant_fast.N_STATE, plant_fast.N_AUX,

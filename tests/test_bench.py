@@ -1,0 +1,38 @@
+"""`tiltquad bench` plumbing, with tiny durations: every key is there and every value finite.
+(No timing is asserted: that is the benchmark's job, not a test's.)"""
+
+import json
+import math
+
+from tools import bench, cli
+
+KEYS = {"lockstep_rtf", "lockstep_rtf_links", "reference_rtf", "speedup_vs_reference", "tick_us",
+        "realtime_lateness_p50_us", "realtime_lateness_p99_us", "realtime_lateness_max_us", "realtime_overruns",
+        "command_ack_p50_ms", "command_ack_p99_ms", "startup_to_heartbeat_s", "rss_mb"}
+STAGES = {"tick", "reference", "controller", "mixer", "actuators", "plant", "vehicle_tick", "bridge", "publishing"}
+
+
+def test_bench_json_has_every_key_with_finite_values(capsys):
+    assert cli.main(["bench", "--json", "--flight-s", "0.3", "--reference-s", "0.02", "--realtime-s", "1.5",
+                     "--repeats", "1", "--startups", "1"]) == 0
+    results = json.loads(capsys.readouterr().out)
+    assert KEYS <= set(results)
+    assert set(results["tick_us"]) == STAGES
+    for key in KEYS - {"tick_us"}:
+        assert math.isfinite(results[key]), key
+    for stage, stats in results["tick_us"].items():
+        assert set(stats) == {"median", "p99"} and all(math.isfinite(v) and v >= 0.0 for v in stats.values()), stage
+    assert results["command_acks"] > 0 and results["realtime_ticks"] > 1000
+    assert set(results["targets_met"]) == set(bench.TARGETS)
+    assert results["speedup_vs_reference"] == results["lockstep_rtf"] / results["reference_rtf"]
+
+
+def test_table_shows_every_key_and_target():
+    results = {key: 1.0 for key in KEYS - {"tick_us"}}
+    results["tick_us"] = {stage: {"median": 1.0, "p99": 2.0} for stage in STAGES}
+    results["targets_met"] = bench.targets_met(results)
+    results["context"] = {"cpus": 2, "load_1min": 0.5, "repeats": 1}
+    table = bench.format_table(results)
+    for key in KEYS - {"tick_us"}:
+        assert key in table
+    assert "tick_us.plant" in table and ">= 100" in table and "NO" in table

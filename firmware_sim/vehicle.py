@@ -14,7 +14,11 @@ Tick order (each tick advances the simulated clock by 1e6 / SYS_LOOP_HZ microsec
   7. plant: the multi-body model advances one tick;
   8. state out: the clock advances, then the registered tasks (telemetry, publishing, link
      polling) run at their integer divisors of the tick rate.
-The estimator is perfect: the law sees the plant's true state.
+The estimator is perfect: the law sees the plant's true state, and the accelerations it
+feeds back (CTL_ACC_FB = 1) are its velocity and gyro differenced over the last tick.
+Two implementations of stages 3-7: `_tick` (fast=False) is the plain numpy specification;
+`_tick_fast` runs them as one numba kernel (firmware_sim/tick_fast.py), with the Python
+vehicle logic and tasks around it; the two agree to 1e-9 (tests/test_fast_path.py).
 """
 
 from __future__ import annotations
@@ -29,7 +33,6 @@ import numpy as np
 from controller import law as spec_law
 from controller.feedforward import NeglectedTorqueFeedforward
 from controller import law_fast, trajectory_fast
-from controller.law_fast import FastLaw
 from controller.rotations import quat_to_rot, rot_to_quat, rot_z
 from controller.trajectory import MotionLimits, ReferenceSample, Retargetable
 from controller.vehicle_model import SPIN_DIRECTION
@@ -143,7 +146,6 @@ class Vehicle:
         self._gains = spec_law.Gains(k_p1=p["CTL_KP1"], k_p2=p["CTL_KP2"], k_p3=p["CTL_KP3"], k_w1=p["CTL_KW1"],
                                      k_w2=p["CTL_KW2"], k_w3=p["CTL_KW3"], k_h=p["CTL_KH"], k_h1=p["CTL_KH1"],
                                      k_h2=p["CTL_KH2"])
-        self._law = FastLaw(self._model, self._gains) if self._fast else None
         self._plant_model = p.plant_model()
 
     def _on_param_changed(self, name: str, value: float) -> None:
@@ -634,10 +636,7 @@ class Vehicle:
         disturbance = None
         if self.params["CTL_COMP"]:
             disturbance = self._feedforward.update(self._model, self._law_state, self._last_out, meas)
-        if self._law is not None:
-            out = self._law.compute(self._law_state, meas, self._ref_sample, disturbance)
-        else:
-            out = spec_law.compute(self._model, self._gains, self._law_state, meas, self._ref_sample, disturbance)
+        out = spec_law.compute(self._model, self._gains, self._law_state, meas, self._ref_sample, disturbance)
         self._last_out = out
         ls, held = spec_law.integrate(self._law_state, out, self.dt_s, self._model)
         self.counters["rotor_min_clamps"] += held

@@ -46,8 +46,6 @@ from firmware_sim.plant import Plant, PlantState, PropellerInputs
 from firmware_sim import plant_fast, tick_fast
 from firmware_sim.plant_fast import FastPlant
 
-FORCE_DISARM_MAGIC = 21196
-
 
 class Phase(enum.Enum):
     """What drives the rotors, beneath the flight mode."""

@@ -6,24 +6,13 @@ import os
 os.environ["MAVLINK20"] = "1"
 
 import signal  # noqa: E402
-import socket  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 
 import pytest  # noqa: E402
 
-
-def free_udp_ports(n):
-    """n UDP ports on loopback that were free a moment ago (tests must not use SITL's fixed ports)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
+from tools.ports import free_ports  # noqa: E402
 
 
 @dataclass
@@ -48,7 +37,7 @@ def tiltquad_sim():
     started = []
 
     def start(*args):
-        gcs, gcs_remote, api, api_remote = free_udp_ports(4)
+        gcs, gcs_remote, api, api_remote = free_ports(4)
         cmd = [sys.executable, "-m", "tools.cli", "sim", "--gcs-port", str(gcs), "--gcs-remote-port",
                str(gcs_remote), "--api-port", str(api), "--api-remote-port", str(api_remote), "--no-zenoh", *args]
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

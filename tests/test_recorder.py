@@ -17,7 +17,7 @@ from firmware_sim.vehicle import Vehicle
 from gcs_bridge.zenoh_publisher import ZenohPublisher
 from tools.cli import main as cli_main
 from tools.plot import FIGURES, plot_recording
-from tools.pytest_plugin import free_port
+from tools.ports import free_port
 from tools.record import ChannelStats, Recorder, read_recording, read_report
 from tools.zenoh_config import session_config, wait_connected
 

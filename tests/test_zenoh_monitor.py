@@ -10,7 +10,7 @@ from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.zenoh_publisher import ZenohPublisher
 from tools.monitor import LiveState
-from tools.pytest_plugin import free_port
+from tools.ports import free_port
 from tools.zenoh_config import session_config, wait_connected
 
 WAIT_S = 10.0

@@ -12,7 +12,7 @@ from firmware_sim import telemetry_schema as ts
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.zenoh_publisher import RATE_GROUPS, ZenohPublisher
-from tools.pytest_plugin import free_port
+from tools.ports import free_port
 from tools.record import ChannelStats
 from tools.zenoh_config import session_config, wait_connected
 

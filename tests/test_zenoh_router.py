@@ -11,7 +11,7 @@ import zenoh
 from firmware_sim import telemetry_schema as ts
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.zenoh_publisher import ZenohPublisher
-from tools.pytest_plugin import free_port
+from tools.ports import free_port
 from tools.record import Recorder
 from tools.zenoh_config import session_config
 

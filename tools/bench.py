@@ -51,6 +51,7 @@ from typing import Callable
 
 import numpy as np
 
+from tools.ports import free_port, free_ports
 import gcs_bridge  # noqa: F401  (MAVLink 2 before pymavlink is imported)
 
 HELP = "measure the loop: lockstep speed, real-time lateness, command round trip, start-up, memory"
@@ -222,23 +223,6 @@ def _headless_stages(trajectory, params, flight_s: float) -> dict[str, dict[str,
 
 # ----------------------------------------------------------------------------- firmware with links
 
-def _free_udp_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind(("127.0.0.1", 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
-
-
-def _free_tcp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def square_vertices() -> list[tuple[np.ndarray, np.ndarray]]:
     """The paper's square V1..V5 (position [m; W], attitude q_WB), lifted SQUARE_LIFT_M."""
     from controller.rotations import euler_rpy_to_rot, rot_to_quat
@@ -288,7 +272,7 @@ def measure_links(flight_s: float | None, repeats: int) -> dict:
             bridge = stack.enter_context(sitl_bridge(vehicle, ports, link_clock_us=lambda: time.monotonic_ns() // 1000))
             bridge_timer, publish_timer = _Timer(), _Timer()
             _timed_tasks(vehicle, bridge_timer, lambda: bridge.attach(vehicle))
-            endpoint = f"tcp/127.0.0.1:{_free_tcp_port()}"
+            endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
             publisher = ZenohPublisher.open(zenoh_config.session_config(listen=[endpoint], vehicle=True), vehicle,
                                             link_stats=lambda: bridge.core.stats)
             stack.callback(publisher.close)
@@ -437,13 +421,13 @@ class _GroundStation:
 
 def measure_realtime(realtime_s: float) -> dict:
     """The real-time figures: lateness and overruns, command round trips, resident memory."""
-    ports = tuple(_free_udp_ports(4))
+    ports = tuple(free_ports(4))
     with tempfile.TemporaryDirectory() as tmp:
         result_path = Path(tmp) / "realtime.json"
         gcs = _GroundStation(ports[3])
         warmup_s = 2.0
         cmd = [sys.executable, "-m", "tools.bench", "--sim-child", str(result_path), "--",
-               *_sim_command(ports, _free_tcp_port(), "--duration", f"{realtime_s + warmup_s:g}")]
+               *_sim_command(ports, free_port("tcp"), "--duration", f"{realtime_s + warmup_s:g}")]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         rss = []
         try:
@@ -511,13 +495,13 @@ def measure_startup(starts: int) -> dict:
     base = [str(script)] if script.exists() else [sys.executable, "-m", "tools.cli"]
     times = []
     for _ in range(max(1, starts)):
-        ports = _free_udp_ports(4)
+        ports = free_ports(4)
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as listener:
             listener.bind(("127.0.0.1", ports[1]))
             parser = mavlink.MAVLink(None)
             parser.robust_parsing = True
             t0 = time.perf_counter()
-            proc = subprocess.Popen(base + _sim_command(tuple(ports), _free_tcp_port()),
+            proc = subprocess.Popen(base + _sim_command(tuple(ports), free_port("tcp")),
                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
             try:
                 elapsed = math.nan

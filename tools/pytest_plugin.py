@@ -22,7 +22,6 @@ from __future__ import annotations
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -33,6 +32,8 @@ from pathlib import Path
 from typing import Callable, Iterator, Mapping, Sequence
 
 import pytest
+
+from tools.ports import free_port, free_ports  # noqa: F401  (part of the plugin's API)
 
 # pymavlink picks MAVLink 1 or 2 when mavutil is first imported; the vehicle speaks MAVLink 2.
 os.environ.setdefault("MAVLINK20", "1")
@@ -57,22 +58,6 @@ _STASH_CALL = pytest.StashKey["pytest.TestReport"]()
 _KEPT = pytest.StashKey[list]()
 
 
-def free_port(kind: str = "udp", host: str = LOOPBACK) -> int:
-    """A port nobody uses right now on host (kind "udp" or "tcp")."""
-    return free_ports(1, kind, host)[0]
-
-
-def free_ports(n: int, kind: str = "udp", host: str = LOOPBACK) -> list[int]:
-    """n distinct free ports (held open together while choosing, so they differ)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM if kind == "udp" else socket.SOCK_STREAM)
-             for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind((host, 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
 
 
 @dataclass(frozen=True)

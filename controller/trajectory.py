@@ -194,7 +194,31 @@ class RestToRestProfile:
 # ----------------------------------------------------------------------------------- segments
 
 
-class PositionSegment:
+class _ProfiledSegment:
+    """A segment driven by one RestToRestProfile (`profile`) from `start_s`."""
+
+    profile: RestToRestProfile
+    start_s: float
+
+    @property
+    def duration_s(self) -> float:
+        return self.profile.duration_s
+
+    @property
+    def end_s(self) -> float:
+        return self.start_s + self.profile.duration_s
+
+    def stretched(self, duration_s: float):
+        """The same path with its profile slowed to duration_s (a copy; self if unchanged)."""
+        if duration_s == self.duration_s:
+            return self
+        new = object.__new__(type(self))
+        new.__dict__.update(self.__dict__)
+        new.profile = self.profile.stretched(duration_s)
+        return new
+
+
+class PositionSegment(_ProfiledSegment):
     """Straight line from p0_W_m to p1_W_m ((3,) [m; W]), starting at start_s, rest to rest."""
 
     def __init__(self, p0_W_m: np.ndarray, p1_W_m: np.ndarray, start_s: float, v_max_mps: float,
@@ -207,23 +231,6 @@ class PositionSegment:
         self.start_s = float(start_s)
         self.profile = RestToRestProfile(distance, v_max_mps, a_max_mps2)
 
-    @property
-    def duration_s(self) -> float:
-        return self.profile.duration_s
-
-    @property
-    def end_s(self) -> float:
-        return self.start_s + self.profile.duration_s
-
-    def stretched(self, duration_s: float) -> PositionSegment:
-        """The same path with its profile slowed to duration_s."""
-        if duration_s == self.duration_s:
-            return self
-        new = object.__new__(PositionSegment)
-        new.__dict__.update(self.__dict__)
-        new.profile = self.profile.stretched(duration_s)
-        return new
-
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(p [m], v [m/s], a [m/s^2], j [m/s^3]), each (3,) in W, at time t_s."""
         s, sd, sdd, sddd = self.profile.sample(t_s - self.start_s)
@@ -231,7 +238,7 @@ class PositionSegment:
         return self.p0_W_m + s * e, sd * e, sdd * e, sddd * e
 
 
-class OrientationSegment:
+class OrientationSegment(_ProfiledSegment):
     """Geodesic R(t) = R0 @ so3_exp(u*phi(t)) from R0_WD to R1_WD, phi a rest-to-rest profile.
 
     (u, angle) = so3_log(R0^T R1): u is constant in the desired frame, so omega_D = u*phi',
@@ -254,23 +261,6 @@ class OrientationSegment:
     @property
     def angle_rad(self) -> float:
         return self.profile.distance
-
-    @property
-    def duration_s(self) -> float:
-        return self.profile.duration_s
-
-    @property
-    def end_s(self) -> float:
-        return self.start_s + self.profile.duration_s
-
-    def stretched(self, duration_s: float) -> OrientationSegment:
-        """The same geodesic with its profile slowed to duration_s."""
-        if duration_s == self.duration_s:
-            return self
-        new = object.__new__(OrientationSegment)
-        new.__dict__.update(self.__dict__)
-        new.profile = self.profile.stretched(duration_s)
-        return new
 
     def sample(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(R_WD (3, 3), omega_D, omega_dot_D, omega_ddot_D (3,) [rad/s^k; D]) at time t_s."""

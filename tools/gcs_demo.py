@@ -150,34 +150,33 @@ class Vehicle:
             for old in [k for k in mine if k < stamp - 1000]:
                 del mine[old]
 
+    def _request(self, send, is_reply, what: str, retries: int = 3):
+        """send() up to `retries` times, 1 s apart, until a message with is_reply(msg) arrives."""
+        for attempt in range(retries):
+            send(attempt)
+            deadline = time.monotonic() + 1.0
+            while time.monotonic() < deadline:
+                msg = self.mav.recv_match(blocking=True, timeout=0.05)
+                if msg is None:
+                    continue
+                self._handle(msg)
+                if is_reply(msg):
+                    return msg
+        raise RuntimeError(f"no {what}")
+
     def command(self, command: int, *params: float, retries: int = 3) -> int:
         """COMMAND_LONG -> the COMMAND_ACK result (retried like MAVSDK: 3 tries)."""
         p = list(params) + [0.0] * (7 - len(params))
-        for attempt in range(retries):
-            self.mav.mav.command_long_send(*TARGET, command, attempt, *p)
-            deadline = time.monotonic() + 1.0
-            while time.monotonic() < deadline:
-                msg = self.mav.recv_match(blocking=True, timeout=0.05)
-                if msg is None:
-                    continue
-                self._handle(msg)
-                if msg.get_type() == "COMMAND_ACK" and msg.command == command:
-                    return msg.result
-        raise RuntimeError(f"no COMMAND_ACK for command {command}")
+        return self._request(lambda attempt: self.mav.mav.command_long_send(*TARGET, command, attempt, *p),
+                             lambda msg: msg.get_type() == "COMMAND_ACK" and msg.command == command,
+                             f"COMMAND_ACK for command {command}", retries).result
 
     def set_param(self, name: str, value: float) -> float:
         """PARAM_SET (a float parameter) -> the value the vehicle reports back in PARAM_VALUE."""
-        for _ in range(3):
-            self.mav.mav.param_set_send(*TARGET, name.encode(), value, M.MAV_PARAM_TYPE_REAL32)
-            deadline = time.monotonic() + 1.0
-            while time.monotonic() < deadline:
-                msg = self.mav.recv_match(blocking=True, timeout=0.05)
-                if msg is None:
-                    continue
-                self._handle(msg)
-                if msg.get_type() == "PARAM_VALUE" and msg.param_id == name:
-                    return msg.param_value
-        raise RuntimeError(f"no PARAM_VALUE for {name}")
+        return self._request(
+            lambda attempt: self.mav.mav.param_set_send(*TARGET, name.encode(), value, M.MAV_PARAM_TYPE_REAL32),
+            lambda msg: msg.get_type() == "PARAM_VALUE" and msg.param_id == name,
+            f"PARAM_VALUE for {name}").param_value
 
     def wait(self, condition, timeout_s: float, what: str) -> None:
         """Pump until condition(); timeout_s in simulated seconds (and a wall-clock backstop)."""

@@ -68,6 +68,25 @@ _MAX_LEVEL_TILT_RAD = math.radians(10.0)    # pre-arm: attitude within this of l
 _UNIT_QUAT_TOLERANCE = 1e-3
 _ROTOR_FAILED_FRACTION = 0.5      # ESC telemetry: a rotor below this fraction of its command ...
 _ROTOR_FAILED_TIME_S = 0.05       # ... for this long has failed
+_ESC_TELEMETRY_HZ = 100           # ESCs report their speed at about this rate (DShot, UAVCAN)
+
+
+def _buffer_part(name: str, start: int, stop: int) -> slice:
+    offset = tick_fast.VEHICLE_LAYOUT[name][0]
+    return slice(offset + start, offset + stop)
+
+
+# Snapshot fields that are views into the compiled tick's buffer (firmware_sim.tick_fast).
+_BUFFER_FIELDS: tuple[tuple[str, slice], ...] = (
+    ("p_W_m", _buffer_part("plant_x", 0, 3)), ("v_W_mps", _buffer_part("plant_x", 3, 6)),
+    ("a_W_mps2", _buffer_part("plant_aux", 0, 3)), ("q_WB", _buffer_part("plant_x", 6, 10)),
+    ("omega_B_radps", _buffer_part("plant_x", 10, 13)), ("specific_force_B_mps2", _buffer_part("plant_aux", 3, 6)),
+    ("p_d_W_m", _buffer_part("ref", 0, 3)), ("v_d_W_mps", _buffer_part("ref", 3, 6)),
+    ("a_d_W_mps2", _buffer_part("ref", 6, 9)), ("omega_d_radps", _buffer_part("ref", 21, 24)),
+    ("rotor_speed_radps", _buffer_part("esc", 0, 4)), ("tilt_rad", _buffer_part("servo", 0, 4)),
+    ("output_rotor_speed_radps", _buffer_part("mix_speed", 0, 4)), ("output_tilt_rad", _buffer_part("mix_tilt", 0, 4)),
+)
+_BUFFER_R_WD = _buffer_part("ref", 12, 21)
 
 
 def _smoothstep(x: float) -> float:
@@ -125,6 +144,7 @@ class Vehicle:
         self._feedforward = NeglectedTorqueFeedforward(self.dt_s)
         self._rotor_failed = [False] * 4
         self._rotor_slow_since_us: list[int | None] = [None] * 4
+        self._esc_report_ticks = max(1, self.tick_hz // _ESC_TELEMETRY_HZ)
         self._prev_v_W_mps = np.zeros(3)
         self._prev_omega_B_radps = np.zeros(3)
         self._pos_sp: PositionSetpoint | None = None
@@ -484,13 +504,7 @@ class Vehicle:
         self._apply_outputs()
         self._remember_rates()
         self._plant.step(self._inputs, self.dt_s)
-        self.time_us += self.dt_us
-        self.tick_index += 1
-        self.counters["ticks"] += 1
-        self._snapshot = None
-        for divisor, fn in self._tasks:
-            if self.tick_index % divisor == 0:
-                fn(self.time_us)
+        self._end_tick()
 
     def _update_logic(self) -> None:
         now = self.time_us
@@ -515,7 +529,8 @@ class Vehicle:
             if now - self._phase_start_us >= self.params["MOT_SPINUP_T"] * 1e6:
                 self._hand_over_to_law()
         elif self.phase is Phase.FLYING:
-            self._detect_rotor_failures(now)
+            if self.tick_index % self._esc_report_ticks == 0:
+                self._detect_rotor_failures(now)
             self._flying_logic(now)
         elif self.phase is Phase.SPINDOWN:
             if now - self._phase_start_us >= _SPINDOWN_TIME_S * 1e6:
@@ -524,7 +539,7 @@ class Vehicle:
                 self._emit(EventKind.LANDED, Severity.INFO, "Landed")
 
     def _detect_rotor_failures(self, now: int) -> None:
-        """ESC telemetry: a rotor far below its command for a while has failed.
+        """ESC telemetry (at its own rate): a rotor far below its command for a while has failed.
 
         Three rotors keep rank(A) = 6 (the paper's Appendix), but with this geometry they
         cannot hold a level hover: without rotor 2 or 4 nothing balances the x force, without
@@ -787,6 +802,10 @@ class Vehicle:
         if iv[tick_fast.V_CLAMPS]:
             self.counters["rotor_min_clamps"] += int(iv[tick_fast.V_CLAMPS])
             iv[tick_fast.V_CLAMPS] = 0
+        self._end_tick()
+
+    def _end_tick(self) -> None:
+        """The clock moves on; then the tasks due after this tick run."""
         self.time_us += self.dt_us
         self.tick_index += 1
         self.counters["ticks"] += 1
@@ -836,24 +855,12 @@ class Vehicle:
     def _make_snapshot_fast(self) -> VehicleSnapshot:
         """_make_snapshot from the compiled tick's buffer: one copy, the fields views into it."""
         f = self._f.copy()
-        layout = tick_fast.VEHICLE_LAYOUT
-
-        def part(name: str, start: int, stop: int) -> np.ndarray:
-            offset = layout[name][0]
-            return f[offset + start:offset + stop]
-
         reason = self.prearm_check() if not self.armed else ""
         return VehicleSnapshot(
             time_us=self.time_us, armed=self.armed, mode=self.mode, landed_state=self._landed_state(),
             failsafe=self.failsafe, prearm_ok=not reason, prearm_reason=reason,
-            p_W_m=part("plant_x", 0, 3), v_W_mps=part("plant_x", 3, 6), a_W_mps2=part("plant_aux", 0, 3),
-            q_WB=part("plant_x", 6, 10), omega_B_radps=part("plant_x", 10, 13),
-            specific_force_B_mps2=part("plant_aux", 3, 6),
-            p_d_W_m=part("ref", 0, 3), v_d_W_mps=part("ref", 3, 6), a_d_W_mps2=part("ref", 6, 9),
-            q_d_WB=rot_to_quat(part("ref", 12, 21).reshape(3, 3)), omega_d_radps=part("ref", 21, 24),
-            rotor_speed_radps=part("esc", 0, 4), tilt_rad=part("servo", 0, 4),
-            outputs_us=self._mix.outputs_us.copy(), output_rotor_speed_radps=part("mix_speed", 0, 4),
-            output_tilt_rad=part("mix_tilt", 0, 4), output_saturated=self._mix.saturated.copy(),
+            q_d_WB=rot_to_quat(f[_BUFFER_R_WD].reshape(3, 3)), **{name: f[part] for name, part in _BUFFER_FIELDS},
+            outputs_us=self._mix.outputs_us.copy(), output_saturated=self._mix.saturated.copy(),
             saturation_count=self.counters["saturations"],
             late_ticks=self.counters["late_ticks"], overruns=self.counters["overruns"],
         )

@@ -78,11 +78,13 @@ STAT_KEYS = (
 
 @dataclass(frozen=True)
 class LinkConfig:
-    """One MAVLink channel: its name, default stream rates [Hz] and default remote."""
+    """One MAVLink channel: its name, default stream rates [Hz], default remote, and the phase of
+    its streams [us] (see StreamScheduler)."""
 
     name: str
     rates_hz: Mapping[int, float]
     default_remote: Address | None = None
+    phase_us: int = 0
 
 
 @dataclass
@@ -102,7 +104,7 @@ class Link:
         self.index = index
         self.name = config.name
         self.codec = Codec(system_id)
-        self.scheduler = StreamScheduler(config.rates_hz, tick_us)
+        self.scheduler = StreamScheduler(config.rates_hz, tick_us, config.phase_us)
         self.default_remote = config.default_remote
         self.peers: dict[Address, Peer] = {}
         self.param_queue: deque[tuple[Address, int]] = deque()

@@ -18,6 +18,12 @@ GCS_REMOTE_PORT = 14550
 API_LOCAL_PORT = 14580
 API_REMOTE_PORT = 14540
 LOOPBACK = "127.0.0.1"
+#: When each link's streams go out [us after a multiple of their period]. zenoh's periodic
+#: topics go out on the multiples themselves (gcs_bridge.zenoh_publisher); the links 3 and 6 ms
+#: later, so that no tick carries two of the three bursts (one that did cost 0.6-1 ms, most of
+#: a 1 kHz slot).
+GCS_LINK_PHASE_US = 3000
+API_LINK_PHASE_US = 6000
 
 
 @dataclass(frozen=True)
@@ -45,7 +51,7 @@ def sitl_bridge(vehicle, ports: SitlPorts, host: str = LOOPBACK, remote_host: st
 
     Not yet attached: call .attach(vehicle) to poll it from the loop.
     """
-    links = [LinkConfig("gcs", GCS_LINK_RATES_HZ, (remote_host, ports.gcs_remote)),
-             LinkConfig("api", ONBOARD_LINK_RATES_HZ, (remote_host, ports.api_remote))]
+    links = [LinkConfig("gcs", GCS_LINK_RATES_HZ, (remote_host, ports.gcs_remote), GCS_LINK_PHASE_US),
+             LinkConfig("api", ONBOARD_LINK_RATES_HZ, (remote_host, ports.api_remote), API_LINK_PHASE_US)]
     core = BridgeCore(vehicle, links, link_clock_us=link_clock_us)
     return UdpBridge(core, [(host, ports.gcs_local), (host, ports.api_local)])

@@ -1,9 +1,10 @@
 """Telemetry: which messages each link streams, when, and what they say.
 
 StreamScheduler keeps one integer-microsecond interval and due time per message on the
-simulated clock (due on multiples of the interval), and the earliest due time of all, so the
-1 kHz loop pays one comparison per tick when nothing is due. TelemetryBuilder turns a VehicleSnapshot into MAVLink
-messages in NED/FRD (conversions through gcs_bridge.frames only).
+simulated clock (due on multiples of the interval, shifted by the link's phase), and the
+earliest due time of all, so the 1 kHz loop pays one comparison per tick when nothing is due.
+TelemetryBuilder turns a VehicleSnapshot into MAVLink messages in NED/FRD (conversions through
+gcs_bridge.frames only).
 """
 
 from __future__ import annotations
@@ -82,9 +83,12 @@ def interval_us(rate_hz: float) -> int:
 class StreamScheduler:
     """Due times of one link's streams on the simulated clock [us]."""
 
-    def __init__(self, default_rates_hz: Mapping[int, float], min_interval_us: int) -> None:
+    def __init__(self, default_rates_hz: Mapping[int, float], min_interval_us: int, phase_us: int = 0) -> None:
+        """phase_us: streams are due at phase_us + k * interval (modulo the interval), so that
+        two links' busy ticks need not coincide."""
         self._defaults = {msg_id: interval_us(hz) for msg_id, hz in default_rates_hz.items()}
         self._min_interval_us = int(min_interval_us)
+        self._phase_us = int(phase_us)
         self._interval: dict[int, int] = {}
         self._due: dict[int, int] = {}
         self.next_due_us = 0
@@ -119,17 +123,22 @@ class StreamScheduler:
                 interval = self._interval[msg_id]
                 nxt = at + interval
                 # After a stall, resume the rhythm (on the grid) instead of sending a burst.
-                self._due[msg_id] = nxt if nxt > now_us else (now_us // interval + 1) * interval
+                self._due[msg_id] = nxt if nxt > now_us else self._on_grid(now_us + 1, interval)
         self._update_next()
         due.sort()
         return due
 
     def _set(self, msg_id: int, interval: int, now_us: int) -> None:
         self._interval[msg_id] = interval
-        # Due on multiples of the interval: streams of one rate go out on the same ticks
+        # Due on a grid of the interval: streams of one rate go out on the same ticks
         # (state and target pair by timestamp), whenever they were requested.
-        self._due[msg_id] = -(-now_us // interval) * interval
+        self._due[msg_id] = self._on_grid(now_us, interval)
         self._update_next()
+
+    def _on_grid(self, t_us: int, interval: int) -> int:
+        """The first time >= t_us on this link's grid of `interval` [us]."""
+        phase = self._phase_us % interval
+        return -(-(t_us - phase) // interval) * interval + phase
 
     def _update_next(self) -> None:
         self.next_due_us = min(self._due.values(), default=math.inf)  # type: ignore[arg-type]

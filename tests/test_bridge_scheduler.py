@@ -9,6 +9,8 @@ from firmware_sim.api import FlightMode
 from firmware_sim.params import PARAM_SPECS, ParameterTable
 from gcs_bridge import ftp, modes
 from gcs_bridge.param_protocol import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, decode_value, encode_value
+from gcs_bridge.sitl import API_LINK_PHASE_US, GCS_LINK_PHASE_US
+from gcs_bridge.zenoh_publisher import RATE_GROUPS
 from gcs_bridge.telemetry import (ATTITUDE, GCS_LINK_RATES_HZ, HEARTBEAT, HIGHRES_IMU, LOCAL_POSITION_NED,
                                   ONBOARD_LINK_RATES_HZ, StreamScheduler)
 
@@ -63,6 +65,35 @@ def test_streams_of_one_rate_share_ticks_whenever_requested():
         for msg_id in s.pop_due(t):
             sent[msg_id].append(t)
     assert sent[LOCAL_POSITION_NED] == sent[ATTITUDE] == list(range(20_000, 200_000, 20_000))
+
+
+def test_a_phase_shifts_the_grid_and_survives_stalls_and_new_requests():
+    s = StreamScheduler({ATTITUDE: 100.0, HEARTBEAT: 1.0}, TICK_US, phase_us=5_000)
+    sent = {ATTITUDE: [], HEARTBEAT: []}
+    for t in range(0, 1_100_000, TICK_US):
+        if t >= s.next_due_us:
+            for msg_id in s.pop_due(t):
+                sent[msg_id].append(t)
+    assert sent[ATTITUDE] == list(range(5_000, 1_100_000, 10_000))
+    assert sent[HEARTBEAT] == [5_000, 1_005_000]
+    assert s.pop_due(1_500_000) == [ATTITUDE]                  # late: back on the shifted grid
+    assert s.next_due_us == 1_505_000
+    s.set_interval(LOCAL_POSITION_NED, 20_000, 1_501_000)
+    assert s.pop_due(1_505_000) == [ATTITUDE, LOCAL_POSITION_NED]
+
+
+def test_the_sitl_links_stream_on_other_ticks_than_each_other_and_zenoh():
+    gcs = StreamScheduler(GCS_LINK_RATES_HZ, TICK_US, phase_us=GCS_LINK_PHASE_US)
+    api = StreamScheduler(ONBOARD_LINK_RATES_HZ, TICK_US, phase_us=API_LINK_PHASE_US)
+    zenoh_period_us = 1_000_000 // max(int(ParameterTable()[name]) for name in RATE_GROUPS)
+    busy = []
+    for t in range(0, 2_000_000, TICK_US):
+        gcs_due, api_due = gcs.pop_due(t), api.pop_due(t)
+        zenoh_topics = 6 if t % zenoh_period_us == 0 else 0
+        bursts = [n for n in (len(gcs_due), len(api_due), zenoh_topics) if n > 1]
+        assert len(bursts) <= 1, (t, gcs_due, api_due, zenoh_topics)    # a lone 30 Hz message may join one
+        busy.append(bool(gcs_due or api_due))
+    assert sum(busy) > 2 * 150          # both links did stream
 
 
 def test_a_stall_resumes_without_a_burst():

@@ -6,8 +6,11 @@ sleep are injected so the policy itself can be tested.
 
 from __future__ import annotations
 
+import ctypes
+import sys
 import time
-from typing import Callable
+from contextlib import contextmanager
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -28,6 +31,28 @@ def run_until(vehicle: Vehicle, condition: Callable[[], bool], timeout_s: float)
     return condition()
 
 
+_PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
+
+
+@contextmanager
+def fine_timer_slack() -> Iterator[None]:
+    """This thread's timer slack at 1 ns while inside (Linux; elsewhere nothing changes).
+
+    Linux lets a sleep overshoot by the thread's timer slack, 50 us by default: 5 % of a
+    1 kHz slot on every tick, and every sleep(0) of the final busy-wait costs as much.
+    """
+    if not sys.platform.startswith("linux"):
+        yield
+        return
+    prctl = ctypes.CDLL(None).prctl
+    previous_ns = prctl(_PR_GET_TIMERSLACK, 0, 0, 0, 0)
+    prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
+    try:
+        yield
+    finally:
+        prctl(_PR_SET_TIMERSLACK, previous_ns, 0, 0, 0)
+
+
 class RealtimePacer:
     """Runs ticks at wall-clock time x speed.
 
@@ -35,6 +60,10 @@ class RealtimePacer:
     that starts after the next tick's slot has already begun is an overrun. Both are counted
     in vehicle.counters. The pacer never skips ticks to catch up: simulated time stays exact,
     and lateness shows up in the counters instead.
+
+    sleep_s waits between ticks and may return early (the UDP bridge's wait does, once it has
+    answered what arrived); the pacer then waits again. The last 0.2 ms before a slot it
+    busy-waits, calling sleep_s(0.0).
     """
 
     def __init__(self, vehicle: Vehicle, speed: float = 1.0, clock_ns: Callable[[], int] = time.monotonic_ns,
@@ -57,6 +86,10 @@ class RealtimePacer:
 
     def run(self, stop: Callable[[], bool], max_ticks: int | None = None) -> None:
         """Tick until stop() returns True (checked between ticks) or max_ticks ticks ran."""
+        with fine_timer_slack():
+            self._run(stop, max_ticks)
+
+    def _run(self, stop: Callable[[], bool], max_ticks: int | None) -> None:
         v = self.vehicle
         period_ns = v.dt_us * 1000.0 / self.speed
         start_ns = self._clock_ns()
@@ -65,8 +98,9 @@ class RealtimePacer:
         while not stop() and (max_ticks is None or n < max_ticks):
             slot_ns = start_ns + n * period_ns
             now = self._clock_ns()
-            if slot_ns - now > spin_ns:
+            while slot_ns - now > spin_ns:       # the sleep may return early (see sleep_s)
                 self._sleep_s((slot_ns - now - spin_ns) * 1e-9)
+                now = self._clock_ns()
             while self._clock_ns() < slot_ns:
                 self._sleep_s(0.0)        # yields the processor, and lets an injected clock move
             late_us = (self._clock_ns() - slot_ns) * 1e-3

@@ -5,6 +5,10 @@ tick boundary (and a lockstep run stays deterministic for a given arrival order)
 per poll is bounded: after `max_datagrams_per_poll` datagrams on a link, up to
 `max_drain_per_poll` more are read and dropped (counted as flood_dropped); the rest wait
 in the kernel. The loop never blocks on the network.
+
+In real time the pacer waits for the next tick with `wait`, which answers the first
+datagrams that arrive meanwhile at once (a COMMAND_ACK need not wait for the next tick, as
+PX4's receiver thread does not) and then sleeps; the per-tick bound holds, doubled.
 """
 
 from __future__ import annotations
@@ -12,6 +16,7 @@ from __future__ import annotations
 import logging
 import select
 import socket
+import time
 from typing import Sequence
 
 from gcs_bridge.core import BridgeCore
@@ -35,6 +40,7 @@ class UdpBridge:
         self._sockets: list[socket.socket] = []
         self._poller = select.poll()      # one cheap syscall per tick tells which sockets have data
         self._index_of_fd: dict[int, int] = {}
+        self._answered_early = False
         try:
             for host, port in binds:
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -64,6 +70,7 @@ class UdpBridge:
 
     def poll(self, time_us: int) -> None:
         """Receive what has arrived, let the core run its tick, send what it produced."""
+        self._answered_early = False
         for fd, _events in self._poller.poll(0):
             index = self._index_of_fd[fd]
             self._receive(index, self._sockets[index])
@@ -72,6 +79,20 @@ class UdpBridge:
         except Exception:       # a bug must not stop the vehicle: log it, count it, fly on
             log.exception("bridge tick failed")
             self.core.count("internal_errors")
+        self.flush()
+
+    def wait(self, timeout_s: float) -> None:
+        """Sleep up to timeout_s between ticks; if datagrams arrive (the first time since the
+        last poll), receive and answer them at once and return early."""
+        if self._answered_early or not self._sockets:
+            time.sleep(max(timeout_s, 0.0))
+            return
+        readable, _, _ = select.select(self._sockets, [], [], max(timeout_s, 0.0))   # us resolution
+        if not readable:
+            return
+        self._answered_early = True
+        for sock in readable:
+            self._receive(self._index_of_fd[sock.fileno()], sock)
         self.flush()
 
     def flush(self) -> None:

@@ -93,6 +93,37 @@ def test_a_flood_is_bounded_per_tick_and_counted(rig):
     assert texts.count("gcs link flooded: dropping datagrams") == 1     # said once, not per drop
 
 
+def test_waiting_for_the_next_tick_answers_a_command_at_once_then_sleeps(rig):
+    vehicle, bridge, listener = rig
+    codec = Codec(255, 190)
+    vehicle.step(1)
+    receive_all(listener, codec)
+    listener.sendto(codec.encode(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)),
+                    bridge.local_addresses[0])
+    bridge.wait(5.0)                                  # returns on arrival, not after 5 s
+    acks = [m for m in receive_all(listener, codec) if m.get_type() == "COMMAND_ACK"]
+    assert [(a.command, a.result) for a in acks] == [(400, 0)] and vehicle.armed
+    assert vehicle.tick_index == 1                    # answered between ticks
+    listener.sendto(codec.encode(M.MAVLink_command_long_message(1, 1, 400, 0, 0, 0, 0, 0, 0, 0, 0)),
+                    bridge.local_addresses[0])
+    bridge.wait(0.05)                                 # once per tick: this one waits for the tick
+    assert vehicle.armed and not receive_all(listener, codec)
+    vehicle.step(1)
+    assert not vehicle.armed
+    assert [m.command for m in receive_all(listener, codec) if m.get_type() == "COMMAND_ACK"] == [400]
+
+
+def test_a_flood_while_waiting_is_bounded_too(rig):
+    vehicle, bridge, listener = rig
+    junk = b"\xfd\x09junk" * 3
+    for _ in range(1000):
+        listener.sendto(junk, bridge.local_addresses[0])
+    bridge.wait(1.0)
+    bridge.wait(1e-3)
+    stats = bridge.core.stats
+    assert stats["rx_datagrams"] == 16 and stats["flood_dropped"] == 256
+
+
 def test_ports_in_use_are_reported(rig):
     vehicle, bridge, _ = rig
     with pytest.raises(OSError):

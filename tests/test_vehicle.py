@@ -1,6 +1,8 @@
 """The emulated board through its Python API, in lockstep: modes, refusals, flights."""
 
+import ctypes
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -193,6 +195,7 @@ def test_tasks_run_at_integer_divisors_after_the_tick():
     assert seen == [4000, 8000]
 
 
+
 @pytest.mark.parametrize("rate", [250, 500, 2000])
 def test_other_tick_rates(rate):
     v = Vehicle(ParameterTable({"SYS_LOOP_HZ": rate}))
@@ -228,3 +231,16 @@ def test_realtime_pacer_counts_late_ticks_with_an_injected_clock():
     pacer.run(stop, max_ticks=20)
     assert v.tick_index == 20
     assert v.counters["late_ticks"] >= 1 and v.counters["overruns"] >= 1
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timer slack is a Linux thread attribute")
+def test_the_real_time_pacer_narrows_the_timer_slack_while_it_runs():
+    prctl = ctypes.CDLL(None).prctl
+    get_timer_slack_ns = 30          # PR_GET_TIMERSLACK
+    before = prctl(get_timer_slack_ns, 0, 0, 0, 0)
+    v = Vehicle()
+    seen = []
+    v.add_task(v.tick_hz, lambda _t: seen.append(prctl(get_timer_slack_ns, 0, 0, 0, 0)))
+    RealtimePacer(v).run(lambda: False, max_ticks=3)
+    assert seen == [1, 1, 1]
+    assert prctl(get_timer_slack_ns, 0, 0, 0, 0) == before

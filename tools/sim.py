@@ -8,6 +8,7 @@ API/offboard link listens on 14580 + i and sends to 14540 + i. Loopback only unl
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import signal
 import sys
@@ -203,12 +204,16 @@ def run(args: argparse.Namespace) -> int:
             print("\r" + line if interactive else line, end="" if interactive else "\n", flush=True)
 
     vehicle.add_task(STATUS_TASK_HZ, show_status)
+    # What start-up made (numba, pymavlink, zenoh: ~120,000 objects) leaves the cyclic
+    # collector's view: a full collection of it takes ~35 ms, 35 ticks of the loop. (No
+    # collection first: that would cost the same 35 ms before the first HEARTBEAT.)
+    gc.freeze()
     try:
         if args.lockstep:
             while not stop():
                 vehicle.step(LOCKSTEP_BATCH_TICKS)
         else:
-            RealtimePacer(vehicle, speed=args.speed).run(stop)
+            RealtimePacer(vehicle, speed=args.speed, sleep_s=bridge.wait).run(stop)
     finally:
         bridge.close()
         if publisher is not None:

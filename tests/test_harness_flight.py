@@ -4,12 +4,15 @@ Also: failed tests keep their recording and print its path; passed tests do not.
 
 import json
 import math
+import socket
+import threading
 
 import pytest
 
+import gcs_bridge  # noqa: F401  (MAVLink 2 before pymavlink is imported)
 from firmware_sim import telemetry_schema as ts
 from tools.plot import FIGURES, plot_recording
-from tools.pytest_plugin import Fault
+from tools.pytest_plugin import Fault, GroundLink
 from tools.record import read_recording, read_report
 
 pytest_plugins = ("pytester",)
@@ -62,6 +65,31 @@ def test_parameters_and_faults_reach_the_vehicle(tiltquad_vehicle, tiltquad_link
     assert any("servo" in text for text in link.statustexts)          # the fault's event, as STATUSTEXT
     assert link.arm() != MAV_RESULT_ACCEPTED                          # pre-arm: actuator fault
     assert link.set_parameter("COM_DISARM_PRFLT", 5.0) == 5.0
+
+
+def test_a_lost_command_ack_is_recovered_by_sending_again_with_the_confirmation_counting_up():
+    from pymavlink.dialects.v20 import common as mavlink
+    vehicle = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    vehicle.bind(("127.0.0.1", 0))
+    vehicle.settimeout(10.0)
+    confirmations = []
+
+    def answer_only_the_second_try() -> None:
+        mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        while len(confirmations) < 2:
+            data, address = vehicle.recvfrom(2048)
+            for msg in mav.parse_buffer(data) or []:
+                if msg.get_type() == "COMMAND_LONG":
+                    confirmations.append(msg.confirmation)
+                    if msg.confirmation == 1:
+                        vehicle.sendto(mavlink.MAVLink_command_ack_message(msg.command, 0).pack(mav), address)
+
+    thread = threading.Thread(target=answer_only_the_second_try, daemon=True)
+    thread.start()
+    with vehicle, GroundLink(f"udpout:127.0.0.1:{vehicle.getsockname()[1]}", heartbeat_hz=0) as link:
+        assert link.command(400, 1, timeout_s=6.0) == MAV_RESULT_ACCEPTED
+        thread.join(10.0)
+    assert confirmations == [0, 1]
 
 
 def test_a_failed_test_keeps_its_recording_and_prints_the_path(pytester):

@@ -193,20 +193,27 @@ class GroundLink:
         with self._send_lock:
             fn(self.mav)
 
-    def command(self, command: int, *params: float, timeout_s: float = 3.0) -> int:
-        """COMMAND_LONG; returns the MAV_RESULT of its COMMAND_ACK."""
+    def command(self, command: int, *params: float, timeout_s: float = 3.0, attempts: int = 3) -> int:
+        """COMMAND_LONG; returns the MAV_RESULT of its COMMAND_ACK.
+
+        As ground stations do (MAVLink's command protocol), the command goes out again with
+        the confirmation field counting up when no ACK came within timeout_s / attempts: in
+        lockstep the telemetry arrives many times faster than in real time, and a burst can
+        overflow this socket's receive buffer and take an ACK with it.
+        """
         p = [float(x) for x in params] + [0.0] * (7 - len(params))
-        with self._changed:
-            self._acks.clear()
-        self.send(lambda m: m.command_long_send(self.system_id, 1, command, 0, *p))
         found = []
 
         def acked() -> bool:
             found[:] = [a for a in self._acks if a.command == command]
             return bool(found)
-        if not self.wait_for(acked, timeout_s):
-            raise TimeoutError(f"no COMMAND_ACK for command {command} within {timeout_s:g} s")
-        return found[-1].result
+        for confirmation in range(attempts):
+            with self._changed:
+                self._acks.clear()
+            self.send(lambda m: m.command_long_send(self.system_id, 1, command, confirmation, *p))
+            if self.wait_for(acked, timeout_s / attempts):
+                return found[-1].result
+        raise TimeoutError(f"no COMMAND_ACK for command {command} within {timeout_s:g} s ({attempts} attempts)")
 
     def arm(self, force: bool = False) -> int:
         return self.command(400, 1, FORCE_ARM_MAGIC if force else 0)

@@ -21,6 +21,10 @@ Everything is measured in one run on this machine (JSON keys):
                         and telemetry goes out on both links: lateness of each tick's start
                         behind its slot (p50, p99, max [us]) and overruns (ticks started after
                         the next slot had begun), over every tick of the run;
+  machine_*             the control for realtime_*: the same pacer for as long, ticking a bare
+                        Vehicle (no links, no zenoh, no ground station) in this process. On a
+                        shared or virtual machine the host's own stalls show up here, and they
+                        bound what realtime_lateness_max_us and realtime_overruns can reach;
   command_ack_p50_ms, command_ack_p99_ms   COMMAND_LONG (GET_MESSAGE_INTERVAL) to COMMAND_ACK
                         round trip over loopback, four a second during that run;
   startup_to_heartbeat_s  from starting `tiltquad sim` to its first HEARTBEAT (median of
@@ -463,6 +467,21 @@ def measure_realtime(realtime_s: float) -> dict:
     }
 
 
+def measure_machine(realtime_s: float) -> dict:
+    """The control run: real-time pacing of a vehicle with nothing attached."""
+    from firmware_sim.pacing import RealtimePacer
+    from firmware_sim.params import ParameterTable
+    from firmware_sim.vehicle import Vehicle
+
+    vehicle = Vehicle(ParameterTable())
+    ticks = int(round(realtime_s * vehicle.tick_hz))
+    pacer = RealtimePacer(vehicle, keep_lateness=ticks)
+    pacer.run(lambda: False, max_ticks=ticks)
+    lateness = pacer.lateness_us
+    return {"machine_lateness_p99_us": float(np.percentile(lateness, 99)),
+            "machine_lateness_max_us": float(lateness.max()), "machine_overruns": int(vehicle.counters["overruns"])}
+
+
 def _sim_child(result_path: str, sim_argv: list[str]) -> int:
     """`tiltquad sim` with its pacer keeping every tick's lateness, written to result_path at the end."""
     from firmware_sim import pacing
@@ -564,6 +583,7 @@ def run_all(args: argparse.Namespace) -> dict:
     tick_us.update(links.pop("tick_us"))
     results.update(lockstep_rtf=headless["lockstep_rtf"], lockstep_rtf_links=links["lockstep_rtf_links"],
                    reference_rtf=headless["reference_rtf"], speedup_vs_reference=headless["speedup_vs_reference"])
+    results.update(measure_machine(args.realtime_s))
     results.update(measure_realtime(args.realtime_s))
     results.update(measure_startup(args.startups))
     results["tick_us"] = tick_us

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -77,6 +78,9 @@ class Fault:
         return f"{self.kind}:{self.index}{value}@{self.at_s!r}"
 
 
+RECEIVE_BUFFER_BYTES = 1 << 20
+
+
 class GroundLink:
     """A pymavlink connection to one vehicle, read by a background thread.
 
@@ -92,6 +96,10 @@ class GroundLink:
         self.master = mavutil.mavlink_connection(url, source_system=source_system,
                                                  source_component=source_component, dialect="common")
         self.mav = self.master.mav
+        port = getattr(self.master, "port", None)
+        if isinstance(port, socket.socket) and port.type == socket.SOCK_DGRAM:
+            # Lockstep telemetry arrives many times faster than real time: room for its bursts.
+            port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
         self.system_id = system_id
         self.latest: dict[str, object] = {}
         self.statustexts: deque[str] = deque(maxlen=200)

@@ -110,6 +110,12 @@ def pack_reference(ref: ReferenceSample, out: np.ndarray) -> None:
     out[R_OMEGA_DDOT] = ref.omega_ddot_D_radps3
 
 
+def reference_view(ref: np.ndarray) -> ReferenceSample:
+    """A ReferenceSample whose arrays are views into a flat (N_REF,) array (pack_reference's inverse)."""
+    return ReferenceSample(ref[R_P], ref[R_V], ref[R_A], ref[R_J], ref[R_R].reshape(3, 3), ref[R_OMEGA],
+                           ref[R_OMEGA_DOT], ref[R_OMEGA_DDOT])
+
+
 @njit(**_JIT)
 def _h_and_slope(speed, p):
     """h(x) of eq (18) and dh/dx at rotor speed x [rad/s], as controller.nullspace."""

@@ -71,22 +71,25 @@ _ROTOR_FAILED_TIME_S = 0.05       # ... for this long has failed
 _ESC_TELEMETRY_HZ = 100           # ESCs report their speed at about this rate (DShot, UAVCAN)
 
 
-def _buffer_part(name: str, start: int, stop: int) -> slice:
-    offset = tick_fast.VEHICLE_LAYOUT[name][0]
+def _buffer_part(name: str, part: slice = slice(0, None)) -> slice:
+    """Where `part` of the compiled tick's buffer entry `name` lies in the whole buffer."""
+    offset, size = tick_fast.VEHICLE_LAYOUT[name]
+    start, stop, _ = part.indices(size)
     return slice(offset + start, offset + stop)
 
 
 # Snapshot fields that are views into the compiled tick's buffer (firmware_sim.tick_fast).
 _BUFFER_FIELDS: tuple[tuple[str, slice], ...] = (
-    ("p_W_m", _buffer_part("plant_x", 0, 3)), ("v_W_mps", _buffer_part("plant_x", 3, 6)),
-    ("a_W_mps2", _buffer_part("plant_aux", 0, 3)), ("q_WB", _buffer_part("plant_x", 6, 10)),
-    ("omega_B_radps", _buffer_part("plant_x", 10, 13)), ("specific_force_B_mps2", _buffer_part("plant_aux", 3, 6)),
-    ("p_d_W_m", _buffer_part("ref", 0, 3)), ("v_d_W_mps", _buffer_part("ref", 3, 6)),
-    ("a_d_W_mps2", _buffer_part("ref", 6, 9)), ("omega_d_radps", _buffer_part("ref", 21, 24)),
-    ("rotor_speed_radps", _buffer_part("esc", 0, 4)), ("tilt_rad", _buffer_part("servo", 0, 4)),
-    ("output_rotor_speed_radps", _buffer_part("mix_speed", 0, 4)), ("output_tilt_rad", _buffer_part("mix_tilt", 0, 4)),
+    ("p_W_m", _buffer_part("plant_x", slice(0, 3))), ("v_W_mps", _buffer_part("plant_x", slice(3, 6))),
+    ("a_W_mps2", _buffer_part("plant_aux", slice(0, 3))), ("q_WB", _buffer_part("plant_x", slice(6, 10))),
+    ("omega_B_radps", _buffer_part("plant_x", slice(10, 13))),
+    ("specific_force_B_mps2", _buffer_part("plant_aux", slice(3, 6))),
+    ("p_d_W_m", _buffer_part("ref", law_fast.R_P)), ("v_d_W_mps", _buffer_part("ref", law_fast.R_V)),
+    ("a_d_W_mps2", _buffer_part("ref", law_fast.R_A)), ("omega_d_radps", _buffer_part("ref", law_fast.R_OMEGA)),
+    ("rotor_speed_radps", _buffer_part("esc", slice(0, 4))), ("tilt_rad", _buffer_part("servo", slice(0, 4))),
+    ("output_rotor_speed_radps", _buffer_part("mix_speed")), ("output_tilt_rad", _buffer_part("mix_tilt")),
 )
-_BUFFER_R_WD = _buffer_part("ref", 12, 21)
+_BUFFER_R_WD = _buffer_part("ref", law_fast.R_R)
 
 
 def _smoothstep(x: float) -> float:
@@ -731,8 +734,7 @@ class Vehicle:
         self._sync_law_state()
         ref = self._fv["ref"]
         law_fast.pack_reference(self._ref_sample, ref)
-        self._ref_sample = ReferenceSample(ref[0:3], ref[3:6], ref[6:9], ref[9:12], ref[12:21].reshape(3, 3),
-                                           ref[21:24], ref[24:27], ref[27:30])
+        self._ref_sample = law_fast.reference_view(ref)
         out = self._fv["out"]
         self._fast_out = spec_law.ControlOutput(out[law_fast.O_W_DOT], out[law_fast.O_TILT_RATE],
                                                 out[law_fast.O_JERK], out[law_fast.O_OMEGA_DDOT],
@@ -882,9 +884,7 @@ class Vehicle:
             h, sigma_min = out.H, out.sigma_min_A
         if self._fast:
             # The buffer's views change with every tick: hand out copies; H and sigma live there too.
-            r = self._fv["ref"].copy()
-            reference = ReferenceSample(r[0:3], r[3:6], r[6:9], r[9:12], r[12:21].reshape(3, 3), r[21:24], r[24:27],
-                                        r[27:30])
+            reference = law_fast.reference_view(self._fv["ref"].copy())
             if out is not None:
                 h, sigma_min = float(self._fv["out"][law_fast.O_H]), float(self._fv["out"][law_fast.O_SIGMA_MIN])
         return {

@@ -85,11 +85,13 @@ def test_a_phase_shifts_the_grid_and_survives_stalls_and_new_requests():
 def test_the_sitl_links_stream_on_other_ticks_than_each_other_and_zenoh():
     gcs = StreamScheduler(GCS_LINK_RATES_HZ, TICK_US, phase_us=GCS_LINK_PHASE_US)
     api = StreamScheduler(ONBOARD_LINK_RATES_HZ, TICK_US, phase_us=API_LINK_PHASE_US)
-    zenoh_period_us = 1_000_000 // max(int(ParameterTable()[name]) for name in RATE_GROUPS)
+    zenoh_rates = {name: int(ParameterTable()[name]) for name in RATE_GROUPS}
+    zenoh_period_us = 1_000_000 // max(zenoh_rates.values())
+    zenoh_burst = sum(len(RATE_GROUPS[name]) for name, rate in zenoh_rates.items() if rate == max(zenoh_rates.values()))
     busy = []
     for t in range(0, 2_000_000, TICK_US):
         gcs_due, api_due = gcs.pop_due(t), api.pop_due(t)
-        zenoh_topics = 6 if t % zenoh_period_us == 0 else 0
+        zenoh_topics = zenoh_burst if t % zenoh_period_us == 0 else 0
         bursts = [n for n in (len(gcs_due), len(api_due), zenoh_topics) if n > 1]
         assert len(bursts) <= 1, (t, gcs_due, api_due, zenoh_topics)    # a lone 30 Hz message may join one
         busy.append(bool(gcs_due or api_due))

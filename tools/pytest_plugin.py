@@ -78,9 +78,6 @@ class Fault:
         return f"{self.kind}:{self.index}{value}@{self.at_s!r}"
 
 
-RECEIVE_BUFFER_BYTES = 1 << 20
-
-
 class GroundLink:
     """A pymavlink connection to one vehicle, read by a background thread.
 
@@ -91,6 +88,9 @@ class GroundLink:
 
     def __init__(self, url: str, system_id: int = 1, *, source_system: int = 255, source_component: int = 190,
                  heartbeat_hz: float = 1.0) -> None:
+        # Imported here, not at the top: the plugin loads in every pytest run. gcs_bridge first
+        # (it selects MAVLink 2 before pymavlink is imported).
+        from gcs_bridge.udp import RECEIVE_BUFFER_BYTES
         from pymavlink import mavutil
         self._mavutil = mavutil
         self.master = mavutil.mavlink_connection(url, source_system=source_system,

@@ -7,6 +7,8 @@ sleep are injected so the policy itself can be tested.
 from __future__ import annotations
 
 import ctypes
+import logging
+import os
 import sys
 import time
 from contextlib import contextmanager
@@ -15,6 +17,11 @@ from typing import Callable, Iterator
 import numpy as np
 
 from firmware_sim.vehicle import Vehicle
+
+log = logging.getLogger(__name__)
+
+#: SCHED_FIFO priorities Linux accepts (sched_get_priority_min/max).
+RT_PRIORITY_RANGE = (1, 99)
 
 
 def run_lockstep(vehicle: Vehicle, duration_s: float) -> None:
@@ -53,6 +60,45 @@ def fine_timer_slack() -> Iterator[None]:
         prctl(_PR_SET_TIMERSLACK, previous_ns, 0, 0, 0)
 
 
+def check_rt_priority(priority: int) -> int:
+    """The priority if it is 0 (off) or a SCHED_FIFO priority; ValueError otherwise."""
+    low, high = RT_PRIORITY_RANGE
+    if priority != 0 and not low <= priority <= high:
+        raise ValueError(f"real-time priority {priority}: must be 0 (off) or {low}..{high}")
+    return priority
+
+
+@contextmanager
+def realtime_priority(priority: int) -> Iterator[bool]:
+    """This thread under SCHED_FIFO at `priority` while inside; yields whether it took.
+
+    ArduPilot's Linux HAL runs its main loop so (SCHED_FIFO, priority 12), and PX4 on Linux
+    its work queues: no process of normal priority, a test suite or a compiler beside the
+    emulator say, can then delay a tick. Threads started before (zenoh's) keep their policy.
+    0 leaves the scheduling alone; without the right to it (root or CAP_SYS_NICE) or off
+    Linux, the loop runs at normal priority and a warning says so.
+    """
+    if check_rt_priority(priority) == 0:
+        yield False
+        return
+    if not hasattr(os, "sched_setscheduler"):
+        log.warning("real-time priority %d: no SCHED_FIFO on this platform; normal priority", priority)
+        yield False
+        return
+    previous = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except OSError as exc:
+        log.warning("real-time priority %d refused (%s); the loop runs at normal priority", priority,
+                    exc.strerror)
+        yield False
+        return
+    try:
+        yield True
+    finally:
+        os.sched_setscheduler(0, *previous)
+
+
 class RealtimePacer:
     """Runs ticks at wall-clock time x speed.
 
@@ -64,13 +110,18 @@ class RealtimePacer:
     sleep_s waits between ticks and may return early (the UDP bridge's wait does, once it has
     answered what arrived); the pacer then waits again. The last 0.2 ms before a slot it
     busy-waits, calling sleep_s(0.0).
+
+    rt_priority > 0 runs the loop under SCHED_FIFO (see realtime_priority); whether the
+    system granted it is in `rt_priority_granted` once run() has started.
     """
 
     def __init__(self, vehicle: Vehicle, speed: float = 1.0, clock_ns: Callable[[], int] = time.monotonic_ns,
                  sleep_s: Callable[[float], None] = time.sleep, late_threshold_us: float = 500.0,
-                 keep_lateness: int = 0) -> None:
+                 keep_lateness: int = 0, rt_priority: int = 0) -> None:
         if not speed > 0.0:
             raise ValueError("speed must be > 0")
+        self.rt_priority = check_rt_priority(rt_priority)
+        self.rt_priority_granted = False
         self.vehicle = vehicle
         self.speed = speed
         self._clock_ns = clock_ns
@@ -86,7 +137,8 @@ class RealtimePacer:
 
     def run(self, stop: Callable[[], bool], max_ticks: int | None = None) -> None:
         """Tick until stop() returns True (checked between ticks) or max_ticks ticks ran."""
-        with fine_timer_slack():
+        with realtime_priority(self.rt_priority) as granted, fine_timer_slack():
+            self.rt_priority_granted = granted
             self._run(stop, max_ticks)
 
     def _run(self, stop: Callable[[], bool], max_ticks: int | None) -> None:

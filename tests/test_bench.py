@@ -8,7 +8,8 @@ from tools import bench, cli
 
 KEYS = {"lockstep_rtf", "lockstep_rtf_links", "reference_rtf", "speedup_vs_reference", "tick_us",
         "realtime_lateness_p50_us", "realtime_lateness_p99_us", "realtime_lateness_max_us", "realtime_overruns",
-        "machine_lateness_p99_us", "machine_lateness_max_us", "machine_overruns",
+        "machine_lateness_p99_us", "machine_lateness_max_us", "machine_overruns", "realtime_rt_priority",
+        "machine_rt_priority",
         "command_ack_p50_ms", "command_ack_p99_ms", "startup_to_heartbeat_s", "rss_mb"}
 STAGES = {"tick", "reference", "controller", "mixer", "actuators", "plant", "vehicle_tick", "bridge", "publishing"}
 

@@ -1,7 +1,9 @@
 """The emulated board through its Python API, in lockstep: modes, refusals, flights."""
 
 import ctypes
+import logging
 import math
+import os
 import sys
 
 import numpy as np
@@ -9,7 +11,7 @@ import pytest
 
 from controller.rotations import quat_to_rot, rot_to_quat, rot_x
 from firmware_sim.api import AttitudeSetpoint, EventKind, FlightMode, LandedState, Outcome, PositionSetpoint
-from firmware_sim.pacing import RealtimePacer, run_lockstep, run_until
+from firmware_sim.pacing import RealtimePacer, realtime_priority, run_lockstep, run_until
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.vehicle import Phase, Vehicle
 
@@ -244,3 +246,29 @@ def test_the_real_time_pacer_narrows_the_timer_slack_while_it_runs():
     RealtimePacer(v).run(lambda: False, max_ticks=3)
     assert seen == [1, 1, 1]
     assert prctl(get_timer_slack_ns, 0, 0, 0, 0) == before
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO is a Linux scheduling policy")
+def test_the_real_time_pacer_runs_under_sched_fifo_when_asked_and_permitted(caplog):
+    before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    v = Vehicle()
+    seen = []
+    v.add_task(v.tick_hz, lambda _t: seen.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)))
+    pacer = RealtimePacer(v, rt_priority=12)
+    with caplog.at_level(logging.WARNING, logger="firmware_sim.pacing"):
+        pacer.run(lambda: False, max_ticks=3)
+    assert v.tick_index == 3
+    if pacer.rt_priority_granted:
+        assert seen == [(os.SCHED_FIFO, 12)] * 3
+    else:       # no right to it: the loop flies on at normal priority, and says so
+        assert seen == [before] * 3 and "refused" in caplog.text
+    assert (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority) == before
+
+
+@pytest.mark.parametrize("priority", [-1, 100])
+def test_real_time_priorities_outside_sched_fifo_are_refused(priority):
+    with pytest.raises(ValueError, match="must be 0"):
+        RealtimePacer(Vehicle(), rt_priority=priority)
+    with pytest.raises(ValueError, match="must be 0"):
+        with realtime_priority(priority):
+            pass

@@ -20,11 +20,16 @@ Everything is measured in one run on this machine (JSON keys):
                         while a pymavlink ground station streams position setpoints at 50 Hz
                         and telemetry goes out on both links: lateness of each tick's start
                         behind its slot (p50, p99, max [us]) and overruns (ticks started after
-                        the next slot had begun), over every tick of the run;
-  machine_*             the control for realtime_*: the same pacer for as long, ticking a bare
-                        Vehicle (no links, no zenoh, no ground station) in this process. On a
-                        shared or virtual machine the host's own stalls show up here, and they
-                        bound what realtime_lateness_max_us and realtime_overruns can reach;
+                        the next slot had begun), over every tick of the run. The loop runs
+                        under SCHED_FIFO at --rt-priority (`tiltquad sim --rt-priority`, as
+                        ArduPilot's Linux main loop); realtime_rt_priority is the priority it
+                        got (0: normal scheduling: not permitted, or --rt-priority 0);
+  machine_*             the control for realtime_*: the same pacer (and priority) for as long,
+                        ticking a bare Vehicle (no links, no zenoh, no ground station) in this
+                        process, its objects frozen out of the collector's view as in `tiltquad
+                        sim`. On a shared or virtual machine the host's own stalls show up
+                        here, and they bound what realtime_lateness_max_us and
+                        realtime_overruns can reach;
   command_ack_p50_ms, command_ack_p99_ms   COMMAND_LONG (GET_MESSAGE_INTERVAL) to COMMAND_ACK
                         round trip over loopback, four a second during that run;
   startup_to_heartbeat_s  from starting `tiltquad sim` to its first HEARTBEAT (median of
@@ -39,6 +44,7 @@ as `python -m tools.bench --sim-child`; that is the only difference from `tiltqu
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -70,6 +76,7 @@ SETPOINT_HZ = 50
 COMMAND_PROBE_HZ = 4
 SQUARE_LIFT_M = 1.5
 SQUARE_VERTEX_S = 6.0
+ARDUPILOT_LINUX_MAIN_PRIORITY = 12
 _STAGE_BLOCK_TICKS = 100
 _MAV_CMD_GET_MESSAGE_INTERVAL = 510
 _MAV_CMD_COMPONENT_ARM_DISARM = 400
@@ -86,6 +93,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reference-s", type=float, default=None,
                         help="simulated seconds of the specification's flight (default: as --flight-s)")
     parser.add_argument("--realtime-s", type=float, default=60.0, help="length of the real-time run [s]")
+    parser.add_argument("--rt-priority", type=int, default=ARDUPILOT_LINUX_MAIN_PRIORITY, metavar="N",
+                        help="SCHED_FIFO priority of the real-time runs' loop (0: normal scheduling; "
+                             f"default {ARDUPILOT_LINUX_MAIN_PRIORITY}, ArduPilot's Linux main loop)")
     parser.add_argument("--startups", type=int, default=3, help="starts timed for startup_to_heartbeat_s")
 
 
@@ -423,7 +433,7 @@ class _GroundStation:
         self.mav.close()
 
 
-def measure_realtime(realtime_s: float) -> dict:
+def measure_realtime(realtime_s: float, rt_priority: int) -> dict:
     """The real-time figures: lateness and overruns, command round trips, resident memory."""
     ports = tuple(free_ports(4))
     with tempfile.TemporaryDirectory() as tmp:
@@ -431,7 +441,8 @@ def measure_realtime(realtime_s: float) -> dict:
         gcs = _GroundStation(ports[3])
         warmup_s = 2.0
         cmd = [sys.executable, "-m", "tools.bench", "--sim-child", str(result_path), "--",
-               *_sim_command(ports, free_port("tcp"), "--duration", f"{realtime_s + warmup_s:g}")]
+               *_sim_command(ports, free_port("tcp"), "--duration", f"{realtime_s + warmup_s:g}",
+                             "--rt-priority", str(rt_priority))]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         rss = []
         try:
@@ -460,6 +471,7 @@ def measure_realtime(realtime_s: float) -> dict:
         "realtime_lateness_p50_us": child["lateness_p50_us"], "realtime_lateness_p99_us": child["lateness_p99_us"],
         "realtime_lateness_max_us": child["lateness_max_us"], "realtime_overruns": child["overruns"],
         "realtime_ticks": child["ticks"], "realtime_late_ticks": child["late_ticks"],
+        "realtime_rt_priority": child["rt_priority"],
         "command_ack_p50_ms": float(np.median(acks)) if acks.size else math.nan,
         "command_ack_p99_ms": float(np.percentile(acks, 99)) if acks.size else math.nan,
         "command_acks": int(acks.size), "command_acks_lost": gcs.lost_acks,
@@ -467,7 +479,7 @@ def measure_realtime(realtime_s: float) -> dict:
     }
 
 
-def measure_machine(realtime_s: float) -> dict:
+def measure_machine(realtime_s: float, rt_priority: int) -> dict:
     """The control run: real-time pacing of a vehicle with nothing attached."""
     from firmware_sim.pacing import RealtimePacer
     from firmware_sim.params import ParameterTable
@@ -475,11 +487,18 @@ def measure_machine(realtime_s: float) -> dict:
 
     vehicle = Vehicle(ParameterTable())
     ticks = int(round(realtime_s * vehicle.tick_hz))
-    pacer = RealtimePacer(vehicle, keep_lateness=ticks)
-    pacer.run(lambda: False, max_ticks=ticks)
+    pacer = RealtimePacer(vehicle, keep_lateness=ticks, rt_priority=rt_priority)
+    # As `tiltquad sim` does: this process's objects out of the collector's view, so that a
+    # full collection of them is not taken for the machine's stall.
+    gc.freeze()
+    try:
+        pacer.run(lambda: False, max_ticks=ticks)
+    finally:
+        gc.unfreeze()
     lateness = pacer.lateness_us
     return {"machine_lateness_p99_us": float(np.percentile(lateness, 99)),
-            "machine_lateness_max_us": float(lateness.max()), "machine_overruns": int(vehicle.counters["overruns"])}
+            "machine_lateness_max_us": float(lateness.max()), "machine_overruns": int(vehicle.counters["overruns"]),
+            "machine_rt_priority": rt_priority if pacer.rt_priority_granted else 0}
 
 
 def _sim_child(result_path: str, sim_argv: list[str]) -> int:
@@ -502,6 +521,7 @@ def _sim_child(result_path: str, sim_argv: list[str]) -> int:
         "ticks": int(pacer.lateness_count), "lateness_p50_us": float(np.median(lateness)),
         "lateness_p99_us": float(np.percentile(lateness, 99)), "lateness_max_us": float(lateness.max()),
         "overruns": int(pacer.vehicle.counters["overruns"]), "late_ticks": int(pacer.vehicle.counters["late_ticks"]),
+        "rt_priority": pacer.rt_priority if pacer.rt_priority_granted else 0,
     }))
     return code
 
@@ -583,8 +603,8 @@ def run_all(args: argparse.Namespace) -> dict:
     tick_us.update(links.pop("tick_us"))
     results.update(lockstep_rtf=headless["lockstep_rtf"], lockstep_rtf_links=links["lockstep_rtf_links"],
                    reference_rtf=headless["reference_rtf"], speedup_vs_reference=headless["speedup_vs_reference"])
-    results.update(measure_machine(args.realtime_s))
-    results.update(measure_realtime(args.realtime_s))
+    results.update(measure_machine(args.realtime_s, args.rt_priority))
+    results.update(measure_realtime(args.realtime_s, args.rt_priority))
     results.update(measure_startup(args.startups))
     results["tick_us"] = tick_us
     results["targets_met"] = targets_met(results)

@@ -15,7 +15,7 @@ import sys
 import time
 from datetime import datetime, timezone
 
-from firmware_sim.pacing import RealtimePacer
+from firmware_sim.pacing import RealtimePacer, check_rt_priority
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.codec import SIGNATURE_KEY_BYTES, signing_key_from_passphrase
@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, help="real-time factor (default 1)")
     pace.add_argument("--lockstep", action="store_true", help="run as fast as possible (deterministic ticks)")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="real-time pacing under SCHED_FIFO at priority N (1-99; Linux, root or CAP_SYS_NICE), "
+                             "as ArduPilot runs its Linux main loop at 12; default 0: normal scheduling")
     parser.add_argument("--rate", type=int, default=None, help="loop rate SYS_LOOP_HZ [Hz] (default 1000)")
     parser.add_argument("--address", default=LOOPBACK, help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--remote", default=LOOPBACK, help="host the links send telemetry to (default 127.0.0.1)")
@@ -127,6 +130,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         if not args.speed > 0:
             raise ValueError(f"--speed {args.speed:g}: must be > 0")
+        check_rt_priority(args.rt_priority)
+        if args.rt_priority and args.lockstep:
+            raise ValueError("--rt-priority paces real time; a --lockstep run takes all the processor it can")
         params = make_params(args)
         faults = [parse_fault(f) for f in args.fault]
         vehicle = Vehicle(params=params, system_id=system_id_for_instance(args.instance))
@@ -180,6 +186,8 @@ def run(args: argparse.Namespace) -> int:
 
     (gcs_host, gcs_port), (api_host, api_port) = bridge.local_addresses
     pacing = "lockstep (as fast as possible)" if args.lockstep else f"real time x{args.speed:g}"
+    if args.rt_priority:
+        pacing += f", SCHED_FIFO priority {args.rt_priority}"
     print(f"tiltquad sim: instance {args.instance}, system id {vehicle.system_id}, {vehicle.tick_hz} Hz loop, "
           f"{pacing}{', signing on' if args.signing_key else ''}")
     print(f"  GCS link: vehicle at udp {gcs_host}:{gcs_port}, sends to {args.remote}:{ports.gcs_remote}  "
@@ -213,7 +221,7 @@ def run(args: argparse.Namespace) -> int:
             while not stop():
                 vehicle.step(LOCKSTEP_BATCH_TICKS)
         else:
-            RealtimePacer(vehicle, speed=args.speed, sleep_s=bridge.wait).run(stop)
+            RealtimePacer(vehicle, speed=args.speed, sleep_s=bridge.wait, rt_priority=args.rt_priority).run(stop)
     finally:
         bridge.close()
         if publisher is not None:

@@ -1,0 +1,49 @@
+"""`tiltquad sim` as a process: its real-time priority option, granted by the kernel or refused."""
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from tools.ports import free_ports
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO is a Linux policy")
+
+
+def run_sim(*args, prefix=()):
+    gcs, gcs_remote, api, api_remote = free_ports(4)
+    cmd = [*prefix, sys.executable, "-m", "tools.cli", "sim", "--gcs-port", str(gcs), "--gcs-remote-port",
+           str(gcs_remote), "--api-port", str(api), "--api-remote-port", str(api_remote), "--no-zenoh",
+           "--status-interval", "0", *args]
+    result = subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+    return result.returncode, result.stdout + result.stderr
+
+
+@pytest.mark.parametrize("args, why", [
+    (("--rt-priority", "100"), "must be 0 (off) or 1..99"),
+    (("--rt-priority", "5", "--lockstep"), "--rt-priority paces real time"),
+])
+def test_a_bad_real_time_priority_is_refused_before_the_vehicle_starts(args, why):
+    code, output = run_sim(*args, "--duration", "0.1")
+    assert code == 2 and why in output and "system id" not in output
+
+
+@linux_only
+def test_the_loop_runs_under_sched_fifo_when_the_kernel_grants_it():
+    code, output = run_sim("--rt-priority", "12", "--duration", "0.5")
+    assert code == 0, output
+    assert "SCHED_FIFO priority 12" in output and "stopped at t      0.5 s" in output
+    if os.geteuid() == 0:       # root may; anyone else may be refused (the next test)
+        assert "real-time priority 12 refused" not in output
+
+
+@linux_only
+def test_without_the_right_to_sched_fifo_the_vehicle_flies_on_and_says_so():
+    # As root, drop CAP_SYS_NICE (util-linux's setpriv); as anyone else the kernel refuses anyway.
+    prefix = ("setpriv", "--bounding-set", "-sys_nice", "--inh-caps", "-sys_nice") if os.geteuid() == 0 else ()
+    assert not prefix or shutil.which("setpriv"), "util-linux's setpriv is needed to drop CAP_SYS_NICE"
+    code, output = run_sim("--rt-priority", "12", "--duration", "0.5", prefix=prefix)
+    assert code == 0, output
+    assert "real-time priority 12 refused" in output and "stopped at t      0.5 s" in output

@@ -126,7 +126,8 @@ def compute(model: VehicleModel, gains: Gains, state: ControllerState, meas: Mea
     )
 
 
-def integrate(state: ControllerState, out: ControlOutput, dt_s: float, model: VehicleModel) -> tuple[ControllerState, int]:
+def integrate(state: ControllerState, out: ControlOutput, dt_s: float,
+              model: VehicleModel) -> tuple[ControllerState, int]:
     """Advance the dynamic extension and the commanded tilts by one step (explicit Euler).
 
     Keeps every rotor at or above w_min (Proposition 1: A loses rank when a rotor stops):

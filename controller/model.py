@@ -64,7 +64,8 @@ def output_jacobian_scale(model: VehicleModel, R_WB: np.ndarray) -> np.ndarray:
     return j_r
 
 
-def accelerations(model: VehicleModel, R_WB: np.ndarray, alpha_rad: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def accelerations(model: VehicleModel, R_WB: np.ndarray, alpha_rad: np.ndarray,
+                  w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Eq (7): (pddot [m/s^2; W], omega_dot [rad/s^2; B]) predicted by the control model."""
     a_W = R_WB @ (force_matrix(model, alpha_rad) @ w) / model.mass_kg
     a_W[2] -= model.gravity_mps2
@@ -78,7 +79,8 @@ def decoupling_matrix(model: VehicleModel, R_WB: np.ndarray, alpha_rad: np.ndarr
     return output_jacobian_scale(model, R_WB) @ j_alpha_prime
 
 
-def drift(model: VehicleModel, R_WB: np.ndarray, alpha_rad: np.ndarray, w: np.ndarray, omega_B_radps: np.ndarray) -> np.ndarray:
+def drift(model: VehicleModel, R_WB: np.ndarray, alpha_rad: np.ndarray, w: np.ndarray,
+          omega_B_radps: np.ndarray) -> np.ndarray:
     """b(alpha, w, omega_B) of eqs (11)-(12): (6,).
 
     The time derivative of R_WB in eq (9) is R_WB [omega_B]^, so the drift of the

@@ -47,7 +47,8 @@ def _mixer_specs() -> list[ParamSpec]:
         what = f"ESC {i}" if i <= 4 else f"tilt servo {i - 4}"
         specs += [
             _int(f"PWM_MAIN_MIN{i}", 1000, "us", 800, 1400, f"Output {i} ({what}): pulse at the low end of its range"),
-            _int(f"PWM_MAIN_MAX{i}", 2000, "us", 1600, 2200, f"Output {i} ({what}): pulse at the high end of its range"),
+            _int(f"PWM_MAIN_MAX{i}", 2000, "us", 1600, 2200,
+                 f"Output {i} ({what}): pulse at the high end of its range"),
             _int(f"PWM_MAIN_TRIM{i}", 1500, "us", 1200, 1800,
                  f"Output {i} ({what}): pulse at zero angle (servos; unused by ESCs)"),
         ]

@@ -119,7 +119,8 @@ class Plant:
         s0 = self.state
 
         def shifted(k, h):
-            return PlantState(s0.p_W_m + h * k[0], s0.v_W_mps + h * k[1], s0.q_WB + h * k[2], s0.omega_B_radps + h * k[3])
+            return PlantState(s0.p_W_m + h * k[0], s0.v_W_mps + h * k[1], s0.q_WB + h * k[2],
+                              s0.omega_B_radps + h * k[3])
 
         k1 = self.derivatives(s0, inputs)
         k2 = self.derivatives(shifted(k1, 0.5 * dt_s), inputs)

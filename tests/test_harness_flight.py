@@ -29,15 +29,15 @@ def altitude_m(link) -> float:
 def test_a_whole_flight_through_mavlink_is_recorded(tiltquad_vehicle, tiltquad_link, tmp_path):
     link = tiltquad_link
     with link.stream_position(0.0, 0.0, -2.0, rate_hz=50) as stream:        # NED: 2 m up
-        link.wait_until(lambda l: stream.sent >= 5, 5.0, "setpoints streaming")
+        link.wait_until(lambda gl: stream.sent >= 5, 5.0, "setpoints streaming")
         assert link.set_mode_offboard() == MAV_RESULT_ACCEPTED
         assert link.arm() == MAV_RESULT_ACCEPTED
-        link.wait_until(lambda l: abs(altitude_m(l) - 2.0) < 0.1, 20.0, "at 2 m")
+        link.wait_until(lambda gl: abs(altitude_m(gl) - 2.0) < 0.1, 20.0, "at 2 m")
         stream.update(1.0, 0.0, -2.0)
-        link.wait_until(lambda l: abs(l.position_ned()[0] - 1.0) < 0.1, 15.0, "1 m north")
+        link.wait_until(lambda gl: abs(gl.position_ned()[0] - 1.0) < 0.1, 15.0, "1 m north")
         assert link.mode == "OFFBOARD"
     assert link.land() == MAV_RESULT_ACCEPTED
-    link.wait_until(lambda l: not l.armed, 40.0, "landed and disarmed")
+    link.wait_until(lambda gl: not gl.armed, 40.0, "landed and disarmed")
     report = tiltquad_vehicle.stop()
 
     assert set(report.channels) == {f"tiltquad/1/{t.name}" for t in ts.TOPICS}
@@ -61,7 +61,7 @@ def test_a_whole_flight_through_mavlink_is_recorded(tiltquad_vehicle, tiltquad_l
 @pytest.mark.tiltquad(lockstep=True, params={"COM_DISARM_PRFLT": -1}, faults=[Fault("servo_stuck", 2, 0.3, 0.5)])
 def test_parameters_and_faults_reach_the_vehicle(tiltquad_vehicle, tiltquad_link):
     link = tiltquad_link
-    link.wait_until(lambda l: l.sim_time_s > 1.0, 5.0, "past the fault time")
+    link.wait_until(lambda gl: gl.sim_time_s > 1.0, 5.0, "past the fault time")
     assert any("servo" in text for text in link.statustexts)          # the fault's event, as STATUSTEXT
     assert link.arm() != MAV_RESULT_ACCEPTED                          # pre-arm: actuator fault
     assert link.set_parameter("COM_DISARM_PRFLT", 5.0) == 5.0
@@ -99,12 +99,12 @@ def test_a_failed_test_keeps_its_recording_and_prints_the_path(pytester):
 
         @pytest.mark.tiltquad(lockstep=True)
         def test_fails(tiltquad_link):
-            tiltquad_link.wait_until(lambda l: l.sim_time_s > 0.5, 5.0)
+            tiltquad_link.wait_until(lambda gl: gl.sim_time_s > 0.5, 5.0)
             assert tiltquad_link.armed, "the script expected an armed vehicle"
 
         def test_passes(tiltquad_launch):
             vehicle = tiltquad_launch(lockstep=True)
-            vehicle.connect().wait_until(lambda l: l.sim_time_s > 0.2, 5.0)
+            vehicle.connect().wait_until(lambda gl: gl.sim_time_s > 0.2, 5.0)
         """)
     result = pytester.runpytest_subprocess("-p", "tiltquad", "--basetemp", str(pytester.path / "base"))
     result.assert_outcomes(passed=1, failed=1)
@@ -115,3 +115,19 @@ def test_a_failed_test_keeps_its_recording_and_prints_the_path(pytester):
     recording = read_recording(kept[0])
     assert set(recording[1].topics) >= {"truth", "controller", "status"}
     assert not list((pytester.path / "base").rglob("test_passes*.mcap"))
+
+
+def test_real_time_vehicles_run_under_sched_fifo_with_the_rt_priority_option(pytester):
+    pytester.makepyfile(
+        """
+        def test_banner(tiltquad_vehicle, tiltquad_link):
+            tiltquad_link.wait_until(lambda gl: gl.sim_time_s > 0.2, 10.0)
+            assert "SCHED_FIFO priority 12" in tiltquad_vehicle.log_text()
+
+        def test_lockstep_ignores_it(tiltquad_launch):
+            vehicle = tiltquad_launch(lockstep=True)
+            vehicle.connect().wait_until(lambda gl: gl.sim_time_s > 0.2, 10.0)
+            assert "lockstep" in vehicle.log_text() and "SCHED_FIFO" not in vehicle.log_text()
+        """)
+    result = pytester.runpytest_subprocess("-p", "tiltquad", "--tiltquad-rt-priority", "12", "--tiltquad-speed", "2")
+    result.assert_outcomes(passed=2)

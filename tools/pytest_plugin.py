@@ -3,9 +3,9 @@
 Registered as the pytest11 entry point "tiltquad", so installing tiltquad is enough.
 
 Fixtures:
-  tiltquad_launch   factory: tiltquad_launch(params=..., faults=..., lockstep=..., speed=...) starts a
-                    `tiltquad sim` subprocess on free ports and returns a SimVehicle; every
-                    vehicle it started is stopped after the test.
+  tiltquad_launch   factory: tiltquad_launch(params=..., faults=..., lockstep=..., speed=...,
+                    rt_priority=...) starts a `tiltquad sim` subprocess on free ports and
+                    returns a SimVehicle; every vehicle it started is stopped after the test.
   tiltquad_vehicle  one vehicle, configured by @pytest.mark.tiltquad(...) (same keywords) or the
                     command-line defaults.
   tiltquad_link     a GroundLink (pymavlink) connected to tiltquad_vehicle's API link, heartbeat
@@ -321,7 +321,9 @@ class SimVehicle:
 
     def __init__(self, workdir: Path, name: str, *, params: Mapping[str, float] | None = None,
                  faults: Sequence[Fault] = (), lockstep: bool = False, speed: float = 1.0, system_id: int = 1,
-                 record: bool = True, extra_args: Sequence[str] = ()) -> None:
+                 record: bool = True, rt_priority: int = 0, extra_args: Sequence[str] = ()) -> None:
+        """rt_priority: the real-time loop under SCHED_FIFO at this priority (`tiltquad sim
+        --rt-priority`; 0: normal scheduling; a lockstep vehicle ignores it)."""
         self.system_id = system_id
         self.instance = system_id - 1
         self.gcs_port, self.gcs_remote_port, self.api_port, self.api_remote_port = free_ports(4, "udp")
@@ -337,6 +339,8 @@ class SimVehicle:
                 "--api-port", str(self.api_port), "--api-remote-port", str(self.api_remote_port),
                 "--status-interval", "0", "--zenoh-listen", self.zenoh_endpoint]
         args += ["--lockstep"] if lockstep else ["--speed", repr(float(speed))]
+        if rt_priority and not lockstep:
+            args += ["--rt-priority", str(int(rt_priority))]
         for key, value in (params or {}).items():
             args += ["--param", f"{key}={value!r}"]
         for fault in faults:
@@ -429,6 +433,9 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("tiltquad", "tiltquad simulated vehicle")
     group.addoption("--tiltquad-lockstep", action="store_true", help="run vehicles as fast as possible")
     group.addoption("--tiltquad-speed", type=float, default=1.0, help="real-time factor of vehicles (default 1)")
+    group.addoption("--tiltquad-rt-priority", type=int, default=0, metavar="N",
+                    help="real-time vehicles' loop under SCHED_FIFO at priority N, so that a busy machine "
+                         "(parallel tests) cannot delay their ticks (needs root or CAP_SYS_NICE; default 0: off)")
     group.addoption("--tiltquad-keep-recordings", action="store_true", help="keep recordings of passed tests too")
     group.addoption("--tiltquad-recordings", default=None, metavar="DIR",
                     help="where recordings go (default: pytest's temporary directory)")
@@ -436,7 +443,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "tiltquad(**kwargs): options of the tiltquad_vehicle fixture "
-                                       "(params, faults, lockstep, speed, system_id, record)")
+                                       "(params, faults, lockstep, speed, system_id, record, rt_priority)")
     config.stash[_KEPT] = []
 
 
@@ -463,7 +470,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config: pytest.Config)
 @pytest.fixture
 def tiltquad_launch(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
     """Factory: tiltquad_launch(params=None, faults=(), lockstep=None, speed=None, system_id=1,
-    record=True) -> SimVehicle. Stopped after the test; recordings kept if the test failed."""
+    record=True, rt_priority=None) -> SimVehicle. Stopped after the test; recordings kept if the test failed."""
     config = request.config
     base = config.getoption("--tiltquad-recordings")
     workdir = Path(base) if base else tmp_path_factory.mktemp("tiltquad")
@@ -472,11 +479,13 @@ def tiltquad_launch(request: pytest.FixtureRequest, tmp_path_factory: pytest.Tem
 
     def start(*, params: Mapping[str, float] | None = None, faults: Sequence[Fault] = (),
               lockstep: bool | None = None, speed: float | None = None, system_id: int = 1,
-              record: bool = True, extra_args: Sequence[str] = ()) -> SimVehicle:
+              record: bool = True, rt_priority: int | None = None, extra_args: Sequence[str] = ()) -> SimVehicle:
         vehicle = SimVehicle(workdir, f"{test_name}-{len(started)}", params=params, faults=faults,
                              lockstep=config.getoption("--tiltquad-lockstep") if lockstep is None else lockstep,
                              speed=config.getoption("--tiltquad-speed") if speed is None else speed,
-                             system_id=system_id, record=record, extra_args=extra_args)
+                             system_id=system_id, record=record, extra_args=extra_args,
+                             rt_priority=config.getoption("--tiltquad-rt-priority") if rt_priority is None
+                             else rt_priority)
         started.append(vehicle)
         return vehicle
 

@@ -29,6 +29,24 @@ def run_lockstep(vehicle: Vehicle, duration_s: float) -> None:
     vehicle.step(int(round(duration_s * vehicle.tick_hz)))
 
 
+def run_lockstep_until(vehicle: Vehicle, stop: Callable[[], bool], max_speed: float = 0.0, batch_ticks: int = 50,
+                       clock_ns: Callable[[], int] = time.monotonic_ns,
+                       sleep_s: Callable[[float], None] = time.sleep) -> None:
+    """Lockstep in batches of batch_ticks until stop() (checked between batches).
+
+    max_speed > 0: never more than max_speed times real time, waiting between batches, so
+    that a ground station living in wall time can keep up (PX4's speed factor); the ticks
+    stay those of lockstep. 0: as fast as the machine allows.
+    """
+    start_ns, start_us = clock_ns(), vehicle.time_us
+    while not stop():
+        vehicle.step(batch_ticks)
+        if max_speed > 0.0:
+            ahead_s = (vehicle.time_us - start_us) * 1e-6 / max_speed - (clock_ns() - start_ns) * 1e-9
+            if ahead_s > 0.0:
+                sleep_s(ahead_s)
+
+
 def run_until(vehicle: Vehicle, condition: Callable[[], bool], timeout_s: float) -> bool:
     """Lockstep until condition() holds (checked every tick) or timeout_s simulated seconds pass."""
     for _ in range(int(round(timeout_s * vehicle.tick_hz))):

@@ -1,4 +1,5 @@
-"""`tiltquad sim` as a process: its real-time priority option, granted by the kernel or refused."""
+"""`tiltquad sim` as a process: its pacing options, and a real-time priority granted by the kernel
+or refused."""
 
 import os
 import shutil
@@ -24,8 +25,10 @@ def run_sim(*args, prefix=()):
 @pytest.mark.parametrize("args, why", [
     (("--rt-priority", "100"), "must be 0 (off) or 1..99"),
     (("--rt-priority", "5", "--lockstep"), "--rt-priority paces real time"),
+    (("--max-speed", "10"), "--max-speed limits a --lockstep run"),
+    (("--lockstep", "--max-speed", "-1"), "--max-speed -1: must be >= 0"),
 ])
-def test_a_bad_real_time_priority_is_refused_before_the_vehicle_starts(args, why):
+def test_bad_pacing_options_are_refused_before_the_vehicle_starts(args, why):
     code, output = run_sim(*args, "--duration", "0.1")
     assert code == 2 and why in output and "system id" not in output
 
@@ -47,3 +50,9 @@ def test_without_the_right_to_sched_fifo_the_vehicle_flies_on_and_says_so():
     code, output = run_sim("--rt-priority", "12", "--duration", "0.5", prefix=prefix)
     assert code == 0, output
     assert "real-time priority 12 refused" in output and "stopped at t      0.5 s" in output
+
+
+def test_a_lockstep_run_with_a_speed_limit_flies_to_its_duration():
+    code, output = run_sim("--lockstep", "--max-speed", "10", "--duration", "0.5")
+    assert code == 0, output
+    assert "lockstep (at most x10)" in output and "stopped at t      0.5 s" in output

@@ -11,7 +11,7 @@ import pytest
 
 from controller.rotations import quat_to_rot, rot_to_quat, rot_x
 from firmware_sim.api import AttitudeSetpoint, EventKind, FlightMode, LandedState, Outcome, PositionSetpoint
-from firmware_sim.pacing import RealtimePacer, realtime_priority, run_lockstep, run_until
+from firmware_sim.pacing import RealtimePacer, realtime_priority, run_lockstep, run_lockstep_until, run_until
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.vehicle import Phase, Vehicle
 
@@ -205,6 +205,20 @@ def test_other_tick_rates(rate):
     v.arm()
     v.takeoff(1.0)
     assert run_until(v, lambda: v.mode is FlightMode.HOLD, 12.0)
+
+
+@pytest.mark.parametrize("max_speed, wall_s", [(0.0, 0.0), (10.0, 0.1)])
+def test_a_lockstep_run_is_held_to_its_speed_limit_between_batches(max_speed, wall_s):
+    v = Vehicle()
+    now_ns = [0]                       # a wall clock that only the waits move: the ticks cost nothing
+
+    def sleep(seconds):
+        now_ns[0] += int(round(seconds * 1e9))
+
+    run_lockstep_until(v, lambda: v.tick_index >= 1000, max_speed, batch_ticks=50, clock_ns=lambda: now_ns[0],
+                       sleep_s=sleep)
+    assert v.tick_index == 1000                                   # 1 s of simulated time, in whole batches
+    assert now_ns[0] * 1e-9 == pytest.approx(wall_s)              # 1 s at 10x real time: 0.1 s of waiting
 
 
 def test_realtime_pacer_counts_late_ticks_with_an_injected_clock():

@@ -54,6 +54,11 @@ _MODE_NAMES = {v: k for k, v in PX4_MODES.items()}
 # type_mask of SET_POSITION_TARGET_LOCAL_NED: use position (and yaw if given), ignore the rest.
 _POSITION_ONLY = 0x1F8 | 0x800          # ignore velocity, acceleration and yaw rate
 _IGNORE_YAW = 0x400
+#: A lockstep vehicle in a test runs at most this many times real time: a script living in
+#: wall time (setpoints at 20-50 Hz, PX4's 1 s offboard loss timeout) cannot follow a vehicle
+#: that flies a simulated second in 20 ms of wall time.
+LOCKSTEP_MAX_SPEED = 20.0
+_STREAM_CHECK_S = 0.001                 # how often a setpoint stream looks at the clocks [s]
 
 _STASH_CALL = pytest.StashKey["pytest.TestReport"]()
 _KEPT = pytest.StashKey[list]()
@@ -262,7 +267,9 @@ class GroundLink:
 
     def stream_position(self, north_m: float, east_m: float, down_m: float, yaw_rad: float | None = None,
                         rate_hz: float = 20.0) -> SetpointStream:
-        """Send a position setpoint at rate_hz (wall clock) from a thread until stopped or closed.
+        """Send a position setpoint at rate_hz from a thread until stopped or closed: of the wall
+        clock, or of the vehicle's simulated time when that runs faster (a lockstep vehicle can
+        fly 50 s in a wall second, and would find a wall-clock stream lost).
 
         Change the target with stream.update(...). Streaming before OFFBOARD is what PX4 asks.
         """
@@ -300,10 +307,14 @@ class SetpointStream:
         self._target = (north_m, east_m, down_m, yaw_rad)
 
     def _run(self) -> None:
+        next_wall_s, next_sim_s = time.monotonic(), self._link.sim_time_s
         while not self._stop.is_set():
-            self._link.send_position_ned(*self._target)
-            self.sent += 1
-            self._stop.wait(self._period_s)
+            now_s, sim_s = time.monotonic(), self._link.sim_time_s
+            if now_s >= next_wall_s or sim_s >= next_sim_s:
+                self._link.send_position_ned(*self._target)
+                self.sent += 1
+                next_wall_s, next_sim_s = now_s + self._period_s, sim_s + self._period_s
+            self._stop.wait(min(self._period_s, _STREAM_CHECK_S))
 
     def stop(self) -> None:
         self._stop.set()
@@ -321,9 +332,11 @@ class SimVehicle:
 
     def __init__(self, workdir: Path, name: str, *, params: Mapping[str, float] | None = None,
                  faults: Sequence[Fault] = (), lockstep: bool = False, speed: float = 1.0, system_id: int = 1,
-                 record: bool = True, rt_priority: int = 0, extra_args: Sequence[str] = ()) -> None:
+                 record: bool = True, rt_priority: int = 0, max_speed: float = 0.0,
+                 extra_args: Sequence[str] = ()) -> None:
         """rt_priority: the real-time loop under SCHED_FIFO at this priority (`tiltquad sim
-        --rt-priority`; 0: normal scheduling; a lockstep vehicle ignores it)."""
+        --rt-priority`; 0: normal scheduling; a lockstep vehicle ignores it). max_speed: a
+        lockstep vehicle runs at most this many times real time (`--max-speed`; 0: no limit)."""
         self.system_id = system_id
         self.instance = system_id - 1
         self.gcs_port, self.gcs_remote_port, self.api_port, self.api_remote_port = free_ports(4, "udp")
@@ -338,7 +351,10 @@ class SimVehicle:
                 "--gcs-port", str(self.gcs_port), "--gcs-remote-port", str(self.gcs_remote_port),
                 "--api-port", str(self.api_port), "--api-remote-port", str(self.api_remote_port),
                 "--status-interval", "0", "--zenoh-listen", self.zenoh_endpoint]
-        args += ["--lockstep"] if lockstep else ["--speed", repr(float(speed))]
+        if lockstep:
+            args += ["--lockstep", "--max-speed", repr(float(max_speed))]
+        else:
+            args += ["--speed", repr(float(speed))]
         if rt_priority and not lockstep:
             args += ["--rt-priority", str(int(rt_priority))]
         for key, value in (params or {}).items():
@@ -431,8 +447,11 @@ class SimVehicle:
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     group = parser.getgroup("tiltquad", "tiltquad simulated vehicle")
-    group.addoption("--tiltquad-lockstep", action="store_true", help="run vehicles as fast as possible")
+    group.addoption("--tiltquad-lockstep", action="store_true", help="run vehicles in lockstep (see below)")
     group.addoption("--tiltquad-speed", type=float, default=1.0, help="real-time factor of vehicles (default 1)")
+    group.addoption("--tiltquad-lockstep-max-speed", type=float, default=LOCKSTEP_MAX_SPEED, metavar="S",
+                    help="lockstep vehicles run at most S times real time, so that scripts in wall time keep "
+                         f"up with them (default {LOCKSTEP_MAX_SPEED:g}; 0: as fast as possible)")
     group.addoption("--tiltquad-rt-priority", type=int, default=0, metavar="N",
                     help="real-time vehicles' loop under SCHED_FIFO at priority N, so that a busy machine "
                          "(parallel tests) cannot delay their ticks (needs root or CAP_SYS_NICE; default 0: off)")
@@ -443,7 +462,7 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 def pytest_configure(config: pytest.Config) -> None:
     config.addinivalue_line("markers", "tiltquad(**kwargs): options of the tiltquad_vehicle fixture "
-                                       "(params, faults, lockstep, speed, system_id, record, rt_priority)")
+                                       "(params, faults, lockstep, speed, system_id, record, rt_priority, max_speed)")
     config.stash[_KEPT] = []
 
 
@@ -470,7 +489,7 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config: pytest.Config)
 @pytest.fixture
 def tiltquad_launch(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
     """Factory: tiltquad_launch(params=None, faults=(), lockstep=None, speed=None, system_id=1,
-    record=True, rt_priority=None) -> SimVehicle. Stopped after the test; recordings kept if the test failed."""
+    record=True, rt_priority=None, max_speed=None) -> SimVehicle. Stopped after the test; recordings kept if the test failed."""
     config = request.config
     base = config.getoption("--tiltquad-recordings")
     workdir = Path(base) if base else tmp_path_factory.mktemp("tiltquad")
@@ -479,13 +498,16 @@ def tiltquad_launch(request: pytest.FixtureRequest, tmp_path_factory: pytest.Tem
 
     def start(*, params: Mapping[str, float] | None = None, faults: Sequence[Fault] = (),
               lockstep: bool | None = None, speed: float | None = None, system_id: int = 1,
-              record: bool = True, rt_priority: int | None = None, extra_args: Sequence[str] = ()) -> SimVehicle:
+              record: bool = True, rt_priority: int | None = None, max_speed: float | None = None,
+              extra_args: Sequence[str] = ()) -> SimVehicle:
         vehicle = SimVehicle(workdir, f"{test_name}-{len(started)}", params=params, faults=faults,
                              lockstep=config.getoption("--tiltquad-lockstep") if lockstep is None else lockstep,
                              speed=config.getoption("--tiltquad-speed") if speed is None else speed,
                              system_id=system_id, record=record, extra_args=extra_args,
                              rt_priority=config.getoption("--tiltquad-rt-priority") if rt_priority is None
-                             else rt_priority)
+                             else rt_priority,
+                             max_speed=config.getoption("--tiltquad-lockstep-max-speed") if max_speed is None
+                             else max_speed)
         started.append(vehicle)
         return vehicle
 

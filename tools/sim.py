@@ -15,7 +15,7 @@ import sys
 import time
 from datetime import datetime, timezone
 
-from firmware_sim.pacing import RealtimePacer, check_rt_priority
+from firmware_sim.pacing import RealtimePacer, check_rt_priority, run_lockstep_until
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.codec import SIGNATURE_KEY_BYTES, signing_key_from_passphrase
@@ -34,6 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, help="real-time factor (default 1)")
     pace.add_argument("--lockstep", action="store_true", help="run as fast as possible (deterministic ticks)")
+    parser.add_argument("--max-speed", type=float, default=0.0, metavar="S",
+                        help="with --lockstep: at most S times real time, so that a ground station can keep up "
+                             "(default 0: no limit)")
     parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
                         help="real-time pacing under SCHED_FIFO at priority N (1-99; Linux, root or CAP_SYS_NICE), "
                              "as ArduPilot runs its Linux main loop at 12; default 0: normal scheduling")
@@ -133,6 +136,10 @@ def run(args: argparse.Namespace) -> int:
         check_rt_priority(args.rt_priority)
         if args.rt_priority and args.lockstep:
             raise ValueError("--rt-priority paces real time; a --lockstep run takes all the processor it can")
+        if args.max_speed and not args.lockstep:
+            raise ValueError("--max-speed limits a --lockstep run; real time runs at --speed")
+        if args.max_speed < 0:
+            raise ValueError(f"--max-speed {args.max_speed:g}: must be >= 0")
         params = make_params(args)
         faults = [parse_fault(f) for f in args.fault]
         vehicle = Vehicle(params=params, system_id=system_id_for_instance(args.instance))
@@ -185,7 +192,10 @@ def run(args: argparse.Namespace) -> int:
         return stop_requested or (end_us is not None and vehicle.time_us >= end_us)
 
     (gcs_host, gcs_port), (api_host, api_port) = bridge.local_addresses
-    pacing = "lockstep (as fast as possible)" if args.lockstep else f"real time x{args.speed:g}"
+    if args.lockstep:
+        pacing = f"lockstep (at most x{args.max_speed:g})" if args.max_speed else "lockstep (as fast as possible)"
+    else:
+        pacing = f"real time x{args.speed:g}"
     if args.rt_priority:
         pacing += f", SCHED_FIFO priority {args.rt_priority}"
     print(f"tiltquad sim: instance {args.instance}, system id {vehicle.system_id}, {vehicle.tick_hz} Hz loop, "
@@ -218,8 +228,7 @@ def run(args: argparse.Namespace) -> int:
     gc.freeze()
     try:
         if args.lockstep:
-            while not stop():
-                vehicle.step(LOCKSTEP_BATCH_TICKS)
+            run_lockstep_until(vehicle, stop, args.max_speed, LOCKSTEP_BATCH_TICKS, sleep_s=bridge.wait)
         else:
             RealtimePacer(vehicle, speed=args.speed, sleep_s=bridge.wait, rt_priority=args.rt_priority).run(stop)
     finally:

@@ -256,7 +256,7 @@ def integrate_kernel(law_p, x, out, dt):
 
 
 @njit(**_JIT)
-def _rotation(q, r):
+def quat_to_rot_into(q, r):
     """R(q) row-major into r (9,), as controller.rotations.quat_to_rot."""
     q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
     r[0], r[1], r[2] = 1 - 2 * (q2 * q2 + q3 * q3), 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2)
@@ -282,7 +282,7 @@ def control_kernel(law_p, ff, acc_fb, compensate, plant_x, ctrl, law_x, ref, mea
         meas[n] = plant_x[n]
         meas[3 + n] = plant_x[3 + n]
         meas[15 + n] = plant_x[10 + n]
-    _rotation(plant_x[6:10], meas[6:15])
+    quat_to_rot_into(plant_x[6:10], meas[6:15])
     meas[law_fast.M_HAS_A] = 1.0 if acc_fb else 0.0
     meas[law_fast.M_HAS_OMEGA_DOT] = 1.0 if acc_fb else 0.0
     if acc_fb:

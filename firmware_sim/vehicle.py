@@ -78,8 +78,9 @@ def _buffer_part(name: str, part: slice = slice(0, None)) -> slice:
     return slice(offset + start, offset + stop)
 
 
-# Snapshot fields that are views into the compiled tick's buffer (firmware_sim.tick_fast).
-_BUFFER_FIELDS: tuple[tuple[str, slice], ...] = (
+#: Snapshot fields that are views into the compiled tick's buffer (firmware_sim.tick_fast):
+#: field name -> where it lies in Vehicle.compiled_state's buffer.
+BUFFER_FIELDS: tuple[tuple[str, slice], ...] = (
     ("p_W_m", _buffer_part("plant_x", slice(0, 3))), ("v_W_mps", _buffer_part("plant_x", slice(3, 6))),
     ("a_W_mps2", _buffer_part("plant_aux", slice(0, 3))), ("q_WB", _buffer_part("plant_x", slice(6, 10))),
     ("omega_B_radps", _buffer_part("plant_x", slice(10, 13))),
@@ -89,7 +90,8 @@ _BUFFER_FIELDS: tuple[tuple[str, slice], ...] = (
     ("rotor_speed_radps", _buffer_part("esc", slice(0, 4))), ("tilt_rad", _buffer_part("servo", slice(0, 4))),
     ("output_rotor_speed_radps", _buffer_part("mix_speed")), ("output_tilt_rad", _buffer_part("mix_tilt")),
 )
-_BUFFER_R_WD = _buffer_part("ref", law_fast.R_R)
+#: Where the reference's rotation R_WD (3, 3), row-major, lies in that buffer (q_d_WB is made from it).
+BUFFER_R_WD = _buffer_part("ref", law_fast.R_R)
 
 
 def _smoothstep(x: float) -> float:
@@ -861,11 +863,21 @@ class Vehicle:
         return VehicleSnapshot(
             time_us=self.time_us, armed=self.armed, mode=self.mode, landed_state=self._landed_state(),
             failsafe=self.failsafe, prearm_ok=not reason, prearm_reason=reason,
-            q_d_WB=rot_to_quat(f[_BUFFER_R_WD].reshape(3, 3)), **{name: f[part] for name, part in _BUFFER_FIELDS},
+            q_d_WB=rot_to_quat(f[BUFFER_R_WD].reshape(3, 3)), **{name: f[part] for name, part in BUFFER_FIELDS},
             outputs_us=self._mix.outputs_us.copy(), output_saturated=self._mix.saturated.copy(),
             saturation_count=self.counters["saturations"],
             late_ticks=self.counters["late_ticks"], overruns=self.counters["overruns"],
         )
+
+    @property
+    def compiled_state(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """For readers in compiled code: the compiled tick's float64 buffer (the snapshot's
+        fields at BUFFER_FIELDS and BUFFER_R_WD) and the outputs (8,) int64 [us], live (they
+        change with every tick; read them between ticks, never write). None on the
+        specification path (fast=False)."""
+        if not self._fast:
+            return None
+        return self._f, self._mix.outputs_us
 
     @property
     def setpoints(self) -> SetpointStatus:

@@ -32,6 +32,7 @@ from gcs_bridge.geo import GeoOrigin
 from gcs_bridge.modes import split_custom_mode
 from gcs_bridge.param_protocol import ParamProtocol
 from gcs_bridge.telemetry import StreamScheduler, TelemetryBuilder
+from gcs_bridge.telemetry_fast import FastTelemetry
 
 log = logging.getLogger(__name__)
 M = mavlink
@@ -119,10 +120,12 @@ class BridgeCore:
     """MAVLink for one vehicle over several links, without I/O."""
 
     def __init__(self, vehicle, links: Sequence[LinkConfig], *, origin: GeoOrigin | None = None,
-                 link_clock_us: Callable[[], int] | None = None) -> None:
+                 link_clock_us: Callable[[], int] | None = None, compiled_telemetry: bool = True) -> None:
         """vehicle: a firmware_sim Vehicle. origin: the geodetic origin (default: SIM_HOME_*, live).
         link_clock_us: the clock that peers' liveness is judged by (default: simulated time);
-        the UDP adapter passes the wall clock, since ground stations live in wall time."""
+        the UDP adapter passes the wall clock, since ground stations live in wall time.
+        compiled_telemetry: encode the high-rate streams in compiled code (gcs_bridge.
+        telemetry_fast) when the vehicle runs its compiled tick; False: TelemetryBuilder only."""
         self.vehicle = vehicle
         p = vehicle.params
         self.origin = origin or _home_of(p)
@@ -131,6 +134,8 @@ class BridgeCore:
         self.links = [Link(i, cfg, vehicle.system_id, tick_us) for i, cfg in enumerate(links)]
         self._stats = dict.fromkeys(STAT_KEYS, 0)
         self.telemetry = TelemetryBuilder(p, self.origin, lambda: self._frame_errors())
+        compiled_state = vehicle.compiled_state if compiled_telemetry else None
+        self._fast = None if compiled_state is None else FastTelemetry(*compiled_state)
         self.params = ParamProtocol(p, vehicle.set_parameter)
         self.dispatcher = CommandDispatcher(vehicle, self.telemetry.message_ids,
                                             frozenset({M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}))
@@ -242,13 +247,30 @@ class BridgeCore:
                 break
         else:
             return
-        view = self.telemetry.view(self.vehicle.snapshot())
+        view = None
         built: dict[int, object] = {}
         telemetry = self.telemetry
+        fast = None if self._signing else self._fast
         for link in links:
-            for msg_id in link.scheduler.pop_due(time_us):
+            due = link.scheduler.pop_due(time_us)
+            if not due:
+                continue
+            mav = link.codec.mav
+            seq0 = mav.seq
+            compiled = fast.frames(due, seq0, mav.srcSystem, mav.srcComponent, time_us, self.telemetry.origin,
+                                   self.vehicle.params["VEH_GRAVITY"]) if fast is not None else None
+            for i, msg_id in enumerate(due):
+                frame = compiled[i] if compiled is not None else None
+                if frame is not None:
+                    mav.total_packets_sent += 1
+                    mav.total_bytes_sent += len(frame)
+                    self._send_frame(link, frame)
+                    continue
+                mav.seq = (seq0 + i) % 256
                 item = built.get(msg_id)
                 if item is None:
+                    if view is None:
+                        view = telemetry.view(self.vehicle.snapshot())
                     # Unsigned, a streamed message is packed straight from its fields (pymavlink's
                     # bytes, a third of the cost); signed, pymavlink signs the message object.
                     item = None if self._signing else telemetry.payload(msg_id, view)
@@ -256,9 +278,10 @@ class BridgeCore:
                         item = telemetry.build(msg_id, view)
                     built[msg_id] = item
                 if type(item) is tuple:
-                    self._send_frame(link, frame_unsigned(link.codec.mav, *item))
+                    self._send_frame(link, frame_unsigned(mav, *item))
                 else:
                     self._send(link, item)
+            mav.seq = (seq0 + len(due)) % 256
 
     def take_outgoing(self) -> list[tuple[int, Address, bytes]]:
         """Datagrams to send since the last call: (link index, destination, frame)."""

@@ -30,6 +30,7 @@ import zenoh
 from controller.rotations import rot_to_quat
 from firmware_sim import telemetry_schema as ts
 from firmware_sim.api import Event, SetpointFrame
+from firmware_sim.vehicle import BUFFER_FIELDS
 
 #: Rate parameter -> the topics published together at that rate.
 RATE_GROUPS: dict[str, tuple[str, ...]] = {
@@ -76,6 +77,12 @@ class ZenohPublisher:
             "reference": self._fill_reference, "controller": self._fill_controller,
             "actuators": self._fill_actuators, "status": self._fill_status, "link": self._fill_link,
         }
+        compiled_state = vehicle.compiled_state
+        if compiled_state is not None:
+            # The same values gathered in one call from the compiled tick's buffer: no snapshot.
+            self._buffer, self._outputs_us = compiled_state
+            self._fill.update(truth=self._gather_truth, estimate=self._gather_estimate,
+                              actuators=self._gather_actuators)
 
     @classmethod
     def open(cls, config: zenoh.Config, vehicle, *,
@@ -164,6 +171,17 @@ class ZenohPublisher:
         s = self.vehicle.snapshot()
         np.concatenate([getattr(s, name) for name in _TRUTH_FIELDS], out=enc.values)
 
+    def _gather_truth(self, enc: ts.SampleEncoder) -> None:
+        np.take(self._buffer, _TRUTH_INDEX, out=enc.values)
+
+    def _gather_estimate(self, enc: ts.SampleEncoder) -> None:
+        np.take(self._buffer, _ESTIMATE_INDEX, out=enc.values)
+
+    def _gather_actuators(self, enc: ts.SampleEncoder) -> None:
+        values = enc.values
+        values[:_N_OUTPUTS] = self._outputs_us
+        np.take(self._buffer, _ACTUATOR_INDEX, out=values[_N_OUTPUTS:])
+
     def _fill_estimate(self, enc: ts.SampleEncoder) -> None:
         # The estimator is perfect (firmware_sim/vehicle.py): the law sees the snapshot's state.
         s = self.vehicle.snapshot()
@@ -207,7 +225,8 @@ class ZenohPublisher:
 
     def _fill_reference(self, enc: ts.SampleEncoder) -> None:
         r = self._law()["reference"]
-        np.concatenate((r.p_W_m, r.v_W_mps, r.a_W_mps2, r.j_W_mps3, self.vehicle.snapshot().q_d_WB,
+        # q_d_WB as the snapshot makes it, from the same R_WD, without making a snapshot.
+        np.concatenate((r.p_W_m, r.v_W_mps, r.a_W_mps2, r.j_W_mps3, rot_to_quat(r.R_WD),
                         r.omega_D_radps, r.omega_dot_D_radps2, r.omega_ddot_D_radps3), out=enc.values)
 
     def _fill_controller(self, enc: ts.SampleEncoder) -> None:
@@ -241,6 +260,19 @@ def _names(topic: str) -> tuple[str, ...]:
 _TRUTH_FIELDS = _names("truth")               # = VehicleSnapshot attribute names
 _ESTIMATE_FIELDS = _names("estimate")
 _STATUS_COUNTERS = _names("status")[6:]       # after armed, mode, landed_state, phase, failsafe, prearm_ok
+_N_OUTPUTS = ts.TOPICS_BY_NAME["actuators"].offsets["outputs_us"].stop
+_ACTUATOR_FIELDS = ("output_rotor_speed_radps", "output_tilt_rad", "rotor_speed_radps", "tilt_rad")   # after outputs_us
+
+
+def _buffer_index(names: tuple[str, ...]) -> np.ndarray:
+    """Where the snapshot fields `names` lie, one after the other, in Vehicle.compiled_state's buffer."""
+    where = dict(BUFFER_FIELDS)
+    return np.concatenate([np.arange(where[name].start, where[name].stop) for name in names])
+
+
+_TRUTH_INDEX = _buffer_index(_TRUTH_FIELDS)
+_ESTIMATE_INDEX = _buffer_index(_ESTIMATE_FIELDS)
+_ACTUATOR_INDEX = _buffer_index(_ACTUATOR_FIELDS)
 _SP_TARGET_P = ts.TOPICS_BY_NAME["setpoint"].offsets["target_p_W_m"]
 _SP_POS_AGE = ts.TOPICS_BY_NAME["setpoint"].offsets["pos_age_s"].start
 _SP_ATT_AGE = ts.TOPICS_BY_NAME["setpoint"].offsets["att_age_s"].start

@@ -88,9 +88,10 @@ def test_topics_arrive_at_their_parameter_rates_with_consecutive_seq(link):
             assert all(s.topic.name == topic for s in got)
 
 
-def test_samples_carry_the_vehicles_state_internals_and_outputs(link):
+@pytest.mark.parametrize("fast", [True, False], ids=["gathered from the compiled tick", "specification"])
+def test_samples_carry_the_vehicles_state_internals_and_outputs(link, fast):
     config, sub_session = link
-    vehicle, publisher = publishing_vehicle(config)
+    vehicle, publisher = publishing_vehicle(config, fast=fast)
     with publisher:
         collector = Collector(sub_session)
         wait_matched(publisher, sub_session)
@@ -107,10 +108,11 @@ def test_samples_carry_the_vehicles_state_internals_and_outputs(link):
             return sample.values
 
         truth = last("truth")
-        for name in ("p_W_m", "v_W_mps", "q_WB", "omega_B_radps", "rotor_speed_radps", "tilt_rad"):
-            np.testing.assert_array_equal(truth[name], getattr(snap, name))
+        for field in ts.TOPICS_BY_NAME["truth"].fields:
+            np.testing.assert_array_equal(truth[field.name], getattr(snap, field.name))
         assert truth["p_W_m"][2] > 0.3                  # it is climbing: the numbers are not all zero
-        np.testing.assert_array_equal(last("estimate")["p_W_m"], snap.p_W_m)
+        for field in ts.TOPICS_BY_NAME["estimate"].fields:
+            np.testing.assert_array_equal(last("estimate")[field.name], getattr(snap, field.name))
         controller = last("controller")
         for name in ("w", "w_dot", "tilt_rate_cmd_radps", "tilt_cmd_rad", "e_p_W_m", "e_R_rad"):
             np.testing.assert_array_equal(controller[name], law[name])
@@ -124,6 +126,10 @@ def test_samples_carry_the_vehicles_state_internals_and_outputs(link):
         assert np.all(np.isnan(setpoint["pos_p_m"])) and np.isnan(setpoint["att_age_s"][0])   # none sent
         actuators = last("actuators")
         np.testing.assert_array_equal(actuators["outputs_us"], snap.outputs_us)
+        for topic_name, snapshot_name in (("out_rotor_speed_radps", "output_rotor_speed_radps"),
+                                          ("out_tilt_rad", "output_tilt_rad"), ("rotor_speed_radps", "rotor_speed_radps"),
+                                          ("tilt_rad", "tilt_rad")):
+            np.testing.assert_array_equal(actuators[topic_name], getattr(snap, snapshot_name))
         speed_of_outputs = actuators["out_rotor_speed_radps"]
         assert np.all(np.abs(np.abs(speed_of_outputs) - np.abs(snap.rotor_speed_radps)) < 30.0)
         status = collector.samples["tiltquad/1/status"][-1]

@@ -8,7 +8,8 @@ in the kernel. The loop never blocks on the network.
 
 In real time the pacer waits for the next tick with `wait`, which answers the first
 datagrams that arrive meanwhile at once (a COMMAND_ACK need not wait for the next tick, as
-PX4's receiver thread does not) and then sleeps; the per-tick bound holds, doubled.
+PX4's receiver thread does not) unless the next tick is too close, and then sleeps; the
+per-tick bound holds, doubled.
 """
 
 from __future__ import annotations
@@ -25,6 +26,9 @@ log = logging.getLogger(__name__)
 
 MAX_DATAGRAM_BYTES = 65535
 RECEIVE_BUFFER_BYTES = 1 << 20
+#: Datagrams that arrive between ticks are answered at once only with this much of the wait
+#: left (the pacer's wait ends 0.2 ms before the next tick's slot) [s].
+EARLY_ANSWER_MIN_S = 0.0005
 
 
 class UdpBridge:
@@ -83,12 +87,19 @@ class UdpBridge:
 
     def wait(self, timeout_s: float) -> None:
         """Sleep up to timeout_s between ticks; if datagrams arrive (the first time since the
-        last poll), receive and answer them at once and return early."""
+        last poll) with EARLY_ANSWER_MIN_S or more of it left, receive and answer them at once
+        and return early. Later ones wait for the next poll: a setpoint that moves the
+        reference costs a few hundred microseconds, and must not delay the next tick."""
+        deadline_s = time.monotonic() + timeout_s
         if self._answered_early or not self._sockets:
             time.sleep(max(timeout_s, 0.0))
             return
         readable, _, _ = select.select(self._sockets, [], [], max(timeout_s, 0.0))   # us resolution
         if not readable:
+            return
+        left_s = deadline_s - time.monotonic()
+        if left_s < EARLY_ANSWER_MIN_S:
+            time.sleep(max(left_s, 0.0))
             return
         self._answered_early = True
         for sock in readable:

@@ -8,7 +8,7 @@ from firmware_sim.vehicle import Vehicle
 from gcs_bridge.codec import Codec, mavlink
 from gcs_bridge.core import BridgeCore, LinkConfig
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ
-from gcs_bridge.udp import UdpBridge
+from gcs_bridge.udp import EARLY_ANSWER_MIN_S, UdpBridge
 
 M = mavlink
 LOOPBACK = "127.0.0.1"
@@ -110,6 +110,18 @@ def test_waiting_for_the_next_tick_answers_a_command_at_once_then_sleeps(rig):
     assert vehicle.armed and not receive_all(listener, codec)
     vehicle.step(1)
     assert not vehicle.armed
+    assert [m.command for m in receive_all(listener, codec) if m.get_type() == "COMMAND_ACK"] == [400]
+
+
+def test_a_command_too_close_to_the_next_tick_waits_for_its_poll(rig):
+    vehicle, bridge, listener = rig
+    codec = Codec(255, 190)
+    listener.sendto(codec.encode(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)),
+                    bridge.local_addresses[0])
+    bridge.wait(EARLY_ANSWER_MIN_S / 2)              # it is there, but the tick is due before the answer
+    assert not vehicle.armed and not receive_all(listener, codec)
+    vehicle.step(1)
+    assert vehicle.armed
     assert [m.command for m in receive_all(listener, codec) if m.get_type() == "COMMAND_ACK"] == [400]
 
 

@@ -4,7 +4,8 @@ StreamScheduler keeps one integer-microsecond interval and due time per message 
 simulated clock (due on multiples of the interval, shifted by the link's phase), and the
 earliest due time of all, so the 1 kHz loop pays one comparison per tick when nothing is due.
 TelemetryBuilder turns a VehicleSnapshot into MAVLink messages in NED/FRD (conversions through
-gcs_bridge.frames only).
+gcs_bridge.frames only). It is also the specification of gcs_bridge.telemetry_fast, which
+encodes the high-rate streams in compiled code from the vehicle's compiled tick.
 """
 
 from __future__ import annotations

@@ -22,7 +22,7 @@ from numba import njit
 from firmware_sim.tick_fast import quat_to_rot_into
 from firmware_sim.vehicle import BUFFER_FIELDS, BUFFER_R_WD
 from gcs_bridge.codec import mavlink as M
-from gcs_bridge.geo import GeoOrigin
+from gcs_bridge.geo import EARTH_RADIUS_M, GeoOrigin
 from gcs_bridge.telemetry import (AIR_TEMPERATURE_DEGC, EARTH_FIELD_NED_GAUSS, HIGHRES_IMU_ALL_FIELDS,
                                   SEA_LEVEL_PRESSURE_HPA)
 
@@ -38,9 +38,10 @@ HIGHRES_IMU = M.MAVLINK_MSG_ID_HIGHRES_IMU
 #: The streams encoded here (the 30-100 Hz ones of both PX4 SITL links).
 FAST_MESSAGE_IDS = frozenset({ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
                               ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW, HIGHRES_IMU})
-_CRC_EXTRA = np.zeros(256, dtype=np.int64)      # by message id (all of the above are below 256)
+# CRC_EXTRA by message id (all of the above are below 256); 0: not a message encoded here.
+_FAST_CRC_EXTRA = np.zeros(256, dtype=np.int64)
 for _msg_id in FAST_MESSAGE_IDS:
-    _CRC_EXTRA[_msg_id] = M.mavlink_map[_msg_id].crc_extra
+    _FAST_CRC_EXTRA[_msg_id] = M.mavlink_map[_msg_id].crc_extra
 
 _FIELDS = dict(BUFFER_FIELDS)
 # Offsets into the buffer, in the order of _IX_*.
@@ -57,11 +58,10 @@ _N_CONSTS = 9
 _V2_HEADER_BYTES, _CRC_BYTES = 10, 2
 _MAX_PAYLOAD_BYTES = 255
 MAX_FRAME_BYTES = _V2_HEADER_BYTES + _MAX_PAYLOAD_BYTES + _CRC_BYTES
-_EARTH_RADIUS_M = 6371000.0
 _JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
 
 
-def consts_for(origin: GeoOrigin, gravity_mps2: float) -> np.ndarray:
+def _consts_for(origin: GeoOrigin, gravity_mps2: float) -> np.ndarray:
     """The constants the kernel reads: the geodetic origin, gravity, Earth's field."""
     out = np.zeros(_N_CONSTS)
     out[_K_LAT0_RAD], out[_K_LON0_RAD] = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
@@ -138,8 +138,8 @@ def _rot_to_quat(r, q):
 def _to_geodetic(consts, north_m, east_m):
     """GeoOrigin.to_geodetic -> (lat, lon) [deg]."""
     lat0, lon0 = consts[_K_LAT0_RAD], consts[_K_LON0_RAD]
-    x = north_m / _EARTH_RADIUS_M
-    y = east_m / _EARTH_RADIUS_M
+    x = north_m / EARTH_RADIUS_M
+    y = east_m / EARTH_RADIUS_M
     c = math.hypot(x, y)
     if c == 0.0:
         return consts[_K_LAT0_DEG], consts[_K_LON0_DEG]
@@ -256,7 +256,7 @@ def encode_frames(msg_ids, n_msgs, seq0, system_id, component_id, f, outputs_us,
     for i in range(n_msgs):
         msg_id = msg_ids[i]
         start = o
-        if 0 <= msg_id < 256 and _CRC_EXTRA[msg_id] != 0:
+        if 0 <= msg_id < 256 and _FAST_CRC_EXTRA[msg_id] != 0:
             body = start + _V2_HEADER_BYTES
             stop = _payload(msg_id, f, outputs_us, ix, time_us, consts, out, body, work, scratch, scratch_bytes)
             while stop > body + 1 and out[stop - 1] == 0:      # MAVLink 2 trims trailing zeros
@@ -272,7 +272,7 @@ def encode_frames(msg_ids, n_msgs, seq0, system_id, component_id, f, outputs_us,
             out[start + 8] = (msg_id >> 8) & 0xFF
             out[start + 9] = msg_id >> 16
             crc = _x25(out, start + 1, stop, 0xFFFF)
-            out[stop] = _CRC_EXTRA[msg_id]
+            out[stop] = _FAST_CRC_EXTRA[msg_id]
             crc = _x25(out, stop, stop + 1, crc)
             out[stop] = crc & 0xFF
             out[stop + 1] = crc >> 8
@@ -302,7 +302,7 @@ class FastTelemetry:
         not in FAST_MESSAGE_IDS."""
         key = (origin, gravity_mps2)
         if key != self._consts_key:
-            self._consts, self._consts_key = consts_for(origin, gravity_mps2), key
+            self._consts, self._consts_key = _consts_for(origin, gravity_mps2), key
         n = min(len(msg_ids), len(self._ids))
         ids = self._ids
         ids[:n] = msg_ids[:n]

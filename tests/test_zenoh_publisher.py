@@ -127,8 +127,8 @@ def test_samples_carry_the_vehicles_state_internals_and_outputs(link, fast):
         actuators = last("actuators")
         np.testing.assert_array_equal(actuators["outputs_us"], snap.outputs_us)
         for topic_name, snapshot_name in (("out_rotor_speed_radps", "output_rotor_speed_radps"),
-                                          ("out_tilt_rad", "output_tilt_rad"), ("rotor_speed_radps", "rotor_speed_radps"),
-                                          ("tilt_rad", "tilt_rad")):
+                                          ("out_tilt_rad", "output_tilt_rad"),
+                                          ("rotor_speed_radps", "rotor_speed_radps"), ("tilt_rad", "tilt_rad")):
             np.testing.assert_array_equal(actuators[topic_name], getattr(snap, snapshot_name))
         speed_of_outputs = actuators["out_rotor_speed_radps"]
         assert np.all(np.abs(np.abs(speed_of_outputs) - np.abs(snap.rotor_speed_radps)) < 30.0)

@@ -489,7 +489,8 @@ def pytest_terminal_summary(terminalreporter, exitstatus, config: pytest.Config)
 @pytest.fixture
 def tiltquad_launch(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory):
     """Factory: tiltquad_launch(params=None, faults=(), lockstep=None, speed=None, system_id=1,
-    record=True, rt_priority=None, max_speed=None) -> SimVehicle. Stopped after the test; recordings kept if the test failed."""
+    record=True, rt_priority=None, max_speed=None) -> SimVehicle. Stopped after the test;
+    recordings kept if the test failed."""
     config = request.config
     base = config.getoption("--tiltquad-recordings")
     workdir = Path(base) if base else tmp_path_factory.mktemp("tiltquad")

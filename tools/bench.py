@@ -24,12 +24,11 @@ Everything is measured in one run on this machine (JSON keys):
                         under SCHED_FIFO at --rt-priority (`tiltquad sim --rt-priority`, as
                         ArduPilot's Linux main loop); realtime_rt_priority is the priority it
                         got (0: normal scheduling: not permitted, or --rt-priority 0);
-  machine_*             the control for realtime_*: the same pacer (and priority) for as long,
-                        ticking a bare Vehicle (no links, no zenoh, no ground station) in this
-                        process, its objects frozen out of the collector's view as in `tiltquad
-                        sim`. On a shared or virtual machine the host's own stalls show up
-                        here, and they bound what realtime_lateness_max_us and
-                        realtime_overruns can reach;
+  machine_*             the control for realtime_*, at the same time in a process of its own: a
+                        loop that only wakes on every 1 ms slot (same timer slack and priority)
+                        and does nothing else. Its lateness is the machine's; on a shared or
+                        virtual machine its overruns are the host's stalls, which realtime_*
+                        shares and no emulator can avoid;
   command_ack_p50_ms, command_ack_p99_ms   COMMAND_LONG (GET_MESSAGE_INTERVAL) to COMMAND_ACK
                         round trip over loopback, four a second during that run;
   startup_to_heartbeat_s  from starting `tiltquad sim` to its first HEARTBEAT (median of
@@ -44,7 +43,6 @@ as `python -m tools.bench --sim-child`; that is the only difference from `tiltqu
 from __future__ import annotations
 
 import argparse
-import gc
 import json
 import math
 import os
@@ -444,6 +442,10 @@ def measure_realtime(realtime_s: float, rt_priority: int) -> dict:
                *_sim_command(ports, free_port("tcp"), "--duration", f"{realtime_s + warmup_s:g}",
                              "--rt-priority", str(rt_priority))]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        probe_path = Path(tmp) / "machine.json"
+        probe = subprocess.Popen([sys.executable, "-m", "tools.bench", "--stall-probe", str(probe_path), "--",
+                                  f"{realtime_s + warmup_s:g}", str(rt_priority)],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         rss = []
         try:
             sampler_stop = [False]
@@ -458,14 +460,19 @@ def measure_realtime(realtime_s: float, rt_priority: int) -> dict:
             gcs.run(realtime_s + warmup_s - 0.5, deadline_s=30.0)
             sampler_stop[0] = True
             _, err = proc.communicate(timeout=30.0)
+            _, probe_err = probe.communicate(timeout=30.0)
         finally:
             gcs.close()
-            if proc.poll() is None:
-                proc.kill()
-                proc.communicate()
+            for p in (proc, probe):
+                if p.poll() is None:
+                    p.kill()
+                    p.communicate()
         if proc.returncode != 0 or not result_path.exists():
             raise RuntimeError(f"the real-time sim failed ({proc.returncode}): {err[-2000:]}")
+        if probe.returncode != 0 or not probe_path.exists():
+            raise RuntimeError(f"the stall probe failed ({probe.returncode}): {probe_err[-2000:]}")
         child = json.loads(result_path.read_text())
+        machine = json.loads(probe_path.read_text())
     acks = np.asarray(gcs.acks_ms)
     return {
         "realtime_lateness_p50_us": child["lateness_p50_us"], "realtime_lateness_p99_us": child["lateness_p99_us"],
@@ -476,29 +483,33 @@ def measure_realtime(realtime_s: float, rt_priority: int) -> dict:
         "command_ack_p99_ms": float(np.percentile(acks, 99)) if acks.size else math.nan,
         "command_acks": int(acks.size), "command_acks_lost": gcs.lost_acks,
         "rss_mb": float(np.nanmax(rss)) if rss else math.nan,
+        **machine,
     }
 
 
-def measure_machine(realtime_s: float, rt_priority: int) -> dict:
-    """The control run: real-time pacing of a vehicle with nothing attached."""
-    from firmware_sim.pacing import RealtimePacer
-    from firmware_sim.params import ParameterTable
-    from firmware_sim.vehicle import Vehicle
+def _stall_probe(result_path: str, duration_s: float, rt_priority: int) -> int:
+    """The control of the real-time run, beside it: a loop that only wakes on every 1 ms slot
+    (sleeping, with the emulator's timer slack and priority) for duration_s. How late it wakes
+    is the machine's own lateness; its overruns are the host's stalls longer than a tick."""
+    from firmware_sim.pacing import fine_timer_slack, realtime_priority
 
-    vehicle = Vehicle(ParameterTable())
-    ticks = int(round(realtime_s * vehicle.tick_hz))
-    pacer = RealtimePacer(vehicle, keep_lateness=ticks, rt_priority=rt_priority)
-    # As `tiltquad sim` does: this process's objects out of the collector's view, so that a
-    # full collection of them is not taken for the machine's stall.
-    gc.freeze()
-    try:
-        pacer.run(lambda: False, max_ticks=ticks)
-    finally:
-        gc.unfreeze()
-    lateness = pacer.lateness_us
-    return {"machine_lateness_p99_us": float(np.percentile(lateness, 99)),
-            "machine_lateness_max_us": float(lateness.max()), "machine_overruns": int(vehicle.counters["overruns"]),
-            "machine_rt_priority": rt_priority if pacer.rt_priority_granted else 0}
+    period_ns = 1_000_000
+    lateness_us = np.empty(int(round(duration_s * 1e9 / period_ns)))
+    with realtime_priority(rt_priority) as granted, fine_timer_slack():
+        start_ns = time.monotonic_ns()
+        for k in range(lateness_us.size):
+            slot_ns = start_ns + (k + 1) * period_ns
+            wait_ns = slot_ns - time.monotonic_ns()
+            if wait_ns > 0:
+                time.sleep(wait_ns * 1e-9)
+            lateness_us[k] = (time.monotonic_ns() - slot_ns) * 1e-3
+    Path(result_path).write_text(json.dumps({
+        "machine_lateness_p99_us": float(np.percentile(lateness_us, 99)),
+        "machine_lateness_max_us": float(lateness_us.max()),
+        "machine_overruns": int(np.count_nonzero(lateness_us > period_ns * 1e-3)),
+        "machine_rt_priority": rt_priority if granted else 0,
+    }))
+    return 0
 
 
 def _sim_child(result_path: str, sim_argv: list[str]) -> int:
@@ -603,7 +614,6 @@ def run_all(args: argparse.Namespace) -> dict:
     tick_us.update(links.pop("tick_us"))
     results.update(lockstep_rtf=headless["lockstep_rtf"], lockstep_rtf_links=links["lockstep_rtf_links"],
                    reference_rtf=headless["reference_rtf"], speedup_vs_reference=headless["speedup_vs_reference"])
-    results.update(measure_machine(args.realtime_s, args.rt_priority))
     results.update(measure_realtime(args.realtime_s, args.rt_priority))
     results.update(measure_startup(args.startups))
     results["tick_us"] = tick_us
@@ -622,4 +632,7 @@ if __name__ == "__main__":
     argv = sys.argv[1:]
     if len(argv) >= 3 and argv[0] == "--sim-child" and argv[2] == "--":
         sys.exit(_sim_child(argv[1], argv[3:]))
-    sys.exit("usage: python -m tools.bench --sim-child RESULT_JSON -- sim [sim options]")
+    if len(argv) == 5 and argv[0] == "--stall-probe" and argv[2] == "--":
+        sys.exit(_stall_probe(argv[1], float(argv[3]), int(argv[4])))
+    sys.exit("usage: python -m tools.bench --sim-child RESULT_JSON -- sim [sim options]\n"
+             "       python -m tools.bench --stall-probe RESULT_JSON -- DURATION_S RT_PRIORITY")

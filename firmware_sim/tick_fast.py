@@ -264,6 +264,31 @@ def quat_to_rot_into(q, r):
     r[6], r[7], r[8] = 2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), 1 - 2 * (q1 * q1 + q2 * q2)
 
 
+@njit(**_JIT)
+def rot_to_quat_into(r, q):
+    """The quaternion of r (9,) row-major into q (4,), as controller.rotations.rot_to_quat
+    (Shepperd, w >= 0) in the same order of operations: the compiled telemetry's q_d_WB is then
+    the snapshot's, bit for bit."""
+    r00, r01, r02, r10, r11, r12, r20, r21, r22 = r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
+    elif r00 > r11 and r00 > r22:
+        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
+        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
+    elif r11 > r22:
+        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
+        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
+    else:
+        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
+        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if w < 0.0:
+        n = -n
+    q[0], q[1], q[2], q[3] = w / n, x / n, y / n, z / n
+
+
 # Control state (N_CTRL,): the IMU's previous velocity (3) and body rate (3), the feedforward's
 # previous tilt rate (4), and 1.0 once the law has produced an output (0.0 after a reset).
 C_PREV_V, C_PREV_OMEGA, C_PREV_TILT_RATE, C_HAS_LAST = 0, 3, 6, 10

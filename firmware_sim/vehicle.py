@@ -80,16 +80,16 @@ def _buffer_part(name: str, part: slice = slice(0, None)) -> slice:
 
 #: Snapshot fields that are views into the compiled tick's buffer (firmware_sim.tick_fast):
 #: field name -> where it lies in Vehicle.compiled_state's buffer.
-BUFFER_FIELDS: tuple[tuple[str, slice], ...] = (
-    ("p_W_m", _buffer_part("plant_x", slice(0, 3))), ("v_W_mps", _buffer_part("plant_x", slice(3, 6))),
-    ("a_W_mps2", _buffer_part("plant_aux", slice(0, 3))), ("q_WB", _buffer_part("plant_x", slice(6, 10))),
-    ("omega_B_radps", _buffer_part("plant_x", slice(10, 13))),
-    ("specific_force_B_mps2", _buffer_part("plant_aux", slice(3, 6))),
-    ("p_d_W_m", _buffer_part("ref", law_fast.R_P)), ("v_d_W_mps", _buffer_part("ref", law_fast.R_V)),
-    ("a_d_W_mps2", _buffer_part("ref", law_fast.R_A)), ("omega_d_radps", _buffer_part("ref", law_fast.R_OMEGA)),
-    ("rotor_speed_radps", _buffer_part("esc", slice(0, 4))), ("tilt_rad", _buffer_part("servo", slice(0, 4))),
-    ("output_rotor_speed_radps", _buffer_part("mix_speed")), ("output_tilt_rad", _buffer_part("mix_tilt")),
-)
+BUFFER_FIELDS: dict[str, slice] = {
+    "p_W_m": _buffer_part("plant_x", slice(0, 3)), "v_W_mps": _buffer_part("plant_x", slice(3, 6)),
+    "a_W_mps2": _buffer_part("plant_aux", slice(0, 3)), "q_WB": _buffer_part("plant_x", slice(6, 10)),
+    "omega_B_radps": _buffer_part("plant_x", slice(10, 13)),
+    "specific_force_B_mps2": _buffer_part("plant_aux", slice(3, 6)),
+    "p_d_W_m": _buffer_part("ref", law_fast.R_P), "v_d_W_mps": _buffer_part("ref", law_fast.R_V),
+    "a_d_W_mps2": _buffer_part("ref", law_fast.R_A), "omega_d_radps": _buffer_part("ref", law_fast.R_OMEGA),
+    "rotor_speed_radps": _buffer_part("esc", slice(0, 4)), "tilt_rad": _buffer_part("servo", slice(0, 4)),
+    "output_rotor_speed_radps": _buffer_part("mix_speed"), "output_tilt_rad": _buffer_part("mix_tilt"),
+}
 #: Where the reference's rotation R_WD (3, 3), row-major, lies in that buffer (q_d_WB is made from it).
 BUFFER_R_WD = _buffer_part("ref", law_fast.R_R)
 
@@ -863,7 +863,7 @@ class Vehicle:
         return VehicleSnapshot(
             time_us=self.time_us, armed=self.armed, mode=self.mode, landed_state=self._landed_state(),
             failsafe=self.failsafe, prearm_ok=not reason, prearm_reason=reason,
-            q_d_WB=rot_to_quat(f[BUFFER_R_WD].reshape(3, 3)), **{name: f[part] for name, part in BUFFER_FIELDS},
+            q_d_WB=rot_to_quat(f[BUFFER_R_WD].reshape(3, 3)), **{name: f[part] for name, part in BUFFER_FIELDS.items()},
             outputs_us=self._mix.outputs_us.copy(), output_saturated=self._mix.saturated.copy(),
             saturation_count=self.counters["saturations"],
             late_ticks=self.counters["late_ticks"], overruns=self.counters["overruns"],

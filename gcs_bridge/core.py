@@ -257,7 +257,7 @@ class BridgeCore:
                 continue
             mav = link.codec.mav
             seq0 = mav.seq
-            compiled = fast.frames(due, seq0, mav.srcSystem, mav.srcComponent, time_us, self.telemetry.origin,
+            compiled = fast.frames(due, seq0, mav.srcSystem, mav.srcComponent, time_us, telemetry.origin,
                                    self.vehicle.params["VEH_GRAVITY"]) if fast is not None else None
             for i, msg_id in enumerate(due):
                 frame = compiled[i] if compiled is not None else None
@@ -580,7 +580,6 @@ _MCRF4XX = M.mcrf4xx        # fastcrc's CRC-16/MCRF4XX, which pymavlink uses whe
 
 def _x25crc(data: bytes) -> int:
     return _MCRF4XX(data, 0xFFFF) if _MCRF4XX is not None else M.x25crc(data).crc
-
 
 
 def frame_unsigned(mav: M.MAVLink, msg_id: int, crc_extra: int, payload: bytes) -> bytes:

@@ -19,7 +19,7 @@ from typing import Sequence
 import numpy as np
 from numba import njit
 
-from firmware_sim.tick_fast import quat_to_rot_into
+from firmware_sim.tick_fast import quat_to_rot_into, rot_to_quat_into
 from firmware_sim.vehicle import BUFFER_FIELDS, BUFFER_R_WD
 from gcs_bridge.codec import mavlink as M
 from gcs_bridge.geo import EARTH_RADIUS_M, GeoOrigin
@@ -43,12 +43,11 @@ _FAST_CRC_EXTRA = np.zeros(256, dtype=np.int64)
 for _msg_id in FAST_MESSAGE_IDS:
     _FAST_CRC_EXTRA[_msg_id] = M.mavlink_map[_msg_id].crc_extra
 
-_FIELDS = dict(BUFFER_FIELDS)
 # Offsets into the buffer, in the order of _IX_*.
 _IX_P, _IX_V, _IX_Q, _IX_OMEGA, _IX_SF, _IX_PD, _IX_VD, _IX_AD, _IX_RWD, _IX_OMD = range(10)
-BUFFER_OFFSETS = np.array([_FIELDS[name].start for name in (
+BUFFER_OFFSETS = np.array([BUFFER_FIELDS[name].start for name in (
     "p_W_m", "v_W_mps", "q_WB", "omega_B_radps", "specific_force_B_mps2", "p_d_W_m", "v_d_W_mps", "a_d_W_mps2")]
-    + [BUFFER_R_WD.start, _FIELDS["omega_d_radps"].start], dtype=np.int64)
+    + [BUFFER_R_WD.start, BUFFER_FIELDS["omega_d_radps"].start], dtype=np.int64)
 
 # consts: what the messages need besides the buffer.
 _K_LAT0_RAD, _K_LON0_RAD, _K_LAT0_DEG, _K_LON0_DEG, _K_ALT0_M, _K_GRAVITY = range(6)
@@ -111,30 +110,6 @@ def _euler(w, x, y, z):
 
 
 @njit(**_JIT)
-def _rot_to_quat(r, q):
-    """rotations.rot_to_quat of r (9,) row-major into q (4,): the specification's twin, as the
-    snapshot's q_d_WB is made with it."""
-    r00, r01, r02, r10, r11, r12, r20, r21, r22 = r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8]
-    tr = r00 + r11 + r22
-    if tr > 0.0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        w, x, y, z = 0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s
-    elif r00 > r11 and r00 > r22:
-        s = 2.0 * math.sqrt(1.0 + r00 - r11 - r22)
-        w, x, y, z = (r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s
-    elif r11 > r22:
-        s = 2.0 * math.sqrt(1.0 + r11 - r00 - r22)
-        w, x, y, z = (r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s
-    else:
-        s = 2.0 * math.sqrt(1.0 + r22 - r00 - r11)
-        w, x, y, z = (r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if w < 0.0:
-        n = -n
-    q[0], q[1], q[2], q[3] = w / n, x / n, y / n, z / n
-
-
-@njit(**_JIT)
 def _to_geodetic(consts, north_m, east_m):
     """GeoOrigin.to_geodetic -> (lat, lon) [deg]."""
     lat0, lon0 = consts[_K_LAT0_RAD], consts[_K_LON0_RAD]
@@ -193,7 +168,7 @@ def _payload(msg_id, f, outputs_us, ix, time_us, consts, buf, o, work, scratch, 
         sf = ix[_IX_SF]
         r = work[4:13]
         quat_to_rot_into(f[q:q + 4], r)
-        # R_NED_FRD = D R_WB D with D = diag(1, -1, -1); mag = R_NED_FRD^T field
+        # R_NED_FRD = D R_WB D with D = diag(1, -1, -1); mag [gauss; FRD] = R_NED_FRD^T field
         bn, be, bd = consts[_K_FIELD], consts[_K_FIELD + 1], consts[_K_FIELD + 2]
         mag_x = r[0] * bn + (-r[3]) * be + (-r[6]) * bd
         mag_y = (-r[1]) * bn + r[4] * be + r[7] * bd
@@ -209,7 +184,7 @@ def _payload(msg_id, f, outputs_us, ix, time_us, consts, buf, o, work, scratch, 
     elif msg_id == ATTITUDE_TARGET or msg_id == POSITION_TARGET_LOCAL_NED:
         # snapshot.q_d_WB = rot_to_quat(R_WD); NedView.R_d_WD = quat_to_rot(q_d_WB)
         q_d, r_d = work[0:4], work[4:13]
-        _rot_to_quat(f[ix[_IX_RWD]:ix[_IX_RWD] + 9], q_d)
+        rot_to_quat_into(f[ix[_IX_RWD]:ix[_IX_RWD] + 9], q_d)
         quat_to_rot_into(q_d, r_d)
         ad, od = ix[_IX_AD], ix[_IX_OMD]
         o = _uint(buf, o, time_ms, 4)

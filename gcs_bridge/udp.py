@@ -90,10 +90,10 @@ class UdpBridge:
         last poll) with EARLY_ANSWER_MIN_S or more of it left, receive and answer them at once
         and return early. Later ones wait for the next poll: a setpoint that moves the
         reference costs a few hundred microseconds, and must not delay the next tick."""
-        deadline_s = time.monotonic() + timeout_s
         if self._answered_early or not self._sockets:
             time.sleep(max(timeout_s, 0.0))
             return
+        deadline_s = time.monotonic() + timeout_s
         readable, _, _ = select.select(self._sockets, [], [], max(timeout_s, 0.0))   # us resolution
         if not readable:
             return

@@ -266,8 +266,7 @@ _ACTUATOR_FIELDS = ("output_rotor_speed_radps", "output_tilt_rad", "rotor_speed_
 
 def _buffer_index(names: tuple[str, ...]) -> np.ndarray:
     """Where the snapshot fields `names` lie, one after the other, in Vehicle.compiled_state's buffer."""
-    where = dict(BUFFER_FIELDS)
-    return np.concatenate([np.arange(where[name].start, where[name].stop) for name in names])
+    return np.concatenate([np.arange(BUFFER_FIELDS[name].start, BUFFER_FIELDS[name].stop) for name in names])
 
 
 _TRUTH_INDEX = _buffer_index(_TRUTH_FIELDS)

@@ -17,8 +17,9 @@ Tick order (each tick advances the simulated clock by 1e6 / SYS_LOOP_HZ microsec
 The estimator is perfect: the law sees the plant's true state, and the accelerations it
 feeds back (CTL_ACC_FB = 1) are its velocity and gyro differenced over the last tick.
 Two implementations of stages 3-7: `_tick` (fast=False) is the plain numpy specification;
-`_tick_fast` runs them as one numba kernel (firmware_sim/tick_fast.py), with the Python
-vehicle logic and tasks around it; the two agree to 1e-9 (tests/test_fast_path.py).
+`_ticks_fast` runs them as one numba kernel (firmware_sim/tick_fast.py), with the Python
+vehicle logic and tasks around it, for one tick or a run of quiet ones (ticks on which the
+logic decides nothing and no task is due); the two agree to 1e-9 (tests/test_fast_path.py).
 """
 
 from __future__ import annotations
@@ -69,6 +70,7 @@ _UNIT_QUAT_TOLERANCE = 1e-3
 _ROTOR_FAILED_FRACTION = 0.5      # ESC telemetry: a rotor below this fraction of its command ...
 _ROTOR_FAILED_TIME_S = 0.05       # ... for this long has failed
 _ESC_TELEMETRY_HZ = 100           # ESCs report their speed at about this rate (DShot, UAVCAN)
+_NEVER = 1 << 62                  # a tick index no run reaches
 
 
 def _buffer_part(name: str, part: slice = slice(0, None)) -> slice:
@@ -92,6 +94,23 @@ BUFFER_FIELDS: dict[str, slice] = {
 }
 #: Where the reference's rotation R_WD (3, 3), row-major, lies in that buffer (q_d_WB is made from it).
 BUFFER_R_WD = _buffer_part("ref", law_fast.R_R)
+#: Vehicle.internals' law values (its outputs zeros until the law first runs, as there) and the
+#: reference sample's other derivatives in that buffer.
+BUFFER_INTERNALS: dict[str, slice] = {
+    "w": _buffer_part("law_x", slice(0, 4)), "w_dot": _buffer_part("out", law_fast.O_W_DOT),
+    "tilt_rate_cmd_radps": _buffer_part("out", law_fast.O_TILT_RATE),
+    "tilt_cmd_rad": _buffer_part("law_x", slice(4, 8)),
+    "H": _buffer_part("out", slice(law_fast.O_H, law_fast.O_H + 1)),
+    "sigma_min_A": _buffer_part("out", slice(law_fast.O_SIGMA_MIN, law_fast.O_SIGMA_MIN + 1)),
+    "e_p_W_m": _buffer_part("out", law_fast.O_E_P), "e_R_rad": _buffer_part("out", law_fast.O_E_R),
+    "j_d_W_mps3": _buffer_part("ref", law_fast.R_J), "omega_dot_d_radps2": _buffer_part("ref", law_fast.R_OMEGA_DOT),
+    "omega_ddot_d_radps3": _buffer_part("ref", law_fast.R_OMEGA_DDOT),
+}
+
+
+def _within(a: np.ndarray, b: np.ndarray, tolerance: float) -> bool:
+    """max |a - b| <= tolerance, elementwise over arrays of one shape."""
+    return all(abs(x - y) <= tolerance for x, y in zip(a.ravel().tolist(), b.ravel().tolist()))
 
 
 def _smoothstep(x: float) -> float:
@@ -115,6 +134,8 @@ class Vehicle:
         self.tick_index = 0
         self._fast = fast
         self._tasks: list[tuple[int, Callable[[int], None]]] = []
+        self._next_task_index = _NEVER     # the next tick index at which a periodic task is due
+        self._wakeups: list[tuple[Callable[[], int], Callable[[int], None]]] = []
         self._listeners: list[Callable[[Event], None]] = []
         self.events: deque[Event] = deque(maxlen=1000)
         self.counters: dict[str, int] = {"ticks": 0, "saturations": 0, "refusals": 0, "late_ticks": 0,
@@ -196,7 +217,15 @@ class Vehicle:
         divisor = self.tick_hz / rate_hz if rate_hz > 0 else 0.0
         if rate_hz <= 0 or abs(divisor - round(divisor)) > 1e-9 or round(divisor) < 1:
             raise ValueError(f"task rate {rate_hz} Hz is not an integer divisor of the {self.tick_hz} Hz tick")
-        self._tasks.append((int(round(divisor)), fn))
+        divisor = int(round(divisor))
+        self._tasks.append((divisor, fn))
+        self._next_task_index = min(self._next_task_index, (self.tick_index // divisor + 1) * divisor)
+
+    def add_wakeup(self, due_us: Callable[[], int], fn: Callable[[int], None]) -> None:
+        """Run fn(time_us) after every tick that ends at or after due_us() (simulated time
+        [us], math.inf: not due; asked after every tick, and before a run of quiet ticks,
+        which stops there)."""
+        self._wakeups.append((due_us, fn))
 
     def add_event_listener(self, fn: Callable[[Event], None]) -> None:
         self._listeners.append(fn)
@@ -357,29 +386,29 @@ class Vehicle:
         return ACCEPTED
 
     def _check_position_setpoint(self, sp: PositionSetpoint) -> str:
-        fields = ((sp.position_W_m, sp.position_valid, "position"), (sp.velocity_W_mps, sp.velocity_valid, "velocity"),
-                  (sp.acceleration_W_mps2, sp.acceleration_valid, "acceleration"))
-        if not any(any(valid) for _, valid, _ in fields) and sp.yaw_rad is None and sp.yaw_rate_radps is None:
+        # On Python floats (tolist), not numpy scalars: a setpoint stream runs this at 50 Hz or more.
+        p = self.params
+        fields = ((sp.position_W_m, sp.position_valid, "position", "REF_POS_MAX = ", p["REF_POS_MAX"], " m"),
+                  (sp.velocity_W_mps, sp.velocity_valid, "velocity", "", 4.0 * p["REF_VEL_MAX"], " m/s"),
+                  (sp.acceleration_W_mps2, sp.acceleration_valid, "acceleration", "", 4.0 * p["REF_ACC_MAX"],
+                   " m/s^2"))
+        if not any(any(valid) for _, valid, *_ in fields) and sp.yaw_rad is None and sp.yaw_rate_radps is None:
             return "every field ignored"
-        for values, valid, what in fields:
+        used = []
+        for values, valid, what, *_ in fields:
             values = np.asarray(values, dtype=float)
             if values.shape != (3,):
                 return f"{what} needs 3 values"
-            if not all(math.isfinite(v) for v, ok in zip(values, valid) if ok):
+            used.append([v for v, ok in zip(values.tolist(), valid) if ok])
+            if not all(math.isfinite(v) for v in used[-1]):
                 return f"{what} not finite"
         for value, what in ((sp.yaw_rad, "yaw"), (sp.yaw_rate_radps, "yaw rate")):
             if value is not None and not math.isfinite(value):
                 return f"{what} not finite"
-        p_max = self.params["REF_POS_MAX"]
-        if any(ok and abs(v) > p_max for v, ok in zip(sp.position_W_m, sp.position_valid)):
-            return f"position beyond REF_POS_MAX = {p_max:g} m"
-        v_limit = 4.0 * self.params["REF_VEL_MAX"]
-        if any(ok and abs(v) > v_limit for v, ok in zip(sp.velocity_W_mps, sp.velocity_valid)):
-            return f"velocity beyond {v_limit:g} m/s"
-        a_limit = 4.0 * self.params["REF_ACC_MAX"]
-        if any(ok and abs(v) > a_limit for v, ok in zip(sp.acceleration_W_mps2, sp.acceleration_valid)):
-            return f"acceleration beyond {a_limit:g} m/s^2"
-        if sp.yaw_rate_radps is not None and abs(sp.yaw_rate_radps) > 4.0 * self.params["REF_ANGVEL_MAX"]:
+        for values, (_, _, what, name, limit, unit) in zip(used, fields):
+            if any(abs(v) > limit for v in values):
+                return f"{what} beyond {name}{limit:g}{unit}"
+        if sp.yaw_rate_radps is not None and abs(sp.yaw_rate_radps) > 4.0 * p["REF_ANGVEL_MAX"]:
             return "yaw rate beyond limits"
         return ""
 
@@ -398,14 +427,16 @@ class Vehicle:
             return "every field ignored"
         if sp.q_WB is not None:
             q = np.asarray(sp.q_WB, dtype=float)
-            if q.shape != (4,) or not np.all(np.isfinite(q)):
+            if q.shape != (4,) or not all(math.isfinite(v) for v in q.tolist()):
                 return "quaternion not finite"
-            if abs(float(np.linalg.norm(q)) - 1.0) > _UNIT_QUAT_TOLERANCE:
-                return f"quaternion not unit (norm {float(np.linalg.norm(q)):.4f})"
-        if not all(math.isfinite(v) for v, ok in zip(sp.omega_B_radps, sp.omega_valid) if ok):
+            norm = math.sqrt(sum(v * v for v in q.tolist()))
+            if abs(norm - 1.0) > _UNIT_QUAT_TOLERANCE:
+                return f"quaternion not unit (norm {norm:.4f})"
+        omega = [v for v, ok in zip(np.asarray(sp.omega_B_radps, dtype=float).tolist(), sp.omega_valid) if ok]
+        if not all(math.isfinite(v) for v in omega):
             return "body rates not finite"
         rate_limit = 4.0 * self.params["REF_ANGVEL_MAX"]
-        if any(ok and abs(v) > rate_limit for v, ok in zip(sp.omega_B_radps, sp.omega_valid)):
+        if any(abs(v) > rate_limit for v in omega):
             return f"body rate beyond {rate_limit:g} rad/s"
         if sp.thrust_B is not None:
             t = np.asarray(sp.thrust_B, dtype=float)
@@ -423,9 +454,8 @@ class Vehicle:
         sp = self._pos_sp
         t = self._t()
         now = self._ref_sample
-        yaw_now = math.atan2(self._ref.target_orientation[1, 0], self._ref.target_orientation[0, 0])
         if sp.frame is SetpointFrame.BODY:
-            heading = rot_z(yaw_now)
+            heading = rot_z(math.atan2(self._ref.target_orientation[1, 0], self._ref.target_orientation[0, 0]))
             base = self._plant.state.p_W_m
             position = base + heading @ np.asarray(sp.position_W_m, dtype=float)
             velocity = heading @ np.asarray(sp.velocity_W_mps, dtype=float)
@@ -481,12 +511,14 @@ class Vehicle:
                               w_max_radps=p["REF_ANGVEL_MAX"], wdot_max_radps2=p["REF_ANGACC_MAX"])
         return Retargetable(ReferenceSample.at_rest(state.p_W_m.copy(), R), limits, self.time_us * 1e-6)
 
+    # A streamed setpoint repeats its target: these compare on plain floats before retargeting.
+
     def _retarget_position(self, target_W_m: np.ndarray) -> None:
-        if np.max(np.abs(target_W_m - self._ref.target_position)) > 1e-6:
+        if not _within(target_W_m, self._ref.target_position, 1e-6):
             self._ref.retarget_position(self._t(), target_W_m)
 
     def _retarget_orientation(self, R_target: np.ndarray) -> None:
-        if np.max(np.abs(R_target - self._ref.target_orientation)) > 1e-9:
+        if not _within(R_target, self._ref.target_orientation, 1e-9):
             self._ref.retarget_orientation(self._t(), R_target)
 
     def _hold_here(self) -> None:
@@ -497,10 +529,18 @@ class Vehicle:
     # ----------------------------------------------------------------- the tick
 
     def step(self, ticks: int = 1) -> None:
-        """Run `ticks` ticks of the loop."""
-        tick = self._tick_fast if self._fast else self._tick
-        for _ in range(ticks):
-            tick()
+        """Run `ticks` ticks of the loop.
+
+        With fast=True, ticks on which the vehicle logic has nothing to decide and after which
+        no task is due run in one call of the compiled kernel: the same ticks, bit for bit, as
+        one call each (tests/test_fast_path.py), without the Python around every one.
+        """
+        if not self._fast:
+            for _ in range(ticks):
+                self._tick()
+            return
+        while ticks > 0:
+            ticks -= self._ticks_fast(ticks)
 
     def _tick(self) -> None:
         self._update_logic()
@@ -509,7 +549,7 @@ class Vehicle:
         self._apply_outputs()
         self._remember_rates()
         self._plant.step(self._inputs, self.dt_s)
-        self._end_tick()
+        self._end_ticks(1)
 
     def _update_logic(self) -> None:
         now = self.time_us
@@ -579,12 +619,13 @@ class Vehicle:
         return False
 
     def _flying_logic(self, now: int) -> None:
-        p = self._plant.state.p_W_m
         if self.mode is FlightMode.TAKEOFF:
+            p = self._plant.state.p_W_m
             if abs(p[2] - self._takeoff_altitude_m) < _TAKEOFF_DONE_M and self._ref.is_settled(self._t()):
                 self._emit(EventKind.TAKEOFF, Severity.INFO, f"Takeoff complete at {p[2]:.2f} m")
                 self._enter_mode(FlightMode.HOLD)
         elif self.mode is FlightMode.LAND:
+            p = self._plant.state.p_W_m
             lag = p[2] - self._ref_sample.p_W_m[2]
             v_z = self._plant.state.v_W_mps[2]
             if abs(v_z) < _LANDED_SPEED_MPS and lag > _LANDED_LAG_M and p[2] < 0.2:
@@ -764,7 +805,36 @@ class Vehicle:
             fast.alpha_rad[:] = self._law_state.alpha_rad
             self._law_state = fast
 
-    def _tick_fast(self) -> None:
+    def _quiet_ticks(self, limit: int) -> int:
+        """How many ticks from this one on (at most limit) may run in one kernel call: the
+        logic, which has run for this tick, would decide nothing on the others, and no task
+        is due before the last of them."""
+        index = self.tick_index
+        n = min(limit, self._next_task_index - index)
+        if n <= 1:
+            return 1
+        for due_us, _ in self._wakeups:
+            wait_us = due_us() - self.time_us
+            if wait_us < math.inf:
+                n = min(n, max(1, int(-(-wait_us // self.dt_us))))      # ticks until due, rounded up
+        phase = self.phase
+        if phase is Phase.FLYING:
+            if self.mode is FlightMode.TAKEOFF or self.mode is FlightMode.LAND:
+                return 1            # take-off and landing are decided on every tick
+            n = min(n, self._esc_report_ticks - index % self._esc_report_ticks)
+        elif phase is not Phase.DISARMED:
+            return 1                # the ramps and the idle timers are Python's, tick by tick
+        if self.mode is FlightMode.OFFBOARD:
+            # Ticks on which a setpoint is sure to be still fresh, one spare against rounding.
+            pos_us, att_us = self._pos_sp_us, self._att_sp_us
+            newest_us = att_us if pos_us is None else pos_us if att_us is None else max(pos_us, att_us)
+            fresh_ticks = int((self.params["COM_OF_LOSS_T"] * 1e6 - (self.time_us - newest_us)) // self.dt_us)
+            n = min(n, max(1, fresh_ticks))
+        return n
+
+    def _ticks_fast(self, limit: int) -> int:
+        """One tick, or up to limit quiet ones (see _quiet_ticks) in one kernel call; returns
+        how many ran."""
         self._update_logic()
         if self._law_state is not self._fast_law_state:
             self._sync_law_state()
@@ -791,13 +861,11 @@ class Vehicle:
         else:
             iv[tick_fast.V_DRIVE] = tick_fast.DRIVE_COMMANDS
             self._run_controller()
+        n = self._quiet_ticks(limit) if limit > 1 else 1
         iv[tick_fast.V_TIME_US] = self.time_us
         iv[tick_fast.V_ON_GROUND] = self._plant.on_ground
-        tick_fast.vehicle_kernel(self._f, self._prog, iv, self._mix.outputs_us, self._mix.saturated, 1)
-        if iv[tick_fast.V_LOST_RANK]:
-            iv[tick_fast.V_LOST_RANK] = 0
-            raise np.linalg.LinAlgError("Singular matrix: A(alpha, w) has lost row rank")
-        if phase is Phase.FLYING:
+        done = tick_fast.vehicle_kernel(self._f, self._prog, iv, self._mix.outputs_us, self._mix.saturated, n)
+        if phase is Phase.FLYING and done:
             self._last_out = self._fast_out
         self._plant.on_ground = bool(iv[tick_fast.V_ON_GROUND])
         if iv[tick_fast.V_SATURATIONS]:
@@ -806,17 +874,29 @@ class Vehicle:
         if iv[tick_fast.V_CLAMPS]:
             self.counters["rotor_min_clamps"] += int(iv[tick_fast.V_CLAMPS])
             iv[tick_fast.V_CLAMPS] = 0
-        self._end_tick()
+        if done:
+            self._end_ticks(done)
+        if iv[tick_fast.V_LOST_RANK]:
+            iv[tick_fast.V_LOST_RANK] = 0
+            raise np.linalg.LinAlgError("Singular matrix: A(alpha, w) has lost row rank")
+        return done
 
-    def _end_tick(self) -> None:
-        """The clock moves on; then the tasks due after this tick run."""
-        self.time_us += self.dt_us
-        self.tick_index += 1
-        self.counters["ticks"] += 1
+    def _end_ticks(self, ticks: int) -> None:
+        """The clock moves on by `ticks` ticks; then the tasks due after the last of them run
+        (none is due after the others: see _quiet_ticks)."""
+        self.time_us += ticks * self.dt_us
+        self.tick_index += ticks
+        self.counters["ticks"] += ticks
         self._snapshot = None
-        for divisor, fn in self._tasks:
-            if self.tick_index % divisor == 0:
-                fn(self.time_us)
+        index, time_us = self.tick_index, self.time_us
+        if index >= self._next_task_index:
+            for divisor, fn in self._tasks:
+                if index % divisor == 0:
+                    fn(time_us)
+            self._next_task_index = min((index // divisor + 1) * divisor for divisor, _ in self._tasks)
+        for due_us, fn in self._wakeups:
+            if time_us >= due_us():
+                fn(time_us)
 
     # ----------------------------------------------------------------- state out
 

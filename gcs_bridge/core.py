@@ -16,6 +16,7 @@ and/or a STATUSTEXT, and counted.
 from __future__ import annotations
 
 import logging
+import math
 import struct
 from collections import deque
 from dataclasses import dataclass
@@ -259,12 +260,13 @@ class BridgeCore:
             seq0 = mav.seq
             compiled = fast.frames(due, seq0, mav.srcSystem, mav.srcComponent, time_us, telemetry.origin,
                                    self.vehicle.params["VEH_GRAVITY"]) if fast is not None else None
+            destinations = link.destinations()
             for i, msg_id in enumerate(due):
                 frame = compiled[i] if compiled is not None else None
                 if frame is not None:
                     mav.total_packets_sent += 1
                     mav.total_bytes_sent += len(frame)
-                    self._send_frame(link, frame)
+                    self._send_frame(link, frame, destinations=destinations)
                     continue
                 mav.seq = (seq0 + i) % 256
                 item = built.get(msg_id)
@@ -278,10 +280,23 @@ class BridgeCore:
                         item = telemetry.build(msg_id, view)
                     built[msg_id] = item
                 if type(item) is tuple:
-                    self._send_frame(link, frame_unsigned(mav, *item))
+                    self._send_frame(link, frame_unsigned(mav, *item), destinations=destinations)
                 else:
                     self._send(link, item)
             mav.seq = (seq0 + len(due)) % 256
+
+    def next_due_us(self) -> float:
+        """When tick() next has something to send [us, simulated]: now (0) while events or
+        parameter values wait, else the next stream's due time (math.inf: no stream). Peers'
+        liveness is judged on whichever tick it runs."""
+        if self._events:
+            return 0
+        due_us = math.inf
+        for link in self.links:
+            if link.param_queue:
+                return 0
+            due_us = min(due_us, link.scheduler.next_due_us)
+        return due_us
 
     def take_outgoing(self) -> list[tuple[int, Address, bytes]]:
         """Datagrams to send since the last call: (link index, destination, frame)."""
@@ -302,13 +317,16 @@ class BridgeCore:
         """Encode on the link; to one address, or to every destination of the link."""
         self._send_frame(link, link.codec.encode(msg), to)
 
-    def _send_frame(self, link: Link, frame: bytes, to: Address | None = None) -> None:
+    def _send_frame(self, link: Link, frame: bytes, to: Address | None = None,
+                    destinations: Sequence[Address] | None = None) -> None:
+        """To one address, or to every destination of the link (`destinations`, if the caller
+        has them already)."""
         self._stats["tx_datagrams"] += 1
         self._stats["tx_bytes"] += len(frame)
         if to is not None:
             self._outgoing.append((link.index, to, frame))
             return
-        for address in link.destinations():
+        for address in link.destinations() if destinations is None else destinations:
             self._outgoing.append((link.index, address, frame))
 
     def _send_all_links(self, msg) -> None:

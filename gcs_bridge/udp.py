@@ -1,7 +1,9 @@
 """The UDP adapter: one non-blocking socket per link, polled from a vehicle task.
 
 Everything received is handed to the core between ticks, so every input takes effect at a
-tick boundary (and a lockstep run stays deterministic for a given arrival order). Work
+tick boundary (and a lockstep run stays deterministic for a given arrival order). A lockstep
+run polls less often than every tick (`attach`'s poll_hz): the ticks between polls then run
+in one call of the compiled kernel, and telemetry still goes out on the tick it is due. Work
 per poll is bounded: after `max_datagrams_per_poll` datagrams on a link, up to
 `max_drain_per_poll` more are read and dropped (counted as flood_dropped); the rest wait
 in the kernel. The loop never blocks on the network.
@@ -68,9 +70,11 @@ class UdpBridge:
         """(host, port) each link listens and sends on."""
         return [s.getsockname()[:2] for s in self._sockets]
 
-    def attach(self, vehicle) -> None:
-        """Poll after every tick of the vehicle."""
-        vehicle.add_task(vehicle.tick_hz, self.poll)
+    def attach(self, vehicle, poll_hz: int | None = None) -> None:
+        """Poll poll_hz times a (simulated) second, by default after every tick, and after
+        every tick on which the core has something to send (telemetry, events, parameters)."""
+        vehicle.add_task(poll_hz or vehicle.tick_hz, self.poll)
+        vehicle.add_wakeup(self.core.next_due_us, self.poll)
 
     def poll(self, time_us: int) -> None:
         """Receive what has arrived, let the core run its tick, send what it produced."""

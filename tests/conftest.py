@@ -49,3 +49,19 @@ def tiltquad_sim():
         if sim.proc.poll() is None:
             sim.proc.kill()
             sim.proc.communicate()
+
+
+@pytest.fixture
+def kernel_calls(monkeypatch):
+    """A one-element list counting the calls of the vehicle's compiled tick kernel from now on."""
+    from firmware_sim import tick_fast
+
+    calls = [0]
+    kernel = tick_fast.vehicle_kernel
+
+    def counted(*args):
+        calls[0] += 1
+        return kernel(*args)
+
+    monkeypatch.setattr(tick_fast, "vehicle_kernel", counted)
+    return calls

@@ -4,6 +4,8 @@ import socket
 
 import pytest
 
+from firmware_sim.api import FlightMode
+from firmware_sim.pacing import run_until
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.codec import Codec, mavlink
 from gcs_bridge.core import BridgeCore, LinkConfig
@@ -134,6 +136,56 @@ def test_a_flood_while_waiting_is_bounded_too(rig):
     bridge.wait(1e-3)
     stats = bridge.core.stats
     assert stats["rx_datagrams"] == 16 and stats["flood_dropped"] == 256
+
+
+def test_polled_less_often_it_sends_the_same_datagrams_on_the_same_ticks(kernel_calls):
+    """A lockstep poll rate (attach's poll_hz) changes when datagrams are read, not what goes
+    out or when: a second of hovering's telemetry, byte for byte (time stamps included), while
+    the ticks between polls and streams run in far fewer kernel calls."""
+    sent, calls = {}, {}
+    for poll_hz, steps in ((None, (1,) * 100), (100, (100,))):
+        listener = client_socket()
+        listener.setblocking(False)
+        vehicle = Vehicle()
+        assert vehicle.arm().accepted and vehicle.takeoff(1.0).accepted
+        assert run_until(vehicle, lambda: vehicle.mode is FlightMode.HOLD, 10.0)
+        core = BridgeCore(vehicle, [LinkConfig("gcs", GCS_LINK_RATES_HZ, listener.getsockname(), 3000)])
+        datagrams = []
+        with UdpBridge(core, [(LOOPBACK, 0)]) as bridge:
+            bridge.attach(vehicle, poll_hz)
+            kernel_calls[0] = 0
+            for _ in range(10):         # read every 0.1 s: the socket's buffer holds about 250
+                for ticks in steps:
+                    vehicle.step(ticks)
+                try:
+                    while True:
+                        datagrams.append(listener.recv(65535))
+                except BlockingIOError:
+                    pass
+            calls[poll_hz] = kernel_calls[0]
+        listener.close()
+        sent[poll_hz] = datagrams
+    assert len(sent[None]) > 300 and sent[100] == sent[None]
+    assert calls[None] == 1000 and calls[100] < 300
+
+
+def test_polled_at_100_hz_a_command_is_read_at_the_next_poll():
+    listener = client_socket()
+    vehicle = Vehicle()
+    core = BridgeCore(vehicle, [LinkConfig("gcs", {M.MAVLINK_MSG_ID_HEARTBEAT: 1.0}, listener.getsockname())])
+    with UdpBridge(core, [(LOOPBACK, 0)]) as bridge:
+        bridge.attach(vehicle, 100)
+        codec = Codec(255, 190)
+        vehicle.step(1)                                       # the first HEARTBEAT is due at 0
+        receive_all(listener, codec)
+        listener.sendto(codec.encode(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)),
+                        bridge.local_addresses[0])
+        vehicle.step(8)
+        assert not vehicle.armed and not receive_all(listener, codec)
+        vehicle.step(1)                                       # tick 10: the poll
+        assert vehicle.armed
+        assert [m.command for m in receive_all(listener, codec) if m.get_type() == "COMMAND_ACK"] == [400]
+    listener.close()
 
 
 def test_ports_in_use_are_reported(rig):

@@ -187,6 +187,69 @@ def test_lockstep_is_bit_identical():
     np.testing.assert_array_equal(flight(), flight())
 
 
+def scripted_flight(chunk_ticks: int, motor_stop_at_s: float | None = None) -> tuple:
+    """Take-off, OFFBOARD to two vertices of the square with position and attitude setpoints at
+    50 Hz, the ground station gone (loss failsafe), land, auto-disarm: 18 s stepped in chunks.
+    With motor_stop_at_s, rotor 4 stops then, and the vehicle lands on three."""
+    v = Vehicle()
+    states = []
+    q_tilted = rot_to_quat(rot_x(math.radians(15.0)))
+
+    def feed(time_us: int) -> None:
+        t = time_us * 1e-6
+        if v.mode is FlightMode.OFFBOARD and t < 9.0 or 5.0 <= t < 5.2:
+            v.set_position_setpoint(position_sp([0.6, -0.3, 1.2] if t < 7.0 else [0.0, 0.4, 1.0]))
+            v.set_attitude_setpoint(AttitudeSetpoint(q_WB=q_tilted if t < 7.0 else (1.0, 0.0, 0.0, 0.0)))
+
+    def script(time_us: int) -> None:
+        t = time_us * 1e-6
+        if t >= 5.2 and v.mode is FlightMode.HOLD and not v.failsafe:
+            v.set_mode(FlightMode.OFFBOARD)
+        if t >= 10.2 and v.mode is FlightMode.HOLD and v.failsafe and v.in_air:
+            v.land()
+        if motor_stop_at_s is not None and abs(t - motor_stop_at_s) < 1e-9:
+            v.inject_fault("motor_stop", 3)
+        states.append((v.compiled_state[0].tobytes(), v.phase, v.mode, v.time_us))
+
+    v.add_task(50, feed)
+    v.add_task(40, script)
+    assert v.arm().accepted and v.takeoff(1.0).accepted
+    ticks = 18_000
+    while ticks:
+        n = min(chunk_ticks, ticks)
+        v.step(n)
+        ticks -= n
+    events = [(e.time_us, e.kind, e.text) for e in v.events]
+    return states, events, dict(v.counters), v.compiled_state[0].tobytes()
+
+
+@pytest.mark.parametrize("motor_stop_at_s", [None, 6.0])
+def test_runs_of_quiet_ticks_in_one_kernel_call_are_the_same_ticks_bit_for_bit(motor_stop_at_s):
+    one_by_one = scripted_flight(1, motor_stop_at_s)
+    states, events, _, _ = one_by_one
+    kinds = {kind for _, kind, _ in events}
+    if motor_stop_at_s is None:
+        assert {EventKind.TAKEOFF, EventKind.FAILSAFE, EventKind.LANDED} <= kinds       # every phase was met
+        assert states[-1][1] is Phase.DISARMED
+        assert any(mode is FlightMode.OFFBOARD for _, _, mode, _ in states)
+    else:
+        assert any("Rotor 4 failed" in text for _, _, text in events)
+    for chunk in (37, 18_000):
+        assert scripted_flight(chunk, motor_stop_at_s) == one_by_one, chunk
+
+
+def test_wakeups_run_after_the_first_tick_at_or_past_their_time_and_bound_the_quiet_runs(kernel_calls):
+    v = Vehicle()
+    kernel_calls[0] = 0
+    due = [2500, 7000]
+    seen, never = [], []
+    v.add_wakeup(lambda: due[0] if due else math.inf, lambda t: (seen.append(t), due.pop(0)))
+    v.add_wakeup(lambda: math.inf, never.append)
+    v.step(20)
+    assert seen == [3000, 7000] and never == []
+    assert kernel_calls[0] == 3               # disarmed, nothing else due: runs up to 3, 7 and 20 ms
+
+
 def test_tasks_run_at_integer_divisors_after_the_tick():
     v = Vehicle()
     seen = []

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
+import math
 import signal
 import sys
 import time
@@ -26,6 +27,9 @@ HELP = "run one vehicle with MAVLink on PX4 SITL's UDP ports (Ctrl-C stops)"
 
 STATUS_TASK_HZ = 10
 LOCKSTEP_BATCH_TICKS = 50
+#: A lockstep run reads its sockets this often [Hz, simulated]: at tens of times real time that
+#: is still thousands of times a wall second, and the ticks between run in one kernel call.
+LOCKSTEP_POLL_HZ = 100
 _SIGNING_EPOCH = datetime(2015, 1, 1, tzinfo=timezone.utc).timestamp()
 
 
@@ -70,19 +74,22 @@ def parse_fault(text: str) -> tuple[int, str, int, float | None]:
 
 
 def schedule_faults(vehicle, faults: list[tuple[int, str, int, float | None]]) -> None:
-    """Inject each fault on the first tick at or after its time (one comparison per tick)."""
+    """Inject each fault after the first tick that ends at or after its time."""
     pending = sorted(faults, key=lambda f: f[0])
     if not pending:
         return
 
-    def check(time_us: int) -> None:
+    def next_fault_us() -> float:
+        return pending[0][0] if pending else math.inf
+
+    def inject(time_us: int) -> None:
         while pending and time_us >= pending[0][0]:
             _, kind, index, value = pending.pop(0)
             result = vehicle.inject_fault(kind, index, value)
             if not result.accepted:
                 print(f"tiltquad sim: fault {kind}:{index} refused: {result.reason}", file=sys.stderr)
 
-    vehicle.add_task(vehicle.tick_hz, check)
+    vehicle.add_wakeup(next_fault_us, inject)
 
 
 def signing_key(text: str) -> bytes:
@@ -161,7 +168,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     if args.signing_key:
         bridge.core.enable_signing(signing_key(args.signing_key), signing_timestamp_10us())
-    bridge.attach(vehicle)
+    bridge.attach(vehicle, LOCKSTEP_POLL_HZ if args.lockstep else None)
     schedule_faults(vehicle, faults)
     publisher = None
     if not args.no_zenoh:

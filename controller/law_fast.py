@@ -10,7 +10,9 @@ pseudo-inverse is not formed: A_s^+ d is the minimum-norm solution from a Househ
 A_s^T, whose error grows with cond(A_s) where the normal equations' grows with cond(A_s)^2
 (cond(A_s) is 10-40 in flight but rises as a rotor nears a stop; unscaled, cond(A) ~ 1e6).
 sigma_min(A_s) comes from one-sided Jacobi on the triangular factor: accurate like LAPACK's
-SVD whatever the conditioning or the gaps between singular values, at ~2.5 us.
+SVD whatever the conditioning or the gaps between singular values, at ~2.5 us, a third of the
+law's cost. It is a diagnostic, nothing the law uses: law_kernel leaves the factor in its work
+array and sigma_min_kernel computes it from there for the ticks someone reads it on.
 
 Flat layouts (index slices below), all float64, C-contiguous:
   controller state x (8,) = [w (4) rad^2/s^2, alpha (4) rad];
@@ -20,7 +22,7 @@ Flat layouts (index slices below), all float64, C-contiguous:
   reference (30,) = [p, v, a, j (W; 3 each), R_WD row-major (9), omega_D, omega_dot_D, omega_ddot_D (3 each)];
   disturbance (3,) = torque_B [N m; B] fed forward into omega_dot (zeros: the paper's law);
   output (22,) = [w_dot (4), tilt_rate (4), jerk_ref (3), omega_ddot_ref (3), e_p (3), e_R (3), H,
-                  sigma_min_A (of A S, as controller.law)].
+                  sigma_min_A (of A S, as controller.law; written by the caller, sigma_min_kernel)].
 """
 
 from __future__ import annotations
@@ -207,7 +209,6 @@ def law_kernel(p, x, meas, ref, dist, out, work):
     out_jerk, out_omega_ddot, out_e_p, out_e_r = out[O_JERK], out[O_OMEGA_DDOT], out[O_E_P], out[O_E_R]
     w_scale = p[P_W_REST] ** 2                     # S = diag(w_rest^2 I_4, I_4)
     at = work[_W_AT:_W_AT + 48].reshape((8, 6))
-    g = work[_W_G:_W_G + 36].reshape((6, 6))
     beta = work[_W_BETA:_W_BETA + 6]
     rdiag = work[_W_RDIAG:_W_RDIAG + 6]
     d = work[_W_D:_W_D + 6]
@@ -328,12 +329,20 @@ def law_kernel(p, x, meas, ref, dist, out, work):
         out_w_dot[i] = z[i] + w_scale * y[i]                   # eq (13): u = z + S A_s^+ (r - A z)
         out_tilt_rate[i] = y[4 + i]
 
-    # sigma_min(A_s) = sigma_min(R).
+    return True
+
+
+@njit("f8(f8[::1])", **_JIT)
+def sigma_min_kernel(work):
+    """sigma_min(A_s) of the last law_kernel call that returned True on this work array
+    (sigma_min(A_s) = sigma_min(R), R of its QR)."""
+    at = work[_W_AT:_W_AT + 48].reshape((8, 6))
+    rdiag = work[_W_RDIAG:_W_RDIAG + 6]
+    g = work[_W_G:_W_G + 36].reshape((6, 6))
     for i in range(6):
         for j in range(6):
             g[i, j] = rdiag[i] if i == j else (at[i, j] if j > i else 0.0)
-    out[O_SIGMA_MIN] = _smallest_singular_value(g)
-    return True
+    return _smallest_singular_value(g)
 
 
 class FastLaw:
@@ -362,6 +371,7 @@ class FastLaw:
         """
         if not law_kernel(self.params, x, meas, ref, dist, out, self._work):
             raise np.linalg.LinAlgError("Singular matrix: A(alpha, w) has lost row rank")
+        out[O_SIGMA_MIN] = sigma_min_kernel(self._work)
 
     def compute(self, state: ControllerState, meas: Measurement, ref: ReferenceSample,
                 torque_disturbance_B_Nm: np.ndarray | None = None) -> ControlOutput:

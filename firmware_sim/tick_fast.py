@@ -388,7 +388,7 @@ def fly_kernel(traj, law_p, plant_p, mix_cal, act, ff, flags, n_ticks, log_every
                 log_e_p[i, n] = out[law_fast.O_E_P.start + n]
                 log_e_r[i, n] = out[law_fast.O_E_R.start + n]
             log_h[i] = out[law_fast.O_H]
-            log_sigma[i] = out[law_fast.O_SIGMA_MIN]
+            log_sigma[i] = law_fast.sigma_min_kernel(law_work)
         if with_mixer:
             counters[0] += mixer_kernel(mix_cal, cmd[0:4], cmd[4:8], outputs_us, saturated, mix_speed, mix_tilt)
             actuators_kernel(act, esc, srv, mix_speed, mix_tilt, u)
@@ -443,7 +443,8 @@ def vehicle_kernel(f, prog, iv, outputs_us, saturated, n_ticks):
     iv[V_DRIVE]: DRIVE_LAW (the law (13) in flight), DRIVE_COMMANDS (the rotor and tilt commands
     in "cmd", written by the caller: the spin-up and spin-down ramps) or DRIVE_DISARMED (outputs
     at their disarmed values). Where A loses rank, iv[V_LOST_RANK] = 1 and the tick stops before
-    the mixer (the caller raises).
+    the mixer (the caller raises). sigma_min_A, a diagnostic, is that of the last tick run: the
+    one after which the caller and its tasks read the buffer.
     """
     law_p, plant_p = f[_LAW_P:_LAW_P + law_fast.N_PARAMS], f[_PLANT_P:_PLANT_P + plant_fast.N_PARAMS]
     cal, act, ff = f[_MIX_CAL:_MIX_CAL + N_MIX_CAL], f[_ACT:_ACT + N_ACT], f[_FF:_FF + N_FF]
@@ -497,5 +498,7 @@ def vehicle_kernel(f, prog, iv, outputs_us, saturated, n_ticks):
             plant_x[n] = x_new[n]
         iv[V_TIME_US] += iv[V_DT_US]
         done += 1
+    if drive == DRIVE_LAW:
+        out[law_fast.O_SIGMA_MIN] = law_fast.sigma_min_kernel(law_work)      # for the last tick, the one read
     return done
 

@@ -279,16 +279,13 @@ class FastTelemetry:
         if key != self._consts_key:
             self._consts, self._consts_key = _consts_for(origin, gravity_mps2), key
         n = min(len(msg_ids), len(self._ids))
-        ids = self._ids
-        ids[:n] = msg_ids[:n]
-        ends = self._ends
-        total = encode_frames(ids, n, seq0, system_id, component_id, self._f, self._outputs_us, BUFFER_OFFSETS,
-                              time_us, self._consts, self._out, ends)
+        self._ids[:n] = msg_ids[:n]
+        total = encode_frames(self._ids, n, seq0, system_id, component_id, self._f, self._outputs_us, BUFFER_OFFSETS,
+                              time_us, self._consts, self._out, self._ends)
         data = self._out[:total].tobytes()
         out: list[bytes | None] = []
         start = 0
-        for i in range(n):
-            end = int(ends[i])
+        for end in self._ends[:n].tolist():
             out.append(data[start:end] if end > start else None)
             start = end
         out.extend([None] * (len(msg_ids) - n))

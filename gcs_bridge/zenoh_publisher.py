@@ -29,8 +29,9 @@ import zenoh
 
 from controller.rotations import rot_to_quat
 from firmware_sim import telemetry_schema as ts
-from firmware_sim.api import Event, SetpointFrame
-from firmware_sim.vehicle import BUFFER_FIELDS
+from firmware_sim.api import AttitudeSetpoint, Event, PositionSetpoint, SetpointFrame
+from firmware_sim.tick_fast import rot_to_quat_into
+from firmware_sim.vehicle import BUFFER_FIELDS, BUFFER_INTERNALS, BUFFER_R_WD
 
 #: Rate parameter -> the topics published together at that rate.
 RATE_GROUPS: dict[str, tuple[str, ...]] = {
@@ -71,7 +72,7 @@ class ZenohPublisher:
         self.errors = 0           # puts that raised
         self._internals_us = -1
         self._internals: dict = {}
-        self._setpoint_cache: tuple | None = None
+        self._setpoint_parts: tuple = (_UNSET, _UNSET, None)     # what the setpoint sample was made of
         self._fill: dict[str, Callable[[ts.SampleEncoder], None]] = {
             "truth": self._fill_truth, "estimate": self._fill_estimate, "setpoint": self._fill_setpoint,
             "reference": self._fill_reference, "controller": self._fill_controller,
@@ -81,7 +82,9 @@ class ZenohPublisher:
         if compiled_state is not None:
             # The same values gathered in one call from the compiled tick's buffer: no snapshot.
             self._buffer, self._outputs_us = compiled_state
+            self._R_WD = self._buffer[BUFFER_R_WD]
             self._fill.update(truth=self._gather_truth, estimate=self._gather_estimate,
+                              reference=self._gather_reference, controller=self._gather_controller,
                               actuators=self._gather_actuators)
 
     @classmethod
@@ -102,8 +105,9 @@ class ZenohPublisher:
         rates: dict[str, int] = {}
         for param, rate in group_rates.items():
             if rate:
-                self.vehicle.add_task(rate, self._task(RATE_GROUPS[param]))
                 rates.update(dict.fromkeys(RATE_GROUPS[param], rate))
+        for rate in dict.fromkeys(rates.values()):        # one task per rate, topics in RATE_GROUPS order
+            self.vehicle.add_task(rate, self._task(tuple(t for t, r in rates.items() if r == rate)))
         self.vehicle.add_event_listener(self._on_event)
         return rates
 
@@ -172,15 +176,23 @@ class ZenohPublisher:
         np.concatenate([getattr(s, name) for name in _TRUTH_FIELDS], out=enc.values)
 
     def _gather_truth(self, enc: ts.SampleEncoder) -> None:
-        np.take(self._buffer, _TRUTH_INDEX, out=enc.values)
+        self._buffer.take(_TRUTH_INDEX, out=enc.values)
 
     def _gather_estimate(self, enc: ts.SampleEncoder) -> None:
-        np.take(self._buffer, _ESTIMATE_INDEX, out=enc.values)
+        self._buffer.take(_ESTIMATE_INDEX, out=enc.values)
+
+    def _gather_reference(self, enc: ts.SampleEncoder) -> None:
+        values = enc.values
+        self._buffer.take(_REFERENCE_INDEX, out=values)
+        rot_to_quat_into(self._R_WD, values[_REFERENCE_Q])
+
+    def _gather_controller(self, enc: ts.SampleEncoder) -> None:
+        self._buffer.take(_CONTROLLER_INDEX, out=enc.values)
 
     def _gather_actuators(self, enc: ts.SampleEncoder) -> None:
         values = enc.values
         values[:_N_OUTPUTS] = self._outputs_us
-        np.take(self._buffer, _ACTUATOR_INDEX, out=values[_N_OUTPUTS:])
+        self._buffer.take(_ACTUATOR_INDEX, out=values[_N_OUTPUTS:])
 
     def _fill_estimate(self, enc: ts.SampleEncoder) -> None:
         # The estimator is perfect (firmware_sim/vehicle.py): the law sees the snapshot's state.
@@ -188,40 +200,25 @@ class ZenohPublisher:
         np.concatenate([getattr(s, name) for name in _ESTIMATE_FIELDS], out=enc.values)
 
     def _fill_setpoint(self, enc: ts.SampleEncoder) -> None:
+        # The sample buffer keeps what was written: a part is rewritten only when it changed
+        # (a new setpoint object, a new target attitude), on plain floats.
         v = self.vehicle
         sp = v.setpoints
-        pos, pos_us, att, att_us = sp.position, sp.position_time_us, sp.attitude, sp.attitude_time_us
-        target_p, target_R = sp.target_position_W_m, sp.target_R_WD
-        cache = self._setpoint_cache
-        if cache is None or cache[0] is not pos or cache[1] is not att or not np.array_equal(cache[2], target_R):
-            cache = self._setpoint_cache = (pos, att, target_R, self._setpoint_values(target_R, pos, att))
         values = enc.values
-        values[:] = cache[3]
-        values[_SP_TARGET_P] = target_p
+        pos, att, target_R = sp.position, sp.attitude, sp.target_R_WD
+        last_pos, last_att, last_R = self._setpoint_parts
+        if pos is not last_pos:
+            values[_SP_POSITION] = _position_values(pos)
+        if att is not last_att:
+            values[_SP_ATTITUDE] = _attitude_values(att)
+        R_bytes = target_R.tobytes()
+        if R_bytes != last_R:
+            values[_SP_TARGET_Q] = rot_to_quat(target_R)
+        self._setpoint_parts = (pos, att, R_bytes)
+        values[_SP_TARGET_P] = sp.target_position_W_m
         now_us = v.time_us
-        values[_SP_POS_AGE] = math.nan if pos is None else (now_us - pos_us) * 1e-6
-        values[_SP_ATT_AGE] = math.nan if att is None else (now_us - att_us) * 1e-6
-
-    @staticmethod
-    def _setpoint_values(target_R: np.ndarray, pos, att) -> np.ndarray:
-        """The setpoint topic's values that change only when a setpoint or target does."""
-        out = np.full(ts.TOPICS_BY_NAME["setpoint"].n_values, np.nan)
-        o = ts.TOPICS_BY_NAME["setpoint"].offsets
-        out[o["target_q_WB"]] = rot_to_quat(target_R)
-        if pos is not None:
-            out[o["pos_p_m"]] = np.where(pos.position_valid, pos.position_W_m, np.nan)
-            out[o["pos_v_mps"]] = np.where(pos.velocity_valid, pos.velocity_W_mps, np.nan)
-            out[o["pos_a_mps2"]] = np.where(pos.acceleration_valid, pos.acceleration_W_mps2, np.nan)
-            out[o["pos_yaw_rad"]] = math.nan if pos.yaw_rad is None else pos.yaw_rad
-            out[o["pos_yaw_rate_radps"]] = math.nan if pos.yaw_rate_radps is None else pos.yaw_rate_radps
-            out[o["pos_body_frame"]] = float(pos.frame is SetpointFrame.BODY)
-        if att is not None:
-            if att.q_WB is not None:
-                out[o["att_q_WB"]] = att.q_WB
-            out[o["att_omega_B_radps"]] = np.where(att.omega_valid, att.omega_B_radps, np.nan)
-            if att.thrust_B is not None:
-                out[o["att_thrust_B"]] = att.thrust_B
-        return out
+        values[_SP_POS_AGE] = math.nan if pos is None else (now_us - sp.position_time_us) * 1e-6
+        values[_SP_ATT_AGE] = math.nan if att is None else (now_us - sp.attitude_time_us) * 1e-6
 
     def _fill_reference(self, enc: ts.SampleEncoder) -> None:
         r = self._law()["reference"]
@@ -265,13 +262,45 @@ _ACTUATOR_FIELDS = ("output_rotor_speed_radps", "output_tilt_rad", "rotor_speed_
 
 
 def _buffer_index(names: tuple[str, ...]) -> np.ndarray:
-    """Where the snapshot fields `names` lie, one after the other, in Vehicle.compiled_state's buffer."""
-    return np.concatenate([np.arange(BUFFER_FIELDS[name].start, BUFFER_FIELDS[name].stop) for name in names])
+    """Where the fields `names` lie, one after the other, in Vehicle.compiled_state's buffer
+    (BUFFER_FIELDS and BUFFER_INTERNALS; q_d_WB, made from R_WD, points at R_WD's first entry)."""
+    parts = {**BUFFER_FIELDS, **BUFFER_INTERNALS, "q_d_WB": slice(BUFFER_R_WD.start, BUFFER_R_WD.start + 4)}
+    return np.concatenate([np.arange(parts[name].start, parts[name].stop) for name in names])
 
 
 _TRUTH_INDEX = _buffer_index(_TRUTH_FIELDS)
 _ESTIMATE_INDEX = _buffer_index(_ESTIMATE_FIELDS)
 _ACTUATOR_INDEX = _buffer_index(_ACTUATOR_FIELDS)
-_SP_TARGET_P = ts.TOPICS_BY_NAME["setpoint"].offsets["target_p_W_m"]
-_SP_POS_AGE = ts.TOPICS_BY_NAME["setpoint"].offsets["pos_age_s"].start
-_SP_ATT_AGE = ts.TOPICS_BY_NAME["setpoint"].offsets["att_age_s"].start
+_REFERENCE_INDEX = _buffer_index(_names("reference"))
+_REFERENCE_Q = ts.TOPICS_BY_NAME["reference"].offsets["q_d_WB"]
+_CONTROLLER_INDEX = _buffer_index(_names("controller"))
+_SP = ts.TOPICS_BY_NAME["setpoint"].offsets
+_SP_TARGET_P, _SP_TARGET_Q = _SP["target_p_W_m"], _SP["target_q_WB"]
+_SP_POSITION = slice(_SP["pos_p_m"].start, _SP["pos_body_frame"].stop)      # what _position_values makes
+_SP_ATTITUDE = slice(_SP["att_q_WB"].start, _SP["att_thrust_B"].stop)       # what _attitude_values makes
+_SP_POS_AGE, _SP_ATT_AGE = _SP["pos_age_s"].start, _SP["att_age_s"].start
+_UNSET = object()         # not a setpoint, nor None: the first sample makes every part
+
+
+def _masked(values, valid) -> list[float]:
+    return [x if ok else math.nan for x, ok in zip(np.asarray(values, dtype=float).tolist(), valid)]
+
+
+def _position_values(pos: PositionSetpoint | None) -> list[float]:
+    """pos_p_m .. pos_body_frame of the setpoint topic (NaN where ignored or absent)."""
+    if pos is None:
+        return [math.nan] * 12
+    return (_masked(pos.position_W_m, pos.position_valid) + _masked(pos.velocity_W_mps, pos.velocity_valid)
+            + _masked(pos.acceleration_W_mps2, pos.acceleration_valid)
+            + [math.nan if pos.yaw_rad is None else pos.yaw_rad,
+               math.nan if pos.yaw_rate_radps is None else pos.yaw_rate_radps,
+               float(pos.frame is SetpointFrame.BODY)])
+
+
+def _attitude_values(att: AttitudeSetpoint | None) -> list[float]:
+    """att_q_WB .. att_thrust_B of the setpoint topic (NaN where ignored or absent)."""
+    if att is None:
+        return [math.nan] * 10
+    q = [math.nan] * 4 if att.q_WB is None else np.asarray(att.q_WB, dtype=float).tolist()
+    thrust = [math.nan] * 3 if att.thrust_B is None else np.asarray(att.thrust_B, dtype=float).tolist()
+    return q + _masked(att.omega_B_radps, att.omega_valid) + thrust

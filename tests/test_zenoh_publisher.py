@@ -9,6 +9,7 @@ import pytest
 import zenoh
 
 from firmware_sim import telemetry_schema as ts
+from firmware_sim.api import AttitudeSetpoint, PositionSetpoint, SetpointFrame
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.zenoh_publisher import RATE_GROUPS, ZenohPublisher
@@ -96,8 +97,13 @@ def test_samples_carry_the_vehicles_state_internals_and_outputs(link, fast):
         collector = Collector(sub_session)
         wait_matched(publisher, sub_session)
         publisher.attach()
+        vehicle.step(10)                             # before the law ever ran: its outputs are zeros
+        assert collector.wait_for("tiltquad/1/controller", 1)
+        idle, law = collector.samples["tiltquad/1/controller"][-1].values, vehicle.internals
+        for field in ts.TOPICS_BY_NAME["controller"].fields:
+            np.testing.assert_array_equal(idle[field.name], np.atleast_1d(law[field.name]))
         assert vehicle.arm().accepted and vehicle.takeoff(1.5).accepted
-        vehicle.step(3000)                           # a publishing tick of every 100 Hz topic
+        vehicle.step(2990)                           # a publishing tick of every 100 Hz topic
         snap, law, counters = vehicle.snapshot(), vehicle.internals, dict(vehicle.counters)
         for topic in ("truth", "estimate", "setpoint", "reference", "controller", "actuators", "status"):
             assert collector.wait_for(f"tiltquad/1/{topic}", 300 if topic != "status" else 30)
@@ -136,6 +142,49 @@ def test_samples_carry_the_vehicles_state_internals_and_outputs(link, fast):
         assert status.scalar("armed") == 1.0 and ts.FLIGHT_MODES[int(status.scalar("mode"))] == "TAKEOFF"
         assert ts.PHASES[int(status.scalar("phase"))] == "flying"
         assert status.scalar("ticks") == counters["ticks"] == 3000
+
+
+def test_the_setpoint_topic_carries_the_last_accepted_setpoints_as_they_change(link):
+    config, sub_session = link
+    vehicle, publisher = publishing_vehicle(config)
+    with publisher:
+        collector = Collector(sub_session, "tiltquad/1/setpoint")
+        wait_matched(publisher, sub_session, ("setpoint",))
+        publisher.attach()
+        vehicle.step(10)
+        pos = PositionSetpoint(position_W_m=np.array([1.0, 2.0, 3.0]), position_valid=(True, False, True),
+                               velocity_W_mps=np.array([0.1, 0.2, 0.3]), velocity_valid=(False, True, False),
+                               yaw_rad=0.5, frame=SetpointFrame.BODY)
+        assert vehicle.set_position_setpoint(pos).accepted
+        vehicle.step(10)
+        att = AttitudeSetpoint(q_WB=np.array([0.0, 1.0, 0.0, 0.0]), omega_B_radps=np.array([0.0, 0.1, 0.0]),
+                               omega_valid=(False, True, False), thrust_B=np.array([0.0, 0.0, 0.5]))
+        assert vehicle.set_attitude_setpoint(att).accepted
+        vehicle.step(10)
+        assert vehicle.set_position_setpoint(PositionSetpoint(yaw_rate_radps=0.2)).accepted
+        vehicle.step(10)
+        assert collector.wait_for("tiltquad/1/setpoint", 4)
+        none, position, both, replaced = (s.values for s in collector.samples["tiltquad/1/setpoint"][:4])
+        nan = np.nan
+        for sample in (none, position, both, replaced):
+            np.testing.assert_array_equal(sample["target_p_W_m"], vehicle.setpoints.target_position_W_m)
+            np.testing.assert_array_equal(sample["target_q_WB"], [1.0, 0.0, 0.0, 0.0])     # not flying: unmoved
+        assert np.all(np.isnan(none["pos_p_m"])) and np.isnan(none["pos_age_s"][0])
+        for sample in (position, both):
+            np.testing.assert_array_equal(sample["pos_p_m"], [1.0, nan, 3.0])
+            np.testing.assert_array_equal(sample["pos_v_mps"], [nan, 0.2, nan])
+            assert np.all(np.isnan(sample["pos_a_mps2"]))
+            assert (sample["pos_yaw_rad"][0], sample["pos_body_frame"][0]) == (0.5, 1.0)
+            assert np.isnan(sample["pos_yaw_rate_radps"][0])
+        assert position["pos_age_s"][0] == pytest.approx(0.01) and both["pos_age_s"][0] == pytest.approx(0.02)
+        assert np.all(np.isnan(position["att_q_WB"])) and np.isnan(position["att_age_s"][0])
+        for sample in (both, replaced):
+            np.testing.assert_array_equal(sample["att_q_WB"], [0.0, 1.0, 0.0, 0.0])
+            np.testing.assert_array_equal(sample["att_omega_B_radps"], [nan, 0.1, nan])
+            np.testing.assert_array_equal(sample["att_thrust_B"], [0.0, 0.0, 0.5])
+        assert replaced["att_age_s"][0] == pytest.approx(0.02)
+        assert np.all(np.isnan(replaced["pos_p_m"])) and replaced["pos_yaw_rate_radps"][0] == 0.2
+        assert (replaced["pos_body_frame"][0], replaced["pos_age_s"][0]) == (0.0, pytest.approx(0.01))
 
 
 def test_events_are_published_as_they_happen_with_their_own_sequence(link):

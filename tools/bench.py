@@ -9,13 +9,17 @@ Everything is measured in one run on this machine (JSON keys):
                         50 Hz, lifted 1.5 m off the ground) in lockstep, with MAVLink telemetry
                         on both PX4 SITL links at their default rates going out over UDP, and
                         zenoh publishing at the ZN_RATE_* defaults with a subscriber attached;
+                        stepped as `tiltquad sim --lockstep` steps (its batches, its sockets
+                        read at LOCKSTEP_POLL_HZ; the quiet ticks between run in one kernel call);
   reference_rtf         the lockstep_rtf flight on the plain numpy specification (fast=False);
   speedup_vs_reference  lockstep_rtf / reference_rtf;
   tick_us               per stage, median and p99 [us]: the fused headless tick ("tick", over
                         blocks of 100 ticks), its stages called one by one ("reference",
                         "controller", "mixer", "actuators", "plant"; each includes one call from
-                        Python), and from the lockstep_rtf_links run the whole firmware tick
-                        ("vehicle_tick") and the tasks within it ("bridge", "publishing");
+                        Python), and from the lockstep_rtf_links flight stepped one tick at a
+                        time, its sockets read after every tick as in real time, the whole
+                        firmware tick ("vehicle_tick") and the tasks within it ("bridge",
+                        "publishing");
   realtime_*            `tiltquad sim` in real time at 1 kHz as a process for --realtime-s,
                         while a pymavlink ground station streams position setpoints at 50 Hz
                         and telemetry goes out on both links: lateness of each tick's start
@@ -126,14 +130,18 @@ class _Timer:
         return value
 
 
-def _timed_tasks(vehicle, timer: _Timer, attach: Callable[[], object]):
-    """Run attach() with every task it registers on `vehicle` wrapped by `timer`."""
-    add_task = vehicle.add_task
+def _timed_tasks(vehicle, timer: _Timer | None, attach: Callable[[], object]):
+    """Run attach() with every task and wakeup it registers on `vehicle` wrapped by `timer`
+    (None: unwrapped)."""
+    if timer is None:
+        return attach()
+    add_task, add_wakeup = vehicle.add_task, vehicle.add_wakeup
     vehicle.add_task = lambda rate_hz, fn: add_task(rate_hz, timer.wrap(fn))
+    vehicle.add_wakeup = lambda due_us, fn: add_wakeup(due_us, timer.wrap(fn))
     try:
         return attach()
     finally:
-        del vehicle.add_task
+        del vehicle.add_task, vehicle.add_wakeup
 
 
 # ----------------------------------------------------------------------------- headless loop
@@ -261,8 +269,11 @@ def fly_square_offboard(vehicle) -> None:
     vehicle.add_task(SETPOINT_HZ, feed)
 
 
-def measure_links(flight_s: float | None, repeats: int) -> dict:
-    """lockstep_rtf_links and the firmware tick's cost, with MAVLink and zenoh attached."""
+def _links_rig(stack: ExitStack, poll_hz: int | None, bridge_timer: _Timer | None = None,
+               publish_timer: _Timer | None = None):
+    """A Vehicle with both PX4 SITL links on loopback UDP (sockets read poll_hz times a
+    simulated second; None: after every tick) and a zenoh publisher with a subscriber; its
+    tasks timed by the timers given. Returns (vehicle, subscriber)."""
     import zenoh
 
     from firmware_sim.params import ParameterTable
@@ -271,59 +282,72 @@ def measure_links(flight_s: float | None, repeats: int) -> dict:
     from gcs_bridge.zenoh_publisher import ZenohPublisher
     from tools import zenoh_config
 
+    vehicle = Vehicle(ParameterTable())
+    gcs_sink, api_sink = (stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) for _ in range(2))
+    for sink in (gcs_sink, api_sink):
+        sink.bind(("127.0.0.1", 0))
+    ports = SitlPorts(0, gcs_sink.getsockname()[1], 0, api_sink.getsockname()[1])
+    bridge = stack.enter_context(sitl_bridge(vehicle, ports, link_clock_us=lambda: time.monotonic_ns() // 1000))
+    _timed_tasks(vehicle, bridge_timer, lambda: bridge.attach(vehicle, poll_hz))
+    endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
+    publisher = ZenohPublisher.open(zenoh_config.session_config(listen=[endpoint], vehicle=True), vehicle,
+                                    link_stats=lambda: bridge.core.stats)
+    stack.callback(publisher.close)
+    subscriber_session = zenoh.open(zenoh_config.session_config(connect=[endpoint]))
+    stack.callback(subscriber_session.close)
+    subscriber = subscriber_session.declare_subscriber(f"tiltquad/{vehicle.system_id}/**",
+                                                       zenoh.handlers.RingChannel(4096))
+    deadline = time.monotonic() + 10.0
+    while not publisher.matching("truth") and time.monotonic() < deadline:
+        time.sleep(0.01)
+    _timed_tasks(vehicle, publish_timer, publisher.attach)
+    fly_square_offboard(vehicle)
+    return vehicle, subscriber
+
+
+def _check_received(subscriber) -> None:
+    received = 0
+    while subscriber.try_recv() is not None:
+        received += 1
+    if received == 0:
+        raise RuntimeError("the zenoh subscriber received nothing")
+
+
+def measure_links(flight_s: float | None, repeats: int) -> dict:
+    """lockstep_rtf_links, stepped as `tiltquad sim --lockstep` steps; then the firmware tick's
+    cost with the same links, stepped one tick at a time and polled after every tick as in
+    real time."""
+    from firmware_sim.pacing import run_lockstep_until
+    from tools.sim import LOCKSTEP_BATCH_TICKS, LOCKSTEP_POLL_HZ
+
     flight_s = _paper_sim2().duration_s if flight_s is None else flight_s
-    rtfs, ticks_ns, bridge_ns, publish_ns = [], [], [], []
+    rtfs = []
     for _ in range(max(1, repeats)):
         with ExitStack() as stack:
-            vehicle = Vehicle(ParameterTable())
-            gcs_sink, api_sink = (stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM))
-                                  for _ in range(2))
-            for sink in (gcs_sink, api_sink):
-                sink.bind(("127.0.0.1", 0))
-            ports = SitlPorts(0, gcs_sink.getsockname()[1], 0, api_sink.getsockname()[1])
-            bridge = stack.enter_context(sitl_bridge(vehicle, ports, link_clock_us=lambda: time.monotonic_ns() // 1000))
-            bridge_timer, publish_timer = _Timer(), _Timer()
-            _timed_tasks(vehicle, bridge_timer, lambda: bridge.attach(vehicle))
-            endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
-            publisher = ZenohPublisher.open(zenoh_config.session_config(listen=[endpoint], vehicle=True), vehicle,
-                                            link_stats=lambda: bridge.core.stats)
-            stack.callback(publisher.close)
-            subscriber_session = zenoh.open(zenoh_config.session_config(connect=[endpoint]))
-            stack.callback(subscriber_session.close)
-            subscriber = subscriber_session.declare_subscriber(f"tiltquad/{vehicle.system_id}/**",
-                                                               zenoh.handlers.RingChannel(4096))
-            deadline = time.monotonic() + 10.0
-            while not publisher.matching("truth") and time.monotonic() < deadline:
-                time.sleep(0.01)
-            _timed_tasks(vehicle, publish_timer, publisher.attach)
-            fly_square_offboard(vehicle)
-            n_ticks = int(round(flight_s * vehicle.tick_hz))
-            per_tick = np.empty(n_ticks, dtype=np.int64)
-            per_bridge = np.empty(n_ticks, dtype=np.int64)
-            per_publish = np.empty(n_ticks, dtype=np.int64)
-            clock = time.perf_counter_ns
-            step = vehicle.step
-            t_start = clock()
-            for k in range(n_ticks):
-                t0 = clock()
-                step()
-                per_tick[k] = clock() - t0
-                per_bridge[k] = bridge_timer.take()
-                per_publish[k] = publish_timer.take()
-            wall_s = (clock() - t_start) * 1e-9
-            received = 0
-            while subscriber.try_recv() is not None:
-                received += 1
-            if received == 0:
-                raise RuntimeError("the zenoh subscriber received nothing")
-            rtfs.append(n_ticks / vehicle.tick_hz / wall_s)
-            ticks_ns.append(per_tick)
-            bridge_ns.append(per_bridge)
-            publish_ns.append(per_publish)
-    best = int(np.argsort(rtfs)[len(rtfs) // 2])          # the median run's distributions
+            vehicle, subscriber = _links_rig(stack, LOCKSTEP_POLL_HZ)
+            start_us = vehicle.time_us
+            end_us = start_us + int(round(flight_s * 1e6))
+            t_start = time.perf_counter_ns()
+            run_lockstep_until(vehicle, lambda: vehicle.time_us >= end_us, 0.0, LOCKSTEP_BATCH_TICKS)
+            rtfs.append((vehicle.time_us - start_us) * 1e-6 / ((time.perf_counter_ns() - t_start) * 1e-9))
+            _check_received(subscriber)
+    with ExitStack() as stack:
+        bridge_timer, publish_timer = _Timer(), _Timer()
+        vehicle, subscriber = _links_rig(stack, None, bridge_timer, publish_timer)
+        n_ticks = int(round(flight_s * vehicle.tick_hz))
+        per_tick, per_bridge, per_publish = (np.empty(n_ticks, dtype=np.int64) for _ in range(3))
+        clock = time.perf_counter_ns
+        step = vehicle.step
+        for k in range(n_ticks):
+            t0 = clock()
+            step()
+            per_tick[k] = clock() - t0
+            per_bridge[k] = bridge_timer.take()
+            per_publish[k] = publish_timer.take()
+        _check_received(subscriber)
     return {"lockstep_rtf_links": float(np.median(rtfs)),
-            "tick_us": {"vehicle_tick": _stats_us(ticks_ns[best]), "bridge": _stats_us(bridge_ns[best]),
-                        "publishing": _stats_us(publish_ns[best])}}
+            "tick_us": {"vehicle_tick": _stats_us(per_tick), "bridge": _stats_us(per_bridge),
+                        "publishing": _stats_us(per_publish)}}
 
 
 # ----------------------------------------------------------------------------- real time, as a process

@@ -809,22 +809,22 @@ class Vehicle:
         """How many ticks from this one on (at most limit) may run in one kernel call: the
         logic, which has run for this tick, would decide nothing on the others, and no task
         is due before the last of them."""
-        index = self.tick_index
+        index, mode = self.tick_index, self.mode
         n = min(limit, self._next_task_index - index)
+        phase = self.phase
+        if phase is Phase.FLYING:
+            if mode is FlightMode.TAKEOFF or mode is FlightMode.LAND:
+                return 1            # take-off and landing are decided on every tick
+            n = min(n, self._esc_report_ticks - index % self._esc_report_ticks)
+        elif phase is not Phase.DISARMED:
+            return 1                # the ramps and the idle timers are Python's, tick by tick
         if n <= 1:
             return 1
         for due_us, _ in self._wakeups:
             wait_us = due_us() - self.time_us
             if wait_us < math.inf:
                 n = min(n, max(1, int(-(-wait_us // self.dt_us))))      # ticks until due, rounded up
-        phase = self.phase
-        if phase is Phase.FLYING:
-            if self.mode is FlightMode.TAKEOFF or self.mode is FlightMode.LAND:
-                return 1            # take-off and landing are decided on every tick
-            n = min(n, self._esc_report_ticks - index % self._esc_report_ticks)
-        elif phase is not Phase.DISARMED:
-            return 1                # the ramps and the idle timers are Python's, tick by tick
-        if self.mode is FlightMode.OFFBOARD:
+        if mode is FlightMode.OFFBOARD:
             # Ticks on which a setpoint is sure to be still fresh, one spare against rounding.
             pos_us, att_us = self._pos_sp_us, self._att_sp_us
             newest_us = att_us if pos_us is None else pos_us if att_us is None else max(pos_us, att_us)
@@ -906,7 +906,8 @@ class Vehicle:
             self._snapshot = self._make_snapshot()
         return self._snapshot
 
-    def _landed_state(self) -> LandedState:
+    @property
+    def landed_state(self) -> LandedState:
         if self.phase is Phase.SPINUP or (self.mode is FlightMode.TAKEOFF and self.phase is Phase.FLYING):
             return LandedState.TAKEOFF
         if self.phase is Phase.FLYING and self.mode is FlightMode.LAND:
@@ -922,7 +923,7 @@ class Vehicle:
         ref = self._ref_sample
         reason = self.prearm_check() if not self.armed else ""
         return VehicleSnapshot(
-            time_us=self.time_us, armed=self.armed, mode=self.mode, landed_state=self._landed_state(),
+            time_us=self.time_us, armed=self.armed, mode=self.mode, landed_state=self.landed_state,
             failsafe=self.failsafe, prearm_ok=not reason, prearm_reason=reason,
             p_W_m=s.p_W_m.copy(), v_W_mps=s.v_W_mps.copy(), a_W_mps2=np.array(self._plant.a_W_mps2),
             q_WB=s.q_WB.copy(), omega_B_radps=s.omega_B_radps.copy(),
@@ -941,7 +942,7 @@ class Vehicle:
         f = self._f.copy()
         reason = self.prearm_check() if not self.armed else ""
         return VehicleSnapshot(
-            time_us=self.time_us, armed=self.armed, mode=self.mode, landed_state=self._landed_state(),
+            time_us=self.time_us, armed=self.armed, mode=self.mode, landed_state=self.landed_state,
             failsafe=self.failsafe, prearm_ok=not reason, prearm_reason=reason,
             q_d_WB=rot_to_quat(f[BUFFER_R_WD].reshape(3, 3)), **{name: f[part] for name, part in BUFFER_FIELDS.items()},
             outputs_us=self._mix.outputs_us.copy(), output_saturated=self._mix.saturated.copy(),

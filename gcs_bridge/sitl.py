@@ -46,12 +46,17 @@ def system_id_for_instance(instance: int) -> int:
 
 
 def sitl_bridge(vehicle, ports: SitlPorts, host: str = LOOPBACK, remote_host: str = LOOPBACK,
-                link_clock_us=None) -> UdpBridge:
+                link_clock_us=None, spread_bursts: bool = True) -> UdpBridge:
     """A BridgeCore for `vehicle` with PX4 SITL's two links, on UDP sockets bound to `host`.
 
+    spread_bursts: the links stream at GCS_LINK_PHASE_US and API_LINK_PHASE_US; False: on the
+    multiples of their periods, with zenoh's topics. That suits lockstep: it has no slot to keep
+    short, and with the bursts on the same ticks, fewer ticks have work and the quiet ones
+    between run in one kernel call (15-20 % faster).
     Not yet attached: call .attach(vehicle) to poll it from the loop.
     """
-    links = [LinkConfig("gcs", GCS_LINK_RATES_HZ, (remote_host, ports.gcs_remote), GCS_LINK_PHASE_US),
-             LinkConfig("api", ONBOARD_LINK_RATES_HZ, (remote_host, ports.api_remote), API_LINK_PHASE_US)]
+    gcs_phase_us, api_phase_us = (GCS_LINK_PHASE_US, API_LINK_PHASE_US) if spread_bursts else (0, 0)
+    links = [LinkConfig("gcs", GCS_LINK_RATES_HZ, (remote_host, ports.gcs_remote), gcs_phase_us),
+             LinkConfig("api", ONBOARD_LINK_RATES_HZ, (remote_host, ports.api_remote), api_phase_us)]
     core = BridgeCore(vehicle, links, link_clock_us=link_clock_us)
     return UdpBridge(core, [(host, ports.gcs_local), (host, ports.api_local)])

@@ -118,14 +118,18 @@ class StreamScheduler:
     def pop_due(self, now_us: int) -> list[int]:
         """The messages due at now_us, in message-id order; schedules their next sending."""
         due = []
+        next_due_us = math.inf
         for msg_id, at in self._due.items():
             if at <= now_us:
                 due.append(msg_id)
                 interval = self._interval[msg_id]
-                nxt = at + interval
-                # After a stall, resume the rhythm (on the grid) instead of sending a burst.
-                self._due[msg_id] = nxt if nxt > now_us else self._on_grid(now_us + 1, interval)
-        self._update_next()
+                at += interval
+                if at <= now_us:     # after a stall, resume the rhythm (on the grid), not a burst
+                    at = self._on_grid(now_us + 1, interval)
+                self._due[msg_id] = at
+            if at < next_due_us:
+                next_due_us = at
+        self.next_due_us = next_due_us
         due.sort()
         return due
 

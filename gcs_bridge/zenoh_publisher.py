@@ -237,11 +237,11 @@ class ZenohPublisher:
                        out=enc.values, casting="unsafe")
 
     def _fill_status(self, enc: ts.SampleEncoder) -> None:
+        # From the vehicle's own properties, as its snapshot takes them, without making one.
         v = self.vehicle
-        s = v.snapshot()
         c = v.counters
-        enc.values[:] = (float(s.armed), ts.mode_code(s.mode), ts.landed_state_code(s.landed_state),
-                         ts.PHASES.index(self._law()["phase"]), float(s.failsafe), float(s.prearm_ok),
+        enc.values[:] = (float(v.armed), ts.mode_code(v.mode), ts.landed_state_code(v.landed_state),
+                         ts.PHASES.index(v.phase.value), float(v.failsafe), float(v.armed or not v.prearm_check()),
                          *(c[name] for name in _STATUS_COUNTERS))
 
     def _fill_link(self, enc: ts.SampleEncoder) -> None:

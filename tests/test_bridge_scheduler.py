@@ -98,6 +98,17 @@ def test_the_sitl_links_stream_on_other_ticks_than_each_other_and_zenoh():
     assert sum(busy) > 2 * 150          # both links did stream
 
 
+@pytest.mark.parametrize("spread", [True, False])
+def test_sitl_bridges_spread_the_links_bursts_unless_in_lockstep(spread):
+    from firmware_sim.vehicle import Vehicle
+    from gcs_bridge.sitl import SitlPorts, sitl_bridge
+
+    with sitl_bridge(Vehicle(), SitlPorts(0, 9, 0, 9), spread_bursts=spread) as bridge:
+        gcs, api = (link.scheduler for link in bridge.core.links)
+        # Every stream's first due time is its phase: the 1 Hz HEARTBEAT's grid starts there.
+        assert (gcs.next_due_us, api.next_due_us) == ((GCS_LINK_PHASE_US, API_LINK_PHASE_US) if spread else (0, 0))
+
+
 def test_a_stall_resumes_without_a_burst():
     s = StreamScheduler({LOCAL_POSITION_NED: 10.0}, TICK_US)
     s.pop_due(0)

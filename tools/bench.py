@@ -10,7 +10,8 @@ Everything is measured in one run on this machine (JSON keys):
                         on both PX4 SITL links at their default rates going out over UDP, and
                         zenoh publishing at the ZN_RATE_* defaults with a subscriber attached;
                         stepped as `tiltquad sim --lockstep` steps (its batches, its sockets
-                        read at LOCKSTEP_POLL_HZ; the quiet ticks between run in one kernel call);
+                        read at LOCKSTEP_POLL_HZ, the links' bursts on zenoh's ticks; the quiet
+                        ticks between run in one kernel call);
   reference_rtf         the lockstep_rtf flight on the plain numpy specification (fast=False);
   speedup_vs_reference  lockstep_rtf / reference_rtf;
   tick_us               per stage, median and p99 [us]: the fused headless tick ("tick", over
@@ -271,9 +272,10 @@ def fly_square_offboard(vehicle) -> None:
 
 def _links_rig(stack: ExitStack, poll_hz: int | None, bridge_timer: _Timer | None = None,
                publish_timer: _Timer | None = None):
-    """A Vehicle with both PX4 SITL links on loopback UDP (sockets read poll_hz times a
-    simulated second; None: after every tick) and a zenoh publisher with a subscriber; its
-    tasks timed by the timers given. Returns (vehicle, subscriber)."""
+    """A Vehicle with both PX4 SITL links on loopback UDP and a zenoh publisher with a
+    subscriber, its tasks timed by the timers given: as `tiltquad sim --lockstep` with poll_hz
+    (sockets read poll_hz times a simulated second, bursts not spread), else as in real time
+    (read after every tick, bursts spread). Returns (vehicle, subscriber)."""
     import zenoh
 
     from firmware_sim.params import ParameterTable
@@ -287,7 +289,8 @@ def _links_rig(stack: ExitStack, poll_hz: int | None, bridge_timer: _Timer | Non
     for sink in (gcs_sink, api_sink):
         sink.bind(("127.0.0.1", 0))
     ports = SitlPorts(0, gcs_sink.getsockname()[1], 0, api_sink.getsockname()[1])
-    bridge = stack.enter_context(sitl_bridge(vehicle, ports, link_clock_us=lambda: time.monotonic_ns() // 1000))
+    bridge = stack.enter_context(sitl_bridge(vehicle, ports, link_clock_us=lambda: time.monotonic_ns() // 1000,
+                                             spread_bursts=poll_hz is None))
     _timed_tasks(vehicle, bridge_timer, lambda: bridge.attach(vehicle, poll_hz))
     endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
     publisher = ZenohPublisher.open(zenoh_config.session_config(listen=[endpoint], vehicle=True), vehicle,

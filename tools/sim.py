@@ -161,7 +161,7 @@ def run(args: argparse.Namespace) -> int:
         default.api_remote if args.api_remote_port is None else args.api_remote_port)
     try:
         bridge = sitl_bridge(vehicle, ports, host=args.address, remote_host=args.remote,
-                             link_clock_us=lambda: time.monotonic_ns() // 1000)
+                             link_clock_us=lambda: time.monotonic_ns() // 1000, spread_bursts=not args.lockstep)
     except OSError as exc:
         print(f"tiltquad sim: cannot open the UDP ports ({exc}); is another instance running? "
               f"try --instance {args.instance + 1}", file=sys.stderr)

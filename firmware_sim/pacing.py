@@ -31,16 +31,18 @@ def run_lockstep(vehicle: Vehicle, duration_s: float) -> None:
 
 def run_lockstep_until(vehicle: Vehicle, stop: Callable[[], bool], max_speed: float = 0.0, batch_ticks: int = 50,
                        clock_ns: Callable[[], int] = time.monotonic_ns,
-                       sleep_s: Callable[[float], None] = time.sleep) -> None:
-    """Lockstep in batches of batch_ticks until stop() (checked between batches).
+                       sleep_s: Callable[[float], None] = time.sleep, end_us: int | None = None) -> None:
+    """Lockstep in batches of batch_ticks until stop() (checked between batches) or, if given,
+    the first tick that ends at or after end_us [us] (the last batch cut short there).
 
     max_speed > 0: never more than max_speed times real time, waiting between batches, so
     that a ground station living in wall time can keep up (PX4's speed factor); the ticks
     stay those of lockstep. 0: as fast as the machine allows.
     """
     start_ns, start_us = clock_ns(), vehicle.time_us
-    while not stop():
-        vehicle.step(batch_ticks)
+    while not stop() and (end_us is None or vehicle.time_us < end_us):
+        ticks_left = batch_ticks if end_us is None else -(-(end_us - vehicle.time_us) // vehicle.dt_us)
+        vehicle.step(min(batch_ticks, ticks_left))
         if max_speed > 0.0:
             ahead_s = (vehicle.time_us - start_us) * 1e-6 / max_speed - (clock_ns() - start_ns) * 1e-9
             if ahead_s > 0.0:

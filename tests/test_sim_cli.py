@@ -52,6 +52,13 @@ def test_without_the_right_to_sched_fifo_the_vehicle_flies_on_and_says_so():
     assert "real-time priority 12 refused" in output and "stopped at t      0.5 s" in output
 
 
+@pytest.mark.parametrize("rate", ["250", "2000"])
+def test_a_lockstep_run_at_other_loop_rates_reads_its_sockets_at_a_divisor_of_them(rate):
+    code, output = run_sim("--lockstep", "--rate", rate, "--duration", "0.5")
+    assert code == 0, output
+    assert f"{rate} Hz loop" in output and "stopped at t      0.5 s" in output
+
+
 def test_a_lockstep_run_with_a_speed_limit_flies_to_its_duration():
     code, output = run_sim("--lockstep", "--max-speed", "10", "--duration", "0.5")
     assert code == 0, output

@@ -284,6 +284,12 @@ def test_a_lockstep_run_is_held_to_its_speed_limit_between_batches(max_speed, wa
     assert now_ns[0] * 1e-9 == pytest.approx(wall_s)              # 1 s at 10x real time: 0.1 s of waiting
 
 
+def test_a_lockstep_run_with_an_end_stops_on_its_tick_with_the_last_batch_cut_short():
+    v = Vehicle()
+    run_lockstep_until(v, lambda: False, batch_ticks=50, end_us=123_400)
+    assert v.time_us == 124_000                    # the first tick ending at or after it
+
+
 def test_realtime_pacer_counts_late_ticks_with_an_injected_clock():
     v = Vehicle()
     now = [0]

@@ -10,7 +10,7 @@ Everything is measured in one run on this machine (JSON keys):
                         on both PX4 SITL links at their default rates going out over UDP, and
                         zenoh publishing at the ZN_RATE_* defaults with a subscriber attached;
                         stepped as `tiltquad sim --lockstep` steps (its batches, its sockets
-                        read at LOCKSTEP_POLL_HZ, the links' bursts on zenoh's ticks; the quiet
+                        read at tools.sim.LOCKSTEP_POLL_HZ, the links' bursts on zenoh's ticks; the quiet
                         ticks between run in one kernel call);
   reference_rtf         the lockstep_rtf flight on the plain numpy specification (fast=False);
   speedup_vs_reference  lockstep_rtf / reference_rtf;
@@ -321,17 +321,18 @@ def measure_links(flight_s: float | None, repeats: int) -> dict:
     cost with the same links, stepped one tick at a time and polled after every tick as in
     real time."""
     from firmware_sim.pacing import run_lockstep_until
-    from tools.sim import LOCKSTEP_BATCH_TICKS, LOCKSTEP_POLL_HZ
+    from firmware_sim.params import ParameterTable
+    from tools.sim import LOCKSTEP_BATCH_TICKS, lockstep_poll_hz
 
     flight_s = _paper_sim2().duration_s if flight_s is None else flight_s
     rtfs = []
     for _ in range(max(1, repeats)):
         with ExitStack() as stack:
-            vehicle, subscriber = _links_rig(stack, LOCKSTEP_POLL_HZ)
+            vehicle, subscriber = _links_rig(stack, lockstep_poll_hz(int(ParameterTable()["SYS_LOOP_HZ"])))
             start_us = vehicle.time_us
             end_us = start_us + int(round(flight_s * 1e6))
             t_start = time.perf_counter_ns()
-            run_lockstep_until(vehicle, lambda: vehicle.time_us >= end_us, 0.0, LOCKSTEP_BATCH_TICKS)
+            run_lockstep_until(vehicle, lambda: False, 0.0, LOCKSTEP_BATCH_TICKS, end_us=end_us)
             rtfs.append((vehicle.time_us - start_us) * 1e-6 / ((time.perf_counter_ns() - t_start) * 1e-9))
             _check_received(subscriber)
     with ExitStack() as stack:

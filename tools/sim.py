@@ -27,9 +27,15 @@ HELP = "run one vehicle with MAVLink on PX4 SITL's UDP ports (Ctrl-C stops)"
 
 STATUS_TASK_HZ = 10
 LOCKSTEP_BATCH_TICKS = 50
-#: A lockstep run reads its sockets this often [Hz, simulated]: at tens of times real time that
-#: is still thousands of times a wall second, and the ticks between run in one kernel call.
+#: A lockstep run reads its sockets this often [Hz, simulated; or the largest divisor of the
+#: tick rate below]: at tens of times real time that is still thousands of times a wall
+#: second, and the ticks between run in one kernel call.
 LOCKSTEP_POLL_HZ = 100
+
+
+def lockstep_poll_hz(tick_hz: int) -> int:
+    """The rate a lockstep run reads its sockets at: the largest divisor of tick_hz up to LOCKSTEP_POLL_HZ."""
+    return max(rate for rate in range(1, LOCKSTEP_POLL_HZ + 1) if tick_hz % rate == 0)
 _SIGNING_EPOCH = datetime(2015, 1, 1, tzinfo=timezone.utc).timestamp()
 
 
@@ -168,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
         return 1
     if args.signing_key:
         bridge.core.enable_signing(signing_key(args.signing_key), signing_timestamp_10us())
-    bridge.attach(vehicle, LOCKSTEP_POLL_HZ if args.lockstep else None)
+    bridge.attach(vehicle, lockstep_poll_hz(vehicle.tick_hz) if args.lockstep else None)
     schedule_faults(vehicle, faults)
     publisher = None
     if not args.no_zenoh:
@@ -235,7 +241,7 @@ def run(args: argparse.Namespace) -> int:
     gc.freeze()
     try:
         if args.lockstep:
-            run_lockstep_until(vehicle, stop, args.max_speed, LOCKSTEP_BATCH_TICKS, sleep_s=bridge.wait)
+            run_lockstep_until(vehicle, stop, args.max_speed, LOCKSTEP_BATCH_TICKS, sleep_s=bridge.wait, end_us=end_us)
         else:
             RealtimePacer(vehicle, speed=args.speed, sleep_s=bridge.wait, rt_priority=args.rt_priority).run(stop)
     finally:

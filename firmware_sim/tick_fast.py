@@ -415,7 +415,7 @@ for _name, _size in (("law_p", law_fast.N_PARAMS), ("plant_p", plant_fast.N_PARA
                      ("ref", law_fast.N_REF), ("meas", law_fast.N_MEAS), ("dist", law_fast.N_DIST),
                      ("out", law_fast.N_OUT), ("law_work", law_fast.N_WORK), ("plant_work", plant_fast.N_WORK),
                      ("u", plant_fast.N_INPUTS), ("x_new", plant_fast.N_STATE), ("cmd", 8), ("mix_speed", 4),
-                     ("mix_tilt", 4)):
+                     ("mix_tilt", 4), ("ramp", 14)):
     VEHICLE_LAYOUT[_name] = (sum(n for _, n in VEHICLE_LAYOUT.values()), _size)
 N_VEHICLE = sum(n for _, n in VEHICLE_LAYOUT.values())
 _L = {name: offset for name, (offset, _) in VEHICLE_LAYOUT.items()}
@@ -425,13 +425,17 @@ _PLANT_X, _PLANT_AUX, _LAW_X, _CTRL, _ESC, _SERVO = (_L["plant_x"], _L["plant_au
 _REF, _MEAS, _DIST, _OUT, _LAW_WORK, _PLANT_WORK = (_L["ref"], _L["meas"], _L["dist"], _L["out"], _L["law_work"],
                                                     _L["plant_work"])
 _U, _X_NEW, _CMD, _MIX_SPEED, _MIX_TILT = _L["u"], _L["x_new"], _L["cmd"], _L["mix_speed"], _L["mix_tilt"]
+_RAMP = _L["ramp"]
+# "ramp": the spin-up or spin-down ramp DRIVE_RAMP follows: rotor speeds from (4) to (4) [rad/s,
+# signed], tilts from (4) [rad] to zero, its start [us] and its duration [s].
+RAMP_FROM, RAMP_TO, RAMP_TILT_FROM, RAMP_START_US, RAMP_DURATION_S = slice(0, 4), slice(4, 8), slice(8, 12), 12, 13
 
 # The int64 array: simulated time and tick [us], what drives the rotors (V_MODE_*), options,
 # the plant's ground contact, and counters the Python side drains.
 V_TIME_US, V_DT_US, V_DRIVE, V_ACC_FB, V_COMPENSATE, V_GROUND, V_ON_GROUND = 0, 1, 2, 3, 4, 5, 6
 V_SATURATIONS, V_CLAMPS, V_LOST_RANK = 7, 8, 9
 N_VEHICLE_INTS = 10
-DRIVE_LAW, DRIVE_COMMANDS, DRIVE_DISARMED = 0, 1, 2
+DRIVE_LAW, DRIVE_COMMANDS, DRIVE_DISARMED, DRIVE_RAMP = 0, 1, 2, 3
 
 
 @njit(**_JIT)
@@ -440,9 +444,10 @@ def vehicle_kernel(f, prog, iv, outputs_us, saturated, n_ticks):
     anti-windup, actuator models, plant), stopping before a tick at or after the reference
     program's next fold. Returns the number of ticks run.
 
-    iv[V_DRIVE]: DRIVE_LAW (the law (13) in flight), DRIVE_COMMANDS (the rotor and tilt commands
-    in "cmd", written by the caller: the spin-up and spin-down ramps) or DRIVE_DISARMED (outputs
-    at their disarmed values). Where A loses rank, iv[V_LOST_RANK] = 1 and the tick stops before
+    iv[V_DRIVE]: DRIVE_LAW (the law (13) in flight), DRIVE_RAMP (the spin-up or spin-down ramp in
+    "ramp", as firmware_sim.vehicle's: a smoothstep from its start), DRIVE_COMMANDS (the rotor and
+    tilt commands in "cmd", written by the caller: idle) or DRIVE_DISARMED (outputs at their
+    disarmed values). Where A loses rank, iv[V_LOST_RANK] = 1 and the tick stops before
     the mixer (the caller raises). sigma_min_A, a diagnostic, is that of the last tick run: the
     one after which the caller and its tasks read the buffer.
     """
@@ -456,6 +461,7 @@ def vehicle_kernel(f, prog, iv, outputs_us, saturated, n_ticks):
     plant_work, u = f[_PLANT_WORK:_PLANT_WORK + plant_fast.N_WORK], f[_U:_U + plant_fast.N_INPUTS]
     x_new, cmd = f[_X_NEW:_X_NEW + plant_fast.N_STATE], f[_CMD:_CMD + 8]
     mix_speed, mix_tilt = f[_MIX_SPEED:_MIX_SPEED + 4], f[_MIX_TILT:_MIX_TILT + 4]
+    ramp = f[_RAMP:_RAMP + 14]
     drive, acc_fb, compensate, ground = iv[V_DRIVE], iv[V_ACC_FB] != 0, iv[V_COMPENSATE] != 0, iv[V_GROUND] != 0
     dt = act[A_DT]
     done = 0
@@ -475,6 +481,12 @@ def vehicle_kernel(f, prog, iv, outputs_us, saturated, n_ticks):
             for n in range(3):          # the IMU's memory runs in every phase
                 ctrl[C_PREV_V + n] = plant_x[3 + n]
                 ctrl[C_PREV_OMEGA + n] = plant_x[10 + n]
+            if drive == DRIVE_RAMP:
+                x = min(max((iv[V_TIME_US] - ramp[RAMP_START_US]) * 1e-6 / ramp[RAMP_DURATION_S], 0.0), 1.0)
+                x = x * x * (3.0 - 2.0 * x)
+                for n in range(4):
+                    cmd[n] = ramp[n] + x * (ramp[4 + n] - ramp[n])
+                    cmd[4 + n] = (1.0 - x) * ramp[8 + n]
         if drive == DRIVE_DISARMED:
             for n in range(8):
                 cmd[n] = 0.0

@@ -665,23 +665,24 @@ class Vehicle:
         if phase is Phase.FLYING:
             self._run_law()
             return
-        w_idle = self.params["MOT_W_IDLE"] * SPIN_DIRECTION
-        elapsed_s = (self.time_us - self._phase_start_us) * 1e-6
         if phase is Phase.DISARMED:
             self._rotor_cmd[:] = 0.0
             self._tilt_cmd[:] = 0.0
         elif phase is Phase.IDLE:
-            self._rotor_cmd[:] = w_idle
+            self._rotor_cmd[:] = self.params["MOT_W_IDLE"] * SPIN_DIRECTION
             self._tilt_cmd[:] = 0.0
-        elif phase is Phase.SPINUP:
-            x = _smoothstep(elapsed_s / self.params["MOT_SPINUP_T"])
-            hover = self._model.hover_rotor_speed_radps * SPIN_DIRECTION
-            self._rotor_cmd[:] = self._spin_from + x * (hover - self._spin_from)
+        else:
+            target, duration_s = self._ramp()
+            x = _smoothstep((self.time_us - self._phase_start_us) * 1e-6 / duration_s)
+            self._rotor_cmd[:] = self._spin_from + x * (target - self._spin_from)
             self._tilt_cmd[:] = (1.0 - x) * self._tilt_from
-        elif phase is Phase.SPINDOWN:
-            x = _smoothstep(elapsed_s / _SPINDOWN_TIME_S)
-            self._rotor_cmd[:] = self._spin_from + x * (w_idle - self._spin_from)
-            self._tilt_cmd[:] = (1.0 - x) * self._tilt_from
+
+    def _ramp(self) -> tuple[np.ndarray, float]:
+        """This phase's ramp (spin-up or spin-down): the rotor speeds it ends at (4,) [rad/s,
+        signed] and its duration [s]; the tilts go to zero."""
+        if self.phase is Phase.SPINUP:
+            return self._model.hover_rotor_speed_radps * SPIN_DIRECTION, self.params["MOT_SPINUP_T"]
+        return self.params["MOT_W_IDLE"] * SPIN_DIRECTION, _SPINDOWN_TIME_S
 
     def _run_law(self) -> None:
         state = self._plant.state
@@ -816,8 +817,11 @@ class Vehicle:
             if mode is FlightMode.TAKEOFF or mode is FlightMode.LAND:
                 return 1            # take-off and landing are decided on every tick
             n = min(n, self._esc_report_ticks - index % self._esc_report_ticks)
+        elif phase is Phase.SPINUP or phase is Phase.SPINDOWN:
+            ends_us = self._phase_start_us + self._ramp()[1] * 1e6       # then the logic starts the next phase
+            n = min(n, max(1, int((ends_us - self.time_us) // self.dt_us)))
         elif phase is not Phase.DISARMED:
-            return 1                # the ramps and the idle timers are Python's, tick by tick
+            return 1                # idle: its timers are decided on every tick
         if n <= 1:
             return 1
         for due_us, _ in self._wakeups:
@@ -858,6 +862,13 @@ class Vehicle:
                 ctrl[tick_fast.C_PREV_TILT_RATE:tick_fast.C_PREV_TILT_RATE + 4] = 0.0
         elif phase is Phase.DISARMED:
             iv[tick_fast.V_DRIVE] = tick_fast.DRIVE_DISARMED
+        elif phase is Phase.SPINUP or phase is Phase.SPINDOWN:
+            iv[tick_fast.V_DRIVE] = tick_fast.DRIVE_RAMP
+            ramp = self._fv["ramp"]
+            target, duration_s = self._ramp()
+            ramp[tick_fast.RAMP_FROM], ramp[tick_fast.RAMP_TO] = self._spin_from, target
+            ramp[tick_fast.RAMP_TILT_FROM] = self._tilt_from
+            ramp[tick_fast.RAMP_START_US], ramp[tick_fast.RAMP_DURATION_S] = self._phase_start_us, duration_s
         else:
             iv[tick_fast.V_DRIVE] = tick_fast.DRIVE_COMMANDS
             self._run_controller()

@@ -13,7 +13,8 @@ Tick order (each tick advances the simulated clock by 1e6 / SYS_LOOP_HZ microsec
   6. actuator models: ESCs and tilt servos driven by what the outputs stand for;
   7. plant: the multi-body model advances one tick;
   8. state out: the clock advances, then the registered tasks (telemetry, publishing, link
-     polling) run at their integer divisors of the tick rate.
+     polling) run at their integer divisors of the tick rate, and the wakeups whose time
+     has come (add_wakeup).
 The estimator is perfect: the law sees the plant's true state, and the accelerations it
 feeds back (CTL_ACC_FB = 1) are its velocity and gyro differenced over the last tick.
 Two implementations of stages 3-7: `_tick` (fast=False) is the plain numpy specification;
@@ -135,7 +136,7 @@ class Vehicle:
         self._fast = fast
         self._tasks: list[tuple[int, Callable[[int], None]]] = []
         self._next_task_index = _NEVER     # the next tick index at which a periodic task is due
-        self._wakeups: list[tuple[Callable[[], int], Callable[[int], None]]] = []
+        self._wakeups: list[tuple[Callable[[], float], Callable[[int], None]]] = []
         self._listeners: list[Callable[[Event], None]] = []
         self.events: deque[Event] = deque(maxlen=1000)
         self.counters: dict[str, int] = {"ticks": 0, "saturations": 0, "refusals": 0, "late_ticks": 0,
@@ -221,7 +222,7 @@ class Vehicle:
         self._tasks.append((divisor, fn))
         self._next_task_index = min(self._next_task_index, (self.tick_index // divisor + 1) * divisor)
 
-    def add_wakeup(self, due_us: Callable[[], int], fn: Callable[[int], None]) -> None:
+    def add_wakeup(self, due_us: Callable[[], float], fn: Callable[[int], None]) -> None:
         """Run fn(time_us) after every tick that ends at or after due_us() (simulated time
         [us], math.inf: not due; asked after every tick, and before a run of quiet ticks,
         which stops there)."""
@@ -533,7 +534,7 @@ class Vehicle:
 
         With fast=True, ticks on which the vehicle logic has nothing to decide and after which
         no task is due run in one call of the compiled kernel: the same ticks, bit for bit, as
-        one call each (tests/test_fast_path.py), without the Python around every one.
+        one call each (tests/test_vehicle.py), without the Python around every one.
         """
         if not self._fast:
             for _ in range(ticks):
@@ -832,6 +833,8 @@ class Vehicle:
             # Ticks on which a setpoint is sure to be still fresh, one spare against rounding.
             pos_us, att_us = self._pos_sp_us, self._att_sp_us
             newest_us = att_us if pos_us is None else pos_us if att_us is None else max(pos_us, att_us)
+            if newest_us is None:
+                return 1
             fresh_ticks = int((self.params["COM_OF_LOSS_T"] * 1e6 - (self.time_us - newest_us)) // self.dt_us)
             n = min(n, max(1, fresh_ticks))
         return n
@@ -919,6 +922,7 @@ class Vehicle:
 
     @property
     def landed_state(self) -> LandedState:
+        """MAVLink's landed state of the phase and mode now."""
         if self.phase is Phase.SPINUP or (self.mode is FlightMode.TAKEOFF and self.phase is Phase.FLYING):
             return LandedState.TAKEOFF
         if self.phase is Phase.FLYING and self.mode is FlightMode.LAND:

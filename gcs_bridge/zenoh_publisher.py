@@ -1,8 +1,9 @@
 """The zenoh edge: publishes a vehicle's internal state from vehicle tasks.
 
 The controller and plant know nothing of this; it reads the vehicle's snapshot, internals and
-counters after a tick, encodes them with firmware_sim.telemetry_schema into preallocated
-buffers, and puts them on ``tiltquad/<system id>/<topic>``. Rates come from the ZN_RATE_*
+counters after a tick (on the compiled path, gathers them from the tick's buffer), encodes
+them with firmware_sim.telemetry_schema into preallocated buffers, and puts them on
+``tiltquad/<system id>/<topic>``. Rates come from the ZN_RATE_*
 parameters (each a divisor of SYS_LOOP_HZ, 0 = off, read at attach). Events are published
 as they happen.
 

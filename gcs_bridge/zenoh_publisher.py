@@ -87,6 +87,9 @@ class ZenohPublisher:
             self._fill.update(truth=self._gather_truth, estimate=self._gather_estimate,
                               reference=self._gather_reference, controller=self._gather_controller,
                               actuators=self._gather_actuators)
+            # Compile, or load from numba's cache, the quaternion's kernel for these arrays now:
+            # not in the loop's first publishing tick (2.5 ms, two overruns in real time).
+            self._gather_reference(self._enc["reference"])
 
     @classmethod
     def open(cls, config: zenoh.Config, vehicle, *,

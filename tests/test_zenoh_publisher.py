@@ -1,6 +1,9 @@
 """The zenoh edge with a real Vehicle and real zenoh sessions on loopback: rates, contents,
 the non-blocking congestion policy, and a subscriber that is absent or stalled."""
 
+import os
+import subprocess
+import sys
 import threading
 import time
 
@@ -293,3 +296,41 @@ def test_a_stalled_subscriber_costs_samples_not_ticks():
         assert stats.missing > 0                 # ... and what was dropped is visible as a gap
         assert stats.samples + stats.missing == 5100
         assert publisher.errors == 0
+
+
+_LOOP_COMPILES = """
+from numba.core.registry import CPUDispatcher
+from controller import law_fast, trajectory_fast
+from firmware_sim import plant_fast, tick_fast
+from firmware_sim.vehicle import Vehicle
+from gcs_bridge import telemetry_fast
+from gcs_bridge.core import BridgeCore, LinkConfig
+from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
+from gcs_bridge.zenoh_publisher import ZenohPublisher
+from tools import zenoh_config
+from tools.bench import fly_square_offboard
+
+vehicle = Vehicle()
+core = BridgeCore(vehicle, [LinkConfig("gcs", GCS_LINK_RATES_HZ, ("127.0.0.1", 9)),
+                            LinkConfig("api", ONBOARD_LINK_RATES_HZ, ("127.0.0.1", 9))])
+with ZenohPublisher.open(zenoh_config.session_config(), vehicle) as publisher:
+    publisher.attach()
+    vehicle.add_task(vehicle.tick_hz, core.tick)
+    kernels = {f"{m.__name__}.{name}": obj for m in (law_fast, trajectory_fast, plant_fast, tick_fast, telemetry_fast)
+               for name, obj in vars(m).items() if isinstance(obj, CPUDispatcher)}
+    before = {name: len(k.overloads) for name, k in kernels.items()}
+    fly_square_offboard(vehicle)
+    vehicle.step(3000)
+    print(len(kernels), sorted(name for name, k in kernels.items() if len(k.overloads) != before[name]))
+"""
+
+
+def test_the_loop_compiles_nothing_its_parts_compiled_or_loaded_it_before_the_first_tick():
+    """A numba kernel first called with new argument types in the loop compiles (or loads from
+    the cache) then: 2.5 ms, two overruns in real time. In a fresh process, a vehicle with both
+    links' compiled telemetry and zenoh publishing flies spin-up, the law and the square."""
+    result = subprocess.run([sys.executable, "-c", _LOOP_COMPILES], capture_output=True, text=True, timeout=300,
+                            env={**os.environ, "MAVLINK20": "1"})
+    assert result.returncode == 0, result.stderr[-2000:]
+    n_kernels, compiled_in_loop = result.stdout.split(maxsplit=1)
+    assert int(n_kernels) > 20 and compiled_in_loop.strip() == "[]"

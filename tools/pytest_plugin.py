@@ -56,8 +56,11 @@ _POSITION_ONLY = 0x1F8 | 0x800          # ignore velocity, acceleration and yaw 
 _IGNORE_YAW = 0x400
 #: A lockstep vehicle in a test runs at most this many times real time: a script living in
 #: wall time (setpoints at 20-50 Hz, PX4's 1 s offboard loss timeout) cannot follow a vehicle
-#: that flies a simulated second in 20 ms of wall time.
-LOCKSTEP_MAX_SPEED = 20.0
+#: that flies a simulated second in 15 ms of wall time. At 20x, the API link's 330 messages a
+#: simulated second are 6,600 a wall second for GroundLink's reader to parse in Python: on a
+#: loaded 2-core machine it fell behind, the setpoint stream paced by it with it, and the
+#: offboard timeout (50 ms of wall time at 20x) fired in most runs.
+LOCKSTEP_MAX_SPEED = 10.0
 _STREAM_CHECK_S = 0.001                 # how often a setpoint stream looks at the clocks [s]
 
 _STASH_CALL = pytest.StashKey["pytest.TestReport"]()

@@ -270,12 +270,12 @@ def fly_square_offboard(vehicle) -> None:
     vehicle.add_task(SETPOINT_HZ, feed)
 
 
-def _links_rig(stack: ExitStack, poll_hz: int | None, bridge_timer: _Timer | None = None,
+def _links_rig(stack: ExitStack, lockstep: bool, bridge_timer: _Timer | None = None,
                publish_timer: _Timer | None = None):
     """A Vehicle with both PX4 SITL links on loopback UDP and a zenoh publisher with a
-    subscriber, its tasks timed by the timers given: as `tiltquad sim --lockstep` with poll_hz
-    (sockets read poll_hz times a simulated second, bursts not spread), else as in real time
-    (read after every tick, bursts spread). Returns (vehicle, subscriber)."""
+    subscriber, its tasks timed by the timers given, wired as `tiltquad sim` wires them:
+    lockstep, sockets read at lockstep_poll_hz and bursts not spread; else as in real time.
+    Returns (vehicle, subscriber)."""
     import zenoh
 
     from firmware_sim.params import ParameterTable
@@ -283,6 +283,7 @@ def _links_rig(stack: ExitStack, poll_hz: int | None, bridge_timer: _Timer | Non
     from gcs_bridge.sitl import SitlPorts, sitl_bridge
     from gcs_bridge.zenoh_publisher import ZenohPublisher
     from tools import zenoh_config
+    from tools.sim import lockstep_poll_hz
 
     vehicle = Vehicle(ParameterTable())
     gcs_sink, api_sink = (stack.enter_context(socket.socket(socket.AF_INET, socket.SOCK_DGRAM)) for _ in range(2))
@@ -290,7 +291,8 @@ def _links_rig(stack: ExitStack, poll_hz: int | None, bridge_timer: _Timer | Non
         sink.bind(("127.0.0.1", 0))
     ports = SitlPorts(0, gcs_sink.getsockname()[1], 0, api_sink.getsockname()[1])
     bridge = stack.enter_context(sitl_bridge(vehicle, ports, link_clock_us=lambda: time.monotonic_ns() // 1000,
-                                             spread_bursts=poll_hz is None))
+                                             spread_bursts=not lockstep))
+    poll_hz = lockstep_poll_hz(vehicle.tick_hz) if lockstep else None
     _timed_tasks(vehicle, bridge_timer, lambda: bridge.attach(vehicle, poll_hz))
     endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
     publisher = ZenohPublisher.open(zenoh_config.session_config(listen=[endpoint], vehicle=True), vehicle,
@@ -321,14 +323,13 @@ def measure_links(flight_s: float | None, repeats: int) -> dict:
     cost with the same links, stepped one tick at a time and polled after every tick as in
     real time."""
     from firmware_sim.pacing import run_lockstep_until
-    from firmware_sim.params import ParameterTable
-    from tools.sim import LOCKSTEP_BATCH_TICKS, lockstep_poll_hz
+    from tools.sim import LOCKSTEP_BATCH_TICKS
 
     flight_s = _paper_sim2().duration_s if flight_s is None else flight_s
     rtfs = []
     for _ in range(max(1, repeats)):
         with ExitStack() as stack:
-            vehicle, subscriber = _links_rig(stack, lockstep_poll_hz(int(ParameterTable()["SYS_LOOP_HZ"])))
+            vehicle, subscriber = _links_rig(stack, lockstep=True)
             start_us = vehicle.time_us
             end_us = start_us + int(round(flight_s * 1e6))
             t_start = time.perf_counter_ns()
@@ -337,7 +338,7 @@ def measure_links(flight_s: float | None, repeats: int) -> dict:
             _check_received(subscriber)
     with ExitStack() as stack:
         bridge_timer, publish_timer = _Timer(), _Timer()
-        vehicle, subscriber = _links_rig(stack, None, bridge_timer, publish_timer)
+        vehicle, subscriber = _links_rig(stack, False, bridge_timer, publish_timer)
         n_ticks = int(round(flight_s * vehicle.tick_hz))
         per_tick, per_bridge, per_publish = (np.empty(n_ticks, dtype=np.int64) for _ in range(3))
         clock = time.perf_counter_ns

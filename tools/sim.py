@@ -31,12 +31,12 @@ LOCKSTEP_BATCH_TICKS = 50
 #: tick rate below]: at tens of times real time that is still thousands of times a wall
 #: second, and the ticks between run in one kernel call.
 LOCKSTEP_POLL_HZ = 100
+_SIGNING_EPOCH = datetime(2015, 1, 1, tzinfo=timezone.utc).timestamp()
 
 
 def lockstep_poll_hz(tick_hz: int) -> int:
     """The rate a lockstep run reads its sockets at: the largest divisor of tick_hz up to LOCKSTEP_POLL_HZ."""
     return max(rate for rate in range(1, LOCKSTEP_POLL_HZ + 1) if tick_hz % rate == 0)
-_SIGNING_EPOCH = datetime(2015, 1, 1, tzinfo=timezone.utc).timestamp()
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -114,6 +114,16 @@ def _within(a: np.ndarray, b: np.ndarray, tolerance: float) -> bool:
     return all(abs(x - y) <= tolerance for x, y in zip(a.ravel().tolist(), b.ravel().tolist()))
 
 
+def _used_entries(values, valid: tuple[bool, bool, bool]) -> list[float] | None:
+    """The entries of a 3-vector where valid is True, as floats (None: not 3 values)."""
+    values = np.asarray(values, dtype=float)
+    if values.shape != (3,):
+        return None
+    if True not in valid:
+        return []
+    return [v for v, ok in zip(values.tolist(), valid) if ok]
+
+
 def _smoothstep(x: float) -> float:
     x = min(max(x, 0.0), 1.0)
     return x * x * (3.0 - 2.0 * x)
@@ -178,6 +188,9 @@ class Vehicle:
         self._pos_sp_us: int | None = None
         self._att_sp: AttitudeSetpoint | None = None
         self._att_sp_us: int | None = None
+        # (reference, its revision, the setpoint's values) after the last fixed target applied
+        self._steady_position: tuple = (None, -1)
+        self._steady_attitude: tuple = (None, -1)
         self._snapshot: VehicleSnapshot | None = None
         self._apply_outputs()
         if fast:
@@ -387,28 +400,30 @@ class Vehicle:
         return ACCEPTED
 
     def _check_position_setpoint(self, sp: PositionSetpoint) -> str:
-        # On Python floats (tolist), not numpy scalars: a setpoint stream runs this at 50 Hz or more.
+        # Loops on Python floats, not numpy: a setpoint stream runs this at 50 Hz or more.
         p = self.params
-        fields = ((sp.position_W_m, sp.position_valid, "position", "REF_POS_MAX = ", p["REF_POS_MAX"], " m"),
-                  (sp.velocity_W_mps, sp.velocity_valid, "velocity", "", 4.0 * p["REF_VEL_MAX"], " m/s"),
-                  (sp.acceleration_W_mps2, sp.acceleration_valid, "acceleration", "", 4.0 * p["REF_ACC_MAX"],
-                   " m/s^2"))
-        if not any(any(valid) for _, valid, *_ in fields) and sp.yaw_rad is None and sp.yaw_rate_radps is None:
+        fields = ((_used_entries(sp.position_W_m, sp.position_valid), "position", "REF_POS_MAX = ",
+                   p["REF_POS_MAX"], " m"),
+                  (_used_entries(sp.velocity_W_mps, sp.velocity_valid), "velocity", "", 4.0 * p["REF_VEL_MAX"],
+                   " m/s"),
+                  (_used_entries(sp.acceleration_W_mps2, sp.acceleration_valid), "acceleration", "",
+                   4.0 * p["REF_ACC_MAX"], " m/s^2"))
+        if (True not in sp.position_valid and True not in sp.velocity_valid and True not in sp.acceleration_valid
+                and sp.yaw_rad is None and sp.yaw_rate_radps is None):
             return "every field ignored"
-        used = []
-        for values, valid, what, *_ in fields:
-            values = np.asarray(values, dtype=float)
-            if values.shape != (3,):
+        for used, what, *_ in fields:
+            if used is None:
                 return f"{what} needs 3 values"
-            used.append([v for v, ok in zip(values.tolist(), valid) if ok])
-            if not all(math.isfinite(v) for v in used[-1]):
-                return f"{what} not finite"
+            for v in used:
+                if not math.isfinite(v):
+                    return f"{what} not finite"
         for value, what in ((sp.yaw_rad, "yaw"), (sp.yaw_rate_radps, "yaw rate")):
             if value is not None and not math.isfinite(value):
                 return f"{what} not finite"
-        for values, (_, _, what, name, limit, unit) in zip(used, fields):
-            if any(abs(v) > limit for v in values):
-                return f"{what} beyond {name}{limit:g}{unit}"
+        for used, what, name, limit, unit in fields:
+            for v in used:
+                if abs(v) > limit:
+                    return f"{what} beyond {name}{limit:g}{unit}"
         if sp.yaw_rate_radps is not None and abs(sp.yaw_rate_radps) > 4.0 * p["REF_ANGVEL_MAX"]:
             return "yaw rate beyond limits"
         return ""
@@ -424,21 +439,28 @@ class Vehicle:
         return ACCEPTED
 
     def _check_attitude_setpoint(self, sp: AttitudeSetpoint) -> str:
-        if sp.q_WB is None and not any(sp.omega_valid) and sp.thrust_B is None:
+        if sp.q_WB is None and True not in sp.omega_valid and sp.thrust_B is None:
             return "every field ignored"
         if sp.q_WB is not None:
             q = np.asarray(sp.q_WB, dtype=float)
-            if q.shape != (4,) or not all(math.isfinite(v) for v in q.tolist()):
+            if q.shape != (4,):
                 return "quaternion not finite"
-            norm = math.sqrt(sum(v * v for v in q.tolist()))
+            w, x, y, z = q.tolist()
+            if not (math.isfinite(w) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+                return "quaternion not finite"
+            norm = math.sqrt(w * w + x * x + y * y + z * z)
             if abs(norm - 1.0) > _UNIT_QUAT_TOLERANCE:
                 return f"quaternion not unit (norm {norm:.4f})"
-        omega = [v for v, ok in zip(np.asarray(sp.omega_B_radps, dtype=float).tolist(), sp.omega_valid) if ok]
-        if not all(math.isfinite(v) for v in omega):
-            return "body rates not finite"
+        omega = _used_entries(sp.omega_B_radps, sp.omega_valid)
+        if omega is None:
+            return "body rates need 3 values"
         rate_limit = 4.0 * self.params["REF_ANGVEL_MAX"]
-        if any(abs(v) > rate_limit for v in omega):
-            return f"body rate beyond {rate_limit:g} rad/s"
+        for v in omega:
+            if not math.isfinite(v):
+                return "body rates not finite"
+        for v in omega:
+            if abs(v) > rate_limit:
+                return f"body rate beyond {rate_limit:g} rad/s"
         if sp.thrust_B is not None:
             t = np.asarray(sp.thrust_B, dtype=float)
             if t.shape != (3,) or not np.all(np.isfinite(t)) or np.any(np.abs(t) > 1.0):
@@ -453,6 +475,15 @@ class Vehicle:
 
     def _apply_position_setpoint(self) -> None:
         sp = self._pos_sp
+        steady = None
+        if (sp.frame is SetpointFrame.WORLD and True not in sp.velocity_valid and True not in sp.acceleration_valid
+                and sp.yaw_rate_radps is None):
+            # A fixed target, as a stream repeats it: while the reference is as the last such
+            # setpoint left it, the same one again changes nothing.
+            steady = (self._ref, self._ref.revision, _used_entries(sp.position_W_m, sp.position_valid),
+                      sp.position_valid, sp.yaw_rad, self._fresh(self._att_sp_us))
+            if steady == self._steady_position:
+                return
         t = self._t()
         now = self._ref_sample
         if sp.frame is SetpointFrame.BODY:
@@ -478,17 +509,23 @@ class Vehicle:
                 self._retarget_orientation(rot_z(sp.yaw_rad))
             elif sp.yaw_rate_radps is not None:
                 self._ref.stream_orientation(t, now.R_WD, np.array([0.0, 0.0, sp.yaw_rate_radps]))
+        if steady is not None:
+            self._steady_position = (self._ref, self._ref.revision, *steady[2:])
 
     def _apply_attitude_setpoint(self) -> None:
         sp = self._att_sp
         t = self._t()
         if sp.q_WB is not None:
             q = np.asarray(sp.q_WB, dtype=float)
-            R = quat_to_rot(q / np.linalg.norm(q))
-            if any(sp.omega_valid):
-                self._ref.stream_orientation(t, R, np.where(sp.omega_valid, sp.omega_B_radps, 0.0))
+            if True in sp.omega_valid:
+                self._ref.stream_orientation(t, quat_to_rot(q / np.linalg.norm(q)),
+                                             np.where(sp.omega_valid, sp.omega_B_radps, 0.0))
             else:
-                self._retarget_orientation(R)
+                # As for a fixed position target (_apply_position_setpoint).
+                steady = (self._ref, self._ref.revision, q.tolist())
+                if steady != self._steady_attitude:
+                    self._retarget_orientation(quat_to_rot(q / np.linalg.norm(q)))
+                    self._steady_attitude = (self._ref, self._ref.revision, steady[2])
         elif any(sp.omega_valid):
             self._ref.stream_orientation(t, self._ref_sample.R_WD, np.where(sp.omega_valid, sp.omega_B_radps, 0.0))
         if sp.thrust_B is not None and not self._fresh(self._pos_sp_us):

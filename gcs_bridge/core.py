@@ -252,14 +252,15 @@ class BridgeCore:
         built: dict[int, object] = {}
         telemetry = self.telemetry
         fast = None if self._signing else self._fast
+        gravity_mps2 = self.vehicle.params["VEH_GRAVITY"]
         for link in links:
-            due = link.scheduler.pop_due(time_us)
-            if not due:
+            if time_us < link.scheduler.next_due_us:
                 continue
+            due = link.scheduler.pop_due(time_us)
             mav = link.codec.mav
             seq0 = mav.seq
             compiled = fast.frames(due, seq0, mav.srcSystem, mav.srcComponent, time_us, telemetry.origin,
-                                   self.vehicle.params["VEH_GRAVITY"]) if fast is not None else None
+                                   gravity_mps2) if fast is not None else None
             destinations = link.destinations()
             for i, msg_id in enumerate(due):
                 frame = compiled[i] if compiled is not None else None

@@ -98,6 +98,12 @@ def test_bad_attitude_setpoints_are_refused(flying, q):
     assert flying.set_attitude_setpoint(AttitudeSetpoint(q_WB=q)).outcome is Outcome.DENIED
 
 
+@pytest.mark.parametrize("omega", [np.array([0.1, 0.0]), np.array([0.0, math.inf, 0.0]), np.array([0.0, 0.0, 50.0])])
+def test_bad_body_rate_setpoints_are_refused(flying, omega):
+    result = flying.set_attitude_setpoint(AttitudeSetpoint(omega_B_radps=omega, omega_valid=ALL))
+    assert result.outcome is Outcome.DENIED and "body rate" in result.reason
+
+
 def test_physics_parameters_refused_in_flight_and_ranges_checked(flying):
     with pytest.raises(ParameterError):
         flying.set_parameter("VEH_MASS", 1.2)
@@ -165,6 +171,35 @@ def test_offboard_loss_holds_position_and_says_so():
     p1 = v.snapshot().p_W_m.copy()
     run_lockstep(v, 1.0)
     np.testing.assert_allclose(v.snapshot().p_W_m, p1, atol=1e-3)
+
+
+def test_a_repeated_setpoint_moves_the_reference_again_after_a_hold():
+    """A stream repeats its setpoint; the vehicle skips the repeats while its reference is as the
+    last one left it. After a HOLD moved the reference, the same setpoints must move it back."""
+    v = airborne(1.0)
+    start = v.snapshot().p_W_m.copy()
+    target = start + np.array([2.0, 0.0, 0.0])
+    q_target = rot_to_quat(rot_x(math.radians(20)))
+
+    def stream(duration_s):
+        for _ in range(int(round(duration_s / 0.02))):
+            assert v.set_position_setpoint(position_sp(target)).accepted
+            assert v.set_attitude_setpoint(AttitudeSetpoint(q_WB=q_target)).accepted
+            run_lockstep(v, 0.02)
+
+    stream(0.1)
+    assert v.set_mode(FlightMode.OFFBOARD).accepted
+    stream(0.4)                       # under way to the target
+    assert v.set_mode(FlightMode.HOLD).accepted
+    held = v.setpoints
+    assert np.linalg.norm(held.target_position_W_m - target) > 0.5
+    assert not np.allclose(held.target_R_WD, quat_to_rot(q_target), atol=1e-3)
+    run_lockstep(v, 0.5)
+    assert v.set_mode(FlightMode.OFFBOARD).accepted
+    stream(0.1)
+    back = v.setpoints
+    np.testing.assert_allclose(back.target_position_W_m, target, atol=1e-9)
+    np.testing.assert_allclose(back.target_R_WD, quat_to_rot(q_target), atol=1e-9)
 
 
 def test_a_stopped_motor_is_detected_reported_and_the_vehicle_lands():

@@ -255,13 +255,14 @@ def square_vertices() -> list[tuple[np.ndarray, np.ndarray]]:
 def fly_square_offboard(vehicle) -> None:
     """An offboard script inside the loop: arm, OFFBOARD, the square's setpoints at 50 Hz."""
     from firmware_sim.api import AttitudeSetpoint, FlightMode, PositionSetpoint
-    vertices = square_vertices()
+    setpoints = [(PositionSetpoint(position_W_m=p, position_valid=(True, True, True)), AttitudeSetpoint(q_WB=q))
+                 for p, q in square_vertices()]
     every = vehicle.tick_hz * SQUARE_VERTEX_S
 
     def feed(time_us: int) -> None:
-        p, q = vertices[min(int(vehicle.tick_index // every), len(vertices) - 1)]
-        vehicle.set_position_setpoint(PositionSetpoint(position_W_m=p, position_valid=(True, True, True)))
-        vehicle.set_attitude_setpoint(AttitudeSetpoint(q_WB=q))
+        position, attitude = setpoints[min(int(vehicle.tick_index // every), len(setpoints) - 1)]
+        vehicle.set_position_setpoint(position)
+        vehicle.set_attitude_setpoint(attitude)
         if vehicle.mode is not FlightMode.OFFBOARD:
             vehicle.set_mode(FlightMode.OFFBOARD)
 

@@ -941,10 +941,14 @@ class Vehicle:
         self._snapshot = None
         index, time_us = self.tick_index, self.time_us
         if index >= self._next_task_index:
+            next_index = _NEVER
             for divisor, fn in self._tasks:
                 if index % divisor == 0:
                     fn(time_us)
-            self._next_task_index = min((index // divisor + 1) * divisor for divisor, _ in self._tasks)
+                due = (index // divisor + 1) * divisor
+                if due < next_index:
+                    next_index = due
+            self._next_task_index = next_index
         for due_us, fn in self._wakeups:
             if time_us >= due_us():
                 fn(time_us)

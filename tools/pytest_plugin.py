@@ -59,8 +59,11 @@ _IGNORE_YAW = 0x400
 #: that flies a simulated second in 15 ms of wall time. At 20x, the API link's 330 messages a
 #: simulated second are 6,600 a wall second for GroundLink's reader to parse in Python: on a
 #: loaded 2-core machine it fell behind, the setpoint stream paced by it with it, and the
-#: offboard timeout (50 ms of wall time at 20x) fired in most runs.
+#: offboard timeout (50 ms of wall time at 20x) fired in most runs. Since the reader wakes its
+#: waiters once per batch of messages, 2 runs in 7 still failed: the test process's one
+#: interpreter (reader, setpoint stream, recorder) is what limits it.
 LOCKSTEP_MAX_SPEED = 10.0
+_READ_BATCH = 64                        # messages the reader takes in before it wakes the waiters
 _STREAM_CHECK_S = 0.001                 # how often a setpoint stream looks at the clocks [s]
 
 _STASH_CALL = pytest.StashKey["pytest.TestReport"]()
@@ -131,23 +134,34 @@ class GroundLink:
                 self.send(lambda m: m.heartbeat_send(6, 8, 0, 0, 4))   # GCS, INVALID autopilot, ACTIVE
             try:
                 msg = self.master.recv_match(blocking=True, timeout=0.05)
+                if msg is None:
+                    continue
+                # Then what else has arrived, taken in and announced at once: a lockstep vehicle
+                # sends thousands of messages a second, and a wake-up of the waiters for each
+                # one took the reader's time.
+                batch = [msg]
+                while len(batch) < _READ_BATCH and (msg := self.master.recv_msg()) is not None:
+                    batch.append(msg)
             except OSError:
                 if self._closed.is_set():
                     return
                 continue
-            if msg is None or msg.get_srcSystem() != self.system_id:
-                continue
-            name = msg.get_type()
             with self._changed:
-                self.latest[name] = msg
-                t_ms = getattr(msg, "time_boot_ms", None)
-                if t_ms is not None:
-                    self.sim_time_s = max(self.sim_time_s, t_ms * 1e-3)
-                if name == "COMMAND_ACK":
-                    self._acks.append(msg)
-                elif name == "STATUSTEXT":
-                    self.statustexts.append(msg.text)
+                for msg in batch:
+                    if msg.get_srcSystem() == self.system_id:
+                        self._take(msg)
                 self._changed.notify_all()
+
+    def _take(self, msg) -> None:
+        name = msg.get_type()
+        self.latest[name] = msg
+        t_ms = getattr(msg, "time_boot_ms", None)
+        if t_ms is not None:
+            self.sim_time_s = max(self.sim_time_s, t_ms * 1e-3)
+        if name == "COMMAND_ACK":
+            self._acks.append(msg)
+        elif name == "STATUSTEXT":
+            self.statustexts.append(msg.text)
 
     def wait_for(self, predicate: Callable[[], bool], wall_timeout_s: float) -> bool:
         """Wait (wall clock) until predicate() holds; re-checked on every message."""

@@ -27,6 +27,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 import zenoh
+from numba import njit
 
 from controller.rotations import rot_to_quat
 from firmware_sim import telemetry_schema as ts
@@ -83,13 +84,9 @@ class ZenohPublisher:
         if compiled_state is not None:
             # The same values gathered in one call from the compiled tick's buffer: no snapshot.
             self._buffer, self._outputs_us = compiled_state
-            self._R_WD = self._buffer[BUFFER_R_WD]
-            self._fill.update(truth=self._gather_truth, estimate=self._gather_estimate,
-                              reference=self._gather_reference, controller=self._gather_controller,
-                              actuators=self._gather_actuators)
-            # Compile, or load from numba's cache, the quaternion's kernel for these arrays now:
-            # not in the loop's first publishing tick (2.5 ms, two overruns in real time).
-            self._gather_reference(self._enc["reference"])
+            # Compile, or load from numba's cache, the gathering kernel now: not in the loop's
+            # first publishing tick (2.5 ms, two overruns in real time).
+            _GatheredSamples(("reference",), self._buffer, self._outputs_us).fill(0)
 
     @classmethod
     def open(cls, config: zenoh.Config, vehicle, *,
@@ -139,14 +136,24 @@ class ZenohPublisher:
     # ----------------------------------------------------------------- publishing
 
     def _task(self, topics: tuple[str, ...]) -> Callable[[int], None]:
-        pairs = [(self._enc[name], self._pub[name], self._fill[name]) for name in topics]
+        gathered = tuple(t for t in topics if t in _GATHERED) if self.vehicle.compiled_state is not None else ()
+        block = _GatheredSamples(gathered, self._buffer, self._outputs_us) if gathered else None
+        # Per topic, in RATE_GROUPS order: (publisher, None, its bytes in the block) or
+        # (publisher, encoder, fill).
+        steps = [(self._pub[name], None, block.parts[name]) if name in gathered
+                 else (self._pub[name], self._enc[name], self._fill[name]) for name in topics]
 
         def publish(time_us: int) -> None:
             if self._closed:
                 return
-            for enc, pub, fill in pairs:
-                fill(enc)
-                self._put(pub, enc.finish(time_us))
+            if block is not None:
+                block.fill(time_us)
+            for pub, enc, fill_or_part in steps:
+                if enc is None:
+                    self._put(pub, block.payload[fill_or_part])     # a copy: the block is reused
+                else:
+                    fill_or_part(enc)
+                    self._put(pub, enc.finish(time_us))
         return publish
 
     def _put(self, pub: zenoh.Publisher, payload: bytes | bytearray) -> None:
@@ -178,25 +185,6 @@ class ZenohPublisher:
     def _fill_truth(self, enc: ts.SampleEncoder) -> None:
         s = self.vehicle.snapshot()
         np.concatenate([getattr(s, name) for name in _TRUTH_FIELDS], out=enc.values)
-
-    def _gather_truth(self, enc: ts.SampleEncoder) -> None:
-        self._buffer.take(_TRUTH_INDEX, out=enc.values)
-
-    def _gather_estimate(self, enc: ts.SampleEncoder) -> None:
-        self._buffer.take(_ESTIMATE_INDEX, out=enc.values)
-
-    def _gather_reference(self, enc: ts.SampleEncoder) -> None:
-        values = enc.values
-        self._buffer.take(_REFERENCE_INDEX, out=values)
-        rot_to_quat_into(self._R_WD, values[_REFERENCE_Q])
-
-    def _gather_controller(self, enc: ts.SampleEncoder) -> None:
-        self._buffer.take(_CONTROLLER_INDEX, out=enc.values)
-
-    def _gather_actuators(self, enc: ts.SampleEncoder) -> None:
-        values = enc.values
-        values[:_N_OUTPUTS] = self._outputs_us
-        self._buffer.take(_ACTUATOR_INDEX, out=values[_N_OUTPUTS:])
 
     def _fill_estimate(self, enc: ts.SampleEncoder) -> None:
         # The estimator is perfect (firmware_sim/vehicle.py): the law sees the snapshot's state.
@@ -265,19 +253,79 @@ _N_OUTPUTS = ts.TOPICS_BY_NAME["actuators"].offsets["outputs_us"].stop
 _ACTUATOR_FIELDS = ("output_rotor_speed_radps", "output_tilt_rad", "rotor_speed_radps", "tilt_rad")   # after outputs_us
 
 
-def _buffer_index(names: tuple[str, ...]) -> np.ndarray:
-    """Where the fields `names` lie, one after the other, in Vehicle.compiled_state's buffer
-    (BUFFER_FIELDS and BUFFER_INTERNALS; q_d_WB, made from R_WD, points at R_WD's first entry)."""
-    parts = {**BUFFER_FIELDS, **BUFFER_INTERNALS, "q_d_WB": slice(BUFFER_R_WD.start, BUFFER_R_WD.start + 4)}
-    return np.concatenate([np.arange(parts[name].start, parts[name].stop) for name in names])
+# ----------------------------------------------------------------------------- gathered topics
+
+#: Topics gathered from Vehicle.compiled_state, per field: "outputs" (the outputs array),
+#: "quaternion" (made from the buffer's R_WD), else the buffer's part of that name
+#: (BUFFER_FIELDS, BUFFER_INTERNALS). The rest are filled in Python.
+_GATHERED: dict[str, dict[str, str]] = {
+    "truth": {name: name for name in _TRUTH_FIELDS},
+    "estimate": {name: name for name in _ESTIMATE_FIELDS},
+    "reference": {**{name: name for name in _names("reference")}, "q_d_WB": "quaternion"},
+    "controller": {name: name for name in _names("controller")},
+    "actuators": {"outputs_us": "outputs", **dict(zip(_names("actuators")[1:], _ACTUATOR_FIELDS))},
+}
+_HEADER_WORDS = ts.HEADER.size // 8
 
 
-_TRUTH_INDEX = _buffer_index(_TRUTH_FIELDS)
-_ESTIMATE_INDEX = _buffer_index(_ESTIMATE_FIELDS)
-_ACTUATOR_INDEX = _buffer_index(_ACTUATOR_FIELDS)
-_REFERENCE_INDEX = _buffer_index(_names("reference"))
-_REFERENCE_Q = ts.TOPICS_BY_NAME["reference"].offsets["q_d_WB"]
-_CONTROLLER_INDEX = _buffer_index(_names("controller"))
+class _GatheredSamples:
+    """The samples of some gathered topics, back to back in one buffer, made in one compiled
+    call (_gather_samples) from the tick's buffer: the values SampleEncoder's would hold, with
+    the same headers and per-topic sequence numbers."""
+
+    def __init__(self, topics: tuple[str, ...], buffer: np.ndarray, outputs_us: np.ndarray) -> None:
+        self._buffer, self._outputs_us = buffer, outputs_us
+        parts = {**BUFFER_FIELDS, **BUFFER_INTERNALS}
+        source, dest, quat_from, quat_to, heads, prefixes = [], [], [], [], [], []
+        self.parts: dict[str, slice] = {}
+        at = 0                      # in words (8 bytes)
+        for name in topics:
+            topic = ts.TOPICS_BY_NAME[name]
+            heads.append(at)
+            prefixes.append(int.from_bytes(ts.HEADER.pack(ts.MAGIC, ts.SCHEMA_VERSION, topic.id, 0, 0)[:4], "little"))
+            values_at = at + _HEADER_WORDS
+            for f in topic.fields:
+                where = _GATHERED[name][f.name]
+                to = np.arange(values_at + topic.offsets[f.name].start, values_at + topic.offsets[f.name].stop)
+                if where == "quaternion":
+                    quat_from.append(BUFFER_R_WD.start)
+                    quat_to.append(to[0])
+                    continue
+                dest.extend(to.tolist())
+                if where == "outputs":
+                    source.extend(range(-1, -1 - f.size, -1))
+                else:
+                    source.extend(range(parts[where].start, parts[where].stop))
+            self.parts[name] = slice(8 * at, 8 * at + topic.payload_size)
+            at += topic.payload_size // 8
+        self.payload = bytearray(8 * at)
+        self._words = np.frombuffer(self.payload, dtype="<u8")
+        self._values = np.frombuffer(self.payload, dtype="<f8")
+        self._plan = tuple(np.array(v, dtype=np.int64) for v in (source, dest, quat_from, quat_to, heads, prefixes))
+        self._seqs = np.zeros(len(topics), dtype=np.int64)
+
+    def fill(self, time_us: int) -> None:
+        """The samples of the tick just run, stamped time_us; each topic's next sequence number."""
+        _gather_samples(self._words, self._values, self._buffer, self._outputs_us, *self._plan, self._seqs, time_us)
+
+
+@njit(cache=True, nogil=True)
+def _gather_samples(words, values, buffer, outputs_us, source, dest, quat_from, quat_to, heads, prefixes, seqs,
+                    time_us):
+    """values[dest[i]] = buffer[source[i]] (source < 0: outputs_us[-1 - source]); the quaternion of
+    buffer's R_WD (9,) at quat_from[k] into values[quat_to[k]:+4]; the header of sample j at word
+    heads[j]: prefix (magic, version, topic id), sequence number, time_us."""
+    for i in range(source.size):
+        s = source[i]
+        values[dest[i]] = buffer[s] if s >= 0 else outputs_us[-1 - s]
+    for k in range(quat_from.size):
+        rot_to_quat_into(buffer[quat_from[k]:quat_from[k] + 9], values[quat_to[k]:quat_to[k] + 4])
+    for j in range(heads.size):
+        words[heads[j]] = np.uint64(prefixes[j]) | (np.uint64(seqs[j]) << np.uint64(32))
+        words[heads[j] + 1] = np.uint64(time_us)
+        seqs[j] = (seqs[j] + 1) % ts.SEQ_MODULO
+
+
 _SP = ts.TOPICS_BY_NAME["setpoint"].offsets
 _SP_TARGET_P, _SP_TARGET_Q = _SP["target_p_W_m"], _SP["target_q_WB"]
 _SP_POSITION = slice(_SP["pos_p_m"].start, _SP["pos_body_frame"].stop)      # what _position_values makes

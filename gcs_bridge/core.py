@@ -6,7 +6,9 @@ stream rates and peers. Every address that sends a valid message becomes a peer 
 link: telemetry goes to the link's default remote and all its peers, replies (ACKs,
 parameters, requested messages) go to the sender only, and the vehicle's events go to
 everyone as STATUSTEXT. Nothing here touches a socket or a clock: the UDP adapter feeds
-`receive()` and calls `tick()` from a vehicle task, then sends what `take_outgoing()` gives.
+`receive()` and calls `tick()` from a vehicle task, then sends what `take_outgoing()` gives:
+batches of frames, each for a list of destinations, so that a burst of telemetry costs the
+adapter one loop, not one Python object per datagram.
 
 Nothing a peer sends raises out of the core: bad frames are counted by kind, messages for
 other systems are ignored and counted, malformed requests are refused with a COMMAND_ACK
@@ -38,6 +40,7 @@ from gcs_bridge.telemetry_fast import FastTelemetry
 log = logging.getLogger(__name__)
 M = mavlink
 Address = Hashable
+Batch = tuple[int, list[Address], list[bytes]]       # link index, destinations, frames
 
 MAV_TYPE_GCS = 6
 MAV_COMP_ID_ALL = 0
@@ -141,7 +144,7 @@ class BridgeCore:
         self.dispatcher = CommandDispatcher(vehicle, self.telemetry.message_ids,
                                             frozenset({M.MAVLINK_MSG_ID_AUTOPILOT_VERSION}))
         self._params_per_tick = max(1, PARAM_VALUES_PER_S // vehicle.tick_hz)
-        self._outgoing: list[tuple[int, Address, bytes]] = []
+        self._outgoing: list[Batch] = []
         self._events: list[Event] = []
         self._statustext_last_us: dict[str, int] = {}
         self._statustext_id = 0
@@ -262,13 +265,17 @@ class BridgeCore:
             compiled = fast.frames(due, seq0, mav.srcSystem, mav.srcComponent, time_us, telemetry.origin,
                                    gravity_mps2) if fast is not None else None
             destinations = link.destinations()
-            for i, msg_id in enumerate(due):
-                frame = compiled[i] if compiled is not None else None
-                if frame is not None:
-                    mav.total_packets_sent += 1
-                    mav.total_bytes_sent += len(frame)
-                    self._send_frame(link, frame, destinations=destinations)
+            i, n = 0, len(due)
+            while i < n:
+                if compiled is not None and compiled[i] is not None:
+                    j = i + 1               # the run of compiled frames from here: one batch
+                    while j < n and compiled[j] is not None:
+                        j += 1
+                    mav.total_packets_sent += j - i
+                    mav.total_bytes_sent += self._send_frames(link, compiled[i:j], destinations=destinations)
+                    i = j
                     continue
+                msg_id = due[i]
                 mav.seq = (seq0 + i) % 256
                 item = built.get(msg_id)
                 if item is None:
@@ -281,9 +288,10 @@ class BridgeCore:
                         item = telemetry.build(msg_id, view)
                     built[msg_id] = item
                 if type(item) is tuple:
-                    self._send_frame(link, frame_unsigned(mav, *item), destinations=destinations)
+                    self._send_frames(link, [frame_unsigned(mav, *item)], destinations=destinations)
                 else:
                     self._send(link, item)
+                i += 1
             mav.seq = (seq0 + len(due)) % 256
 
     def next_due_us(self) -> float:
@@ -299,8 +307,9 @@ class BridgeCore:
             due_us = min(due_us, link.scheduler.next_due_us)
         return due_us
 
-    def take_outgoing(self) -> list[tuple[int, Address, bytes]]:
-        """Datagrams to send since the last call: (link index, destination, frame)."""
+    def take_outgoing(self) -> list[Batch]:
+        """What to send since the last call, in order: (link index, destinations, frames), each
+        frame a datagram to each destination."""
         out = self._outgoing
         if out:
             self._outgoing = []
@@ -316,19 +325,21 @@ class BridgeCore:
 
     def _send(self, link: Link, msg, to: Address | None = None) -> None:
         """Encode on the link; to one address, or to every destination of the link."""
-        self._send_frame(link, link.codec.encode(msg), to)
+        self._send_frames(link, [link.codec.encode(msg)], to)
 
-    def _send_frame(self, link: Link, frame: bytes, to: Address | None = None,
-                    destinations: Sequence[Address] | None = None) -> None:
+    def _send_frames(self, link: Link, frames: list[bytes], to: Address | None = None,
+                     destinations: list[Address] | None = None) -> int:
         """To one address, or to every destination of the link (`destinations`, if the caller
-        has them already)."""
-        self._stats["tx_datagrams"] += 1
-        self._stats["tx_bytes"] += len(frame)
+        has them already); returns their bytes."""
+        n_bytes = sum(map(len, frames))
+        self._stats["tx_datagrams"] += len(frames)
+        self._stats["tx_bytes"] += n_bytes
         if to is not None:
-            self._outgoing.append((link.index, to, frame))
-            return
-        for address in link.destinations() if destinations is None else destinations:
-            self._outgoing.append((link.index, address, frame))
+            destinations = [to]
+        elif destinations is None:
+            destinations = link.destinations()
+        self._outgoing.append((link.index, destinations, frames))
+        return n_bytes
 
     def _send_all_links(self, msg) -> None:
         for link in self.links:

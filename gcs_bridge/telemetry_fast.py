@@ -256,6 +256,9 @@ def encode_frames(msg_ids, n_msgs, seq0, system_id, component_id, f, outputs_us,
     return o
 
 
+_IDS_KEPT = 64          # distinct sets of due messages whose id arrays FastTelemetry keeps
+
+
 class FastTelemetry:
     """One vehicle's compiled stream encoder: frames for the due messages of one link."""
 
@@ -263,13 +266,15 @@ class FastTelemetry:
         """f, outputs_us: Vehicle.compiled_state (live views)."""
         self._f = f
         self._outputs_us = outputs_us
-        self._ids = np.zeros(max_messages, dtype=np.int64)
+        self._max_messages = max_messages
+        self._ids_of: dict[tuple[int, ...], np.ndarray] = {}
         self._ends = np.zeros(max_messages, dtype=np.int64)
         self._out = np.zeros(max_messages * MAX_FRAME_BYTES, dtype=np.uint8)
         self._consts_key: tuple | None = None
         self._consts = np.zeros(_N_CONSTS)
         # Compile, or load from numba's cache, now: not on the loop's first telemetry tick.
-        encode_frames(self._ids, 0, 0, 0, 0, f, outputs_us, BUFFER_OFFSETS, 0, self._consts, self._out, self._ends)
+        encode_frames(np.zeros(1, dtype=np.int64), 0, 0, 0, 0, f, outputs_us, BUFFER_OFFSETS, 0, self._consts,
+                      self._out, self._ends)
 
     def frames(self, msg_ids: Sequence[int], seq0: int, system_id: int, component_id: int, time_us: int,
                origin: GeoOrigin, gravity_mps2: float) -> list[bytes | None]:
@@ -278,15 +283,18 @@ class FastTelemetry:
         key = (origin, gravity_mps2)
         if key != self._consts_key:
             self._consts, self._consts_key = _consts_for(origin, gravity_mps2), key
-        n = min(len(msg_ids), len(self._ids))
-        self._ids[:n] = msg_ids[:n]
-        total = encode_frames(self._ids, n, seq0, system_id, component_id, self._f, self._outputs_us, BUFFER_OFFSETS,
+        # A link's schedule repeats a few sets of due messages: their id arrays are kept.
+        ids_key = tuple(msg_ids)
+        ids = self._ids_of.get(ids_key)
+        if ids is None:
+            if len(self._ids_of) >= _IDS_KEPT:
+                self._ids_of.clear()
+            ids = self._ids_of[ids_key] = np.array(ids_key[:self._max_messages], dtype=np.int64)
+        n = ids.size
+        total = encode_frames(ids, n, seq0, system_id, component_id, self._f, self._outputs_us, BUFFER_OFFSETS,
                               time_us, self._consts, self._out, self._ends)
         data = self._out[:total].tobytes()
-        out: list[bytes | None] = []
-        start = 0
-        for end in self._ends[:n].tolist():
-            out.append(data[start:end] if end > start else None)
-            start = end
+        ends = self._ends[:n].tolist()
+        out = [data[start:end] if end > start else None for start, end in zip([0, *ends], ends)]
         out.extend([None] * (len(msg_ids) - n))
         return out

@@ -111,11 +111,14 @@ class UdpBridge:
         self.flush()
 
     def flush(self) -> None:
-        for index, address, frame in self.core.take_outgoing():
-            try:
-                self._sockets[index].sendto(frame, address)
-            except OSError:     # full buffer, unreachable host, refused port: drop, count
-                self.core.count("tx_errors")
+        for index, destinations, frames in self.core.take_outgoing():
+            sock = self._sockets[index]
+            for address in destinations:
+                for frame in frames:
+                    try:
+                        sock.sendto(frame, address)
+                    except OSError:     # full buffer, unreachable host, refused port: drop, count
+                        self.core.count("tx_errors")
 
     def close(self) -> None:
         for sock in self._sockets:

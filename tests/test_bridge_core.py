@@ -66,10 +66,12 @@ class Harness:
         return c
 
     def pump(self):
-        for link, address, frame in self.core.take_outgoing():
-            client = self.clients.get((link, address))
-            if client is not None:
-                client.inbox += client.codec.decode(frame).messages
+        for link, destinations, frames in self.core.take_outgoing():
+            for address in destinations:
+                client = self.clients.get((link, address))
+                if client is not None:
+                    for frame in frames:
+                        client.inbox += client.codec.decode(frame).messages
 
     def step(self, seconds):
         ticks = int(round(seconds * self.vehicle.tick_hz))

@@ -63,6 +63,7 @@ def test_the_links_send_the_same_datagrams_with_and_without_the_compiled_encoder
         for core, out in zip(cores, sent):
             core.vehicle.step()
             core.tick(core.vehicle.time_us)
-            out.extend(core.take_outgoing())
+            out.extend((link, address, frame) for link, destinations, frames in core.take_outgoing()
+                       for address in destinations for frame in frames)
     assert len(sent[0]) > 1500 and sent[0] == sent[1]
     assert [link.codec.mav.seq for link in cores[0].links] == [link.codec.mav.seq for link in cores[1].links]

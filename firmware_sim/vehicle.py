@@ -444,7 +444,7 @@ class Vehicle:
         if sp.q_WB is not None:
             q = np.asarray(sp.q_WB, dtype=float)
             if q.shape != (4,):
-                return "quaternion not finite"
+                return "quaternion needs 4 values"
             w, x, y, z = q.tolist()
             if not (math.isfinite(w) and math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
                 return "quaternion not finite"

@@ -249,7 +249,6 @@ def _names(topic: str) -> tuple[str, ...]:
 _TRUTH_FIELDS = _names("truth")               # = VehicleSnapshot attribute names
 _ESTIMATE_FIELDS = _names("estimate")
 _STATUS_COUNTERS = _names("status")[6:]       # after armed, mode, landed_state, phase, failsafe, prearm_ok
-_N_OUTPUTS = ts.TOPICS_BY_NAME["actuators"].offsets["outputs_us"].stop
 _ACTUATOR_FIELDS = ("output_rotor_speed_radps", "output_tilt_rad", "rotor_speed_radps", "tilt_rad")   # after outputs_us
 
 

@@ -153,6 +153,7 @@ class GroundLink:
                 self._changed.notify_all()
 
     def _take(self, msg) -> None:
+        """One message of our vehicle into the state the waiters read (under self._changed)."""
         name = msg.get_type()
         self.latest[name] = msg
         t_ms = getattr(msg, "time_boot_ms", None)
@@ -164,7 +165,7 @@ class GroundLink:
             self.statustexts.append(msg.text)
 
     def wait_for(self, predicate: Callable[[], bool], wall_timeout_s: float) -> bool:
-        """Wait (wall clock) until predicate() holds; re-checked on every message."""
+        """Wait (wall clock) until predicate() holds; re-checked on every batch of messages."""
         deadline = time.monotonic() + wall_timeout_s
         with self._changed:
             while not predicate():

@@ -34,10 +34,11 @@ ATTITUDE_TARGET = M.MAVLINK_MSG_ID_ATTITUDE_TARGET
 POSITION_TARGET_LOCAL_NED = M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
 SERVO_OUTPUT_RAW = M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
 HIGHRES_IMU = M.MAVLINK_MSG_ID_HIGHRES_IMU
+TIMESYNC = M.MAVLINK_MSG_ID_TIMESYNC
 
-#: The streams encoded here (the 30-100 Hz ones of both PX4 SITL links).
+#: The streams encoded here (the 10-100 Hz ones of both PX4 SITL links).
 FAST_MESSAGE_IDS = frozenset({ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
-                              ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW, HIGHRES_IMU})
+                              ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW, HIGHRES_IMU, TIMESYNC})
 # CRC_EXTRA by message id (all of the above are below 256); 0: not a message encoded here.
 _FAST_CRC_EXTRA = np.zeros(256, dtype=np.int64)
 for _msg_id in FAST_MESSAGE_IDS:
@@ -164,6 +165,12 @@ def _payload(msg_id, f, outputs_us, ix, time_us, consts, buf, o, work, scratch, 
         o = _uint(buf, o, 0, 1)                     # port
         for k in range(8):                          # servo9..16
             o = _uint(buf, o, 0, 2)
+    elif msg_id == TIMESYNC:
+        # A request (TelemetryBuilder.timesync_request): tc1 = 0, ts1 = now [ns]; the
+        # target_system/target_component extension 0 (trimmed with the trailing zeros).
+        o = _uint(buf, o, 0, 8)
+        o = _uint(buf, o, time_us * 1000, 8)
+        o = _uint(buf, o, 0, 2)
     elif msg_id == HIGHRES_IMU:
         sf = ix[_IX_SF]
         r = work[4:13]

@@ -35,7 +35,10 @@ def test_every_compiled_frame_is_the_specifications(home):
                                        core.telemetry.origin, vehicle.params["VEH_GRAVITY"])
             for i, msg_id in enumerate(ids):
                 mav.seq = (seq0 + i) % 256
-                assert frames[i] == frame_unsigned(mav, *core.telemetry.payload(msg_id, view)), (msg_id, tick)
+                payload = core.telemetry.payload(msg_id, view)
+                expected = (frame_unsigned(mav, *payload) if payload is not None       # TIMESYNC packs itself
+                            else core.links[0].codec.encode(core.telemetry.build(msg_id, view)))
+                assert frames[i] == expected, (msg_id, tick)
                 compared += 1
         vehicle.step()
     assert compared == len(ids) * 639

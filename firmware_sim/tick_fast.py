@@ -408,6 +408,11 @@ def fly_kernel(traj, law_p, plant_p, mix_cal, act, ff, flags, n_ticks, log_every
 # the Python objects around it (plant state, law state, actuator banks, mixer output,
 # reference sample) are views into the buffer, so nothing is copied per tick.
 
+# "ramp": the spin-up or spin-down ramp DRIVE_RAMP follows: rotor speeds from (4) to (4) [rad/s,
+# signed], tilts from (4) [rad] to zero, its start [us] and its duration [s].
+RAMP_FROM, RAMP_TO, RAMP_TILT_FROM, RAMP_START_US, RAMP_DURATION_S = slice(0, 4), slice(4, 8), slice(8, 12), 12, 13
+N_RAMP = 14
+
 VEHICLE_LAYOUT: dict[str, tuple[int, int]] = {}
 for _name, _size in (("law_p", law_fast.N_PARAMS), ("plant_p", plant_fast.N_PARAMS), ("mix_cal", N_MIX_CAL),
                      ("act", N_ACT), ("ff", N_FF), ("plant_x", plant_fast.N_STATE), ("plant_aux", plant_fast.N_AUX),
@@ -415,7 +420,7 @@ for _name, _size in (("law_p", law_fast.N_PARAMS), ("plant_p", plant_fast.N_PARA
                      ("ref", law_fast.N_REF), ("meas", law_fast.N_MEAS), ("dist", law_fast.N_DIST),
                      ("out", law_fast.N_OUT), ("law_work", law_fast.N_WORK), ("plant_work", plant_fast.N_WORK),
                      ("u", plant_fast.N_INPUTS), ("x_new", plant_fast.N_STATE), ("cmd", 8), ("mix_speed", 4),
-                     ("mix_tilt", 4), ("ramp", 14)):
+                     ("mix_tilt", 4), ("ramp", N_RAMP)):
     VEHICLE_LAYOUT[_name] = (sum(n for _, n in VEHICLE_LAYOUT.values()), _size)
 N_VEHICLE = sum(n for _, n in VEHICLE_LAYOUT.values())
 _L = {name: offset for name, (offset, _) in VEHICLE_LAYOUT.items()}
@@ -426,9 +431,6 @@ _REF, _MEAS, _DIST, _OUT, _LAW_WORK, _PLANT_WORK = (_L["ref"], _L["meas"], _L["d
                                                     _L["plant_work"])
 _U, _X_NEW, _CMD, _MIX_SPEED, _MIX_TILT = _L["u"], _L["x_new"], _L["cmd"], _L["mix_speed"], _L["mix_tilt"]
 _RAMP = _L["ramp"]
-# "ramp": the spin-up or spin-down ramp DRIVE_RAMP follows: rotor speeds from (4) to (4) [rad/s,
-# signed], tilts from (4) [rad] to zero, its start [us] and its duration [s].
-RAMP_FROM, RAMP_TO, RAMP_TILT_FROM, RAMP_START_US, RAMP_DURATION_S = slice(0, 4), slice(4, 8), slice(8, 12), 12, 13
 
 # The int64 array: simulated time and tick [us], what drives the rotors (V_MODE_*), options,
 # the plant's ground contact, and counters the Python side drains.
@@ -461,7 +463,7 @@ def vehicle_kernel(f, prog, iv, outputs_us, saturated, n_ticks):
     plant_work, u = f[_PLANT_WORK:_PLANT_WORK + plant_fast.N_WORK], f[_U:_U + plant_fast.N_INPUTS]
     x_new, cmd = f[_X_NEW:_X_NEW + plant_fast.N_STATE], f[_CMD:_CMD + 8]
     mix_speed, mix_tilt = f[_MIX_SPEED:_MIX_SPEED + 4], f[_MIX_TILT:_MIX_TILT + 4]
-    ramp = f[_RAMP:_RAMP + 14]
+    ramp = f[_RAMP:_RAMP + N_RAMP]
     drive, acc_fb, compensate, ground = iv[V_DRIVE], iv[V_ACC_FB] != 0, iv[V_COMPENSATE] != 0, iv[V_GROUND] != 0
     dt = act[A_DT]
     done = 0

@@ -856,7 +856,10 @@ class Vehicle:
                 return 1            # take-off and landing are decided on every tick
             n = min(n, self._esc_report_ticks - index % self._esc_report_ticks)
         elif phase is Phase.SPINUP or phase is Phase.SPINDOWN:
-            ends_us = self._phase_start_us + self._ramp()[1] * 1e6       # then the logic starts the next phase
+            # Up to the end of the ramp the kernel follows (written for this tick); then the
+            # logic starts the next phase.
+            ramp = self._fv["ramp"]
+            ends_us = ramp[tick_fast.RAMP_START_US] + ramp[tick_fast.RAMP_DURATION_S] * 1e6
             n = min(n, max(1, int((ends_us - self.time_us) // self.dt_us)))
         elif phase is not Phase.DISARMED:
             return 1                # idle: its timers are decided on every tick

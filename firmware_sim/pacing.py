@@ -10,6 +10,7 @@ import ctypes
 import logging
 import os
 import sys
+import threading
 import time
 from contextlib import contextmanager
 from typing import Callable, Iterator
@@ -78,6 +79,71 @@ def fine_timer_slack() -> Iterator[None]:
         yield
     finally:
         prctl(_PR_SET_TIMERSLACK, previous_ns, 0, 0, 0)
+
+
+def check_loop_cpu(cpu: int | None) -> int | None:
+    """The CPU if it is None (off) or one this process may run on; ValueError otherwise."""
+    if cpu is None or not hasattr(os, "sched_getaffinity"):
+        return cpu
+    allowed = os.sched_getaffinity(0)
+    if cpu not in allowed:
+        raise ValueError(f"loop CPU {cpu}: this process may run on CPUs {','.join(map(str, sorted(allowed)))} only")
+    return cpu
+
+
+def _other_threads() -> list[int]:
+    """The native ids of this process's threads but the calling one (Linux: /proc/self/task)."""
+    me = threading.get_native_id()
+    try:
+        return [tid for tid in map(int, os.listdir("/proc/self/task")) if tid != me]
+    except OSError:
+        return []
+
+
+@contextmanager
+def loop_cpu(cpu: int | None) -> Iterator[bool]:
+    """This thread alone on CPU `cpu` while inside, and the process's other threads (zenoh's
+    runtime: its transmit, receive and network tasks) on the CPUs left; yields whether it took.
+
+    Every zenoh put wakes zenoh's transmit thread. Where the scheduler has put that thread on
+    the loop's CPU, it runs inside the put: measured on 2 cores, a put then costs 7-12 us
+    instead of 2-3, and the links run loses a third of its speed, for seconds at a time. (Linux
+    flight stacks are given cores of their own, isolcpus, so that nothing else delays the loop.)
+    Threads this one starts while inside share its CPU. None leaves the affinity alone; with
+    fewer than two CPUs to run on, or without CPU affinity (off Linux), nothing changes and a
+    warning says so.
+    """
+    if check_loop_cpu(cpu) is None:
+        yield False
+        return
+    if not hasattr(os, "sched_setaffinity"):
+        log.warning("loop CPU %s: no CPU affinity on this platform; affinity unchanged", cpu)
+        yield False
+        return
+    allowed = os.sched_getaffinity(0)
+    others = allowed - {cpu}
+    if not others:
+        log.warning("loop CPU %s: the process has no other CPU for its helper threads; affinity unchanged", cpu)
+        yield False
+        return
+    moved = []
+    for tid in _other_threads():
+        try:
+            previous = os.sched_getaffinity(tid)
+            os.sched_setaffinity(tid, others)
+        except OSError:             # the thread ended meanwhile
+            continue
+        moved.append((tid, previous))
+    os.sched_setaffinity(0, {cpu})
+    try:
+        yield True
+    finally:
+        os.sched_setaffinity(0, allowed)
+        for tid, previous in moved:
+            try:
+                os.sched_setaffinity(tid, previous)
+            except OSError:
+                pass
 
 
 def check_rt_priority(priority: int) -> int:

@@ -3,13 +3,14 @@
 
 import json
 import math
+import os
 
 from tools import bench, cli
 
 KEYS = {"lockstep_rtf", "lockstep_rtf_links", "reference_rtf", "speedup_vs_reference", "tick_us",
         "realtime_lateness_p50_us", "realtime_lateness_p99_us", "realtime_lateness_max_us", "realtime_overruns",
         "machine_lateness_p99_us", "machine_lateness_max_us", "machine_overruns", "realtime_rt_priority",
-        "machine_rt_priority",
+        "realtime_loop_cpu", "machine_rt_priority",
         "command_ack_p50_ms", "command_ack_p99_ms", "startup_to_heartbeat_s", "rss_mb"}
 STAGES = {"tick", "reference", "controller", "mixer", "actuators", "plant", "vehicle_tick", "bridge", "publishing"}
 
@@ -27,13 +28,16 @@ def test_bench_json_has_every_key_with_finite_values(capsys):
     assert results["command_acks"] > 0 and results["realtime_ticks"] > 1000
     assert set(results["targets_met"]) == set(bench.TARGETS)
     assert results["speedup_vs_reference"] == results["lockstep_rtf"] / results["reference_rtf"]
+    # The real-time process's loop had the CPU the in-process links run had (both -1 with one CPU).
+    assert results["realtime_loop_cpu"] == results["context"]["loop_cpu"]
+    assert (results["context"]["loop_cpu"] == -1) == (len(os.sched_getaffinity(0)) < 2)
 
 
 def test_table_shows_every_key_and_target():
     results = {key: 1.0 for key in KEYS - {"tick_us"}}
     results["tick_us"] = {stage: {"median": 1.0, "p99": 2.0} for stage in STAGES}
     results["targets_met"] = bench.targets_met(results)
-    results["context"] = {"cpus": 2, "load_1min": 0.5, "repeats": 1}
+    results["context"] = {"cpus": 2, "load_1min": 0.5, "repeats": 1, "loop_cpu": 1}
     table = bench.format_table(results)
     for key in KEYS - {"tick_us"}:
         assert key in table

@@ -10,7 +10,7 @@ import pytest
 
 from tools.ports import free_ports
 
-linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO is a Linux policy")
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO and CPU affinity are Linux's")
 
 
 def run_sim(*args, prefix=()):
@@ -27,6 +27,7 @@ def run_sim(*args, prefix=()):
     (("--rt-priority", "5", "--lockstep"), "--rt-priority paces real time"),
     (("--max-speed", "10"), "--max-speed limits a --lockstep run"),
     (("--lockstep", "--max-speed", "-1"), "--max-speed -1: must be >= 0"),
+    (("--loop-cpu", "4096"), "loop CPU 4096: this process may run on CPUs"),
 ])
 def test_bad_pacing_options_are_refused_before_the_vehicle_starts(args, why):
     code, output = run_sim(*args, "--duration", "0.1")
@@ -57,6 +58,14 @@ def test_a_lockstep_run_at_other_loop_rates_reads_its_sockets_at_a_divisor_of_th
     code, output = run_sim("--lockstep", "--rate", rate, "--duration", "0.5")
     assert code == 0, output
     assert f"{rate} Hz loop" in output and "stopped at t      0.5 s" in output
+
+
+@linux_only
+def test_a_run_with_its_loop_on_a_cpu_of_its_own_says_so_and_flies_to_its_duration():
+    cpu = max(os.sched_getaffinity(0))
+    code, output = run_sim("--loop-cpu", str(cpu), "--duration", "0.5")
+    assert code == 0, output
+    assert f"loop on CPU {cpu}" in output and "stopped at t      0.5 s" in output
 
 
 def test_a_lockstep_run_with_a_speed_limit_flies_to_its_duration():

@@ -13,6 +13,7 @@ import zenoh
 
 from firmware_sim import telemetry_schema as ts
 from firmware_sim.api import AttitudeSetpoint, PositionSetpoint, SetpointFrame
+from firmware_sim.pacing import loop_cpu
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.zenoh_publisher import RATE_GROUPS, ZenohPublisher
@@ -231,6 +232,56 @@ def test_state_at_the_tick_rate_arrives_without_a_missing_tick(link):
                 stats.add(s.seq)
             assert stats.samples == 2000 and stats.missing == 0 and stats.reordered == 0
             assert [s.time_us for s in collector.samples[key]][:3] == [1000, 2000, 3000]
+
+
+def _thread_affinities() -> dict[str, set[int]]:
+    """name-tid -> CPUs, for every thread of this process but the calling one."""
+    me = threading.get_native_id()
+    out = {}
+    for tid in map(int, os.listdir("/proc/self/task")):
+        if tid != me:
+            with open(f"/proc/self/task/{tid}/comm") as comm:
+                out[f"{comm.read().strip()}-{tid}"] = os.sched_getaffinity(tid)
+    return out
+
+
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread CPU affinity: Linux's")
+
+
+@linux_only
+def test_with_a_loop_cpu_the_loop_has_its_cpu_to_itself_and_zenohs_threads_the_others(link, caplog):
+    config, sub_session = link
+    vehicle, publisher = publishing_vehicle(config)
+    allowed = os.sched_getaffinity(0)
+    cpu = max(allowed)
+    seen = []
+    vehicle.add_task(100, lambda _t: seen.append(os.sched_getaffinity(0)))
+    with publisher:
+        collector = Collector(sub_session)
+        wait_matched(publisher, sub_session)
+        publisher.attach()
+        before = _thread_affinities()
+        with loop_cpu(cpu) as pinned:
+            inside = _thread_affinities()
+            vehicle.step(100)
+        assert collector.wait_for("tiltquad/1/truth", 10)
+        after = _thread_affinities()
+    assert any(name.startswith("tx-") for name in inside)        # zenoh's transmit thread is among them
+    if len(allowed) >= 2:
+        assert pinned and seen == [{cpu}] * 10
+        assert all(cpus == allowed - {cpu} for cpus in inside.values()), inside
+    else:                   # one CPU: nothing to keep apart, and a warning says so
+        assert not pinned and seen == [allowed] * 10 and inside == before
+        assert "no other CPU" in caplog.text
+    assert os.sched_getaffinity(0) == allowed
+    assert {name: after[name] for name in before if name in after} == {n: before[n] for n in before if n in after}
+
+
+@linux_only
+def test_a_loop_cpu_this_process_may_not_use_is_refused():
+    with pytest.raises(ValueError, match="may run on CPUs"):
+        with loop_cpu(max(os.sched_getaffinity(0)) + 1):
+            pass
 
 
 def test_rate_zero_turns_a_topic_off_and_a_rate_must_divide_the_tick():

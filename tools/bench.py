@@ -9,9 +9,10 @@ Everything is measured in one run on this machine (JSON keys):
                         50 Hz, lifted 1.5 m off the ground) in lockstep, with MAVLink telemetry
                         on both PX4 SITL links at their default rates going out over UDP, and
                         zenoh publishing at the ZN_RATE_* defaults with a subscriber attached;
-                        stepped as `tiltquad sim --lockstep` steps (its batches, its sockets
-                        read at tools.sim.LOCKSTEP_POLL_HZ, the links' bursts on zenoh's ticks; the quiet
-                        ticks between run in one kernel call);
+                        stepped as `tiltquad sim --lockstep --loop-cpu N` steps (its batches,
+                        its sockets read at tools.sim.LOCKSTEP_POLL_HZ, the links' bursts on
+                        zenoh's ticks; the quiet ticks between run in one kernel call; the loop
+                        alone on CPU --loop-cpu, zenoh's threads on the others);
   reference_rtf         the lockstep_rtf flight on the plain numpy specification (fast=False);
   speedup_vs_reference  lockstep_rtf / reference_rtf;
   tick_us               per stage, median and p99 [us]: the fused headless tick ("tick", over
@@ -27,8 +28,10 @@ Everything is measured in one run on this machine (JSON keys):
                         behind its slot (p50, p99, max [us]) and overruns (ticks started after
                         the next slot had begun), over every tick of the run. The loop runs
                         under SCHED_FIFO at --rt-priority (`tiltquad sim --rt-priority`, as
-                        ArduPilot's Linux main loop); realtime_rt_priority is the priority it
-                        got (0: normal scheduling: not permitted, or --rt-priority 0);
+                        ArduPilot's Linux main loop) and alone on CPU --loop-cpu;
+                        realtime_rt_priority is the priority it got (0: normal scheduling: not
+                        permitted, or --rt-priority 0), realtime_loop_cpu the CPU it had to
+                        itself (-1: none);
   machine_*             the control for realtime_*, at the same time in a process of its own: a
                         loop that only wakes on every 1 ms slot (same timer slack and priority)
                         and does nothing else. Its lateness is the machine's; on a shared or
@@ -99,7 +102,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rt-priority", type=int, default=ARDUPILOT_LINUX_MAIN_PRIORITY, metavar="N",
                         help="SCHED_FIFO priority of the real-time runs' loop (0: normal scheduling; "
                              f"default {ARDUPILOT_LINUX_MAIN_PRIORITY}, ArduPilot's Linux main loop)")
+    parser.add_argument("--loop-cpu", type=int, default=None, metavar="N",
+                        help="the CPU the loops with links run alone on (`tiltquad sim --loop-cpu`; -1: none; "
+                             "default: the last CPU this process may use, none if it may use only one)")
     parser.add_argument("--startups", type=int, default=3, help="starts timed for startup_to_heartbeat_s")
+
+
+def bench_loop_cpu(requested: int | None) -> int | None:
+    """The CPU the bench's loops run alone on: as requested (-1: none), else the last CPU this
+    process may use if it may use two or more."""
+    from firmware_sim.pacing import check_loop_cpu
+
+    if requested is not None:
+        return None if requested == -1 else check_loop_cpu(requested)
+    allowed = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else []
+    return allowed[-1] if len(allowed) >= 2 else None
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -319,11 +336,11 @@ def _check_received(subscriber) -> None:
         raise RuntimeError("the zenoh subscriber received nothing")
 
 
-def measure_links(flight_s: float | None, repeats: int) -> dict:
-    """lockstep_rtf_links, stepped as `tiltquad sim --lockstep` steps; then the firmware tick's
-    cost with the same links, stepped one tick at a time and polled after every tick as in
-    real time."""
-    from firmware_sim.pacing import run_lockstep_until
+def measure_links(flight_s: float | None, repeats: int, cpu: int | None = None) -> dict:
+    """lockstep_rtf_links, stepped as `tiltquad sim --lockstep --loop-cpu cpu` steps; then the
+    firmware tick's cost with the same links, stepped one tick at a time and polled after every
+    tick as in real time. "loop_cpu": the CPU the loop had to itself (-1: none)."""
+    from firmware_sim.pacing import loop_cpu, run_lockstep_until
     from tools.sim import LOCKSTEP_BATCH_TICKS
 
     flight_s = _paper_sim2().duration_s if flight_s is None else flight_s
@@ -331,6 +348,7 @@ def measure_links(flight_s: float | None, repeats: int) -> dict:
     for _ in range(max(1, repeats)):
         with ExitStack() as stack:
             vehicle, subscriber = _links_rig(stack, lockstep=True)
+            pinned = stack.enter_context(loop_cpu(cpu))
             start_us = vehicle.time_us
             end_us = start_us + int(round(flight_s * 1e6))
             t_start = time.perf_counter_ns()
@@ -340,6 +358,7 @@ def measure_links(flight_s: float | None, repeats: int) -> dict:
     with ExitStack() as stack:
         bridge_timer, publish_timer = _Timer(), _Timer()
         vehicle, subscriber = _links_rig(stack, False, bridge_timer, publish_timer)
+        stack.enter_context(loop_cpu(cpu))
         n_ticks = int(round(flight_s * vehicle.tick_hz))
         per_tick, per_bridge, per_publish = (np.empty(n_ticks, dtype=np.int64) for _ in range(3))
         clock = time.perf_counter_ns
@@ -351,7 +370,7 @@ def measure_links(flight_s: float | None, repeats: int) -> dict:
             per_bridge[k] = bridge_timer.take()
             per_publish[k] = publish_timer.take()
         _check_received(subscriber)
-    return {"lockstep_rtf_links": float(np.median(rtfs)),
+    return {"lockstep_rtf_links": float(np.median(rtfs)), "loop_cpu": cpu if pinned else -1,
             "tick_us": {"vehicle_tick": _stats_us(per_tick), "bridge": _stats_us(per_bridge),
                         "publishing": _stats_us(per_publish)}}
 
@@ -461,7 +480,7 @@ class _GroundStation:
         self.mav.close()
 
 
-def measure_realtime(realtime_s: float, rt_priority: int) -> dict:
+def measure_realtime(realtime_s: float, rt_priority: int, cpu: int | None = None) -> dict:
     """The real-time figures: lateness and overruns, command round trips, resident memory."""
     ports = tuple(free_ports(4))
     with tempfile.TemporaryDirectory() as tmp:
@@ -470,7 +489,7 @@ def measure_realtime(realtime_s: float, rt_priority: int) -> dict:
         warmup_s = 2.0
         cmd = [sys.executable, "-m", "tools.bench", "--sim-child", str(result_path), "--",
                *_sim_command(ports, free_port("tcp"), "--duration", f"{realtime_s + warmup_s:g}",
-                             "--rt-priority", str(rt_priority))]
+                             "--rt-priority", str(rt_priority), *(() if cpu is None else ("--loop-cpu", str(cpu))))]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         probe_path = Path(tmp) / "machine.json"
         probe = subprocess.Popen([sys.executable, "-m", "tools.bench", "--stall-probe", str(probe_path), "--",
@@ -508,7 +527,7 @@ def measure_realtime(realtime_s: float, rt_priority: int) -> dict:
         "realtime_lateness_p50_us": child["lateness_p50_us"], "realtime_lateness_p99_us": child["lateness_p99_us"],
         "realtime_lateness_max_us": child["lateness_max_us"], "realtime_overruns": child["overruns"],
         "realtime_ticks": child["ticks"], "realtime_late_ticks": child["late_ticks"],
-        "realtime_rt_priority": child["rt_priority"],
+        "realtime_rt_priority": child["rt_priority"], "realtime_loop_cpu": child["loop_cpu"],
         "command_ack_p50_ms": float(np.median(acks)) if acks.size else math.nan,
         "command_ack_p99_ms": float(np.percentile(acks, 99)) if acks.size else math.nan,
         "command_acks": int(acks.size), "command_acks_lost": gcs.lost_acks,
@@ -548,11 +567,17 @@ def _sim_child(result_path: str, sim_argv: list[str]) -> int:
     from tools import cli, sim
 
     pacers: list[pacing.RealtimePacer] = []
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    loop_cpus: list[set[int]] = []
 
     class RecordingPacer(pacing.RealtimePacer):
         def __init__(self, vehicle, **kwargs) -> None:
             super().__init__(vehicle, keep_lateness=4_000_000, **kwargs)
             pacers.append(self)
+
+        def run(self, stop, max_ticks=None) -> None:
+            loop_cpus.append(os.sched_getaffinity(0) if allowed else set())
+            super().run(stop, max_ticks)
 
     sim.RealtimePacer = RecordingPacer
     code = cli.main(sim_argv)
@@ -563,6 +588,7 @@ def _sim_child(result_path: str, sim_argv: list[str]) -> int:
         "lateness_p99_us": float(np.percentile(lateness, 99)), "lateness_max_us": float(lateness.max()),
         "overruns": int(pacer.vehicle.counters["overruns"]), "late_ticks": int(pacer.vehicle.counters["late_ticks"]),
         "rt_priority": pacer.rt_priority if pacer.rt_priority_granted else 0,
+        "loop_cpu": min(loop_cpus[0]) if len(loop_cpus[0]) == 1 < len(allowed) else -1,
     }))
     return code
 
@@ -631,7 +657,8 @@ def format_table(results: dict) -> str:
     lines.insert(1, "  ".join("-" * w for w in widths))
     c = results["context"]
     lines.append(f"({c['cpus']} CPUs, load {c['load_1min']:.2f} at start; lockstep figures: median of "
-                 f"{c['repeats']} runs; numba cache warm before the start-up timing)")
+                 f"{c['repeats']} runs; the loops with links alone on CPU {c['loop_cpu']} (-1: none); numba cache "
+                 "warm before the start-up timing)")
     return "\n".join(lines)
 
 
@@ -640,15 +667,17 @@ def run_all(args: argparse.Namespace) -> dict:
     load_at_start = os.getloadavg()[0]
     headless = measure_headless(args.flight_s, args.reference_s, args.repeats)
     tick_us = headless.pop("tick_us")
-    links = measure_links(args.flight_s, args.repeats)
+    cpu = bench_loop_cpu(args.loop_cpu)
+    links = measure_links(args.flight_s, args.repeats, cpu)
     tick_us.update(links.pop("tick_us"))
     results.update(lockstep_rtf=headless["lockstep_rtf"], lockstep_rtf_links=links["lockstep_rtf_links"],
                    reference_rtf=headless["reference_rtf"], speedup_vs_reference=headless["speedup_vs_reference"])
-    results.update(measure_realtime(args.realtime_s, args.rt_priority))
+    results.update(measure_realtime(args.realtime_s, args.rt_priority, cpu))
     results.update(measure_startup(args.startups))
     results["tick_us"] = tick_us
     results["targets_met"] = targets_met(results)
-    results["context"] = {"cpus": os.cpu_count(), "load_1min": load_at_start, "repeats": args.repeats}
+    results["context"] = {"cpus": os.cpu_count(), "load_1min": load_at_start, "repeats": args.repeats,
+                          "loop_cpu": links["loop_cpu"]}
     return results
 
 

@@ -16,7 +16,7 @@ import sys
 import time
 from datetime import datetime, timezone
 
-from firmware_sim.pacing import RealtimePacer, check_rt_priority, run_lockstep_until
+from firmware_sim.pacing import RealtimePacer, check_loop_cpu, check_rt_priority, loop_cpu, run_lockstep_until
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.codec import SIGNATURE_KEY_BYTES, signing_key_from_passphrase
@@ -50,6 +50,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
                         help="real-time pacing under SCHED_FIFO at priority N (1-99; Linux, root or CAP_SYS_NICE), "
                              "as ArduPilot runs its Linux main loop at 12; default 0: normal scheduling")
+    parser.add_argument("--loop-cpu", type=int, default=None, metavar="N",
+                        help="run the loop's thread alone on CPU N and the helper threads (zenoh's) on the "
+                             "others (Linux); default: wherever the scheduler puts them")
     parser.add_argument("--rate", type=int, default=None, help="loop rate SYS_LOOP_HZ [Hz] (default 1000)")
     parser.add_argument("--address", default=LOOPBACK, help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--remote", default=LOOPBACK, help="host the links send telemetry to (default 127.0.0.1)")
@@ -147,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         if not args.speed > 0:
             raise ValueError(f"--speed {args.speed:g}: must be > 0")
         check_rt_priority(args.rt_priority)
+        check_loop_cpu(args.loop_cpu)
         if args.rt_priority and args.lockstep:
             raise ValueError("--rt-priority paces real time; a --lockstep run takes all the processor it can")
         if args.max_speed and not args.lockstep:
@@ -211,6 +215,8 @@ def run(args: argparse.Namespace) -> int:
         pacing = f"real time x{args.speed:g}"
     if args.rt_priority:
         pacing += f", SCHED_FIFO priority {args.rt_priority}"
+    if args.loop_cpu is not None:
+        pacing += f", loop on CPU {args.loop_cpu}"
     print(f"tiltquad sim: instance {args.instance}, system id {vehicle.system_id}, {vehicle.tick_hz} Hz loop, "
           f"{pacing}{', signing on' if args.signing_key else ''}")
     print(f"  GCS link: vehicle at udp {gcs_host}:{gcs_port}, sends to {args.remote}:{ports.gcs_remote}  "
@@ -240,10 +246,12 @@ def run(args: argparse.Namespace) -> int:
     # collection first: that would cost the same 35 ms before the first HEARTBEAT.)
     gc.freeze()
     try:
-        if args.lockstep:
-            run_lockstep_until(vehicle, stop, args.max_speed, LOCKSTEP_BATCH_TICKS, sleep_s=bridge.wait, end_us=end_us)
-        else:
-            RealtimePacer(vehicle, speed=args.speed, sleep_s=bridge.wait, rt_priority=args.rt_priority).run(stop)
+        with loop_cpu(args.loop_cpu):
+            if args.lockstep:
+                run_lockstep_until(vehicle, stop, args.max_speed, LOCKSTEP_BATCH_TICKS, sleep_s=bridge.wait,
+                                   end_us=end_us)
+            else:
+                RealtimePacer(vehicle, speed=args.speed, sleep_s=bridge.wait, rt_priority=args.rt_priority).run(stop)
     finally:
         bridge.close()
         if publisher is not None:

@@ -42,3 +42,8 @@ def test_table_shows_every_key_and_target():
     for key in KEYS - {"tick_us"}:
         assert key in table
     assert "tick_us.plant" in table and ">= 100" in table and "NO" in table
+
+
+def test_a_loop_cpu_this_process_may_not_use_is_refused_before_anything_runs(capsys):
+    assert cli.main(["bench", "--loop-cpu", "4096"]) == 2
+    assert "loop CPU 4096: this process may run on CPUs" in capsys.readouterr().err

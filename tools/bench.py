@@ -682,6 +682,11 @@ def run_all(args: argparse.Namespace) -> dict:
 
 
 def run(args: argparse.Namespace) -> int:
+    try:
+        bench_loop_cpu(args.loop_cpu)
+    except ValueError as exc:
+        print(f"tiltquad bench: {exc}", file=sys.stderr)
+        return 2
     results = run_all(args)
     print(json.dumps(results, indent=2) if args.json else format_table(results))
     return 0

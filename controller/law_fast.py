@@ -30,8 +30,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from controller.jit import JIT, njit
 from controller.law import ControllerState, ControlOutput, Gains, Measurement
 from controller.trajectory import ReferenceSample
 from controller.vehicle_model import VehicleModel
@@ -67,11 +67,6 @@ _BARRIER_MARGIN_RADPS = 1.0
 # One-sided Jacobi: rotate a column pair while |g_p . g_q| > tol |g_p| |g_q|; the sweep cap is a guard.
 _JACOBI_TOL = 1e-15
 _JACOBI_MAX_SWEEPS = 30
-
-# Kernels are compiled eagerly for C-contiguous float64 arrays (at import, or loaded from the
-# cache in __pycache__), so the first control tick does not pay for compilation and a wrongly
-# typed array raises TypeError instead of compiling a new specialisation inside the loop.
-_JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
 
 
 def pack_params(model: VehicleModel, gains: Gains) -> np.ndarray:
@@ -118,7 +113,7 @@ def reference_view(ref: np.ndarray) -> ReferenceSample:
                            ref[R_OMEGA_DOT], ref[R_OMEGA_DDOT])
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _h_and_slope(speed, p):
     """h(x) of eq (18) and dh/dx at rotor speed x [rad/s], as controller.nullspace."""
     w_min, w_rest, w_max = p[P_W_MIN], p[P_W_REST], p[P_W_MAX]
@@ -132,7 +127,7 @@ def _h_and_slope(speed, p):
     return k_h2 * d * d - d * d / e, 2.0 * k_h2 * d - (2.0 * d * e - d * d) / (e * e)
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _propeller_columns(i, s, c, kf, km, arm):
     """Column i of Jbar = [F; tau] (eq (8)) and of d jbar_i / d alpha_i (eq (11))."""
     if i == 0:
@@ -148,7 +143,7 @@ def _propeller_columns(i, s, c, kf, km, arm):
             (kf * c, 0.0, kf * s, -arm * kf * s + km * c, 0.0, arm * kf * c + km * s))
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _set_a_column(at, col, v, r_wb, ib, m):
     """Row col of A^T = J_R v, J_R = blockdiag(R_WB / m, I_B^-1) (eq (9))."""
     for r in range(3):
@@ -156,7 +151,7 @@ def _set_a_column(at, col, v, r_wb, ib, m):
         at[col, 3 + r] = ib[3 * r] * v[3] + ib[3 * r + 1] * v[4] + ib[3 * r + 2] * v[5]
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _smallest_singular_value(g):
     """sigma_min of the (6, 6) matrix g by one-sided (Hestenes) Jacobi; g is overwritten."""
     n = g.shape[1]
@@ -193,7 +188,7 @@ def _smallest_singular_value(g):
     return smallest
 
 
-@njit("b1(f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])", **_JIT)
+@njit("b1(f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])", **JIT)
 def law_kernel(p, x, meas, ref, dist, out, work):
     """Evaluate the law (13) into out (N_OUT,); work is a (N_WORK,) scratch array.
 
@@ -332,7 +327,7 @@ def law_kernel(p, x, meas, ref, dist, out, work):
     return True
 
 
-@njit("f8(f8[::1])", **_JIT)
+@njit("f8(f8[::1])", **JIT)
 def sigma_min_kernel(work):
     """sigma_min(A_s) of the last law_kernel call that returned True on this work array
     (sigma_min(A_s) = sigma_min(R), R of its QR)."""

@@ -19,8 +19,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from controller.jit import JIT, njit
 from controller.trajectory import Retargetable, RestToRestProfile, Trajectory, _ExpPoly, _ProfileAt
 
 N_REF = 30
@@ -45,7 +45,6 @@ _R_HEAD = 5
 _FN_SIZE = 23
 _FACTOR = 5 + _FN_SIZE
 
-_JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
 
 
 def _profile_values(profile: RestToRestProfile) -> list[float]:
@@ -97,7 +96,7 @@ def pack_retargetable(ref: Retargetable) -> np.ndarray:
     return np.ascontiguousarray(np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts]))
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _ramp_up(q, k, t):
     """RestToRestProfile._ramp_up for the profile at q[k:k + N_PROFILE]."""
     v_peak, t_accel, k_acc, k_jerk = q[k + 1], q[k + 2], q[k + 5], q[k + 6]
@@ -110,7 +109,7 @@ def _ramp_up(q, k, t):
             k_jerk * 60.0 * x * y * (1.0 - 2.0 * x))
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def profile_sample(q, k, t):
     """RestToRestProfile.sample: (s, s', s'', s''') at t after the start of the profile at q[k:]."""
     distance, v_peak, t_accel, duration, s_cruise0 = q[k], q[k + 1], q[k + 2], q[k + 3], q[k + 4]
@@ -127,7 +126,7 @@ def profile_sample(q, k, t):
     return s_cruise0 + v_peak * (t - t_accel), v_peak, 0.0, 0.0
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def sample_trajectory(q, t_s, out):
     """Trajectory.sample(t_s) into out (N_REF,)."""
     n_moves = int(q[0])
@@ -156,7 +155,7 @@ def sample_trajectory(q, t_s, out):
         out[n] = acc
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _function_sample(q, k, kind, t):
     """_ProfileAt.sample (kind 0) or _ExpPoly.sample (kind 1) of the function at q[k:]."""
     if kind == 0.0:
@@ -179,7 +178,7 @@ def _function_sample(q, k, kind, t):
             -eps * (e0 + tau * (e1 + tau * (e2 + tau * e3))))
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _compose(r, o0, o1, o2, ux, uy, uz, phi, d1, d2, d3):
     """controller.trajectory._compose (general axis) on r (9,) and the rates o0, o1, o2 (3,), in place."""
     s = math.sin(phi)
@@ -213,7 +212,7 @@ def _compose(r, o0, o1, o2, ux, uy, uz, phi, d1, d2, d3):
         r[row + 2] = r0 * b02 + r1 * b12 + r2 * b22
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _compose_basis(r, o0, o1, o2, i, phi, d1, d2, d3):
     """controller.trajectory._compose_basis (u = e_i), in place."""
     j, k = (i + 1) % 3, (i + 2) % 3
@@ -237,7 +236,7 @@ def _compose_basis(r, o0, o1, o2, i, phi, d1, d2, d3):
         r[row + j], r[row + k] = c * a + s * b, c * b - s * a
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _add_row(out, q, m, r, value):
     """out[:12] += value * row r of the (rows x 12) matrix at q[m:]."""
     base = m + 12 * r
@@ -245,7 +244,7 @@ def _add_row(out, q, m, r, value):
         out[n] += value * q[base + n]
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def sample_retargetable(q, t_s, out):
     """Retargetable.sample(t_s) into out (N_REF,), for t_s < q[0] (the next fold)."""
     rows, has_piece, n_seg, n_fac = int(q[_H_ROWS]), q[_H_PIECE] != 0.0, int(q[_H_SEGMENTS]), int(q[_H_FACTORS])

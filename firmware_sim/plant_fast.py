@@ -17,8 +17,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
+from controller.jit import JIT, njit
 from controller.rotations import quat_to_rot
 from controller.vehicle_model import SPIN_DIRECTION, VehicleModel
 from firmware_sim.plant import PlantState, PropellerInputs, arm_geometry
@@ -44,9 +44,6 @@ N_AUX = 6
 _W_RP, _W_INERTIA_INV, _W_WRENCH, _W_K, _W_STAGE = 0, 36, 45, 51, 103
 N_WORK = 116
 
-# Compiled eagerly for C-contiguous float64 arrays (at import, or loaded from the cache in
-# __pycache__): no compilation inside the loop, and a wrongly typed array raises TypeError.
-_JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
 
 
 def pack_params(model: VehicleModel) -> np.ndarray:
@@ -85,7 +82,7 @@ def state_view(x: np.ndarray) -> PlantState:
     return PlantState(x[S_P], x[S_V], x[S_Q], x[S_OMEGA])
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _rot(q0, q1, q2, q3):
     """R(q) row-major, the formula of controller.rotations.quat_to_rot (no normalisation)."""
     return (1 - 2 * (q2 * q2 + q3 * q3), 2 * (q1 * q2 - q0 * q3), 2 * (q1 * q3 + q0 * q2),
@@ -93,7 +90,7 @@ def _rot(q0, q1, q2, q3):
             2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), 1 - 2 * (q1 * q1 + q2 * q2))
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _input_terms(p, u, work):
     """B_R_Pi = Rz((i-1) pi/2) Rx(alpha_i), the wrench (4)-(5) and the inverse total inertia (3)."""
     rp = work[_W_RP:_W_RP + 36].reshape((4, 3, 3))
@@ -146,7 +143,7 @@ def _input_terms(p, u, work):
     j[2, 0], j[2, 1], j[2, 2] = c02 * inv_det, c12 * inv_det, c22 * inv_det
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _derivatives(p, x, u, work, x_dot):
     """x_dot = f(x, u), eqs (1), (3), (6); _input_terms must have filled work."""
     rp = work[_W_RP:_W_RP + 36].reshape((4, 3, 3))
@@ -203,7 +200,7 @@ def _derivatives(p, x, u, work, x_dot):
     q_dot[3] = 0.5 * (q0 * w2 + q1 * w1 - q2 * w0)
 
 
-@njit("void(f8[::1], f8[::1], f8[::1], f8[::1])", **_JIT)
+@njit("void(f8[::1], f8[::1], f8[::1], f8[::1])", **JIT)
 def wrench_kernel(p, u, out, work):
     """Thrust force [N; B] and moment tau_B [N m; B] (eqs (4)-(5)) into out (6,)."""
     _input_terms(p, u, work)
@@ -211,14 +208,14 @@ def wrench_kernel(p, u, out, work):
         out[k] = work[_W_WRENCH + k]
 
 
-@njit("void(f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])", **_JIT)
+@njit("void(f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])", **JIT)
 def derivatives_kernel(p, x, u, x_dot, work):
     """x_dot (13,) = f(x, u) as Plant.derivatives."""
     _input_terms(p, u, work)
     _derivatives(p, x, u, work, x_dot)
 
 
-@njit("b1(f8[::1], f8[::1], f8[::1], f8, b1, b1, f8[::1], f8[::1], f8[::1])", **_JIT)
+@njit("b1(f8[::1], f8[::1], f8[::1], f8, b1, b1, f8[::1], f8[::1], f8[::1])", **JIT)
 def step_kernel(p, x, u, dt_s, ground, on_ground, x_out, aux, work):
     """One RK4 step x -> x_out with u held, then the ground, as Plant.step; returns on_ground."""
     _input_terms(p, u, work)

@@ -23,9 +23,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 
 from controller import law_fast, model as control_model
+from controller.jit import JIT, njit
 from controller.law_fast import law_kernel
 from controller.trajectory_fast import sample_retargetable, sample_trajectory
 from controller.vehicle_model import SPIN_DIRECTION, VehicleModel
@@ -47,7 +47,6 @@ N_ACT = 9
 FF_I_B, FF_I_P, FF_R_Z, FF_DT = 0, 9, 18, 54
 N_FF = 55
 
-_JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
 
 
 # ------------------------------------------------------------------------------ packing
@@ -89,7 +88,7 @@ def pack_feedforward(model: VehicleModel, dt_s: float) -> np.ndarray:
 
 # ------------------------------------------------------------------------------ kernels
 
-@njit(**_JIT)
+@njit(**JIT)
 def mixer_kernel(cal, rotor_cmd, tilt_cmd, outputs_us, saturated, speed_out, tilt_out):
     """Mixer.to_outputs: commands (4,), (4,) -> pulses (8,) int64, flags (8,) bool and the
     physical values (4,), (4,) they stand for. Returns the number of saturated outputs."""
@@ -121,7 +120,7 @@ def mixer_kernel(cal, rotor_cmd, tilt_cmd, outputs_us, saturated, speed_out, til
     return n_sat
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def esc_kernel(act, esc, target_speed):
     """EscBank.step: the four lags one tick towards the signed target speeds (4,)."""
     dt, gain, w_max = act[A_DT], act[A_ESC_GAIN], act[A_ESC_W_MAX]
@@ -140,7 +139,7 @@ def esc_kernel(act, esc, target_speed):
         esc[ESC_ACCEL + i] = accel / dt
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def servo_kernel(act, srv, target_tilt):
     """ServoBank.step: the four servos one tick towards the target angles (4,)."""
     dt = act[A_DT]
@@ -167,7 +166,7 @@ def servo_kernel(act, srv, target_tilt):
         srv[SRV_RATE + i] = rate
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def actuators_kernel(act, esc, srv, target_speed, target_tilt, u):
     """Both banks one tick towards their targets (4,), (4,); the PropellerInputs the plant reads
     then go into u (plant_fast's N_INPUTS layout)."""
@@ -182,7 +181,7 @@ def actuators_kernel(act, esc, srv, target_speed, target_tilt, u):
         u[20 + i] = esc[ESC_THRUST_SCALE + i]
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def feedforward_kernel(ff, law_p, x, last_out, has_last, prev_tilt_rate, r_wb, omega, dist):
     """NeglectedTorqueFeedforward.update into dist (3,); updates prev_tilt_rate (4,).
 
@@ -240,7 +239,7 @@ def feedforward_kernel(ff, law_p, x, last_out, has_last, prev_tilt_rate, r_wb, o
     dist[0], dist[1], dist[2] = tq0, tq1, tq2
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def integrate_kernel(law_p, x, out, dt):
     """controller.law.integrate in place on x = [w, alpha]; returns how many w_i were held."""
     floor = law_p[law_fast.P_W_MIN] ** 2
@@ -255,7 +254,7 @@ def integrate_kernel(law_p, x, out, dt):
     return held
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def quat_to_rot_into(q, r):
     """R(q) row-major into r (9,), as controller.rotations.quat_to_rot."""
     q0, q1, q2, q3 = q[0], q[1], q[2], q[3]
@@ -264,7 +263,7 @@ def quat_to_rot_into(q, r):
     r[6], r[7], r[8] = 2 * (q1 * q3 - q0 * q2), 2 * (q2 * q3 + q0 * q1), 1 - 2 * (q1 * q1 + q2 * q2)
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def rot_to_quat_into(r, q):
     """The quaternion of r (9,) row-major into q (4,), as controller.rotations.rot_to_quat
     (Shepperd, w >= 0) in the same order of operations: the compiled telemetry's q_d_WB is then
@@ -295,7 +294,7 @@ C_PREV_V, C_PREV_OMEGA, C_PREV_TILT_RATE, C_HAS_LAST = 0, 3, 6, 10
 N_CTRL = 11
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def control_kernel(law_p, ff, acc_fb, compensate, plant_x, ctrl, law_x, ref, meas, dist, out, work, cmd):
     """Measurement, optional torque feedforward, the law (13), the integration of its state, and
     the commands it stands for: cmd (8,) = [signed rotor speeds (4), tilts (4)].
@@ -335,7 +334,7 @@ def control_kernel(law_p, ff, acc_fb, compensate, plant_x, ctrl, law_x, ref, mea
     return held
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def fly_kernel(traj, law_p, plant_p, mix_cal, act, ff, flags, n_ticks, log_every, plant_x, law_x, esc, srv, counters,
                log_t, log_p, log_p_d, log_r, log_e_p, log_e_r, log_tilt, log_w, log_speed, log_h, log_sigma):
     """firmware_sim.trajectory_flight.fly_trajectory's loop, whole, on flat arrays.
@@ -440,7 +439,7 @@ N_VEHICLE_INTS = 10
 DRIVE_LAW, DRIVE_COMMANDS, DRIVE_DISARMED, DRIVE_RAMP = 0, 1, 2, 3
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def vehicle_kernel(f, prog, iv, outputs_us, saturated, n_ticks):
     """Up to n_ticks ticks of the firmware (firmware_sim.vehicle: reference, controller, mixer with
     anti-windup, actuator models, plant), stopping before a tick at or after the reference

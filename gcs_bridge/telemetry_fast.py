@@ -17,8 +17,8 @@ import math
 from typing import Sequence
 
 import numpy as np
-from numba import njit
 
+from controller.jit import JIT, njit
 from firmware_sim.tick_fast import quat_to_rot_into, rot_to_quat_into
 from firmware_sim.vehicle import BUFFER_FIELDS, BUFFER_R_WD
 from gcs_bridge.codec import mavlink as M
@@ -58,7 +58,6 @@ _N_CONSTS = 9
 _V2_HEADER_BYTES, _CRC_BYTES = 10, 2
 _MAX_PAYLOAD_BYTES = 255
 MAX_FRAME_BYTES = _V2_HEADER_BYTES + _MAX_PAYLOAD_BYTES + _CRC_BYTES
-_JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
 
 
 def _consts_for(origin: GeoOrigin, gravity_mps2: float) -> np.ndarray:
@@ -110,7 +109,7 @@ def _euler(w, x, y, z):
     return roll, pitch, yaw
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def _to_geodetic(consts, north_m, east_m):
     """GeoOrigin.to_geodetic -> (lat, lon) [deg]."""
     lat0, lon0 = consts[_K_LAT0_RAD], consts[_K_LON0_RAD]
@@ -127,7 +126,7 @@ def _to_geodetic(consts, north_m, east_m):
 
 # ----------------------------------------------------------------------------- payloads (TelemetryBuilder)
 
-@njit(**_JIT)
+@njit(**JIT)
 def _payload(msg_id, f, outputs_us, ix, time_us, consts, buf, o, work, scratch, scratch_bytes):
     """Write msg_id's payload (wire order, untrimmed) at buf[o:]; returns its end (o: not ours)."""
     time_ms = (time_us // 1000) & 0xFFFFFFFF
@@ -216,7 +215,7 @@ def _payload(msg_id, f, outputs_us, ix, time_us, consts, buf, o, work, scratch, 
 
 # ----------------------------------------------------------------------------- frames
 
-@njit(**_JIT)
+@njit(**JIT)
 def _x25(buf, start, stop, crc):
     """CRC-16/MCRF4XX (MAVLink's X.25) of buf[start:stop], continuing from crc."""
     for k in range(start, stop):
@@ -226,7 +225,7 @@ def _x25(buf, start, stop, crc):
     return crc
 
 
-@njit(**_JIT)
+@njit(**JIT)
 def encode_frames(msg_ids, n_msgs, seq0, system_id, component_id, f, outputs_us, ix, time_us, consts, out, ends):
     """The frames of msg_ids[:n_msgs], the i-th with sequence number seq0 + i, one after the
     other into out; ends[i] is where the i-th ends (= the previous end: not encoded here, the

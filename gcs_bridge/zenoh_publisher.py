@@ -27,8 +27,8 @@ from typing import Callable, Mapping
 
 import numpy as np
 import zenoh
-from numba import njit
 
+from controller.jit import JIT, njit
 from controller.rotations import rot_to_quat
 from firmware_sim import telemetry_schema as ts
 from firmware_sim.api import AttitudeSetpoint, Event, PositionSetpoint, SetpointFrame
@@ -308,7 +308,7 @@ class _GatheredSamples:
         _gather_samples(self._words, self._values, self._buffer, self._outputs_us, *self._plan, self._seqs, time_us)
 
 
-@njit(cache=True, nogil=True)
+@njit(**JIT)
 def _gather_samples(words, values, buffer, outputs_us, source, dest, quat_from, quat_to, heads, prefixes, seqs,
                     time_us):
     """values[dest[i]] = buffer[source[i]] (source < 0: outputs_us[-1 - source]); the quaternion of

@@ -4,6 +4,8 @@ firmware_sim.plant, firmware_sim.mixer, firmware_sim.actuators): single evaluati
 points, then closed-loop flights."""
 
 import dataclasses
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -357,3 +359,24 @@ def test_vehicle_on_the_compiled_tick_follows_the_specification_for_10_s():
     assert fast_state == spec_state and fast_counters == spec_counters
     assert spec[-1, 2] > 1.0                                        # it took off and flew
     np.testing.assert_allclose(fast, spec, rtol=0, atol=1e-9)
+
+
+_START_WITHOUT_SCIPY = """
+import sys
+import firmware_sim.vehicle, gcs_bridge.telemetry_fast, gcs_bridge.zenoh_publisher
+assert "scipy" not in sys.modules, "loading the kernels imported scipy"
+import numpy as np
+from numba import njit
+@njit(cache=False)
+def dot(a, b):
+    return np.dot(a, b)
+assert dot(np.arange(3.0), np.arange(3.0)) == 5.0 and "scipy.linalg" in sys.modules
+print("ok")
+"""
+
+
+def test_the_kernels_load_without_scipy_and_a_blas_kernel_still_compiles_after():
+    """controller/jit.py starts numba with scipy hidden (0.1-0.15 s of start-up): nothing may
+    need it then, and numba must still find BLAS for a kernel that asks for it later."""
+    result = subprocess.run([sys.executable, "-c", _START_WITHOUT_SCIPY], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]

@@ -1,7 +1,8 @@
 """Pacing policies around Vehicle.step(): lockstep (as fast as possible) or paced to a clock.
 
 The vehicle never reads a clock; pacing is the only place that does, and the clock and the
-sleep are injected so the policy itself can be tested.
+sleep are injected so the policy itself can be tested. Also here: how the loop's thread is
+scheduled (SCHED_FIFO, its timer slack, a CPU of its own).
 """
 
 from __future__ import annotations

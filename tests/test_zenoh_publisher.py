@@ -22,6 +22,7 @@ from tools.record import ChannelStats
 from tools.zenoh_config import session_config, wait_connected
 
 WAIT_S = 10.0
+linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="threads' CPU affinity is read from /proc")
 
 
 class Collector:
@@ -245,9 +246,6 @@ def _thread_affinities() -> dict[str, set[int]]:
     return out
 
 
-linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="thread CPU affinity: Linux's")
-
-
 @linux_only
 def test_with_a_loop_cpu_the_loop_has_its_cpu_to_itself_and_zenohs_threads_the_others(link, caplog):
     config, sub_session = link
@@ -274,7 +272,8 @@ def test_with_a_loop_cpu_the_loop_has_its_cpu_to_itself_and_zenohs_threads_the_o
         assert not pinned and seen == [allowed] * 10 and inside == before
         assert "no other CPU" in caplog.text
     assert os.sched_getaffinity(0) == allowed
-    assert {name: after[name] for name in before if name in after} == {n: before[n] for n in before if n in after}
+    still_there = before.keys() & after.keys()
+    assert {name: after[name] for name in still_there} == {name: before[name] for name in still_there}
 
 
 @linux_only

@@ -707,7 +707,8 @@ class Retargetable:
         # position channel
         self._p_base = np.array(initial.p_W_m, dtype=float).reshape(3)
         self._p_piece: _VecExpPoly | None = None
-        self._p_segments: list[tuple[float, RestToRestProfile, np.ndarray]] = []   # (start, profile, disp)
+        # (start, profile, displacement (3,) [m; W], its direction (3,) unit)
+        self._p_segments: list[tuple[float, RestToRestProfile, np.ndarray, np.ndarray]] = []
         self._p_target = self._p_base.copy()
         self._p_streaming = False
         # attitude channel
@@ -771,7 +772,7 @@ class Retargetable:
             return False
         if self._p_piece is not None and self._p_piece.settle_s > t_s:
             return False
-        if any(start + profile.duration_s > t_s for start, profile, _ in self._p_segments):
+        if any(start + profile.duration_s > t_s for start, profile, _, _ in self._p_segments):
             return False
         return all(f.fn.settle_s <= t_s for f in self._factors)
 
@@ -825,7 +826,7 @@ class Retargetable:
         factor = self._orientation_factor(t_s, R_WD)
         duration = max(segment[1].duration_s if segment else 0.0, factor.fn.profile.duration_s if factor else 0.0)
         if segment is not None:
-            self._add_position_segment((t_s, segment[1].stretched(duration), segment[2]), p)
+            self._add_position_segment((t_s, segment[1].stretched(duration), *segment[2:]), p)
         if factor is not None:
             factor.fn = _ProfileAt(factor.fn.profile.stretched(duration), t_s)
             self._add_orientation_factor(factor, R_WD)
@@ -949,7 +950,7 @@ class Retargetable:
         basis: list[float] = [1.0]
         if self._p_piece is not None:
             basis.extend(self._p_piece.basis(t_s))
-        for start, profile, _ in self._p_segments:
+        for start, profile, _, _ in self._p_segments:
             basis.extend(profile.sample(t_s - start))
         out = np.array(basis) @ self._p_m
         return out[0:3], out[3:6], out[6:9], out[9:12]
@@ -976,14 +977,16 @@ class Retargetable:
 
     # ------------------------------------------------------------------ internals
 
-    def _position_segment(self, t_s: float, p: np.ndarray) -> tuple[float, RestToRestProfile, np.ndarray] | None:
+    def _position_segment(self, t_s: float,
+                          p: np.ndarray) -> tuple[float, RestToRestProfile, np.ndarray, np.ndarray] | None:
         disp = p - self._p_target
         distance = float(np.linalg.norm(disp))
         if distance < _NOOP_TOL:
             return None
-        return t_s, RestToRestProfile(distance, self.limits.v_max_mps, self.limits.a_max_mps2), disp
+        return t_s, RestToRestProfile(distance, self.limits.v_max_mps, self.limits.a_max_mps2), disp, disp / distance
 
-    def _add_position_segment(self, segment: tuple[float, RestToRestProfile, np.ndarray], p: np.ndarray) -> None:
+    def _add_position_segment(self, segment: tuple[float, RestToRestProfile, np.ndarray, np.ndarray],
+                              p: np.ndarray) -> None:
         self._p_segments.append(segment)
         self._p_target = p.copy()
         self._rebuild_position()
@@ -1040,13 +1043,14 @@ class Retargetable:
             self._p_base = self._p_base + piece.final
             self._p_piece = None
             changed = True
-        if self._p_segments and any(start + prof.duration_s <= t_s for start, prof, _ in self._p_segments):
+        if self._p_segments and any(start + prof.duration_s <= t_s for start, prof, _, _ in self._p_segments):
             keep = []
-            for start, prof, disp in self._p_segments:
+            for segment in self._p_segments:
+                start, prof, disp, _ = segment
                 if start + prof.duration_s <= t_s:
                     self._p_base = self._p_base + disp
                 else:
-                    keep.append((start, prof, disp))
+                    keep.append(segment)
             self._p_segments = keep
             changed = True
         if changed:
@@ -1062,19 +1066,28 @@ class Retargetable:
             self._rebuild_orientation()
 
     def _rebuild_position(self) -> None:
-        """Precompute the evaluation matrix: [p, v, a, j] = [1, piece basis, segment s..s'''] @ M."""
-        rows = [np.concatenate((self._p_base, np.zeros(9)))]
-        if self._p_piece is not None:
-            rows.extend(self._p_piece.rows)
-        for _, _, disp in self._p_segments:
-            e = disp / np.linalg.norm(disp)
-            for n in range(4):
-                row = np.zeros(12)
-                row[3 * n: 3 * n + 3] = e
-                rows.append(row)
-        self._p_m = np.array(rows) if len(rows) > 1 else None
+        """Precompute the evaluation matrix: [p, v, a, j] = [1, piece basis, segment s..s'''] @ M.
+
+        Rebuilt on every retarget and fold: a stream of moving setpoints keeps a dozen segments
+        under way, so M is filled in one piece, not row by row."""
+        piece, segments = self._p_piece, self._p_segments
+        if piece is None and not segments:
+            self._p_m = None
+        else:
+            piece_rows = 0 if piece is None else len(piece.rows)
+            m = np.zeros((1 + piece_rows + 4 * len(segments), 12))
+            m[0, 0:3] = self._p_base
+            if piece is not None:
+                m[1:1 + piece_rows] = piece.rows
+            if segments:
+                # Segment k's rows: its direction in the p, v, a, j columns of s, s', s'', s'''.
+                block = m[1 + piece_rows:].reshape(len(segments), 4, 12)
+                units = np.array([e for _, _, _, e in segments])
+                for n in range(4):
+                    block[:, n, 3 * n:3 * n + 3] = units
+            self._p_m = m
         self._p_rest = (_read_only(self._p_base), _ZERO3, _ZERO3, _ZERO3)
-        ends = [start + prof.duration_s for start, prof, _ in self._p_segments]
+        ends = [start + prof.duration_s for start, prof, _, _ in segments]
         if self._p_piece is not None:
             ends.append(self._p_piece.end_s)
         self._fold_p_s = min(ends, default=math.inf)

@@ -59,7 +59,7 @@ def pack_trajectory(trajectory: Trajectory) -> np.ndarray:
     for move in trajectory.moves:
         parts += [[move.start_s], _profile_values(move._pos_profile), _profile_values(move._rot_profile),
                   move._m.ravel()]
-    return np.ascontiguousarray(np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts]))
+    return np.concatenate(parts, dtype=float)       # every part is flat
 
 
 def _function_values(fn: _ExpPoly | _ProfileAt) -> tuple[float, list[float]]:
@@ -80,7 +80,7 @@ def pack_retargetable(ref: Retargetable) -> np.ndarray:
     else:
         if piece is not None:
             parts.append([piece.t0, piece.lam])
-        for start, profile, _ in segments:
+        for start, profile, _, _ in segments:
             parts.append([start, *_profile_values(profile)])
         parts.append(ref._p_m.ravel())
     if not factors:
@@ -93,7 +93,7 @@ def pack_retargetable(ref: Retargetable) -> np.ndarray:
         for f in factors:
             kind, values = _function_values(f.fn)
             parts.append([float(f.axis), *f.u, kind, *values])
-    return np.ascontiguousarray(np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts]))
+    return np.concatenate(parts, dtype=float)       # every part is flat
 
 
 @njit(**JIT)

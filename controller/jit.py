@@ -8,12 +8,13 @@ calls from Python carry explicit signatures (C-contiguous float64 arrays): they 
 or loaded from the cache, at import, so the first tick pays for no compilation, and a wrongly
 typed array raises TypeError instead of compiling a new specialisation inside the loop.
 
-numba initialises its registries on the first kernel it loads, and one of them
-(numba.np.arraymath) imports scipy.linalg there only to learn whether np.convolve and
-np.correlate may call BLAS: 0.1-0.15 s of a start-up whose target is 1 s (`tiltquad bench`).
-No kernel here calls either, so this module runs that initialisation with scipy hidden from
-it. scipy stays importable as before, and a kernel compiled later that calls BLAS or LAPACK
-(np.dot, np.linalg) imports scipy then: numba.np.linalg asks for it again at compile time.
+numba's import checks scipy's version if scipy is there, and numba initialises its registries
+on the first kernel it loads, where one of them (numba.np.arraymath) imports scipy.linalg only
+to learn whether np.convolve and np.correlate may call BLAS: 0.1-0.15 s of a start-up whose
+target is 1 s (`tiltquad bench`). No kernel here calls either, so this module imports numba
+and initialises the registries with scipy hidden. scipy stays importable as before, and a
+kernel compiled later that calls BLAS or LAPACK (np.dot, np.linalg) imports scipy then:
+numba.np.linalg asks for it again at compile time.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
 class _HideScipy(MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         if name == "scipy" or name.startswith("scipy."):
-            raise ImportError(f"{name}: hidden while numba initialises its registries (controller/jit.py)")
+            raise ImportError(f"{name}: hidden while numba starts (controller/jit.py)")
         return None
 
 

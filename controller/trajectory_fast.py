@@ -74,15 +74,18 @@ def pack_retargetable(ref: Retargetable) -> np.ndarray:
     """A Retargetable's present structure as the flat program sample_retargetable reads."""
     piece, segments, factors = ref._p_piece, ref._p_segments, ref._factors
     rows = 0 if ref._p_m is None else ref._p_m.shape[0]
+    # Packed on every change of the structure: under a stream of moving setpoints that is twice
+    # per setpoint, with a dozen segments and factors under way. The scalars of each run go
+    # into one list, so that concatenate converts a few parts, not one per segment or factor.
     parts: list = [[ref.next_fold_s, rows, float(piece is not None), len(segments), len(factors)]]
     if rows == 0:
         parts.append(ref._p_base)
     else:
-        if piece is not None:
-            parts.append([piece.t0, piece.lam])
+        scalars = [] if piece is None else [piece.t0, piece.lam]
         for start, profile, _, _ in segments:
-            parts.append([start, *_profile_values(profile)])
-        parts.append(ref._p_m.ravel())
+            scalars.append(start)
+            scalars += _profile_values(profile)
+        parts += [scalars, ref._p_m.ravel()]
     if not factors:
         parts.append(ref._r_base.ravel())
     else:
@@ -90,9 +93,14 @@ def pack_retargetable(ref: Retargetable) -> np.ndarray:
             parts.append(ref._r_m.ravel())
         else:
             parts += [ref._r_base_t, ref._r_k_t, ref._r_k2_t]
+        scalars = []
         for f in factors:
             kind, values = _function_values(f.fn)
-            parts.append([float(f.axis), *f.u, kind, *values])
+            scalars.append(float(f.axis))
+            scalars += f.u
+            scalars.append(kind)
+            scalars += values
+        parts.append(scalars)
     return np.concatenate(parts, dtype=float)       # every part is flat
 
 

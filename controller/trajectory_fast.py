@@ -46,7 +46,6 @@ _FN_SIZE = 23
 _FACTOR = 5 + _FN_SIZE
 
 
-
 def _profile_values(profile: RestToRestProfile) -> list[float]:
     return [profile.distance, profile.v_peak, profile.t_accel_s, profile.duration_s, profile._s_cruise0,
             profile._k_acc, profile._k_jerk]

@@ -45,7 +45,6 @@ _W_RP, _W_INERTIA_INV, _W_WRENCH, _W_K, _W_STAGE = 0, 36, 45, 51, 103
 N_WORK = 116
 
 
-
 def pack_params(model: VehicleModel) -> np.ndarray:
     """The model and the arm geometry as the (N_PARAMS,) vector the kernels read."""
     p = np.zeros(N_PARAMS)

@@ -48,7 +48,6 @@ FF_I_B, FF_I_P, FF_R_Z, FF_DT = 0, 9, 18, 54
 N_FF = 55
 
 
-
 # ------------------------------------------------------------------------------ packing
 
 def pack_mixer(mixer: Mixer) -> np.ndarray:

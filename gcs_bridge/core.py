@@ -7,8 +7,12 @@ link: telemetry goes to the link's default remote and all its peers, replies (AC
 parameters, requested messages) go to the sender only, and the vehicle's events go to
 everyone as STATUSTEXT. Nothing here touches a socket or a clock: the UDP adapter feeds
 `receive()` and calls `tick()` from a vehicle task, then sends what `take_outgoing()` gives:
-batches of frames, each for a list of destinations, so that a burst of telemetry costs the
-adapter one loop, not one Python object per datagram.
+batches of datagrams, each for a list of destinations.
+
+The telemetry a link sends on one tick goes out in one datagram (several, past
+TX_DATAGRAM_BYTES), as ArduPilot's SITL sends it; PX4 sends one message per datagram.
+Every MAVLink reader parses a datagram as a stream of frames (pymavlink, MAVProxy, MAVSDK,
+QGroundControl), and a datagram costs the loop about 3 us to send whatever it holds.
 
 Nothing a peer sends raises out of the core: bad frames are counted by kind, messages for
 other systems are ignored and counted, malformed requests are refused with a COMMAND_ACK
@@ -40,7 +44,7 @@ from gcs_bridge.telemetry_fast import FastTelemetry
 log = logging.getLogger(__name__)
 M = mavlink
 Address = Hashable
-Batch = tuple[int, list[Address], list[bytes]]       # link index, destinations, frames
+Batch = tuple[int, list[Address], list[bytes]]       # link index, destinations, datagrams
 
 MAV_TYPE_GCS = 6
 MAV_COMP_ID_ALL = 0
@@ -59,6 +63,9 @@ STATUSTEXT_MAX_CHUNKS = 4
 #: Parameter lists are paced: this many PARAM_VALUEs per second of simulated time.
 PARAM_VALUES_PER_S = 2000
 _LIVENESS_CHECK_US = 100_000
+#: The frames a link sends on one tick share datagrams up to this size: an Ethernet frame's
+#: UDP payload (1500 - 20 - 8), so that no datagram is fragmented on the way.
+TX_DATAGRAM_BYTES = 1472
 
 # Capabilities announced in AUTOPILOT_VERSION.
 CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
@@ -264,35 +271,33 @@ class BridgeCore:
             seq0 = mav.seq
             compiled = fast.frames(due, seq0, mav.srcSystem, mav.srcComponent, time_us, telemetry.origin,
                                    gravity_mps2) if fast is not None else None
-            destinations = link.destinations()
-            i, n = 0, len(due)
-            while i < n:
-                if compiled is not None and compiled[i] is not None:
-                    j = i + 1               # the run of compiled frames from here: one batch
-                    while j < n and compiled[j] is not None:
-                        j += 1
-                    mav.total_packets_sent += j - i
-                    mav.total_bytes_sent += self._send_frames(link, compiled[i:j], destinations=destinations)
-                    i = j
-                    continue
-                msg_id = due[i]
-                mav.seq = (seq0 + i) % 256
-                item = built.get(msg_id)
-                if item is None:
-                    if view is None:
-                        view = telemetry.view(self.vehicle.snapshot())
-                    # Unsigned, a streamed message is packed straight from its fields (pymavlink's
-                    # bytes, a third of the cost); signed, pymavlink signs the message object.
-                    item = None if self._signing else telemetry.payload(msg_id, view)
+            if compiled is not None and None not in compiled:
+                frames = compiled
+                mav.total_packets_sent += len(frames)
+                mav.total_bytes_sent += sum(map(len, frames))
+            else:
+                frames = []
+                for i, msg_id in enumerate(due):
+                    frame = None if compiled is None else compiled[i]
+                    if frame is not None:
+                        mav.total_packets_sent += 1
+                        mav.total_bytes_sent += len(frame)
+                        frames.append(frame)
+                        continue
+                    mav.seq = (seq0 + i) % 256
+                    item = built.get(msg_id)
                     if item is None:
-                        item = telemetry.build(msg_id, view)
-                    built[msg_id] = item
-                if type(item) is tuple:
-                    self._send_frames(link, [frame_unsigned(mav, *item)], destinations=destinations)
-                else:
-                    self._send(link, item)
-                i += 1
+                        if view is None:
+                            view = telemetry.view(self.vehicle.snapshot())
+                        # Unsigned, a streamed message is packed straight from its fields (pymavlink's
+                        # bytes, a third of the cost); signed, pymavlink signs the message object.
+                        item = None if self._signing else telemetry.payload(msg_id, view)
+                        if item is None:
+                            item = telemetry.build(msg_id, view)
+                        built[msg_id] = item
+                    frames.append(frame_unsigned(mav, *item) if type(item) is tuple else link.codec.encode(item))
             mav.seq = (seq0 + len(due)) % 256
+            self._send_frames(link, frames)
 
     def next_due_us(self) -> float:
         """When tick() next has something to send [us, simulated]: now (0) while events or
@@ -308,8 +313,8 @@ class BridgeCore:
         return due_us
 
     def take_outgoing(self) -> list[Batch]:
-        """What to send since the last call, in order: (link index, destinations, frames), each
-        frame a datagram to each destination."""
+        """What to send since the last call, in order: (link index, destinations, datagrams),
+        each datagram to each destination."""
         out = self._outgoing
         if out:
             self._outgoing = []
@@ -327,19 +332,13 @@ class BridgeCore:
         """Encode on the link; to one address, or to every destination of the link."""
         self._send_frames(link, [link.codec.encode(msg)], to)
 
-    def _send_frames(self, link: Link, frames: list[bytes], to: Address | None = None,
-                     destinations: list[Address] | None = None) -> int:
-        """To one address, or to every destination of the link (`destinations`, if the caller
-        has them already); returns their bytes."""
-        n_bytes = sum(map(len, frames))
-        self._stats["tx_datagrams"] += len(frames)
-        self._stats["tx_bytes"] += n_bytes
-        if to is not None:
-            destinations = [to]
-        elif destinations is None:
-            destinations = link.destinations()
-        self._outgoing.append((link.index, destinations, frames))
-        return n_bytes
+    def _send_frames(self, link: Link, frames: list[bytes], to: Address | None = None) -> None:
+        """In order, as few datagrams as fit them (see datagrams_of); to one address, or to
+        every destination of the link."""
+        datagrams = datagrams_of(frames)
+        self._stats["tx_datagrams"] += len(datagrams)
+        self._stats["tx_bytes"] += sum(map(len, datagrams))
+        self._outgoing.append((link.index, link.destinations() if to is None else [to], datagrams))
 
     def _send_all_links(self, msg) -> None:
         for link in self.links:
@@ -610,6 +609,23 @@ _MCRF4XX = M.mcrf4xx        # fastcrc's CRC-16/MCRF4XX, which pymavlink uses whe
 
 def _x25crc(data: bytes) -> int:
     return _MCRF4XX(data, 0xFFFF) if _MCRF4XX is not None else M.x25crc(data).crc
+
+
+def datagrams_of(frames: list[bytes]) -> list[bytes]:
+    """The frames, in order, joined into datagrams of at most TX_DATAGRAM_BYTES each."""
+    if len(frames) <= 1:
+        return frames
+    if sum(map(len, frames)) <= TX_DATAGRAM_BYTES:
+        return [b"".join(frames)]
+    datagrams, part, size = [], [], 0
+    for frame in frames:
+        if part and size + len(frame) > TX_DATAGRAM_BYTES:
+            datagrams.append(b"".join(part))
+            part, size = [], 0
+        part.append(frame)
+        size += len(frame)
+    datagrams.append(b"".join(part))
+    return datagrams
 
 
 def frame_unsigned(mav: M.MAVLink, msg_id: int, crc_extra: int, payload: bytes) -> bytes:

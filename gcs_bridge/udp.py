@@ -111,12 +111,12 @@ class UdpBridge:
         self.flush()
 
     def flush(self) -> None:
-        for index, destinations, frames in self.core.take_outgoing():
+        for index, destinations, datagrams in self.core.take_outgoing():
             sock = self._sockets[index]
             for address in destinations:
-                for frame in frames:
+                for datagram in datagrams:
                     try:
-                        sock.sendto(frame, address)
+                        sock.sendto(datagram, address)
                     except OSError:     # full buffer, unreachable host, refused port: drop, count
                         self.core.count("tx_errors")
 

@@ -10,8 +10,8 @@ from firmware_sim.api import FlightMode
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge import modes
-from gcs_bridge.codec import Codec, SetAttitudeTarget, Timesync, mavlink, signing_key_from_passphrase
-from gcs_bridge.core import GCS_HEARTBEAT_LOSS_US, BridgeCore, LinkConfig
+from gcs_bridge.codec import Codec, SetAttitudeTarget, Timesync, mavlink, signature_state, signing_key_from_passphrase
+from gcs_bridge.core import GCS_HEARTBEAT_LOSS_US, TX_DATAGRAM_BYTES, BridgeCore, LinkConfig, datagrams_of
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
 
 M = mavlink
@@ -469,3 +469,30 @@ def test_fuzzed_messages_never_raise():
     assert h.core.stats["internal_errors"] == 0
     h.step(0.1)
     assert h.gcs.take("HEARTBEAT")
+
+
+def test_frames_share_datagrams_up_to_an_ethernet_payload():
+    frames = [bytes([i]) * (30 + 10 * i) for i in range(20)]          # 2500 bytes in all
+    datagrams = datagrams_of(frames)
+    assert TX_DATAGRAM_BYTES == 1472 and [len(d) for d in datagrams] == [1330, 1170]   # 1330 + 170 > 1472
+    assert datagrams == [b"".join(frames[:14]), b"".join(frames[14:])]
+    assert datagrams_of(frames[:1]) == frames[:1] and datagrams_of([]) == []
+
+
+def test_a_ticks_telemetry_leaves_in_one_datagram_and_signed_too(h):
+    h.step(1.0)
+    mav = h.core.links[0].codec.mav
+    for signed in (False, True):
+        if signed:
+            h.core.enable_signing(signing_key_from_passphrase("tiltquad"), 0)
+        for _ in range(1000):           # to a tick on which several of the GCS link's streams are due
+            sent_before = mav.total_packets_sent
+            h.vehicle.step(1)
+            batches = [datagrams for link, _, datagrams in h.core.take_outgoing() if link == 0]
+            if mav.total_packets_sent - sent_before > 1:
+                break
+        assert len(batches) == 1 and len(batches[0]) == 1
+        messages = Codec(255).decode(batches[0][0]).messages
+        assert len(messages) == mav.total_packets_sent - sent_before > 1
+        assert [m.get_seq() for m in messages] == [(mav.seq - len(messages) + k) % 256 for k in range(len(messages))]
+        assert all(signature_state(m)[0] == signed for m in messages)

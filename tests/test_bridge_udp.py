@@ -165,7 +165,7 @@ def test_polled_less_often_it_sends_the_same_datagrams_on_the_same_ticks(kernel_
             calls[poll_hz] = kernel_calls[0]
         listener.close()
         sent[poll_hz] = datagrams
-    assert len(sent[None]) > 300 and sent[100] == sent[None]
+    assert sum(len(Codec(255).decode(d).messages) for d in sent[None]) > 300 and sent[100] == sent[None]
     assert calls[None] == 1000 and calls[100] < 300
 
 

@@ -6,6 +6,7 @@ import pytest
 
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
+from gcs_bridge.codec import Codec
 from gcs_bridge.core import BridgeCore, LinkConfig, frame_unsigned
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
 from gcs_bridge.telemetry_fast import FAST_MESSAGE_IDS
@@ -66,7 +67,8 @@ def test_the_links_send_the_same_datagrams_with_and_without_the_compiled_encoder
         for core, out in zip(cores, sent):
             core.vehicle.step()
             core.tick(core.vehicle.time_us)
-            out.extend((link, address, frame) for link, destinations, frames in core.take_outgoing()
-                       for address in destinations for frame in frames)
-    assert len(sent[0]) > 1500 and sent[0] == sent[1]
+            out.extend((link, address, datagram) for link, destinations, datagrams in core.take_outgoing()
+                       for address in destinations for datagram in datagrams)
+    messages = sum(len(Codec(255).decode(datagram).messages) for _, _, datagram in sent[0])
+    assert messages > 1500 and sent[0] == sent[1]
     assert [link.codec.mav.seq for link in cores[0].links] == [link.codec.mav.seq for link in cores[1].links]

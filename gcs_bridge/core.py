@@ -269,13 +269,15 @@ class BridgeCore:
             due = link.scheduler.pop_due(time_us)
             mav = link.codec.mav
             seq0 = mav.seq
-            compiled = fast.frames(due, seq0, mav.srcSystem, mav.srcComponent, time_us, telemetry.origin,
-                                   gravity_mps2) if fast is not None else None
-            if compiled is not None and None not in compiled:
-                frames = compiled
-                mav.total_packets_sent += len(frames)
-                mav.total_bytes_sent += sum(map(len, frames))
+            joined = fast.joined(due, seq0, mav.srcSystem, mav.srcComponent, time_us, telemetry.origin,
+                                 gravity_mps2) if fast is not None else None
+            if joined is not None and len(joined) <= TX_DATAGRAM_BYTES:     # the common tick: one datagram
+                frames = [joined]
+                mav.total_packets_sent += len(due)
+                mav.total_bytes_sent += len(joined)
             else:
+                compiled = fast.frames(due, seq0, mav.srcSystem, mav.srcComponent, time_us, telemetry.origin,
+                                       gravity_mps2) if fast is not None else None
                 frames = []
                 for i, msg_id in enumerate(due):
                     frame = None if compiled is None else compiled[i]

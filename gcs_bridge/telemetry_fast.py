@@ -273,10 +273,11 @@ class FastTelemetry:
         self._f = f
         self._outputs_us = outputs_us
         self._max_messages = max_messages
-        self._ids_of: dict[tuple[int, ...], np.ndarray] = {}
+        self._ids_of: dict[tuple[int, ...], tuple[np.ndarray, bool]] = {}     # -> (ids, all encodable)
         self._ends = np.zeros(max_messages, dtype=np.int64)
         self._out = np.zeros(max_messages * MAX_FRAME_BYTES, dtype=np.uint8)
-        self._consts_key: tuple | None = None
+        self._origin: GeoOrigin | None = None
+        self._gravity_mps2 = math.nan
         self._consts = np.zeros(_N_CONSTS)
         # Compile, or load from numba's cache, now: not on the loop's first telemetry tick.
         encode_frames(np.zeros(1, dtype=np.int64), 0, 0, 0, 0, f, outputs_us, BUFFER_OFFSETS, 0, self._consts,
@@ -286,21 +287,41 @@ class FastTelemetry:
                origin: GeoOrigin, gravity_mps2: float) -> list[bytes | None]:
         """The frame of each message (sequence number seq0 + its position), None for those
         not in FAST_MESSAGE_IDS."""
-        key = (origin, gravity_mps2)
-        if key != self._consts_key:
-            self._consts, self._consts_key = _consts_for(origin, gravity_mps2), key
-        # A link's schedule repeats a few sets of due messages: their id arrays are kept.
-        ids_key = tuple(msg_ids)
-        ids = self._ids_of.get(ids_key)
-        if ids is None:
-            if len(self._ids_of) >= _IDS_KEPT:
-                self._ids_of.clear()
-            ids = self._ids_of[ids_key] = np.array(ids_key[:self._max_messages], dtype=np.int64)
-        n = ids.size
-        total = encode_frames(ids, n, seq0, system_id, component_id, self._f, self._outputs_us, BUFFER_OFFSETS,
-                              time_us, self._consts, self._out, self._ends)
-        data = self._out[:total].tobytes()
+        data, n, _ = self._encode(msg_ids, seq0, system_id, component_id, time_us, origin, gravity_mps2)
         ends = self._ends[:n].tolist()
         out = [data[start:end] if end > start else None for start, end in zip([0, *ends], ends)]
         out.extend([None] * (len(msg_ids) - n))
         return out
+
+    def joined(self, msg_ids: Sequence[int], seq0: int, system_id: int, component_id: int, time_us: int,
+               origin: GeoOrigin, gravity_mps2: float) -> bytes | None:
+        """The frames of all the messages, one after the other, as frames() makes them; None
+        (and nothing encoded) unless every one is in FAST_MESSAGE_IDS."""
+        data, _, complete = self._encode(msg_ids, seq0, system_id, component_id, time_us, origin, gravity_mps2,
+                                         only_complete=True)
+        return data if complete else None
+
+    def _encode(self, msg_ids: Sequence[int], seq0: int, system_id: int, component_id: int, time_us: int,
+                origin: GeoOrigin, gravity_mps2: float,
+                only_complete: bool = False) -> tuple[bytes, int, bool]:
+        """(the bytes of the frames, how many messages were looked at (the ends are in
+        self._ends), whether every message was encoded)."""
+        if origin is not self._origin or gravity_mps2 != self._gravity_mps2:
+            self._consts = _consts_for(origin, gravity_mps2)
+            self._origin, self._gravity_mps2 = origin, gravity_mps2
+        # A link's schedule repeats a few sets of due messages: their id arrays are kept.
+        ids_key = tuple(msg_ids)
+        kept = self._ids_of.get(ids_key)
+        if kept is None:
+            if len(self._ids_of) >= _IDS_KEPT:
+                self._ids_of.clear()
+            ids = np.array(ids_key[:self._max_messages], dtype=np.int64)
+            complete = ids.size == len(ids_key) and all(msg_id in FAST_MESSAGE_IDS for msg_id in ids_key)
+            kept = self._ids_of[ids_key] = ids, complete
+        ids, complete = kept
+        if only_complete and not complete:
+            return b"", 0, False
+        n = ids.size
+        total = encode_frames(ids, n, seq0, system_id, component_id, self._f, self._outputs_us, BUFFER_OFFSETS,
+                              time_us, self._consts, self._out, self._ends)
+        return self._out[:total].tobytes(), n, complete

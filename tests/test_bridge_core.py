@@ -240,6 +240,10 @@ def test_requested_messages(h):
     h.api.send(M.MAVLink_param_set_message(1, 1, b"SIM_HOME_ALT", 500.0, M.MAV_PARAM_TYPE_REAL32))
     h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
     assert h.api.take("HOME_POSITION")[0].altitude == 500_000
+    h.gcs.take()
+    h.step(0.5)                         # and so does the compiled GLOBAL_POSITION_INT
+    positions = h.gcs.take("GLOBAL_POSITION_INT")
+    assert positions and all(abs(m.alt - 500_000) < 100 for m in positions)
 
 
 def test_parameter_protocol(h):

@@ -41,6 +41,8 @@ def test_every_compiled_frame_is_the_specifications(home):
                             else core.links[0].codec.encode(core.telemetry.build(msg_id, view)))
                 assert frames[i] == expected, (msg_id, tick)
                 compared += 1
+            assert core._fast.joined(ids, seq0, mav.srcSystem, mav.srcComponent, vehicle.time_us,
+                                     core.telemetry.origin, vehicle.params["VEH_GRAVITY"]) == b"".join(frames)
         vehicle.step()
     assert compared == len(ids) * 639
 
@@ -51,6 +53,8 @@ def test_a_message_it_does_not_encode_is_left_to_the_builder():
     heartbeat, attitude = 0, min(FAST_MESSAGE_IDS)
     frames = core._fast.frames([heartbeat, attitude, heartbeat], 0, 1, 1, vehicle.time_us, core.telemetry.origin, 9.81)
     assert frames[0] is None and frames[2] is None and frames[1] is not None and frames[1][4] == 1   # seq 0 + 1
+    assert core._fast.joined([heartbeat, attitude], 0, 1, 1, vehicle.time_us, core.telemetry.origin, 9.81) is None
+    assert core._fast.joined([attitude], 1, 1, 1, vehicle.time_us, core.telemetry.origin, 9.81) == frames[1]
 
 
 def test_the_links_send_the_same_datagrams_with_and_without_the_compiled_encoder():

@@ -10,7 +10,7 @@ from tools import bench, cli
 KEYS = {"lockstep_rtf", "lockstep_rtf_links", "reference_rtf", "speedup_vs_reference", "tick_us",
         "realtime_lateness_p50_us", "realtime_lateness_p99_us", "realtime_lateness_max_us", "realtime_overruns",
         "machine_lateness_p99_us", "machine_lateness_max_us", "machine_overruns", "realtime_rt_priority",
-        "realtime_loop_cpu", "machine_rt_priority",
+        "realtime_loop_cpu", "machine_rt_priority", "machine_steal_ms",
         "command_ack_p50_ms", "command_ack_p99_ms", "startup_to_heartbeat_s", "rss_mb"}
 STAGES = {"tick", "reference", "controller", "mixer", "actuators", "plant", "vehicle_tick", "bridge", "publishing"}
 
@@ -25,7 +25,7 @@ def test_bench_json_has_every_key_with_finite_values(capsys):
         assert math.isfinite(results[key]), key
     for stage, stats in results["tick_us"].items():
         assert set(stats) == {"median", "p99"} and all(math.isfinite(v) and v >= 0.0 for v in stats.values()), stage
-    assert results["command_acks"] > 0 and results["realtime_ticks"] > 1000
+    assert results["command_acks"] > 0 and results["realtime_ticks"] > 1000 and results["machine_steal_ms"] >= 0.0
     assert set(results["targets_met"]) == set(bench.TARGETS)
     assert results["speedup_vs_reference"] == results["lockstep_rtf"] / results["reference_rtf"]
     # The real-time process's loop had the CPU the in-process links run had (both -1 with one CPU).

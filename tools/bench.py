@@ -36,7 +36,9 @@ Everything is measured in one run on this machine (JSON keys):
                         loop that only wakes on every 1 ms slot (same timer slack and priority)
                         and does nothing else. Its lateness is the machine's; on a shared or
                         virtual machine its overruns are the host's stalls, which realtime_*
-                        shares and no emulator can avoid;
+                        shares and no emulator can avoid. machine_steal_ms: how long the
+                        hypervisor ran something else on the machine's CPUs meanwhile (Linux's
+                        steal time, summed over the CPUs);
   command_ack_p50_ms, command_ack_p99_ms   COMMAND_LONG (GET_MESSAGE_INTERVAL) to COMMAND_ACK
                         round trip over loopback, four a second during that run;
   startup_to_heartbeat_s  from starting `tiltquad sim` to its first HEARTBEAT (median of
@@ -544,6 +546,7 @@ def _stall_probe(result_path: str, duration_s: float, rt_priority: int) -> int:
 
     period_ns = 1_000_000
     lateness_us = np.empty(int(round(duration_s * 1e9 / period_ns)))
+    steal_at_start_ms = _steal_ms()
     with realtime_priority(rt_priority) as granted, fine_timer_slack():
         start_ns = time.monotonic_ns()
         for k in range(lateness_us.size):
@@ -557,8 +560,20 @@ def _stall_probe(result_path: str, duration_s: float, rt_priority: int) -> int:
         "machine_lateness_max_us": float(lateness_us.max()),
         "machine_overruns": int(np.count_nonzero(lateness_us > period_ns * 1e-3)),
         "machine_rt_priority": rt_priority if granted else 0,
+        "machine_steal_ms": _steal_ms() - steal_at_start_ms,
     }))
     return 0
+
+
+def _steal_ms() -> float:
+    """The time the hypervisor has run something else on this machine's CPUs since boot
+    [ms, summed over the CPUs; in steps of a clock tick, 10 ms]: Linux's steal time in
+    /proc/stat. NaN where there is none."""
+    try:
+        steal_ticks = int(Path("/proc/stat").read_text().split("\n", 1)[0].split()[8])
+        return steal_ticks * 1000.0 / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return math.nan
 
 
 def _sim_child(result_path: str, sim_argv: list[str]) -> int:

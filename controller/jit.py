@@ -3,10 +3,13 @@
 The kernels (controller/law_fast.py and trajectory_fast.py, firmware_sim/plant_fast.py and
 tick_fast.py, gcs_bridge/telemetry_fast.py, the zenoh gather) are compiled with JIT: cached in
 __pycache__, IEEE arithmetic as in the numpy specification (no fastmath), numpy's error model
-(1/0 gives inf, as numpy does, instead of raising), and the GIL released. Kernels the loop
-calls from Python carry explicit signatures (C-contiguous float64 arrays): they are compiled,
-or loaded from the cache, at import, so the first tick pays for no compilation, and a wrongly
-typed array raises TypeError instead of compiling a new specialisation inside the loop.
+(1/0 gives inf, as numpy does, instead of raising), and the GIL released. Each object that
+calls a kernel from the loop calls it once when it is made (Vehicle, FastTelemetry, the zenoh
+publisher), so the kernel is compiled, or loaded from the cache, before the first tick. A
+kernel called on its caller's arrays (FastLaw's) is compiled for C-contiguous float64 when
+needed (`compile_for`), and then refuses other types with TypeError instead of compiling a
+new specialisation. No kernel is compiled at import: a start loads only the kernels it calls
+(the loop's tick kernel carries the law and the plant it calls inside it).
 
 numba's import checks scipy's version if scipy is there, and numba initialises its registries
 on the first kernel it loads, where one of them (numba.np.arraymath) imports scipy.linalg only
@@ -19,6 +22,7 @@ numba.np.linalg asks for it again at compile time.
 
 from __future__ import annotations
 
+import functools
 import sys
 from importlib.abc import MetaPathFinder
 
@@ -48,4 +52,14 @@ _start_numba()
 
 from numba import njit  # noqa: E402  (after the registries: see above)
 
-__all__ = ["JIT", "njit"]
+
+@functools.cache         # once per kernel: numba refuses to compile at all once disabled
+def compile_for(kernel, signature: str) -> None:
+    """Compile kernel (an njit dispatcher) for signature now, or load it from the cache, and
+    refuse any other argument types from then on (TypeError): what an eager signature does,
+    done when a caller needs the kernel rather than on every import."""
+    kernel.compile(signature)
+    kernel.disable_compile()
+
+
+__all__ = ["JIT", "compile_for", "njit"]

@@ -31,7 +31,7 @@ import math
 
 import numpy as np
 
-from controller.jit import JIT, njit
+from controller.jit import JIT, compile_for, njit
 from controller.law import ControllerState, ControlOutput, Gains, Measurement
 from controller.trajectory import ReferenceSample
 from controller.vehicle_model import VehicleModel
@@ -188,7 +188,10 @@ def _smallest_singular_value(g):
     return smallest
 
 
-@njit("b1(f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])", **JIT)
+LAW_KERNEL_SIGNATURE = "b1(f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])"
+
+
+@njit(**JIT)
 def law_kernel(p, x, meas, ref, dist, out, work):
     """Evaluate the law (13) into out (N_OUT,); work is a (N_WORK,) scratch array.
 
@@ -327,7 +330,10 @@ def law_kernel(p, x, meas, ref, dist, out, work):
     return True
 
 
-@njit("f8(f8[::1])", **JIT)
+SIGMA_MIN_KERNEL_SIGNATURE = "f8(f8[::1])"
+
+
+@njit(**JIT)
 def sigma_min_kernel(work):
     """sigma_min(A_s) of the last law_kernel call that returned True on this work array
     (sigma_min(A_s) = sigma_min(R), R of its QR)."""
@@ -344,6 +350,8 @@ class FastLaw:
     """controller.law.compute for one model and gain set, on the compiled kernel."""
 
     def __init__(self, model: VehicleModel, gains: Gains) -> None:
+        compile_for(law_kernel, LAW_KERNEL_SIGNATURE)        # compute_arrays takes the caller's arrays
+        compile_for(sigma_min_kernel, SIGMA_MIN_KERNEL_SIGNATURE)
         self.update(model, gains)
         self._x = np.zeros(N_X)
         self._meas = np.zeros(N_MEAS)

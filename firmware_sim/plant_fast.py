@@ -199,7 +199,7 @@ def _derivatives(p, x, u, work, x_dot):
     q_dot[3] = 0.5 * (q0 * w2 + q1 * w1 - q2 * w0)
 
 
-@njit("void(f8[::1], f8[::1], f8[::1], f8[::1])", **JIT)
+@njit(**JIT)
 def wrench_kernel(p, u, out, work):
     """Thrust force [N; B] and moment tau_B [N m; B] (eqs (4)-(5)) into out (6,)."""
     _input_terms(p, u, work)
@@ -207,14 +207,14 @@ def wrench_kernel(p, u, out, work):
         out[k] = work[_W_WRENCH + k]
 
 
-@njit("void(f8[::1], f8[::1], f8[::1], f8[::1], f8[::1])", **JIT)
+@njit(**JIT)
 def derivatives_kernel(p, x, u, x_dot, work):
     """x_dot (13,) = f(x, u) as Plant.derivatives."""
     _input_terms(p, u, work)
     _derivatives(p, x, u, work, x_dot)
 
 
-@njit("b1(f8[::1], f8[::1], f8[::1], f8, b1, b1, f8[::1], f8[::1], f8[::1])", **JIT)
+@njit(**JIT)
 def step_kernel(p, x, u, dt_s, ground, on_ground, x_out, aux, work):
     """One RK4 step x -> x_out with u held, then the ground, as Plant.step; returns on_ground."""
     _input_terms(p, u, work)

@@ -380,3 +380,28 @@ def test_the_kernels_load_without_scipy_and_a_blas_kernel_still_compiles_after()
     need it then, and numba must still find BLAS for a kernel that asks for it later."""
     result = subprocess.run([sys.executable, "-c", _START_WITHOUT_SCIPY], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]
+
+
+_START_LOADS_WHAT_IT_CALLS = """
+from controller import law_fast
+from firmware_sim import plant_fast, tick_fast
+from firmware_sim.vehicle import Vehicle
+vehicle = Vehicle()
+vehicle.step(3)
+spare = (law_fast.law_kernel, law_fast.sigma_min_kernel, plant_fast.wrench_kernel, plant_fast.derivatives_kernel,
+         plant_fast.step_kernel)
+assert tick_fast.vehicle_kernel.signatures and not any(k.signatures for k in spare), "a start loaded spare kernels"
+from controller.law import Gains
+law_fast.FastLaw(vehicle.params.vehicle_model(), Gains())
+assert [len(k.signatures) for k in spare] == [1, 1, 0, 0, 0]
+print("ok")
+"""
+
+
+def test_a_start_loads_only_the_kernels_it_calls():
+    """Each cached kernel costs 10-20 ms to load: a vehicle's start loads its tick kernel (the
+    law and the plant are linked inside it), not the per-stage kernels FastLaw and FastPlant
+    call from Python; FastLaw compiles its own when made."""
+    result = subprocess.run([sys.executable, "-c", _START_LOADS_WHAT_IT_CALLS], capture_output=True, text=True,
+                            timeout=600)
+    assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]

@@ -1,9 +1,12 @@
 """`tiltquad bench` plumbing, with tiny durations: every key is there and every value finite.
 (No timing is asserted: that is the benchmark's job, not a test's.)"""
 
+import importlib.util
+import inspect
 import json
 import math
 import os
+from pathlib import Path
 
 from tools import bench, cli
 
@@ -16,6 +19,8 @@ STAGES = {"tick", "reference", "controller", "mixer", "actuators", "plant", "veh
 
 
 def test_bench_json_has_every_key_with_finite_values(capsys):
+    bytecode = Path(importlib.util.cache_from_source(inspect.getfile(bench)))
+    bytecode.unlink(missing_ok=True)            # this module is imported: only the bench can remake it
     assert cli.main(["bench", "--json", "--flight-s", "0.3", "--reference-s", "0.02", "--realtime-s", "1.5",
                      "--repeats", "1", "--startups", "1"]) == 0
     results = json.loads(capsys.readouterr().out)
@@ -31,6 +36,8 @@ def test_bench_json_has_every_key_with_finite_values(capsys):
     # The real-time process's loop had the CPU the in-process links run had (both -1 with one CPU).
     assert results["realtime_loop_cpu"] == results["context"]["loop_cpu"]
     assert (results["context"]["loop_cpu"] == -1) == (len(os.sched_getaffinity(0)) < 2)
+    # The start-up was timed with the bytecode compiled, whatever PYTHONDONTWRITEBYTECODE says.
+    assert bytecode.exists()
 
 
 def test_table_shows_every_key_and_target():

@@ -43,7 +43,8 @@ Everything is measured in one run on this machine (JSON keys):
                         round trip over loopback, four a second during that run;
   startup_to_heartbeat_s  from starting `tiltquad sim` to its first HEARTBEAT (median of
                         --startups starts; the numba cache is warm: the lockstep runs above
-                        compiled or loaded it first);
+                        compiled or loaded it first; the bytecode is compiled, as for an
+                        installed package, whatever PYTHONDONTWRITEBYTECODE says);
   rss_mb                the largest resident memory of that real-time `tiltquad sim` process.
 Lockstep figures are medians over --repeats runs: the machine may be shared. The real-time
 process records its lateness with the pacer's own samples (RealtimePacer keep_lateness), run
@@ -609,9 +610,11 @@ def _sim_child(result_path: str, sim_argv: list[str]) -> int:
 
 
 def measure_startup(starts: int) -> dict:
-    """From starting `tiltquad sim` to the first HEARTBEAT on its GCS link (median of starts)."""
+    """From starting `tiltquad sim` to the first HEARTBEAT on its GCS link (median of starts),
+    with the packages' bytecode compiled (compile_bytecode)."""
     from pymavlink.dialects.v20 import common as mavlink
 
+    compile_bytecode()
     script = Path(sys.executable).with_name("tiltquad")
     base = [str(script)] if script.exists() else [sys.executable, "-m", "tools.cli"]
     times = []
@@ -644,6 +647,18 @@ def measure_startup(starts: int) -> dict:
                     proc.wait()
         times.append(elapsed)
     return {"startup_to_heartbeat_s": float(np.median(times))}
+
+
+def compile_bytecode() -> None:
+    """The packages' bytecode in their __pycache__, as Python keeps it for an installed package
+    (pip compiles it at install; an editable install writes it on the first import, unless
+    PYTHONDONTWRITEBYTECODE is set, and then every start compiles 9,000 lines: 0.1-0.15 s).
+    Up-to-date files are left as they are."""
+    import compileall
+
+    root = Path(__file__).resolve().parents[1]
+    for package in ("controller", "firmware_sim", "gcs_bridge", "tools"):
+        compileall.compile_dir(root / package, quiet=1)
 
 
 # ----------------------------------------------------------------------------- report

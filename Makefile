@@ -15,7 +15,10 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The main job: `tiltquad sim` on the PX4 SITL ports and the ground-control demo flying it.
+# The bytecode first, as pip would compile it: with PYTHONDONTWRITEBYTECODE set, every start
+# would compile the sources again (0.1-0.15 s).
 run: $(STAMP)
+	$(BIN)/python -m compileall -q controller firmware_sim gcs_bridge tools
 	MAVLINK20=1 $(BIN)/python -m tools.gcs_demo --start-sim
 
 paper: $(STAMP)

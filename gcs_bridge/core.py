@@ -271,7 +271,7 @@ class BridgeCore:
             seq0 = mav.seq
             joined = fast.joined(due, seq0, mav.srcSystem, mav.srcComponent, time_us, telemetry.origin,
                                  gravity_mps2) if fast is not None else None
-            if joined is not None and len(joined) <= TX_DATAGRAM_BYTES:     # the common tick: one datagram
+            if joined and len(joined) <= TX_DATAGRAM_BYTES:     # the common tick: one datagram
                 frames = [joined]
                 mav.total_packets_sent += len(due)
                 mav.total_bytes_sent += len(joined)

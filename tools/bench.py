@@ -568,7 +568,7 @@ def _stall_probe(result_path: str, duration_s: float, rt_priority: int) -> int:
 
 def _steal_ms() -> float:
     """The time the hypervisor has run something else on this machine's CPUs since boot
-    [ms, summed over the CPUs; in steps of a clock tick, 10 ms]: Linux's steal time in
+    [ms, summed over the CPUs; in clock ticks, 10 ms here]: Linux's steal time in
     /proc/stat. NaN where there is none."""
     try:
         steal_ticks = int(Path("/proc/stat").read_text().split("\n", 1)[0].split()[8])
@@ -652,7 +652,7 @@ def measure_startup(starts: int) -> dict:
 def compile_bytecode() -> None:
     """The packages' bytecode in their __pycache__, as Python keeps it for an installed package
     (pip compiles it at install; an editable install writes it on the first import, unless
-    PYTHONDONTWRITEBYTECODE is set, and then every start compiles 9,000 lines: 0.1-0.15 s).
+    PYTHONDONTWRITEBYTECODE is set, and then every start compiles 12,000 lines: 0.1-0.15 s).
     Up-to-date files are left as they are."""
     import compileall
 

@@ -18,15 +18,48 @@ target is 1 s (`tiltquad bench`). No kernel here calls either, so this module im
 and initialises the registries with scipy hidden. scipy stays importable as before, and a
 kernel compiled later that calls BLAS or LAPACK (np.dot, np.linalg) imports scipy then:
 numba.np.linalg asks for it again at compile time.
+
+numba keys a cached kernel to its own file's time stamp only: a kernel that calls kernels
+of another file (the tick kernel calls the law's, the plant's, the reference's) would go on
+loading their old code after that file changed (numba does not follow callees across files).
+So when the kernel files' contents change, this module touches them all (KERNEL_SOURCES),
+and numba recompiles every kernel once.
 """
 
 from __future__ import annotations
 
 import functools
+import hashlib
+import os
 import sys
 from importlib.abc import MetaPathFinder
+from pathlib import Path
+from typing import Sequence
 
 JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
+
+_ROOT = Path(__file__).resolve().parents[1]
+#: Every file with kernels, which kernels of the others call.
+KERNEL_SOURCES = tuple(_ROOT / f for f in (
+    "controller/law_fast.py", "controller/trajectory_fast.py", "firmware_sim/plant_fast.py",
+    "firmware_sim/tick_fast.py", "gcs_bridge/telemetry_fast.py", "gcs_bridge/zenoh_publisher.py"))
+
+
+def invalidate_on_change(sources: Sequence[Path], stamp: Path) -> bool:
+    """Touch every source if their contents differ from those recorded in `stamp` (a digest),
+    then record them; returns whether it touched. Where the files or the stamp cannot be
+    read or written (an installed, read-only package), nothing changes."""
+    try:
+        digest = hashlib.sha256(b"".join(path.read_bytes() for path in sources)).hexdigest()
+        if stamp.exists() and stamp.read_text() == digest:
+            return False
+        for path in sources:
+            os.utime(path)
+        stamp.parent.mkdir(exist_ok=True)
+        stamp.write_text(digest)
+    except OSError:
+        return False
+    return True
 
 
 class _HideScipy(MetaPathFinder):
@@ -48,6 +81,7 @@ def _start_numba() -> None:
         sys.meta_path.remove(hide)
 
 
+invalidate_on_change(KERNEL_SOURCES, _ROOT / "controller" / "__pycache__" / "kernel_sources.sha256")
 _start_numba()
 
 from numba import njit  # noqa: E402  (after the registries: see above)

@@ -4,14 +4,16 @@ firmware_sim.plant, firmware_sim.mixer, firmware_sim.actuators): single evaluati
 points, then closed-loop flights."""
 
 import dataclasses
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from controller import law
-from controller import law_fast, trajectory_fast
+from controller import jit, law_fast, trajectory_fast
 from controller.law_fast import FastLaw
 from controller.rotations import quat_to_rot, rot_to_quat, rot_x, so3_exp
 from controller.trajectory import (MotionLimits, ReferenceSample, Retargetable, Trajectory, Waypoint,
@@ -405,3 +407,31 @@ def test_a_start_loads_only_the_kernels_it_calls():
     result = subprocess.run([sys.executable, "-c", _START_LOADS_WHAT_IT_CALLS], capture_output=True, text=True,
                             timeout=600)
     assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]
+
+
+def test_a_change_to_one_kernel_file_touches_them_all(tmp_path):
+    """numba keys a cached kernel to its own file's time stamp: the tick kernel would keep the
+    old law after law_fast.py changed. jit.invalidate_on_change makes any change stamp every
+    kernel file, whatever time stamp the changed file came with (a checkout may keep an old one)."""
+    sources = [tmp_path / name for name in ("law.py", "tick.py")]
+    for path in sources:
+        path.write_text("x = 1\n")
+    stamp = tmp_path / "__pycache__" / "kernel_sources.sha256"
+    assert jit.invalidate_on_change(sources, stamp) and stamp.exists()       # nothing recorded yet
+    old_ns = 1_000_000_000_000_000_000
+    for path in sources:
+        os.utime(path, ns=(old_ns, old_ns))
+    assert not jit.invalidate_on_change(sources, stamp)                       # same contents: untouched
+    assert all(path.stat().st_mtime_ns == old_ns for path in sources)
+    sources[0].write_text("x = 2\n")
+    os.utime(sources[0], ns=(old_ns, old_ns))
+    assert jit.invalidate_on_change(sources, stamp)
+    assert all(path.stat().st_mtime_ns > old_ns for path in sources)
+    assert not jit.invalidate_on_change(sources, stamp)
+
+
+def test_every_file_with_kernels_is_a_kernel_source():
+    root = Path(jit.__file__).resolve().parents[1]
+    with_kernels = {path for package in ("controller", "firmware_sim", "gcs_bridge", "tools")
+                    for path in (root / package).glob("*.py") if "@njit" in path.read_text()}
+    assert with_kernels == set(jit.KERNEL_SOURCES)

@@ -22,8 +22,8 @@ numba.np.linalg asks for it again at compile time.
 numba keys a cached kernel to its own file's time stamp only: a kernel that calls kernels
 of another file (the tick kernel calls the law's, the plant's, the reference's) would go on
 loading their old code after that file changed (numba does not follow callees across files).
-So when the kernel files' contents change, this module touches them all (KERNEL_SOURCES),
-and numba recompiles every kernel once.
+So when the kernel files' contents (or the options here) change, this module touches them
+all (KERNEL_SOURCES), and numba recompiles every kernel once.
 """
 
 from __future__ import annotations
@@ -47,18 +47,22 @@ KERNEL_SOURCES = tuple(_ROOT / f for f in (
 
 def invalidate_on_change(sources: Sequence[Path], stamp: Path) -> bool:
     """Touch every source if their contents differ from those recorded in `stamp` (a digest),
-    then record them; returns whether it touched. Where the files or the stamp cannot be
-    read or written (an installed, read-only package), nothing changes."""
+    once the new digest is recorded; returns whether it touched. Where the stamp cannot be
+    read or written (an installed, read-only package), nothing changes: touching on every
+    start would make numba recompile on every start."""
     try:
         digest = hashlib.sha256(b"".join(path.read_bytes() for path in sources)).hexdigest()
         if stamp.exists() and stamp.read_text() == digest:
             return False
-        for path in sources:
-            os.utime(path)
         stamp.parent.mkdir(exist_ok=True)
         stamp.write_text(digest)
     except OSError:
         return False
+    for path in sources:
+        try:
+            os.utime(path)
+        except OSError:
+            pass
     return True
 
 
@@ -81,7 +85,9 @@ def _start_numba() -> None:
         sys.meta_path.remove(hide)
 
 
-invalidate_on_change(KERNEL_SOURCES, _ROOT / "controller" / "__pycache__" / "kernel_sources.sha256")
+# With this file: numba's cache does not key on the options (JIT) either.
+invalidate_on_change((*KERNEL_SOURCES, Path(__file__).resolve()),
+                     _ROOT / "controller" / "__pycache__" / "kernel_sources.sha256")
 _start_numba()
 
 from numba import njit  # noqa: E402  (after the registries: see above)

@@ -428,6 +428,11 @@ def test_a_change_to_one_kernel_file_touches_them_all(tmp_path):
     assert jit.invalidate_on_change(sources, stamp)
     assert all(path.stat().st_mtime_ns > old_ns for path in sources)
     assert not jit.invalidate_on_change(sources, stamp)
+    # Where no digest can be recorded, nothing is touched: numba would recompile on every start.
+    sources[1].write_text("x = 3\n")
+    os.utime(sources[1], ns=(old_ns, old_ns))
+    assert not jit.invalidate_on_change(sources, tmp_path / "law.py" / "kernel_sources.sha256")
+    assert sources[0].stat().st_mtime_ns > old_ns == sources[1].stat().st_mtime_ns
 
 
 def test_every_file_with_kernels_is_a_kernel_source():

@@ -19,18 +19,17 @@ and initialises the registries with scipy hidden. scipy stays importable as befo
 kernel compiled later that calls BLAS or LAPACK (np.dot, np.linalg) imports scipy then:
 numba.np.linalg asks for it again at compile time.
 
-numba keys a cached kernel to its own file's time stamp only: a kernel that calls kernels
-of another file (the tick kernel calls the law's, the plant's, the reference's) would go on
+numba keys a cached kernel to its own file's contents only: a kernel that calls kernels of
+another file (the tick kernel calls the law's, the plant's, the reference's) would go on
 loading their old code after that file changed (numba does not follow callees across files).
-So when the kernel files' contents (or the options here) change, this module touches them
-all (KERNEL_SOURCES), and numba recompiles every kernel once.
+So when the kernel files' contents (or the options here) change, this module removes the
+cached kernels of them all (KERNEL_SOURCES), and numba compiles every kernel once again.
 """
 
 from __future__ import annotations
 
 import functools
 import hashlib
-import os
 import sys
 from importlib.abc import MetaPathFinder
 from pathlib import Path
@@ -46,10 +45,10 @@ KERNEL_SOURCES = tuple(_ROOT / f for f in (
 
 
 def invalidate_on_change(sources: Sequence[Path], stamp: Path) -> bool:
-    """Touch every source if their contents differ from those recorded in `stamp` (a digest),
-    once the new digest is recorded; returns whether it touched. Where the stamp cannot be
-    read or written (an installed, read-only package), nothing changes: touching on every
-    start would make numba recompile on every start."""
+    """If the sources' contents differ from those recorded in `stamp` (a digest), record them
+    and remove numba's cached kernels of every source (its __pycache__/<stem>.*.nbi and .nbc);
+    returns whether it did. Where the stamp cannot be read or written (an installed,
+    read-only package, whose kernels numba caches elsewhere), nothing changes."""
     try:
         digest = hashlib.sha256(b"".join(path.read_bytes() for path in sources)).hexdigest()
         if stamp.exists() and stamp.read_text() == digest:
@@ -59,10 +58,11 @@ def invalidate_on_change(sources: Sequence[Path], stamp: Path) -> bool:
     except OSError:
         return False
     for path in sources:
-        try:
-            os.utime(path)
-        except OSError:
-            pass
+        for cached in (path.parent / "__pycache__").glob(f"{path.stem}.*.nb[ic]"):
+            try:
+                cached.unlink()
+            except OSError:     # gone already: another process got there first
+                pass
     return True
 
 

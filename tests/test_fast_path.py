@@ -4,7 +4,6 @@ firmware_sim.plant, firmware_sim.mixer, firmware_sim.actuators): single evaluati
 points, then closed-loop flights."""
 
 import dataclasses
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -26,6 +25,7 @@ from firmware_sim.params import ParameterTable
 from firmware_sim.plant import Plant, PlantState, PropellerInputs
 from firmware_sim.plant_fast import FastPlant
 from firmware_sim.trajectory_flight import IDEAL_ACTUATORS, fly_trajectory
+from firmware_sim.vehicle import Vehicle
 
 MODEL = VehicleModel()
 GAINS = law.Gains()
@@ -342,7 +342,6 @@ def test_headless_flight_on_the_fused_kernel_follows_the_specification_for_10_s(
 def test_vehicle_on_the_compiled_tick_follows_the_specification_for_10_s():
     """The firmware (vehicle logic, live reference, law, mixer, actuators, plant) armed on the ground, spun
     up and flown in OFFBOARD to the paper's square (position and attitude setpoints at 50 Hz) for 10 s."""
-    from firmware_sim.vehicle import Vehicle
     from tools.bench import fly_square_offboard
 
     logs = {}
@@ -409,30 +408,34 @@ def test_a_start_loads_only_the_kernels_it_calls():
     assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]
 
 
-def test_a_change_to_one_kernel_file_touches_them_all(tmp_path):
-    """numba keys a cached kernel to its own file's time stamp: the tick kernel would keep the
-    old law after law_fast.py changed. jit.invalidate_on_change makes any change stamp every
-    kernel file, whatever time stamp the changed file came with (a checkout may keep an old one)."""
+def test_a_change_to_one_kernel_file_removes_the_cached_kernels_of_all(tmp_path):
+    """numba keys a cached kernel to its own file's contents: the tick kernel would keep the
+    old law after law_fast.py changed. jit.invalidate_on_change removes every kernel file's
+    cache when any of them changes."""
     sources = [tmp_path / name for name in ("law.py", "tick.py")]
     for path in sources:
         path.write_text("x = 1\n")
+
+    def cache_files(make: bool = False) -> list[Path]:
+        files = [tmp_path / "__pycache__" / f"{path.stem}.kernel-{n}.py311{ext}" for path in sources
+                 for n, ext in ((3, ".nbi"), (3, ".1.nbc"))]
+        for f in files if make else ():
+            f.parent.mkdir(exist_ok=True)
+            f.write_bytes(b"cached")
+        return [f for f in files if f.exists()]
+
     stamp = tmp_path / "__pycache__" / "kernel_sources.sha256"
     assert jit.invalidate_on_change(sources, stamp) and stamp.exists()       # nothing recorded yet
-    old_ns = 1_000_000_000_000_000_000
-    for path in sources:
-        os.utime(path, ns=(old_ns, old_ns))
-    assert not jit.invalidate_on_change(sources, stamp)                       # same contents: untouched
-    assert all(path.stat().st_mtime_ns == old_ns for path in sources)
+    assert len(cache_files(make=True)) == 4
+    assert not jit.invalidate_on_change(sources, stamp) and len(cache_files()) == 4     # same contents
     sources[0].write_text("x = 2\n")
-    os.utime(sources[0], ns=(old_ns, old_ns))
-    assert jit.invalidate_on_change(sources, stamp)
-    assert all(path.stat().st_mtime_ns > old_ns for path in sources)
+    assert jit.invalidate_on_change(sources, stamp) and cache_files() == []
     assert not jit.invalidate_on_change(sources, stamp)
-    # Where no digest can be recorded, nothing is touched: numba would recompile on every start.
+    # Where no digest can be recorded, nothing is removed: numba would recompile on every start.
+    cache_files(make=True)
     sources[1].write_text("x = 3\n")
-    os.utime(sources[1], ns=(old_ns, old_ns))
     assert not jit.invalidate_on_change(sources, tmp_path / "law.py" / "kernel_sources.sha256")
-    assert sources[0].stat().st_mtime_ns > old_ns == sources[1].stat().st_mtime_ns
+    assert len(cache_files()) == 4
 
 
 def test_every_file_with_kernels_is_a_kernel_source():
@@ -440,3 +443,10 @@ def test_every_file_with_kernels_is_a_kernel_source():
     with_kernels = {path for package in ("controller", "firmware_sim", "gcs_bridge", "tools")
                     for path in (root / package).glob("*.py") if "@njit" in path.read_text()}
     assert with_kernels == set(jit.KERNEL_SOURCES)
+
+
+def test_numba_caches_the_kernels_where_the_invalidation_looks():
+    Vehicle()                           # the tick kernel: loaded from the cache, or compiled into it
+    cache_dir = Path(tick_fast.vehicle_kernel.stats.cache_path)
+    assert cache_dir == Path(tick_fast.__file__).resolve().parent / "__pycache__"
+    assert list(cache_dir.glob("tick_fast.*.nbi")) and list(cache_dir.glob("tick_fast.*.nbc"))

@@ -38,7 +38,7 @@ from typing import Sequence
 JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
 
 _ROOT = Path(__file__).resolve().parents[1]
-#: Every file with kernels, which kernels of the others call.
+#: Every file with kernels: a kernel's cache goes stale when a file it calls into changes.
 KERNEL_SOURCES = tuple(_ROOT / f for f in (
     "controller/law_fast.py", "controller/trajectory_fast.py", "firmware_sim/plant_fast.py",
     "firmware_sim/tick_fast.py", "gcs_bridge/telemetry_fast.py", "gcs_bridge/zenoh_publisher.py"))

@@ -1088,8 +1088,8 @@ class Retargetable:
             self._p_m = m
         self._p_rest = (_read_only(self._p_base), _ZERO3, _ZERO3, _ZERO3)
         ends = [start + prof.duration_s for start, prof, _, _ in segments]
-        if self._p_piece is not None:
-            ends.append(self._p_piece.end_s)
+        if piece is not None:
+            ends.append(piece.end_s)
         self._fold_p_s = min(ends, default=math.inf)
         self._update_rest()
 

@@ -402,7 +402,9 @@ print("ok")
 def test_a_start_loads_only_the_kernels_it_calls():
     """Each cached kernel costs 10-20 ms to load: a vehicle's start loads its tick kernel (the
     law and the plant are linked inside it), not the per-stage kernels FastLaw and FastPlant
-    call from Python; FastLaw compiles its own when made."""
+    call from Python; FastLaw compiles its own when made. The start is from a warm cache:
+    compiling the tick kernel, on a cold one, types (and so compiles) the kernels it calls."""
+    Vehicle()                           # the tick kernel in numba's cache, whatever ran before
     result = subprocess.run([sys.executable, "-c", _START_LOADS_WHAT_IT_CALLS], capture_output=True, text=True,
                             timeout=600)
     assert result.returncode == 0 and result.stdout.strip() == "ok", result.stderr[-2000:]

@@ -688,7 +688,7 @@ def format_table(results: dict) -> str:
     c = results["context"]
     lines.append(f"({c['cpus']} CPUs, load {c['load_1min']:.2f} at start; lockstep figures: median of "
                  f"{c['repeats']} runs; the loops with links alone on CPU {c['loop_cpu']} (-1: none); numba cache "
-                 "warm before the start-up timing)")
+                 "warm and bytecode compiled before the start-up timing)")
     return "\n".join(lines)
 
 

@@ -13,7 +13,7 @@ from tools import bench, cli
 KEYS = {"lockstep_rtf", "lockstep_rtf_links", "reference_rtf", "speedup_vs_reference", "tick_us",
         "realtime_lateness_p50_us", "realtime_lateness_p99_us", "realtime_lateness_max_us", "realtime_overruns",
         "machine_lateness_p99_us", "machine_lateness_max_us", "machine_overruns", "realtime_rt_priority",
-        "realtime_loop_cpu", "machine_rt_priority", "machine_steal_ms",
+        "realtime_loop_cpu", "machine_rt_priority", "machine_loop_cpu", "machine_steal_ms",
         "command_ack_p50_ms", "command_ack_p99_ms", "startup_to_heartbeat_s", "rss_mb"}
 STAGES = {"tick", "reference", "controller", "mixer", "actuators", "plant", "vehicle_tick", "bridge", "publishing"}
 
@@ -33,8 +33,9 @@ def test_bench_json_has_every_key_with_finite_values(capsys):
     assert results["command_acks"] > 0 and results["realtime_ticks"] > 1000 and results["machine_steal_ms"] >= 0.0
     assert set(results["targets_met"]) == set(bench.TARGETS)
     assert results["speedup_vs_reference"] == results["lockstep_rtf"] / results["reference_rtf"]
-    # The real-time process's loop had the CPU the in-process links run had (both -1 with one CPU).
-    assert results["realtime_loop_cpu"] == results["context"]["loop_cpu"]
+    # The real-time process's loop had the CPU the in-process links run had (both -1 with one
+    # CPU), and its control ran there too.
+    assert results["realtime_loop_cpu"] == results["context"]["loop_cpu"] == results["machine_loop_cpu"]
     assert (results["context"]["loop_cpu"] == -1) == (len(os.sched_getaffinity(0)) < 2)
     # The start-up was timed with the bytecode compiled, whatever PYTHONDONTWRITEBYTECODE says.
     assert bytecode.exists()
@@ -54,3 +55,8 @@ def test_table_shows_every_key_and_target():
 def test_a_loop_cpu_this_process_may_not_use_is_refused_before_anything_runs(capsys):
     assert cli.main(["bench", "--loop-cpu", "4096"]) == 2
     assert "loop CPU 4096: this process may run on CPUs" in capsys.readouterr().err
+
+
+def test_the_steal_time_of_one_cpu_is_part_of_all_cpus_steal_time():
+    one_ms = bench._steal_ms(0)
+    assert 0.0 <= one_ms <= bench._steal_ms(-1)

@@ -33,12 +33,18 @@ Everything is measured in one run on this machine (JSON keys):
                         permitted, or --rt-priority 0), realtime_loop_cpu the CPU it had to
                         itself (-1: none);
   machine_*             the control for realtime_*, at the same time in a process of its own: a
-                        loop that only wakes on every 1 ms slot (same timer slack and priority)
-                        and does nothing else. Its lateness is the machine's; on a shared or
-                        virtual machine its overruns are the host's stalls, which realtime_*
-                        shares and no emulator can avoid. machine_steal_ms: how long the
-                        hypervisor ran something else on the machine's CPUs meanwhile (Linux's
-                        steal time, summed over the CPUs);
+                        loop that only sleeps to its next slot (same timer slack), every 997
+                        us, on the CPU the loop has to itself (machine_loop_cpu; -1: as the
+                        scheduler likes), one SCHED_FIFO priority above the loop, so that the
+                        loop's ticks never delay it. Its lateness is that processor's (the
+                        loop busy-waits the last 0.2 ms and wakes less late); on a shared or
+                        virtual machine its overruns (wakes more than 1 ms late) are the
+                        host's stalls, which realtime_* shares and no emulator can avoid. (Its
+                        period is not the loop's, so that its wakes drift across the loop's
+                        slots instead of meeting them for the whole run.) machine_steal_ms:
+                        how long the hypervisor ran something else on that processor meanwhile
+                        (Linux's steal time; over all the CPUs when the loop has none to
+                        itself);
   command_ack_p50_ms, command_ack_p99_ms   COMMAND_LONG (GET_MESSAGE_INTERVAL) to COMMAND_ACK
                         round trip over loopback, four a second during that run;
   startup_to_heartbeat_s  from starting `tiltquad sim` to its first HEARTBEAT (median of
@@ -87,6 +93,7 @@ SQUARE_LIFT_M = 1.5
 SQUARE_VERTEX_S = 6.0
 ARDUPILOT_LINUX_MAIN_PRIORITY = 12
 _STAGE_BLOCK_TICKS = 100
+_PROBE_PERIOD_US = 997
 _MAV_CMD_GET_MESSAGE_INTERVAL = 510
 _MAV_CMD_COMPONENT_ARM_DISARM = 400
 _MAV_CMD_DO_SET_MODE = 176
@@ -496,7 +503,7 @@ def measure_realtime(realtime_s: float, rt_priority: int, cpu: int | None = None
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         probe_path = Path(tmp) / "machine.json"
         probe = subprocess.Popen([sys.executable, "-m", "tools.bench", "--stall-probe", str(probe_path), "--",
-                                  f"{realtime_s + warmup_s:g}", str(rt_priority)],
+                                  f"{realtime_s + warmup_s:g}", str(rt_priority), str(-1 if cpu is None else cpu)],
                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         rss = []
         try:
@@ -539,16 +546,21 @@ def measure_realtime(realtime_s: float, rt_priority: int, cpu: int | None = None
     }
 
 
-def _stall_probe(result_path: str, duration_s: float, rt_priority: int) -> int:
-    """The control of the real-time run, beside it: a loop that only wakes on every 1 ms slot
-    (sleeping, with the emulator's timer slack and priority) for duration_s. How late it wakes
-    is the machine's own lateness; its overruns are the host's stalls longer than a tick."""
-    from firmware_sim.pacing import fine_timer_slack, realtime_priority
+def _stall_probe(result_path: str, duration_s: float, rt_priority: int, cpu: int) -> int:
+    """The control of the real-time run, beside it: a loop that only sleeps to its next slot
+    (with the emulator's timer slack), every _PROBE_PERIOD_US for duration_s, on the loop's CPU
+    (-1: any) one priority above the loop's (0: normal scheduling, as the loop). How late it
+    wakes is that processor's own lateness; its overruns are the host's stalls longer than a
+    tick of the 1 kHz loop."""
+    from firmware_sim.pacing import RT_PRIORITY_RANGE, fine_timer_slack, realtime_priority
 
-    period_ns = 1_000_000
-    lateness_us = np.empty(int(round(duration_s * 1e9 / period_ns)))
-    steal_at_start_ms = _steal_ms()
-    with realtime_priority(rt_priority) as granted, fine_timer_slack():
+    if cpu >= 0:
+        os.sched_setaffinity(0, {cpu})
+    priority = min(rt_priority + 1, RT_PRIORITY_RANGE[1]) if rt_priority else 0
+    period_ns = _PROBE_PERIOD_US * 1000
+    lateness_us = np.empty(int(duration_s * 1e9 // period_ns))
+    steal_at_start_ms = _steal_ms(cpu)
+    with realtime_priority(priority) as granted, fine_timer_slack():
         start_ns = time.monotonic_ns()
         for k in range(lateness_us.size):
             slot_ns = start_ns + (k + 1) * period_ns
@@ -559,22 +571,27 @@ def _stall_probe(result_path: str, duration_s: float, rt_priority: int) -> int:
     Path(result_path).write_text(json.dumps({
         "machine_lateness_p99_us": float(np.percentile(lateness_us, 99)),
         "machine_lateness_max_us": float(lateness_us.max()),
-        "machine_overruns": int(np.count_nonzero(lateness_us > period_ns * 1e-3)),
-        "machine_rt_priority": rt_priority if granted else 0,
-        "machine_steal_ms": _steal_ms() - steal_at_start_ms,
+        "machine_overruns": int(np.count_nonzero(lateness_us > 1000.0)),
+        "machine_rt_priority": priority if granted else 0,
+        "machine_loop_cpu": cpu,
+        "machine_steal_ms": _steal_ms(cpu) - steal_at_start_ms,
     }))
     return 0
 
 
-def _steal_ms() -> float:
-    """The time the hypervisor has run something else on this machine's CPUs since boot
-    [ms, summed over the CPUs; in clock ticks, 10 ms here]: Linux's steal time in
-    /proc/stat. NaN where there is none."""
+def _steal_ms(cpu: int = -1) -> float:
+    """The time the hypervisor has run something else on CPU `cpu` (-1: on all of them,
+    summed) since boot [ms; in clock ticks, 10 ms here]: Linux's steal time in /proc/stat. NaN
+    where there is none."""
+    label = "cpu" if cpu < 0 else f"cpu{cpu}"
     try:
-        steal_ticks = int(Path("/proc/stat").read_text().split("\n", 1)[0].split()[8])
-        return steal_ticks * 1000.0 / os.sysconf("SC_CLK_TCK")
+        for line in Path("/proc/stat").read_text().splitlines():
+            fields = line.split()
+            if fields and fields[0] == label:
+                return int(fields[8]) * 1000.0 / os.sysconf("SC_CLK_TCK")
     except (OSError, IndexError, ValueError):
-        return math.nan
+        pass
+    return math.nan
 
 
 def _sim_child(result_path: str, sim_argv: list[str]) -> int:
@@ -726,7 +743,7 @@ if __name__ == "__main__":
     argv = sys.argv[1:]
     if len(argv) >= 3 and argv[0] == "--sim-child" and argv[2] == "--":
         sys.exit(_sim_child(argv[1], argv[3:]))
-    if len(argv) == 5 and argv[0] == "--stall-probe" and argv[2] == "--":
-        sys.exit(_stall_probe(argv[1], float(argv[3]), int(argv[4])))
+    if len(argv) == 6 and argv[0] == "--stall-probe" and argv[2] == "--":
+        sys.exit(_stall_probe(argv[1], float(argv[3]), int(argv[4]), int(argv[5])))
     sys.exit("usage: python -m tools.bench --sim-child RESULT_JSON -- sim [sim options]\n"
-             "       python -m tools.bench --stall-probe RESULT_JSON -- DURATION_S RT_PRIORITY")
+             "       python -m tools.bench --stall-probe RESULT_JSON -- DURATION_S RT_PRIORITY LOOP_CPU")

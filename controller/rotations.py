@@ -50,17 +50,19 @@ def so3_exp(phi: np.ndarray) -> np.ndarray:
 
 def so3_log(r: np.ndarray) -> np.ndarray:
     """log of a rotation (3, 3) -> rotation vector (3,) [rad], angle in [0, pi]."""
-    cos_angle = min(1.0, max(-1.0, 0.5 * (np.trace(r) - 1.0)))
+    # Plain floats: a retarget calls this once, and there, with the loop's work between two
+    # retargets, numpy's small operations run from cold caches at 10-20 us each.
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = np.asarray(r, dtype=float).tolist()
+    cos_angle = min(1.0, max(-1.0, 0.5 * (r00 + r11 + r22 - 1.0)))
     angle = math.acos(cos_angle)
-    if angle < 1e-9:
-        return vee(r - r.T) * 0.5
     if math.pi - angle < 1e-6:
         # Near pi the antisymmetric part vanishes; take the axis from the symmetric part.
-        b = 0.5 * (r + np.eye(3))
+        b = 0.5 * (np.asarray(r, dtype=float) + np.eye(3))
         axis = b[int(np.argmax(np.diag(b)))]
         axis = axis / np.linalg.norm(axis)
         return axis * angle
-    return vee(r - r.T) * (angle / (2.0 * math.sin(angle)))
+    k = 0.5 if angle < 1e-9 else angle / (2.0 * math.sin(angle))
+    return np.array([(r21 - r12) * k, (r02 - r20) * k, (r10 - r01) * k])
 
 
 def quat_to_rot(q: np.ndarray) -> np.ndarray:

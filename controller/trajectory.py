@@ -52,11 +52,32 @@ def _read_only(a: np.ndarray) -> np.ndarray:
 
 
 _ZERO3 = _read_only(np.zeros(3))
+# _orthonormalize takes one Newton step below this deviation of X^T X from I (the step's error,
+# its square, is then below round-off), the SVD above.
+_NEWTON_POLAR_TOL = 1e-8
 
 
 def _orthonormalize(r: np.ndarray) -> np.ndarray:
     """Nearest rotation matrix (polar decomposition): removes accumulated round-off."""
-    u, _, vt = np.linalg.svd(np.asarray(r, dtype=float))
+    m = np.asarray(r, dtype=float)
+    if m.shape == (3, 3):
+        # Nearly orthonormal, as the callers' matrices are: one Newton step towards the polar
+        # factor, X (3 I - X^T X) / 2, leaves an error of the square of X^T X - I, below
+        # round-off. In plain floats: the SVD's small numpy operations cost 10-20 us each from the
+        # cold caches a retarget meets.
+        (a, b, c), (d, e, f), (g, h, i) = m.tolist()
+        g00, g11, g22 = a * a + d * d + g * g, b * b + e * e + h * h, c * c + f * f + i * i   # X^T X
+        g01, g02, g12 = a * b + d * e + g * h, a * c + d * f + g * i, b * c + e * f + h * i
+        if max(abs(g00 - 1.0), abs(g11 - 1.0), abs(g22 - 1.0), abs(g01), abs(g02), abs(g12)) < _NEWTON_POLAR_TOL:
+            s00, s11, s22 = (3.0 - g00) * 0.5, (3.0 - g11) * 0.5, (3.0 - g22) * 0.5
+            s01, s02, s12 = -0.5 * g01, -0.5 * g02, -0.5 * g12
+            out = [[x * s00 + y * s01 + z * s02, x * s01 + y * s11 + z * s12, x * s02 + y * s12 + z * s22]
+                   for x, y, z in ((a, b, c), (d, e, f), (g, h, i))]
+            (a, b, c), (d, e, f), (g, h, i) = out
+            if a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g) < 0.0:
+                raise ValueError("not a rotation matrix (det < 0)")
+            return np.array(out)
+    u, _, vt = np.linalg.svd(m)
     m = u @ vt
     if np.linalg.det(m) < 0.0:
         raise ValueError("not a rotation matrix (det < 0)")
@@ -547,10 +568,12 @@ class _AxisFactor:
     __slots__ = ("u", "axis", "k", "k2", "fn")
 
     def __init__(self, u: np.ndarray, fn: _ExpPoly | _ProfileAt, axis: int = -1) -> None:
-        self.u = tuple(float(c) for c in u)
+        self.u = x, y, z = tuple(np.asarray(u, dtype=float).tolist())
         self.axis = axis
-        self.k = hat(np.array(self.u))
-        self.k2 = self.k @ self.k
+        self.k = hat(self.u)
+        # [u]^ [u]^ = u u^T - (u . u) I, in plain floats (see _orthonormalize)
+        self.k2 = np.array([[-(y * y + z * z), x * y, x * z], [x * y, -(x * x + z * z), y * z],
+                            [x * z, y * z, -(x * x + y * y)]])
         self.fn = fn
 
 
@@ -980,7 +1003,7 @@ class Retargetable:
     def _position_segment(self, t_s: float,
                           p: np.ndarray) -> tuple[float, RestToRestProfile, np.ndarray, np.ndarray] | None:
         disp = p - self._p_target
-        distance = float(np.linalg.norm(disp))
+        distance = math.hypot(*disp.tolist())       # not np.linalg.norm: see _orthonormalize
         if distance < _NOOP_TOL:
             return None
         return t_s, RestToRestProfile(distance, self.limits.v_max_mps, self.limits.a_max_mps2), disp, disp / distance
@@ -993,7 +1016,7 @@ class Retargetable:
 
     def _orientation_factor(self, t_s: float, R_WD: np.ndarray) -> _AxisFactor | None:
         rotvec = so3_log(self._r_target.T @ np.asarray(R_WD, dtype=float))
-        angle = float(np.linalg.norm(rotvec))
+        angle = math.hypot(*rotvec.tolist())
         if angle < _NOOP_TOL:
             return None
         profile = RestToRestProfile(angle, self.limits.w_max_radps, self.limits.wdot_max_radps2)

@@ -42,3 +42,8 @@ def test_round_trips_and_products():
 def test_log_near_pi():
     phi = np.array([0.0, 0.0, math.pi - 1e-8])
     np.testing.assert_allclose(np.abs(r.so3_log(r.so3_exp(phi))), np.abs(phi), atol=1e-6)
+
+
+def test_log_of_tiny_rotations_is_their_rotation_vector():
+    for phi in (np.zeros(3), np.array([1e-12, -2e-12, 3e-13]), np.array([0.0, 4e-10, 0.0])):
+        np.testing.assert_allclose(r.so3_log(r.so3_exp(phi)), phi, rtol=0.0, atol=1e-20)

@@ -520,3 +520,33 @@ def test_relative_rates_inverts_the_composition() -> None:
     r, *w = _compose(tuple(np.eye(3).ravel()), *wa.T, factor, phi, *d)
     got = _relative_rates(np.column_stack(w), wa, so3_exp(u * phi))
     assert np.allclose(got, np.outer(u, d), atol=1e-12)
+
+
+def test_orthonormalize_is_the_polar_factor_on_both_of_its_paths() -> None:
+    """Near a rotation one Newton step in plain floats, far from one the SVD: either way the
+    nearest rotation, U V^T of the SVD; a reflection is refused on both."""
+    from controller.trajectory import _orthonormalize
+
+    rng = np.random.default_rng(3)
+    for noise in (0.0, 1e-12, 1e-9, 1e-3, 0.2):          # the first three: the Newton step
+        for _ in range(50):
+            x = so3_exp(rng.normal(size=3) * 2.0) + rng.normal(size=(3, 3)) * noise
+            u, _, vt = np.linalg.svd(x)
+            got = _orthonormalize(x)
+            assert np.allclose(got, u @ vt, rtol=0.0, atol=1e-14)
+            assert_orthonormal(got)
+    for reflection in (np.diag([1.0, 1.0, -1.0]), -2.0 * np.eye(3)):
+        with pytest.raises(ValueError, match="det < 0"):
+            _orthonormalize(reflection)
+
+
+def test_an_axis_factor_keeps_the_square_of_its_axis_hat() -> None:
+    from controller.rotations import hat
+    from controller.trajectory import _AxisFactor, _ProfileAt
+
+    rng = np.random.default_rng(5)
+    for _ in range(100):
+        u = rng.normal(size=3)
+        u /= np.linalg.norm(u)
+        factor = _AxisFactor(u, _ProfileAt(RestToRestProfile(0.0, 1.0, 1.0), 0.0))
+        assert np.allclose(factor.k2, hat(u) @ hat(u), rtol=0.0, atol=1e-15)

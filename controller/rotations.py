@@ -41,11 +41,17 @@ def vee(m: np.ndarray) -> np.ndarray:
 
 def so3_exp(phi: np.ndarray) -> np.ndarray:
     """exp([phi]^) for a rotation vector phi (3,) [rad] -> (3, 3) rotation (Rodrigues)."""
-    angle = float(np.linalg.norm(phi))
-    k = hat(phi)
+    # Plain floats, as so3_log: I + a [phi]^ + b [phi]^2, [phi]^2 = phi phi^T - |phi|^2 I.
+    x, y, z = np.asarray(phi, dtype=float).tolist()
+    xx, yy, zz, xy, xz, yz = x * x, y * y, z * z, x * y, x * z, y * z
+    angle = math.sqrt(xx + yy + zz)
     if angle < 1e-9:
-        return np.eye(3) + k + 0.5 * (k @ k)
-    return np.eye(3) + (math.sin(angle) / angle) * k + ((1.0 - math.cos(angle)) / angle**2) * (k @ k)
+        a, b = 1.0, 0.5
+    else:
+        a, b = math.sin(angle) / angle, (1.0 - math.cos(angle)) / angle**2
+    return np.array([[1.0 - b * (yy + zz), b * xy - a * z, b * xz + a * y],
+                     [b * xy + a * z, 1.0 - b * (xx + zz), b * yz - a * x],
+                     [b * xz - a * y, b * yz + a * x, 1.0 - b * (xx + yy)]])
 
 
 def so3_log(r: np.ndarray) -> np.ndarray:

@@ -47,3 +47,14 @@ def test_log_near_pi():
 def test_log_of_tiny_rotations_is_their_rotation_vector():
     for phi in (np.zeros(3), np.array([1e-12, -2e-12, 3e-13]), np.array([0.0, 4e-10, 0.0])):
         np.testing.assert_allclose(r.so3_log(r.so3_exp(phi)), phi, rtol=0.0, atol=1e-20)
+
+
+def test_exp_and_log_agree_with_scipy():
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(11)
+    for scale in (1e-11, 1e-3, 1.0, 3.0):
+        for phi in rng.normal(size=(50, 3)) * scale:
+            R = Rotation.from_rotvec(phi).as_matrix()
+            np.testing.assert_allclose(r.so3_exp(phi), R, rtol=0.0, atol=1e-14)
+            np.testing.assert_allclose(r.so3_log(R), Rotation.from_matrix(R).as_rotvec(), rtol=0.0, atol=1e-8)

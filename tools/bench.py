@@ -549,9 +549,9 @@ def measure_realtime(realtime_s: float, rt_priority: int, cpu: int | None = None
 def _stall_probe(result_path: str, duration_s: float, rt_priority: int, cpu: int) -> int:
     """The control of the real-time run, beside it: a loop that only sleeps to its next slot
     (with the emulator's timer slack), every _PROBE_PERIOD_US for duration_s, on the loop's CPU
-    (-1: any) one priority above the loop's (0: normal scheduling, as the loop). How late it
-    wakes is that processor's own lateness; its overruns are the host's stalls longer than a
-    tick of the 1 kHz loop."""
+    (-1: any) one priority above the loop's (at most 99; 0: normal scheduling, as the loop).
+    How late it wakes is that processor's own lateness; its overruns are the host's stalls
+    longer than a tick of the 1 kHz loop."""
     from firmware_sim.pacing import RT_PRIORITY_RANGE, fine_timer_slack, realtime_priority
 
     if cpu >= 0:

@@ -551,9 +551,11 @@ def _stall_probe(result_path: str, duration_s: float, rt_priority: int, cpu: int
     (with the emulator's timer slack), every _PROBE_PERIOD_US for duration_s, on the loop's CPU
     (-1: any) one priority above the loop's (at most 99; 0: normal scheduling, as the loop).
     How late it wakes is that processor's own lateness; its overruns are the host's stalls
-    longer than a tick of the 1 kHz loop."""
+    longer than a tick of the loop."""
     from firmware_sim.pacing import RT_PRIORITY_RANGE, fine_timer_slack, realtime_priority
+    from firmware_sim.params import ParameterTable
 
+    loop_tick_us = 1e6 / ParameterTable()["SYS_LOOP_HZ"]     # the real-time run's, by default
     if cpu >= 0:
         os.sched_setaffinity(0, {cpu})
     priority = min(rt_priority + 1, RT_PRIORITY_RANGE[1]) if rt_priority else 0
@@ -571,7 +573,7 @@ def _stall_probe(result_path: str, duration_s: float, rt_priority: int, cpu: int
     Path(result_path).write_text(json.dumps({
         "machine_lateness_p99_us": float(np.percentile(lateness_us, 99)),
         "machine_lateness_max_us": float(lateness_us.max()),
-        "machine_overruns": int(np.count_nonzero(lateness_us > 1000.0)),
+        "machine_overruns": int(np.count_nonzero(lateness_us > loop_tick_us)),
         "machine_rt_priority": priority if granted else 0,
         "machine_loop_cpu": cpu,
         "machine_steal_ms": _steal_ms(cpu) - steal_at_start_ms,

@@ -23,7 +23,9 @@ numba keys a cached kernel to its own file's contents only: a kernel that calls 
 another file (the tick kernel calls the law's, the plant's, the reference's) would go on
 loading their old code after that file changed (numba does not follow callees across files).
 So when the kernel files' contents (or the options here) change, this module removes the
-cached kernels of them all (KERNEL_SOURCES), and numba compiles every kernel once again.
+cached kernels of them all (KERNEL_SOURCES) wherever numba keeps them (NUMBA_CACHE_DIR if set,
+else the __pycache__ beside each file, else the user-wide cache of a read-only install), and
+numba compiles every kernel once again.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import hashlib
 import sys
 from importlib.abc import MetaPathFinder
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
 
@@ -44,21 +46,38 @@ KERNEL_SOURCES = tuple(_ROOT / f for f in (
     "firmware_sim/tick_fast.py", "gcs_bridge/telemetry_fast.py", "gcs_bridge/zenoh_publisher.py"))
 
 
-def invalidate_on_change(sources: Sequence[Path], stamp: Path) -> bool:
-    """If the sources' contents differ from those recorded in `stamp` (a digest), record them
-    and remove numba's cached kernels of every source (its __pycache__/<stem>.*.nbi and .nbc);
-    returns whether it did. Where the stamp cannot be read or written (an installed,
-    read-only package, whose kernels numba caches elsewhere), nothing changes."""
+def kernel_cache_dir(source: Path) -> Path | None:
+    """The directory numba caches the kernels of `source` (a .py file) in, as numba's own cache
+    locators choose it for a function of that file; None where numba could cache none."""
+    namespace: dict = {}
+    exec(compile("def stand_in():\n    pass\n", str(source), "exec"), namespace)
+    try:
+        return Path(njit(cache=True)(namespace["stand_in"]).stats.cache_path)
+    except RuntimeError:        # no writable place: numba says so itself when a kernel is made
+        return None
+
+
+def invalidate_on_change(sources: Sequence[Path],
+                         cache_dir: Callable[[Path], Path | None] = kernel_cache_dir) -> bool:
+    """If the sources' contents differ from those recorded beside the first one's cached
+    kernels (a digest, kernel_sources.sha256), record them and remove the cached kernels of
+    every source (<stem>.*.nbi and .nbc in its cache_dir); returns whether it did. Where the
+    digest cannot be read or written, nothing changes."""
+    stamp_dir = cache_dir(sources[0])
+    if stamp_dir is None:
+        return False
+    stamp = stamp_dir / "kernel_sources.sha256"
     try:
         digest = hashlib.sha256(b"".join(path.read_bytes() for path in sources)).hexdigest()
         if stamp.exists() and stamp.read_text() == digest:
             return False
-        stamp.parent.mkdir(exist_ok=True)
+        stamp.parent.mkdir(parents=True, exist_ok=True)
         stamp.write_text(digest)
     except OSError:
         return False
     for path in sources:
-        for cached in (path.parent / "__pycache__").glob(f"{path.stem}.*.nb[ic]"):
+        directory = cache_dir(path)
+        for cached in directory.glob(f"{path.stem}.*.nb[ic]") if directory is not None else ():
             try:
                 cached.unlink()
             except OSError:     # gone already: another process got there first
@@ -85,12 +104,12 @@ def _start_numba() -> None:
         sys.meta_path.remove(hide)
 
 
-# With this file: numba's cache does not key on the options (JIT) either.
-invalidate_on_change((*KERNEL_SOURCES, Path(__file__).resolve()),
-                     _ROOT / "controller" / "__pycache__" / "kernel_sources.sha256")
 _start_numba()
 
 from numba import njit  # noqa: E402  (after the registries: see above)
+
+# With this file: numba's cache does not key on the options (JIT) either.
+invalidate_on_change((*KERNEL_SOURCES, Path(__file__).resolve()))
 
 
 @functools.cache         # once per kernel: numba refuses to compile at all once disabled

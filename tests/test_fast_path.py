@@ -4,6 +4,7 @@ firmware_sim.plant, firmware_sim.mixer, firmware_sim.actuators): single evaluati
 points, then closed-loop flights."""
 
 import dataclasses
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -418,26 +419,73 @@ def test_a_change_to_one_kernel_file_removes_the_cached_kernels_of_all(tmp_path)
     for path in sources:
         path.write_text("x = 1\n")
 
+    def in_tree(path: Path) -> Path:
+        return path.parent / "__pycache__"
+
     def cache_files(make: bool = False) -> list[Path]:
-        files = [tmp_path / "__pycache__" / f"{path.stem}.kernel-{n}.py311{ext}" for path in sources
+        files = [in_tree(path) / f"{path.stem}.kernel-{n}.py311{ext}" for path in sources
                  for n, ext in ((3, ".nbi"), (3, ".1.nbc"))]
         for f in files if make else ():
             f.parent.mkdir(exist_ok=True)
             f.write_bytes(b"cached")
         return [f for f in files if f.exists()]
 
-    stamp = tmp_path / "__pycache__" / "kernel_sources.sha256"
-    assert jit.invalidate_on_change(sources, stamp) and stamp.exists()       # nothing recorded yet
+    assert jit.invalidate_on_change(sources, in_tree)           # nothing recorded yet
+    assert (in_tree(sources[0]) / "kernel_sources.sha256").exists()
     assert len(cache_files(make=True)) == 4
-    assert not jit.invalidate_on_change(sources, stamp) and len(cache_files()) == 4     # same contents
+    assert not jit.invalidate_on_change(sources, in_tree) and len(cache_files()) == 4     # same contents
     sources[0].write_text("x = 2\n")
-    assert jit.invalidate_on_change(sources, stamp) and cache_files() == []
-    assert not jit.invalidate_on_change(sources, stamp)
+    assert jit.invalidate_on_change(sources, in_tree) and cache_files() == []
+    assert not jit.invalidate_on_change(sources, in_tree)
     # Where no digest can be recorded, nothing is removed: numba would recompile on every start.
     cache_files(make=True)
     sources[1].write_text("x = 3\n")
-    assert not jit.invalidate_on_change(sources, tmp_path / "law.py" / "kernel_sources.sha256")
+    assert not jit.invalidate_on_change(sources, lambda path: path / "not-a-directory")
+    assert not jit.invalidate_on_change(sources, lambda path: None)
     assert len(cache_files()) == 4
+
+
+_INVALIDATES_IN_NUMBA_CACHE_DIR = """
+import sys
+from pathlib import Path
+from numba import njit
+law_fast = Path(sys.argv[1])
+namespace = {}
+exec(compile("def kernel():\\n    pass\\n", str(law_fast), "exec"), namespace)
+cache_dir = Path(njit(cache=True)(namespace["kernel"]).stats.cache_path)   # as numba places a kernel of law_fast
+assert cache_dir.is_relative_to(sys.argv[2]), cache_dir
+stale = cache_dir / "law_fast.stale-7.py311.nbi"
+stale.write_bytes(b"cached")
+import controller.jit
+print("removed" if not stale.exists() else "kept")
+"""
+
+
+def test_the_invalidation_reaches_the_cache_in_numba_cache_dir(tmp_path):
+    """With NUMBA_CACHE_DIR set, numba caches the kernels there and not in __pycache__: a cache
+    there, with no digest of the sources beside it, is removed at the first start; then kept."""
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    law_fast = Path(jit.__file__).resolve().parent / "law_fast.py"
+
+    def start() -> str:
+        result = subprocess.run([sys.executable, "-c", _INVALIDATES_IN_NUMBA_CACHE_DIR, str(law_fast), str(tmp_path)],
+                                capture_output=True, text=True, timeout=120, env=env)
+        assert result.returncode == 0, result.stderr[-2000:]
+        return result.stdout.strip()
+
+    assert start() == "removed"
+    assert start() == "kept"
+    assert list(tmp_path.glob("controller_*/kernel_sources.sha256"))
+
+
+def test_kernel_cache_dir_follows_numba_cache_dir(tmp_path, monkeypatch):
+    import numba
+
+    source = tmp_path / "kernels.py"
+    source.write_text("x = 1\n")
+    assert jit.kernel_cache_dir(source) == tmp_path / "__pycache__"
+    monkeypatch.setattr(numba.config, "CACHE_DIR", str(tmp_path / "cache"))
+    assert jit.kernel_cache_dir(source).parent == tmp_path / "cache"
 
 
 def test_every_file_with_kernels_is_a_kernel_source():
@@ -450,5 +498,5 @@ def test_every_file_with_kernels_is_a_kernel_source():
 def test_numba_caches_the_kernels_where_the_invalidation_looks():
     Vehicle()                           # the tick kernel: loaded from the cache, or compiled into it
     cache_dir = Path(tick_fast.vehicle_kernel.stats.cache_path)
-    assert cache_dir == Path(tick_fast.__file__).resolve().parent / "__pycache__"
+    assert cache_dir == jit.kernel_cache_dir(Path(tick_fast.__file__).resolve())
     assert list(cache_dir.glob("tick_fast.*.nbi")) and list(cache_dir.glob("tick_fast.*.nbc"))

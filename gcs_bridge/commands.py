@@ -26,6 +26,10 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 FORCE_MAGIC = 21196
+#: Commands that only ask something of the link they came on (its streams, a message): cheap,
+#: and nothing the vehicle does changes with them.
+LINK_COMMANDS = frozenset({MAV_CMD_GET_MESSAGE_INTERVAL, MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE,
+                           MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})
 
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 

@@ -34,7 +34,7 @@ from firmware_sim.params import ParameterError
 from gcs_bridge import ftp, setpoints
 from gcs_bridge.codec import (Codec, FrameError, Timesync, mavlink, signature_state, thrust_body_of,
                               timesync_target_of)
-from gcs_bridge.commands import DENIED, MAV_CMD_DO_SET_MODE, Command, CommandDispatcher, Reply
+from gcs_bridge.commands import DENIED, LINK_COMMANDS, MAV_CMD_DO_SET_MODE, Command, CommandDispatcher, Reply
 from gcs_bridge.geo import GeoOrigin
 from gcs_bridge.modes import split_custom_mode
 from gcs_bridge.param_protocol import ParamProtocol
@@ -78,6 +78,19 @@ SIGNED_ONLY = frozenset({
     M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
     M.MAVLINK_MSG_ID_PARAM_SET,
 })
+
+_COMMANDS = frozenset({M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT})
+
+
+def acts_on_vehicle(msg) -> bool:
+    """Whether a message may change what the vehicle does (SIGNED_ONLY, but for the commands
+    that only ask something of the link, LINK_COMMANDS): the ones that can cost a tick's
+    worth of time, a setpoint that moves the reference say."""
+    msg_id = msg.get_msgId()
+    if msg_id in _COMMANDS:
+        return msg.command not in LINK_COMMANDS
+    return msg_id in SIGNED_ONLY
+
 
 STAT_KEYS = (
     "rx_datagrams", "rx_bytes", "rx_messages", "tx_datagrams", "tx_bytes", "tx_errors",
@@ -153,6 +166,7 @@ class BridgeCore:
         self._params_per_tick = max(1, PARAM_VALUES_PER_S // vehicle.tick_hz)
         self._outgoing: list[Batch] = []
         self._events: list[Event] = []
+        self._deferred: list[tuple[int, object, Address]] = []
         self._statustext_last_us: dict[str, int] = {}
         self._statustext_id = 0
         self._next_liveness_us = 0
@@ -198,8 +212,12 @@ class BridgeCore:
             link.codec.enable_signing(key, timestamp_10us, link_id=link.index)
         self._signing = True
 
-    def receive(self, link_index: int, data: bytes, address: Address) -> None:
-        """One datagram from `address` on a link."""
+    def receive(self, link_index: int, data: bytes, address: Address, asks_only: bool = False) -> None:
+        """One datagram from `address` on a link. asks_only: handle its messages only up to the
+        first that acts on the vehicle (acts_on_vehicle); that one and every later one, of this
+        datagram and the next ones, wait for handle_deferred, in the order they came."""
+        if self._deferred and not asks_only:
+            self.handle_deferred()
         link = self.links[link_index]
         self._stats["rx_datagrams"] += 1
         self._stats["rx_bytes"] += len(data)
@@ -207,6 +225,22 @@ class BridgeCore:
         for error in decoded.errors:
             self._stats[error.value] += 1
         for msg in decoded.messages:
+            if asks_only and (self._deferred or acts_on_vehicle(msg)):
+                self._deferred.append((link_index, msg, address))
+            else:
+                self.handle_message(link_index, msg, address)
+
+    @property
+    def deferring(self) -> bool:
+        """Whether messages wait for handle_deferred (see receive's asks_only)."""
+        return bool(self._deferred)
+
+    def handle_deferred(self) -> None:
+        """Handle the messages that receive(asks_only=True) kept back, in the order they came."""
+        if not self._deferred:
+            return
+        deferred, self._deferred = self._deferred, []
+        for link_index, msg, address in deferred:
             self.handle_message(link_index, msg, address)
 
     def handle_message(self, link_index: int, msg, address: Address) -> None:

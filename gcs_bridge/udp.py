@@ -10,7 +10,9 @@ in the kernel. The loop never blocks on the network.
 
 In real time the pacer waits for the next tick with `wait`, which answers the first
 datagrams that arrive meanwhile at once (a COMMAND_ACK need not wait for the next tick, as
-PX4's receiver thread does not) unless the next tick is too close, and then sleeps; the
+PX4's receiver thread does not), and then sleeps. Close to the next tick it answers only
+what asks something of the links (a message interval, a requested message, parameters,
+TIMESYNC), and what acts on the vehicle waits for the poll after the tick, in order; the
 per-tick bound holds, doubled.
 """
 
@@ -28,8 +30,9 @@ log = logging.getLogger(__name__)
 
 MAX_DATAGRAM_BYTES = 65535
 RECEIVE_BUFFER_BYTES = 1 << 20
-#: Datagrams that arrive between ticks are answered at once only with this much of the wait
-#: left (the pacer's wait ends 0.2 ms before the next tick's slot) [s].
+#: Datagrams that arrive between ticks are answered in full at once only with this much of the
+#: wait left (the pacer's wait ends 0.2 ms before the next tick's slot) [s]; with less, only
+#: what asks something of the links.
 EARLY_ANSWER_MIN_S = 0.0005
 
 
@@ -79,21 +82,28 @@ class UdpBridge:
     def poll(self, time_us: int) -> None:
         """Receive what has arrived, let the core run its tick, send what it produced."""
         self._answered_early = False
+        try:
+            self.core.handle_deferred()
+        except Exception:       # a bug must not stop the vehicle: log it, count it, fly on
+            log.exception("bridge failed on a message kept back from the wait")
+            self.core.count("internal_errors")
         for fd, _events in self._poller.poll(0):
             index = self._index_of_fd[fd]
             self._receive(index, self._sockets[index])
         try:
             self.core.tick(time_us)
-        except Exception:       # a bug must not stop the vehicle: log it, count it, fly on
+        except Exception:
             log.exception("bridge tick failed")
             self.core.count("internal_errors")
         self.flush()
 
     def wait(self, timeout_s: float) -> None:
         """Sleep up to timeout_s between ticks; if datagrams arrive (the first time since the
-        last poll) with EARLY_ANSWER_MIN_S or more of it left, receive and answer them at once
-        and return early. Later ones wait for the next poll: a setpoint that moves the
-        reference costs a few hundred microseconds, and must not delay the next tick."""
+        last poll), receive and answer them at once and return early: all of them with
+        EARLY_ANSWER_MIN_S or more of the wait left, with less only what asks something of the
+        links (the rest waits for the next poll, in order), none once the wait is over. A
+        setpoint that moves the reference costs a few hundred microseconds, and must not
+        delay the next tick; a COMMAND_ACK for a message interval or a TIMESYNC costs tens."""
         if self._answered_early or not self._sockets:
             time.sleep(max(timeout_s, 0.0))
             return
@@ -102,12 +112,12 @@ class UdpBridge:
         if not readable:
             return
         left_s = deadline_s - time.monotonic()
-        if left_s < EARLY_ANSWER_MIN_S:
-            time.sleep(max(left_s, 0.0))
+        if left_s < 0.0:            # the pacer's final busy-wait: the next poll answers
             return
         self._answered_early = True
         for sock in readable:
-            self._receive(self._index_of_fd[sock.fileno()], sock)
+            self._receive(self._index_of_fd[sock.fileno()], sock,
+                          None if left_s >= EARLY_ANSWER_MIN_S else deadline_s)
         self.flush()
 
     def flush(self) -> None:
@@ -134,8 +144,13 @@ class UdpBridge:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _receive(self, index: int, sock: socket.socket) -> None:
+    def _receive(self, index: int, sock: socket.socket, asks_until_s: float | None = None) -> None:
+        """Read and hand to the core up to max_datagrams, then drain a flood. asks_until_s [s,
+        time.monotonic]: only what asks something of the links is answered, and no datagram is
+        read after that time or once the core keeps one back; no drain (the poll's)."""
         for _ in range(self._max_datagrams):
+            if asks_until_s is not None and (self.core.deferring or time.monotonic() >= asks_until_s):
+                return
             try:
                 data, address = sock.recvfrom(MAX_DATAGRAM_BYTES)
             except BlockingIOError:
@@ -143,10 +158,12 @@ class UdpBridge:
             except OSError:     # e.g. an ICMP error reported on the socket
                 continue
             try:
-                self.core.receive(index, data, address[:2])
+                self.core.receive(index, data, address[:2], asks_until_s is not None)
             except Exception:
                 log.exception("bridge failed on a datagram from %s", address)
                 self.core.count("internal_errors")
+        if asks_until_s is not None:
+            return
         dropped = 0
         for _ in range(self._max_drain):
             try:

@@ -500,3 +500,48 @@ def test_a_ticks_telemetry_leaves_in_one_datagram_and_signed_too(h):
         assert len(messages) == mav.total_packets_sent - sent_before > 1
         assert [m.get_seq() for m in messages] == [(mav.seq - len(messages) + k) % 256 for k in range(len(messages))]
         assert all(signature_state(m)[0] == signed for m in messages)
+
+
+def test_asks_only_answers_the_links_questions_and_keeps_back_what_acts_on_the_vehicle_in_order(h):
+    """Close to a tick the UDP adapter hands datagrams over with asks_only: a parameter read is
+    answered at once; a parameter write acts on the vehicle, and the read of the same
+    parameter behind it must see the new value, so both wait for handle_deferred."""
+    codec = h.gcs.codec
+    h.core.receive(0, codec.encode(M.MAVLink_param_request_read_message(1, 1, b"CTL_KP1", -1)), GCS_REMOTE,
+                   asks_only=True)
+    h.core.receive(0, codec.encode(M.MAVLink_param_set_message(1, 1, b"CTL_KP1", 8.0, M.MAV_PARAM_TYPE_REAL32))
+                   + codec.encode(M.MAVLink_param_request_read_message(1, 1, b"CTL_KP1", -1)), GCS_REMOTE,
+                   asks_only=True)
+    h.core.receive(0, codec.encode(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)), GCS_REMOTE, asks_only=True)
+    h.pump()
+    old = h.vehicle.params["CTL_KP1"]
+    assert old != 8.0 and h.core.deferring
+    assert [m.param_value for m in h.gcs.take("PARAM_VALUE")] == [pytest.approx(old)]
+    h.core.handle_deferred()
+    h.pump()
+    assert h.vehicle.params["CTL_KP1"] == 8.0 and not h.core.deferring
+    assert [m.param_value for m in h.gcs.take("PARAM_VALUE")] == [8.0, 8.0]     # the write's echo, then the read
+
+
+def test_what_acts_on_the_vehicle_is_what_signing_guards_but_the_links_commands():
+    from gcs_bridge.commands import LINK_COMMANDS
+    from gcs_bridge.core import acts_on_vehicle
+
+    codec = Codec(255, 190)
+
+    def decoded(msg):
+        return codec.decode(codec.encode(msg)).messages[0]
+
+    assert acts_on_vehicle(decoded(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)))
+    assert acts_on_vehicle(decoded(M.MAVLink_command_int_message(1, 1, 6, 22, 0, 0, 0, 0, 0, 0, 0, 0, 5.0)))
+    assert acts_on_vehicle(decoded(M.MAVLink_command_long_message(1, 1, 31337, 0, 0, 0, 0, 0, 0, 0, 0)))
+    for command in LINK_COMMANDS:
+        assert not acts_on_vehicle(decoded(M.MAVLink_command_long_message(1, 1, command, 0, 0, 0, 0, 0, 0, 0, 0)))
+    assert acts_on_vehicle(decoded(M.MAVLink_set_mode_message(1, 1, 0)))
+    assert acts_on_vehicle(decoded(M.MAVLink_param_set_message(1, 1, b"CTL_KP1", 8.0, M.MAV_PARAM_TYPE_REAL32)))
+    assert acts_on_vehicle(decoded(M.MAVLink_set_position_target_local_ned_message(
+        0, 1, 1, 1, 0xFF8, 0, 0, -1, 0, 0, 0, 0, 0, 0, 0, 0)))
+    assert acts_on_vehicle(decoded(M.MAVLink_set_attitude_target_message(0, 1, 1, 0x07, [1, 0, 0, 0], 0, 0, 0, 0.5)))
+    for msg in (M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3), M.MAVLink_timesync_message(0, 5),
+                M.MAVLink_param_request_list_message(1, 1), M.MAVLink_ping_message(1, 2, 0, 0)):
+        assert not acts_on_vehicle(decoded(msg))

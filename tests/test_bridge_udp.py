@@ -127,6 +127,54 @@ def test_a_command_too_close_to_the_next_tick_waits_for_its_poll(rig):
     assert [m.command for m in receive_all(listener, codec) if m.get_type() == "COMMAND_ACK"] == [400]
 
 
+def test_close_to_the_next_tick_what_asks_of_the_links_is_answered_and_the_rest_waits_in_order(rig):
+    """A message interval's ACK costs tens of microseconds and is answered at once; the arming
+    behind it in the same datagram acts on the vehicle, so it and everything after it wait for
+    the poll after the tick, in the order they came."""
+    vehicle, bridge, listener = rig
+    codec = Codec(255, 190)
+    vehicle.step(1)
+    receive_all(listener, codec)
+    frames = [M.MAVLink_command_long_message(1, 1, 510, 0, 30, 0, 0, 0, 0, 0, 0),      # GET_MESSAGE_INTERVAL
+              M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0),       # arm
+              M.MAVLink_command_long_message(1, 1, 510, 0, 31, 0, 0, 0, 0, 0, 0)]
+    listener.sendto(b"".join(codec.encode(f) for f in frames), bridge.local_addresses[0])
+    bridge.wait(EARLY_ANSWER_MIN_S / 2)
+    answered = receive_all(listener, codec)
+    assert [(m.get_type(), getattr(m, "message_id", None)) for m in answered
+            if m.get_type() in ("COMMAND_ACK", "MESSAGE_INTERVAL")] == [("COMMAND_ACK", None), ("MESSAGE_INTERVAL", 30)]
+    assert not vehicle.armed and vehicle.tick_index == 1
+    vehicle.step(1)
+    assert vehicle.armed
+    later = [m for m in receive_all(listener, codec) if m.get_type() in ("COMMAND_ACK", "MESSAGE_INTERVAL")]
+    assert [(m.get_type(), getattr(m, "command", None), getattr(m, "message_id", None)) for m in later] == [
+        ("COMMAND_ACK", 400, None), ("COMMAND_ACK", 510, None), ("MESSAGE_INTERVAL", None, 31)]
+
+
+def test_nothing_is_answered_in_the_final_busy_wait(rig):
+    vehicle, bridge, listener = rig
+    codec = Codec(255, 190)
+    listener.sendto(codec.encode(M.MAVLink_command_long_message(1, 1, 510, 0, 30, 0, 0, 0, 0, 0, 0)),
+                    bridge.local_addresses[0])
+    bridge.wait(0.0)                  # what the pacer calls in the last 0.2 ms before a slot
+    assert not any(m.get_type() == "COMMAND_ACK" for m in receive_all(listener, codec))
+    vehicle.step(1)
+    assert [m.command for m in receive_all(listener, codec) if m.get_type() == "COMMAND_ACK"] == [510]
+
+
+def test_a_flood_close_to_the_next_tick_is_left_to_the_poll(rig):
+    vehicle, bridge, listener = rig
+    codec = Codec(255, 190)
+    hb = codec.encode(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))
+    for _ in range(1000):
+        listener.sendto(hb, bridge.local_addresses[0])
+    bridge.wait(EARLY_ANSWER_MIN_S / 2)
+    stats = bridge.core.stats
+    assert 1 <= stats["rx_datagrams"] <= 16 and stats["flood_dropped"] == 0
+    vehicle.step(1)
+    assert bridge.core.stats["flood_dropped"] == 256
+
+
 def test_a_flood_while_waiting_is_bounded_too(rig):
     vehicle, bridge, listener = rig
     junk = b"\xfd\x09junk" * 3

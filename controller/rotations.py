@@ -34,6 +34,14 @@ def hat(v: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
+def hat_squared(v: np.ndarray) -> np.ndarray:
+    """[v]^ [v]^ = v v^T - (v . v) I: (3,) -> (3, 3), in plain floats (no small numpy
+    operations, which cost 10-20 us each from the cold caches a retarget meets)."""
+    x, y, z = (float(c) for c in v)
+    return np.array([[-(y * y + z * z), x * y, x * z], [x * y, -(x * x + z * z), y * z],
+                     [x * z, y * z, -(x * x + y * y)]])
+
+
 def vee(m: np.ndarray) -> np.ndarray:
     """[M]v: (3, 3) skew-symmetric -> (3,), the inverse of hat."""
     return np.array([m[2, 1], m[0, 2], m[1, 0]])

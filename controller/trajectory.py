@@ -24,7 +24,7 @@ from typing import Sequence
 
 import numpy as np
 
-from controller.rotations import euler_rpy_to_rot, hat, rot_x, so3_exp, so3_log
+from controller.rotations import euler_rpy_to_rot, hat, hat_squared, rot_x, so3_exp, so3_log
 
 # max of S'(x) = 30 x^2 (1 - x)^2 (at x = 1/2): the peak acceleration of a ramp v_peak*S(t/T_a)
 # is this times v_peak / T_a.
@@ -568,12 +568,10 @@ class _AxisFactor:
     __slots__ = ("u", "axis", "k", "k2", "fn")
 
     def __init__(self, u: np.ndarray, fn: _ExpPoly | _ProfileAt, axis: int = -1) -> None:
-        self.u = x, y, z = tuple(np.asarray(u, dtype=float).tolist())
+        self.u = tuple(np.asarray(u, dtype=float).tolist())
         self.axis = axis
         self.k = hat(self.u)
-        # [u]^ [u]^ = u u^T - (u . u) I, in plain floats (see _orthonormalize)
-        self.k2 = np.array([[-(y * y + z * z), x * y, x * z], [x * y, -(x * x + z * z), y * z],
-                            [x * z, y * z, -(x * x + y * y)]])
+        self.k2 = hat_squared(self.u)
         self.fn = fn
 
 

@@ -58,3 +58,9 @@ def test_exp_and_log_agree_with_scipy():
             R = Rotation.from_rotvec(phi).as_matrix()
             np.testing.assert_allclose(r.so3_exp(phi), R, rtol=0.0, atol=1e-14)
             np.testing.assert_allclose(r.so3_log(R), Rotation.from_matrix(R).as_rotvec(), rtol=0.0, atol=1e-8)
+
+
+def test_hat_squared_is_hat_times_hat():
+    rng = np.random.default_rng(3)
+    for v in (*rng.normal(size=(20, 3)), np.zeros(3), np.array([0.0, 0.0, 1e-12])):
+        assert np.allclose(r.hat_squared(v), r.hat(v) @ r.hat(v), rtol=0.0, atol=1e-14 * (1.0 + v @ v))

@@ -13,7 +13,10 @@ Everything is measured in one run on this machine (JSON keys):
                         its sockets read at tools.sim.LOCKSTEP_POLL_HZ, the links' bursts on
                         zenoh's ticks; the quiet ticks between run in one kernel call; the loop
                         alone on CPU --loop-cpu, zenoh's threads on the others);
-  reference_rtf         the lockstep_rtf flight on the plain numpy specification (fast=False);
+  reference_rtf         the first --reference-s (10) s of the lockstep_rtf flight on the plain
+                        numpy specification (fast=False): its tick costs the same all along
+                        (0.214 over 10 s, 0.209 over all 35.6 s), and the whole flight took
+                        three of the bench's minutes on a slow machine;
   speedup_vs_reference  lockstep_rtf / reference_rtf;
   tick_us               per stage, median and p99 [us]: the fused headless tick ("tick", over
                         blocks of 100 ticks), its stages called one by one ("reference",
@@ -91,6 +94,7 @@ SETPOINT_HZ = 50
 COMMAND_PROBE_HZ = 4
 SQUARE_LIFT_M = 1.5
 SQUARE_VERTEX_S = 6.0
+REFERENCE_S = 10.0
 ARDUPILOT_LINUX_MAIN_PRIORITY = 12
 _STAGE_BLOCK_TICKS = 100
 _PROBE_PERIOD_US = 997
@@ -106,8 +110,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=5, help="lockstep runs per figure (median; default 5)")
     parser.add_argument("--flight-s", type=float, default=None,
                         help="simulated seconds of each lockstep flight (default: all of simulation 2)")
-    parser.add_argument("--reference-s", type=float, default=None,
-                        help="simulated seconds of the specification's flight (default: as --flight-s)")
+    parser.add_argument("--reference-s", type=float, default=REFERENCE_S,
+                        help=f"simulated seconds of the specification's flight (default {REFERENCE_S:g}, "
+                             "at most --flight-s)")
     parser.add_argument("--realtime-s", type=float, default=60.0, help="length of the real-time run [s]")
     parser.add_argument("--rt-priority", type=int, default=ARDUPILOT_LINUX_MAIN_PRIORITY, metavar="N",
                         help="SCHED_FIFO priority of the real-time runs' loop (0: normal scheduling; "
@@ -179,14 +184,14 @@ def _paper_sim2():
     return paper_simulation_2()
 
 
-def measure_headless(flight_s: float | None, reference_s: float | None, repeats: int) -> dict:
+def measure_headless(flight_s: float | None, reference_s: float, repeats: int) -> dict:
     """lockstep_rtf, reference_rtf and the headless tick's stage costs."""
     from firmware_sim.params import ParameterTable
     from firmware_sim.trajectory_flight import fly_trajectory
 
     trajectory = _paper_sim2()
     flight_s = trajectory.duration_s if flight_s is None else min(flight_s, trajectory.duration_s)
-    reference_s = flight_s if reference_s is None else min(reference_s, trajectory.duration_s)
+    reference_s = min(reference_s, flight_s)
     params = ParameterTable()
     tick_s = 1.0 / params["SYS_LOOP_HZ"]
     fly_trajectory(trajectory, params, with_mixer=True, duration_s=0.01)      # compile or load the kernel

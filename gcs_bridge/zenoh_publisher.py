@@ -74,7 +74,7 @@ class ZenohPublisher:
         self.errors = 0           # puts that raised
         self._internals_us = -1
         self._internals: dict = {}
-        self._setpoint_parts: tuple = (_UNSET, _UNSET, None)     # what the setpoint sample was made of
+        self._setpoint_parts: tuple = (_UNSET, _UNSET, _UNSET, None)     # what the setpoint sample was made of
         self._fill: dict[str, Callable[[ts.SampleEncoder], None]] = {
             "truth": self._fill_truth, "estimate": self._fill_estimate, "setpoint": self._fill_setpoint,
             "reference": self._fill_reference, "controller": self._fill_controller,
@@ -193,21 +193,22 @@ class ZenohPublisher:
 
     def _fill_setpoint(self, enc: ts.SampleEncoder) -> None:
         # The sample buffer keeps what was written: a part is rewritten only when it changed
-        # (a new setpoint object, a new target attitude), on plain floats.
+        # (a new status, a new setpoint object, a new target attitude), on plain floats.
         v = self.vehicle
         sp = v.setpoints
         values = enc.values
-        pos, att, target_R = sp.position, sp.attitude, sp.target_R_WD
-        last_pos, last_att, last_R = self._setpoint_parts
-        if pos is not last_pos:
-            values[_SP_POSITION] = _position_values(pos)
-        if att is not last_att:
-            values[_SP_ATTITUDE] = _attitude_values(att)
-        R_bytes = target_R.tobytes()
-        if R_bytes != last_R:
-            values[_SP_TARGET_Q] = rot_to_quat(target_R)
-        self._setpoint_parts = (pos, att, R_bytes)
-        values[_SP_TARGET_P] = sp.target_position_W_m
+        last_sp, last_pos, last_att, last_R = self._setpoint_parts
+        pos, att = sp.position, sp.attitude
+        if sp is not last_sp:
+            if pos is not last_pos:
+                values[_SP_POSITION] = _position_values(pos)
+            if att is not last_att:
+                values[_SP_ATTITUDE] = _attitude_values(att)
+            R_bytes = sp.target_R_WD.tobytes()
+            if R_bytes != last_R:
+                values[_SP_TARGET_Q] = rot_to_quat(sp.target_R_WD)
+            values[_SP_TARGET_P] = sp.target_position_W_m
+            self._setpoint_parts = (sp, pos, att, R_bytes)
         now_us = v.time_us
         values[_SP_POS_AGE] = math.nan if pos is None else (now_us - sp.position_time_us) * 1e-6
         values[_SP_ATT_AGE] = math.nan if att is None else (now_us - sp.attitude_time_us) * 1e-6

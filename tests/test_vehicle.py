@@ -202,6 +202,33 @@ def test_a_repeated_setpoint_moves_the_reference_again_after_a_hold():
     np.testing.assert_allclose(back.target_R_WD, quat_to_rot(q_target), atol=1e-9)
 
 
+def test_the_setpoint_status_is_one_object_until_a_setpoint_or_a_target_changes():
+    """Vehicle.setpoints hands out the same read-only status while nothing in it changed, and
+    a new one whenever a setpoint arrives or the reference's targets move (a retarget, a HOLD)."""
+    v = airborne(1.0)
+    first = v.setpoints
+    assert v.setpoints is first
+    with pytest.raises(ValueError):
+        first.target_position_W_m[0] = 0.0
+    target = v.snapshot().p_W_m + np.array([1.0, 0.0, 0.0])
+    seen = []
+    for k in range(60):
+        if k < 40:
+            assert v.set_position_setpoint(position_sp(target)).accepted
+        if k == 5:
+            assert v.set_mode(FlightMode.OFFBOARD).accepted
+        if k == 40:
+            assert v.set_mode(FlightMode.HOLD).accepted
+        status = v.setpoints
+        np.testing.assert_array_equal(status.target_position_W_m, v._ref.target_position)
+        np.testing.assert_array_equal(status.target_R_WD, v._ref.target_orientation)
+        assert status.position_time_us == (v.time_us if k < 40 else seen[-1].position_time_us)
+        seen.append(status)
+        run_lockstep(v, 0.02)
+    np.testing.assert_allclose(seen[39].target_position_W_m, target, atol=1e-9)
+    assert np.linalg.norm(seen[-1].target_position_W_m - target) > 0.1       # HOLD stopped short of it
+
+
 def test_a_stopped_motor_is_detected_reported_and_the_vehicle_lands():
     v = airborne(2.0)
     v.inject_fault("motor_stop", 3)

@@ -1,4 +1,4 @@
-"""numba for every compiled kernel: the one set of options, and numba's start without scipy.
+"""numba for every compiled kernel: the one set of options, and numba's start (no registries, no scipy).
 
 The kernels (controller/law_fast.py and trajectory_fast.py, firmware_sim/plant_fast.py and
 tick_fast.py, gcs_bridge/telemetry_fast.py, the zenoh gather) are compiled with JIT: cached in
@@ -11,13 +11,16 @@ needed (`compile_for`), and then refuses other types with TypeError instead of c
 new specialisation. No kernel is compiled at import: a start loads only the kernels it calls
 (the loop's tick kernel carries the law and the plant it calls inside it).
 
-numba's import checks scipy's version if scipy is there, and numba initialises its registries
-on the first kernel it loads, where one of them (numba.np.arraymath) imports scipy.linalg only
-to learn whether np.convolve and np.correlate may call BLAS: 0.1-0.15 s of a start-up whose
-target is 1 s (`tiltquad bench`). No kernel here calls either, so this module imports numba
-and initialises the registries with scipy hidden. scipy stays importable as before, and a
-kernel compiled later that calls BLAS or LAPACK (np.dot, np.linalg) imports scipy then:
-numba.np.linalg asks for it again at compile time.
+numba's cache initialises numba's registries (the typing and lowering of everything numba can
+compile: numba.np.arraymath, linalg, random and the rest) before it loads a cached kernel,
+which needs none of them, only numba's runtime: 0.14-0.38 s of a start-up whose target is
+1 s (`tiltquad bench`; 0.73-1.16 s against 0.88-1.30 s, six pairs of five starts side by side).
+So this module has numba load the kernels of KERNEL_SOURCES from its cache with the runtime
+alone; a kernel that must be compiled still gets the registries (numba's compiler refreshes
+them itself), and every other function numba caches loads as numba loads it. numba's import
+checks scipy's version if scipy is there (one of the registries imports scipy.linalg too): this
+module imports numba with scipy hidden. scipy stays importable as before, and a kernel compiled
+later that calls BLAS or LAPACK (np.dot, np.linalg) imports scipy then.
 
 numba keys a cached kernel to its own file's contents only: a kernel that calls kernels of
 another file (the tick kernel calls the law's, the plant's, the reference's) would go on
@@ -32,6 +35,7 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import os
 import sys
 from importlib.abc import MetaPathFinder
 from pathlib import Path
@@ -93,20 +97,39 @@ class _HideScipy(MetaPathFinder):
 
 
 def _start_numba() -> None:
-    if "scipy" in sys.modules or "numba.np.arraymath" in sys.modules:
-        return              # imported already: nothing left to save
-    hide = _HideScipy()
-    sys.meta_path.insert(0, hide)
+    hide = None if "scipy" in sys.modules or "numba" in sys.modules else _HideScipy()
+    if hide is not None:
+        sys.meta_path.insert(0, hide)
     try:
-        from numba.core.registry import cpu_target
-        cpu_target.target_context.refresh()
+        from numba.core import caching
+        from numba.core.runtime import rtsys
     finally:
-        sys.meta_path.remove(hide)
+        if hide is not None:
+            sys.meta_path.remove(hide)
+    numba_load = caching.Cache.load_overload
+    if getattr(numba_load, "loads_kernels_without_registries", False):
+        return
+    if not all(hasattr(caching.Cache, name) for name in ("_load_overload", "_guard_against_spurious_io_errors")):
+        return              # a numba whose cache is built otherwise: it loads as numba loads
+    kernel_files = {str(path) for path in KERNEL_SOURCES}
+
+    def load_overload(cache, sig, target_context):
+        # numba's load_overload, but for the kernels here: rtsys.initialize is all of numba's
+        # refresh (the registries) that rebuilding a cached kernel needs.
+        code = getattr(getattr(cache, "_py_func", None), "__code__", None)
+        if code is None or os.path.realpath(code.co_filename) not in kernel_files:
+            return numba_load(cache, sig, target_context)
+        rtsys.initialize(target_context)
+        with cache._guard_against_spurious_io_errors():
+            return cache._load_overload(sig, target_context)
+
+    load_overload.loads_kernels_without_registries = True
+    caching.Cache.load_overload = load_overload
 
 
 _start_numba()
 
-from numba import njit  # noqa: E402  (after the registries: see above)
+from numba import njit  # noqa: E402  (after _start_numba: numba imported with scipy hidden)
 
 # With this file: numba's cache does not key on the options (JIT) either.
 invalidate_on_change((*KERNEL_SOURCES, Path(__file__).resolve()))

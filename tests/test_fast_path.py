@@ -500,3 +500,43 @@ def test_numba_caches_the_kernels_where_the_invalidation_looks():
     cache_dir = Path(tick_fast.vehicle_kernel.stats.cache_path)
     assert cache_dir == jit.kernel_cache_dir(Path(tick_fast.__file__).resolve())
     assert list(cache_dir.glob("tick_fast.*.nbi")) and list(cache_dir.glob("tick_fast.*.nbc"))
+
+
+_START_FROM_THE_CACHE = """
+import sys
+from firmware_sim.vehicle import Vehicle
+vehicle = Vehicle()
+vehicle.arm()
+vehicle.takeoff(1.0)
+vehicle.step(4000)
+loaded = "numba.np.arraymath" in sys.modules
+sys.path.insert(0, sys.argv[1])
+from other import other
+snapshot = vehicle.snapshot()
+print(loaded, other(1.0), "numba.np.arraymath" in sys.modules,
+      repr((snapshot.p_W_m.tolist(), snapshot.rotor_speed_radps.tolist())))
+"""
+
+
+def test_a_start_loads_the_kernels_from_the_cache_without_numba_s_registries(tmp_path):
+    """A start whose kernels are cached loads them with numba's runtime alone (its registries,
+    0.14-0.38 s of a start, stay unloaded) and flies the same ticks as this process; a function
+    of another file that numba caches loads as numba loads it, registries and all."""
+    vehicle = Vehicle()                 # the tick kernel in the cache: loaded from it, or compiled into it
+    assert vehicle.arm().accepted and vehicle.takeoff(1.0).accepted
+    vehicle.step(4000)
+    other_source = tmp_path / "other.py"
+    other_source.write_text("from numba import njit\n\n@njit(cache=True)\ndef other(x):\n    return x + 1.0\n")
+
+    def start() -> list[str]:
+        result = subprocess.run([sys.executable, "-c", _START_FROM_THE_CACHE, str(tmp_path)],
+                                capture_output=True, text=True, timeout=300)
+        assert result.returncode == 0, result.stderr[-2000:]
+        return result.stdout.split(" ", 3)
+
+    start()                             # compiles the other function into its cache
+    loaded, other, other_loaded, flown = start()
+    assert (loaded, other, other_loaded) == ("False", "2.0", "True")
+    snapshot = vehicle.snapshot()
+    assert snapshot.p_W_m[2] > 0.1
+    assert flown.strip() == repr((snapshot.p_W_m.tolist(), snapshot.rotor_speed_radps.tolist()))

@@ -189,7 +189,7 @@ class Vehicle:
         self._att_sp: AttitudeSetpoint | None = None
         self._att_sp_us: int | None = None
         self._setpoints: SetpointStatus | None = None
-        self._setpoints_made_of: tuple = (None,) * 6        # (reference, its revision, the setpoints and times)
+        self._setpoints_targets_of: tuple = (None, -1)      # (reference, its revision) of _setpoints' targets
         # (reference, its revision, the setpoint's values) after the last fixed target applied
         self._steady_position: tuple = (None, -1)
         self._steady_attitude: tuple = (None, -1)
@@ -1025,17 +1025,18 @@ class Vehicle:
     def setpoints(self) -> SetpointStatus:
         """The last accepted setpoints, when they arrived, and the reference's targets: the
         same object (its arrays read-only) until one of them changes."""
-        ref = self._ref
-        made_of = self._setpoints_made_of
-        if (made_of[0] is ref and made_of[1] == ref.revision and made_of[2] is self._pos_sp
-                and made_of[3] == self._pos_sp_us and made_of[4] is self._att_sp and made_of[5] == self._att_sp_us):
-            return self._setpoints
+        ref, status = self._ref, self._setpoints
+        of_ref, of_revision = self._setpoints_targets_of
+        if (status is not None and of_ref is ref and of_revision == ref.revision
+                and status.position is self._pos_sp and status.position_time_us == self._pos_sp_us
+                and status.attitude is self._att_sp and status.attitude_time_us == self._att_sp_us):
+            return status
         # Every change of the reference's targets is a change of its structure (a new revision).
         target_p, target_R = ref.target_position, ref.target_orientation
         target_p.flags.writeable = target_R.flags.writeable = False
         self._setpoints = SetpointStatus(target_p, target_R, self._pos_sp, self._pos_sp_us, self._att_sp,
                                          self._att_sp_us)
-        self._setpoints_made_of = (ref, ref.revision, self._pos_sp, self._pos_sp_us, self._att_sp, self._att_sp_us)
+        self._setpoints_targets_of = (ref, ref.revision)
         return self._setpoints
 
     @property

@@ -2,7 +2,7 @@
 
 The vehicle never reads a clock; pacing is the only place that does, and the clock and the
 sleep are injected so the policy itself can be tested. Also here: how the loop's thread is
-scheduled (SCHED_FIFO, its timer slack, a CPU of its own).
+scheduled (SCHED_FIFO, its timer slack, a CPU of its own, kept from idling).
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ from __future__ import annotations
 import ctypes
 import logging
 import os
+import subprocess
 import sys
 import threading
 import time
@@ -145,6 +146,61 @@ def loop_cpu(cpu: int | None) -> Iterator[bool]:
                 os.sched_setaffinity(tid, previous)
             except OSError:
                 pass
+
+
+#: idle_poll's spinner: on its CPU at the lowest priority there is until its parent is gone
+#: (looked at every few milliseconds: a parent killed outright cannot stop it).
+_SPINNER = """\
+import os, sys
+parent, cpu = int(sys.argv[1]), int(sys.argv[2])
+os.sched_setaffinity(0, {cpu})
+os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
+print("spinning", flush=True)
+while os.getppid() == parent:
+    for _ in range(100_000):
+        pass
+"""
+
+
+@contextmanager
+def idle_poll(cpu: int | None) -> Iterator[int | None]:
+    """CPU `cpu` kept from idling while inside; yields the pid of the process that keeps it
+    busy (None: nothing runs).
+
+    Linux's idle=poll, for one CPU and from user space: a process spinning on that CPU under
+    SCHED_IDLE, which every other task there preempts at once, so that it only fills the time
+    the loop sleeps. On a virtual machine a vCPU that idles halts, and the host gives its
+    physical CPU to other work; waking it for the next tick then waits for the host's
+    scheduler, for milliseconds at a time. Measured on this project's 2-vCPU host, seven pairs
+    of 60 s real-time runs side by side (README, "Performance"): 0-19 overruns with it, none in
+    four runs, and 0-542 without, none in one. The price: that CPU is busy all the time.
+
+    None: nothing. Without SCHED_IDLE (off Linux), or if the spinner cannot start, nothing
+    runs and a warning says why. Check the CPU first (check_loop_cpu).
+    """
+    if cpu is None:
+        yield None
+        return
+    if not hasattr(os, "SCHED_IDLE"):
+        log.warning("idle poll on CPU %s: no SCHED_IDLE on this platform; the CPU may idle", cpu)
+        yield None
+        return
+    spinner = subprocess.Popen([sys.executable, "-I", "-S", "-c", _SPINNER, str(os.getpid()), str(cpu)],
+                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        if spinner.stdout.readline() != "spinning\n":
+            spinner.wait()
+            error = spinner.stderr.read().strip().splitlines()
+            log.warning("idle poll on CPU %s: the spinner did not start (%s); the CPU may idle", cpu,
+                        error[-1] if error else f"exit status {spinner.returncode}")
+            yield None
+            return
+        yield spinner.pid
+    finally:
+        spinner.kill()
+        spinner.wait()
+        spinner.stdout.close()
+        spinner.stderr.close()
 
 
 def check_rt_priority(priority: int) -> int:

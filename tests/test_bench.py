@@ -13,7 +13,7 @@ from tools import bench, cli
 KEYS = {"lockstep_rtf", "lockstep_rtf_links", "reference_rtf", "speedup_vs_reference", "tick_us",
         "realtime_lateness_p50_us", "realtime_lateness_p99_us", "realtime_lateness_max_us", "realtime_overruns",
         "machine_lateness_p99_us", "machine_lateness_max_us", "machine_overruns", "realtime_rt_priority",
-        "realtime_loop_cpu", "machine_rt_priority", "machine_loop_cpu", "machine_steal_ms",
+        "realtime_loop_cpu", "realtime_idle_poll", "machine_rt_priority", "machine_loop_cpu", "machine_steal_ms",
         "command_ack_p50_ms", "command_ack_p99_ms", "startup_to_heartbeat_s", "rss_mb"}
 STAGES = {"tick", "reference", "controller", "mixer", "actuators", "plant", "vehicle_tick", "bridge", "publishing"}
 
@@ -37,6 +37,8 @@ def test_bench_json_has_every_key_with_finite_values(capsys):
     # CPU), and its control ran there too.
     assert results["realtime_loop_cpu"] == results["context"]["loop_cpu"] == results["machine_loop_cpu"]
     assert (results["context"]["loop_cpu"] == -1) == (len(os.sched_getaffinity(0)) < 2)
+    # Where the loop had a CPU, a spinner kept it from idling (the bench's default).
+    assert results["realtime_idle_poll"] is (results["realtime_loop_cpu"] != -1)
     # The start-up was timed with the bytecode compiled, whatever PYTHONDONTWRITEBYTECODE says.
     assert bytecode.exists()
 

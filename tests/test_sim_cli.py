@@ -1,13 +1,18 @@
 """`tiltquad sim` as a process: its pacing options, and a real-time priority granted by the kernel
 or refused."""
 
+import logging
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
+from firmware_sim.pacing import idle_poll
 from tools.ports import free_ports
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO and CPU affinity are Linux's")
@@ -28,6 +33,8 @@ def run_sim(*args, prefix=()):
     (("--max-speed", "10"), "--max-speed limits a --lockstep run"),
     (("--lockstep", "--max-speed", "-1"), "--max-speed -1: must be >= 0"),
     (("--loop-cpu", "4096"), "loop CPU 4096: this process may run on CPUs"),
+    (("--idle-poll",), "give that CPU with --loop-cpu"),
+    (("--idle-poll", "--loop-cpu", "0", "--lockstep"), "a --lockstep run has no slots"),
 ])
 def test_bad_pacing_options_are_refused_before_the_vehicle_starts(args, why):
     code, output = run_sim(*args, "--duration", "0.1")
@@ -72,3 +79,57 @@ def test_a_lockstep_run_with_a_speed_limit_flies_to_its_duration():
     code, output = run_sim("--lockstep", "--max-speed", "10", "--duration", "0.5")
     assert code == 0, output
     assert "lockstep (at most x10)" in output and "stopped at t      0.5 s" in output
+
+
+def _alive(pid: int) -> bool:
+    """Whether pid is a process that has not ended (a zombie nobody reaped has ended)."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@linux_only
+def test_idle_poll_spins_on_its_cpu_at_the_lowest_priority_until_the_loop_is_done():
+    cpu = max(os.sched_getaffinity(0))
+    with idle_poll(cpu) as spinner:
+        assert spinner is not None and _alive(spinner)
+        assert os.sched_getscheduler(spinner) == os.SCHED_IDLE and os.sched_getaffinity(spinner) == {cpu}
+    assert not _alive(spinner)
+    with idle_poll(None) as nothing:
+        assert nothing is None
+
+
+@linux_only
+def test_a_spinner_that_cannot_start_leaves_the_cpu_idle_and_says_why(caplog):
+    with caplog.at_level(logging.WARNING, logger="firmware_sim.pacing"), idle_poll(4096) as spinner:
+        assert spinner is None
+    assert "idle poll on CPU 4096: the spinner did not start (OSError: [Errno 22] Invalid argument)" in caplog.text
+
+
+@linux_only
+def test_the_spinner_ends_when_the_process_it_kept_awake_is_killed_outright():
+    cpu = max(os.sched_getaffinity(0))
+    code = ("import sys, time\nfrom firmware_sim.pacing import idle_poll\n"
+            f"with idle_poll({cpu}) as spinner:\n    print(spinner, flush=True)\n    time.sleep(60)\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        spinner = int(parent.stdout.readline())
+        assert _alive(spinner)
+    finally:
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        parent.stdout.close()
+    deadline = time.monotonic() + 30.0
+    while _alive(spinner) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not _alive(spinner)
+
+
+@linux_only
+def test_a_real_time_run_with_its_cpu_kept_from_idling_says_so_and_flies_to_its_duration():
+    cpu = max(os.sched_getaffinity(0))
+    code, output = run_sim("--loop-cpu", str(cpu), "--idle-poll", "--duration", "0.5")
+    assert code == 0, output
+    assert f"loop on CPU {cpu} (kept from idling)" in output and "stopped at t      0.5 s" in output
+    assert "idle poll" not in output            # no warning: the spinner ran

@@ -31,23 +31,25 @@ Everything is measured in one run on this machine (JSON keys):
                         behind its slot (p50, p99, max [us]) and overruns (ticks started after
                         the next slot had begun), over every tick of the run. The loop runs
                         under SCHED_FIFO at --rt-priority (`tiltquad sim --rt-priority`, as
-                        ArduPilot's Linux main loop) and alone on CPU --loop-cpu;
+                        ArduPilot's Linux main loop) and alone on CPU --loop-cpu, which a
+                        spinner under SCHED_IDLE keeps from idling between the ticks
+                        (`tiltquad sim --idle-poll`; --no-idle-poll: without);
                         realtime_rt_priority is the priority it got (0: normal scheduling: not
                         permitted, or --rt-priority 0), realtime_loop_cpu the CPU it had to
-                        itself (-1: none);
+                        itself (-1: none), realtime_idle_poll whether the spinner ran;
   machine_*             the control for realtime_*, at the same time in a process of its own: a
-                        loop that only sleeps to its next slot (same timer slack), every 997
-                        us, on the CPU the loop has to itself (machine_loop_cpu; -1: as the
-                        scheduler likes), one SCHED_FIFO priority above the loop, so that the
-                        loop's ticks never delay it. Its lateness is that processor's (the
-                        loop busy-waits the last 0.2 ms and wakes less late); on a shared or
-                        virtual machine its overruns (wakes more than 1 ms late) are the
-                        host's stalls, which realtime_* shares and no emulator can avoid. (Its
-                        period is not the loop's, so that its wakes drift across the loop's
-                        slots instead of meeting them for the whole run.) machine_steal_ms:
-                        how long the hypervisor ran something else on that processor meanwhile
-                        (Linux's steal time; over all the CPUs when the loop has none to
-                        itself);
+                        loop that only sleeps to its next slot (same timer slack), every 997 us,
+                        on the CPU the loop has to itself (machine_loop_cpu; -1: as the
+                        scheduler likes; the spinner keeps it awake for both), one SCHED_FIFO
+                        priority above the loop, so that the loop's ticks never delay it. Its
+                        lateness is that processor's (the loop busy-waits the last 0.2 ms and
+                        wakes less late); on a shared or virtual machine its overruns (wakes
+                        more than 1 ms late) are the host's stalls, which realtime_* meets as
+                        well. (Its period is not the loop's, so that its wakes drift across the
+                        loop's slots instead of meeting them for the whole run.)
+                        machine_steal_ms: how long the hypervisor ran something else on that
+                        processor meanwhile (Linux's steal time; over all the CPUs when the loop
+                        has none to itself);
   command_ack_p50_ms, command_ack_p99_ms   COMMAND_LONG (GET_MESSAGE_INTERVAL) to COMMAND_ACK
                         round trip over loopback, four a second during that run;
   startup_to_heartbeat_s  from starting `tiltquad sim` to its first HEARTBEAT (median of
@@ -73,7 +75,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from contextlib import ExitStack
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 from typing import Callable
 
@@ -120,6 +122,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop-cpu", type=int, default=None, metavar="N",
                         help="the CPU the loops with links run alone on (`tiltquad sim --loop-cpu`; -1: none; "
                              "default: the last CPU this process may use, none if it may use only one)")
+    parser.add_argument("--idle-poll", action=argparse.BooleanOptionalAction, default=True,
+                        help="the real-time run's loop CPU kept from idling (`tiltquad sim --idle-poll`; "
+                             "default: on, where the loop has a CPU)")
     parser.add_argument("--startups", type=int, default=3, help="starts timed for startup_to_heartbeat_s")
 
 
@@ -495,8 +500,9 @@ class _GroundStation:
         self.mav.close()
 
 
-def measure_realtime(realtime_s: float, rt_priority: int, cpu: int | None = None) -> dict:
-    """The real-time figures: lateness and overruns, command round trips, resident memory."""
+def measure_realtime(realtime_s: float, rt_priority: int, cpu: int | None = None, idle_poll: bool = False) -> dict:
+    """The real-time figures: lateness and overruns, command round trips, resident memory;
+    idle_poll: `tiltquad sim --idle-poll` (with a cpu only)."""
     ports = tuple(free_ports(4))
     with tempfile.TemporaryDirectory() as tmp:
         result_path = Path(tmp) / "realtime.json"
@@ -504,13 +510,19 @@ def measure_realtime(realtime_s: float, rt_priority: int, cpu: int | None = None
         warmup_s = 2.0
         cmd = [sys.executable, "-m", "tools.bench", "--sim-child", str(result_path), "--",
                *_sim_command(ports, free_port("tcp"), "--duration", f"{realtime_s + warmup_s:g}",
-                             "--rt-priority", str(rt_priority), *(() if cpu is None else ("--loop-cpu", str(cpu))))]
+                             "--rt-priority", str(rt_priority), *(() if cpu is None else ("--loop-cpu", str(cpu))),
+                             *(("--idle-poll",) if idle_poll and cpu is not None else ()))]
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         probe_path = Path(tmp) / "machine.json"
         probe = subprocess.Popen([sys.executable, "-m", "tools.bench", "--stall-probe", str(probe_path), "--",
                                   f"{realtime_s + warmup_s:g}", str(rt_priority), str(-1 if cpu is None else cpu)],
                                  stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         rss = []
+        # The ground station off the loop's CPU, as it is on another computer for a vehicle
+        # (after the two processes above were started: they inherit this thread's CPUs).
+        allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+        if cpu is not None and allowed - {cpu}:
+            os.sched_setaffinity(0, allowed - {cpu})
         try:
             sampler_stop = [False]
 
@@ -526,6 +538,8 @@ def measure_realtime(realtime_s: float, rt_priority: int, cpu: int | None = None
             _, err = proc.communicate(timeout=30.0)
             _, probe_err = probe.communicate(timeout=30.0)
         finally:
+            if allowed:
+                os.sched_setaffinity(0, allowed)
             gcs.close()
             for p in (proc, probe):
                 if p.poll() is None:
@@ -543,6 +557,7 @@ def measure_realtime(realtime_s: float, rt_priority: int, cpu: int | None = None
         "realtime_lateness_max_us": child["lateness_max_us"], "realtime_overruns": child["overruns"],
         "realtime_ticks": child["ticks"], "realtime_late_ticks": child["late_ticks"],
         "realtime_rt_priority": child["rt_priority"], "realtime_loop_cpu": child["loop_cpu"],
+        "realtime_idle_poll": child["idle_poll"],
         "command_ack_p50_ms": float(np.median(acks)) if acks.size else math.nan,
         "command_ack_p99_ms": float(np.percentile(acks, 99)) if acks.size else math.nan,
         "command_acks": int(acks.size), "command_acks_lost": gcs.lost_acks,
@@ -609,6 +624,7 @@ def _sim_child(result_path: str, sim_argv: list[str]) -> int:
     pacers: list[pacing.RealtimePacer] = []
     allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
     loop_cpus: list[set[int]] = []
+    spinners: list[int | None] = []
 
     class RecordingPacer(pacing.RealtimePacer):
         def __init__(self, vehicle, **kwargs) -> None:
@@ -619,7 +635,14 @@ def _sim_child(result_path: str, sim_argv: list[str]) -> int:
             loop_cpus.append(os.sched_getaffinity(0) if allowed else set())
             super().run(stop, max_ticks)
 
+    @contextmanager
+    def recording_idle_poll(cpu):
+        with pacing.idle_poll(cpu) as spinner:
+            spinners.append(spinner)
+            yield spinner
+
     sim.RealtimePacer = RecordingPacer
+    sim.idle_poll = recording_idle_poll
     code = cli.main(sim_argv)
     pacer = pacers[0]
     lateness = pacer.lateness_us
@@ -629,6 +652,7 @@ def _sim_child(result_path: str, sim_argv: list[str]) -> int:
         "overruns": int(pacer.vehicle.counters["overruns"]), "late_ticks": int(pacer.vehicle.counters["late_ticks"]),
         "rt_priority": pacer.rt_priority if pacer.rt_priority_granted else 0,
         "loop_cpu": min(loop_cpus[0]) if len(loop_cpus[0]) == 1 < len(allowed) else -1,
+        "idle_poll": bool(spinners) and spinners[0] is not None,
     }))
     return code
 
@@ -726,7 +750,7 @@ def run_all(args: argparse.Namespace) -> dict:
     tick_us.update(links.pop("tick_us"))
     results.update(lockstep_rtf=headless["lockstep_rtf"], lockstep_rtf_links=links["lockstep_rtf_links"],
                    reference_rtf=headless["reference_rtf"], speedup_vs_reference=headless["speedup_vs_reference"])
-    results.update(measure_realtime(args.realtime_s, args.rt_priority, cpu))
+    results.update(measure_realtime(args.realtime_s, args.rt_priority, cpu, args.idle_poll))
     results.update(measure_startup(args.startups))
     results["tick_us"] = tick_us
     results["targets_met"] = targets_met(results)

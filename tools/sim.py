@@ -16,7 +16,8 @@ import sys
 import time
 from datetime import datetime, timezone
 
-from firmware_sim.pacing import RealtimePacer, check_loop_cpu, check_rt_priority, loop_cpu, run_lockstep_until
+from firmware_sim.pacing import (RealtimePacer, check_loop_cpu, check_rt_priority, idle_poll, loop_cpu,
+                                 run_lockstep_until)
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.codec import SIGNATURE_KEY_BYTES, signing_key_from_passphrase
@@ -53,6 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--loop-cpu", type=int, default=None, metavar="N",
                         help="run the loop's thread alone on CPU N and the helper threads (zenoh's) on the "
                              "others (Linux); default: wherever the scheduler puts them")
+    parser.add_argument("--idle-poll", action="store_true",
+                        help="with --loop-cpu, in real time: keep the loop's CPU from idling between ticks (a "
+                             "spinner under SCHED_IDLE, as Linux's idle=poll), so that a virtual machine's host "
+                             "does not deschedule it; costs that whole CPU")
     parser.add_argument("--rate", type=int, default=None, help="loop rate SYS_LOOP_HZ [Hz] (default 1000)")
     parser.add_argument("--address", default=LOOPBACK, help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--remote", default=LOOPBACK, help="host the links send telemetry to (default 127.0.0.1)")
@@ -153,6 +158,10 @@ def run(args: argparse.Namespace) -> int:
         check_loop_cpu(args.loop_cpu)
         if args.rt_priority and args.lockstep:
             raise ValueError("--rt-priority paces real time; a --lockstep run takes all the processor it can")
+        if args.idle_poll and args.lockstep:
+            raise ValueError("--idle-poll keeps real time's CPU awake for its ticks; a --lockstep run has no slots")
+        if args.idle_poll and args.loop_cpu is None:
+            raise ValueError("--idle-poll keeps the loop's CPU busy between ticks: give that CPU with --loop-cpu")
         if args.max_speed and not args.lockstep:
             raise ValueError("--max-speed limits a --lockstep run; real time runs at --speed")
         if args.max_speed < 0:
@@ -217,6 +226,8 @@ def run(args: argparse.Namespace) -> int:
         pacing += f", SCHED_FIFO priority {args.rt_priority}"
     if args.loop_cpu is not None:
         pacing += f", loop on CPU {args.loop_cpu}"
+    if args.idle_poll:
+        pacing += " (kept from idling)"
     print(f"tiltquad sim: instance {args.instance}, system id {vehicle.system_id}, {vehicle.tick_hz} Hz loop, "
           f"{pacing}{', signing on' if args.signing_key else ''}")
     print(f"  GCS link: vehicle at udp {gcs_host}:{gcs_port}, sends to {args.remote}:{ports.gcs_remote}  "
@@ -246,7 +257,7 @@ def run(args: argparse.Namespace) -> int:
     # collection first: that would cost the same 35 ms before the first HEARTBEAT.)
     gc.freeze()
     try:
-        with loop_cpu(args.loop_cpu):
+        with loop_cpu(args.loop_cpu), idle_poll(args.loop_cpu if args.idle_poll else None):
             if args.lockstep:
                 run_lockstep_until(vehicle, stop, args.max_speed, LOCKSTEP_BATCH_TICKS, sleep_s=bridge.wait,
                                    end_us=end_us)

@@ -149,9 +149,11 @@ def loop_cpu(cpu: int | None) -> Iterator[bool]:
 
 
 #: idle_poll's spinner: on its CPU at the lowest priority there is until its parent is gone
-#: (looked at every few milliseconds: a parent killed outright cannot stop it).
+#: (looked at every few milliseconds: a parent killed outright cannot stop it). Ctrl-C, which
+#: the terminal sends to both, is the parent's to act on.
 _SPINNER = """\
-import os, sys
+import os, signal, sys
+signal.signal(signal.SIGINT, signal.SIG_IGN)
 parent, cpu = int(sys.argv[1]), int(sys.argv[2])
 os.sched_setaffinity(0, {cpu})
 os.sched_setscheduler(0, os.SCHED_IDLE, os.sched_param(0))
@@ -185,8 +187,14 @@ def idle_poll(cpu: int | None) -> Iterator[int | None]:
         log.warning("idle poll on CPU %s: no SCHED_IDLE on this platform; the CPU may idle", cpu)
         yield None
         return
-    spinner = subprocess.Popen([sys.executable, "-I", "-S", "-c", _SPINNER, str(os.getpid()), str(cpu)],
-                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        spinner = subprocess.Popen([sys.executable, "-I", "-S", "-c", _SPINNER, str(os.getpid()), str(cpu)],
+                                   stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                                   text=True)
+    except OSError as exc:
+        log.warning("idle poll on CPU %s: the spinner did not start (%s); the CPU may idle", cpu, exc)
+        yield None
+        return
     try:
         if spinner.stdout.readline() != "spinning\n":
             spinner.wait()

@@ -95,6 +95,10 @@ def test_idle_poll_spins_on_its_cpu_at_the_lowest_priority_until_the_loop_is_don
     with idle_poll(cpu) as spinner:
         assert spinner is not None and _alive(spinner)
         assert os.sched_getscheduler(spinner) == os.SCHED_IDLE and os.sched_getaffinity(spinner) == {cpu}
+        # Ctrl-C reaches the spinner too (one process group): the emulator stops it when it stops.
+        ignored = next(line for line in Path(f"/proc/{spinner}/status").read_text().splitlines()
+                       if line.startswith("SigIgn:"))
+        assert int(ignored.split()[1], 16) & (1 << (signal.SIGINT - 1))
     assert not _alive(spinner)
     with idle_poll(None) as nothing:
         assert nothing is None

@@ -22,6 +22,12 @@ checks scipy's version if scipy is there (one of the registries imports scipy.li
 module imports numba with scipy hidden. scipy stays importable as before, and a kernel compiled
 later that calls BLAS or LAPACK (np.dot, np.linalg) imports scipy then.
 
+numba compiles its own runtime (NRT: reference counting, the atomics) on every start, through
+LLVM's whole code generator: 30-50 ms, and 20 MB resident for the parts of llvmlite that only
+that touches. This module keeps the runtime's object code beside the cached kernels
+(runtime_cache_path: numba_runtime.<numba, llvmlite, target>.nbo, with a digest checked before
+LLVM reads it) and loads it as numba loads a cached kernel, in 15-25 ms.
+
 numba keys a cached kernel to its own file's contents only: a kernel that calls kernels of
 another file (the tick kernel calls the law's, the plant's, the reference's) would go on
 loading their old code after that file changed (numba does not follow callees across files).
@@ -35,13 +41,18 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import logging
 import os
+import pickle
 import sys
+import tempfile
 from importlib.abc import MetaPathFinder
 from pathlib import Path
 from typing import Callable, Sequence
 
 JIT = dict(cache=True, fastmath=False, error_model="numpy", nogil=True)
+
+log = logging.getLogger(__name__)
 
 _ROOT = Path(__file__).resolve().parents[1]
 #: Every file with kernels: a kernel's cache goes stale when a file it calls into changes.
@@ -89,6 +100,48 @@ def invalidate_on_change(sources: Sequence[Path],
     return True
 
 
+def runtime_cache_path(codegen) -> Path | None:
+    """Where numba's runtime module compiled by `codegen` (a numba codegen) is kept: beside the
+    cached kernels, named for the numba and llvmlite versions and the machine code it is for
+    (codegen.magic_tuple(): triple, CPU, features). None where numba could cache no kernel."""
+    import llvmlite
+    import numba
+    directory = kernel_cache_dir(KERNEL_SOURCES[0])
+    if directory is None:
+        return None
+    key = hashlib.sha256(repr((numba.__version__, llvmlite.__version__, codegen.magic_tuple())).encode())
+    return directory / f"numba_runtime.{key.hexdigest()[:16]}.nbo"
+
+
+def _load_runtime(path: Path | None, codegen):
+    """The runtime's library from its object code at path; None if it is not there or not
+    whole (its digest is checked before LLVM reads any of it)."""
+    try:
+        digest, state = pickle.loads(path.read_bytes()) if path is not None else (None, None)
+    except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError):
+        return None
+    if digest is None or hashlib.sha256(state).hexdigest() != digest:
+        return None
+    try:
+        return codegen.unserialize_library(pickle.loads(state))
+    except Exception as exc:        # what LLVM says of object code it cannot load: compile instead
+        log.warning("numba's runtime at %s does not load (%s); compiling it", path, exc)
+        return None
+
+
+def _save_runtime(path: Path | None, library) -> None:
+    if path is None:
+        return
+    state = pickle.dumps(library.serialize_using_object_code(), protocol=pickle.HIGHEST_PROTOCOL)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=path.parent, prefix=path.name, delete=False) as f:
+            f.write(pickle.dumps((hashlib.sha256(state).hexdigest(), state), protocol=pickle.HIGHEST_PROTOCOL))
+        os.replace(f.name, path)
+    except OSError as exc:      # a read-only cache: the next start compiles the runtime again
+        log.debug("numba's runtime not cached at %s: %s", path, exc)
+
+
 class _HideScipy(MetaPathFinder):
     def find_spec(self, name, path=None, target=None):
         if name == "scipy" or name.startswith("scipy."):
@@ -102,10 +155,11 @@ def _start_numba() -> None:
         sys.meta_path.insert(0, hide)
     try:
         from numba.core import caching
-        from numba.core.runtime import rtsys
+        from numba.core.runtime import nrtdynmod, rtsys
     finally:
         if hide is not None:
             sys.meta_path.remove(hide)
+    _cache_the_runtime(nrtdynmod)
     numba_load = caching.Cache.load_overload
     if getattr(numba_load, "loads_kernels_without_registries", False):
         return
@@ -125,6 +179,29 @@ def _start_numba() -> None:
 
     load_overload.loads_kernels_without_registries = True
     caching.Cache.load_overload = load_overload
+
+
+def _cache_the_runtime(nrtdynmod) -> None:
+    numba_compile = nrtdynmod.compile_nrt_functions
+    if getattr(numba_compile, "loads_from_the_cache", False) or not hasattr(nrtdynmod, "create_nrt_module"):
+        return              # patched already, or a numba that builds its runtime otherwise
+
+    def compile_nrt_functions(ctx):
+        # numba's compile_nrt_functions, with the object code kept as numba keeps a kernel's.
+        codegen = ctx.codegen()
+        path = runtime_cache_path(codegen)
+        library = _load_runtime(path, codegen)
+        if library is not None:
+            return library
+        ir_module, library = nrtdynmod.create_nrt_module(ctx)
+        library.enable_object_caching()
+        library.add_ir_module(ir_module)
+        library.finalize()
+        _save_runtime(path, library)
+        return library
+
+    compile_nrt_functions.loads_from_the_cache = True
+    nrtdynmod.compile_nrt_functions = compile_nrt_functions
 
 
 _start_numba()

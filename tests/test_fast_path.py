@@ -540,3 +540,84 @@ def test_a_start_loads_the_kernels_from_the_cache_without_numba_s_registries(tmp
     snapshot = vehicle.snapshot()
     assert snapshot.p_W_m[2] > 0.1
     assert flown.strip() == repr((snapshot.p_W_m.tolist(), snapshot.rotor_speed_radps.tolist()))
+
+
+_START_WITH_THE_RUNTIME_CACHED = """
+import controller.jit
+from numba.core.runtime import nrtdynmod
+
+
+def refuse(ctx):
+    raise AssertionError("numba's runtime was compiled, not loaded")
+
+
+nrtdynmod.create_nrt_module = refuse
+from firmware_sim.vehicle import Vehicle
+vehicle = Vehicle()
+vehicle.arm()
+vehicle.takeoff(1.0)
+vehicle.step(4000)
+snapshot = vehicle.snapshot()
+print(repr((snapshot.p_W_m.tolist(), snapshot.rotor_speed_radps.tolist())))
+"""
+
+
+def test_a_start_loads_numba_s_runtime_from_its_object_code_in_the_cache():
+    from numba.core.registry import cpu_target
+    from numba.core.runtime import rtsys
+    vehicle = Vehicle()                 # numba's runtime: loaded from the cache, or compiled into it
+    assert vehicle.arm().accepted and vehicle.takeoff(1.0).accepted
+    vehicle.step(4000)
+    path = jit.runtime_cache_path(cpu_target.target_context.codegen())
+    assert path.parent == jit.kernel_cache_dir(jit.KERNEL_SOURCES[0]) and rtsys.library is not None
+    assert path.exists()
+    result = subprocess.run([sys.executable, "-c", _START_WITH_THE_RUNTIME_CACHED], capture_output=True, text=True,
+                            timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    snapshot = vehicle.snapshot()
+    assert snapshot.p_W_m[2] > 0.1
+    assert result.stdout.strip() == repr((snapshot.p_W_m.tolist(), snapshot.rotor_speed_radps.tolist()))
+
+
+class _Codegen:
+    """numba's codegen as _load_runtime sees it: records what it is asked to load."""
+
+    def __init__(self) -> None:
+        self.asked = []
+
+    def unserialize_library(self, state):
+        self.asked.append(state)
+        return "library"
+
+
+def test_a_runtime_cache_that_is_missing_damaged_or_not_whole_is_not_handed_to_llvm(tmp_path):
+    import hashlib
+    import pickle
+
+    state = pickle.dumps(("nrt", "object", (b"\x7fELF", b"BC")))
+    whole = pickle.dumps((hashlib.sha256(state).hexdigest(), state))
+    files = {"missing": None, "garbage": b"not a pickle", "truncated": whole[:-9],
+             "tampered": pickle.dumps((hashlib.sha256(state).hexdigest(), state.replace(b"ELF", b"ELG")))}
+    for name, content in files.items():
+        path = tmp_path / f"{name}.nbo"
+        if content is not None:
+            path.write_bytes(content)
+        codegen = _Codegen()
+        assert jit._load_runtime(path, codegen) is None and not codegen.asked, name
+    (tmp_path / "whole.nbo").write_bytes(whole)
+    codegen = _Codegen()
+    assert jit._load_runtime(tmp_path / "whole.nbo", codegen) == "library"
+    assert codegen.asked == [("nrt", "object", (b"\x7fELF", b"BC"))]
+
+
+def test_a_runtime_that_cannot_be_cached_is_compiled_on_every_start_without_complaint(tmp_path):
+    class Library:
+        def serialize_using_object_code(self):
+            return ("nrt", "object", (b"\x7fELF", b"BC"))
+
+    jit._save_runtime(tmp_path / "cache" / "numba_runtime.nbo", Library())
+    assert jit._load_runtime(tmp_path / "cache" / "numba_runtime.nbo", _Codegen()) == "library"
+    not_a_directory = tmp_path / "file"
+    not_a_directory.write_text("")
+    jit._save_runtime(not_a_directory / "cache" / "numba_runtime.nbo", Library())       # no error
+    assert not_a_directory.read_text() == "" and sorted(tmp_path.iterdir()) == [tmp_path / "cache", not_a_directory]

@@ -23,8 +23,8 @@ module imports numba with scipy hidden. scipy stays importable as before, and a 
 later that calls BLAS or LAPACK (np.dot, np.linalg) imports scipy then.
 
 numba compiles its own runtime (NRT: reference counting, the atomics) on every start, through
-LLVM's whole code generator: 30-50 ms, and 20 MB resident for the parts of llvmlite that only
-that touches. This module keeps the runtime's object code beside the cached kernels
+LLVM's whole code generator: 30-50 ms, and 20 MB resident, the parts of llvmlite that only the
+code generator touches. This module keeps the runtime's object code beside the cached kernels
 (runtime_cache_path: numba_runtime.<numba, llvmlite, target>.nbo, with a digest checked before
 LLVM reads it) and loads it as numba loads a cached kernel, in 15-25 ms.
 
@@ -118,9 +118,9 @@ def _load_runtime(path: Path | None, codegen):
     whole (its digest is checked before LLVM reads any of it)."""
     try:
         digest, state = pickle.loads(path.read_bytes()) if path is not None else (None, None)
+        if digest is None or hashlib.sha256(state).hexdigest() != digest:
+            return None
     except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError):
-        return None
-    if digest is None or hashlib.sha256(state).hexdigest() != digest:
         return None
     try:
         return codegen.unserialize_library(pickle.loads(state))

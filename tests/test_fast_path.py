@@ -597,7 +597,8 @@ def test_a_runtime_cache_that_is_missing_damaged_or_not_whole_is_not_handed_to_l
     state = pickle.dumps(("nrt", "object", (b"\x7fELF", b"BC")))
     whole = pickle.dumps((hashlib.sha256(state).hexdigest(), state))
     files = {"missing": None, "garbage": b"not a pickle", "truncated": whole[:-9],
-             "tampered": pickle.dumps((hashlib.sha256(state).hexdigest(), state.replace(b"ELF", b"ELG")))}
+             "tampered": pickle.dumps((hashlib.sha256(state).hexdigest(), state.replace(b"ELF", b"ELG"))),
+             "not_bytes": pickle.dumps(("0" * 64, 42)), "not_a_pair": pickle.dumps(state)}
     for name, content in files.items():
         path = tmp_path / f"{name}.nbo"
         if content is not None:

@@ -40,13 +40,13 @@ Everything is measured in one run on this machine (JSON keys):
   machine_*             the control for realtime_*, at the same time in a process of its own: a
                         loop that only sleeps to its next slot (same timer slack), every 997 us,
                         on the CPU the loop has to itself (machine_loop_cpu; -1: as the
-                        scheduler likes; the spinner keeps it awake for both), one SCHED_FIFO
-                        priority above the loop, so that the loop's ticks never delay it. Its
-                        lateness is that processor's (the loop busy-waits the last 0.2 ms and
-                        wakes less late); on a shared or virtual machine its overruns (wakes
-                        more than 1 ms late) are the host's stalls, which realtime_* meets as
-                        well. (Its period is not the loop's, so that its wakes drift across the
-                        loop's slots instead of meeting them for the whole run.)
+                        scheduler likes; the spinner, if on, keeps it awake for both), one
+                        SCHED_FIFO priority above the loop, so that the loop's ticks never delay
+                        it. Its lateness is that processor's (the loop busy-waits the last 0.2
+                        ms and wakes less late); on a shared or virtual machine its overruns
+                        (wakes more than 1 ms late) are the host's stalls, which realtime_*
+                        meets as well. (Its period is not the loop's, so that its wakes drift
+                        across the loop's slots instead of meeting them for the whole run.)
                         machine_steal_ms: how long the hypervisor ran something else on that
                         processor meanwhile (Linux's steal time; over all the CPUs when the loop
                         has none to itself);

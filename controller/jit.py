@@ -116,9 +116,11 @@ def runtime_cache_path(codegen) -> Path | None:
 def _load_runtime(path: Path | None, codegen):
     """The runtime's library from its object code at path; None if it is not there or not
     whole (its digest is checked before LLVM reads any of it)."""
+    if path is None:
+        return None
     try:
-        digest, state = pickle.loads(path.read_bytes()) if path is not None else (None, None)
-        if digest is None or hashlib.sha256(state).hexdigest() != digest:
+        digest, state = pickle.loads(path.read_bytes())
+        if hashlib.sha256(state).hexdigest() != digest:
             return None
     except (OSError, pickle.UnpicklingError, EOFError, ValueError, TypeError):
         return None

@@ -187,28 +187,27 @@ def idle_poll(cpu: int | None) -> Iterator[int | None]:
         log.warning("idle poll on CPU %s: no SCHED_IDLE on this platform; the CPU may idle", cpu)
         yield None
         return
+    spinner, why_not = None, None
     try:
         spinner = subprocess.Popen([sys.executable, "-I", "-S", "-c", _SPINNER, str(os.getpid()), str(cpu)],
                                    stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                    text=True)
     except OSError as exc:
-        log.warning("idle poll on CPU %s: the spinner did not start (%s); the CPU may idle", cpu, exc)
-        yield None
-        return
-    try:
-        if spinner.stdout.readline() != "spinning\n":
-            spinner.wait()
-            error = spinner.stderr.read().strip().splitlines()
-            log.warning("idle poll on CPU %s: the spinner did not start (%s); the CPU may idle", cpu,
-                        error[-1] if error else f"exit status {spinner.returncode}")
-            yield None
-            return
-        yield spinner.pid
-    finally:
-        spinner.kill()
+        why_not = str(exc)
+    if spinner is not None and spinner.stdout.readline() != "spinning\n":
         spinner.wait()
-        spinner.stdout.close()
-        spinner.stderr.close()
+        error = spinner.stderr.read().strip().splitlines()
+        why_not = error[-1] if error else f"exit status {spinner.returncode}"
+    if why_not is not None:
+        log.warning("idle poll on CPU %s: the spinner did not start (%s); the CPU may idle", cpu, why_not)
+    try:
+        yield None if why_not is not None else spinner.pid
+    finally:
+        if spinner is not None:
+            spinner.kill()
+            spinner.wait()
+            spinner.stdout.close()
+            spinner.stderr.close()
 
 
 def check_rt_priority(priority: int) -> int:

@@ -1,142 +1,304 @@
 """The dynamic feedback-linearizing law, eqs (13), (15)-(17), with the null-space term (19).
 
-Pure function of plain values: the dynamic extension w and the commanded tilt angles are
-state handed in and out (ControllerState), so the law can be stepped, reset and tested alone.
-The accelerations fed back in (15) and (17) come, as the paper suggests below eq (17), from
-the control model (7) evaluated on the controller's own w and alpha, unless the measurement
-carries measured ones. With model accelerations a constant unmodelled acceleration d turns
-into a static error K_1 d / K_3 (the K_1 term cannot see it); measured accelerations put d
-inside the loop, where it is rejected. The firmware feeds its IMU's (CTL_ACC_FB).
+A function of records (numpy structured scalars), compiled by numba as written: the model
+(controller.vehicle_model.MODEL), the gains (GAINS), the state estimate the law feeds back
+(ESTIMATE), the reference sample (controller.reference_eval.REFERENCE) and the law's own state
+and outputs (CONTROL: the dynamic extension w and the commanded tilts are state handed in and
+out, so the law can be stepped, reset and tested alone).
+
+With the control model's accelerations in (15) and (17) (as the paper suggests below eq (17)),
+a constant unmodelled acceleration d turns into a static error K_1 d / K_3; measured
+accelerations (CTL_ACC_FB) put d inside the loop, where it is rejected.
+
+Eq (13) is taken in scaled inputs, A_s = A S with S = diag(w_rest^2 I_4, I_4): unscaled, the
+pseudo-inverse depends on the units of w and, in rad^2/s^2, buys vertical jerk by tilting the
+arms 1e10 times more readily than by changing speed. u = z + S A_s^+ (r - b - A z). A = J_R M
+with J_R = blockdiag(R_WB / m, I_B^-1) invertible, so A_s^+ = (M S)^+ J_R^-1: the minimum-norm
+solution is found in the body frame, from the 6x6 normal matrix N N^T (N = M S) by Cholesky.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
 
 import numpy as np
+from numba import njit
 
-from controller import model as cm
-from controller import nullspace
-from controller.trajectory import ReferenceSample
-from controller.vehicle_model import SPIN_DIRECTION, VehicleModel
+from controller.model import accelerations, neglected_torque, propeller_columns
+from controller.nullspace import cost, gradient_component
 
+GAINS = np.dtype([
+    ("k_p1", "f8"), ("k_p2", "f8"), ("k_p3", "f8"),     # eq (15): acceleration, velocity, position error
+    ("k_w1", "f8"), ("k_w2", "f8"), ("k_w3", "f8"),     # eq (17): angular acceleration, rate, attitude error
+    ("k_h", "f8"), ("k_h1", "f8"), ("k_h2", "f8"),      # eqs (18)-(19)
+])
+#: The paper's gains, (s + 2.5)^3, and the null-space scale of controller.nullspace.
+DEFAULT_GAINS = {"k_p1": 7.5, "k_p2": 18.75, "k_p3": 15.62, "k_w1": 7.5, "k_w2": 18.75, "k_w3": 15.62,
+                 "k_h": 3.0e5, "k_h1": 1.0, "k_h2": 10.0}
 
-@dataclass(frozen=True)
-class Gains:
-    """Gains of eqs (15), (17), (18), (19); defaults are the paper's ((s + 2.5)^3)."""
+#: What the law feeds back: the estimator's output.
+ESTIMATE = np.dtype([
+    ("p_W_m", "f8", (3,)),                  # position [m; W]
+    ("v_W_mps", "f8", (3,)),                # velocity [m/s; W]
+    ("q_WB", "f8", (4,)),                   # attitude [w, x, y, z]
+    ("R_WB", "f8", (3, 3)),                 # the same attitude as a rotation B -> W
+    ("omega_B_radps", "f8", (3,)),          # body rates [rad/s; B]
+    ("a_W_mps2", "f8", (3,)),               # measured acceleration [m/s^2; W]
+    ("omega_dot_B_radps2", "f8", (3,)),     # measured angular acceleration [rad/s^2; B]
+])
 
-    k_p1: float = 7.5
-    k_p2: float = 18.75
-    k_p3: float = 15.62
-    k_w1: float = 7.5
-    k_w2: float = 18.75
-    k_w3: float = 15.62
-    k_h: float = 3.0e5
-    k_h1: float = 1.0
-    k_h2: float = 10.0
+#: The law's state (w, alpha_rad) and what it computed on its last evaluation.
+CONTROL = np.dtype([
+    ("w", "f8", (4,)),                      # dynamic extension: signed squared rotor speeds [rad^2/s^2]
+    ("alpha_rad", "f8", (4,)),              # commanded tilt angles [rad]
+    ("w_dot", "f8", (4,)),                  # eq (13): its derivative [rad^2/s^3]
+    ("tilt_rate_radps", "f8", (4,)),        # eq (13): commanded tilt rates w_alpha [rad/s]
+    ("jerk_ref_W_mps3", "f8", (3,)),        # pdddot_r of eq (15)
+    ("omega_ddot_ref_radps3", "f8", (3,)),  # omegaddot_r of eq (17) [rad/s^3; B]
+    ("e_p_W_m", "f8", (3,)),                # p_d - p
+    ("e_R_rad", "f8", (3,)),                # eq (16)
+    ("H", "f8"),                            # eq (18)
+    ("sigma_min_A", "f8"),                  # smallest singular value of A S (a diagnostic)
+    ("torque_ff_B_Nm", "f8", (3,)),         # the neglected torque fed forward (CTL_COMP)
+    ("prev_tilt_rate_radps", "f8", (4,)),   # the feedforward's memory of the last tilt rates
+    ("has_output", "u1"),                   # 1 once the law has run since its last start
+])
 
-
-@dataclass
-class ControllerState:
-    """The law's internal state: w (4,) [rad^2/s^2] and commanded tilts alpha (4,) [rad]."""
-
-    w: np.ndarray
-    alpha_rad: np.ndarray = field(default_factory=lambda: np.zeros(4))
-
-    @staticmethod
-    def hover(model: VehicleModel) -> "ControllerState":
-        return ControllerState(w=model.hover_w(), alpha_rad=np.zeros(4))
-
-    def copy(self) -> "ControllerState":
-        return ControllerState(self.w.copy(), self.alpha_rad.copy())
-
-
-@dataclass(frozen=True)
-class Measurement:
-    """What the law feeds back: the vehicle's position, velocity, attitude and body rates."""
-
-    p_W_m: np.ndarray                           # (3,) [m; W]
-    v_W_mps: np.ndarray                         # (3,) [m/s; W]
-    R_WB: np.ndarray                            # (3, 3)
-    omega_B_radps: np.ndarray                   # (3,) [rad/s; B]
-    a_W_mps2: np.ndarray | None = None          # (3,) measured acceleration [m/s^2; W]
-    omega_dot_B_radps2: np.ndarray | None = None  # (3,) measured angular acceleration [rad/s^2; B]
-
-
-@dataclass(frozen=True)
-class ControlOutput:
-    w_dot: np.ndarray               # (4,) dynamic-extension input [rad^2/s^3]
-    tilt_rate_radps: np.ndarray     # (4,) w_alpha, commanded tilt rates [rad/s]
-    jerk_ref_W_mps3: np.ndarray     # (3,) pdddot_r of eq (15)
-    omega_ddot_ref_radps3: np.ndarray  # (3,) omegaddot_r of eq (17)
-    e_p_W_m: np.ndarray             # (3,) p_d - p
-    e_R_rad: np.ndarray             # (3,) eq (16)
-    H: float                        # eq (18)
-    sigma_min_A: float              # smallest singular value of A S (A in the scaled inputs)
+# A Cholesky pivot below this fraction of the largest diagonal entry: A has lost row rank. (Not of
+# its own entry: a row whose every entry is round-off, sin(pi) say, has a tiny diagonal of its own.)
+_RANK_TOLERANCE = 1e-12
+_JACOBI_SWEEPS = 30
 
 
-def _input_scale(model: VehicleModel) -> np.ndarray:
-    """S = diag(w_rest^2 I_4, I_4): (8,), the scale of [w_dot; w_alpha] in the pseudo-inverse."""
-    return np.concatenate([np.full(4, model.rotor_speed_rest_radps**2), np.ones(4)])
+def make_gains(**values) -> np.void:
+    """A GAINS record: DEFAULT_GAINS with `values` in place of its own."""
+    gains = np.zeros(1, GAINS)[0]
+    for name, value in {**DEFAULT_GAINS, **values}.items():
+        gains[name] = value
+    return gains
 
 
-def orientation_error(R_WB: np.ndarray, R_WD: np.ndarray) -> np.ndarray:
-    """e_R = 1/2 [R_WB^T R_d - R_d^T R_WB]v, eq (16): (3,) [rad]."""
-    m = R_WB.T @ R_WD - R_WD.T @ R_WB
-    return 0.5 * np.array([m[2, 1], m[0, 2], m[1, 0]])
+@njit(cache=True)
+def start(ctl, w: np.ndarray, alpha_rad: np.ndarray) -> None:
+    """(Re)start the law from w (4,) [rad^2/s^2] and tilts alpha (4,) [rad], with no memory."""
+    for i in range(4):
+        ctl["w"][i] = w[i]
+        ctl["alpha_rad"][i] = alpha_rad[i]
+        ctl["w_dot"][i] = 0.0
+        ctl["tilt_rate_radps"][i] = 0.0
+        ctl["prev_tilt_rate_radps"][i] = 0.0
+    ctl["has_output"] = 0
 
 
-def compute(model: VehicleModel, gains: Gains, state: ControllerState, meas: Measurement,
-            ref: ReferenceSample, torque_disturbance_B_Nm: np.ndarray | None = None) -> ControlOutput:
-    """One evaluation of the law (13).
+@njit(cache=True)
+def compute(model, gains, est, ref, ctl, measured_accelerations: bool, compensate: bool, dt_s: float) -> bool:
+    """One evaluation of the law (13) into ctl's outputs; False (outputs partly written) where
+    A has lost row rank, as Proposition 1 says it does when a rotor stops."""
+    w, alpha = ctl["w"], ctl["alpha_rad"]
+    R, omega = est["R_WB"], est["omega_B_radps"]
+    m, i_b = model["mass_kg"], model["I_B_kgm2"]
+    kf, km, arm = model["k_f_Ns2"], model["k_m_Nms2"], model["arm_length_m"]
+    w_scale = model["rotor_speed_rest_radps"] ** 2              # S = diag(w_rest^2 I_4, I_4)
+    sin_a = (math.sin(alpha[0]), math.sin(alpha[1]), math.sin(alpha[2]), math.sin(alpha[3]))
+    cos_a = (math.cos(alpha[0]), math.cos(alpha[1]), math.cos(alpha[2]), math.cos(alpha[3]))
 
-    torque_disturbance_B_Nm: optional feedforward (3,) [N m; B] of the body torques the
-    control model (7) neglects, added to its angular acceleration; None is the paper's law.
-    """
-    a_W, omega_dot_B = cm.accelerations(model, meas.R_WB, state.alpha_rad, state.w)
-    i_b_inv = np.linalg.inv(model.I_B_kgm2)
-    if torque_disturbance_B_Nm is not None:
-        omega_dot_B = omega_dot_B + i_b_inv @ torque_disturbance_B_Nm
-    if meas.a_W_mps2 is not None:
-        a_W = meas.a_W_mps2
-    if meas.omega_dot_B_radps2 is not None:
-        omega_dot_B = meas.omega_dot_B_radps2
-    e_p = ref.p_W_m - meas.p_W_m
-    e_R = orientation_error(meas.R_WB, ref.R_WD)
-    jerk_r = (ref.j_W_mps3 + gains.k_p1 * (ref.a_W_mps2 - a_W)             # eq (15)
-              + gains.k_p2 * (ref.v_W_mps - meas.v_W_mps) + gains.k_p3 * e_p)
-    omega_ddot_r = (ref.omega_ddot_D_radps3 + gains.k_w1 * (ref.omega_dot_D_radps2 - omega_dot_B)   # eq (17)
-                    + gains.k_w2 * (ref.omega_D_radps - meas.omega_B_radps) + gains.k_w3 * e_R)
-    A = cm.decoupling_matrix(model, meas.R_WB, state.alpha_rad, state.w)
-    b = cm.drift(model, meas.R_WB, state.alpha_rad, state.w, meas.omega_B_radps)
-    # Eq (13) with the pseudo-inverse taken in scaled inputs (w_dot / w_rest^2, w_alpha): the
-    # plain one depends on the units of w and, in rad^2/s^2, buys vertical jerk by tilting the
-    # arms 1e10 times more readily than by changing speed, driving the tilts far from zero
-    # in hover. A S (S A_s^+) = I and the projector stays a null-space projector of A.
-    scale = _input_scale(model)
-    A_s = A * scale
-    A_s_pinv = A_s.T @ np.linalg.inv(A_s @ A_s.T)       # A has full row rank while every w_i != 0
-    z = nullspace.null_space_step(state.w, model, gains.k_h, gains.k_h1, gains.k_h2)
-    u = scale * (A_s_pinv @ (np.concatenate([jerk_r, omega_ddot_r]) - b)
-                 + (np.eye(8) - A_s_pinv @ A_s) @ (z / scale))                                   # eq (13)
-    return ControlOutput(
-        w_dot=u[:4], tilt_rate_radps=u[4:], jerk_ref_W_mps3=jerk_r, omega_ddot_ref_radps3=omega_ddot_r,
-        e_p_W_m=e_p, e_R_rad=e_R, H=nullspace.cost(state.w, model, gains.k_h1, gains.k_h2),
-        sigma_min_A=float(np.linalg.svd(A_s, compute_uv=False)[-1]),
-    )
+    if measured_accelerations:
+        a_W = (est["a_W_mps2"][0], est["a_W_mps2"][1], est["a_W_mps2"][2])
+        omega_dot = (est["omega_dot_B_radps2"][0], est["omega_dot_B_radps2"][1], est["omega_dot_B_radps2"][2])
+    else:
+        a_W, omega_dot = accelerations(model, R, alpha, w)                                  # eq (7)
+    ff = ctl["torque_ff_B_Nm"]
+    if compensate:
+        _feed_forward(model, ctl, omega, R, dt_s)
+        if not measured_accelerations:
+            omega_dot = (omega_dot[0] + ff[0] / i_b[0], omega_dot[1] + ff[1] / i_b[1], omega_dot[2] + ff[2] / i_b[2])
+    else:
+        ff[0] = ff[1] = ff[2] = 0.0
+
+    # e_R = 1/2 [R^T R_d - R_d^T R]v (eq (16)).
+    R_d = ref["R_WD"]
+    e_R = ctl["e_R_rad"]
+    for a, (j, k) in enumerate(((1, 2), (2, 0), (0, 1))):
+        mkj = R[0, k] * R_d[0, j] + R[1, k] * R_d[1, j] + R[2, k] * R_d[2, j]    # (R^T R_d)[k, j]
+        mjk = R[0, j] * R_d[0, k] + R[1, j] * R_d[1, k] + R[2, j] * R_d[2, k]
+        e_R[a] = 0.5 * (mkj - mjk)
+    jerk, omega_ddot, e_p = ctl["jerk_ref_W_mps3"], ctl["omega_ddot_ref_radps3"], ctl["e_p_W_m"]
+    for r in range(3):
+        e_p[r] = ref["p_W_m"][r] - est["p_W_m"][r]
+        jerk[r] = (ref["j_W_mps3"][r] + gains["k_p1"] * (ref["a_W_mps2"][r] - a_W[r])                # eq (15)
+                   + gains["k_p2"] * (ref["v_W_mps"][r] - est["v_W_mps"][r]) + gains["k_p3"] * e_p[r])
+        omega_ddot[r] = (ref["omega_ddot_D_radps3"][r] + gains["k_w1"] * (ref["omega_dot_D_radps2"][r] - omega_dot[r])
+                         + gains["k_w2"] * (ref["omega_D_radps"][r] - omega[r]) + gains["k_w3"] * e_R[r])  # eq (17)
+
+    # z = -k_H [grad H; 0] (eq (19)); F w, tau w and F z, tau z (eq (8)); N N^T.
+    ctl["H"] = cost(w, model, gains)
+    z = (-gains["k_h"] * gradient_component(w[0], model, gains), -gains["k_h"] * gradient_component(w[1], model, gains),
+         -gains["k_h"] * gradient_component(w[2], model, gains), -gains["k_h"] * gradient_component(w[3], model, gains))
+    fw = np.zeros(3)
+    jz = np.zeros(6)
+    g = np.zeros((6, 6))
+    for i in range(4):
+        jb, dj = propeller_columns(i, sin_a[i], cos_a[i], kf, km, arm)
+        for r in range(3):
+            fw[r] += jb[r] * w[i]
+        for r in range(6):
+            jz[r] += jb[r] * z[i]
+        for r in range(6):
+            a_r, b_r = jb[r] * w_scale, dj[r] * w[i]
+            if a_r == 0.0 and b_r == 0.0:
+                continue
+            for c in range(r + 1):
+                g[r, c] += a_r * jb[c] * w_scale + b_r * dj[c] * w[i]
+
+    # J_R^-1 (r - b) - Jbar z = [m R^T jerk_r - omega x (F w) - F z; I_B omega_ddot_r - tau z].
+    d = np.empty(6)
+    cross = (omega[1] * fw[2] - omega[2] * fw[1], omega[2] * fw[0] - omega[0] * fw[2],
+             omega[0] * fw[1] - omega[1] * fw[0])
+    for r in range(3):
+        d[r] = m * (R[0, r] * jerk[0] + R[1, r] * jerk[1] + R[2, r] * jerk[2]) - cross[r] - jz[r]
+        d[3 + r] = i_b[r] * omega_ddot[r] - jz[3 + r]
+    if not _cholesky_solve(g, d):
+        return False
+
+    # y = N^T lambda; u = z + S y (eq (13)).
+    for i in range(4):
+        jb, dj = propeller_columns(i, sin_a[i], cos_a[i], kf, km, arm)
+        y_w = y_alpha = 0.0
+        for r in range(6):
+            y_w += jb[r] * d[r]
+            y_alpha += dj[r] * d[r]
+        ctl["w_dot"][i] = z[i] + w_scale * w_scale * y_w
+        ctl["tilt_rate_radps"][i] = y_alpha * w[i]
+    ctl["has_output"] = 1
+    return True
 
 
-def integrate(state: ControllerState, out: ControlOutput, dt_s: float,
-              model: VehicleModel) -> tuple[ControllerState, int]:
-    """Advance the dynamic extension and the commanded tilts by one step (explicit Euler).
+@njit(cache=True)
+def _cholesky_solve(g: np.ndarray, d: np.ndarray) -> bool:
+    """Solve g x = d in place (x into d) for symmetric g (lower triangle filled), overwritten by
+    its Cholesky factor; False if g is not positive definite to _RANK_TOLERANCE."""
+    n = d.size
+    scale = 0.0
+    for j in range(n):
+        scale = max(scale, g[j, j])
+    for j in range(n):
+        acc = g[j, j]
+        for k in range(j):
+            acc -= g[j, k] * g[j, k]
+        if not acc > _RANK_TOLERANCE * scale:
+            return False
+        pivot = math.sqrt(acc)
+        g[j, j] = pivot
+        for i in range(j + 1, n):
+            acc = g[i, j]
+            for k in range(j):
+                acc -= g[i, k] * g[j, k]
+            g[i, j] = acc / pivot
+    for i in range(n):
+        acc = d[i]
+        for k in range(i):
+            acc -= g[i, k] * d[k]
+        d[i] = acc / g[i, i]
+    for i in range(n - 1, -1, -1):
+        acc = d[i]
+        for k in range(i + 1, n):
+            acc -= g[k, i] * d[k]
+        d[i] = acc / g[i, i]
+    return True
 
-    Keeps every rotor at or above w_min (Proposition 1: A loses rank when a rotor stops):
-    a w_i that would fall below it is held there. Returns the new state and how many were held.
-    """
-    w = state.w + out.w_dot * dt_s
-    w_floor = model.rotor_speed_min_radps**2
-    low = np.abs(w) < w_floor
-    held = int(low.sum())
-    if held:
-        w[low] = SPIN_DIRECTION[low] * w_floor
-    return ControllerState(w=w, alpha_rad=state.alpha_rad + out.tilt_rate_radps * dt_s), held
+
+@njit(cache=True)
+def _feed_forward(model, ctl, omega: np.ndarray, R: np.ndarray, dt_s: float) -> None:
+    """The neglected torque (controller.model.neglected_torque) into ctl's torque_ff_B_Nm, from the
+    law's last outputs. Only the torque is fed forward, not its rate: the rate depends on the tilt
+    acceleration the law itself commands next, and differencing it closes a loop that diverged."""
+    w, alpha = ctl["w"], ctl["alpha_rad"]
+    has = ctl["has_output"] != 0
+    speed = np.empty(4)
+    rotor_accel = np.empty(4)
+    tilt_rate = np.empty(4)
+    tilt_accel = np.empty(4)
+    for i in range(4):
+        speed[i] = math.copysign(math.sqrt(abs(w[i])), w[i])
+        rotor_accel[i] = (ctl["w_dot"][i] if has else 0.0) / (2.0 * max(abs(speed[i]), 1.0))  # d sqrt|w| / dt
+        tilt_rate[i] = ctl["tilt_rate_radps"][i] if has else 0.0
+        tilt_accel[i] = (tilt_rate[i] - ctl["prev_tilt_rate_radps"][i]) / dt_s
+        ctl["prev_tilt_rate_radps"][i] = tilt_rate[i]
+    _, omega_dot = accelerations(model, R, alpha, w)
+    ff = neglected_torque(model, omega, omega_dot, alpha, tilt_rate, tilt_accel, speed, rotor_accel)
+    for r in range(3):
+        ctl["torque_ff_B_Nm"][r] = ff[r]
+
+
+@njit(cache=True)
+def integrate(model, ctl, dt_s: float) -> int:
+    """Advance w and the commanded tilts by one step (explicit Euler). A w_i that would fall
+    below w_min is held there (Proposition 1: A loses rank when a rotor stops); returns how many."""
+    floor = model["rotor_speed_min_radps"] ** 2
+    held = 0
+    for i in range(4):
+        w = ctl["w"][i] + ctl["w_dot"][i] * dt_s
+        if abs(w) < floor:
+            w = (1.0 if i % 2 == 0 else -1.0) * floor          # SPIN_DIRECTION
+            held += 1
+        ctl["w"][i] = w
+        ctl["alpha_rad"][i] += ctl["tilt_rate_radps"][i] * dt_s
+    return held
+
+
+@njit(cache=True)
+def sigma_min_scaled(model, R_WB: np.ndarray, alpha_rad: np.ndarray, w: np.ndarray) -> float:
+    """The smallest singular value of A_s = A(alpha, w) S (a diagnostic the law does not use):
+    sqrt of the smallest eigenvalue of A_s A_s^T = J_R N N^T J_R^T, by cyclic Jacobi."""
+    kf, km, arm = model["k_f_Ns2"], model["k_m_Nms2"], model["arm_length_m"]
+    w_scale = model["rotor_speed_rest_radps"] ** 2
+    a = np.zeros((6, 8))
+    for i in range(4):
+        jb, dj = propeller_columns(i, math.sin(alpha_rad[i]), math.cos(alpha_rad[i]), kf, km, arm)
+        for col, v, scale in ((i, jb, w_scale), (4 + i, dj, w[i])):
+            for r in range(3):
+                a[r, col] = (R_WB[r, 0] * v[0] + R_WB[r, 1] * v[1] + R_WB[r, 2] * v[2]) * scale / model["mass_kg"]
+                a[3 + r, col] = v[3 + r] * scale / model["I_B_kgm2"][r]
+    s = _gram(a)
+    for _ in range(_JACOBI_SWEEPS):
+        off = 0.0
+        for p in range(5):
+            for q in range(p + 1, 6):
+                off += s[p, q] * s[p, q]
+        if off <= 1e-30 * (s[0, 0] ** 2 + s[1, 1] ** 2 + s[2, 2] ** 2 + s[3, 3] ** 2 + s[4, 4] ** 2 + s[5, 5] ** 2):
+            break
+        for p in range(5):
+            for q in range(p + 1, 6):
+                if s[p, q] == 0.0:
+                    continue
+                diff = s[q, q] - s[p, p]
+                if abs(s[p, q]) < 1e-150 * abs(diff):
+                    t = s[p, q] / diff              # theta = diff / (2 s_pq) huge: t = 1 / (2 theta)
+                else:
+                    theta = diff / (2.0 * s[p, q])
+                    t = math.copysign(1.0, theta) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                sn = t * c
+                for k in range(6):
+                    skp, skq = s[k, p], s[k, q]
+                    s[k, p], s[k, q] = c * skp - sn * skq, sn * skp + c * skq
+                for k in range(6):
+                    spk, sqk = s[p, k], s[q, k]
+                    s[p, k], s[q, k] = c * spk - sn * sqk, sn * spk + c * sqk
+    smallest = s[0, 0]
+    for k in range(1, 6):
+        smallest = min(smallest, s[k, k])
+    return math.sqrt(max(smallest, 0.0))
+
+
+@njit(cache=True)
+def _gram(a: np.ndarray) -> np.ndarray:
+    """a a^T for a (6, 8)."""
+    out = np.zeros((6, 6))
+    for r in range(6):
+        for c in range(6):
+            acc = 0.0
+            for k in range(8):
+                acc += a[r, k] * a[c, k]
+            out[r, c] = acc
+    return out

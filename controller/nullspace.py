@@ -14,42 +14,47 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from controller.vehicle_model import VehicleModel
+from numba import njit
 
 # The barriers of h are infinite at w_min and w_max; evaluate just inside them.
-_BARRIER_MARGIN_RADPS = 1.0
+BARRIER_MARGIN_RADPS = 1.0
 
 
-def _h_and_slope(speed_radps: float, model: VehicleModel, k_h1: float, k_h2: float) -> tuple[float, float]:
+@njit(cache=True)
+def h_and_slope(speed_radps: float, model, gains) -> tuple:
     """h(x) of eq (18) and dh/dx at rotor speed x = |wbar| [rad/s]."""
-    w_min, w_rest, w_max = model.rotor_speed_min_radps, model.rotor_speed_rest_radps, model.rotor_speed_max_radps
-    x = min(max(speed_radps, w_min + _BARRIER_MARGIN_RADPS), w_max - _BARRIER_MARGIN_RADPS)
+    w_min, w_rest, w_max = model["rotor_speed_min_radps"], model["rotor_speed_rest_radps"], \
+        model["rotor_speed_max_radps"]
+    k_h1, k_h2 = gains["k_h1"], gains["k_h2"]
+    x = min(max(speed_radps, w_min + BARRIER_MARGIN_RADPS), w_max - BARRIER_MARGIN_RADPS)
     if x <= w_rest:
         gamma_1 = math.pi / (2.0 * (w_rest - w_min))
-        u = gamma_1 * (x - w_rest)          # gamma_1 x + gamma_2, gamma_2 = -gamma_1 w_rest
-        t = math.tan(u)
+        t = math.tan(gamma_1 * (x - w_rest))          # gamma_1 x + gamma_2, gamma_2 = -gamma_1 w_rest
         return k_h1 * t * t, 2.0 * k_h1 * t * (1.0 + t * t) * gamma_1
     d, e = x - w_rest, x - w_max
     return k_h2 * d * d - d * d / e, 2.0 * k_h2 * d - (2.0 * d * e - d * d) / (e * e)
 
 
-def cost(w: np.ndarray, model: VehicleModel, k_h1: float, k_h2: float) -> float:
+@njit(cache=True)
+def cost(w: np.ndarray, model, gains) -> float:
     """H(w) = sum_i h(|wbar_i|), eq (18)."""
-    return sum(_h_and_slope(math.sqrt(abs(wi)), model, k_h1, k_h2)[0] for wi in w)
+    total = 0.0
+    for i in range(4):
+        total += h_and_slope(math.sqrt(abs(w[i])), model, gains)[0]
+    return total
 
 
-def cost_gradient(w: np.ndarray, model: VehicleModel, k_h1: float, k_h2: float) -> np.ndarray:
-    """grad_w H(w): (4,) [1 / (rad^2/s^2)], the chain rule through wbar = sign(w) sqrt|w|."""
-    grad = np.zeros(4)
-    for i, wi in enumerate(w):
-        speed = max(math.sqrt(abs(wi)), model.rotor_speed_min_radps + _BARRIER_MARGIN_RADPS)
-        grad[i] = _h_and_slope(speed, model, k_h1, k_h2)[1] * math.copysign(1.0, wi) / (2.0 * speed)
-    return grad
+@njit(cache=True)
+def gradient_component(w_i: float, model, gains) -> float:
+    """d H / d w_i [1 / (rad^2/s^2)], the chain rule through wbar = sign(w) sqrt|w|."""
+    speed = max(math.sqrt(abs(w_i)), model["rotor_speed_min_radps"] + BARRIER_MARGIN_RADPS)
+    return h_and_slope(speed, model, gains)[1] * math.copysign(1.0, w_i) / (2.0 * speed)
 
 
-def null_space_step(w: np.ndarray, model: VehicleModel, k_h: float, k_h1: float, k_h2: float) -> np.ndarray:
+@njit(cache=True)
+def null_space_step(w: np.ndarray, model, gains) -> np.ndarray:
     """z = -k_H [grad_w H(w); 0] of eq (19): (8,)."""
     z = np.zeros(8)
-    z[:4] = -k_h * cost_gradient(w, model, k_h1, k_h2)
+    for i in range(4):
+        z[i] = -gains["k_h"] * gradient_component(w[i], model, gains)
     return z

@@ -1,5 +1,5 @@
-"""Value types at the firmware's boundary: commands, setpoints, results, events and the
-state snapshot the vehicle hands to telemetry and publishing.
+"""Value types at the firmware's boundary: modes, commands, setpoints, results and events (the
+state itself is the typed record of firmware_sim.state).
 
 Everything here is in the internal frames (world W: x north, y west, z up; body B: x
 forward, y left, z up) and SI units; MAVLink's NED/FRD conversion happens in gcs_bridge.
@@ -21,6 +21,7 @@ class FlightMode(enum.Enum):
     TAKEOFF = "TAKEOFF"      # AUTO.TAKEOFF: climb to the take-off altitude, then HOLD
     LAND = "LAND"            # AUTO.LAND: descend, touch down, disarm after COM_DISARM_LAND
     OFFBOARD = "OFFBOARD"    # follow streamed setpoints
+    TRAJECTORY = "TRAJECTORY"    # fly a pose trajectory (the paper's simulations); AUTO.MISSION on MAVLink
 
 
 class LandedState(enum.Enum):
@@ -119,39 +120,6 @@ class AttitudeSetpoint:
     omega_B_radps: np.ndarray = field(default_factory=lambda: np.zeros(3))
     omega_valid: tuple[bool, bool, bool] = (False, False, False)
     thrust_B: np.ndarray | None = None                  # (3,) normalised body force
-
-
-@dataclass(frozen=True)
-class VehicleSnapshot:
-    """What the vehicle shows the outside world after a tick (truth = estimate here)."""
-
-    time_us: int
-    armed: bool
-    mode: FlightMode
-    landed_state: LandedState
-    failsafe: bool
-    prearm_ok: bool
-    prearm_reason: str
-    p_W_m: np.ndarray              # (3,) position [m; W]
-    v_W_mps: np.ndarray            # (3,) velocity [m/s; W]
-    a_W_mps2: np.ndarray           # (3,) acceleration [m/s^2; W]
-    q_WB: np.ndarray               # (4,) attitude [w, x, y, z]
-    omega_B_radps: np.ndarray      # (3,) body rates [rad/s; B]
-    specific_force_B_mps2: np.ndarray   # (3,) accelerometer reading [m/s^2; B]
-    p_d_W_m: np.ndarray            # (3,) reference position [m; W]
-    v_d_W_mps: np.ndarray          # (3,) reference velocity [m/s; W]
-    a_d_W_mps2: np.ndarray         # (3,) reference acceleration [m/s^2; W]
-    q_d_WB: np.ndarray             # (4,) reference attitude
-    omega_d_radps: np.ndarray      # (3,) reference angular velocity [rad/s; desired frame]
-    rotor_speed_radps: np.ndarray  # (4,) signed rotor speeds (plant)
-    tilt_rad: np.ndarray           # (4,) tilt angles alpha (plant)
-    outputs_us: np.ndarray         # (8,) actuator outputs, 1-4 ESCs, 5-8 tilt servos [us]
-    output_rotor_speed_radps: np.ndarray  # (4,) signed rotor speeds outputs 1-4 stand for
-    output_tilt_rad: np.ndarray    # (4,) tilt angles outputs 5-8 stand for
-    output_saturated: np.ndarray   # (8,) bool, the command was beyond the output's range
-    saturation_count: int
-    late_ticks: int
-    overruns: int
 
 
 @dataclass(frozen=True)

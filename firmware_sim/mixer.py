@@ -1,169 +1,146 @@
-"""The 8-output mixer: 4 rotor-speed and 4 tilt commands to PWM pulses, and back.
+"""The 8-output mixer: 4 rotor-speed and 4 tilt commands to pulses, and what the pulses stand for.
 
-Outputs 1-4 drive the ESCs of propellers 1-4, outputs 5-8 their tilt servos (array
-indices 0-3 and 4-7). Pulses are integer microseconds: real PWM timers have about 1 us
-resolution, so the emulated board quantizes the same way (0.7 rad/s per us on an ESC and
-pi/500 rad = 0.36 deg per us on a servo with the default calibration), and everything
-downstream (actuator models, telemetry) sees only what the wire can carry.
+Outputs 1-4 drive the ESCs of propellers 1-4, outputs 5-8 their tilt servos (array indices
+0-3 and 4-7). Pulses are quantized to PWM_RES_US (1 us, a PWM timer's resolution: 0.7 rad/s
+per step on an ESC and pi/500 rad = 0.36 deg on a servo with the default calibration; 0: the
+paper's continuous actuators), and everything downstream (actuator models, telemetry) sees
+only what the wire carries.
 
 ESC map (linear in speed): |w| = ESC_W_MAX_HW * (us - MIN) / (MAX - MIN). Only the magnitude
 goes on the wire; the sign is the motor's own spin direction (SPIN_DIRECTION), so a command
 of the wrong sign for its rotor is a saturation at zero speed. The reverse bit mirrors the
 pulse within [MIN, MAX] (zero speed is then MAX).
-Servo map: alpha = (us - TRIM) * SRV_RAD_PER_US, negated when the reverse bit is set;
-pulses are clamped to [MIN, MAX] and, if SRV_ANG_LIM_EN, to SRV_ANG_MIN..SRV_ANG_MAX.
+Servo map: alpha = (us - TRIM) * SRV_RAD_PER_US, negated when the reverse bit is set; pulses
+are clamped to [MIN, MAX] and, if SRV_ANG_LIM_EN, to SRV_ANG_MIN..SRV_ANG_MAX.
 
-Each call also returns the saturation flags and the physical values the clamped, quantized
-pulses stand for, so the controller can feed saturation back (anti-windup).
+Each call also flags the saturated outputs, so the controller can feed saturation back
+(anti-windup) and the board can count it.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from controller.vehicle_model import SPIN_DIRECTION
-from firmware_sim.params import ParameterTable
 
-NUM_ROTORS = 4
-NUM_OUTPUTS = 2 * NUM_ROTORS
-ESC_OUTPUTS = slice(0, NUM_ROTORS)              # outputs 1-4
-SERVO_OUTPUTS = slice(NUM_ROTORS, NUM_OUTPUTS)  # outputs 5-8
+#: The calibration: per ESC (zero pulse, span, spin), per servo (trim, rad per us, the range a
+#: command may ask for unflagged, and the whole steps inside it) [us].
+MIXER = np.dtype([
+    ("w_max_radps", "f8"),                  # ESC_W_MAX_HW
+    ("resolution_us", "f8"),                # PWM_RES_US (0: continuous)
+    ("esc_zero_us", "f8", (4,)),            # pulse at zero speed (MIN, or MAX if reversed)
+    ("esc_span_us", "f8", (4,)),            # pulse change from zero to full speed (negative if reversed)
+    ("esc_spin", "f8", (4,)),               # SPIN_DIRECTION
+    ("servo_trim_us", "f8", (4,)),          # pulse at zero angle
+    ("servo_rad_per_us", "f8", (4,)),       # SRV_RAD_PER_US, negated if reversed
+    ("servo_lo_us", "f8", (4,)),            # PWM and angle limits, widened by the tolerance
+    ("servo_hi_us", "f8", (4,)),
+    ("servo_lo_step_us", "f8", (4,)),       # the quantized pulses inside that range
+    ("servo_hi_step_us", "f8", (4,)),
+])
 
-# A command is flagged saturated only when it is beyond the range by more than
-# floating-point noise (pi / (pi/500) is not exactly 500).
+#: One tick of mixer output.
+MIXER_OUTPUT = np.dtype([
+    ("outputs_us", "f8", (8,)),             # pulse widths: 1-4 ESCs, 5-8 tilt servos
+    ("saturated", "u1", (8,)),              # 1 where the command was beyond the output's range
+    ("rotor_speed_radps", "f8", (4,)),      # signed rotor speeds outputs 1-4 stand for
+    ("tilt_rad", "f8", (4,)),               # tilt angles outputs 5-8 stand for
+])
+
+# A command is flagged saturated only when beyond the range by more than floating-point noise
+# (pi / (pi/500) is not exactly 500).
 _SATURATION_TOLERANCE_US = 1e-6
 
 
-@dataclass
-class MixerOutput:
-    """One tick of mixer output. Indices 0-3 are the ESCs, 4-7 the tilt servos."""
+def calibrate(params) -> np.void:
+    """The MIXER record of the parameter table's PWM_MAIN_*, ESC_W_MAX_HW, SRV_* and PWM_RES_US."""
+    cal = np.zeros(1, MIXER)[0]
+    rev_mask = int(params["PWM_MAIN_REV"])
+    res = params["PWM_RES_US"]
+    cal["w_max_radps"], cal["resolution_us"] = params["ESC_W_MAX_HW"], res
+    for i in range(4):
+        lo_us, hi_us = params[f"PWM_MAIN_MIN{i + 1}"], params[f"PWM_MAIN_MAX{i + 1}"]
+        reverse = rev_mask >> i & 1
+        cal["esc_zero_us"][i] = hi_us if reverse else lo_us
+        cal["esc_span_us"][i] = lo_us - hi_us if reverse else hi_us - lo_us
+        cal["esc_spin"][i] = SPIN_DIRECTION[i]
+    limit_angles = bool(params["SRV_ANG_LIM_EN"])
+    for i in range(4):
+        n = i + 5
+        lo_us, hi_us, trim_us = params[f"PWM_MAIN_MIN{n}"], params[f"PWM_MAIN_MAX{n}"], params[f"PWM_MAIN_TRIM{n}"]
+        rad_per_us = -params["SRV_RAD_PER_US"] if rev_mask >> (n - 1) & 1 else params["SRV_RAD_PER_US"]
+        if limit_angles:
+            ends_us = sorted(trim_us + angle / rad_per_us for angle in (params["SRV_ANG_MIN"], params["SRV_ANG_MAX"]))
+            # The pulse range wins where the two disagree (a trim outside [MIN, MAX]).
+            lo_us, hi_us = min(max(ends_us[0], lo_us), hi_us), min(max(ends_us[1], lo_us), hi_us)
+        lo_us, hi_us = lo_us - _SATURATION_TOLERANCE_US, hi_us + _SATURATION_TOLERANCE_US
+        # Whole steps only inside the range, so that rounding never steps over an angle limit.
+        lo_step = math.ceil(lo_us / res) * res if res > 0 else lo_us
+        hi_step = max(math.floor(hi_us / res) * res, lo_step) if res > 0 else hi_us
+        cal["servo_trim_us"][i], cal["servo_rad_per_us"][i] = trim_us, rad_per_us
+        cal["servo_lo_us"][i], cal["servo_hi_us"][i] = lo_us, hi_us
+        cal["servo_lo_step_us"][i], cal["servo_hi_step_us"][i] = lo_step, hi_step
+    return cal
 
-    outputs_us: np.ndarray = field(default_factory=lambda: np.zeros(NUM_OUTPUTS, dtype=np.int64))
-    """(8,) int pulse widths [us]"""
-    saturated: np.ndarray = field(default_factory=lambda: np.zeros(NUM_OUTPUTS, dtype=bool))
-    """(8,) True where the command was beyond the output's range and was clamped"""
-    rotor_speed_radps: np.ndarray = field(default_factory=lambda: np.zeros(NUM_ROTORS))
-    """(4,) signed rotor speeds [rad/s] that outputs 1-4 stand for"""
-    tilt_rad: np.ndarray = field(default_factory=lambda: np.zeros(NUM_ROTORS))
-    """(4,) tilt angles alpha [rad] that outputs 5-8 stand for"""
+
+@njit(cache=True)
+def _quantize(pulse_us: float, resolution_us: float) -> float:
+    return round(pulse_us / resolution_us) * resolution_us if resolution_us > 0.0 else pulse_us
 
 
-class _EscCalibration(NamedTuple):
-    zero_us: float        # pulse at zero speed (MIN, or MAX if reversed)
-    span_us: float        # pulse change from zero to full speed (negative if reversed)
-    spin: float           # +1 / -1: the rotor's spin direction (SPIN_DIRECTION)
+@njit(cache=True)
+def esc_speed_radps(cal, i: int, pulse_us: float) -> float:
+    """The signed rotor speed [rad/s] an ESC reads from a pulse [us] (beyond its range: stopped or full)."""
+    fraction = min(max((pulse_us - cal["esc_zero_us"][i]) / cal["esc_span_us"][i], 0.0), 1.0)
+    return cal["esc_spin"][i] * cal["w_max_radps"] * fraction
 
 
-class _ServoCalibration(NamedTuple):
-    trim_us: float        # pulse at zero angle
-    rad_per_us: float     # SRV_RAD_PER_US, negated if reversed
-    lo_us: float          # range of pulses a command may ask for unflagged (PWM and angle
-    hi_us: float          # limits, widened by the tolerance)
-    lo_int_us: int        # the whole pulses inside that range
-    hi_int_us: int
+@njit(cache=True)
+def mix(cal, rotor_speed_cmd_radps: np.ndarray, tilt_cmd_rad: np.ndarray, out) -> int:
+    """Commands (signed rotor speeds (4,) [rad/s], tilts (4,) [rad]) to the MIXER_OUTPUT record
+    out; returns the number of saturated outputs. A NaN command puts its output at the disarmed
+    value and flags it saturated."""
+    res = cal["resolution_us"]
+    n_saturated = 0
+    for i in range(4):
+        fraction = rotor_speed_cmd_radps[i] * cal["esc_spin"][i] / cal["w_max_radps"]
+        in_range = 0.0 <= fraction <= 1.0                   # False for NaN
+        if not in_range:
+            fraction = 1.0 if fraction > 1.0 else 0.0       # NaN: stopped, the disarmed value
+        pulse = _quantize(cal["esc_zero_us"][i] + fraction * cal["esc_span_us"][i], res)
+        out["outputs_us"][i] = pulse
+        out["saturated"][i] = not in_range
+        n_saturated += not in_range
+        out["rotor_speed_radps"][i] = esc_speed_radps(cal, i, pulse)
+    for i in range(4):
+        trim, rad_per_us = cal["servo_trim_us"][i], cal["servo_rad_per_us"][i]
+        pulse = trim + tilt_cmd_rad[i] / rad_per_us
+        in_range = cal["servo_lo_us"][i] <= pulse <= cal["servo_hi_us"][i]   # False for NaN
+        if math.isnan(pulse):
+            pulse = trim                                    # the disarmed value
+        pulse = _quantize(min(max(pulse, cal["servo_lo_step_us"][i]), cal["servo_hi_step_us"][i]), res)
+        out["outputs_us"][4 + i] = pulse
+        out["saturated"][4 + i] = not in_range
+        n_saturated += not in_range
+        out["tilt_rad"][i] = (pulse - trim) * rad_per_us
+    return n_saturated
 
 
-class Mixer:
-    """Maps controller commands to calibrated, quantized PWM outputs and back.
+@njit(cache=True)
+def disarmed(cal, out) -> None:
+    """The disarmed outputs into out: ESCs at zero speed, servos at trim (moved into their range
+    if the trim lies outside it); nothing flagged."""
+    zero = np.zeros(4)
+    mix(cal, zero, zero, out)
+    for i in range(8):
+        out["saturated"][i] = 0
 
-    Eight outputs are few enough that a plain loop over them is several times faster than
-    numpy calls on (4,) arrays; the results go into preallocated arrays when `out` is given.
-    """
 
-    def __init__(self, params: ParameterTable) -> None:
-        self._params = params
-        self.reload()
-
-    def reload(self) -> None:
-        """Re-read the calibration from the parameter table (call after a change)."""
-        p = self._params
-        rev_mask = int(p["PWM_MAIN_REV"])
-        self._w_max_radps = p["ESC_W_MAX_HW"]
-        self._esc: list[_EscCalibration] = []
-        for i in range(NUM_ROTORS):
-            lo_us, hi_us = p[f"PWM_MAIN_MIN{i + 1}"], p[f"PWM_MAIN_MAX{i + 1}"]
-            if rev_mask >> i & 1:
-                self._esc.append(_EscCalibration(hi_us, lo_us - hi_us, float(SPIN_DIRECTION[i])))
-            else:
-                self._esc.append(_EscCalibration(lo_us, hi_us - lo_us, float(SPIN_DIRECTION[i])))
-
-        limit_angles = bool(p["SRV_ANG_LIM_EN"])
-        self._servo: list[_ServoCalibration] = []
-        for i in range(NUM_ROTORS, NUM_OUTPUTS):
-            lo_us, hi_us = p[f"PWM_MAIN_MIN{i + 1}"], p[f"PWM_MAIN_MAX{i + 1}"]
-            trim_us = p[f"PWM_MAIN_TRIM{i + 1}"]
-            rad_per_us = -p["SRV_RAD_PER_US"] if rev_mask >> i & 1 else p["SRV_RAD_PER_US"]
-            if limit_angles:
-                ends_us = sorted(trim_us + angle / rad_per_us for angle in (p["SRV_ANG_MIN"], p["SRV_ANG_MAX"]))
-                # The pulse range wins where the two disagree (a trim outside [MIN, MAX]).
-                lo_us, hi_us = min(max(ends_us[0], lo_us), hi_us), min(max(ends_us[1], lo_us), hi_us)
-            lo_us, hi_us = lo_us - _SATURATION_TOLERANCE_US, hi_us + _SATURATION_TOLERANCE_US
-            # Whole pulses only inside the range, so that rounding never steps over an angle limit.
-            lo_int_us = math.ceil(lo_us)
-            hi_int_us = max(math.floor(hi_us), lo_int_us)
-            self._servo.append(_ServoCalibration(trim_us, rad_per_us, lo_us, hi_us, lo_int_us, hi_int_us))
-
-    def to_outputs(self, rotor_speed_cmd_radps: np.ndarray, tilt_cmd_rad: np.ndarray,
-                   out: MixerOutput | None = None) -> MixerOutput:
-        """Commands to pulses.
-
-        rotor_speed_cmd_radps: (4,) signed rotor speeds [rad/s] (signs as SPIN_DIRECTION).
-        tilt_cmd_rad: (4,) tilt angles alpha [rad].
-        out: written in place and returned if given (no new arrays); else a new MixerOutput.
-        A NaN command puts its output at the disarmed value and flags it saturated.
-        """
-        if out is None:
-            out = MixerOutput()
-        w_max_radps = self._w_max_radps
-        pulses_us, saturated, speeds_radps, tilts_rad = [], [], [], []
-        for (zero_us, span_us, spin), speed_radps in zip(
-                self._esc, np.asarray(rotor_speed_cmd_radps, dtype=float).tolist()):
-            # The speed along the rotor's own spin direction, as a fraction of full scale.
-            fraction = speed_radps * spin / w_max_radps
-            in_range = 0.0 <= fraction <= 1.0                     # False for NaN
-            if not in_range:
-                fraction = 1.0 if fraction > 1.0 else 0.0           # NaN: stopped, the disarmed value
-            pulse_us = round(zero_us + fraction * span_us)
-            pulses_us.append(pulse_us)
-            saturated.append(not in_range)
-            speeds_radps.append(self._esc_speed_radps(zero_us, span_us, spin, pulse_us))
-        for (trim_us, rad_per_us, lo_us, hi_us, lo_int_us, hi_int_us), tilt_rad in zip(
-                self._servo, np.asarray(tilt_cmd_rad, dtype=float).tolist()):
-            pulse_us = trim_us + tilt_rad / rad_per_us
-            in_range = lo_us <= pulse_us <= hi_us                  # False for NaN
-            if math.isnan(pulse_us):
-                pulse_us = trim_us                                  # the disarmed value
-            pulse_int_us = round(min(max(pulse_us, lo_int_us), hi_int_us))
-            pulses_us.append(pulse_int_us)
-            saturated.append(not in_range)
-            tilts_rad.append((pulse_int_us - trim_us) * rad_per_us)
-        out.outputs_us[:] = pulses_us
-        out.saturated[:] = saturated
-        out.rotor_speed_radps[:] = speeds_radps
-        out.tilt_rad[:] = tilts_rad
-        return out
-
-    def to_physical(self, outputs_us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pulses (8,) [us] to ((4,) signed rotor speeds [rad/s], (4,) tilt angles [rad]).
-
-        ESC pulses outside [MIN, MAX] read as stopped or full speed, as an ESC takes them.
-        """
-        pulses_us = np.asarray(outputs_us).tolist()
-        rotor_speed_radps = np.array([self._esc_speed_radps(*cal, pulse_us)
-                                      for cal, pulse_us in zip(self._esc, pulses_us[ESC_OUTPUTS])])
-        tilt_rad = np.array([(pulse_us - cal.trim_us) * cal.rad_per_us
-                             for cal, pulse_us in zip(self._servo, pulses_us[SERVO_OUTPUTS])])
-        return rotor_speed_radps, tilt_rad
-
-    def disarmed_outputs(self) -> np.ndarray:
-        """(8,) int [us]: ESCs at zero speed (MIN, or MAX if reversed), servos at trim
-        (moved into their range if the trim lies outside it)."""
-        return self.to_outputs(np.zeros(NUM_ROTORS), np.zeros(NUM_ROTORS)).outputs_us
-
-    def _esc_speed_radps(self, zero_us: float, span_us: float, spin: float, pulse_us: float) -> float:
-        fraction = min(max((pulse_us - zero_us) / span_us, 0.0), 1.0)
-        return spin * self._w_max_radps * fraction
+def to_physical(cal: np.void, outputs_us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pulses (8,) [us] to ((4,) signed rotor speeds [rad/s], (4,) tilt angles [rad])."""
+    speeds = np.array([esc_speed_radps(cal, i, float(outputs_us[i])) for i in range(4)])
+    tilts = (np.asarray(outputs_us[4:8], dtype=float) - cal["servo_trim_us"]) * cal["servo_rad_per_us"]
+    return speeds, tilts

@@ -310,8 +310,8 @@ class RealtimePacer:
                 self._lateness_us[self.lateness_count] = late_us
             self.lateness_count += 1
             if late_us > self._late_threshold_us:
-                v.counters["late_ticks"] += 1
+                v.count("late_ticks")
             if late_us * 1000.0 > period_ns:
-                v.counters["overruns"] += 1
+                v.count("overruns")
             v.step()
             n += 1

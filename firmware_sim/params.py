@@ -14,7 +14,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from controller.vehicle_model import VehicleModel
+from controller.vehicle_model import make_model
 
 
 class ParameterError(ValueError):
@@ -84,6 +84,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("SRV_ANG_MIN", -math.pi, "rad", -2 * math.pi, 0.0, "Lowest tilt angle when limited"),
     _float("SRV_ANG_MAX", math.pi, "rad", 0.0, 2 * math.pi, "Highest tilt angle when limited"),
     _float("SRV_RAD_PER_US", math.pi / 500.0, "rad/us", 1e-4, 0.1, "Tilt-servo gain: angle per microsecond from trim"),
+    _float("PWM_RES_US", 1.0, "us", 0.0, 10.0, "Output pulse resolution (PWM timer step); 0: continuous (the paper)"),
     # Controller, eqs (15), (17), (18), (19)
     _float("CTL_KP1", 7.5, "1/s", 0.0, 100.0, "K_p1: position loop gain on the acceleration error, eq (15)"),
     _float("CTL_KP2", 18.75, "1/s^2", 0.0, 1000.0, "K_p2: position loop gain on the velocity error, eq (15)"),
@@ -119,8 +120,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("SIM_HOME_LAT", 47.397742, "deg", -90.0, 90.0, "Geodetic latitude of the local origin"),
     _float("SIM_HOME_LON", 8.545594, "deg", -180.0, 180.0, "Geodetic longitude of the local origin"),
     _float("SIM_HOME_ALT", 488.0, "m", -500.0, 9000.0, "Altitude (AMSL) of the local origin"),
-    # State on zenoh (gcs_bridge/zenoh_publisher.py): per-topic rates, each a divisor of SYS_LOOP_HZ, 0 = off
-    _int("ZN_RATE_STATE", 100, "Hz", 0, 2000, "zenoh: rate of truth and estimate", live=False),
+    # State on zenoh (gcs_bridge/zenoh_bus): per-topic rates, each a divisor of SYS_LOOP_HZ, 0 = off
+    _int("ZN_RATE_STATE", 100, "Hz", 0, 2000, "zenoh: rate of the truth topic", live=False),
     _int("ZN_RATE_REF", 100, "Hz", 0, 2000, "zenoh: rate of setpoint and reference", live=False),
     _int("ZN_RATE_CTRL", 100, "Hz", 0, 2000, "zenoh: rate of the controller internals", live=False),
     _int("ZN_RATE_ACT", 100, "Hz", 0, 2000, "zenoh: rate of the actuator outputs", live=False),
@@ -187,26 +188,20 @@ class ParameterTable:
     def as_dict(self) -> dict[str, float]:
         return dict(self._values)
 
-    def vehicle_model(self) -> VehicleModel:
-        """The controller's model of the vehicle."""
+    def vehicle_model(self) -> np.void:
+        """The controller's model of the vehicle (a controller.vehicle_model.MODEL record)."""
         v = self._values
-        return VehicleModel(
+        return make_model(
             mass_kg=v["VEH_MASS"], gravity_mps2=v["VEH_GRAVITY"], k_f_Ns2=v["VEH_KF"], k_m_Nms2=v["VEH_KM"],
-            arm_length_m=v["VEH_ARM_L"],
-            I_B_kgm2=np.diag([v["VEH_IBXX"], v["VEH_IBYY"], v["VEH_IBZZ"]]),
-            I_P_kgm2=np.diag([v["VEH_IPXX"], v["VEH_IPYY"], v["VEH_IPZZ"]]),
-            rotor_speed_min_radps=v["MOT_W_MIN"], rotor_speed_rest_radps=v["MOT_W_REST"],
-            rotor_speed_max_radps=v["MOT_W_MAX"],
-        )
+            arm_length_m=v["VEH_ARM_L"], I_B_kgm2=(v["VEH_IBXX"], v["VEH_IBYY"], v["VEH_IBZZ"]),
+            I_P_kgm2=(v["VEH_IPXX"], v["VEH_IPYY"], v["VEH_IPZZ"]), rotor_speed_min_radps=v["MOT_W_MIN"],
+            rotor_speed_rest_radps=v["MOT_W_REST"], rotor_speed_max_radps=v["MOT_W_MAX"])
 
-    def plant_model(self) -> VehicleModel:
+    def plant_model(self) -> np.void:
         """The simulated vehicle: the controller's model times the SIM_*_SCALE mismatches."""
         v = self._values
         model = self.vehicle_model()
-        return VehicleModel(
-            mass_kg=model.mass_kg * v["SIM_MASS_SCALE"], gravity_mps2=model.gravity_mps2,
-            k_f_Ns2=model.k_f_Ns2 * v["SIM_KF_SCALE"], k_m_Nms2=model.k_m_Nms2,
-            arm_length_m=model.arm_length_m, I_B_kgm2=model.I_B_kgm2 * v["SIM_IB_SCALE"],
-            I_P_kgm2=model.I_P_kgm2, rotor_speed_min_radps=model.rotor_speed_min_radps,
-            rotor_speed_rest_radps=model.rotor_speed_rest_radps, rotor_speed_max_radps=model.rotor_speed_max_radps,
-        )
+        model["mass_kg"] *= v["SIM_MASS_SCALE"]
+        model["k_f_Ns2"] *= v["SIM_KF_SCALE"]
+        model["I_B_kgm2"] *= v["SIM_IB_SCALE"]
+        return model

@@ -1,11 +1,11 @@
 """The simulated vehicle: the paper's full multi-body model, eqs (1)-(6), and a ground plane.
 
 Five rigid bodies: the body B and four propeller groups P_i (tilt arm + spinning propeller,
-inertia I_P). The actuator models supply the propeller groups' relative motion (tilt angle,
-rate and acceleration; rotor speed and acceleration); the plant computes thrust (4), drag
-torque (2), and the groups' inertial, gyroscopic and reaction torques (1), (3) that the
-control model (7) neglects. Fixed-step RK4 on (p, v, q, omega), the quaternion renormalised
-each step so the attitude stays on SO(3). This is the plain numpy specification.
+inertia I_P). The actuator models supply the propeller groups' relative motion (PROPELLERS:
+tilt angle, rate and acceleration; rotor speed and acceleration); the plant computes thrust
+(4), drag torque (2), and the groups' inertial, gyroscopic and reaction torques (1), (3) that
+the control model (7) neglects. Fixed-step RK4 on (p, v, q, omega), the quaternion
+renormalised each step so the attitude stays on SO(3).
 
 Thrust sign: eq (4) is written for a propeller spinning about +Z_P; the columns of F(alpha)
 in eq (8) show that propellers 2 and 4 spin the other way with mirrored blades, so here
@@ -21,138 +21,199 @@ form violates by about I_Px wbar |omega| (0.01 N m per propeller at 1 rad/s).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
-from controller.rotations import quat_multiply, quat_to_rot, rot_x, rot_z
-from controller.vehicle_model import SPIN_DIRECTION, VehicleModel
+from controller.model import arm_rotation
+from controller.rotations import quat_to_rot_into
 
-E_X = np.array([1.0, 0.0, 0.0])
+#: The rigid-body state of B and what an accelerometer in it feels.
+PLANT = np.dtype([
+    ("p_W_m", "f8", (3,)),                      # position of the body centre [m; W]
+    ("v_W_mps", "f8", (3,)),                    # velocity [m/s; W]
+    ("q_WB", "f8", (4,)),                       # attitude [w, x, y, z], B -> W
+    ("omega_B_radps", "f8", (3,)),              # body rates [rad/s; B]
+    ("a_W_mps2", "f8", (3,)),                   # acceleration at the start of the last step [m/s^2; W]
+    ("specific_force_B_mps2", "f8", (3,)),      # what an accelerometer reads [m/s^2; B]
+    ("on_ground", "u1"),                        # 1 while resting on the ground
+])
 
+#: The propeller groups' motion relative to B, held over a step (the actuator models' output).
+PROPELLERS = np.dtype([
+    ("rotor_speed_radps", "f8", (4,)),          # wbar_i, signed (SPIN_DIRECTION)
+    ("rotor_accel_radps2", "f8", (4,)),
+    ("tilt_rad", "f8", (4,)),                   # alpha_i
+    ("tilt_rate_radps", "f8", (4,)),
+    ("tilt_accel_radps2", "f8", (4,)),
+    ("thrust_scale", "f8", (4,)),               # factor on k_f (propeller damage); 1 = healthy
+])
 
-@dataclass
-class PlantState:
-    """Rigid-body state of B."""
-
-    p_W_m: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    v_W_mps: np.ndarray = field(default_factory=lambda: np.zeros(3))
-    q_WB: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
-    omega_B_radps: np.ndarray = field(default_factory=lambda: np.zeros(3))
-
-    def copy(self) -> "PlantState":
-        return PlantState(self.p_W_m.copy(), self.v_W_mps.copy(), self.q_WB.copy(), self.omega_B_radps.copy())
-
-
-@dataclass
-class PropellerInputs:
-    """Relative motion of the propeller groups, from the actuator models (held over a step)."""
-
-    rotor_speed_radps: np.ndarray = field(default_factory=lambda: np.zeros(4))    # wbar_i, signed
-    rotor_accel_radps2: np.ndarray = field(default_factory=lambda: np.zeros(4))
-    tilt_rad: np.ndarray = field(default_factory=lambda: np.zeros(4))             # alpha_i
-    tilt_rate_radps: np.ndarray = field(default_factory=lambda: np.zeros(4))
-    tilt_accel_radps2: np.ndarray = field(default_factory=lambda: np.zeros(4))
-    thrust_scale: np.ndarray = field(default_factory=lambda: np.ones(4))          # propeller damage
+_SPIN = (1.0, -1.0, 1.0, -1.0)                  # controller.vehicle_model.SPIN_DIRECTION
+_N_STATE = 13                                   # p (3), v (3), q (4), omega (3)
 
 
-def arm_geometry(model: VehicleModel) -> tuple[np.ndarray, np.ndarray]:
-    """(Rz((i-1) pi/2) stacked (4, 3, 3), O_Pi stacked (4, 3) [m; B])."""
-    r_z = np.array([rot_z(i * math.pi / 2.0) for i in range(4)])
-    origins = np.array([r @ np.array([model.arm_length_m, 0.0, 0.0]) for r in r_z])
-    return r_z, origins
+def make_plant_state(p_W_m=(0.0, 0.0, 0.0), q_WB=(1.0, 0.0, 0.0, 0.0), gravity_mps2: float = 9.81) -> np.void:
+    """A PLANT record at rest at p_W_m with attitude q_WB, on the ground if p_W_m[2] <= 0."""
+    s = np.zeros(1, PLANT)[0]
+    s["p_W_m"], s["q_WB"] = p_W_m, q_WB
+    r = np.empty((3, 3))
+    quat_to_rot_into(s["q_WB"], r)
+    s["specific_force_B_mps2"] = r.T @ np.array([0.0, 0.0, gravity_mps2])
+    s["on_ground"] = s["p_W_m"][2] <= 0.0
+    return s
 
 
-class Plant:
-    """The multi-body model of eqs (1)-(6) with an optional ground plane at z = 0."""
+@njit(cache=True)
+def _input_terms(model, props, rp: np.ndarray, wrench: np.ndarray, j_inv: np.ndarray) -> None:
+    """B_R_Pi (4 x 9, row-major) of the tilts, the wrench (4)-(5) [force (3) N, tau_B (3) N m; B]
+    and the inverse of the total inertia I_B + sum_i B_R_Pi I_P B_R_Pi^T (eq (3)), row-major."""
+    i_b, i_p, kf, arm = model["I_B_kgm2"], model["I_P_kgm2"], model["k_f_Ns2"], model["arm_length_m"]
+    j = np.zeros(9)
+    j[0], j[4], j[8] = i_b[0], i_b[1], i_b[2]
+    for k in range(6):
+        wrench[k] = 0.0
+    for i in range(4):
+        r = arm_rotation(i, props["tilt_rad"][i])
+        for k in range(9):
+            rp[i, k] = r[k]
+        speed = props["rotor_speed_radps"][i]
+        thrust = _SPIN[i] * props["thrust_scale"][i] * kf * speed * abs(speed)          # eq (4)
+        f0, f1, f2 = r[2] * thrust, r[5] * thrust, r[8] * thrust                        # along Z_Pi
+        o0, o1 = (arm, 0.0) if i == 0 else (0.0, arm) if i == 1 else (-arm, 0.0) if i == 2 else (0.0, -arm)
+        wrench[0] += f0
+        wrench[1] += f1
+        wrench[2] += f2
+        wrench[3] += o1 * f2                                                            # eq (5): O_Pi x f
+        wrench[4] -= o0 * f2
+        wrench[5] += o0 * f1 - o1 * f0
+        for a in range(3):
+            for b in range(3):
+                j[3 * a + b] += r[3 * a] * i_p[0] * r[3 * b] + r[3 * a + 1] * i_p[1] * r[3 * b + 1] \
+                    + r[3 * a + 2] * i_p[2] * r[3 * b + 2]
+    c00, c01, c02 = j[4] * j[8] - j[5] * j[7], j[5] * j[6] - j[3] * j[8], j[3] * j[7] - j[4] * j[6]
+    c10, c11, c12 = j[2] * j[7] - j[1] * j[8], j[0] * j[8] - j[2] * j[6], j[1] * j[6] - j[0] * j[7]
+    c20, c21, c22 = j[1] * j[5] - j[2] * j[4], j[2] * j[3] - j[0] * j[5], j[0] * j[4] - j[1] * j[3]
+    inv_det = 1.0 / (j[0] * c00 + j[1] * c01 + j[2] * c02)
+    j_inv[0], j_inv[1], j_inv[2] = c00 * inv_det, c10 * inv_det, c20 * inv_det
+    j_inv[3], j_inv[4], j_inv[5] = c01 * inv_det, c11 * inv_det, c21 * inv_det
+    j_inv[6], j_inv[7], j_inv[8] = c02 * inv_det, c12 * inv_det, c22 * inv_det
 
-    def __init__(self, model: VehicleModel, state: PlantState | None = None, ground: bool = True) -> None:
-        self.model = model
-        self.state = state or PlantState()
-        self.ground = ground
-        self._r_z, self._origins = arm_geometry(model)
-        self.on_ground = ground and self.state.p_W_m[2] <= 0.0
-        self.a_W_mps2 = np.zeros(3)
-        self.specific_force_B_mps2 = quat_to_rot(self.state.q_WB).T @ np.array([0.0, 0.0, model.gravity_mps2])
 
-    def propeller_rotations(self, tilt_rad: np.ndarray) -> np.ndarray:
-        """B_R_Pi = Rz((i-1) pi/2) Rx(alpha_i): (4, 3, 3)."""
-        return np.array([self._r_z[i] @ rot_x(tilt_rad[i]) for i in range(4)])
+@njit(cache=True)
+def _derivatives(model, props, rp, wrench, j_inv, x: np.ndarray, x_dot: np.ndarray) -> None:
+    """x_dot = f(x) of eqs (1), (3), (6) for x = [p, v, q, omega] (13,), inputs held."""
+    i_b, i_p, km = model["I_B_kgm2"], model["I_P_kgm2"], model["k_m_Nms2"]
+    w0, w1, w2 = x[10], x[11], x[12]
+    t0 = wrench[3] - (w1 * i_b[2] * w2 - w2 * i_b[1] * w1)        # tau_B - omega x I_B omega
+    t1 = wrench[4] - (w2 * i_b[0] * w0 - w0 * i_b[2] * w2)
+    t2 = wrench[5] - (w0 * i_b[1] * w1 - w1 * i_b[0] * w0)
+    for i in range(4):
+        tilt_rate = props["tilt_rate_radps"][i]
+        v0 = rp[i, 0] * w0 + rp[i, 3] * w1 + rp[i, 6] * w2         # B_R_Pi^T omega_B
+        v1 = rp[i, 1] * w0 + rp[i, 4] * w1 + rp[i, 7] * w2
+        v2 = rp[i, 2] * w0 + rp[i, 5] * w1 + rp[i, 8] * w2
+        op0, op1, op2 = v0 + tilt_rate, v1, v2 + props["rotor_speed_radps"][i]      # omega_P
+        # omega_P dot without the omega_dot_B term: -alpha_dot e_x x v + (alpha_ddot, 0, wbar_dot).
+        od0, od1 = props["tilt_accel_radps2"][i], tilt_rate * v2
+        od2 = -tilt_rate * v1 + props["rotor_accel_radps2"][i]
+        tau_ext_z = -km * op2 * abs(op2)                                                # eq (2)
+        h0, h1, h2 = i_p[0] * op0, i_p[1] * op1, i_p[2] * op2
+        # Eq (1) in F_Pi, which tilts with the arm but does not spin: the gyroscopic term is the
+        # frame's own rate (op0, op1, v2) x I_P omega_P.
+        r0 = i_p[0] * od0 + (op1 * h2 - v2 * h1)
+        r1 = i_p[1] * od1 + (v2 * h0 - op0 * h2)
+        r2 = i_p[2] * od2 + (op0 * h1 - op1 * h0) - tau_ext_z
+        t0 -= rp[i, 0] * r0 + rp[i, 1] * r1 + rp[i, 2] * r2
+        t1 -= rp[i, 3] * r0 + rp[i, 4] * r1 + rp[i, 5] * r2
+        t2 -= rp[i, 6] * r0 + rp[i, 7] * r1 + rp[i, 8] * r2
+    q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
+    r = (1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 - q0 * q3), 2.0 * (q1 * q3 + q0 * q2),
+         2.0 * (q1 * q2 + q0 * q3), 1.0 - 2.0 * (q1 * q1 + q3 * q3), 2.0 * (q2 * q3 - q0 * q1),
+         2.0 * (q1 * q3 - q0 * q2), 2.0 * (q2 * q3 + q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2))
+    m = model["mass_kg"]
+    for k in range(3):
+        x_dot[k] = x[3 + k]
+        x_dot[3 + k] = (r[3 * k] * wrench[0] + r[3 * k + 1] * wrench[1] + r[3 * k + 2] * wrench[2]) / m    # eq (6)
+        x_dot[10 + k] = j_inv[3 * k] * t0 + j_inv[3 * k + 1] * t1 + j_inv[3 * k + 2] * t2                  # eq (3)
+    x_dot[5] -= model["gravity_mps2"]
+    x_dot[6] = 0.5 * (-q1 * w0 - q2 * w1 - q3 * w2)
+    x_dot[7] = 0.5 * (q0 * w0 + q2 * w2 - q3 * w1)
+    x_dot[8] = 0.5 * (q0 * w1 - q1 * w2 + q3 * w0)
+    x_dot[9] = 0.5 * (q0 * w2 + q1 * w1 - q2 * w0)
 
-    def wrench(self, inputs: PropellerInputs) -> tuple[np.ndarray, np.ndarray]:
-        """Thrust force [N; B] and the moment of the thrusts tau_B [N m; B], eqs (4)-(5)."""
-        r_p = self.propeller_rotations(inputs.tilt_rad)
-        wbar = inputs.rotor_speed_radps
-        thrust_N = SPIN_DIRECTION * inputs.thrust_scale * self.model.k_f_Ns2 * wbar * np.abs(wbar)   # eq (4)
-        forces_B = r_p[:, :, 2] * thrust_N[:, None]
-        return forces_B.sum(axis=0), np.cross(self._origins, forces_B).sum(axis=0)                    # eq (5)
 
-    def derivatives(self, state: PlantState, inputs: PropellerInputs) -> tuple[np.ndarray, ...]:
-        """(p_dot, v_dot, q_dot, omega_dot) of eqs (1), (3), (6)."""
-        m = self.model
-        R_WB = quat_to_rot(state.q_WB)
-        omega = state.omega_B_radps
-        r_p = self.propeller_rotations(inputs.tilt_rad)
-        force_B, tau_B = self.wrench(inputs)
-        inertia_total = m.I_B_kgm2.copy()
-        torque = tau_B - np.cross(omega, m.I_B_kgm2 @ omega)
-        for i in range(4):
-            omega_in_P = r_p[i].T @ omega
-            omega_P = omega_in_P + np.array([inputs.tilt_rate_radps[i], 0.0, inputs.rotor_speed_radps[i]])
-            # d/dt(B_R_Pi^T) omega_B = -[alpha_dot e_x]^ B_R_Pi^T omega_B, plus the relative accelerations.
-            omega_dot_P_rest = (-inputs.tilt_rate_radps[i] * np.cross(E_X, omega_in_P)
-                                + np.array([inputs.tilt_accel_radps2[i], 0.0, inputs.rotor_accel_radps2[i]]))
-            tau_ext = np.array([0.0, 0.0, -m.k_m_Nms2 * omega_P[2] * abs(omega_P[2])])                 # eq (2)
-            # Eq (1) in F_Pi, which tilts with the arm but does not spin with the propeller:
-            # the gyroscopic term uses the frame's own rate (omega_P without the spin).
-            frame_rate = omega_in_P + np.array([inputs.tilt_rate_radps[i], 0.0, 0.0])
-            tau_P_rest = m.I_P_kgm2 @ omega_dot_P_rest + np.cross(frame_rate, m.I_P_kgm2 @ omega_P) - tau_ext
-            torque -= r_p[i] @ tau_P_rest
-            inertia_total += r_p[i] @ m.I_P_kgm2 @ r_p[i].T
-        omega_dot = np.linalg.solve(inertia_total, torque)                                            # eq (3)
-        v_dot = R_WB @ force_B / m.mass_kg - np.array([0.0, 0.0, m.gravity_mps2])                    # eq (6)
-        q_dot = 0.5 * quat_multiply(state.q_WB, np.array([0.0, omega[0], omega[1], omega[2]]))
-        return state.v_W_mps.copy(), v_dot, q_dot, omega_dot
+@njit(cache=True)
+def wrench(model, props) -> np.ndarray:
+    """Thrust force [N; B] and the moment of the thrusts tau_B [N m; B], eqs (4)-(5): (6,)."""
+    rp, out, j_inv = np.empty((4, 9)), np.empty(6), np.empty(9)
+    _input_terms(model, props, rp, out, j_inv)
+    return out
 
-    def step(self, inputs: PropellerInputs, dt_s: float) -> PlantState:
-        """Advance by dt_s with the inputs held (classic RK4), then apply the ground."""
-        s0 = self.state
 
-        def shifted(k, h):
-            return PlantState(s0.p_W_m + h * k[0], s0.v_W_mps + h * k[1], s0.q_WB + h * k[2],
-                              s0.omega_B_radps + h * k[3])
+@njit(cache=True)
+def derivatives(model, props, x: np.ndarray) -> np.ndarray:
+    """(13,) time derivative of x = [p (3), v (3), q (4), omega (3)] (eqs (1), (3), (6))."""
+    rp, w, j_inv, x_dot = np.empty((4, 9)), np.empty(6), np.empty(9), np.empty(_N_STATE)
+    _input_terms(model, props, rp, w, j_inv)
+    _derivatives(model, props, rp, w, j_inv, x, x_dot)
+    return x_dot
 
-        k1 = self.derivatives(s0, inputs)
-        k2 = self.derivatives(shifted(k1, 0.5 * dt_s), inputs)
-        k3 = self.derivatives(shifted(k2, 0.5 * dt_s), inputs)
-        k4 = self.derivatives(shifted(k3, dt_s), inputs)
-        incr = [(a + 2.0 * b + 2.0 * c + d) * (dt_s / 6.0) for a, b, c, d in zip(k1, k2, k3, k4)]
-        new = PlantState(s0.p_W_m + incr[0], s0.v_W_mps + incr[1], s0.q_WB + incr[2], s0.omega_B_radps + incr[3])
-        new.q_WB /= np.linalg.norm(new.q_WB)
-        self.a_W_mps2 = k1[1]
-        if self.ground:
-            self._apply_ground(s0, new, inputs)
-        R_WB = quat_to_rot(new.q_WB)
-        self.specific_force_B_mps2 = R_WB.T @ (self.a_W_mps2 + np.array([0.0, 0.0, self.model.gravity_mps2]))
-        self.state = new
-        return new
 
-    def _apply_ground(self, before: PlantState, state: PlantState, inputs: PropellerInputs) -> None:
-        """A rigid, level ground at z = 0: the vehicle rests on it until thrust carries it."""
-        if state.p_W_m[2] > 0.0:
-            self.on_ground = False
-            return
-        force_B, _ = self.wrench(inputs)
-        lift_N = (quat_to_rot(state.q_WB) @ force_B)[2]
-        state.p_W_m[2] = 0.0
-        state.v_W_mps[2] = max(state.v_W_mps[2], 0.0)
-        if lift_N < self.model.mass_kg * self.model.gravity_mps2:
-            # Resting: friction holds it, and the landing gear levels it (yaw kept).
-            w, x, y, z = state.q_WB
-            yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-            state.q_WB[:] = [math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)]
-            state.p_W_m[:2] = before.p_W_m[:2]
-            state.v_W_mps[:] = 0.0
-            state.omega_B_radps[:] = 0.0
-            self.a_W_mps2 = np.zeros(3)
-            self.on_ground = True
+@njit(cache=True)
+def step(model, props, s, dt_s: float, ground: bool) -> None:
+    """Advance the PLANT record s by dt_s with the propellers held (classic RK4), then the ground."""
+    rp, w, j_inv = np.empty((4, 9)), np.empty(6), np.empty(9)
+    _input_terms(model, props, rp, w, j_inv)
+    x = np.empty(_N_STATE)
+    x[0:3], x[3:6], x[6:10], x[10:13] = s["p_W_m"], s["v_W_mps"], s["q_WB"], s["omega_B_radps"]
+    k = np.empty((4, _N_STATE))
+    stage = np.empty(_N_STATE)
+    _derivatives(model, props, rp, w, j_inv, x, k[0])
+    for n in range(1, 4):
+        h = dt_s if n == 3 else 0.5 * dt_s
+        for i in range(_N_STATE):
+            stage[i] = x[i] + h * k[n - 1, i]
+        _derivatives(model, props, rp, w, j_inv, stage, k[n])
+    for i in range(_N_STATE):
+        stage[i] = x[i] + (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i]) * (dt_s / 6.0)
+    norm = math.sqrt(stage[6] ** 2 + stage[7] ** 2 + stage[8] ** 2 + stage[9] ** 2)
+    for i in range(6, 10):
+        stage[i] /= norm
+    a_W = s["a_W_mps2"]
+    for i in range(3):
+        a_W[i] = k[0, 3 + i]                                # v_dot at the start of the step
+    if ground:
+        _ground(model, w, x, stage, s)
+    s["p_W_m"][:] = stage[0:3]
+    s["v_W_mps"][:] = stage[3:6]
+    s["q_WB"][:] = stage[6:10]
+    s["omega_B_radps"][:] = stage[10:13]
+    r = np.empty((3, 3))
+    quat_to_rot_into(s["q_WB"], r)
+    g = model["gravity_mps2"]
+    for i in range(3):                                      # R_WB^T (a_W + g e_z)
+        s["specific_force_B_mps2"][i] = r[0, i] * a_W[0] + r[1, i] * a_W[1] + r[2, i] * (a_W[2] + g)
+
+
+@njit(cache=True)
+def _ground(model, wrench_B, x_before: np.ndarray, x: np.ndarray, s) -> None:
+    """A rigid, level ground at z = 0: the vehicle rests on it until the thrust carries it."""
+    if x[2] > 0.0:
+        s["on_ground"] = 0
+        return
+    q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
+    lift = (2.0 * (q1 * q3 - q0 * q2) * wrench_B[0] + 2.0 * (q2 * q3 + q0 * q1) * wrench_B[1]
+            + (1.0 - 2.0 * (q1 * q1 + q2 * q2)) * wrench_B[2])
+    x[2] = 0.0
+    x[5] = max(x[5], 0.0)
+    if lift < model["mass_kg"] * model["gravity_mps2"]:
+        # Resting: friction holds it in place and the landing gear levels it (yaw kept).
+        yaw = math.atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3))
+        x[6], x[7], x[8], x[9] = math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)
+        x[0], x[1] = x_before[0], x_before[1]
+        for i in range(3):
+            x[3 + i] = 0.0
+            x[10 + i] = 0.0
+            s["a_W_mps2"][i] = 0.0
+        s["on_ground"] = 1

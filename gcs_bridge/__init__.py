@@ -1,10 +1,13 @@
 """MAVLink over UDP for the emulated vehicle: the only package that knows MAVLink or NED/FRD.
 
-core      the sans-I/O bridge: datagrams in -> vehicle calls; vehicle state -> datagrams out
-udp       the thin UDP adapter, polled from a vehicle task; sitl: PX4 SITL's two links
-frames    the one NED/FRD conversion; geo: local <-> geodetic around the home origin
-codec     one MAVLink 2 channel (pymavlink's generated codec), signing, missing extensions
-setpoints, commands, param_protocol, telemetry, modes, ftp: one message family each
+core        the sans-I/O bridge: datagrams in -> vehicle calls; vehicle state -> datagrams out
+handlers    what each accepted message does; commands, setpoints, param_protocol, modes: the
+            message families they use
+links       one MAVLink channel each: peers, liveness, datagrams; statustext: texts for people
+telemetry   what each link streams and when; streams: the high-rate messages, compiled
+udp         the thin UDP adapter, polled from a vehicle task; sitl: PX4 SITL's two links
+frames      the one NED/FRD conversion; geo: local -> geodetic around the home origin
+codec       one MAVLink 2 channel (pymavlink's generated codec), signing, missing extensions
 """
 
 import os

@@ -1,4 +1,4 @@
-"""One MAVLink 2 channel without I/O: datagrams in -> messages, messages -> datagrams.
+"""One MAVLink 2 channel without I/O: datagrams in -> messages, messages -> frames -> datagrams.
 
 Wraps pymavlink's generated codec (its MAVLink class writing into a buffer), which keeps
 the sequence numbers and the signing state. Each UDP datagram is parsed on its own: a
@@ -24,7 +24,10 @@ from pymavlink.dialects.v20 import common as mavlink   # after gcs_bridge/__init
 MAV_COMP_ID_AUTOPILOT1 = 1
 SIGNATURE_KEY_BYTES = 32
 
-_V2_HEADER_BYTES = 10
+V2_HEADER_BYTES, CRC_BYTES = 10, 2
+#: Frames sent together share datagrams up to this size: an Ethernet frame's UDP payload
+#: (1500 - 20 - 8), so that no datagram is fragmented on the way.
+TX_DATAGRAM_BYTES = 1472
 # Wire layout of the base fields (largest type first, as mavgen orders them).
 _SET_ATTITUDE_TARGET_BASE = struct.Struct("<I4fffffBBB")
 _TIMESYNC_BASE = struct.Struct("<qq")
@@ -69,11 +72,33 @@ class Codec:
         self._sink = _Sink()
         self.mav = mavlink.MAVLink(self._sink, srcSystem=system_id, srcComponent=component_id)
         self.mav.robust_parsing = True
+        self._templates: dict[int, mavlink.MAVLink_message] = {}
 
     def encode(self, msg: mavlink.MAVLink_message) -> bytes:
         """One message -> one frame, with this channel's next sequence number (and signature)."""
         self.mav.send(msg)
         return self._sink.frames.pop()
+
+    def encode_payload(self, msg_id: int, payload: bytes) -> bytes:
+        """One message packed elsewhere (its payload, as the compiled streams write it) -> the
+        frame encode() would make of it: pymavlink's packer, which signs on a signing channel."""
+        cls = mavlink.mavlink_map[msg_id]
+        template = self._templates.get(msg_id)
+        if template is None:
+            # _pack reads nothing of the message but its id: a bare instance does.
+            template = self._templates[msg_id] = cls.__new__(cls)
+            mavlink.MAVLink_message.__init__(template, msg_id, cls.msgname)
+        frame = template._pack(self.mav, cls.crc_extra, payload)
+        self.count_sent(1, len(frame))
+        return frame
+
+    def count_sent(self, n_frames: int, n_bytes: int) -> None:
+        """Frames made elsewhere with this channel's next sequence numbers go out: advance them
+        and the counters, as pymavlink's send() does."""
+        mav = self.mav
+        mav.seq = (mav.seq + n_frames) % 256
+        mav.total_packets_sent += n_frames
+        mav.total_bytes_sent += n_bytes
 
     def decode(self, data: bytes) -> Decoded:
         """One datagram -> the messages in it and the errors met on the way."""
@@ -121,6 +146,24 @@ class Codec:
         self.mav.expected_length = mavlink.HEADER_LEN_V1 + 2
 
 
+def datagrams_of(frames: list[bytes]) -> list[bytes]:
+    """The frames (or runs of whole frames), in order, joined into datagrams of at most
+    TX_DATAGRAM_BYTES each."""
+    if len(frames) <= 1:
+        return frames
+    if sum(map(len, frames)) <= TX_DATAGRAM_BYTES:
+        return [b"".join(frames)]
+    datagrams, part, size = [], [], 0
+    for frame in frames:
+        if part and size + len(frame) > TX_DATAGRAM_BYTES:
+            datagrams.append(b"".join(part))
+            part, size = [], 0
+        part.append(frame)
+        size += len(frame)
+    datagrams.append(b"".join(part))
+    return datagrams
+
+
 def _classify(reason: str) -> FrameError:
     if "CRC" in reason:
         return FrameError.BAD_CRC
@@ -145,8 +188,12 @@ def _extension_bytes(msg: mavlink.MAVLink_message, base_bytes: int, size: int) -
     buf = msg.get_msgbuf()
     if not buf or buf[0] != mavlink.PROTOCOL_MARKER_V2:
         return bytes(size)
-    payload = bytes(buf[_V2_HEADER_BYTES:_V2_HEADER_BYTES + buf[1]])
-    return payload[base_bytes:base_bytes + size].ljust(size, b"\0")
+    return payload_of(bytes(buf))[base_bytes:base_bytes + size].ljust(size, b"\0")
+
+
+def payload_of(frame: bytes) -> bytes:
+    """A MAVLink 2 frame's payload, as sent (trailing zeros trimmed)."""
+    return frame[V2_HEADER_BYTES:V2_HEADER_BYTES + frame[1]]
 
 
 def thrust_body_of(msg: mavlink.MAVLink_set_attitude_target_message) -> np.ndarray:

@@ -3,7 +3,7 @@
 A Command carries the seven parameters with NaN for "unset" (the MAVLink rule, and what
 MAVSDK sends in unused fields). execute() returns a Reply: the MAV_RESULT, the reason
 when refused, and any messages the requester asked for (REQUEST_MESSAGE and friends),
-which the core builds and sends after the ACK.
+which the handlers send after the ACK.
 """
 
 from __future__ import annotations
@@ -80,12 +80,13 @@ def _unset(value: float) -> bool:
 
 
 class CommandDispatcher:
-    """Executes commands against one vehicle; `streamable` is what the telemetry can build."""
+    """Executes commands against one vehicle; `streamable` and `requestable`: the messages a link
+    can stream and send on request."""
 
-    def __init__(self, vehicle, streamable: frozenset[int], on_request: frozenset[int]) -> None:
+    def __init__(self, vehicle, streamable: frozenset[int], requestable: frozenset[int]) -> None:
         self._vehicle = vehicle
         self._streamable = streamable
-        self._requestable = streamable | on_request
+        self._requestable = requestable
         self._handlers = {
             MAV_CMD_COMPONENT_ARM_DISARM: self._arm_disarm,
             MAV_CMD_DO_SET_MODE: self._do_set_mode,

@@ -1,7 +1,8 @@
 """PX4's flight-mode encoding in HEARTBEAT.custom_mode and DO_SET_MODE, for this vehicle's modes.
 
-custom_mode = main << 16 | sub << 24 (PX4's px4_custom_mode.h). The vehicle has five of
-PX4's modes; requests for the others are refused with the list of what it does have.
+custom_mode = main << 16 | sub << 24 (PX4's px4_custom_mode.h). The vehicle has six of
+PX4's modes (TRAJECTORY, the paper's pose trajectories, shows as AUTO.MISSION); requests for the
+others are refused with the list of what it does have.
 """
 
 from __future__ import annotations
@@ -48,6 +49,7 @@ _PX4_OF_MODE: dict[FlightMode, tuple[int, int]] = {
     FlightMode.TAKEOFF: (Px4MainMode.AUTO, Px4AutoSubMode.TAKEOFF),
     FlightMode.LAND: (Px4MainMode.AUTO, Px4AutoSubMode.LAND),
     FlightMode.OFFBOARD: (Px4MainMode.OFFBOARD, 0),
+    FlightMode.TRAJECTORY: (Px4MainMode.AUTO, Px4AutoSubMode.MISSION),
 }
 _MODE_OF_PX4 = {v: k for k, v in _PX4_OF_MODE.items()}
 
@@ -58,11 +60,9 @@ _BASE_FLAGS: dict[FlightMode, int] = {
     FlightMode.TAKEOFF: _AUTO_FLAGS,
     FlightMode.LAND: _AUTO_FLAGS,
     FlightMode.OFFBOARD: _AUTO_FLAGS,
+    FlightMode.TRAJECTORY: _AUTO_FLAGS,
     FlightMode.POSITION: MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE | MODE_FLAG_MANUAL_INPUT | MODE_FLAG_GUIDED,
 }
-
-AVAILABLE = "HOLD, POSCTL, TAKEOFF, LAND, OFFBOARD"
-
 
 def custom_mode(mode: FlightMode) -> int:
     """The vehicle's mode -> HEARTBEAT.custom_mode."""
@@ -97,3 +97,7 @@ def px4_mode_name(main: int, sub: int) -> str:
         except ValueError:
             return f"AUTO.{sub}"
     return name if sub == 0 else f"{name}.{sub}"
+
+
+#: The PX4 modes the vehicle has, for refusal texts.
+AVAILABLE = ", ".join(px4_mode_name(main, sub) for main, sub in _PX4_OF_MODE.values())

@@ -80,9 +80,6 @@ class ParamProtocol:
         self._set_parameter(name, decode_value(spec, param_value, param_type))
         return index
 
-    def is_live(self, index: int) -> bool:
-        return self._specs[index].live
-
 
 def _clean_id(param_id: str | bytes) -> str:
     if isinstance(param_id, bytes):

@@ -48,14 +48,14 @@ def _axes(type_mask: int, bits: tuple[int, int, int]) -> tuple[bool, bool, bool]
 
 
 def _vector(values: tuple[float, float, float], used: tuple[bool, bool, bool], what: str) -> np.ndarray:
-    """The used components of a NED/FRD vector, flipped to W/B; unused ones are 0."""
+    """The used components of a NED/FRD vector; unused ones are 0."""
     out = np.zeros(3)
     for i, (value, on) in enumerate(zip(values, used)):
         if on:
             if not math.isfinite(value):
                 raise SetpointError(f"{what}[{i}] is {value}")
             out[i] = value
-    return frames.FLIP * out
+    return out
 
 
 def position_setpoint(coordinate_frame: int, type_mask: int, position_ned: tuple[float, float, float],
@@ -86,9 +86,10 @@ def position_setpoint(coordinate_frame: int, type_mask: int, position_ned: tuple
             raise SetpointError(f"yaw_rate is {yaw_rate_ned_radps}")
         yaw_rate = frames.yaw_w_from_yaw_ned(yaw_rate_ned_radps)
     return PositionSetpoint(
-        position_W_m=_vector(position_ned, pos_used, "position"), position_valid=pos_used,
-        velocity_W_mps=_vector(velocity_ned, vel_used, "velocity"), velocity_valid=vel_used,
-        acceleration_W_mps2=_vector(acceleration_ned, acc_used, "acceleration"), acceleration_valid=acc_used,
+        position_W_m=frames.world_from_ned(_vector(position_ned, pos_used, "position")), position_valid=pos_used,
+        velocity_W_mps=frames.world_from_ned(_vector(velocity_ned, vel_used, "velocity")), velocity_valid=vel_used,
+        acceleration_W_mps2=frames.world_from_ned(_vector(acceleration_ned, acc_used, "acceleration")),
+        acceleration_valid=acc_used,
         yaw_rad=yaw, yaw_rate_radps=yaw_rate, frame=frame,
     )
 
@@ -112,7 +113,7 @@ def attitude_setpoint(type_mask: int, q_ned_frd: tuple[float, float, float, floa
             raise SetpointError(f"quaternion norm {norm:.4g} is not 1")
         q_WB = frames.q_wb_from_q_ned_frd(q / norm)
     rates_used = _axes(type_mask, (ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE))
-    omega_B = _vector(body_rates_frd_radps, rates_used, "body rate")
+    omega_B = frames.body_from_frd(_vector(body_rates_frd_radps, rates_used, "body rate"))
     thrust_B = None
     if type_mask & ATT_THRUST_BODY_SET:
         tb = np.asarray(thrust_body_frd, dtype=float)
@@ -126,3 +127,10 @@ def attitude_setpoint(type_mask: int, q_ned_frd: tuple[float, float, float, floa
     if q_WB is None and not any(rates_used) and thrust_B is None:
         raise SetpointError("type_mask ignores every field")
     return AttitudeSetpoint(q_WB=q_WB, omega_B_radps=omega_B, omega_valid=rates_used, thrust_B=thrust_B)
+
+
+def load_compiled() -> None:
+    """Load (or compile) the frame conversions the setpoints use, for the argument types they
+    pass: before the loop runs, not on its first setpoint (a load costs it milliseconds)."""
+    position_setpoint(MAV_FRAME_LOCAL_NED, 0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, 0.0)
+    attitude_setpoint(ATT_THRUST_BODY_SET, (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0, np.zeros(3))

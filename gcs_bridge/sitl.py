@@ -9,7 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from gcs_bridge.core import BridgeCore, LinkConfig
+from gcs_bridge.core import BridgeCore
+from gcs_bridge.links import LinkConfig
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
 from gcs_bridge.udp import UdpBridge
 
@@ -19,7 +20,7 @@ API_LOCAL_PORT = 14580
 API_REMOTE_PORT = 14540
 LOOPBACK = "127.0.0.1"
 #: When each link's streams go out [us after a multiple of their period]. zenoh's periodic
-#: topics go out on the multiples themselves (gcs_bridge.zenoh_publisher); the links 3 and 6 ms
+#: topics go out on the multiples themselves (gcs_bridge.zenoh_bus); the links 3 and 6 ms
 #: later, so that no tick carries two of the three bursts (one that did cost 0.6-1 ms, most of
 #: a 1 kHz slot).
 GCS_LINK_PHASE_US = 3000

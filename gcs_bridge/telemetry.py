@@ -1,44 +1,30 @@
-"""Telemetry: which messages each link streams, when, and what they say.
+"""Telemetry: which messages each link streams, when, and the frames of the ones due.
 
 StreamScheduler keeps one integer-microsecond interval and due time per message on the
 simulated clock (due on multiples of the interval, shifted by the link's phase), and the
 earliest due time of all, so the 1 kHz loop pays one comparison per tick when nothing is due.
-TelemetryBuilder turns a VehicleSnapshot into MAVLink messages in NED/FRD (conversions through
-gcs_bridge.frames only). It is also the specification of gcs_bridge.telemetry_fast, which
-encodes the high-rate streams in compiled code from the vehicle's compiled tick.
+Telemetry encodes what is due on a link: every stream in compiled code (gcs_bridge.streams), the
+messages sent only on request (ACTUATOR_OUTPUT_STATUS, AUTOPILOT_VERSION) with pymavlink's
+constructors, each message in one place.
 """
 
 from __future__ import annotations
 
-import inspect
 import math
-from functools import cached_property
-from typing import Callable, Mapping
+from importlib import metadata
+from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from controller.rotations import quat_to_rot
-from firmware_sim.api import VehicleSnapshot
-from firmware_sim.params import ParameterTable
-from gcs_bridge import frames, modes
-from gcs_bridge.codec import Timesync, mavlink
-from gcs_bridge.geo import GeoOrigin
+from gcs_bridge import streams
+from gcs_bridge.codec import TX_DATAGRAM_BYTES, Codec, mavlink, payload_of
+from gcs_bridge.streams import (ATTITUDE, ATTITUDE_QUATERNION, ATTITUDE_TARGET, EXTENDED_SYS_STATE,
+                                GLOBAL_POSITION_INT, HEARTBEAT, HIGHRES_IMU, HOME_POSITION, LOCAL_POSITION_NED,
+                                POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW, SYS_STATUS, TIMESYNC)
 
 M = mavlink
-HEARTBEAT = M.MAVLINK_MSG_ID_HEARTBEAT
-SYS_STATUS = M.MAVLINK_MSG_ID_SYS_STATUS
-EXTENDED_SYS_STATE = M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
-ATTITUDE = M.MAVLINK_MSG_ID_ATTITUDE
-ATTITUDE_QUATERNION = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
-LOCAL_POSITION_NED = M.MAVLINK_MSG_ID_LOCAL_POSITION_NED
-GLOBAL_POSITION_INT = M.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
-HOME_POSITION = M.MAVLINK_MSG_ID_HOME_POSITION
-ATTITUDE_TARGET = M.MAVLINK_MSG_ID_ATTITUDE_TARGET
-POSITION_TARGET_LOCAL_NED = M.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED
-SERVO_OUTPUT_RAW = M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW
 ACTUATOR_OUTPUT_STATUS = M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
-HIGHRES_IMU = M.MAVLINK_MSG_ID_HIGHRES_IMU
-TIMESYNC = M.MAVLINK_MSG_ID_TIMESYNC
+AUTOPILOT_VERSION = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 
 #: PX4 SITL's GCS link (PX4's "normal" mode, with position, attitude, targets and servo
 #: outputs raised to 50 Hz by px4-rc.mavlink) [Hz].
@@ -55,25 +41,13 @@ ONBOARD_LINK_RATES_HZ: Mapping[int, float] = {
     SERVO_OUTPUT_RAW: 10.0,
 }
 
-MAV_TYPE_QUADROTOR = 2
-MAV_AUTOPILOT_PX4 = 12
-MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
-MAVLINK_VERSION = 3
-
-# MAV_SYS_STATUS_SENSOR bits the vehicle has (all simulated, always healthy but pre-arm).
-SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_ABS_PRESSURE, SENSOR_GPS = 0x1, 0x2, 0x4, 0x8, 0x20
-SENSOR_RATE_CONTROL, SENSOR_ATTITUDE, SENSOR_YAW, SENSOR_Z, SENSOR_XY = 0x400, 0x800, 0x1000, 0x2000, 0x4000
-SENSOR_MOTOR_OUTPUTS, SENSOR_AHRS, SENSOR_PREARM_CHECK = 0x8000, 0x200000, 0x10000000
-SENSORS_PRESENT = (SENSOR_GYRO | SENSOR_ACCEL | SENSOR_MAG | SENSOR_ABS_PRESSURE | SENSOR_GPS
-                   | SENSOR_RATE_CONTROL | SENSOR_ATTITUDE | SENSOR_YAW | SENSOR_Z | SENSOR_XY
-                   | SENSOR_MOTOR_OUTPUTS | SENSOR_AHRS | SENSOR_PREARM_CHECK)
-
-#: Earth's magnetic field at the default origin (Zurich) [gauss; NED], for HIGHRES_IMU.
-EARTH_FIELD_NED_GAUSS = np.array([0.216, 0.011, 0.426])
-HIGHRES_IMU_ALL_FIELDS = 0x1FFF
-SEA_LEVEL_PRESSURE_HPA = 1013.25
-AIR_TEMPERATURE_DEGC = 25.0
+#: Capabilities announced in AUTOPILOT_VERSION. Not FTP: the vehicle has no files, and, as a
+#: PX4 built without FTP does, ignores FILE_TRANSFER_PROTOCOL.
+CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+                | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
 OUTPUT_COUNT = 8
+ACTUATOR_OUTPUT_STATUS_SLOTS = 32
 
 
 def interval_us(rate_hz: float) -> int:
@@ -82,7 +56,10 @@ def interval_us(rate_hz: float) -> int:
 
 
 class StreamScheduler:
-    """Due times of one link's streams on the simulated clock [us]."""
+    """Due times of one link's streams on the simulated clock [us].
+
+    Streams of one interval are due on the same grid (the link's phase + multiples of the
+    interval), so they are kept together: one due time per interval, its messages in id order."""
 
     def __init__(self, default_rates_hz: Mapping[int, float], min_interval_us: int, phase_us: int = 0) -> None:
         """phase_us: streams are due at phase_us + k * interval (modulo the interval), so that
@@ -91,7 +68,7 @@ class StreamScheduler:
         self._min_interval_us = int(min_interval_us)
         self._phase_us = int(phase_us)
         self._interval: dict[int, int] = {}
-        self._due: dict[int, int] = {}
+        self._groups: dict[int, list] = {}          # interval -> [due [us], message ids in order]
         self.next_due_us = 0
         for msg_id, interval in self._defaults.items():
             self._set(msg_id, max(interval, self._min_interval_us), 0)
@@ -100,8 +77,7 @@ class StreamScheduler:
         """SET_MESSAGE_INTERVAL semantics: -1 stops, 0 restores the default, >0 is the interval
         [us], raised to one tick at most. Returns the interval now in force (-1: off)."""
         if interval < 0:
-            self._interval.pop(msg_id, None)
-            self._due.pop(msg_id, None)
+            self._remove(msg_id)
             self._update_next()
             return -1
         if interval == 0:
@@ -117,28 +93,41 @@ class StreamScheduler:
 
     def pop_due(self, now_us: int) -> list[int]:
         """The messages due at now_us, in message-id order; schedules their next sending."""
-        due = []
+        due: list[int] = []
+        groups_due = 0
         next_due_us = math.inf
-        for msg_id, at in self._due.items():
+        for interval, group in self._groups.items():
+            at = group[0]
             if at <= now_us:
-                due.append(msg_id)
-                interval = self._interval[msg_id]
+                due += group[1]
+                groups_due += 1
                 at += interval
                 if at <= now_us:     # after a stall, resume the rhythm (on the grid), not a burst
                     at = self._on_grid(now_us + 1, interval)
-                self._due[msg_id] = at
+                group[0] = at
             if at < next_due_us:
                 next_due_us = at
         self.next_due_us = next_due_us
-        due.sort()
+        if groups_due > 1:
+            due.sort()
         return due
 
     def _set(self, msg_id: int, interval: int, now_us: int) -> None:
+        self._remove(msg_id)
         self._interval[msg_id] = interval
-        # Due on a grid of the interval: streams of one rate go out on the same ticks
-        # (state and target pair by timestamp), whenever they were requested.
-        self._due[msg_id] = self._on_grid(now_us, interval)
+        # Due on a grid of the interval: streams of one rate go out on the same ticks (state and
+        # target pair by timestamp), whenever they were requested.
+        group = self._groups.setdefault(interval, [self._on_grid(now_us, interval), []])
+        group[1] = sorted((*group[1], msg_id))
         self._update_next()
+
+    def _remove(self, msg_id: int) -> None:
+        interval = self._interval.pop(msg_id, None)
+        if interval is not None:
+            group = self._groups[interval]
+            group[1] = [m for m in group[1] if m != msg_id]
+            if not group[1]:
+                del self._groups[interval]
 
     def _on_grid(self, t_us: int, interval: int) -> int:
         """The first time >= t_us on this link's grid of `interval` [us]."""
@@ -146,192 +135,80 @@ class StreamScheduler:
         return -(-(t_us - phase) // interval) * interval + phase
 
     def _update_next(self) -> None:
-        self.next_due_us = min(self._due.values(), default=math.inf)  # type: ignore[arg-type]
+        self.next_due_us = min((group[0] for group in self._groups.values()), default=math.inf)
 
 
-def time_boot_ms(time_us: int) -> int:
-    return (time_us // 1000) & 0xFFFFFFFF
+_PLANS_KEPT = 64        # distinct sets of due messages whose split Telemetry keeps
 
 
-class NedView:
-    """One snapshot in MAVLink's frames (NED, FRD) as plain floats, each quantity computed at
-    most once, so that the messages sent on one tick share the work."""
+class Telemetry:
+    """The frames of one vehicle's telemetry messages, on any link."""
 
-    def __init__(self, snap: VehicleSnapshot, origin: GeoOrigin) -> None:
-        self.snap = snap
-        self._origin = origin
-        # What nearly every message needs, at once; the rest when first asked for.
-        self.p: tuple[float, float, float] = frames.flipped(snap.p_W_m)
-        self.v: tuple[float, float, float] = frames.flipped(snap.v_W_mps)
-        self.omega: tuple[float, float, float] = frames.flipped(snap.omega_B_radps)
-        self.q: list[float] = frames.q_ned_frd_from_q_wb(snap.q_WB).tolist()
-        self.euler: tuple[float, float, float] = frames.euler_from_quaternion(self.q)
-
-    @cached_property
-    def q_d(self) -> list[float]:
-        return frames.q_ned_frd_from_q_wb(self.snap.q_d_WB).tolist()
-
-    @cached_property
-    def R_d_WD(self) -> np.ndarray:
-        return quat_to_rot(self.snap.q_d_WB)
-
-    @cached_property
-    def lat_lon(self) -> tuple[float, float]:
-        return self._origin.to_geodetic(self.p[0], self.p[1])
-
-
-class TelemetryBuilder:
-    """VehicleSnapshot -> MAVLink telemetry messages."""
-
-    def __init__(self, params: ParameterTable, origin: GeoOrigin, comm_errors: Callable[[], int]) -> None:
-        self._params = params
-        self.origin = origin
+    def __init__(self, vehicle, comm_errors: Callable[[], int]) -> None:
+        """vehicle: a firmware_sim Vehicle; comm_errors: bad frames received so far (SYS_STATUS)."""
+        self._vehicle = vehicle
         self._comm_errors = comm_errors
-        # msg id -> the message's constructor arguments from a view
-        self._build: dict[int, Callable[[NedView], tuple]] = {
-            HEARTBEAT: self.heartbeat, SYS_STATUS: self.sys_status, EXTENDED_SYS_STATE: self.extended_sys_state,
-            ATTITUDE: self.attitude, ATTITUDE_QUATERNION: self.attitude_quaternion,
-            LOCAL_POSITION_NED: self.local_position_ned, GLOBAL_POSITION_INT: self.global_position_int,
-            HOME_POSITION: self.home_position, ATTITUDE_TARGET: self.attitude_target,
-            POSITION_TARGET_LOCAL_NED: self.position_target_local_ned, SERVO_OUTPUT_RAW: self.servo_output_raw,
-            ACTUATOR_OUTPUT_STATUS: self.actuator_output_status, HIGHRES_IMU: self.highres_imu,
-            TIMESYNC: self.timesync_request,
+        self.encoder = streams.StreamEncoder(vehicle.state, vehicle.params)
+        self._build: dict[int, Callable[[], M.MAVLink_message]] = {
+            ACTUATOR_OUTPUT_STATUS: self.actuator_output_status, AUTOPILOT_VERSION: self.autopilot_version,
         }
-        self._classes: dict[int, type] = {msg_id: M.mavlink_map[msg_id] for msg_id in self._build}
-        self._classes[TIMESYNC] = Timesync
-        self._packers = {msg_id: PayloadPacker(cls) for msg_id, cls in self._classes.items() if cls is not Timesync}
+        # A link's schedule repeats a few sets of due messages: their split is kept.
+        self._plans: dict[tuple[int, ...], tuple[np.ndarray, tuple[int, ...]]] = {}
+        vehicle.params.subscribe(lambda _name, _value: self.encoder.configure(vehicle.params))
 
     @property
-    def message_ids(self) -> frozenset[int]:
-        """Every message id this builder can stream."""
-        return frozenset(self._build)
+    def streamable(self) -> frozenset[int]:
+        """Every message a link can stream (AUTOPILOT_VERSION only on request, as on PX4)."""
+        return self.requestable - {AUTOPILOT_VERSION}
 
-    def view(self, snap: VehicleSnapshot) -> NedView:
-        return NedView(snap, self.origin)
+    @property
+    def requestable(self) -> frozenset[int]:
+        """Every message a client can ask for (MAV_CMD_REQUEST_MESSAGE)."""
+        return frozenset(streams.STREAMED) | frozenset(self._build)
 
-    def build(self, msg_id: int, view: NedView) -> M.MAVLink_message:
-        return self._classes[msg_id](*self._build[msg_id](view))
-
-    def payload(self, msg_id: int, view: NedView) -> tuple[int, int, bytes] | None:
-        """(message id, CRC extra, payload) of a streamed message, packed without the message
-        object; None for a message that packs itself (TIMESYNC's extension): use build()."""
-        packer = self._packers.get(msg_id)
-        if packer is None:
-            return None
-        return msg_id, packer.crc_extra, packer.payload(self._build[msg_id](view))
-
-    def heartbeat(self, view: NedView) -> tuple:
-        snap = view.snap
-        if snap.failsafe:
-            state = MAV_STATE_CRITICAL
-        else:
-            state = MAV_STATE_ACTIVE if snap.armed else MAV_STATE_STANDBY
-        return (MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, modes.base_mode(snap.mode, snap.armed),
-                modes.custom_mode(snap.mode), state, MAVLINK_VERSION)
-
-    def sys_status(self, view: NedView) -> tuple:
-        health = SENSORS_PRESENT if view.snap.prearm_ok else SENSORS_PRESENT & ~SENSOR_PREARM_CHECK
-        return (SENSORS_PRESENT, SENSORS_PRESENT, health, 0, 0xFFFF, -1, -1, 0, min(self._comm_errors(), 0xFFFF),
-                0, 0, 0, 0)
-
-    def extended_sys_state(self, view: NedView) -> tuple:
-        return 0, view.snap.landed_state.value
-
-    def attitude(self, view: NedView) -> tuple:
-        return (time_boot_ms(view.snap.time_us), *view.euler, *view.omega)
-
-    def attitude_quaternion(self, view: NedView) -> tuple:
-        return (time_boot_ms(view.snap.time_us), *view.q, *view.omega, [0.0] * 4)
-
-    def local_position_ned(self, view: NedView) -> tuple:
-        return (time_boot_ms(view.snap.time_us), *view.p, *view.v)
-
-    def global_position_int(self, view: NedView) -> tuple:
-        lat, lon = view.lat_lon
-        down = view.p[2]
-        vx, vy, vz = view.v
-        hdg_cdeg = int(round(math.degrees(view.euler[2]) * 100.0)) % 36000
-        return (time_boot_ms(view.snap.time_us), int(round(lat * 1e7)), int(round(lon * 1e7)),
-                int(round((self.origin.alt_m - down) * 1000.0)), int(round(-down * 1000.0)),
-                _int16(vx * 100.0), _int16(vy * 100.0), _int16(vz * 100.0), hdg_cdeg)
-
-    def home_position(self, view: NedView) -> tuple:
-        o = self.origin
-        return (int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)), int(round(o.alt_m * 1000.0)), 0.0, 0.0,
-                0.0, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, view.snap.time_us)
-
-    def attitude_target(self, view: NedView) -> tuple:
-        return (time_boot_ms(view.snap.time_us), 0, view.q_d, *frames.flipped(view.snap.omega_d_radps),
-                float(self.reference_thrust_B(view)[2]))
-
-    def reference_thrust_B(self, view: NedView) -> np.ndarray:
-        """The body force the reference asks for, m (a_d + g), in B, normalised to 2 m g."""
-        g = self._params["VEH_GRAVITY"]
-        f_W = (view.snap.a_d_W_mps2 + np.array([0.0, 0.0, g])) / (2.0 * g)
-        return view.R_d_WD.T @ f_W
-
-    def position_target_local_ned(self, view: NedView) -> tuple:
-        snap = view.snap
-        yaw = frames.euler_from_quaternion(view.q_d)[2]
-        yaw_rate = frames.yaw_ned_from_yaw_w((view.R_d_WD @ snap.omega_d_radps)[2])
-        return (time_boot_ms(snap.time_us), 1, 0, *frames.flipped(snap.p_d_W_m), *frames.flipped(snap.v_d_W_mps),
-                *frames.flipped(snap.a_d_W_mps2), yaw, yaw_rate)
-
-    def servo_output_raw(self, view: NedView) -> tuple:
-        snap = view.snap
-        outputs = [min(0xFFFF, max(0, int(round(v)))) for v in snap.outputs_us[:OUTPUT_COUNT].tolist()]
-        return (snap.time_us & 0xFFFFFFFF, 0, *outputs, *([0] * 8))
-
-    def actuator_output_status(self, view: NedView) -> tuple:
-        snap = view.snap
-        actuator = snap.outputs_us[:OUTPUT_COUNT].tolist() + [0.0] * (32 - OUTPUT_COUNT)
-        return snap.time_us, OUTPUT_COUNT, actuator
-
-    def highres_imu(self, view: NedView) -> tuple:
-        snap = view.snap
-        R_NED_FRD = frames.r_ned_frd_from_r_wb(quat_to_rot(snap.q_WB))
-        mag = (R_NED_FRD.T @ EARTH_FIELD_NED_GAUSS).tolist()
-        alt_m = self.origin.alt_m - view.p[2]
-        pressure_hpa = SEA_LEVEL_PRESSURE_HPA * (1.0 - 2.25577e-5 * alt_m) ** 5.25588
-        return (snap.time_us, *frames.flipped(snap.specific_force_B_mps2), *view.omega, *mag, pressure_hpa, 0.0,
-                alt_m, AIR_TEMPERATURE_DEGC, HIGHRES_IMU_ALL_FIELDS, 0)
-
-    def timesync_request(self, view: NedView) -> tuple:
-        return 0, view.snap.time_us * 1000
-
-
-class PayloadPacker:
-    """One message type's MAVLink payload straight from its constructor arguments: the bytes the
-    generated pack() gives, without making the message object (a third of the cost)."""
-
-    def __init__(self, cls: type) -> None:
-        self.msg_id = cls.id
-        self.crc_extra = cls.crc_extra
-        self._pack = cls.unpacker.pack
-        # Wire order (largest type first) from constructor order; arrays are spread out.
-        self._plan = [(cls.fieldnames.index(name), cls.array_lengths[j])
-                      for j, name in enumerate(cls.ordered_fieldnames)]
-        self._scalar_order = None
-        if not any(n for _, n in self._plan):
-            self._scalar_order = [i for i, _ in self._plan]
-        # The constructor's defaults of the trailing (extension) fields.
-        parameters = list(inspect.signature(cls.__init__).parameters.values())[1:]
-        self._defaults = tuple(p.default for p in parameters)
-        self._n_fields = len(parameters)
-
-    def payload(self, args: tuple) -> bytes:
-        if len(args) < self._n_fields:
-            args = (*args, *self._defaults[len(args):])
-        if self._scalar_order is not None:
-            return self._pack(*[args[i] for i in self._scalar_order])
-        values = []
-        for i, n in self._plan:
-            if n:
-                values.extend(args[i][:n])
+    def frames(self, codec: Codec, msg_ids: Sequence[int]) -> list[bytes]:
+        """The frames of msg_ids (each in `requestable`), with the channel's next sequence
+        numbers (and signatures): the compiled streams first, then the others in order. Frames
+        that fit one datagram may come joined (a run of whole frames, as datagrams_of takes)."""
+        key = tuple(msg_ids)
+        plan = self._plans.get(key)
+        if plan is None:
+            if len(self._plans) >= _PLANS_KEPT:
+                self._plans.clear()
+            plan = self._plans[key] = (np.array([i for i in key if i in streams.STREAMED], dtype=np.int64),
+                                       tuple(i for i in key if i not in streams.STREAMED))
+        compiled, built = plan
+        out: list[bytes] = []
+        if len(compiled):
+            if SYS_STATUS in key:
+                self.encoder.count_errors(self._comm_errors())
+            mav = codec.mav
+            data, ends = self.encoder.encode(compiled, mav.seq, mav.srcSystem, mav.srcComponent)
+            if codec.signing_enabled:
+                out = [codec.encode_payload(msg_id, payload_of(frame))
+                       for msg_id, frame in zip(compiled.tolist(), streams.split_frames(data, ends))]
             else:
-                values.append(args[i])
-        return self._pack(*values)
+                codec.count_sent(len(compiled), len(data))
+                # Frames that fit one datagram stay together (datagrams_of would join them again).
+                out = [data] if len(data) <= TX_DATAGRAM_BYTES else streams.split_frames(data, ends)
+        out.extend(codec.encode(self._build[msg_id]()) for msg_id in built)
+        return out
+
+    def actuator_output_status(self) -> M.MAVLink_actuator_output_status_message:
+        outputs_us = self._vehicle.state["outputs"]["outputs_us"].tolist()
+        return M.MAVLink_actuator_output_status_message(
+            self._vehicle.time_us, OUTPUT_COUNT, outputs_us + [0.0] * (ACTUATOR_OUTPUT_STATUS_SLOTS - OUTPUT_COUNT))
+
+    def autopilot_version(self) -> M.MAVLink_autopilot_version_message:
+        major, minor, patch = _version_triplet()
+        sw = major << 24 | minor << 16 | patch << 8 | M.FIRMWARE_VERSION_TYPE_OFFICIAL
+        return M.MAVLink_autopilot_version_message(CAPABILITIES, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
+                                                   0, 0, self._vehicle.system_id, [0] * 18)
 
 
-def _int16(value: float) -> int:
-    return int(max(-32768, min(32767, round(value))))
+def _version_triplet() -> tuple[int, int, int]:
+    try:
+        parts = metadata.version("tiltquad").split(".")
+        return tuple((int(p) if p.isdigit() else 0) for p in (parts + ["0", "0"])[:3])  # type: ignore[return-value]
+    except metadata.PackageNotFoundError:
+        return 0, 0, 0

@@ -53,15 +53,24 @@ def tiltquad_sim():
 
 @pytest.fixture
 def kernel_calls(monkeypatch):
-    """A one-element list counting the calls of the vehicle's compiled tick kernel from now on."""
-    from firmware_sim import tick_fast
+    """A one-element list counting the calls of the board's compiled tick from now on."""
+    from firmware_sim import board
 
     calls = [0]
-    kernel = tick_fast.vehicle_kernel
+    kernel = board.run_ticks
 
     def counted(*args):
         calls[0] += 1
         return kernel(*args)
 
-    monkeypatch.setattr(tick_fast, "vehicle_kernel", counted)
+    monkeypatch.setattr(board, "run_ticks", counted)
     return calls
+
+
+def pytest_sessionstart(session):
+    """The kernels in numba's cache before any test starts `tiltquad sim`: a start that finds the
+    cache stale compiles them first (tools/compile.py), longer than a test waits for a heartbeat.
+    (Not in pytest-xdist's workers: the controlling process did it before they started.)"""
+    if not hasattr(session.config, "workerinput"):
+        from tools import compile as kernels
+        kernels.ensure(lambda text: print(f"\ntiltquad: {text}", flush=True))

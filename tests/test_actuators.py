@@ -1,4 +1,5 @@
-"""ESC and tilt-servo models: step responses, limits, ideal mode, spin direction, faults."""
+"""ESC and tilt-servo models (firmware_sim.actuators): step responses, limits, ideal mode, spin
+direction, faults; driven here through their compiled steps on their own records."""
 
 import math
 
@@ -6,11 +7,72 @@ import numpy as np
 import pytest
 
 from controller.vehicle_model import SPIN_DIRECTION
-from firmware_sim.actuators import EscBank, ServoBank
+from firmware_sim.actuators import ESC, SERVO, configure, esc_step, fault_lines, servo_step
 from firmware_sim.params import ParameterTable
+from firmware_sim.vehicle import Vehicle
 
 DT_S = 0.001
 ONE_MINUS_INV_E = 1.0 - math.exp(-1.0)   # 63.2 %: a first-order step response at t = tau
+
+
+class EscBank:
+    """The four ESC models on an ESC record, configured from params at every step."""
+
+    def __init__(self, params: ParameterTable) -> None:
+        self.params = params
+        self.state = np.zeros(1, ESC)[0]
+        self.state["thrust_scale"] = 1.0
+
+    def step(self, target, dt_s):
+        esc_step(configure(self.params, dt_s), self.state, np.asarray(target, dtype=float))
+
+    def reset(self, speed_radps):
+        self.state["speed_radps"], self.state["accel_radps2"] = speed_radps, 0.0
+
+    @property
+    def rotor_speed_radps(self):
+        return self.state["speed_radps"]
+
+    @property
+    def rotor_accel_radps2(self):
+        return self.state["accel_radps2"]
+
+    @property
+    def faults(self):
+        return fault_lines(self.state, np.zeros(1, SERVO)[0])
+
+
+class ServoBank:
+    """The four servo models on a SERVO record, configured from params at every step."""
+
+    def __init__(self, params: ParameterTable) -> None:
+        self.params = params
+        self.state = np.zeros(1, SERVO)[0]
+
+    def step(self, target, dt_s):
+        servo_step(configure(self.params, dt_s), self.state, np.asarray(target, dtype=float))
+
+    def set_stuck(self, index, angle_rad):
+        self.state["stuck"][index] = angle_rad is not None
+        self.state["stuck_rad"][index] = 0.0 if angle_rad is None else angle_rad
+
+    @property
+    def tilt_rad(self):
+        return self.state["tilt_rad"]
+
+    @property
+    def tilt_rate_radps(self):
+        return self.state["rate_radps"]
+
+    @property
+    def tilt_accel_radps2(self):
+        return self.state["accel_radps2"]
+
+    @property
+    def faults(self):
+        esc = np.zeros(1, ESC)[0]
+        esc["thrust_scale"] = 1.0
+        return fault_lines(esc, self.state)
 
 
 def run(bank, target, ticks, dt_s=DT_S):
@@ -71,30 +133,13 @@ def test_esc_spin_direction_is_fixed_and_speed_limited():
         assert np.all(magnitude >= 0.0) and np.all(magnitude <= w_max)
 
 
-def test_esc_reload_takes_a_new_time_constant():
+def test_esc_takes_a_new_time_constant():
     params = ParameterTable()
     esc = EscBank(params)
     params.set("ESC_TAU", 0.01)
-    esc.reload()
     target = 400.0 * SPIN_DIRECTION
     run(esc, target, 10)
     np.testing.assert_allclose(esc.rotor_speed_radps, ONE_MINUS_INV_E * target, rtol=1e-9)
-
-
-def test_esc_reset_sets_the_state_and_refuses_impossible_speeds():
-    esc = EscBank(ParameterTable())
-    esc.step(400.0 * SPIN_DIRECTION, DT_S)
-    esc.reset(350.0 * SPIN_DIRECTION)
-    np.testing.assert_array_equal(esc.rotor_speed_radps, 350.0 * SPIN_DIRECTION)
-    np.testing.assert_array_equal(esc.rotor_accel_radps2, 0.0)
-    esc.reset()
-    np.testing.assert_array_equal(esc.rotor_speed_radps, 0.0)
-    with pytest.raises(ValueError):
-        esc.reset(-350.0 * SPIN_DIRECTION)
-    with pytest.raises(ValueError):
-        esc.reset(5000.0 * SPIN_DIRECTION)
-    with pytest.raises(ValueError):
-        esc.reset(np.zeros(3))
 
 
 def test_stopped_motor_spins_down_with_its_lag_and_the_others_keep_going():
@@ -102,7 +147,7 @@ def test_stopped_motor_spins_down_with_its_lag_and_the_others_keep_going():
     esc = EscBank(params)
     hover = 350.0 * SPIN_DIRECTION
     esc.reset(hover)
-    esc.set_fault(1, stopped=True)
+    esc.state["stopped"][1] = 1
     assert esc.faults == ("rotor 2: stopped",)
     run(esc, hover, 30)
     assert esc.rotor_speed_radps[1] == pytest.approx(hover[1] * math.exp(-1.0), rel=1e-9)
@@ -110,43 +155,32 @@ def test_stopped_motor_spins_down_with_its_lag_and_the_others_keep_going():
     assert esc.rotor_accel_radps2[1] > 0.0                          # rotor 2 spins negative: decelerating
     run(esc, hover, 500)
     assert abs(esc.rotor_speed_radps[1]) < 1e-3
-    esc.clear_faults()
+    esc.state["stopped"][1] = 0
     assert esc.faults == ()
     run(esc, hover, 500)
     np.testing.assert_allclose(esc.rotor_speed_radps, hover, rtol=1e-6)
 
 
-def test_thrust_scale_fault_is_reported_and_leaves_the_speed_alone():
+def test_faults_are_injected_checked_reported_and_cleared_on_the_vehicle():
+    v = Vehicle(ParameterTable({"ESC_TAU": 0.0}))
+    assert v.inject_fault("thrust_scale", 2, 0.6).accepted
+    np.testing.assert_array_equal(v.state["esc"]["thrust_scale"], [1.0, 1.0, 0.6, 1.0])
+    assert v.inject_fault("motor_stop", 0).accepted and v.inject_fault("thrust_scale", 0, 0.5).accepted
+    assert v.faults == ("rotor 1: stopped, thrust x0.50", "rotor 3: thrust x0.60")
+    assert v.inject_fault("servo_stuck", 1, 0.25).accepted
+    assert v.faults[-1] == "tilt servo 2: stuck at 0.250 rad"
+    for bad in (("thrust_scale", 0, -0.1), ("motor_stop", 4, None), ("servo_stuck", 0, math.inf)):
+        assert not v.inject_fault(*bad).accepted, bad
+    assert v.inject_fault("wings_off", 0).reason == "unknown fault kind 'wings_off'"
+    assert v.inject_fault("clear", 0).accepted and v.faults == ()
+    np.testing.assert_array_equal(v.state["esc"]["thrust_scale"], 1.0)
+
+
+def test_a_thrust_scale_fault_leaves_the_speed_alone():
     esc = EscBank(ParameterTable({"ESC_TAU": 0.0}))
-    esc.set_fault(2, thrust_scale=0.6)
-    np.testing.assert_array_equal(esc.thrust_scale, [1.0, 1.0, 0.6, 1.0])
+    esc.state["thrust_scale"][2] = 0.6
     esc.step(300.0 * SPIN_DIRECTION, DT_S)
     np.testing.assert_array_equal(esc.rotor_speed_radps, 300.0 * SPIN_DIRECTION)
-    esc.set_fault(0, stopped=True, thrust_scale=0.5)
-    assert esc.faults == ("rotor 1: stopped, thrust x0.50", "rotor 3: thrust x0.60")
-    esc.set_fault(2)                                                # replaces the earlier fault
-    np.testing.assert_array_equal(esc.thrust_scale, [0.5, 1.0, 1.0, 1.0])
-    esc.clear_faults()
-    np.testing.assert_array_equal(esc.thrust_scale, 1.0)
-    with pytest.raises(ValueError):
-        esc.set_fault(0, thrust_scale=-0.1)
-    with pytest.raises(IndexError):
-        esc.set_fault(4, stopped=True)
-
-
-def test_state_views_are_read_only():
-    esc, servos = EscBank(ParameterTable()), ServoBank(ParameterTable())
-    for array in (esc.rotor_speed_radps, esc.rotor_accel_radps2, esc.thrust_scale,
-                  servos.tilt_rad, servos.tilt_rate_radps, servos.tilt_accel_radps2):
-        with pytest.raises(ValueError):
-            array[0] = 1.0
-
-
-def test_step_refuses_a_non_positive_tick():
-    with pytest.raises(ValueError):
-        EscBank(ParameterTable()).step(np.zeros(4), 0.0)
-    with pytest.raises(ValueError):
-        ServoBank(ParameterTable()).step(np.zeros(4), -DT_S)
 
 
 # ---- tilt servos --------------------------------------------------------------------------
@@ -203,7 +237,7 @@ def test_servo_ideal_mode_sets_the_angle_and_differences_rate_and_acceleration()
 
 def test_servo_acceleration_is_the_rate_change_over_the_tick():
     servos = ServoBank(ParameterTable())
-    servos.reset(tilt_rate_radps=np.array([1.0, 0.0, 0.0, 0.0]))
+    servos.state["rate_radps"] = [1.0, 0.0, 0.0, 0.0]
     target = np.array([0.2, 0.1, 0.0, -0.3])
     for _ in range(100):
         rate_before = servos.tilt_rate_radps.copy()
@@ -212,17 +246,6 @@ def test_servo_acceleration_is_the_rate_change_over_the_tick():
                                    rtol=1e-12, atol=1e-9)
     # a lag slows down as it arrives
     assert servos.tilt_accel_radps2[3] > 0.0 and servos.tilt_rate_radps[3] < 0.0
-
-
-def test_servo_reset_sets_angle_and_rate():
-    servos = ServoBank(ParameterTable())
-    servos.step(np.ones(4), DT_S)
-    servos.reset(np.array([0.1, 0.2, 0.3, 0.4]), np.array([1.0, 0.0, 0.0, 0.0]))
-    np.testing.assert_array_equal(servos.tilt_rad, [0.1, 0.2, 0.3, 0.4])
-    np.testing.assert_array_equal(servos.tilt_rate_radps, [1.0, 0.0, 0.0, 0.0])
-    np.testing.assert_array_equal(servos.tilt_accel_radps2, 0.0)
-    with pytest.raises(ValueError):
-        servos.reset(np.array([0.0, np.nan, 0.0, 0.0]))
 
 
 def test_stuck_servo_stays_and_the_others_move():
@@ -250,18 +273,11 @@ def test_servo_stuck_elsewhere_goes_there_with_its_lag_and_holds():
     assert servos.tilt_rad[0] == pytest.approx(ONE_MINUS_INV_E * 0.2, rel=1e-9)
     run(servos, np.full(4, -1.0), 1000)
     assert servos.tilt_rad[0] == pytest.approx(0.2, abs=1e-6)
-    with pytest.raises(ValueError):
-        servos.set_stuck(0, math.inf)
-    with pytest.raises(IndexError):
-        servos.set_stuck(-1, 0.0)
 
 
-def test_servo_reload_enables_the_angle_limit():
-    params = ParameterTable({"SRV_ANG_MAX": 0.4})
-    servos = ServoBank(params)
-    params.set("SRV_ANG_LIM_EN", 1)
-    run(servos, np.full(4, 1.0), 1000)
-    np.testing.assert_allclose(servos.tilt_rad, 1.0, atol=1e-6)   # not reloaded yet: unlimited
-    servos.reload()
-    run(servos, np.full(4, 1.0), 2000)
-    np.testing.assert_allclose(servos.tilt_rad, 0.4, atol=1e-6)
+def test_a_vehicle_takes_a_changed_actuator_parameter_at_once():
+    v = Vehicle()
+    v.set_parameter("ESC_TAU", 0.0)
+    assert v._board.config[0]["actuators"]["esc_gain"] == 1.0
+    v.set_parameter("SRV_ANG_LIM_EN", 1)
+    assert v._board.config[0]["actuators"]["servo_limited"] == 1

@@ -1,5 +1,6 @@
-"""`tiltquad bench` plumbing, with tiny durations: every key is there and every value finite.
-(No timing is asserted: that is the benchmark's job, not a test's.)"""
+"""`tiltquad bench` plumbing, with tiny durations: every key is there and finite, the table, the JSON
+and docs/performance.md say the same, and the targets are judged as TARGETS says. (No timing is
+asserted: that is the benchmark's job, not a test's.)"""
 
 import importlib.util
 import inspect
@@ -8,50 +9,60 @@ import math
 import os
 from pathlib import Path
 
-from tools import bench, cli
+from tools import bench, bench_realtime, cli
 
-KEYS = {"lockstep_rtf", "lockstep_rtf_links", "reference_rtf", "speedup_vs_reference", "tick_us",
-        "realtime_lateness_p50_us", "realtime_lateness_p99_us", "realtime_lateness_max_us", "realtime_overruns",
-        "machine_lateness_p99_us", "machine_lateness_max_us", "machine_overruns", "realtime_rt_priority",
-        "realtime_loop_cpu", "realtime_idle_poll", "machine_rt_priority", "machine_loop_cpu", "machine_steal_ms",
-        "command_ack_p50_ms", "command_ack_p99_ms", "startup_to_heartbeat_s", "rss_mb"}
-STAGES = {"tick", "reference", "controller", "mixer", "actuators", "plant", "vehicle_tick", "bridge", "publishing"}
+KEYS = {"lockstep_rtf", "lockstep_rtf_links", "tick_us", "realtime_lateness_p50_us", "realtime_lateness_p99_us",
+        "realtime_lateness_max_us", "realtime_overruns", "machine_lateness_p99_us", "machine_lateness_max_us",
+        "machine_overruns", "realtime_rt_priority", "realtime_loop_cpu", "realtime_idle_poll", "machine_rt_priority",
+        "machine_loop_cpu", "machine_steal_ms", "command_ack_p50_ms", "command_ack_p99_ms",
+        "startup_to_heartbeat_s", "rss_mb"}
+STAGES = {"tick", "vehicle_tick", "bridge", "publishing"}
 
 
-def test_bench_json_has_every_key_with_finite_values(capsys):
-    bytecode = Path(importlib.util.cache_from_source(inspect.getfile(bench)))
+def test_bench_json_has_every_key_and_the_markdown_page_says_the_same(capsys, tmp_path, monkeypatch):
+    bytecode = Path(importlib.util.cache_from_source(inspect.getfile(bench_realtime)))
     bytecode.unlink(missing_ok=True)            # this module is imported: only the bench can remake it
-    assert cli.main(["bench", "--json", "--flight-s", "0.3", "--reference-s", "0.02", "--realtime-s", "1.5",
+    page = tmp_path / "performance.md"
+    monkeypatch.setattr(bench, "MARKDOWN_PATH", page)
+    assert cli.main(["bench", "--json", "--markdown", "--no-compile", "--flight-s", "0.3", "--realtime-s", "1.5",
                      "--repeats", "1", "--startups", "1"]) == 0
     results = json.loads(capsys.readouterr().out)
-    assert KEYS <= set(results)
+    assert KEYS <= set(results) and "compile_s" not in results
     assert set(results["tick_us"]) == STAGES
     for key in KEYS - {"tick_us"}:
         assert math.isfinite(results[key]), key
     for stage, stats in results["tick_us"].items():
         assert set(stats) == {"median", "p99"} and all(math.isfinite(v) and v >= 0.0 for v in stats.values()), stage
     assert results["command_acks"] > 0 and results["realtime_ticks"] > 1000 and results["machine_steal_ms"] >= 0.0
-    assert set(results["targets_met"]) == set(bench.TARGETS)
-    assert results["speedup_vs_reference"] == results["lockstep_rtf"] / results["reference_rtf"]
+    assert set(results["targets_met"]) == set(bench.TARGETS) and set(bench.TARGETS) <= set(results["runs"])
     # The real-time process's loop had the CPU the in-process links run had (both -1 with one
-    # CPU), and its control ran there too.
+    # CPU), and its control ran there too; where the loop had a CPU, a spinner kept it awake.
     assert results["realtime_loop_cpu"] == results["context"]["loop_cpu"] == results["machine_loop_cpu"]
     assert (results["context"]["loop_cpu"] == -1) == (len(os.sched_getaffinity(0)) < 2)
-    # Where the loop had a CPU, a spinner kept it from idling (the bench's default).
     assert results["realtime_idle_poll"] is (results["realtime_loop_cpu"] != -1)
-    # The start-up was timed with the bytecode compiled, whatever PYTHONDONTWRITEBYTECODE says.
-    assert bytecode.exists()
+    assert bytecode.exists()        # the start-up was timed with the bytecode compiled
+    text = page.read_text()
+    for key, value in results.items():
+        if key in bench.TARGETS:
+            assert f"| {key} | {value:.3g} |" in text, key
+    assert "lockstep figures: median of 1 runs" in text
 
 
-def test_table_shows_every_key_and_target():
+def test_targets_are_judged_as_targets_says():
     results = {key: 1.0 for key in KEYS - {"tick_us"}}
+    results["lockstep_rtf"], results["realtime_overruns"] = 250.0, 3.0
+    met = bench.targets_met(results)
+    assert met["lockstep_rtf"] and not met["lockstep_rtf_links"] and not met["realtime_overruns"]
+    assert met["command_ack_p99_ms"] and met["startup_to_heartbeat_s"]
     results["tick_us"] = {stage: {"median": 1.0, "p99": 2.0} for stage in STAGES}
-    results["targets_met"] = bench.targets_met(results)
+    results["targets_met"], results["runs"] = met, bench.RUNS
     results["context"] = {"cpus": 2, "load_1min": 0.5, "repeats": 1, "loop_cpu": 1}
     table = bench.format_table(results)
     for key in KEYS - {"tick_us"}:
         assert key in table
-    assert "tick_us.plant" in table and ">= 100" in table and "NO" in table
+    assert "tick_us.vehicle_tick" in table and ">= 200" in table
+    rows = {line.split()[0]: line.split()[-1] for line in table.splitlines()[2:-1]}
+    assert rows["lockstep_rtf"] == "yes" and rows["lockstep_rtf_links"] == "NO"
 
 
 def test_a_loop_cpu_this_process_may_not_use_is_refused_before_anything_runs(capsys):
@@ -60,5 +71,5 @@ def test_a_loop_cpu_this_process_may_not_use_is_refused_before_anything_runs(cap
 
 
 def test_the_steal_time_of_one_cpu_is_part_of_all_cpus_steal_time():
-    one_ms = bench._steal_ms(0)
-    assert 0.0 <= one_ms <= bench._steal_ms(-1)
+    one_ms = bench_realtime._steal_ms(0)
+    assert 0.0 <= one_ms <= bench_realtime._steal_ms(-1)

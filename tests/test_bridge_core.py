@@ -6,12 +6,17 @@ import random
 import numpy as np
 import pytest
 
+from pymavlink import mavutil
+
+from controller.trajectories import paper_simulation_1
 from firmware_sim.api import FlightMode
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
-from gcs_bridge import modes
-from gcs_bridge.codec import Codec, SetAttitudeTarget, Timesync, mavlink, signature_state, signing_key_from_passphrase
-from gcs_bridge.core import GCS_HEARTBEAT_LOSS_US, TX_DATAGRAM_BYTES, BridgeCore, LinkConfig, datagrams_of
+from gcs_bridge import handlers, modes
+from gcs_bridge.codec import (TX_DATAGRAM_BYTES, Codec, SetAttitudeTarget, Timesync, datagrams_of, mavlink,
+                              signature_state, signing_key_from_passphrase)
+from gcs_bridge.core import BridgeCore
+from gcs_bridge.links import GCS_HEARTBEAT_LOSS_US, LinkConfig
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
 
 M = mavlink
@@ -172,9 +177,13 @@ def test_modes_and_refusals(h):
     assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
     refusals = texts(h.gcs)
     assert len(refusals) == 1 and "Offboard denied" in refusals[0]     # said once, by the vehicle
+    # AUTO.MISSION is the vehicle's TRAJECTORY mode, which it refuses without a trajectory to fly.
     ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION)
     assert ack.result == M.MAV_RESULT_DENIED
-    assert any("AUTO.MISSION not available" in t for t in texts(h.gcs))
+    assert any("Trajectory mode: give the vehicle a trajectory" in t for t in texts(h.gcs))
+    ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.RTL)
+    assert ack.result == M.MAV_RESULT_DENIED
+    assert any("AUTO.RTL not available: this vehicle flies AUTO.LOITER, POSCTL" in t for t in texts(h.gcs))
     assert h.gcs.command(M.MAV_CMD_DO_SET_MODE, 0, 3, 0).result == M.MAV_RESULT_DENIED
     ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.POSCTL, 0)
     assert ack.result == M.MAV_RESULT_ACCEPTED and h.vehicle.mode is FlightMode.POSITION
@@ -186,6 +195,14 @@ def test_modes_and_refusals(h):
     assert h.vehicle.mode is FlightMode.HOLD and "Mode POSITION -> HOLD" in texts(h.gcs)
     h.step(1.0)
     assert h.gcs.take("HEARTBEAT")[-1].custom_mode == modes.custom_mode(FlightMode.HOLD)
+
+
+def test_a_trajectory_flight_shows_as_px4_auto_mission(h):
+    h.vehicle.fly_trajectory(paper_simulation_1().lifted(2.0))
+    h.step(1.0)
+    hb = h.gcs.take("HEARTBEAT")[-1]
+    assert modes.split_custom_mode(hb.custom_mode) == (modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION)
+    assert mavutil.mode_string_v10(hb) == "MISSION"        # as pymavlink (and MAVProxy) name it
 
 
 def test_takeoff_altitude_is_amsl_as_on_px4(h):
@@ -231,11 +248,18 @@ def test_requested_messages(h):
     for bit in (M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT, M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE,
                 M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET, M.MAV_PROTOCOL_CAPABILITY_MAVLINK2):
         assert version.capabilities & bit
+    assert not version.capabilities & M.MAV_PROTOCOL_CAPABILITY_FTP       # no files, as PX4 without FTP
     assert h.api.command(M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES, 1).result == 0
     assert len(h.api.take("AUTOPILOT_VERSION")) == 1
     assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION).result == 0
     assert len(h.api.take("HOME_POSITION")) == 1
     assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, 397).result == M.MAV_RESULT_UNSUPPORTED
+    # A streamed message on request: to the requester only, or to the whole link (p7 = 2).
+    assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HIGHRES_IMU).result == 0
+    (imu,) = h.api.take("HIGHRES_IMU")
+    assert imu.time_usec == h.vehicle.time_us and not h.gcs.take("HIGHRES_IMU")
+    h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_ATTITUDE, 0, 0, 0, 0, 0, 2)
+    assert len(h.api.take("ATTITUDE")) == 1
     # The origin follows SIM_HOME_*.
     h.api.send(M.MAVLink_param_set_message(1, 1, b"SIM_HOME_ALT", 500.0, M.MAV_PARAM_TYPE_REAL32))
     h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION)
@@ -277,7 +301,7 @@ def test_parameter_protocol(h):
     assert not h.gcs.take("PARAM_VALUE") and h.core.stats["refused_params"] == 4
 
 
-def test_timesync_mission_and_ftp(h):
+def test_timesync_ping_mission_and_no_ftp(h):
     h.step(0.5)
     h.api.take()
     h.api.send(Timesync(0, 123456789, 1, 1))
@@ -288,10 +312,11 @@ def test_timesync_mission_and_ftp(h):
     assert (pong.time_usec, pong.seq, pong.target_system, pong.target_component) == (42, 7, 255, 190)
     h.gcs.send(M.MAVLink_mission_request_list_message(1, 1, 0))
     assert h.gcs.take("MISSION_COUNT")[0].count == 0
+    # FTP (MAVProxy asks for "@PARAM/param.pck" on connect): ignored, as by a PX4 built without it.
     payload = list(bytes([0, 0, 0, 4, 16, 0, 0, 0, 0, 0, 0, 0]) + b"@PARAM/param.pck".ljust(239, b"\0"))
+    ignored = h.core.stats["ignored"]
     h.gcs.send(M.MAVLink_file_transfer_protocol_message(0, 1, 1, payload))
-    (ftp,) = h.gcs.take("FILE_TRANSFER_PROTOCOL")
-    assert ftp.payload[3] == 129 and (ftp.target_system, ftp.target_component) == (255, 190)
+    assert not h.gcs.take("FILE_TRANSFER_PROTOCOL") and h.core.stats["ignored"] == ignored + 1
 
 
 def test_bad_input_is_counted_and_refused(h):
@@ -329,7 +354,7 @@ def test_repeated_refusals_are_rate_limited(h):
 
 
 def test_long_statustext_is_chunked(h):
-    h.core._statustext("x" * 120, 6)
+    h.core.statustext("x" * 120, 6)
     h.pump()
     chunks = h.gcs.take("STATUSTEXT")
     assert [c.chunk_seq for c in chunks] == [0, 1, 2] and len({c.id for c in chunks}) == 1 and chunks[0].id
@@ -430,11 +455,11 @@ def test_thrust_body_is_a_body_force():
     up = SetAttitudeTarget(0, 1, 1, 7 | 32, [1.0, 0, 0, 0], 0, 0, 0, 0, thrust_body=[0.0, 0.0, -0.55])
     h.api.send(up)
     h.api.command(M.MAV_CMD_DO_SET_MODE, modes.MODE_FLAG_CUSTOM, modes.Px4MainMode.OFFBOARD, 0)
-    z0 = h.vehicle.snapshot().p_W_m[2]
+    z0 = float(h.vehicle.state["estimate"]["p_W_m"][2])
     h.fly_until(lambda: False, timeout_s=1.0, stream=lambda: h.api.send(up))
-    snap = h.vehicle.snapshot()
-    assert snap.mode is FlightMode.OFFBOARD and snap.v_W_mps[2] > 0.3 and snap.p_W_m[2] > z0
-    np.testing.assert_allclose(snap.q_WB, [1, 0, 0, 0], atol=0.05)
+    estimate = h.vehicle.state["estimate"]
+    assert h.vehicle.mode is FlightMode.OFFBOARD and estimate["v_W_mps"][2] > 0.3 and estimate["p_W_m"][2] > z0
+    np.testing.assert_allclose(estimate["q_WB"], [1, 0, 0, 0], atol=0.05)
 
 
 def random_value(rng, field_type, length):
@@ -454,7 +479,7 @@ def test_fuzzed_messages_never_raise():
     """Every message type the core handles, with extreme and random field values, to the vehicle."""
     h = Harness()
     rng = random.Random(3)
-    handled = [cls for msg_id, cls in M.mavlink_map.items() if msg_id in h.core._handlers]
+    handled = [cls for msg_id, cls in M.mavlink_map.items() if msg_id in handlers.HANDLERS]
     for _ in range(40):
         for cls in handled:
             lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths))

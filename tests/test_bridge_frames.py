@@ -1,23 +1,50 @@
-"""gcs_bridge.frames and gcs_bridge.geo against golden values and pymavlink's own quaternion."""
+"""gcs_bridge.frames and gcs_bridge.geo: golden values, pymavlink's and scipy's own conventions, and
+round trips between the internal frames and NED/FRD for all inputs (hypothesis)."""
 
 import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from oracle import SETTINGS
+from oracle.strategies import unit_quaternions, vectors
 from pymavlink.quaternion import Quaternion
+from scipy.spatial.transform import Rotation
 
 from controller.rotations import euler_rpy_to_rot, quat_to_rot, rot_to_quat
 from gcs_bridge import frames
-from gcs_bridge.geo import EARTH_RADIUS_M, GeoOrigin
+from gcs_bridge.geo import EARTH_RADIUS_M, geodetic_from_local
+
+D = np.diag([1.0, -1.0, -1.0])          # the flip, written out independently of frames.py
+HOME = (47.397742, 8.545594)
+
+
+def local_from_geodetic(lat0_deg, lon0_deg, lat_deg, lon_deg):
+    """The inverse azimuthal equidistant projection (PX4's map_projection_reproject): the oracle."""
+    lat0, lat = math.radians(lat0_deg), math.radians(lat_deg)
+    d_lon = math.radians(lon_deg - lon0_deg)
+    arg = max(-1.0, min(1.0, math.sin(lat0) * math.sin(lat) + math.cos(lat0) * math.cos(lat) * math.cos(d_lon)))
+    c = math.acos(arg)
+    k = c / math.sin(c) if c > 0.0 else 1.0
+    north = k * (math.cos(lat0) * math.sin(lat) - math.sin(lat0) * math.cos(lat) * math.cos(d_lon))
+    east = k * math.cos(lat) * math.sin(d_lon)
+    return north * EARTH_RADIUS_M, east * EARTH_RADIUS_M
+
+
+def euler_ned(R_NED_FRD):
+    """(roll, pitch, yaw) of R = Rz(yaw) Ry(pitch) Rx(roll), by scipy."""
+    yaw, pitch, roll = Rotation.from_matrix(R_NED_FRD).as_euler("ZYX")
+    return roll, pitch, yaw
 
 
 def test_vectors_flip_y_and_z():
     # 1 m north, 2 m west, 3 m up is 1 m north, -2 m east, -3 m down.
-    np.testing.assert_array_equal(frames.ned_from_world([1.0, 2.0, 3.0]), [1.0, -2.0, -3.0])
-    np.testing.assert_array_equal(frames.world_from_ned([1.0, -2.0, -3.0]), [1.0, 2.0, 3.0])
+    np.testing.assert_array_equal(frames.ned_from_world(np.array([1.0, 2.0, 3.0])), [1.0, -2.0, -3.0])
+    np.testing.assert_array_equal(frames.world_from_ned((1.0, -2.0, -3.0)), [1.0, 2.0, 3.0])
     # Body left is FRD -right; body up is FRD -down.
-    np.testing.assert_array_equal(frames.frd_from_body([0.0, 1.0, 0.0]), [0.0, -1.0, 0.0])
-    np.testing.assert_array_equal(frames.body_from_frd([0.0, 0.0, -9.81]), [0.0, 0.0, 9.81])
+    np.testing.assert_array_equal(frames.frd_from_body(np.array([0.0, 1.0, 0.0])), [0.0, -1.0, 0.0])
+    np.testing.assert_array_equal(frames.body_from_frd(np.array([0.0, 0.0, -9.81])), [0.0, 0.0, 9.81])
 
 
 @pytest.mark.parametrize("euler_W, euler_NED", [
@@ -38,46 +65,92 @@ def test_euler_golden_values(euler_W, euler_NED):
 
 def test_quaternion_golden_values():
     c, s = math.cos(math.radians(15)), math.sin(math.radians(15))
-    np.testing.assert_allclose(frames.q_ned_frd_from_q_wb([c, s, 0, 0]), [c, s, 0, 0])
-    np.testing.assert_allclose(frames.q_ned_frd_from_q_wb([c, 0, s, 0]), [c, 0, -s, 0])
-    np.testing.assert_allclose(frames.q_ned_frd_from_q_wb([c, 0, 0, s]), [c, 0, 0, -s])
+    np.testing.assert_allclose(frames.q_ned_frd_from_q_wb(np.array([c, s, 0, 0])), [c, s, 0, 0])
+    np.testing.assert_allclose(frames.q_ned_frd_from_q_wb(np.array([c, 0, s, 0])), [c, 0, -s, 0])
+    np.testing.assert_allclose(frames.q_ned_frd_from_q_wb(np.array([c, 0, 0, s])), [c, 0, 0, -s])
 
 
-def test_rotation_agrees_with_vector_conversion():
-    rng = np.random.default_rng(7)
-    for _ in range(20):
-        q_WB = rng.normal(size=4)
-        q_WB /= np.linalg.norm(q_WB)
-        R_WB = quat_to_rot(q_WB)
-        v_B = rng.normal(size=3)
-        R_NED_FRD = frames.r_ned_frd_from_r_wb(R_WB)
-        np.testing.assert_allclose(R_NED_FRD @ frames.frd_from_body(v_B), frames.ned_from_world(R_WB @ v_B), atol=1e-12)
-        np.testing.assert_allclose(quat_to_rot(frames.q_ned_frd_from_q_wb(q_WB)), R_NED_FRD, atol=1e-12)
-        np.testing.assert_allclose(frames.q_wb_from_q_ned_frd(frames.q_ned_frd_from_q_wb(q_WB)), q_WB)
+@SETTINGS
+@given(vectors(3, -1e6, 1e6))
+def test_vector_round_trips(v):
+    np.testing.assert_array_equal(frames.ned_from_world(v), D @ v)
+    np.testing.assert_array_equal(frames.world_from_ned(frames.ned_from_world(v)), v)
+    np.testing.assert_array_equal(frames.body_from_frd(frames.frd_from_body(v)), v)
 
 
-def test_flipped_is_the_same_flip():
-    v = np.array([1.5, -2.5, 3.5])
-    assert frames.flipped(v) == tuple(frames.ned_from_world(v)) == tuple(frames.frd_from_body(v))
+@SETTINGS
+@given(unit_quaternions(), vectors(3, -10.0, 10.0))
+def test_quaternion_and_rotation_round_trips(q_WB, v_B):
+    R_WB = quat_to_rot(q_WB)
+    q_NED_FRD = frames.q_ned_frd_from_q_wb(q_WB)
+    R_NED_FRD = frames.r_ned_frd_from_r_wb(R_WB)
+    np.testing.assert_array_equal(frames.q_wb_from_q_ned_frd(q_NED_FRD), q_WB)
+    np.testing.assert_array_equal(frames.r_wb_from_r_ned_frd(R_NED_FRD), R_WB)
+    np.testing.assert_allclose(R_NED_FRD, D @ R_WB @ D, atol=1e-15)
+    # The converted quaternion is the converted rotation, and both rotate converted vectors.
+    np.testing.assert_allclose(quat_to_rot(q_NED_FRD), R_NED_FRD, atol=1e-12)
+    np.testing.assert_allclose(R_NED_FRD @ frames.frd_from_body(v_B), frames.ned_from_world(R_WB @ v_B), atol=1e-12)
 
 
-def test_yaw():
-    assert frames.yaw_ned_from_yaw_w(0.3) == -0.3
-    assert frames.yaw_w_from_yaw_ned(-0.3) == 0.3
-    assert frames.wrap_pi(3 * math.pi / 2) == pytest.approx(-math.pi / 2)
+@SETTINGS
+@given(unit_quaternions())
+def test_euler_angles_are_scipys_of_the_ned_rotation(q_WB):
+    roll, pitch, yaw = frames.euler_ned_frd_from_q_wb(q_WB)
+    R_NED_FRD = D @ quat_to_rot(q_WB) @ D
+    locked = abs(abs(pitch) - math.pi / 2) < 1e-3           # PX4 sets roll 0 there: yaw -+ roll is what is defined
+    if not locked:
+        differences = np.subtract([roll, pitch, yaw], euler_ned(R_NED_FRD))
+        assert np.all(np.abs((differences + math.pi) % (2 * math.pi) - math.pi) < 1e-6)     # modulo 2 pi
+    # Everywhere, they compose to the attitude (within PX4's band around the lock, to its width).
+    np.testing.assert_allclose(euler_rpy_to_rot(roll, pitch, yaw), R_NED_FRD, atol=2e-3 if locked else 1e-6)
 
 
-def test_geodetic_round_trip_and_scale():
-    origin = GeoOrigin(47.397742, 8.545594, 488.0)
-    lat, lon = origin.to_geodetic(100.0, -50.0)
-    north, east = origin.to_local(lat, lon)
-    assert (north, east) == (pytest.approx(100.0, abs=1e-6), pytest.approx(-50.0, abs=1e-6))
+@SETTINGS
+@given(st.floats(-1e-3, 1e-3), st.floats(-math.pi, math.pi), st.sampled_from([-1.0, 1.0]))
+def test_euler_angles_at_gimbal_lock_are_px4s(offset, yaw, side):
+    """At pitch +-90 deg (the paper's V2 hovers there) roll is 0 and yaw takes the rest, as PX4 has it."""
+    pitch = side * (math.pi / 2 - abs(offset))
+    q_WB = rot_to_quat(D @ euler_rpy_to_rot(0.3, pitch, yaw) @ D)
+    roll_ned, pitch_ned, yaw_ned = frames.euler_ned_frd_from_q_wb(q_WB)
+    assert roll_ned == 0.0 and pitch_ned == pytest.approx(pitch, abs=1e-9)
+    np.testing.assert_allclose(euler_rpy_to_rot(roll_ned, pitch_ned, yaw_ned), D @ quat_to_rot(q_WB) @ D,
+                               atol=2e-3)
+
+
+@SETTINGS
+@given(st.floats(-math.pi, math.pi), st.floats(-1.5, 1.5), st.floats(-math.pi, math.pi))
+def test_internal_euler_angles_keep_roll_and_negate_pitch_and_yaw(roll, pitch, yaw):
+    q_WB = rot_to_quat(euler_rpy_to_rot(roll, pitch, yaw))
+    roll_ned, pitch_ned, yaw_ned = frames.euler_ned_frd_from_q_wb(q_WB)
+    assert abs(frames.wrap_pi(roll_ned - roll)) < 1e-7          # angles compared modulo 2 pi
+    assert pitch_ned == pytest.approx(-pitch, abs=1e-7)
+    assert abs(frames.wrap_pi(yaw_ned + yaw)) < 1e-7
+
+
+@SETTINGS
+@given(st.floats(-1e3, 1e3))
+def test_yaw_and_wrap(angle):
+    assert frames.yaw_w_from_yaw_ned(frames.yaw_ned_from_yaw_w(angle)) == angle
+    wrapped = frames.wrap_pi(angle)
+    assert -math.pi <= wrapped < math.pi and wrapped == (angle + math.pi) % (2.0 * math.pi) - math.pi
+    assert math.isclose(math.cos(wrapped), math.cos(angle), abs_tol=1e-9)
+
+
+def test_geodetic_scale_and_origin():
     # 1 km north is 1000 / R radians of latitude.
-    lat, lon = origin.to_geodetic(1000.0, 0.0)
-    assert lat - origin.lat_deg == pytest.approx(math.degrees(1000.0 / EARTH_RADIUS_M), rel=1e-6)
-    assert lon == pytest.approx(origin.lon_deg, abs=1e-12)
+    lat, lon = geodetic_from_local(*HOME, 1000.0, 0.0)
+    assert lat - HOME[0] == pytest.approx(math.degrees(1000.0 / EARTH_RADIUS_M), rel=1e-6)
+    assert lon == pytest.approx(HOME[1], abs=1e-12)
     # East offsets stretch by 1/cos(lat).
-    lat, lon = origin.to_geodetic(0.0, 1000.0)
-    expected = math.degrees(1000.0 / (EARTH_RADIUS_M * math.cos(math.radians(origin.lat_deg))))
-    assert lon - origin.lon_deg == pytest.approx(expected, rel=1e-4)
-    assert origin.to_geodetic(0.0, 0.0) == (origin.lat_deg, origin.lon_deg)
+    lat, lon = geodetic_from_local(*HOME, 0.0, 1000.0)
+    expected = math.degrees(1000.0 / (EARTH_RADIUS_M * math.cos(math.radians(HOME[0]))))
+    assert lon - HOME[1] == pytest.approx(expected, rel=1e-4)
+    assert geodetic_from_local(*HOME, 0.0, 0.0) == HOME
+
+
+@SETTINGS
+@given(st.floats(-80.0, 80.0), st.floats(-180.0, 180.0), st.floats(-1e4, 1e4), st.floats(-1e4, 1e4))
+def test_geodetic_round_trip(lat0, lon0, north, east):
+    lat, lon = geodetic_from_local(lat0, lon0, north, east)
+    assert -180.0 <= lon < 180.0
+    assert local_from_geodetic(lat0, lon0, lat, lon) == (pytest.approx(north, abs=1e-6), pytest.approx(east, abs=1e-6))

@@ -1,4 +1,4 @@
-"""gcs_bridge.telemetry.StreamScheduler, the parameter value encoding, modes and FTP."""
+"""gcs_bridge.telemetry.StreamScheduler, the parameter value encoding and modes."""
 
 import math
 import struct
@@ -7,10 +7,9 @@ import pytest
 
 from firmware_sim.api import FlightMode
 from firmware_sim.params import PARAM_SPECS, ParameterTable
-from gcs_bridge import ftp, modes
+from gcs_bridge import modes
 from gcs_bridge.param_protocol import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, decode_value, encode_value
 from gcs_bridge.sitl import API_LINK_PHASE_US, GCS_LINK_PHASE_US
-from gcs_bridge.zenoh_publisher import RATE_GROUPS
 from gcs_bridge.telemetry import (ATTITUDE, GCS_LINK_RATES_HZ, HEARTBEAT, HIGHRES_IMU, LOCAL_POSITION_NED,
                                   ONBOARD_LINK_RATES_HZ, StreamScheduler)
 
@@ -85,15 +84,14 @@ def test_a_phase_shifts_the_grid_and_survives_stalls_and_new_requests():
 def test_the_sitl_links_stream_on_other_ticks_than_each_other_and_zenoh():
     gcs = StreamScheduler(GCS_LINK_RATES_HZ, TICK_US, phase_us=GCS_LINK_PHASE_US)
     api = StreamScheduler(ONBOARD_LINK_RATES_HZ, TICK_US, phase_us=API_LINK_PHASE_US)
-    zenoh_rates = {name: int(ParameterTable()[name]) for name in RATE_GROUPS}
-    zenoh_period_us = 1_000_000 // max(zenoh_rates.values())
-    zenoh_burst = sum(len(RATE_GROUPS[name]) for name, rate in zenoh_rates.items() if rate == max(zenoh_rates.values()))
+    # zenoh publishes its topics on the multiples of their periods, the fastest at ZN_RATE_* [Hz].
+    table = ParameterTable()
+    zenoh_period_us = 1_000_000 // max(int(table[spec.name]) for spec in table if spec.name.startswith("ZN_RATE_"))
     busy = []
     for t in range(0, 2_000_000, TICK_US):
         gcs_due, api_due = gcs.pop_due(t), api.pop_due(t)
-        zenoh_topics = zenoh_burst if t % zenoh_period_us == 0 else 0
-        bursts = [n for n in (len(gcs_due), len(api_due), zenoh_topics) if n > 1]
-        assert len(bursts) <= 1, (t, gcs_due, api_due, zenoh_topics)    # a lone 30 Hz message may join one
+        bursts = [n for n in (len(gcs_due), len(api_due)) if n > 1] + ([1] if t % zenoh_period_us == 0 else [])
+        assert len(bursts) <= 1, (t, gcs_due, api_due)      # a lone 30 Hz message may join one
         busy.append(bool(gcs_due or api_due))
     assert sum(busy) > 2 * 150          # both links did stream
 
@@ -144,16 +142,8 @@ def test_custom_modes_round_trip():
         assert modes.mode_from_px4(main, sub) is mode
     assert modes.custom_mode(FlightMode.OFFBOARD) == 6 << 16
     assert modes.custom_mode(FlightMode.HOLD) == 4 << 16 | 3 << 24
-    assert modes.mode_from_px4(modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION) is None
+    assert modes.mode_from_px4(modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION) is FlightMode.TRAJECTORY
+    assert modes.mode_from_px4(modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.RTL) is None
     assert modes.px4_mode_name(4, 4) == "AUTO.MISSION"
     assert modes.base_mode(FlightMode.HOLD, armed=True) & modes.MODE_FLAG_SAFETY_ARMED
 
-
-def test_ftp_refuses_files_and_acknowledges_session_ends():
-    open_file = struct.pack("<HBBBBBBI", 7, 0, 4, 0, 0, 0, 0, 0) + b"@PARAM/param.pck"
-    reply = bytes(ftp.reply_payload(open_file))
-    seq, _session, opcode, size, req_opcode = struct.unpack_from("<HBBBB", reply)
-    assert (seq, opcode, size, req_opcode, reply[12]) == (8, ftp.OP_NAK, 1, 4, ftp.ERR_FILE_NOT_FOUND)
-    terminate = struct.pack("<HBBBBBBI", 9, 0, ftp.OP_TERMINATE_SESSION, 0, 0, 0, 0, 0)
-    assert bytes(ftp.reply_payload(terminate))[3] == ftp.OP_ACK
-    assert ftp.reply_payload(b"\x01\x02") is None

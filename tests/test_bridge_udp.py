@@ -8,7 +8,8 @@ from firmware_sim.api import FlightMode
 from firmware_sim.pacing import run_until
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.codec import Codec, mavlink
-from gcs_bridge.core import BridgeCore, LinkConfig
+from gcs_bridge.core import BridgeCore
+from gcs_bridge.links import LinkConfig
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ
 from gcs_bridge.udp import EARLY_ANSWER_MIN_S, UdpBridge
 
@@ -189,7 +190,7 @@ def test_a_flood_while_waiting_is_bounded_too(rig):
 def test_polled_less_often_it_sends_the_same_datagrams_on_the_same_ticks(kernel_calls):
     """A lockstep poll rate (attach's poll_hz) changes when datagrams are read, not what goes
     out or when: a second of hovering's telemetry, byte for byte (time stamps included), while
-    the ticks between polls and streams run in far fewer kernel calls."""
+    the ticks between polls and streams run in far fewer calls of the board's kernel."""
     sent, calls = {}, {}
     for poll_hz, steps in ((None, (1,) * 100), (100, (100,))):
         listener = client_socket()

@@ -1,5 +1,10 @@
 """End to end over real UDP with MAVProxy, headless: connects, shows the PX4 mode, downloads the
-parameters, switches mode and arms."""
+parameters, switches mode and arms.
+
+The vehicle has no files and, as a PX4 built without MAVLink FTP, does not answer
+FILE_TRANSFER_PROTOCOL. MAVProxy's param module tries FTP first whatever AUTOPILOT_VERSION says,
+and falls back to PARAM_REQUEST_LIST only after its FTP request timed out (ten retries, a second
+each): with `set param_ftp false` it asks for the list at once, as it would of such a PX4."""
 
 import queue
 import subprocess
@@ -11,6 +16,7 @@ from pathlib import Path
 from firmware_sim.params import PARAM_SPECS
 
 MAVPROXY = Path(sys.executable).parent / "mavproxy.py"
+PARAMETERS_WITHIN_S = 10.0
 
 
 class Console:
@@ -54,13 +60,14 @@ class Console:
 def test_mavproxy_connects_downloads_parameters_and_arms(tiltquad_sim, tmp_path):
     sim = tiltquad_sim("--status-interval", "0")
     proc = subprocess.Popen([sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{sim.gcs_remote}",
-                             "--no-state"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+                             "--no-state", "--cmd", "set param_ftp false"],
+                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            cwd=tmp_path)
     console = Console(proc)
     try:
         console.expect("Detected vehicle 1:1")
         console.expect("Mode LOITER")                               # PX4's Hold, decoded by MAVProxy
-        console.expect(f"Received {len(PARAM_SPECS)} parameters")
+        console.expect(f"Received {len(PARAM_SPECS)} parameters", timeout_s=PARAMETERS_WITHIN_S)
         console.send("param show MIS_TAKEOFF_ALT")
         assert console.expect("MIS_TAKEOFF_ALT").split()[-1] == "2.5"
         console.send("param show PWM_MAIN_MAX1")                    # an integer, PX4-encoded

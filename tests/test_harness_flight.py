@@ -10,7 +10,7 @@ import threading
 import pytest
 
 import gcs_bridge  # noqa: F401  (MAVLink 2 before pymavlink is imported)
-from firmware_sim import telemetry_schema as ts
+from gcs_bridge.zenoh_bus import schema
 from tools.plot import FIGURES, plot_recording
 from tools.pytest_plugin import Fault, GroundLink
 from tools.record import read_recording, read_report
@@ -40,7 +40,7 @@ def test_a_whole_flight_through_mavlink_is_recorded(tiltquad_vehicle, tiltquad_l
     link.wait_until(lambda gl: not gl.armed, 40.0, "landed and disarmed")
     report = tiltquad_vehicle.stop()
 
-    assert set(report.channels) == {f"tiltquad/1/{t.name}" for t in ts.TOPICS}
+    assert set(report.channels) == {f"tiltquad/1/{t.name}" for t in schema.TOPICS}
     assert report.lossless, report.text()
     assert report.channels["tiltquad/1/truth"].samples > 1000          # > 10 s at 100 Hz
     assert json.loads(read_report(report.path)["tiltquad/1/truth"])["missing"] == 0
@@ -53,7 +53,7 @@ def test_a_whole_flight_through_mavlink_is_recorded(tiltquad_vehicle, tiltquad_l
     link_stats = flight.topics["link"].fields
     # The stream is paced by the wall clock and the vehicle runs in lockstep, so how many
     # arrive depends on the machine: at least the five sent before the switch to OFFBOARD.
-    assert link_stats["setpoints"][-1, 0] >= 5 and link_stats["zn_errors"][-1, 0] == 0
+    assert link_stats["setpoints"][-1] >= 5 and link_stats["zn_errors"][-1] == 0
     paths = plot_recording(report.path, tmp_path / "figures")
     assert sorted(p.stem for p in paths) == sorted(FIGURES)
 
@@ -120,14 +120,28 @@ def test_a_failed_test_keeps_its_recording_and_prints_the_path(pytester):
 def test_real_time_vehicles_run_under_sched_fifo_with_the_rt_priority_option(pytester):
     pytester.makepyfile(
         """
-        def test_banner(tiltquad_vehicle, tiltquad_link):
+        import os
+
+        def fifo_priorities(pid):
+            out = []
+            for tid in map(int, os.listdir(f"/proc/{pid}/task")):
+                try:
+                    if os.sched_getscheduler(tid) == os.SCHED_FIFO:
+                        out.append(os.sched_getparam(tid).sched_priority)
+                except OSError:
+                    pass
+            return out
+
+        def test_the_loop_thread_is_fifo(tiltquad_vehicle, tiltquad_link):
             tiltquad_link.wait_until(lambda gl: gl.sim_time_s > 0.2, 10.0)
-            assert "SCHED_FIFO priority 12" in tiltquad_vehicle.log_text()
+            granted = "real-time priority 12 refused" not in tiltquad_vehicle.log_text()
+            assert fifo_priorities(tiltquad_vehicle.process.pid) == ([12] if granted else [])
+            assert granted or os.geteuid() != 0
 
         def test_lockstep_ignores_it(tiltquad_launch):
             vehicle = tiltquad_launch(lockstep=True)
             vehicle.connect().wait_until(lambda gl: gl.sim_time_s > 0.2, 10.0)
-            assert "lockstep" in vehicle.log_text() and "SCHED_FIFO" not in vehicle.log_text()
+            assert fifo_priorities(vehicle.process.pid) == []
         """)
     result = pytester.runpytest_subprocess("-p", "tiltquad", "--tiltquad-rt-priority", "12", "--tiltquad-speed", "2")
     result.assert_outcomes(passed=2)

@@ -1,4 +1,5 @@
-"""The paper's claims, reproduced on the full plant with the default ESC and servo lags."""
+"""The paper's claims, reproduced by the emulated vehicle on the full plant, and `tiltquad paper`
+flying the vehicle's own tick."""
 
 import json
 
@@ -6,10 +7,12 @@ import numpy as np
 import pytest
 
 from controller.rotations import rot_x
-from controller.trajectory import MotionLimits, Trajectory, Waypoint, paper_simulation_1
+from controller.reference_parts import MotionLimits
+from controller.trajectories import PoseTrajectory, paper_simulation_1, paper_simulation_2
+from firmware_sim.pacing import run_lockstep_until
 from firmware_sim.params import ParameterTable
-from firmware_sim.trajectory_flight import fly_trajectory
-from tools import cli
+from firmware_sim.vehicle import Vehicle
+from tools import cli, paper
 from tools.paper import HOVER_END_S, metrics
 
 MIN_SPEED_RADPS = ParameterTable()["MOT_W_MIN"]
@@ -18,15 +21,14 @@ MIN_SPEED_RADPS = ParameterTable()["MOT_W_MIN"]
 @pytest.fixture(scope="module")
 def sim1():
     trajectory = paper_simulation_1(hover_end_s=HOVER_END_S)
-    return {name: metrics(fly_trajectory(trajectory, ParameterTable(overrides)))
+    return {name: metrics(paper.fly(trajectory, overrides))
             for name, overrides in (("on", {}), ("off", {"CTL_KH": 0.0}))}
 
 
 def test_closed_loop_converges_to_a_setpoint():
-    limits = MotionLimits(1.0, 1.0, 1.0, 0.5)
-    trajectory = Trajectory([Waypoint(np.zeros(3), np.eye(3)), Waypoint(np.array([1.0, -0.5, 0.5]), rot_x(0.5))],
-                            limits, hover_end_s=5.0)
-    m = metrics(fly_trajectory(trajectory, ParameterTable()))
+    trajectory = PoseTrajectory(((0.0, 0.0, 0.0), (1.0, -0.5, 0.5)), (np.eye(3), rot_x(0.5)),
+                                MotionLimits(1.0, 1.0, 1.0, 0.5), hover_end_s=5.0)
+    m = metrics(paper.fly(trajectory, {}))
     assert m["final_e_p_m"] < 1e-3 and m["final_e_R_rad"] < np.radians(0.1)
     assert m["max_e_p_m"] < 0.05
 
@@ -47,10 +49,31 @@ def test_errors_converge_and_every_rotor_keeps_spinning(sim1, case):
 
 def test_feedforward_cuts_the_errors_of_the_sensorless_law():
     trajectory = paper_simulation_1(hover_end_s=HOVER_END_S)
-    params = {"CTL_ACC_FB": 0}
-    plain = metrics(fly_trajectory(trajectory, ParameterTable(params)))
-    comp = metrics(fly_trajectory(trajectory, ParameterTable(params), compensate=True))
+    plain = metrics(paper.fly(trajectory, {"CTL_ACC_FB": 0}))
+    comp = metrics(paper.fly(trajectory, {"CTL_ACC_FB": 0, "CTL_COMP": 1}))
     assert comp["rms_e_R_rad"] < 0.5 * plain["rms_e_R_rad"]
+
+
+def test_tiltquad_paper_flies_the_vehicles_own_tick_bit_for_bit():
+    """`tiltquad paper`'s flight (a log task after every tick, so one tick per kernel call) and a
+    lockstep Vehicle stepped as `tiltquad sim --lockstep` steps it (runs of 50 ticks) fly the
+    same reference into the same history, bit for bit."""
+    trajectory = paper_simulation_2(hover_end_s=1.0)
+    log = paper.fly(trajectory, {})
+    vehicle = Vehicle(ParameterTable(paper.PAPER_OUTPUTS))
+    vehicle.fly_trajectory(trajectory.lifted(paper.PAPER_ALTITUDE_M))
+    seen = []
+
+    def record() -> bool:
+        seen.append((vehicle.tick_index, vehicle.state["truth"].copy(), vehicle.state["control"].copy()))
+        return False
+
+    run_lockstep_until(vehicle, record, batch_ticks=50, end_us=len(log.t_s) * vehicle.dt_us)
+    assert len(seen) > 100 and log.n == len(log.t_s)
+    for tick, truth, control in seen[1:]:
+        assert log.truth[tick - 1].tobytes() == truth.tobytes(), tick
+        assert log.control[tick - 1].tobytes() == control.tobytes(), tick
+    assert np.linalg.norm(log.control["e_p_W_m"], axis=1).max() < 0.01       # and it flew the square
 
 
 def test_paper_command_writes_figures_and_json(tmp_path, capsys):
@@ -60,8 +83,13 @@ def test_paper_command_writes_figures_and_json(tmp_path, capsys):
                      "fig9_sim2_ideal.png", "fig9_sim2_lag.png"]
     assert "sim2_lag" in capsys.readouterr().out
     assert cli.main(["paper", "--no-comp", "--json"]) == 0
-    runs = json.loads(capsys.readouterr().out)["runs"]
+    first = capsys.readouterr().out
+    runs = json.loads(first)["runs"]
     assert set(runs) == {f"{s}_{a}" for s in ("sim1_null_on", "sim1_null_off", "sim2") for a in ("ideal", "lag")}
-    assert all(set(r) == {"max_e_p_m", "rms_e_p_m", "max_e_R_rad", "rms_e_R_rad", "final_e_p_m", "final_e_R_rad",
-                          "mean_H", "mean_norm_w", "min_rotor_speed_radps", "max_rotor_speed_radps", "min_sigma_A"}
-               for r in runs.values())
+    assert all(set(r) == set(paper.METRICS) for r in runs.values())
+    for name in ("sim1_null_on_lag", "sim1_null_off_lag", "sim2_lag"):
+        r = runs[name]
+        assert r["final_e_p_m"] <= 1e-3 and r["final_e_R_rad"] <= np.radians(0.1), name
+        assert r["min_rotor_speed_radps"] >= MIN_SPEED_RADPS, name
+    assert cli.main(["paper", "--no-comp", "--json"]) == 0
+    assert capsys.readouterr().out == first                 # deterministic across runs

@@ -8,35 +8,21 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
 from mcap.reader import make_reader
 
-from firmware_sim import telemetry_schema as ts
 from firmware_sim.api import EventKind, Severity
 from firmware_sim.vehicle import Vehicle
-from gcs_bridge.zenoh_publisher import ZenohPublisher
+from gcs_bridge.zenoh_bus import encoding, schema
+from gcs_bridge.zenoh_bus.publisher import ZenohPublisher
+from gcs_bridge.zenoh_bus.session import open_session, session_config, wait_connected
 from tools.cli import main as cli_main
 from tools.plot import FIGURES, plot_recording
 from tools.ports import free_port
-from tools.record import ChannelStats, Recorder, read_recording, read_report
-from tools.zenoh_config import session_config, wait_connected
+from tools.record import Recorder, read_recording, read_report
 
-from test_telemetry_schema import check_against_schema
+from test_zenoh_encoding import check_against_schema
 
 WAIT_S = 10.0
-
-
-def test_channel_stats_count_gaps_wraps_and_reordering():
-    stats = ChannelStats("k")
-    for seq in (5, 6, 7, 10, 11, 11, 9, 12):
-        stats.add(seq)
-    assert (stats.samples, stats.first_seq, stats.last_seq) == (8, 5, 12)
-    assert stats.missing == 2 and stats.gaps == [(7, 2)]
-    assert stats.reordered == 2                  # the repeated 11 and the late 9
-    wrap = ChannelStats("w")
-    for seq in (ts.SEQ_MODULO - 2, ts.SEQ_MODULO - 1, 0, 2):
-        wrap.add(seq)
-    assert wrap.missing == 1 and wrap.gaps == [(0, 1)] and wrap.reordered == 0
 
 
 def fly_and_record(tmp_path, ticks: int = 6000):
@@ -45,12 +31,12 @@ def fly_and_record(tmp_path, ticks: int = 6000):
     endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
     path = tmp_path / "flight.mcap"
     vehicle = Vehicle(system_id=2)
-    with zenoh.open(session_config(connect=[endpoint])) as rec_session, \
+    with open_session(session_config(connect=[endpoint])) as rec_session, \
             ZenohPublisher.open(session_config(listen=[endpoint], vehicle=True), vehicle) as publisher:
         recorder = Recorder(rec_session, path).start()
         assert wait_connected(rec_session, WAIT_S)
         deadline = time.monotonic() + WAIT_S
-        while not all(publisher.matching(t.name) for t in ts.TOPICS):
+        while not all(publisher.matching(t.name) for t in schema.TOPICS):
             assert time.monotonic() < deadline
             time.sleep(0.01)
         publisher.attach()
@@ -73,7 +59,7 @@ def flight(tmp_path_factory):
 
 def test_the_recording_has_every_topic_and_no_gap(flight):
     report, path, expected = flight
-    assert set(report.channels) == {f"tiltquad/2/{t.name}" for t in ts.TOPICS}
+    assert set(report.channels) == {f"tiltquad/2/{t.name}" for t in schema.TOPICS}
     assert report.lossless and report.missing == 0 and report.undecodable == 0
     assert report.samples == expected
     assert report.channels["tiltquad/2/truth"].samples == 600
@@ -94,25 +80,27 @@ def test_standard_mcap_readers_open_it_with_schemas(flight):
         counts = {channels[cid].topic: n for cid, n in summary.statistics.channel_message_counts.items()}
         assert counts == {key: c.samples for key, c in report.channels.items()}
         seen = set()
-        for schema, channel, message in reader.iter_messages():
+        for mcap_schema, channel, message in reader.iter_messages():
             if channel.topic in seen:
                 continue
             seen.add(channel.topic)
             body = json.loads(message.data)
-            check_against_schema(body, json.loads(schema.data))
+            check_against_schema(body, json.loads(mcap_schema.data))
             assert message.log_time == body["time_us"] * 1000 and message.sequence == body["seq"]
             assert channel.metadata["system_id"] == "2"
-        assert len(seen) == len(ts.TOPICS)
+        assert len(seen) == len(schema.TOPICS)
 
 
 def test_the_report_is_stored_in_the_file_and_reads_back_as_arrays(flight):
     report, path, _ = flight
     stored = read_report(path)
-    assert stored["missing"] == "0" and stored["schema_version"] == str(ts.SCHEMA_VERSION)
+    assert stored["missing"] == "0" and stored["schema_version"] == str(schema.SCHEMA_VERSION)
     assert json.loads(stored["tiltquad/2/controller"])["samples"] == 600
     rec = read_recording(path)[2]
     truth = rec.topics["truth"]
-    assert truth.fields["p_W_m"].shape == (600, 3)
+    assert truth.fields["p_W_m"].shape == (600, 3) and truth.fields["on_ground"].shape == (600,)
+    assert rec.topics["reference"].fields["R_WD"].shape == (600, 3, 3)       # the state's own shape
+    np.testing.assert_array_equal(rec.topics["status"].fields["armed"][-5:], 1.0)
     np.testing.assert_allclose(truth.time_s[:2], [0.01, 0.02])
     assert truth.fields["p_W_m"][-1, 2] == pytest.approx(1.0, abs=0.05)       # it took off to 1 m
     assert np.all(np.isnan(rec.topics["setpoint"].fields["pos_p_m"]))          # NaN survives as null
@@ -138,13 +126,13 @@ def test_plot_command_line(flight, tmp_path, capsys):
 
 def test_foreign_payloads_are_counted_not_recorded(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
-    with zenoh.open(session_config(listen=[endpoint])) as a, zenoh.open(session_config(connect=[endpoint])) as b:
+    with open_session(session_config(listen=[endpoint])) as a, open_session(session_config(connect=[endpoint])) as b:
         recorder = Recorder(b, tmp_path / "x.mcap").start()
         assert wait_connected(b, WAIT_S)
         time.sleep(0.3)
         a.put("tiltquad/1/truth", b"not a sample")
-        a.put("tiltquad/1/events", ts.encode_event(0, 5, Severity.INFO, EventKind.INFO, "hello"))
-        a.put("tiltquad/oops/truth", ts.encode_event(0, 5, Severity.INFO, EventKind.INFO, "x"))
+        a.put("tiltquad/1/events", encoding.encode_event(0, 5, Severity.INFO, EventKind.INFO, "hello"))
+        a.put("tiltquad/oops/truth", encoding.encode_event(0, 5, Severity.INFO, EventKind.INFO, "x"))
         deadline = time.monotonic() + WAIT_S
         while recorder.samples + recorder.undecodable < 3 and time.monotonic() < deadline:
             time.sleep(0.02)
@@ -186,7 +174,7 @@ def test_one_vehicle_out_of_two(tmp_path):
     vehicles = [Vehicle(system_id=1), Vehicle(system_id=2)]
     publishers = [ZenohPublisher.open(session_config(listen=[e], vehicle=True), v) for e, v in zip(endpoints, vehicles)]
     try:
-        with zenoh.open(session_config(connect=endpoints)) as session:
+        with open_session(session_config(connect=endpoints)) as session:
             every = Recorder(session, tmp_path / "all.mcap").start()
             second = Recorder(session, tmp_path / "two.mcap", key="tiltquad/2/**").start()
             deadline = time.monotonic() + WAIT_S

@@ -41,13 +41,45 @@ def test_bad_pacing_options_are_refused_before_the_vehicle_starts(args, why):
     assert code == 2 and why in output and "system id" not in output
 
 
+def start_sim(*args) -> subprocess.Popen:
+    gcs, gcs_remote, api, api_remote = free_ports(4)
+    return subprocess.Popen([sys.executable, "-m", "tools.cli", "sim", "--gcs-port", str(gcs), "--gcs-remote-port",
+                             str(gcs_remote), "--api-port", str(api), "--api-remote-port", str(api_remote),
+                             "--no-zenoh", "--status-interval", "0", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+def threads_while_flying(*args) -> tuple[list[tuple[int, int, int, set[int]]], str]:
+    """`tiltquad sim` with args for 3 s of real time: (its threads as (id, policy, priority, CPUs)
+    once it flies, everything it printed)."""
+    proc = start_sim(*args, "--duration", "3")
+    try:
+        banner = [proc.stdout.readline() for _ in range(2)]
+        time.sleep(0.5)                             # past the first ticks: the loop runs as it will
+        threads = []
+        for tid in map(int, os.listdir(f"/proc/{proc.pid}/task")):
+            try:
+                threads.append((tid, os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority,
+                                os.sched_getaffinity(tid)))
+            except OSError:
+                continue                            # a thread that ended meanwhile
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    return threads, "".join(banner) + out
+
+
 @linux_only
 def test_the_loop_runs_under_sched_fifo_when_the_kernel_grants_it():
-    code, output = run_sim("--rt-priority", "12", "--duration", "0.5")
-    assert code == 0, output
-    assert "SCHED_FIFO priority 12" in output and "stopped at t      0.5 s" in output
-    if os.geteuid() == 0:       # root may; anyone else may be refused (the next test)
-        assert "real-time priority 12 refused" not in output
+    threads, output = threads_while_flying("--rt-priority", "12")
+    assert "SCHED_FIFO priority 12" in output and "stopped at t      3.0 s" in output
+    fifo = [tid for tid, policy, priority, _ in threads if policy == os.SCHED_FIFO and priority == 12]
+    if "real-time priority 12 refused" in output:
+        assert os.geteuid() != 0 and fifo == []
+    else:
+        assert len(fifo) == 1, threads          # the loop's thread, and no other
 
 
 @linux_only
@@ -68,11 +100,15 @@ def test_a_lockstep_run_at_other_loop_rates_reads_its_sockets_at_a_divisor_of_th
 
 
 @linux_only
-def test_a_run_with_its_loop_on_a_cpu_of_its_own_says_so_and_flies_to_its_duration():
+def test_a_run_with_its_loop_on_a_cpu_of_its_own_keeps_every_other_thread_off_it():
     cpu = max(os.sched_getaffinity(0))
-    code, output = run_sim("--loop-cpu", str(cpu), "--duration", "0.5")
-    assert code == 0, output
-    assert f"loop on CPU {cpu}" in output and "stopped at t      0.5 s" in output
+    if len(os.sched_getaffinity(0)) < 2:
+        pytest.skip("one CPU: the loop cannot have one to itself (sim warns and leaves the affinity)")
+    threads, output = threads_while_flying("--loop-cpu", str(cpu))
+    assert f"loop on CPU {cpu}" in output and "stopped at t      3.0 s" in output
+    on_cpu = [tid for tid, _, _, cpus in threads if cpu in cpus]
+    assert len(on_cpu) == 1 and len(threads) > 1, threads
+    assert [cpus for tid, _, _, cpus in threads if tid in on_cpu] == [{cpu}]
 
 
 def test_a_lockstep_run_with_a_speed_limit_flies_to_its_duration():

@@ -1,4 +1,5 @@
-"""The emulated board through its Python API, in lockstep: modes, refusals, flights."""
+"""The emulated vehicle through its Python API, in lockstep: modes, refusals, flights, the
+commander's state machine, the scheduler's tasks and wakeups, and batching that changes nothing."""
 
 import ctypes
 import logging
@@ -13,7 +14,8 @@ from controller.rotations import quat_to_rot, rot_to_quat, rot_x
 from firmware_sim.api import AttitudeSetpoint, EventKind, FlightMode, LandedState, Outcome, PositionSetpoint
 from firmware_sim.pacing import RealtimePacer, realtime_priority, run_lockstep, run_lockstep_until, run_until
 from firmware_sim.params import ParameterError, ParameterTable
-from firmware_sim.vehicle import Phase, Vehicle
+from firmware_sim.commander import Phase
+from firmware_sim.vehicle import Vehicle
 
 ALL = (True, True, True)
 
@@ -37,16 +39,27 @@ def flying() -> Vehicle:
 
 def test_starts_disarmed_on_the_ground_and_arms_to_idle():
     v = Vehicle()
-    s = v.snapshot()
-    assert not s.armed and s.mode is FlightMode.HOLD and s.landed_state is LandedState.ON_GROUND and s.prearm_ok
-    np.testing.assert_array_equal(s.outputs_us[:4], 1000)
-    np.testing.assert_array_equal(s.outputs_us[4:], 1500)
+    s = v.state
+    assert not v.armed and v.mode is FlightMode.HOLD and v.landed_state is LandedState.ON_GROUND
+    assert v.prearm_check() == ""
+    np.testing.assert_array_equal(s["outputs"]["outputs_us"][:4], 1000)
+    np.testing.assert_array_equal(s["outputs"]["outputs_us"][4:], 1500)
     assert v.arm().accepted
     run_lockstep(v, 0.5)
-    s = v.snapshot()
     assert v.phase is Phase.IDLE
-    np.testing.assert_allclose(np.abs(s.rotor_speed_radps), v.params["MOT_W_IDLE"], atol=1.0)
-    np.testing.assert_allclose(s.p_W_m, 0.0)
+    np.testing.assert_allclose(np.abs(s["esc"]["speed_radps"]), v.params["MOT_W_IDLE"], atol=1.0)
+    np.testing.assert_allclose(s["truth"]["p_W_m"], 0.0)
+
+
+def test_the_state_view_is_live_and_read_only():
+    v = Vehicle()
+    truth = v.state["truth"]
+    with pytest.raises(ValueError):
+        truth["p_W_m"][0] = 1.0
+    v.arm()
+    v.takeoff(1.0)
+    run_lockstep(v, 3.0)
+    assert truth["p_W_m"][2] > 0.1 and v.state["time_us"] == v.time_us == 3_000_000
 
 
 def test_arming_refused_with_a_reason():
@@ -87,10 +100,10 @@ def test_takeoff_refused_while_disarmed():
     PositionSetpoint(velocity_W_mps=np.array([100.0, 0, 0]), velocity_valid=ALL),
 ])
 def test_bad_position_setpoints_are_refused_whole(flying, bad):
-    before = flying._ref.target_position
+    before = flying.commander.reference.target_position
     result = flying.set_position_setpoint(bad)
     assert result.outcome is Outcome.DENIED and result.reason
-    np.testing.assert_array_equal(flying._ref.target_position, before)
+    np.testing.assert_array_equal(flying.commander.reference.target_position, before)
 
 
 @pytest.mark.parametrize("q", [np.array([1.0, 0.1, 0, 0]), np.array([math.nan, 0, 0, 1.0]), np.array([1.0, 0, 0])])
@@ -115,7 +128,8 @@ def test_physics_parameters_refused_in_flight_and_ranges_checked(flying):
 def test_takeoff_hold_tilted_hover_square_path_land_and_disarm():
     """The issue's headline flight, in lockstep through the Python API."""
     v = airborne(1.5)
-    home = v.snapshot().p_W_m.copy()
+    truth = v.state["truth"]
+    home = truth["p_W_m"].copy()
     assert abs(home[2] - 1.5) < 0.01
 
     def stream_for(seconds, pos_sp, att_sp=None, check=None):
@@ -135,21 +149,20 @@ def test_takeoff_hold_tilted_hover_square_path_land_and_disarm():
     stream_for(6.0, hold, AttitudeSetpoint(q_WB=q_roll))
     errors = []
     stream_for(3.0, hold, AttitudeSetpoint(q_WB=q_roll),
-               check=lambda: errors.append(np.linalg.norm(v.snapshot().p_W_m - home)))
-    R = quat_to_rot(v.snapshot().q_WB)
+               check=lambda: errors.append(np.linalg.norm(truth["p_W_m"] - home)))
+    R = quat_to_rot(truth["q_WB"].copy())
     assert math.degrees(math.atan2(R[2, 1], R[2, 2])) == pytest.approx(30.0, abs=0.5)
     assert max(errors) < 0.01
     # The paper's square, with its orientations, 1.5 m up.
-    from controller.trajectory import PAPER_SIM2_VERTICES
+    from controller.trajectories import PAPER_SIM2_VERTICES
     from controller.rotations import euler_rpy_to_rot
     for p, eta in PAPER_SIM2_VERTICES[1:]:
         target = home + np.array(p)
         stream_for(14.0, position_sp(target), AttitudeSetpoint(q_WB=rot_to_quat(euler_rpy_to_rot(*eta))))
-        assert np.linalg.norm(v.snapshot().p_W_m - target) < 0.05
+        assert np.linalg.norm(truth["p_W_m"] - target) < 0.05
     assert v.land().accepted
     assert run_until(v, lambda: not v.armed, 30.0)
-    s = v.snapshot()
-    assert s.p_W_m[2] == 0.0 and s.landed_state is LandedState.ON_GROUND
+    assert truth["p_W_m"][2] == 0.0 and v.landed_state is LandedState.ON_GROUND
     assert v.counters["saturations"] == 0 and v.counters["late_ticks"] == 0
     kinds = [e.kind for e in v.events]
     assert EventKind.LANDED in kinds and kinds[-1] is EventKind.DISARMED
@@ -157,7 +170,7 @@ def test_takeoff_hold_tilted_hover_square_path_land_and_disarm():
 
 def test_offboard_loss_holds_position_and_says_so():
     v = airborne(1.0)
-    target = v.snapshot().p_W_m + np.array([0.5, 0.0, 0.0])
+    target = v.state["truth"]["p_W_m"] + np.array([0.5, 0.0, 0.0])
     for _ in range(10):
         v.set_position_setpoint(position_sp(target))
         run_lockstep(v, 0.02)
@@ -168,16 +181,16 @@ def test_offboard_loss_holds_position_and_says_so():
     assert v.failsafe
     assert any(e.kind is EventKind.FAILSAFE and "holding" in e.text for e in v.events)
     run_lockstep(v, 5.0)
-    p1 = v.snapshot().p_W_m.copy()
+    p1 = v.state["truth"]["p_W_m"].copy()
     run_lockstep(v, 1.0)
-    np.testing.assert_allclose(v.snapshot().p_W_m, p1, atol=1e-3)
+    np.testing.assert_allclose(v.state["truth"]["p_W_m"], p1, atol=1e-3)
 
 
 def test_a_repeated_setpoint_moves_the_reference_again_after_a_hold():
     """A stream repeats its setpoint; the vehicle skips the repeats while its reference is as the
     last one left it. After a HOLD moved the reference, the same setpoints must move it back."""
     v = airborne(1.0)
-    start = v.snapshot().p_W_m.copy()
+    start = v.state["truth"]["p_W_m"].copy()
     target = start + np.array([2.0, 0.0, 0.0])
     q_target = rot_to_quat(rot_x(math.radians(20)))
 
@@ -210,7 +223,7 @@ def test_the_setpoint_status_is_one_object_until_a_setpoint_or_a_target_changes(
     assert v.setpoints is first
     with pytest.raises(ValueError):
         first.target_position_W_m[0] = 0.0
-    target = v.snapshot().p_W_m + np.array([1.0, 0.0, 0.0])
+    target = v.state["truth"]["p_W_m"] + np.array([1.0, 0.0, 0.0])
     seen = []
     for k in range(60):
         if k < 40:
@@ -220,8 +233,8 @@ def test_the_setpoint_status_is_one_object_until_a_setpoint_or_a_target_changes(
         if k == 40:
             assert v.set_mode(FlightMode.HOLD).accepted
         status = v.setpoints
-        np.testing.assert_array_equal(status.target_position_W_m, v._ref.target_position)
-        np.testing.assert_array_equal(status.target_R_WD, v._ref.target_orientation)
+        np.testing.assert_array_equal(status.target_position_W_m, v.commander.reference.target_position)
+        np.testing.assert_array_equal(status.target_R_WD, v.commander.reference.target_orientation)
         assert status.position_time_us == (v.time_us if k < 40 else seen[-1].position_time_us)
         seen.append(status)
         run_lockstep(v, 0.02)
@@ -244,9 +257,10 @@ def test_lockstep_is_bit_identical():
         v.arm()
         v.takeoff(1.0)
         run_lockstep(v, 4.0)
-        s = v.snapshot()
-        return np.concatenate([s.p_W_m, s.q_WB, s.rotor_speed_radps, s.tilt_rad, s.outputs_us])
-    np.testing.assert_array_equal(flight(), flight())
+        return v.state.tobytes()
+    first = flight()
+    assert np.frombuffer(first, dtype=Vehicle().state.dtype)[0]["truth"]["p_W_m"][2] > 0.5
+    assert flight() == first
 
 
 def scripted_flight(chunk_ticks: int, motor_stop_at_s: float | None = None) -> tuple:
@@ -271,7 +285,7 @@ def scripted_flight(chunk_ticks: int, motor_stop_at_s: float | None = None) -> t
             v.land()
         if motor_stop_at_s is not None and abs(t - motor_stop_at_s) < 1e-9:
             v.inject_fault("motor_stop", 3)
-        states.append((v.compiled_state[0].tobytes(), v.phase, v.mode, v.time_us))
+        states.append((v.state.tobytes(), v.phase, v.mode, v.time_us))
 
     v.add_task(50, feed)
     v.add_task(40, script)
@@ -282,7 +296,7 @@ def scripted_flight(chunk_ticks: int, motor_stop_at_s: float | None = None) -> t
         v.step(n)
         ticks -= n
     events = [(e.time_us, e.kind, e.text) for e in v.events]
-    return states, events, dict(v.counters), v.compiled_state[0].tobytes()
+    return states, events, dict(v.counters), v.state.tobytes()
 
 
 @pytest.mark.parametrize("motor_stop_at_s", [None, 6.0])
@@ -300,7 +314,7 @@ def test_runs_of_quiet_ticks_in_one_kernel_call_are_the_same_ticks_bit_for_bit(m
         assert scripted_flight(chunk, motor_stop_at_s) == one_by_one, chunk
 
 
-def test_wakeups_run_after_the_first_tick_at_or_past_their_time_and_bound_the_quiet_runs(kernel_calls):
+def test_wakeups_run_after_the_first_tick_at_or_past_their_time_and_bound_the_runs_of_ticks(kernel_calls):
     v = Vehicle()
     kernel_calls[0] = 0
     due = [2500, 7000]
@@ -309,7 +323,9 @@ def test_wakeups_run_after_the_first_tick_at_or_past_their_time_and_bound_the_qu
     v.add_wakeup(lambda: math.inf, never.append)
     v.step(20)
     assert seen == [3000, 7000] and never == []
-    assert kernel_calls[0] == 3               # disarmed, nothing else due: runs up to 3, 7 and 20 ms
+    # The wakeups and the commander (50 Hz, after tick 0 of its period) bound the runs: up to 3,
+    # 7 and 20 ms; nothing else is due.
+    assert kernel_calls[0] == 3
 
 
 def test_tasks_run_at_integer_divisors_after_the_tick():

@@ -4,14 +4,12 @@ import subprocess
 import sys
 import time
 
-import zenoh
-
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
-from gcs_bridge.zenoh_publisher import ZenohPublisher
+from gcs_bridge.zenoh_bus.publisher import ZenohPublisher
+from gcs_bridge.zenoh_bus.session import open_session, session_config
 from tools.monitor import LiveState
 from tools.ports import free_port
-from tools.zenoh_config import session_config, wait_connected
 
 WAIT_S = 10.0
 
@@ -33,7 +31,7 @@ def test_the_panel_shows_each_vehicle_its_mode_state_and_events():
                   for e, v in zip(endpoints, vehicles)]
     state = LiveState()
     try:
-        with zenoh.open(session_config(connect=endpoints)) as session:
+        with open_session(session_config(connect=endpoints)) as session:
             subscriber = state.subscribe(session)
             assert wait(lambda: all(p.matching("status") and p.matching("events") for p in publishers))
             for p in publishers:
@@ -85,8 +83,3 @@ def test_monitor_once_gives_up_without_a_vehicle():
                              "--connect", f"tcp/127.0.0.1:{free_port('tcp')}"], capture_output=True, text=True,
                             timeout=60)
     assert result.returncode == 1 and "nothing on tiltquad/**" in result.stdout
-
-
-def test_wait_connected_reports_a_missing_peer():
-    with zenoh.open(session_config(connect=[f"tcp/127.0.0.1:{free_port('tcp')}"])) as session:
-        assert wait_connected(session, 0.2) is False

@@ -1,5 +1,6 @@
-"""The zenoh edge with a real Vehicle and real zenoh sessions on loopback: rates, contents,
-the non-blocking congestion policy, and a subscriber that is absent or stalled."""
+"""The zenoh publisher with a real Vehicle and real zenoh sessions on loopback: rates, samples
+carrying the vehicle's typed state field by field, the non-blocking congestion policy, a subscriber
+that is absent or stalled, and the cost of publishing per simulated second."""
 
 import os
 import subprocess
@@ -9,37 +10,39 @@ import time
 
 import numpy as np
 import pytest
-import zenoh
+from numba import config as numba_config
 
-from firmware_sim import telemetry_schema as ts
-from firmware_sim.api import AttitudeSetpoint, PositionSetpoint, SetpointFrame
+from controller.trajectories import paper_simulation_1
+from firmware_sim.api import AttitudeSetpoint, FlightMode, PositionSetpoint, SetpointFrame
 from firmware_sim.pacing import loop_cpu
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
-from gcs_bridge.zenoh_publisher import RATE_GROUPS, ZenohPublisher
+from gcs_bridge.zenoh_bus import encoding, schema
+from gcs_bridge.zenoh_bus.encoding import ChannelStats
+from gcs_bridge.zenoh_bus.publisher import RATE_GROUPS, ZenohPublisher
+from gcs_bridge.zenoh_bus.session import Session, drain, open_session, session_config, subscribe, wait_connected
 from tools.ports import free_port
-from tools.record import ChannelStats
-from tools.zenoh_config import session_config, wait_connected
 
 WAIT_S = 10.0
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="threads' CPU affinity is read from /proc")
+compiled_only = pytest.mark.skipif(numba_config.DISABLE_JIT, reason="NUMBA_DISABLE_JIT: nothing is compiled")
 
 
 class Collector:
     """Every sample a real subscriber received, decoded, per topic."""
 
-    def __init__(self, session: zenoh.Session, key: str = "tiltquad/**", gate: threading.Event | None = None):
-        self.samples: dict[str, list[ts.Sample]] = {}
+    def __init__(self, session: Session, key: str = "tiltquad/**", gate: threading.Event | None = None):
+        self.samples: dict[str, list[encoding.Sample]] = {}
         self._gate = gate
         self._lock = threading.Lock()
-        self.subscriber = session.declare_subscriber(key, self._on_sample)
+        self.subscriber = subscribe(session, key, self._on_sample)
 
-    def _on_sample(self, sample: zenoh.Sample) -> None:
+    def _on_sample(self, key: str, payload: bytes) -> None:
         if self._gate is not None:
             self._gate.wait()
-        decoded = ts.decode(sample.payload.to_bytes())
+        decoded = encoding.decode(payload)
         with self._lock:
-            self.samples.setdefault(str(sample.key_expr), []).append(decoded)
+            self.samples.setdefault(key, []).append(decoded)
 
     def count(self, key: str) -> int:
         with self._lock:
@@ -58,7 +61,7 @@ class Collector:
 def link():
     """(vehicle-side session config, subscriber session) connected over loopback TCP."""
     endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
-    with zenoh.open(session_config(connect=[endpoint])) as subscriber_session:
+    with open_session(session_config(connect=[endpoint])) as subscriber_session:
         yield session_config(listen=[endpoint], vehicle=True), subscriber_session
 
 
@@ -67,7 +70,7 @@ def publishing_vehicle(config, params=None, **kwargs):
     return vehicle, ZenohPublisher.open(config, vehicle)
 
 
-def wait_matched(publisher: ZenohPublisher, subscriber_session, topics=tuple(t.name for t in ts.TOPICS)) -> None:
+def wait_matched(publisher: ZenohPublisher, subscriber_session, topics=tuple(t.name for t in schema.TOPICS)) -> None:
     assert wait_connected(subscriber_session, WAIT_S)
     deadline = time.monotonic() + WAIT_S
     while not all(publisher.matching(t) for t in topics):
@@ -82,8 +85,8 @@ def test_topics_arrive_at_their_parameter_rates_with_consecutive_seq(link):
         collector = Collector(sub_session)
         wait_matched(publisher, sub_session)
         rates = publisher.attach()
-        assert rates == {"truth": 200, "estimate": 200, "setpoint": 100, "reference": 100, "controller": 100,
-                         "actuators": 100, "status": 20, "link": 1}
+        assert rates == {"truth": 200, "setpoint": 100, "reference": 100, "controller": 100, "actuators": 100,
+                         "status": 20, "link": 1}
         vehicle.step(vehicle.tick_hz)               # one simulated second
         for topic, rate in rates.items():
             key = f"tiltquad/3/{topic}"
@@ -94,59 +97,73 @@ def test_topics_arrive_at_their_parameter_rates_with_consecutive_seq(link):
             assert all(s.topic.name == topic for s in got)
 
 
-@pytest.mark.parametrize("fast", [True, False], ids=["gathered from the compiled tick", "specification"])
-def test_samples_carry_the_vehicles_state_internals_and_outputs(link, fast):
+def at(record, path):
+    """The field of a BOARD_STATE record at path ("truth", "p_W_m")."""
+    for part in path:
+        record = record[part]
+    return np.asarray(record)
+
+
+def test_samples_carry_the_vehicles_typed_state_field_by_field(link):
     config, sub_session = link
-    vehicle, publisher = publishing_vehicle(config, fast=fast)
+    vehicle, publisher = publishing_vehicle(config)
+    gathered = [t for t in schema.TOPICS if any(f.source for f in t.fields)]
     with publisher:
         collector = Collector(sub_session)
         wait_matched(publisher, sub_session)
         publisher.attach()
         vehicle.step(10)                             # before the law ever ran: its outputs are zeros
         assert collector.wait_for("tiltquad/1/controller", 1)
-        idle, law = collector.samples["tiltquad/1/controller"][-1].values, vehicle.internals
-        for field in ts.TOPICS_BY_NAME["controller"].fields:
-            np.testing.assert_array_equal(idle[field.name], np.atleast_1d(law[field.name]))
+        idle = collector.samples["tiltquad/1/controller"][-1].values
+        assert all(np.all(np.asarray(idle[name]) == 0.0) for name in idle.dtype.names)
         assert vehicle.arm().accepted and vehicle.takeoff(1.5).accepted
         vehicle.step(2990)                           # a publishing tick of every 100 Hz topic
-        snap, law, counters = vehicle.snapshot(), vehicle.internals, dict(vehicle.counters)
-        for topic in ("truth", "estimate", "setpoint", "reference", "controller", "actuators", "status"):
+        state, counters = vehicle.state.copy(), dict(vehicle.counters)
+        for topic in ("truth", "setpoint", "reference", "controller", "actuators", "status"):
             assert collector.wait_for(f"tiltquad/1/{topic}", 300 if topic != "status" else 30)
 
         def last(topic):
             sample = collector.samples[f"tiltquad/1/{topic}"][-1]
-            assert sample.time_us == snap.time_us
+            assert sample.time_us == state["time_us"] == 3_000_000
             return sample.values
 
-        truth = last("truth")
-        for field in ts.TOPICS_BY_NAME["truth"].fields:
-            np.testing.assert_array_equal(truth[field.name], getattr(snap, field.name))
-        assert truth["p_W_m"][2] > 0.3                  # it is climbing: the numbers are not all zero
-        for field in ts.TOPICS_BY_NAME["estimate"].fields:
-            np.testing.assert_array_equal(last("estimate")[field.name], getattr(snap, field.name))
-        controller = last("controller")
-        for name in ("w", "w_dot", "tilt_rate_cmd_radps", "tilt_cmd_rad", "e_p_W_m", "e_R_rad"):
-            np.testing.assert_array_equal(controller[name], law[name])
-        assert controller["H"][0] == law["H"] and controller["sigma_min_A"][0] == law["sigma_min_A"] > 0
-        reference = last("reference")
-        np.testing.assert_array_equal(reference["p_d_W_m"], snap.p_d_W_m)
-        np.testing.assert_array_equal(reference["j_d_W_mps3"], law["reference"].j_W_mps3)
-        np.testing.assert_array_equal(reference["q_d_WB"], snap.q_d_WB)
+        for topic in gathered:
+            values = last(topic.name)
+            for f in topic.fields:
+                np.testing.assert_array_equal(values[f.name], at(state, f.source), f"{topic.name}.{f.name}")
+        truth, controller = last("truth"), last("controller")
+        assert truth["p_W_m"][2] > 0.3 and not truth["on_ground"]      # it is climbing: not all zeros
+        assert controller["sigma_min_A"] > 0 and controller["H"] > 0
+        np.testing.assert_array_equal(last("reference")["R_WD"], state["reference"]["R_WD"])   # (3, 3)
         setpoint = last("setpoint")
         np.testing.assert_allclose(setpoint["target_p_W_m"][2], 1.5)
-        assert np.all(np.isnan(setpoint["pos_p_m"])) and np.isnan(setpoint["att_age_s"][0])   # none sent
+        assert np.all(np.isnan(setpoint["pos_p_m"])) and np.isnan(setpoint["att_age_s"])   # none sent
         actuators = last("actuators")
-        np.testing.assert_array_equal(actuators["outputs_us"], snap.outputs_us)
-        for topic_name, snapshot_name in (("out_rotor_speed_radps", "output_rotor_speed_radps"),
-                                          ("out_tilt_rad", "output_tilt_rad"),
-                                          ("rotor_speed_radps", "rotor_speed_radps"), ("tilt_rad", "tilt_rad")):
-            np.testing.assert_array_equal(actuators[topic_name], getattr(snap, snapshot_name))
-        speed_of_outputs = actuators["out_rotor_speed_radps"]
-        assert np.all(np.abs(np.abs(speed_of_outputs) - np.abs(snap.rotor_speed_radps)) < 30.0)
+        assert np.all(np.abs(np.abs(actuators["out_rotor_speed_radps"]) - np.abs(actuators["rotor_speed_radps"]))
+                      < 30.0)
         status = collector.samples["tiltquad/1/status"][-1]
-        assert status.scalar("armed") == 1.0 and ts.FLIGHT_MODES[int(status.scalar("mode"))] == "TAKEOFF"
-        assert ts.PHASES[int(status.scalar("phase"))] == "flying"
-        assert status.scalar("ticks") == counters["ticks"] == 3000
+        assert status.values["armed"] == 1.0 and schema.FLIGHT_MODES[int(status.values["mode"])] == "TAKEOFF"
+        assert schema.PHASES[int(status.values["phase"])] == "flying"
+        assert schema.LANDED_STATES[int(status.values["landed_state"])] == vehicle.landed_state.name
+        assert status.values["ticks"] == counters["ticks"] == 3000
+        for name in schema.STATUS_COUNTERS:
+            assert status.values[name] == counters[name]
+
+
+def test_the_status_topic_shows_trajectory_mode(link):
+    config, sub_session = link
+    vehicle, publisher = publishing_vehicle(config, {"ZN_RATE_STATUS": 100})
+    with publisher:
+        collector = Collector(sub_session, "tiltquad/1/status")
+        wait_matched(publisher, sub_session, ("status",))
+        publisher.attach()
+        vehicle.fly_trajectory(paper_simulation_1())
+        vehicle.step(100)
+        assert vehicle.mode is FlightMode.TRAJECTORY
+        assert collector.wait_for("tiltquad/1/status", 10)
+        last = collector.samples["tiltquad/1/status"][-1]
+        assert schema.FLIGHT_MODES[int(last.values["mode"])] == "TRAJECTORY" and last.values["armed"] == 1.0
+        assert encoding.to_json_dict(last)["mode_name"] == "TRAJECTORY"
 
 
 def test_the_setpoint_topic_carries_the_last_accepted_setpoints_as_they_change(link):
@@ -174,22 +191,22 @@ def test_the_setpoint_topic_carries_the_last_accepted_setpoints_as_they_change(l
         for sample in (none, position, both, replaced):
             np.testing.assert_array_equal(sample["target_p_W_m"], vehicle.setpoints.target_position_W_m)
             np.testing.assert_array_equal(sample["target_q_WB"], [1.0, 0.0, 0.0, 0.0])     # not flying: unmoved
-        assert np.all(np.isnan(none["pos_p_m"])) and np.isnan(none["pos_age_s"][0])
+        assert np.all(np.isnan(none["pos_p_m"])) and np.isnan(none["pos_age_s"])
         for sample in (position, both):
             np.testing.assert_array_equal(sample["pos_p_m"], [1.0, nan, 3.0])
             np.testing.assert_array_equal(sample["pos_v_mps"], [nan, 0.2, nan])
             assert np.all(np.isnan(sample["pos_a_mps2"]))
-            assert (sample["pos_yaw_rad"][0], sample["pos_body_frame"][0]) == (0.5, 1.0)
-            assert np.isnan(sample["pos_yaw_rate_radps"][0])
-        assert position["pos_age_s"][0] == pytest.approx(0.01) and both["pos_age_s"][0] == pytest.approx(0.02)
-        assert np.all(np.isnan(position["att_q_WB"])) and np.isnan(position["att_age_s"][0])
+            assert (sample["pos_yaw_rad"], sample["pos_body_frame"]) == (0.5, 1.0)
+            assert np.isnan(sample["pos_yaw_rate_radps"])
+        assert position["pos_age_s"] == pytest.approx(0.01) and both["pos_age_s"] == pytest.approx(0.02)
+        assert np.all(np.isnan(position["att_q_WB"])) and np.isnan(position["att_age_s"])
         for sample in (both, replaced):
             np.testing.assert_array_equal(sample["att_q_WB"], [0.0, 1.0, 0.0, 0.0])
             np.testing.assert_array_equal(sample["att_omega_B_radps"], [nan, 0.1, nan])
             np.testing.assert_array_equal(sample["att_thrust_B"], [0.0, 0.0, 0.5])
-        assert replaced["att_age_s"][0] == pytest.approx(0.02)
-        assert np.all(np.isnan(replaced["pos_p_m"])) and replaced["pos_yaw_rate_radps"][0] == 0.2
-        assert (replaced["pos_body_frame"][0], replaced["pos_age_s"][0]) == (0.0, pytest.approx(0.01))
+        assert replaced["att_age_s"] == pytest.approx(0.02)
+        assert np.all(np.isnan(replaced["pos_p_m"])) and replaced["pos_yaw_rate_radps"] == 0.2
+        assert (replaced["pos_body_frame"], replaced["pos_age_s"]) == (0.0, pytest.approx(0.01))
 
 
 def test_events_are_published_as_they_happen_with_their_own_sequence(link):
@@ -223,7 +240,7 @@ def test_state_at_the_tick_rate_arrives_without_a_missing_tick(link):
         vehicle.arm()
         vehicle.takeoff()
         vehicle.step(2000)
-        for t in ts.TOPICS:
+        for t in schema.TOPICS:
             if t.is_event:
                 continue
             key = f"tiltquad/1/{t.name}"
@@ -285,7 +302,7 @@ def test_a_loop_cpu_this_process_may_not_use_is_refused():
 
 def test_rate_zero_turns_a_topic_off_and_a_rate_must_divide_the_tick():
     vehicle = Vehicle(ParameterTable({"ZN_RATE_CTRL": 0, "ZN_RATE_LINK": 0}))
-    with zenoh.open(session_config()) as session:
+    with open_session(session_config()) as session:
         publisher = ZenohPublisher(session, vehicle)
         rates = publisher.attach()
         assert "controller" not in rates and "link" not in rates and rates["truth"] == 100
@@ -302,15 +319,15 @@ def test_rate_zero_turns_a_topic_off_and_a_rate_must_divide_the_tick():
 
 def test_with_no_subscriber_the_loop_runs_and_every_put_succeeds():
     vehicle = Vehicle()
-    with zenoh.open(session_config(listen=[f"tcp/127.0.0.1:{free_port('tcp')}"], vehicle=True)) as session:
+    with open_session(session_config(listen=[f"tcp/127.0.0.1:{free_port('tcp')}"], vehicle=True)) as session:
         with ZenohPublisher(session, vehicle) as publisher:
             publisher.attach()
             vehicle.arm()
             vehicle.step(1000)
-            assert publisher.samples == 6 * 100 + 10 + 1 + 1     # periodic topics + the arming event
+            assert publisher.samples == 5 * 100 + 10 + 1 + 1     # periodic topics + the arming event
             assert publisher.errors == 0
         vehicle.step(10)                                         # closed: the tasks are no-ops
-        assert publisher.samples == 612
+        assert publisher.samples == 512
 
 
 def test_a_stalled_subscriber_costs_samples_not_ticks():
@@ -325,7 +342,7 @@ def test_a_stalled_subscriber_costs_samples_not_ticks():
         conf.insert_json5(f"transport/link/tcp/{key}", "65536")
     vehicle, publisher = publishing_vehicle(config, {name: 1000 for name in RATE_GROUPS})
     gate = threading.Event()
-    with publisher, zenoh.open(sub_config) as sub_session:
+    with publisher, open_session(sub_config) as sub_session:
         collector = Collector(sub_session, gate=gate)
         wait_matched(publisher, sub_session)
         publisher.attach()
@@ -349,38 +366,68 @@ def test_a_stalled_subscriber_costs_samples_not_ticks():
 
 
 _LOOP_COMPILES = """
-from numba.core.registry import CPUDispatcher
-from controller import law_fast, trajectory_fast
-from firmware_sim import plant_fast, tick_fast
 from firmware_sim.vehicle import Vehicle
-from gcs_bridge import telemetry_fast
-from gcs_bridge.core import BridgeCore, LinkConfig
-from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
-from gcs_bridge.zenoh_publisher import ZenohPublisher
-from tools import zenoh_config
-from tools.bench import fly_square_offboard
+from gcs_bridge.zenoh_bus import encoding
+from gcs_bridge.zenoh_bus.publisher import ZenohPublisher
+from gcs_bridge.zenoh_bus.session import session_config
 
 vehicle = Vehicle()
-core = BridgeCore(vehicle, [LinkConfig("gcs", GCS_LINK_RATES_HZ, ("127.0.0.1", 9)),
-                            LinkConfig("api", ONBOARD_LINK_RATES_HZ, ("127.0.0.1", 9))])
-with ZenohPublisher.open(zenoh_config.session_config(), vehicle) as publisher:
+with ZenohPublisher.open(session_config(), vehicle) as publisher:
+    made = len(encoding._stamp.signatures)
     publisher.attach()
-    vehicle.add_task(vehicle.tick_hz, core.tick)
-    kernels = {f"{m.__name__}.{name}": obj for m in (law_fast, trajectory_fast, plant_fast, tick_fast, telemetry_fast)
-               for name, obj in vars(m).items() if isinstance(obj, CPUDispatcher)}
-    before = {name: len(k.overloads) for name, k in kernels.items()}
-    fly_square_offboard(vehicle)
+    vehicle.arm()
+    vehicle.takeoff(1.0)
     vehicle.step(3000)
-    print(len(kernels), sorted(name for name, k in kernels.items() if len(k.overloads) != before[name]))
+    print(made, len(encoding._stamp.signatures), publisher.samples)
 """
 
 
-def test_the_loop_compiles_nothing_its_parts_compiled_or_loaded_it_before_the_first_tick():
+@compiled_only
+def test_the_gather_is_compiled_or_loaded_before_the_first_tick_not_in_the_loop():
     """A numba kernel first called with new argument types in the loop compiles (or loads from
-    the cache) then: 2.5 ms, two overruns in real time. In a fresh process, a vehicle with both
-    links' compiled telemetry and zenoh publishing flies spin-up, the law and the square."""
+    the cache) then: milliseconds, overruns in real time. In a fresh process, the publisher's
+    construction makes the one signature every publishing tick uses."""
     result = subprocess.run([sys.executable, "-c", _LOOP_COMPILES], capture_output=True, text=True, timeout=300,
                             env={**os.environ, "MAVLINK20": "1"})
     assert result.returncode == 0, result.stderr[-2000:]
-    n_kernels, compiled_in_loop = result.stdout.split(maxsplit=1)
-    assert int(n_kernels) > 20 and compiled_in_loop.strip() == "[]"
+    made, after, samples = map(int, result.stdout.split())
+    assert made == after == 1 and samples > 1500
+
+
+@compiled_only
+def test_publishing_costs_a_few_ms_per_simulated_second(link):
+    """At the ZN_RATE_* defaults with a subscriber, over a simulated minute of flight: the time
+    the publishing tasks take (the vehicle's own ticks not counted). Asserted on the thread's CPU
+    time, which other processes on a loaded machine do not inflate; the wall time is printed."""
+    config, sub_session = link
+    vehicle, publisher = publishing_vehicle(config)
+    spent = {"wall": 0.0, "cpu": 0.0}
+
+    def timed(fn):
+        def run(time_us: int) -> None:
+            wall, cpu = time.perf_counter(), time.thread_time()
+            fn(time_us)
+            spent["wall"] += time.perf_counter() - wall
+            spent["cpu"] += time.thread_time() - cpu
+        return run
+
+    with publisher:
+        buffered = subscribe(sub_session, "tiltquad/1/truth")        # no Python per sample: no GIL taken
+        wait_matched(publisher, sub_session, ("truth",))
+        add_task = vehicle.add_task
+        vehicle.add_task = lambda rate_hz, fn, phase_ticks=0: add_task(rate_hz, timed(fn), phase_ticks)
+        publisher.attach()
+        del vehicle.add_task
+        vehicle.arm()
+        vehicle.takeoff(1.0)
+        vehicle.step(60 * vehicle.tick_hz)
+        deadline = time.monotonic() + WAIT_S
+        received = []
+        while not received or encoding.decode(received[-1][1]).seq != 5999:      # the newest truth sample
+            assert time.monotonic() < deadline
+            received += drain(buffered)
+            time.sleep(0.01)
+    wall_ms, cpu_ms = (spent[k] / 60 * 1e3 for k in ("wall", "cpu"))
+    print(f"\nzenoh publishing per simulated second: {wall_ms:.2f} ms wall, {cpu_ms:.2f} ms CPU, "
+          f"{publisher.samples / 60:.0f} puts")
+    assert publisher.errors == 0 and cpu_ms < 8.0

@@ -6,14 +6,12 @@ import subprocess
 import sys
 import time
 
-import zenoh
-
-from firmware_sim import telemetry_schema as ts
 from firmware_sim.vehicle import Vehicle
-from gcs_bridge.zenoh_publisher import ZenohPublisher
+from gcs_bridge.zenoh_bus import schema
+from gcs_bridge.zenoh_bus.publisher import ZenohPublisher
+from gcs_bridge.zenoh_bus.session import open_session, session_config
 from tools.ports import free_port
 from tools.record import Recorder
-from tools.zenoh_config import session_config
 
 WAIT_S = 15.0
 
@@ -25,12 +23,12 @@ def test_a_vehicle_and_a_recorder_that_only_know_the_router(tmp_path):
     try:
         vehicle = Vehicle(system_id=7)
         # Both are clients of the router: every sample passes through it.
-        with zenoh.open(session_config(mode="client", connect=[router])) as rec_session, \
+        with open_session(session_config(mode="client", connect=[router])) as rec_session, \
                 ZenohPublisher.open(session_config(mode="client", connect=[router], vehicle=True),
                                     vehicle) as publisher:
             recorder = Recorder(rec_session, tmp_path / "via-router.mcap").start()
             deadline = time.monotonic() + WAIT_S
-            while not all(publisher.matching(t.name) for t in ts.TOPICS):
+            while not all(publisher.matching(t.name) for t in schema.TOPICS):
                 assert time.monotonic() < deadline and proc.poll() is None
                 time.sleep(0.02)
             assert publisher.session.info.routers_zid() and not publisher.session.info.peers_zid()
@@ -48,7 +46,7 @@ def test_a_vehicle_and_a_recorder_that_only_know_the_router(tmp_path):
     finally:
         proc.send_signal(signal.SIGINT)
         output, _ = proc.communicate(timeout=30)
-    assert report.samples == 6 * 100 + 10 + 1 + 1 and report.lossless
+    assert report.samples == 5 * 100 + 10 + 1 + 1 and report.lossless
     assert report.channels["tiltquad/7/truth"].first_seq == 0
     assert proc.returncode == 0, output
     assert lines[0].startswith("tiltquad router: zid") and "stopped" in output

@@ -19,6 +19,7 @@ SUBCOMMANDS: dict[str, str] = {
     "monitor": "tools.monitor",
     "router": "tools.router",
     "bench": "tools.bench",
+    "compile": "tools.compile",
 }
 
 

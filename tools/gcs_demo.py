@@ -55,7 +55,7 @@ PAPER_WAYPOINTS = (
 def ned_setpoint(position_W_m, rpy_rad, altitude_m: float) -> tuple[tuple[float, float, float], list[float]]:
     """A waypoint in the paper's frames, raised by altitude_m -> (NED position, NED/FRD quaternion)."""
     x, y, z = position_W_m
-    p_NED = tuple(frames.ned_from_world([x, y, z + altitude_m]).tolist())
+    p_NED = tuple(frames.ned_from_world((x, y, z + altitude_m)).tolist())
     q_WB = rot_to_quat(euler_rpy_to_rot(*rpy_rad))
     return p_NED, frames.q_ned_frd_from_q_wb(q_WB).tolist()
 

@@ -15,15 +15,13 @@ import sys
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
-import zenoh
 
 from controller.rotations import quat_to_rot, rot_to_euler_rpy
-from firmware_sim import telemetry_schema as ts
-from tools import zenoh_config
-from tools.record import ChannelStats
+from gcs_bridge.zenoh_bus import encoding, schema, session as zs
+from gcs_bridge.zenoh_bus.encoding import ChannelStats
 
 HELP = "show the live state of the vehicles on zenoh in the terminal"
 
@@ -39,9 +37,9 @@ class VehicleView:
     channels: dict[str, ChannelStats] = field(default_factory=dict)
     events: deque = field(default_factory=lambda: deque(maxlen=EVENTS_SHOWN))
 
-    def sample(self, topic: str) -> ts.Sample | None:
+    def sample(self, topic: str) -> encoding.Sample | None:
         payload = self.latest.get(topic)
-        return None if payload is None else ts.decode(payload)
+        return None if payload is None else encoding.decode(payload)
 
 
 class LiveState:
@@ -51,14 +49,12 @@ class LiveState:
         self._clock_s = clock_s
         self._lock = threading.Lock()
         self.vehicles: dict[int, VehicleView] = {}
-        self.undecodable = 0
 
     def add(self, key: str, payload: bytes) -> None:
         try:
-            system_id, name = ts.parse_key(key)
-            _topic, seq, _time_us = ts.decode_header(payload)
-        except ts.SchemaError:
-            self.undecodable += 1
+            system_id, name = schema.parse_key(key)
+            _topic, seq, _time_us = encoding.decode_header(payload)
+        except schema.SchemaError:          # not a tiltquad sample of this version: not shown
             return
         with self._lock:
             view = self.vehicles.get(system_id)
@@ -70,15 +66,15 @@ class LiveState:
             if name == "events":
                 view.events.append(payload)
 
-    def subscribe(self, session: zenoh.Session, key: str = f"{ts.KEY_ROOT}/**") -> zenoh.Subscriber:
-        return session.declare_subscriber(key, lambda s: self.add(str(s.key_expr), s.payload.to_bytes()))
+    def subscribe(self, session: zs.Session, key: str = schema.selector()) -> zs.Subscriber:
+        """Feed from a subscriber on `session` (undeclare the result to stop)."""
+        return zs.subscribe(session, key, self.add)
 
     def render(self) -> str:
         """One frame of text for every vehicle seen so far."""
         with self._lock:
             views = [VehicleView(v.system_id, dict(v.latest), dict(v.received_s),
-                                 {k: ChannelStats(c.key, c.samples, c.first_seq, c.last_seq, c.missing, c.reordered)
-                                  for k, c in v.channels.items()}, deque(v.events))
+                                 {k: replace(c) for k, c in v.channels.items()}, deque(v.events))
                      for _, v in sorted(self.vehicles.items())]
         if not views:
             return "waiting for tiltquad/** on zenoh ..."
@@ -99,12 +95,12 @@ def render_vehicle(view: VehicleView, now_s: float) -> str:
     status, truth = view.sample("status"), view.sample("truth")
     head = f"system {view.system_id}"
     if status is not None:
-        mode = ts.FLIGHT_MODES[int(status.scalar("mode"))]
-        landed = ts.LANDED_STATES[int(status.scalar("landed_state"))]
-        phase = ts.PHASES[int(status.scalar("phase"))]
-        head += (f"  t {status.time_us / 1e6:9.2f} s  {'ARMED' if status.scalar('armed') else 'disarmed'} "
-                 f"{mode} {landed} ({phase}){'  FAILSAFE' if status.scalar('failsafe') else ''}"
-                 f"{'' if status.scalar('prearm_ok') else '  pre-arm checks fail'}")
+        mode = schema.FLIGHT_MODES[int(status.values["mode"])]
+        landed = schema.LANDED_STATES[int(status.values["landed_state"])]
+        phase = schema.PHASES[int(status.values["phase"])]
+        head += (f"  t {status.time_us / 1e6:9.2f} s  {'ARMED' if status.values['armed'] else 'disarmed'} "
+                 f"{mode} {landed} ({phase}){'  FAILSAFE' if status.values['failsafe'] else ''}"
+                 f"{'' if status.values['prearm_ok'] else '  pre-arm checks fail'}")
     stale = [t for t, at in view.received_s.items() if t != "events" and now_s - at > 2.0]
     if stale:
         head += f"  (no news for 2 s: {', '.join(sorted(stale))})"
@@ -118,13 +114,13 @@ def render_vehicle(view: VehicleView, now_s: float) -> str:
                      f"tilts {_deg(truth.values['tilt_rad'])} deg")
     ref = view.sample("reference")
     if ref is not None:
-        rpy_d = rot_to_euler_rpy(quat_to_rot(ref.values["q_d_WB"]))
-        lines.append(f"  reference p_d    {_vec(ref.values['p_d_W_m'])} m    eta_d {_deg(rpy_d)} deg")
+        rpy_d = rot_to_euler_rpy(np.ascontiguousarray(ref.values["R_WD"]))
+        lines.append(f"  reference p_d    {_vec(ref.values['p_W_m'])} m    eta_d {_deg(rpy_d)} deg")
     ctrl = view.sample("controller")
     if ctrl is not None:
         lines.append(f"  law       |e_p| {np.linalg.norm(ctrl.values['e_p_W_m']):.4f} m  "
-                     f"|e_R| {np.linalg.norm(ctrl.values['e_R_rad']):.4f} rad  H(w) {ctrl.scalar('H'):.4g}  "
-                     f"||w|| {np.linalg.norm(ctrl.values['w']):.4g}  sigma_min(A) {ctrl.scalar('sigma_min_A'):.3g}")
+                     f"|e_R| {np.linalg.norm(ctrl.values['e_R_rad']):.4f} rad  H(w) {ctrl.values['H']:.4g}  "
+                     f"||w|| {np.linalg.norm(ctrl.values['w']):.4g}  sigma_min(A) {ctrl.values['sigma_min_A']:.3g}")
     act = view.sample("actuators")
     if act is not None:
         out = act.values["outputs_us"]
@@ -132,17 +128,17 @@ def render_vehicle(view: VehicleView, now_s: float) -> str:
     link = view.sample("link")
     if link is not None:
         v = link.values
-        bad = sum(v[k][0] for k in ("bad_crc", "bad_prefix", "malformed", "truncated", "unknown_message"))
-        refused = sum(v[k][0] for k in ("refused_commands", "refused_setpoints", "refused_params"))
-        mav = ("no MAVLink link" if not math.isfinite(v["rx_messages"][0]) else
-               f"MAVLink rx {v['rx_messages'][0]:.0f} tx {v['tx_datagrams'][0]:.0f} bad {bad:.0f} "
-               f"refused {refused:.0f} dropped {v['flood_dropped'][0]:.0f}")
-        lines.append(f"  link      {mav} | zenoh put {v['zn_samples'][0]:.0f} errors {v['zn_errors'][0]:.0f}")
+        bad = sum(v[k] for k in ("bad_crc", "bad_prefix", "malformed", "truncated", "unknown_message"))
+        refused = sum(v[k] for k in ("refused_commands", "refused_setpoints", "refused_params"))
+        mav = ("no MAVLink link" if not math.isfinite(v["rx_messages"]) else
+               f"MAVLink rx {v['rx_messages']:.0f} tx {v['tx_datagrams']:.0f} bad {bad:.0f} "
+               f"refused {refused:.0f} dropped {v['flood_dropped']:.0f}")
+        lines.append(f"  link      {mav} | zenoh put {v['zn_samples']:.0f} errors {v['zn_errors']:.0f}")
     missing = sum(c.missing for c in view.channels.values())
     counts = " ".join(f"{name} {c.samples}" for name, c in sorted(view.channels.items()))
     lines.append(f"  received  {counts}  | missing {missing}")
     for payload in view.events:
-        e = ts.decode(payload)
+        e = encoding.decode(payload)
         lines.append(f"  event {e.time_us / 1e6:9.2f} s  {e.severity.name:8s} {e.kind.value:12s} {e.text}")
     return "\n".join(lines)
 
@@ -152,17 +148,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--interval", type=float, default=0.5, help="redraw period [s]")
     parser.add_argument("--once", action="store_true", help="print one frame once data arrives, then exit")
     parser.add_argument("--timeout", type=float, default=10.0, help="with --once: give up after this long [s]")
-    zenoh_config.add_client_arguments(parser)
+    zs.add_client_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
-    key = f"{ts.KEY_ROOT}/{args.system_id}/**" if args.system_id is not None else f"{ts.KEY_ROOT}/**"
+    key = schema.selector(args.system_id)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     state = LiveState()
     interactive = sys.stdout.isatty() and not args.once
-    with zenoh.open(zenoh_config.client_config(args)) as session:
+    with zs.open_session(zs.client_config(args)) as session:
         subscriber = state.subscribe(session, key)
         try:
             if args.once:

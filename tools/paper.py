@@ -1,9 +1,15 @@
-"""`tiltquad paper`: the paper's two simulations on the full plant, figures and metrics.
+"""`tiltquad paper`: the paper's two simulations, flown by the emulated vehicle, figures and metrics.
 
 Simulation 1 (0.94 pi about X_B, null-space term on and off) and simulation 2 (the square
 V1..V5), each with ideal actuators and with the default ESC/servo lags; then the same with
 the accelerations taken from the control model as the paper suggests (_model), and that
 with the neglected torques fed forward (_comp). See FAMILIES.
+
+Each run is the firmware's own tick (firmware_sim.vehicle): the vehicle starts in the air at
+rest on the trajectory's first pose with w = w_rest, as the paper does, and flies it in
+TRAJECTORY mode, PAPER_ALTITUDE_M above the ground, with the paper's actuators (PAPER_OUTPUTS):
+continuous outputs, and tilts free to turn beyond +-pi (the _model runs of simulation 1 need
+up to 260 degrees; with the default servo range of +-pi they saturate and diverge).
 """
 
 from __future__ import annotations
@@ -16,49 +22,96 @@ from pathlib import Path
 import numpy as np
 
 from controller.rotations import rot_to_euler_rpy
-from controller.trajectory import paper_simulation_1, paper_simulation_2
+from controller.trajectories import PoseTrajectory, paper_simulation_1, paper_simulation_2
 from firmware_sim.params import ParameterTable
-from firmware_sim.trajectory_flight import IDEAL_ACTUATORS, FlightLog, fly_trajectory
+from firmware_sim.plant import PLANT
+from firmware_sim.vehicle import Vehicle
 
 HELP = "reproduce the paper's simulations 1 and 2 on the full plant (figures + metrics)"
 
 METRICS = ("max_e_p_m", "rms_e_p_m", "max_e_R_rad", "rms_e_R_rad", "final_e_p_m", "final_e_R_rad",
            "mean_H", "mean_norm_w", "min_rotor_speed_radps", "max_rotor_speed_radps", "min_sigma_A")
+#: The paper's vehicle flies in free space: its paths are flown this high above the ground.
+PAPER_ALTITUDE_M = 10.0
+#: Actuator parameters that make the ESCs and servos ideal (the paper's assumption).
+IDEAL_ACTUATORS = {"ESC_TAU": 0.0, "SRV_TAU": 0.0, "SRV_RATE_MAX": 100.0}
+#: The paper's actuators, in every run: continuous outputs, and tilt servos spanning +-2 pi.
+PAPER_OUTPUTS = {"PWM_RES_US": 0.0, "SRV_RAD_PER_US": 2.0 * math.pi / 500.0}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/paper"), help="folder for the PNG figures")
     parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
     parser.add_argument("--no-figures", action="store_true", help="skip drawing the figures")
-    parser.add_argument("--no-comp", action="store_true", help="skip the _comp runs")
+    parser.add_argument("--no-comp", action="store_true", help="skip the _model and _comp runs")
+
+
+class FlightLog:
+    """The vehicle's state after every tick: a task at the tick rate, so that it records the same
+    history however the vehicle is stepped. Arrays of n rows, one per tick."""
+
+    def __init__(self, vehicle: Vehicle, n_ticks: int) -> None:
+        self._vehicle = vehicle
+        self.n = 0
+        self.t_s = np.zeros(n_ticks)
+        self.truth = np.zeros(n_ticks, PLANT)                    # the plant, after the tick
+        self.reference = np.zeros(n_ticks, vehicle.state["reference"].dtype)   # the tick's sample
+        self.control = np.zeros(n_ticks, vehicle.state["control"].dtype)       # the law after the tick
+        self.rotor_speed_radps = np.zeros((n_ticks, 4))           # the ESCs' speeds
+        self.tilt_rad = np.zeros((n_ticks, 4))                    # the servos' angles
+        vehicle.add_task(vehicle.tick_hz, self._record)
+
+    def _record(self, time_us: int) -> None:
+        i, s = self.n, self._vehicle.state
+        if i < len(self.t_s):
+            self.t_s[i] = time_us * 1e-6
+            self.truth[i], self.reference[i], self.control[i] = s["truth"], s["reference"], s["control"]
+            self.rotor_speed_radps[i], self.tilt_rad[i] = s["esc"]["speed_radps"], s["servo"]["tilt_rad"]
+            self.n += 1
+
+    @property
+    def norm_w(self) -> np.ndarray:
+        return np.linalg.norm(self.control["w"], axis=1)
+
+
+def fly(trajectory: PoseTrajectory, overrides: dict[str, float]) -> FlightLog:
+    """The vehicle flying trajectory, PAPER_ALTITUDE_M up, with the paper's outputs and overrides."""
+    vehicle = Vehicle(ParameterTable({**PAPER_OUTPUTS, **overrides}))
+    lifted = trajectory.lifted(PAPER_ALTITUDE_M)
+    n_ticks = int(round(lifted.duration_s * vehicle.tick_hz))
+    vehicle.fly_trajectory(lifted)
+    log = FlightLog(vehicle, n_ticks)
+    vehicle.step(n_ticks)
+    return log
 
 
 def metrics(log: FlightLog) -> dict[str, float]:
     """The summary of one run (errors as vector norms)."""
-    e_p = np.linalg.norm(log.e_p_W_m, axis=1)
-    e_R = np.linalg.norm(log.e_R_rad, axis=1)
+    e_p = np.linalg.norm(log.control["e_p_W_m"], axis=1)
+    e_R = np.linalg.norm(log.control["e_R_rad"], axis=1)
     speeds = np.abs(log.rotor_speed_radps)
+    sigma = log.control["sigma_min_A"]
     return {
         "max_e_p_m": float(e_p.max()), "rms_e_p_m": float(np.sqrt(np.mean(e_p**2))),
         "max_e_R_rad": float(e_R.max()), "rms_e_R_rad": float(np.sqrt(np.mean(e_R**2))),
         "final_e_p_m": float(e_p[-1]), "final_e_R_rad": float(e_R[-1]),
-        "mean_H": float(np.mean(log.H)), "mean_norm_w": float(np.mean(log.norm_w)),
+        "mean_H": float(np.mean(log.control["H"])), "mean_norm_w": float(np.mean(log.norm_w)),
         "min_rotor_speed_radps": float(speeds.min()), "max_rotor_speed_radps": float(speeds.max()),
-        "min_sigma_A": float(log.sigma_min_A.min()),
+        "min_sigma_A": float(sigma[sigma > 0.0].min()),
     }
 
 
 # Hover after the motion, so the errors can be seen to converge.
 HOVER_END_S = 5.0
 
-#: Run families: suffix -> (overrides, feed forward the neglected torques).
+#: Run families: suffix -> overrides.
 #: "" the law with the accelerations of eqs (15), (17) measured (the firmware's IMU);
 #: "_model" the paper's sensorless suggestion below eq (17), accelerations from the model (7);
 #: "_comp" that, with the torques the model neglects fed forward.
-FAMILIES: dict[str, tuple[dict[str, float], bool]] = {
-    "": ({"CTL_ACC_FB": 1}, False),
-    "_model": ({"CTL_ACC_FB": 0}, False),
-    "_comp": ({"CTL_ACC_FB": 0}, True),
+FAMILIES: dict[str, dict[str, float]] = {
+    "": {"CTL_ACC_FB": 1},
+    "_model": {"CTL_ACC_FB": 0},
+    "_comp": {"CTL_ACC_FB": 0, "CTL_COMP": 1},
 }
 
 
@@ -69,14 +122,13 @@ def run_all(include_comp: bool = True) -> dict[str, FlightLog]:
             "sim2": (paper_simulation_2(hover_end_s=HOVER_END_S), None)}
     logs: dict[str, FlightLog] = {}
     families = FAMILIES if include_comp else {"": FAMILIES[""]}
-    for suffix, (family_overrides, compensate) in families.items():
+    for suffix, family_overrides in families.items():
         for name, (trajectory, k_h) in sims.items():
             for actuators in ("ideal", "lag"):
                 overrides = {**family_overrides, **(IDEAL_ACTUATORS if actuators == "ideal" else {})}
                 if k_h is not None:
                     overrides["CTL_KH"] = k_h
-                logs[f"{name}_{actuators}{suffix}"] = fly_trajectory(trajectory, ParameterTable(overrides),
-                                                                     compensate=compensate)
+                logs[f"{name}_{actuators}{suffix}"] = fly(trajectory, overrides)
     return logs
 
 
@@ -98,15 +150,15 @@ def draw_figures(logs: dict[str, FlightLog], out: Path) -> list[Path]:
 
     for act in ("ideal", "lag"):
         on, off = logs[f"sim1_null_on_{act}"], logs[f"sim1_null_off_{act}"]
-        theta = np.array([rot_to_euler_rpy(R)[0] for R in on.R_WD[::10]])
+        theta = np.array([rot_to_euler_rpy(R)[0] for R in on.reference["R_WD"][::10]])
         fig, ax = plt.subplots(figsize=(6, 3))
         ax.plot(on.t_s[::10], np.unwrap(theta))
         ax.set(xlabel="t [s]", ylabel="theta [rad]", title="Fig. 5: theta(t), simulation 1")
         save(fig, f"fig5_theta_{act}.png")
 
         fig, axes = plt.subplots(3, 2, figsize=(11, 9))
-        axes[0, 0].plot(on.t_s, on.H, "r--", label="with z (i)")
-        axes[0, 0].plot(off.t_s, off.H, "b-", label="without z (ii)")
+        axes[0, 0].plot(on.t_s, on.control["H"], "r--", label="with z (i)")
+        axes[0, 0].plot(off.t_s, off.control["H"], "b-", label="without z (ii)")
         axes[0, 0].set(ylabel="H(w)", title="6(a) H(w)")
         axes[0, 1].plot(on.t_s, on.norm_w, "r--", label="with z (i)")
         axes[0, 1].plot(off.t_s, off.norm_w, "b-", label="without z (ii)")
@@ -118,9 +170,9 @@ def draw_figures(logs: dict[str, FlightLog], out: Path) -> list[Path]:
         axes[1, 0].set(ylabel="alpha [rad]", title="6(c) tilt angles, with z (i)")
         axes[1, 1].plot(off.t_s, off.tilt_rad, label=alphas)
         axes[1, 1].set(ylabel="alpha [rad]", title="6(d) tilt angles, without z (ii)")
-        axes[2, 0].plot(on.t_s, on.e_p_W_m, label=xyz)
+        axes[2, 0].plot(on.t_s, on.control["e_p_W_m"], label=xyz)
         axes[2, 0].set(ylabel="e_p [m]", title="6(e) position error, with z (i)")
-        axes[2, 1].plot(on.t_s, on.e_R_rad, label=xyz)
+        axes[2, 1].plot(on.t_s, on.control["e_R_rad"], label=xyz)
         axes[2, 1].set(ylabel="e_R [rad]", title="6(f) orientation error, with z (i)")
         for ax in axes[1:].flat:
             ax.legend(fontsize="small")
@@ -130,15 +182,15 @@ def draw_figures(logs: dict[str, FlightLog], out: Path) -> list[Path]:
         save(fig, f"fig6_sim1_{act}.png")
 
         sq = logs[f"sim2_{act}"]
-        eta = np.array([rot_to_euler_rpy(R) for R in sq.R_WD])
+        eta = np.array([rot_to_euler_rpy(R) for R in sq.reference["R_WD"]])
         fig, axes = plt.subplots(2, 2, figsize=(11, 6))
-        axes[0, 0].plot(sq.t_s, sq.p_d_W_m, label=xyz)
+        axes[0, 0].plot(sq.t_s, sq.reference["p_W_m"] - [0.0, 0.0, PAPER_ALTITUDE_M], label=xyz)
         axes[0, 0].set(ylabel="p_d [m]", title="9(a) desired position x, y, z")
         axes[0, 1].plot(sq.t_s, eta, label=["roll", "pitch", "yaw"])
         axes[0, 1].set(ylabel="eta_d [rad]", title="9(b) desired roll, pitch, yaw")
-        axes[1, 0].plot(sq.t_s, sq.e_p_W_m, label=xyz)
+        axes[1, 0].plot(sq.t_s, sq.control["e_p_W_m"], label=xyz)
         axes[1, 0].set(ylabel="e_p [m]", title="9(c) position error")
-        axes[1, 1].plot(sq.t_s, sq.e_R_rad, label=xyz)
+        axes[1, 1].plot(sq.t_s, sq.control["e_R_rad"], label=xyz)
         axes[1, 1].set(ylabel="e_R [rad]", title="9(d) orientation error")
         for ax in axes.flat:
             ax.legend(fontsize="small")

@@ -19,13 +19,13 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from controller.rotations import quat_to_rot, rot_to_euler_rpy
-from firmware_sim import telemetry_schema as ts
+from gcs_bridge.zenoh_bus.schema import FLIGHT_MODES
 from tools.record import VehicleRecording, read_recording
 
 HELP = "draw the paper-style figures of a recording (PNG files)"
 
 MODE_COLOURS = {"HOLD": "#dde8f5", "POSITION": "#dde8f5", "TAKEOFF": "#e3f2dc", "LAND": "#f5ecd7",
-                "OFFBOARD": "#efe0f2"}
+                "OFFBOARD": "#efe0f2", "TRAJECTORY": "#f2efdc"}
 EVENT_COLOURS = {"refused": "tab:red", "failsafe": "tab:red", "fault": "tab:red", "armed": "black",
                  "disarmed": "black"}
 AXES = ("x", "y", "z")
@@ -42,12 +42,12 @@ def _mode_spans(rec: VehicleRecording) -> list[tuple[float, float, str]]:
     if status is None or not len(status.time_s):
         return []
     t = status.time_s
-    codes = status.fields["mode"][:, 0].astype(int)
+    codes = status.fields["mode"].astype(int)
     spans, start = [], 0
     for i in range(1, len(codes) + 1):
         if i == len(codes) or codes[i] != codes[start]:
             end = t[i] if i < len(codes) else t[-1]
-            spans.append((t[start], end, ts.FLIGHT_MODES[codes[start]]))
+            spans.append((t[start], end, FLIGHT_MODES[codes[start]]))
             start = i
     return spans
 
@@ -83,10 +83,10 @@ def _lines(topic, name: str, labels: tuple[str, ...], first_column: int = 0):
     return draw
 
 
-def _euler(q: np.ndarray) -> np.ndarray:
-    """(n, 4) quaternions -> (n, 3) roll, pitch, yaw [rad], yaw unwrapped."""
-    out = np.array([rot_to_euler_rpy(quat_to_rot(qi)) if np.all(np.isfinite(qi)) else np.full(3, np.nan)
-                    for qi in q]).reshape(-1, 3)
+def _euler(rotations) -> np.ndarray:
+    """(n, 3, 3) rotation matrices -> (n, 3) roll, pitch, yaw [rad], yaw unwrapped."""
+    out = np.array([rot_to_euler_rpy(np.ascontiguousarray(r)) if np.all(np.isfinite(r)) else np.full(3, np.nan)
+                    for r in rotations]).reshape(-1, 3)
     out[:, 2] = np.unwrap(out[:, 2])
     return out
 
@@ -101,11 +101,11 @@ def fig_tracking_errors(rec, spans) -> Figure:
 
 def fig_reference(rec, spans) -> Figure:
     r, s = rec.topics["reference"], rec.topics["truth"]
-    eta_d, eta = _euler(r.fields["q_d_WB"]), _euler(s.fields["q_WB"])
+    eta_d, eta = _euler(r.fields["R_WD"]), _euler(quat_to_rot(q) for q in s.fields["q_WB"])
 
     def position(ax) -> None:
         for i, a in enumerate(AXES):
-            ax.plot(r.time_s, r.fields["p_d_W_m"][:, i], lw=1.0, color=f"C{i}", label=f"p_d,{a}")
+            ax.plot(r.time_s, r.fields["p_W_m"][:, i], lw=1.0, color=f"C{i}", label=f"p_d,{a}")
             ax.plot(s.time_s, s.fields["p_W_m"][:, i], "--", lw=0.8, color=f"C{i}", label=f"p_{a}")
 
     def attitude(ax) -> None:
@@ -120,7 +120,7 @@ def fig_reference(rec, spans) -> Figure:
 def fig_h(rec, spans) -> Figure:
     c = rec.topics["controller"]
     return _series(_figure(3.5), rec, spans, [
-        ("H(w)", lambda ax: ax.plot(c.time_s, c.fields["H"][:, 0], lw=1.0, color="C3")),
+        ("H(w)", lambda ax: ax.plot(c.time_s, c.fields["H"], lw=1.0, color="C3")),
     ], "Null-space cost H(w), eq (18) (Fig. 6a)")
 
 
@@ -138,7 +138,7 @@ def fig_tilt(rec, spans) -> Figure:
     def tilt(ax) -> None:
         for i in range(4):
             ax.plot(s.time_s, s.fields["tilt_rad"][:, i], lw=1.0, color=f"C{i}", label=f"alpha_{i + 1}")
-            ax.plot(c.time_s, c.fields["tilt_cmd_rad"][:, i], ":", lw=0.8, color=f"C{i}")
+            ax.plot(c.time_s, c.fields["alpha_rad"][:, i], ":", lw=0.8, color=f"C{i}")
 
     return _series(_figure(4), rec, spans, [("alpha [rad]", tilt)],
                    "Tilt angles alpha (solid) and commands (dotted) (Fig. 6c-d)")
@@ -160,7 +160,7 @@ def fig_timeline(rec, spans) -> Figure:
     handles = [Patch(color=MODE_COLOURS.get(mode, "#eeeeee"), label=mode) for mode in modes]
     status = rec.topics.get("status")
     if status is not None:
-        handles += ax.step(status.time_s, status.fields["armed"][:, 0], where="post", color="black", lw=1.0,
+        handles += ax.step(status.time_s, status.fields["armed"], where="post", color="black", lw=1.0,
                            label="armed")
     n = max(len(rec.events), 1)
     for i, e in enumerate(rec.events):

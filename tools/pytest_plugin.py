@@ -389,12 +389,10 @@ class SimVehicle:
             self._wait_started()
 
     def _start_recorder(self) -> str:
-        import zenoh
-
+        from gcs_bridge.zenoh_bus.session import open_session, session_config
         from tools.record import Recorder
-        from tools.zenoh_config import session_config
         endpoint = f"tcp/{LOOPBACK}:{free_port('tcp')}"
-        self._session = zenoh.open(session_config(listen=[endpoint]))
+        self._session = open_session(session_config(listen=[endpoint]))
         self._recorder = Recorder(self._session, self.recording_path).start()
         return endpoint
 

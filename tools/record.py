@@ -20,18 +20,17 @@ import signal
 import threading
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 from typing import Iterator
 
 import numpy as np
-import zenoh
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
-from firmware_sim import telemetry_schema as ts
-from tools import zenoh_config
+from gcs_bridge.zenoh_bus import encoding, schema, session as zs
+from gcs_bridge.zenoh_bus.encoding import ChannelStats
 
 HELP = "record tiltquad/** from zenoh into an MCAP file (Ctrl-C stops)"
 
@@ -39,36 +38,6 @@ MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 METADATA_NAME = "tiltquad.recording"
 _IDLE_SLEEP_S = 0.002
-_MAX_GAPS_LISTED = 20
-
-
-@dataclass
-class ChannelStats:
-    """What arrived on one key expression."""
-
-    key: str
-    samples: int = 0
-    first_seq: int | None = None
-    last_seq: int | None = None
-    missing: int = 0                 # samples skipped by forward jumps of seq
-    reordered: int = 0               # samples with a seq at or before the last one
-    gaps: list[tuple[int, int]] = field(default_factory=list)   # (seq before the gap, samples missing)
-
-    def add(self, seq: int) -> None:
-        self.samples += 1
-        if self.last_seq is None:
-            self.first_seq = self.last_seq = seq
-            return
-        jump = (seq - self.last_seq) % ts.SEQ_MODULO
-        if jump == 1:
-            self.last_seq = seq
-        elif 0 < jump < ts.SEQ_MODULO // 2:
-            self.missing += jump - 1
-            if len(self.gaps) < _MAX_GAPS_LISTED:
-                self.gaps.append((self.last_seq, jump - 1))
-            self.last_seq = seq
-        else:
-            self.reordered += 1
 
 
 @dataclass
@@ -98,12 +67,12 @@ class RecordingReport:
             lines.append(f"  {key:28s} {c.samples:8d} samples  seq {c.first_seq}..{c.last_seq}{note}")
             lines += [f"      gap after seq {after}: {n} missing" for after, n in c.gaps]
         if self.undecodable:
-            lines.append(f"  {self.undecodable} payloads were not tiltquad samples of schema {ts.SCHEMA_VERSION}")
+            lines.append(f"  {self.undecodable} payloads were not tiltquad samples of schema {schema.SCHEMA_VERSION}")
         lines.append("  no sequence gap" if self.lossless else f"  LOST {self.missing} samples")
         return "\n".join(lines)
 
     def metadata(self) -> dict[str, str]:
-        out = {"schema_version": str(ts.SCHEMA_VERSION), "undecodable": str(self.undecodable),
+        out = {"schema_version": str(schema.SCHEMA_VERSION), "undecodable": str(self.undecodable),
                "missing": str(self.missing)}
         for key, c in self.channels.items():
             out[key] = json.dumps({"samples": c.samples, "first_seq": c.first_seq, "last_seq": c.last_seq,
@@ -114,14 +83,14 @@ class RecordingReport:
 class Recorder:
     """Records every tiltquad sample matching `key` seen by `session` into an MCAP file."""
 
-    def __init__(self, session: zenoh.Session, path: str | Path, *, key: str = f"{ts.KEY_ROOT}/**") -> None:
+    def __init__(self, session: zs.Session, path: str | Path, *, key: str = schema.selector()) -> None:
         self.session = session
         self.path = Path(path)
         self.key = key
-        self._queue: deque[tuple[zenoh.KeyExpr, bytes]] = deque()
+        self._queue: deque[tuple[str, bytes]] = deque()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
-        self._subscriber: zenoh.Subscriber | None = None
+        self._subscriber: zs.Subscriber | None = None
         self.channels: dict[str, ChannelStats] = {}
         self.undecodable = 0
         self._started = 0.0
@@ -138,20 +107,13 @@ class Recorder:
         self._started = time.monotonic()
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
-        queue = self._queue
-        self._subscriber = self.session.declare_subscriber(
-            self.key, lambda sample: queue.append((sample.key_expr, sample.payload.to_bytes())))
+        self._subscriber = zs.subscribe(self.session, self.key, lambda key, payload: self._queue.append((key, payload)))
         return self
 
     @property
     def samples(self) -> int:
         """Samples written so far (the writer may lag the network by a few)."""
         return sum(c.samples for c in list(self.channels.values()))
-
-    @property
-    def backlog(self) -> int:
-        """Samples received but not yet written."""
-        return len(self._queue)
 
     def stop(self) -> RecordingReport:
         """Stop subscribing, write what is queued, finish the file, report."""
@@ -194,15 +156,15 @@ class Recorder:
                         return
                     time.sleep(_IDLE_SLEEP_S)
                     continue
-                self._write(str(key), payload)
+                self._write(key, payload)
         except BaseException as exc:      # reported by stop(); the file is still finished
             self._error = exc
 
     def _write(self, key: str, payload: bytes) -> None:
         try:
-            ts.parse_key(key)
-            sample = ts.decode(payload)
-        except ts.SchemaError:
+            schema.parse_key(key)
+            sample = encoding.decode(payload)
+        except schema.SchemaError:
             self.undecodable += 1
             return
         channel_id = self._channel_ids.get(key)
@@ -210,18 +172,18 @@ class Recorder:
             channel_id = self._channel(key, sample.topic)
         self.channels[key].add(sample.seq)
         t_ns = sample.time_us * 1000
-        data = json.dumps(ts.to_json_dict(sample), separators=(",", ":")).encode()
+        data = json.dumps(encoding.to_json_dict(sample), separators=(",", ":")).encode()
         self._writer.add_message(channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=sample.seq)
 
-    def _channel(self, key: str, topic: ts.Topic) -> int:
+    def _channel(self, key: str, topic: schema.Topic) -> int:
         schema_id = self._schema_ids.get(topic.name)
         if schema_id is None:
             schema_id = self._writer.register_schema(f"tiltquad.{topic.name}", SCHEMA_ENCODING,
-                                                     json.dumps(ts.json_schema(topic)).encode())
+                                                     json.dumps(encoding.json_schema(topic)).encode())
             self._schema_ids[topic.name] = schema_id
-        system_id, _ = ts.parse_key(key)
+        system_id, _ = schema.parse_key(key)
         channel_id = self._writer.register_channel(key, MESSAGE_ENCODING, schema_id, {
-            "system_id": str(system_id), "topic": topic.name, "schema_version": str(ts.SCHEMA_VERSION)})
+            "system_id": str(system_id), "topic": topic.name, "schema_version": str(schema.SCHEMA_VERSION)})
         self._channel_ids[key] = channel_id
         self.channels[key] = ChannelStats(key)
         return channel_id
@@ -232,7 +194,7 @@ class Recorder:
 
 @dataclass
 class TopicSeries:
-    """One channel of a recording as arrays: time [s] (n,), seq (n,), each field (n, size)."""
+    """One channel of a recording as arrays: time [s] (n,), seq (n,), each field (n, *its shape)."""
 
     key: str
     time_s: np.ndarray
@@ -270,17 +232,14 @@ def read_recording(path: str | Path) -> dict[int, VehicleRecording]:
         rows.setdefault(topic, []).append(msg)
     out: dict[int, VehicleRecording] = {}
     for key, msgs in rows.items():
-        system_id, name = ts.parse_key(key)
+        system_id, name = schema.parse_key(key)
         rec = out.setdefault(system_id, VehicleRecording(system_id, {}, []))
         if name == "events":
             rec.events = [EventRecord(m["time_us"] * 1e-6, m["seq"], m["severity"], m["kind"], m["text"])
                           for m in msgs]
             continue
-        topic = ts.TOPICS_BY_NAME[name]
-        fields = {}
-        for f in topic.fields:
-            column = [m[f.name] for m in msgs] if f.size > 1 else [[m[f.name]] for m in msgs]
-            fields[f.name] = np.array(column, dtype=float).reshape(len(msgs), f.size)   # None (NaN) -> nan
+        fields = {f.name: np.array([m[f.name] for m in msgs], dtype=float).reshape(len(msgs), *f.shape)  # null: nan
+                  for f in schema.TOPICS_BY_NAME[name].fields}
         rec.topics[name] = TopicSeries(key, np.array([m["time_us"] for m in msgs]) * 1e-6,
                                        np.array([m["seq"] for m in msgs], dtype=np.int64), fields)
     return out
@@ -303,18 +262,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--system-id", type=int, default=None, help="record only this vehicle (default: all)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this many seconds (wall clock)")
     parser.add_argument("--progress", type=float, default=5.0, help="progress line period [s] (0: none)")
-    zenoh_config.add_client_arguments(parser)
+    zs.add_client_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     path = Path(args.out or datetime.now().strftime("tiltquad-%Y%m%d-%H%M%S.mcap"))
-    key = f"{ts.KEY_ROOT}/{args.system_id}/**" if args.system_id is not None else f"{ts.KEY_ROOT}/**"
+    key = schema.selector(args.system_id)
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    endpoints = args.connect or [zenoh_config.vehicle_endpoint(0)]
-    print(f"tiltquad record: {key} from {', '.join(endpoints + args.listen)} -> {path}", flush=True)
-    with zenoh.open(zenoh_config.client_config(args)) as session:
+    print(f"tiltquad record: {key} from {', '.join(zs.client_endpoints(args) + args.listen)} -> {path}", flush=True)
+    with zs.open_session(zs.client_config(args)) as session:
         recorder = Recorder(session, path, key=key).start()
         deadline = None if args.duration is None else time.monotonic() + args.duration
         next_progress = time.monotonic() + args.progress

@@ -12,39 +12,30 @@ import argparse
 import signal
 import threading
 
-import zenoh
-
-from tools import zenoh_config
+from gcs_bridge.zenoh_bus import session as zs
 
 HELP = "run a zenoh router (router-mode session) for several hosts (Ctrl-C stops)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--listen", action="append", metavar="ENDPOINT",
-                        help=f"listen here (repeatable; default tcp/0.0.0.0:{zenoh_config.ROUTER_PORT})")
+                        help=f"listen here (repeatable; default tcp/0.0.0.0:{zs.ROUTER_PORT})")
     parser.add_argument("--connect", action="append", metavar="ENDPOINT", default=[],
                         help="connect to another router or a vehicle (repeatable)")
     parser.add_argument("--status-interval", type=float, default=10.0, help="print the peers this often [s] (0: never)")
 
 
-def describe(session: zenoh.Session) -> str:
-    """'N clients, N peers, N routers connected'."""
-    kinds = [str(t.whatami).lower() for t in session.info.transports()]
-    return ", ".join(f"{sum(k.endswith(kind) for k in kinds)} {kind}s" for kind in ("client", "peer", "router")) \
-        + " connected"
-
-
 def run(args: argparse.Namespace) -> int:
-    listen = args.listen or [f"tcp/0.0.0.0:{zenoh_config.ROUTER_PORT}"]
+    listen = args.listen or [f"tcp/0.0.0.0:{zs.ROUTER_PORT}"]
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with zenoh.open(zenoh_config.session_config(mode="router", listen=listen, connect=args.connect)) as session:
+    with zs.open_session(zs.session_config(mode="router", listen=listen, connect=args.connect)) as session:
         print(f"tiltquad router: zid {session.info.zid()}, listening on {', '.join(listen)}"
               + (f", connecting to {', '.join(args.connect)}" if args.connect else ""), flush=True)
         while not stop.is_set():
             stop.wait(args.status_interval if args.status_interval > 0 else None)
             if args.status_interval > 0 and not stop.is_set():
-                print(f"  {describe(session)}", flush=True)
+                print(f"  {zs.describe_transports(session)}", flush=True)
     print("tiltquad router: stopped", flush=True)
     return 0

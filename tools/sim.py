@@ -22,7 +22,8 @@ from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.codec import SIGNATURE_KEY_BYTES, signing_key_from_passphrase
 from gcs_bridge.sitl import LOOPBACK, SitlPorts, sitl_bridge, system_id_for_instance
-from tools import zenoh_config
+from gcs_bridge.zenoh_bus import session as zenoh_config
+from tools import compile as kernels
 
 HELP = "run one vehicle with MAVLink on PX4 SITL's UDP ports (Ctrl-C stops)"
 
@@ -135,14 +136,13 @@ def make_params(args: argparse.Namespace) -> ParameterTable:
 
 
 def status_line(vehicle, bridge) -> str:
-    snap = vehicle.snapshot()
     s = bridge.core.stats
-    n, w, u = (float(c) + 0.0 for c in snap.p_W_m)      # + 0.0: no "-0.00"
+    n, w, u = (float(c) + 0.0 for c in vehicle.state["estimate"]["p_W_m"])      # + 0.0: no "-0.00"
     bad = s["bad_crc"] + s["bad_prefix"] + s["malformed"] + s["truncated"] + s["unknown_message"]
     refused = s["refused_commands"] + s["refused_setpoints"] + s["refused_params"] + s["unsigned_refused"]
     peers = "/".join(str(len(link.peers)) for link in bridge.core.links)
-    return (f"t {snap.time_us / 1e6:8.1f} s | {'ARMED' if snap.armed else 'disarmed'} {snap.mode.value} "
-            f"{snap.landed_state.name}{' FAILSAFE' if snap.failsafe else ''} | N {n:6.2f} E {0.0 - w:6.2f} "
+    return (f"t {vehicle.time_us / 1e6:8.1f} s | {'ARMED' if vehicle.armed else 'disarmed'} {vehicle.mode.value} "
+            f"{vehicle.landed_state.name}{' FAILSAFE' if vehicle.failsafe else ''} | N {n:6.2f} E {0.0 - w:6.2f} "
             f"U {u:6.2f} m | peers {peers} rx {s['rx_messages']} tx {s['tx_datagrams']} bad {bad} "
             f"refused {refused} dropped {s['flood_dropped']} | late {vehicle.counters['late_ticks']} "
             f"overruns {vehicle.counters['overruns']}")
@@ -168,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError(f"--max-speed {args.max_speed:g}: must be >= 0")
         params = make_params(args)
         faults = [parse_fault(f) for f in args.fault]
+        kernels.ensure(lambda text: print(f"tiltquad sim: {text}", flush=True))
         vehicle = Vehicle(params=params, system_id=system_id_for_instance(args.instance))
     except (ParameterError, ValueError) as exc:
         print(f"tiltquad sim: {exc}", file=sys.stderr)
@@ -191,7 +192,7 @@ def run(args: argparse.Namespace) -> int:
     schedule_faults(vehicle, faults)
     publisher = None
     if not args.no_zenoh:
-        from gcs_bridge.zenoh_publisher import ZenohPublisher
+        from gcs_bridge.zenoh_bus.publisher import ZenohPublisher
         try:
             publisher = ZenohPublisher.open(zenoh_config.vehicle_config(args, args.instance), vehicle,
                                             link_stats=lambda: bridge.core.stats)

@@ -1,19 +1,26 @@
-"""Zenoh session configuration shared by the vehicle and the tools: endpoints, ports, options.
+"""Zenoh sessions: the explicit configs of the vehicle and the tools, their command-line options, and
+the subscribing helpers the recorder, monitor and router use.
 
-Every config is explicit: multicast scouting is always off (a default zenoh config multicasts
-on the network), and endpoints are given, never discovered.
+Every config is explicit: multicast scouting is always off (a default zenoh config multicasts on
+the network), and endpoints are given, never discovered.
 
-Default scheme (one machine, no router to install):
+One host (the default, no router to install):
   - vehicle instance i (system id i+1) is a peer listening on tcp/127.0.0.1:7448+i;
-  - `tiltquad record` and `tiltquad monitor` are peers connecting to instance 0's endpoint
-    (or to every endpoint given with --connect, e.g. one per vehicle);
-  - `tiltquad router` is a router-mode session listening on tcp/0.0.0.0:7447, zenoh's
-    standard router port. For several hosts, run every side as a zenoh client of it:
-    vehicles with --zenoh-mode client --zenoh-connect tcp/<router host>:7447, tools with
-    --mode client --connect tcp/<router host>:7447. (A router does not forward between two
-    peers: zenoh peers mesh directly, which fails across hosts when they listen on loopback.)
-Peers keep retrying a connect endpoint that is not up yet (every 0.1 s growing to 1 s), so
-either side may start first.
+  - `tiltquad record` and `tiltquad monitor` are peers connecting to instance 0's endpoint (or to
+    every endpoint given with --connect, e.g. one per vehicle).
+A recorder or monitor on another host, straight to the vehicle (peers, no router):
+  - the vehicle listens on an address the other host reaches:
+        tiltquad sim --zenoh-listen tcp/0.0.0.0:7448
+    and the tool connects to it:  tiltquad record --connect tcp/<vehicle host>:7448
+  - or the other way round, the tool listens and the vehicle connects (what the pytest harness does):
+        tiltquad record --listen tcp/0.0.0.0:7450  and  tiltquad sim --zenoh-connect tcp/<tool host>:7450
+Several hosts, through a router: `tiltquad router` is a router-mode session listening on
+tcp/0.0.0.0:7447, zenoh's standard router port; every side is a zenoh client of it: vehicles with
+--zenoh-mode client --zenoh-connect tcp/<router host>:7447, tools with --mode client --connect
+tcp/<router host>:7447. (A router does not forward between two peers: zenoh peers mesh directly,
+which fails across hosts when they listen on loopback.)
+Peers keep retrying a connect endpoint that is not up yet (every 0.1 s growing to 1 s), so either
+side may start first.
 """
 
 from __future__ import annotations
@@ -21,9 +28,12 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from typing import Sequence
+from typing import Callable, Sequence
 
 import zenoh
+
+#: What the tools hold: a session (opened by open_session; close it, or use `with`) and a subscription.
+Session, Subscriber = zenoh.Session, zenoh.Subscriber
 
 ROUTER_PORT = 7447
 VEHICLE_PORT_BASE = 7448
@@ -40,16 +50,14 @@ _VEHICLE_TX = {
 }
 #: A client waits this long at start for its router, then fails.
 CLIENT_CONNECT_TIMEOUT_MS = 10_000
+#: Samples a subscriber without a callback keeps (the newest).
+RING_SAMPLES = 4096
 _CONNECT_RETRY = {"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 1.5}
 
 
 def vehicle_endpoint(instance: int = 0, host: str = LOOPBACK) -> str:
     """The endpoint vehicle `instance` listens on by default."""
     return f"tcp/{host}:{VEHICLE_PORT_BASE + instance}"
-
-
-def router_endpoint(host: str = LOOPBACK) -> str:
-    return f"tcp/{host}:{ROUTER_PORT}"
 
 
 def session_config(*, mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (),
@@ -79,7 +87,7 @@ def session_config(*, mode: str = "peer", listen: Sequence[str] = (), connect: S
 
 
 def add_vehicle_arguments(parser: argparse.ArgumentParser) -> None:
-    """--zenoh-listen / --zenoh-connect / --no-zenoh for a command that runs a vehicle."""
+    """--zenoh-listen / --zenoh-connect / --zenoh-mode / --no-zenoh for a command that runs a vehicle."""
     group = parser.add_argument_group("zenoh (internal state on tiltquad/<system id>/...)")
     group.add_argument("--zenoh-listen", action="append", metavar="ENDPOINT",
                        help=f"listen here (repeatable; default {vehicle_endpoint(0)} + instance)")
@@ -100,7 +108,7 @@ def vehicle_config(args: argparse.Namespace, instance: int) -> zenoh.Config:
 
 
 def add_client_arguments(parser: argparse.ArgumentParser) -> None:
-    """--connect / --listen for a tool that subscribes (recorder, monitor)."""
+    """--connect / --listen / --mode for a tool that subscribes (recorder, monitor)."""
     parser.add_argument("--connect", action="append", metavar="ENDPOINT",
                         help=f"connect to a vehicle or router (repeatable; default {vehicle_endpoint(0)})")
     parser.add_argument("--listen", action="append", metavar="ENDPOINT", default=[],
@@ -109,12 +117,40 @@ def add_client_arguments(parser: argparse.ArgumentParser) -> None:
                         help="client: through the router given with --connect (default peer)")
 
 
+def client_endpoints(args: argparse.Namespace) -> list[str]:
+    """The endpoints a tool of add_client_arguments connects to."""
+    return args.connect if args.connect else [vehicle_endpoint(0)]
+
+
 def client_config(args: argparse.Namespace) -> zenoh.Config:
-    connect = args.connect if args.connect else [vehicle_endpoint(0)]
-    return session_config(mode=args.mode, connect=connect, listen=args.listen)
+    return session_config(mode=args.mode, connect=client_endpoints(args), listen=args.listen)
 
 
-def wait_connected(session: zenoh.Session, timeout_s: float, poll_s: float = 0.02) -> bool:
+def open_session(config: zenoh.Config) -> Session:
+    return zenoh.open(config)
+
+
+def subscribe(session: Session, key: str, on_payload: Callable[[str, bytes], None] | None = None) -> Subscriber:
+    """Call on_payload(key expression, payload) for every sample matching `key`, on zenoh's
+    receiving thread (keep it short: the session waits for it). Undeclare the result to stop.
+
+    on_payload None: no Python runs per sample, so the subscriber takes no GIL from a vehicle's
+    loop in the same process (a benchmark, a test); zenoh keeps the newest RING_SAMPLES for `drain`.
+    """
+    if on_payload is None:
+        return session.declare_subscriber(key, zenoh.handlers.RingChannel(RING_SAMPLES))
+    return session.declare_subscriber(key, lambda sample: on_payload(str(sample.key_expr), sample.payload.to_bytes()))
+
+
+def drain(subscriber: Subscriber) -> list[tuple[str, bytes]]:
+    """(key expression, payload) of what a subscriber made without on_payload holds, oldest first."""
+    out = []
+    while (sample := subscriber.try_recv()) is not None:
+        out.append((str(sample.key_expr), sample.payload.to_bytes()))
+    return out
+
+
+def wait_connected(session: Session, timeout_s: float, poll_s: float = 0.02) -> bool:
     """Wait (wall clock) until the session has a peer or router; True if it has one."""
     deadline = time.monotonic() + timeout_s
     while True:
@@ -124,3 +160,10 @@ def wait_connected(session: zenoh.Session, timeout_s: float, poll_s: float = 0.0
         if time.monotonic() >= deadline:
             return False
         time.sleep(poll_s)
+
+
+def describe_transports(session: Session) -> str:
+    """'N clients, N peers, N routers connected'."""
+    kinds = [str(t.whatami).lower() for t in session.info.transports()]
+    return ", ".join(f"{sum(k.endswith(kind) for k in kinds)} {kind}s" for kind in ("client", "peer", "router")) \
+        + " connected"

@@ -1,0 +1,299 @@
+"""The building blocks the reference is planned from (controller.reference assembles them).
+
+- `RestToRestProfile`: a scalar C^3 rest-to-rest motion under speed and acceleration limits;
+- `ExpPoly` / `VecExpPoly`: the free response of a critically damped filter of order 4, which
+  streams and braking use;
+- `AxisFactor` and the Euler-angle helpers: the factors of an attitude chain.
+
+Each is planned here in Python and evaluated by controller.reference_eval (their `values` are
+the program's words). Units are the caller's (m or rad, per second).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from controller.reference_eval import FN_SIZE, KIND_PROFILE, KIND_TRANSIENT, compose_basis, function_sample
+from controller.rotations import hat
+
+# max of S'(x) = 30 x^2 (1 - x)^2 (at x = 1/2): the peak acceleration of a ramp v_peak*S(t/T_a)
+# is this times v_peak / T_a.
+S_ACC_PEAK = 1.875
+# An exponential transient is folded away (replaced by its limit) once it and its first three
+# derivatives are all below this (m, m/s, ... or rad, rad/s, ...): far below any physical effect.
+DECAY_TOL = 1e-12
+# is_settled(): within this (m, rad, and per second up to the third derivative) of rest.
+SETTLE_TOL = 1e-6
+E_AXES = tuple(np.eye(3)[i].copy() for i in range(3))
+# Beyond this |pitch| of an X-Y-Z angle factorisation the rate map is ill-conditioned.
+EULER_MIDDLE_MAX_RAD = 1.0
+
+
+@dataclass(frozen=True)
+class MotionLimits:
+    """Limits of planned (rest-to-rest) motions; streamed setpoints are not limited."""
+
+    v_max_mps: float          # largest speed along a straight line [m/s]
+    a_max_mps2: float         # largest acceleration along it [m/s^2]
+    w_max_radps: float        # largest angular speed about a geodesic's axis [rad/s]
+    wdot_max_radps2: float    # largest angular acceleration about it [rad/s^2]
+
+    def __post_init__(self) -> None:
+        for name in ("v_max_mps", "a_max_mps2", "w_max_radps", "wdot_max_radps2"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"MotionLimits.{name} must be finite and > 0, got {value!r}")
+
+
+class RestToRestProfile:
+    """Scalar motion s(t) from 0 to `distance` >= 0, at rest (s', s'', s''' = 0) at both ends, C^3.
+
+    The speed ramps up as v_peak*S(t/T_a), S(x) = 10x^3 - 15x^4 + 6x^5, cruises at v_peak and ramps
+    down symmetrically. max|s''| = 1.875 v_peak/T_a, so T_a = 1.875 v_peak/a_max; a distance too
+    short to reach v_max gets v_peak = sqrt(distance*a_max/1.875) and no cruise. Then |s'| <= v_max
+    and |s''| <= a_max.
+    """
+
+    __slots__ = ("distance", "v_max", "a_max", "v_peak", "t_accel_s", "t_cruise_s", "duration_s", "values")
+
+    def __init__(self, distance: float, v_max: float, a_max: float) -> None:
+        if not (math.isfinite(distance) and distance >= 0.0):
+            raise ValueError(f"distance must be finite and >= 0, got {distance!r}")
+        if not (v_max > 0.0 and a_max > 0.0):
+            raise ValueError(f"limits must be > 0, got v_max={v_max!r}, a_max={a_max!r}")
+        v_peak = v_max
+        if distance < S_ACC_PEAK * v_max * v_max / a_max:
+            v_peak = math.sqrt(distance * a_max / S_ACC_PEAK)
+        t_accel = S_ACC_PEAK * v_peak / a_max
+        t_cruise = max(0.0, distance / v_peak - t_accel) if v_peak > 0.0 else 0.0
+        self._set(distance, v_max, a_max, v_peak, t_accel, t_cruise)
+
+    def _set(self, distance, v_max, a_max, v_peak, t_accel, t_cruise) -> None:
+        self.distance, self.v_max, self.a_max = distance, v_max, a_max
+        self.v_peak, self.t_accel_s, self.t_cruise_s = v_peak, t_accel, t_cruise
+        self.duration_s = 2.0 * t_accel + t_cruise
+        k_acc = v_peak / t_accel if t_accel > 0.0 else 0.0
+        k_jerk = k_acc / t_accel if t_accel > 0.0 else 0.0
+        # reference_eval's profile words: distance, v_peak, T_a, duration, s at the cruise's start, k's.
+        self.values = [distance, v_peak, t_accel, self.duration_s, 0.5 * v_peak * t_accel, k_acc, k_jerk]
+
+    def stretched(self, duration_s: float) -> RestToRestProfile:
+        """The same shape slowed down to last duration_s >= self.duration_s (limits still hold)."""
+        if duration_s < self.duration_s * (1.0 - 1e-12) - 1e-12:
+            raise ValueError(f"cannot stretch a {self.duration_s:g} s profile to a shorter {duration_s:g} s")
+        new = object.__new__(RestToRestProfile)
+        if self.duration_s <= 0.0:
+            new._set(self.distance, self.v_max, self.a_max, 0.0, 0.0, max(duration_s, 0.0))
+        else:
+            k = max(duration_s, self.duration_s) / self.duration_s
+            new._set(self.distance, self.v_max, self.a_max, self.v_peak / k, self.t_accel_s * k, self.t_cruise_s * k)
+        return new
+
+    def sample(self, t_s: float) -> tuple[float, float, float, float]:
+        """(s, s', s'', s''') at t_s after the start; at rest before 0 and after the end."""
+        return function_sample(np.array([0.0, *self.values]), 0, KIND_PROFILE, t_s)
+
+
+class ProfileAt:
+    """A RestToRestProfile started at start_s, with the interface of ExpPoly."""
+
+    __slots__ = ("profile", "start_s", "end_s", "settle_s", "final")
+
+    def __init__(self, profile: RestToRestProfile, start_s: float) -> None:
+        self.profile, self.start_s = profile, start_s
+        self.end_s = self.settle_s = start_s + profile.duration_s
+        self.final = profile.distance
+
+    def words(self) -> tuple[float, list[float]]:
+        """(kind, the FN_SIZE words) of reference_eval.function_sample."""
+        values = [self.start_s, *self.profile.values]
+        return KIND_PROFILE, values + [0.0] * (FN_SIZE - len(values))
+
+
+# --------------------------------------------------------------- exponential transients
+#
+# Streams and braking use the free response of a critically damped linear filter of order 4,
+# (d/dt + lam)^4 e = 0, whose solution is e(tau) = exp(-lam tau) f(tau) with f a cubic. The
+# reference is x(tau) = P(tau) - e(tau), P the quadratic being tracked. With f's coefficients
+# chosen from x's value and first three derivatives at tau = 0, x is continuous up to its third
+# derivative there (its fourth jumps, which a jerk-level law does not see). The solution is exact
+# for any tau: nothing is integrated, so the result does not depend on the tick rate.
+
+
+def exp_poly_coeffs(lam: float, e0, e1, e2, e3) -> list[list]:
+    """dc[n][k]: e^(n)(tau) = exp(-lam tau) sum_k dc[n][k] tau^k, from e's derivatives at 0.
+
+    Works on floats and on numpy arrays alike. f = exp(lam tau) e has Taylor coefficients
+    c_n = (1/n!) sum_k C(n, k) lam^(n-k) e_k; differentiating exp(-lam tau) f maps f -> f' - lam f.
+    """
+    c = [e0, e1 + lam * e0, 0.5 * (e2 + 2.0 * lam * e1 + lam * lam * e0),
+         (e3 + 3.0 * lam * e2 + 3.0 * lam * lam * e1 + lam ** 3 * e0) / 6.0]
+    dc = [c]
+    for _ in range(3):
+        prev = dc[-1]
+        dc.append([(k + 1) * prev[k + 1] - lam * prev[k] if k < 3 else -lam * prev[3] for k in range(4)])
+    return dc
+
+
+def decay_time(lam: float, dc: list[list], tol: float) -> float:
+    """A delay after which the transient and its first three derivatives are all below tol.
+
+    Bounds |e^(n)| by exp(-lam tau) sum_k |dc[n][k]| tau^k, which decreases for lam*tau >= 3.
+    """
+    b = [sum(float(np.sum(np.abs(dc[n][k]))) for n in range(4)) for k in range(4)]
+    if not any(b):
+        return 0.0
+    s = 3.0
+    while s < 800.0:
+        tau = s / lam
+        if math.exp(-s) * (b[0] + tau * (b[1] + tau * (b[2] + tau * b[3]))) < tol:
+            return tau
+        s += 0.25
+    return s / lam
+
+
+def brake_limit(x0, x1, x2, x3, lam: float):
+    """Where the filter comes to rest when the tracked target is frozen at that point.
+
+    With P = x0 + (x3 + 3 lam x2 + 3 lam^2 x1)/lam^3 the cubic coefficient of f vanishes and the
+    velocity decays as a (d/dt + lam)^3 free response: x moves on and stops without coming back
+    (monotonically when it starts from a steady velocity).
+    """
+    return x0 + (x3 + 3.0 * lam * x2 + 3.0 * lam * lam * x1) / lam ** 3
+
+
+class ExpPoly:
+    """Scalar x(t) = P(tau) - exp(-lam tau) f(tau), tau = t - t0; P = p0 + p1 tau + p2 tau^2.
+
+    Starts from x's value and derivatives x = (x0, x1, x2, x3) at t0 and tracks P = (p0, p1, p2).
+    """
+
+    __slots__ = ("t0", "lam", "p0", "p1", "p2", "dc", "end_s", "settle_s", "final")
+
+    def __init__(self, t0: float, lam: float, x: Sequence[float], p: Sequence[float]) -> None:
+        self.t0, self.lam = t0, lam
+        self.p0, self.p1, self.p2 = (float(v) for v in p)
+        self.dc = [[float(c) for c in row] for row in
+                   exp_poly_coeffs(lam, self.p0 - x[0], self.p1 - x[1], 2.0 * self.p2 - x[2], -x[3])]
+        moving = self.p1 != 0.0 or self.p2 != 0.0
+        self.end_s = math.inf if moving else t0 + decay_time(lam, self.dc, DECAY_TOL)
+        self.settle_s = math.inf if moving else t0 + decay_time(lam, self.dc, SETTLE_TOL)
+        self.final = self.p0     # the limit when the target is constant
+
+    def words(self) -> tuple[float, list[float]]:
+        """(kind, the FN_SIZE words) of reference_eval.function_sample."""
+        return KIND_TRANSIENT, [self.t0, self.lam, self.p0, self.p1, self.p2, self.end_s, self.final,
+                                *(c for row in self.dc for c in row)]
+
+    def sample(self, t_s: float) -> tuple[float, float, float, float]:
+        """(x, x', x'', x''') at t_s."""
+        kind, words = self.words()
+        return function_sample(np.array(words), 0, kind, t_s)
+
+
+class VecExpPoly:
+    """The (3,) vector version of ExpPoly, as rows of the position evaluation matrix:
+
+    [x, x', x'', x'''] (12,) = [1, tau, tau^2, eps, eps tau, eps tau^2, eps tau^3] @ rows (7, 12).
+    """
+
+    __slots__ = ("t0", "lam", "rows", "end_s", "settle_s", "final")
+
+    def __init__(self, t0: float, lam: float, x: Sequence[np.ndarray], p: Sequence[np.ndarray]) -> None:
+        p0, p1, p2 = (np.asarray(v, dtype=float) for v in p)
+        dc = exp_poly_coeffs(lam, p0 - x[0], p1 - x[1], 2.0 * p2 - x[2], -np.asarray(x[3], dtype=float))
+        z = np.zeros(3)
+        rows = [np.concatenate((p0, p1, 2.0 * p2, z)), np.concatenate((p1, 2.0 * p2, z, z)),
+                np.concatenate((p2, z, z, z))]
+        rows += [-np.concatenate([dc[n][k] for n in range(4)]) for k in range(4)]
+        self.t0, self.lam, self.rows = t0, lam, np.array(rows)
+        moving = bool(np.any(p1) or np.any(p2))
+        self.end_s = math.inf if moving else t0 + decay_time(lam, dc, DECAY_TOL)
+        self.settle_s = math.inf if moving else t0 + decay_time(lam, dc, SETTLE_TOL)
+        self.final = p0.copy()
+
+
+# ------------------------------------------------------------------------- attitude chains
+
+
+class AxisFactor:
+    """One factor exp([u]^ phi(t)) of an attitude chain; u (3,) unit. axis is 0, 1, 2 for a basis
+    axis (reference_eval.compose_basis), else -1."""
+
+    __slots__ = ("u", "axis", "k", "k2", "fn")
+
+    def __init__(self, u: np.ndarray, fn: ExpPoly | ProfileAt, axis: int = -1) -> None:
+        self.u = tuple(np.asarray(u, dtype=float).tolist())
+        self.axis = axis
+        self.k = hat(np.array(self.u))
+        self.k2 = self.k @ self.k
+        self.fn = fn
+
+
+def euler_xyz(r: np.ndarray) -> tuple[float, float, float]:
+    """(a, b, c) with r = R_X(a) R_Y(b) R_Z(c)."""
+    b = math.asin(max(-1.0, min(1.0, r[0, 2])))
+    return math.atan2(-r[1, 2], r[2, 2]), b, math.atan2(-r[0, 1], r[0, 0])
+
+
+def euler_chain(angles, d1, d2, d3) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """F = R_X(a) R_Y(b) R_Z(c) with angle derivatives d1, d2, d3 (each (3,)): (R (9,), omega,
+    omega', omega'') of F, composed by reference_eval."""
+    r = np.eye(3).ravel()
+    o0, o1, o2 = np.zeros(3), np.zeros(3), np.zeros(3)
+    for i in range(3):
+        compose_basis(r, o0, o1, o2, i, float(angles[i]), float(d1[i]), float(d2[i]), float(d3[i]))
+    return r, o0, o1, o2
+
+
+def euler_derivatives(angles: Sequence[float], w: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Angle derivatives (d1, d2, d3) of F = R_X R_Y R_Z at `angles` giving F's body rate and its two
+    derivatives = the columns of w (3, 3).
+
+    At fixed angles omega_F = E d1 (E's columns: the rate of a unit d1 on each axis), and the
+    highest derivative enters omega_F' and omega_F'' through the same E: solve order by order.
+    """
+    zero = np.zeros(3)
+    e = np.column_stack([euler_chain(angles, E_AXES[m], zero, zero)[1] for m in range(3)])
+    d1 = np.linalg.solve(e, w[:, 0])
+    d2 = np.linalg.solve(e, w[:, 1] - euler_chain(angles, d1, zero, zero)[2])
+    d3 = np.linalg.solve(e, w[:, 2] - euler_chain(angles, d1, d2, zero)[3])
+    return d1, d2, d3
+
+
+def relative_rates(w: np.ndarray, wa: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Rates of R_b (columns omega_b, ', '') given those of R_a @ R_b (w) and of R_a (wa), R_b = b now.
+
+    Inverts reference_eval.compose: with x, y, z = b^T (omega_a, omega_a', omega_a''),
+        omega_b   = omega - x
+        omega_b'  = omega' - y + omega_b x x
+        omega_b'' = omega'' - z + 2 omega_b x y + omega_b' x x - omega_b x (omega_b x x).
+    """
+    x, y, z = (b.T @ wa).T
+    ob = w[:, 0] - x
+    ob1 = w[:, 1] - y + np.cross(ob, x)
+    ob2 = w[:, 2] - z + 2.0 * np.cross(ob, y) + np.cross(ob1, x) - np.cross(ob, np.cross(ob, x))
+    return np.column_stack((ob, ob1, ob2))
+
+
+# orthonormalize takes one Newton step below this deviation of X^T X from I (the step's error,
+# its square, is then below round-off), the SVD above.
+_NEWTON_POLAR_TOL = 1e-8
+
+
+def orthonormalize(r: np.ndarray) -> np.ndarray:
+    """Nearest rotation matrix (polar decomposition): removes accumulated round-off."""
+    m = np.asarray(r, dtype=float).reshape(3, 3)
+    gram = m.T @ m
+    if np.max(np.abs(gram - np.eye(3))) < _NEWTON_POLAR_TOL:
+        out = m @ (3.0 * np.eye(3) - gram) * 0.5      # one Newton step towards the polar factor
+    else:
+        u, _, vt = np.linalg.svd(m)
+        out = u @ vt
+    if np.linalg.det(out) < 0.0:
+        raise ValueError("not a rotation matrix (det < 0)")
+    return out

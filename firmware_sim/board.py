@@ -1,0 +1,179 @@
+"""The board tick: the one 1 kHz step of the emulated flight controller, compiled as written.
+
+Tick order (each tick advances the simulated clock by BOARD_CONFIG.dt_us):
+  1. reference: the sample of the reference program at the tick's time;
+  2. controller: what drives the rotors (state.DRIVE_*): the feedback-linearizing law (13) in
+     flight, its state integrated; a rotor-speed ramp during spin-up and spin-down, where A is
+     singular or about to be (Proposition 1); idle speed or the disarmed outputs on the ground;
+  3. mixer: 4 rotor speeds + 4 tilts -> 8 quantized outputs, saturation counted and fed back into
+     the law's state (anti-windup);
+  4. actuator models: ESCs and tilt servos driven by what the outputs stand for;
+  5. plant: the multi-body model advances one tick;
+  6. estimator: the estimate the law, the commander and the links read next. It is perfect
+     here: the plant's true state, with the accelerations the law feeds back (CTL_ACC_FB)
+     differenced from the velocity and the body rate over the tick, as from an IMU; and, at
+     DIAGNOSTIC_HZ, sigma_min of the decoupling matrix.
+The commander and the other tasks run between ticks (firmware_sim.scheduler): `run_ticks` runs
+up to n ticks in one call, stopping before a tick at or after the reference program's next fold,
+and the ticks are the same however they are batched.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from controller import law, reference_eval
+from controller.law import make_gains
+from controller.rotations import quat_to_rot_into
+from controller.vehicle_model import SPIN_DIRECTION
+from firmware_sim import actuators, mixer, plant
+from firmware_sim.state import (BOARD_CONFIG, BOARD_STATE, DRIVE_DISARMED, DRIVE_IDLE, DRIVE_LAW, DRIVE_RAMP)
+
+_SPIN = (1.0, -1.0, 1.0, -1.0)              # SPIN_DIRECTION
+#: sigma_min(A S), a diagnostic the law does not use (zenoh's controller topic shows it), is
+#: computed at this rate [Hz] (a Jacobi eigenvalue sweep costs about as much as the law).
+DIAGNOSTIC_HZ = 100
+
+
+@njit(cache=True)
+def estimate(cfg, s) -> None:
+    """The estimate from the plant's state, and the IMU's memory for the next tick."""
+    est, truth, memory = s["estimate"], s["truth"], s["imu_memory"]
+    dt = cfg["dt_s"]
+    for i in range(3):
+        est["p_W_m"][i] = truth["p_W_m"][i]
+        est["v_W_mps"][i] = truth["v_W_mps"][i]
+        est["omega_B_radps"][i] = truth["omega_B_radps"][i]
+        est["a_W_mps2"][i] = (truth["v_W_mps"][i] - memory["v_W_mps"][i]) / dt
+        est["omega_dot_B_radps2"][i] = (truth["omega_B_radps"][i] - memory["omega_B_radps"][i]) / dt
+        memory["v_W_mps"][i] = truth["v_W_mps"][i]
+        memory["omega_B_radps"][i] = truth["omega_B_radps"][i]
+    for i in range(4):
+        est["q_WB"][i] = truth["q_WB"][i]
+    quat_to_rot_into(est["q_WB"], est["R_WB"])
+
+
+@njit(cache=True)
+def _drive(cfg, s) -> bool:
+    """The tick's commands (stage 2) and outputs (stage 3); False where A lost rank."""
+    drive, cmd, ctl, out = s["drive"], s["commands"], s["control"], s["outputs"]
+    mode = drive["mode"]
+    if mode == DRIVE_LAW:
+        if not law.compute(cfg["model"], cfg["gains"], s["estimate"], s["reference"], ctl,
+                           cfg["measured_accelerations"] != 0, cfg["compensate"] != 0, cfg["dt_s"]):
+            s["counters"]["lost_rank"] = 1
+            return False
+        s["counters"]["rotor_min_clamps"] += law.integrate(cfg["model"], ctl, cfg["dt_s"])
+        for i in range(4):
+            w = ctl["w"][i]
+            cmd["rotor_speed_radps"][i] = math.copysign(math.sqrt(abs(w)), w)
+            cmd["tilt_rad"][i] = ctl["alpha_rad"][i]
+    elif mode == DRIVE_RAMP:
+        x = min(max((s["time_us"] - drive["ramp_start_us"]) * 1e-6 / drive["ramp_duration_s"], 0.0), 1.0)
+        x = x * x * (3.0 - 2.0 * x)
+        for i in range(4):
+            start = drive["ramp_from_radps"][i]
+            cmd["rotor_speed_radps"][i] = start + x * (drive["ramp_to_radps"][i] - start)
+            cmd["tilt_rad"][i] = (1.0 - x) * drive["ramp_tilt_from_rad"][i]
+    else:
+        speed = drive["idle_speed_radps"] if mode == DRIVE_IDLE else 0.0
+        for i in range(4):
+            cmd["rotor_speed_radps"][i] = _SPIN[i] * speed
+            cmd["tilt_rad"][i] = 0.0
+    if mode == DRIVE_DISARMED:
+        mixer.disarmed(cfg["mixer"], out)
+        return True
+    n_saturated = mixer.mix(cfg["mixer"], cmd["rotor_speed_radps"], cmd["tilt_rad"], out)
+    s["counters"]["saturations"] += n_saturated
+    if n_saturated and mode == DRIVE_LAW:
+        # Anti-windup: the law continues from what the outputs can deliver.
+        for i in range(4):
+            if out["saturated"][i]:
+                speed = out["rotor_speed_radps"][i]
+                ctl["w"][i] = speed * abs(speed)
+            if out["saturated"][4 + i]:
+                ctl["alpha_rad"][i] = out["tilt_rad"][i]
+    return True
+
+
+@njit(cache=True)
+def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_ticks: int) -> int:
+    """Up to n_ticks ticks of the board (config, state: 1-record arrays of BOARD_CONFIG,
+    BOARD_STATE; program: the reference's), stopping before a tick at or after the program's next
+    fold and where A loses rank (counters.lost_rank, before the mixer). Returns the ticks run."""
+    cfg, s = config[0], state[0]
+    done = 0
+    while done < n_ticks:
+        t_s = s["time_us"] * 1e-6
+        if done > 0 and t_s >= program[reference_eval.H_FOLD]:
+            break
+        reference_eval.sample(program, t_s, s["reference"])
+        if not _drive(cfg, s):
+            break
+        actuators.esc_step(cfg["actuators"], s["esc"], s["outputs"]["rotor_speed_radps"])
+        actuators.servo_step(cfg["actuators"], s["servo"], s["outputs"]["tilt_rad"])
+        actuators.propeller_motion(s["esc"], s["servo"], s["propellers"])
+        plant.step(cfg["plant"], s["propellers"], s["truth"], cfg["dt_s"], cfg["ground"] != 0)
+        s["time_us"] += cfg["dt_us"]
+        s["tick"] += 1
+        estimate(cfg, s)
+        if s["drive"]["mode"] == DRIVE_LAW and s["tick"] % cfg["diagnostic_ticks"] == 0:
+            ctl = s["control"]
+            ctl["sigma_min_A"] = law.sigma_min_scaled(cfg["model"], s["estimate"]["R_WB"], ctl["alpha_rad"], ctl["w"])
+        done += 1
+    return done
+
+
+class Board:
+    """The records the tick runs on (`config`, `state`: 1-record arrays), configured from the
+    parameter table, starting at rest on the ground at the origin, disarmed."""
+
+    def __init__(self, params, ground: bool = True) -> None:
+        self.tick_hz = int(params["SYS_LOOP_HZ"])
+        if 1_000_000 % self.tick_hz:
+            raise ValueError(f"SYS_LOOP_HZ = {self.tick_hz} does not divide one second in whole microseconds")
+        self.config = np.zeros(1, BOARD_CONFIG)
+        self.state = np.zeros(1, BOARD_STATE)
+        cfg, s = self.config[0], self.state[0]
+        cfg["dt_us"] = 1_000_000 // self.tick_hz
+        cfg["dt_s"] = cfg["dt_us"] * 1e-6
+        cfg["ground"] = ground
+        cfg["diagnostic_ticks"] = max(1, self.tick_hz // DIAGNOSTIC_HZ)
+        self.configure(params)
+        s["truth"] = plant.make_plant_state(gravity_mps2=cfg["plant"]["gravity_mps2"])
+        s["esc"]["thrust_scale"] = 1.0
+        law.start(s["control"], SPIN_DIRECTION * 0.0, np.zeros(4))
+        s["reference"]["R_WD"] = np.eye(3)
+        mixer.disarmed(cfg["mixer"], s["outputs"])
+        actuators.propeller_motion(s["esc"], s["servo"], s["propellers"])
+        self.restart_estimator()
+
+    @property
+    def dt_us(self) -> int:
+        return int(self.config[0]["dt_us"])
+
+    def configure(self, params) -> None:
+        """Pack the parameter table into the config (after any change)."""
+        cfg = self.config[0]
+        cfg["model"], cfg["plant"] = params.vehicle_model(), params.plant_model()
+        cfg["gains"] = make_gains(k_p1=params["CTL_KP1"], k_p2=params["CTL_KP2"], k_p3=params["CTL_KP3"],
+                                  k_w1=params["CTL_KW1"], k_w2=params["CTL_KW2"], k_w3=params["CTL_KW3"],
+                                  k_h=params["CTL_KH"], k_h1=params["CTL_KH1"], k_h2=params["CTL_KH2"])
+        cfg["mixer"] = mixer.calibrate(params)
+        cfg["actuators"] = actuators.configure(params, float(cfg["dt_s"]))
+        cfg["measured_accelerations"] = bool(params["CTL_ACC_FB"])
+        cfg["compensate"] = bool(params["CTL_COMP"])
+
+    def restart_estimator(self) -> None:
+        """The estimate of the plant's state now, with no acceleration remembered."""
+        s = self.state[0]
+        s["imu_memory"]["v_W_mps"] = s["truth"]["v_W_mps"]
+        s["imu_memory"]["omega_B_radps"] = s["truth"]["omega_B_radps"]
+        estimate(self.config[0], s)
+
+    def run(self, program: np.ndarray, n_ticks: int) -> int:
+        """Up to n_ticks ticks (see run_ticks); returns how many ran."""
+        return run_ticks(self.config, self.state, program, n_ticks)

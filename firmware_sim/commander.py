@@ -1,0 +1,413 @@
+"""The commander: flight modes, arming, take-off and landing, failsafes (PX4's commander and
+navigator, for this vehicle). It reads the board's estimate, writes the reference and what
+drives the rotors, and never touches the plant.
+
+Phases (what drives the rotors) and their transitions; `step` decides them at the commander's
+rate, commands (arm, modes, take-off, land) act when they arrive:
+
+    DISARMED --arm--> IDLE                  prearm checks pass (or forced)
+    IDLE --TAKEOFF, or OFFBOARD wanting air--> SPINUP   ramp idle -> hover over MOT_SPINUP_T
+    IDLE --COM_DISARM_LAND after landing, COM_DISARM_PRFLT after arming--> DISARMED
+    SPINUP --ramp done--> FLYING            the law starts from the ramp's speeds, at rest here
+    FLYING --LAND: touchdown held 0.2 s--> SPINDOWN     ramp the law's speeds -> idle in 0.5 s
+    SPINDOWN --ramp done--> IDLE            "Landed"
+    any armed --disarm (forced in the air)--> DISARMED
+    FLYING --A lost rank--> DISARMED        flight termination: "control lost"
+
+Modes: HOLD and POSITION brake and hold; TAKEOFF climbs to its altitude, then HOLD; LAND
+descends at LNDMC_Z_VEL_MAX; OFFBOARD flies streamed setpoints (offboard.OffboardInput);
+TRAJECTORY flies a PoseTrajectory queued on the reference (the paper's simulations).
+Failsafes: offboard loss (COM_OF_LOSS_T, then COM_OBL_RC_ACT 0: hold), a rotor failed (the
+ESC's speed far below its command: land).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from typing import Callable
+
+import numpy as np
+
+from controller import law
+from controller.reference import Retargetable
+from controller.reference_parts import MotionLimits
+from controller.rotations import quat_to_rot, tilt_angle
+from controller.trajectories import PoseTrajectory
+from controller.vehicle_model import SPIN_DIRECTION, hover_rotor_speed_radps
+from firmware_sim import actuators
+from firmware_sim.api import (ACCEPTED, CommandResult, EventKind, FlightMode, LandedState, Outcome,
+                              PositionSetpoint, AttitudeSetpoint, Severity)
+from firmware_sim.offboard import OffboardInput, check_attitude, check_position, retarget_position
+from firmware_sim.state import DRIVE_DISARMED, DRIVE_IDLE, DRIVE_LAW, DRIVE_RAMP
+
+
+class Phase(enum.Enum):
+    """What drives the rotors, beneath the flight mode."""
+
+    DISARMED = "disarmed"
+    IDLE = "idle"
+    SPINUP = "spinup"
+    FLYING = "flying"
+    SPINDOWN = "spindown"
+
+
+#: The commander's rate [Hz]: the largest divisor of the tick rate up to this (PX4's land
+#: detector runs at 50 Hz).
+COMMANDER_MAX_HZ = 50
+_LAND_TARGET_BELOW_GROUND_M = 0.5   # the landing reference descends this far below the ground
+_LANDED_SPEED_MPS = 0.05            # touchdown: vertical speed below this ...
+_LANDED_LAG_M = 0.1                 # ... while the reference is this far below the vehicle ...
+_LANDED_TIME_S = 0.2                # ... for this long
+_SPINDOWN_TIME_S = 0.5
+_TAKEOFF_DONE_M = 0.05              # take-off complete within this of the take-off altitude
+_MAX_LEVEL_TILT_RAD = math.radians(10.0)    # pre-arm: attitude within this of level
+_ROTOR_FAILED_FRACTION = 0.5        # ESC telemetry: a rotor below this fraction of its command ...
+_ROTOR_FAILED_TIME_S = 0.05         # ... for this long has failed
+
+
+_MODE_CODE = {mode: i for i, mode in enumerate(FlightMode)}
+_PHASE_CODE = {phase: i for i, phase in enumerate(Phase)}
+
+
+def commander_hz(tick_hz: int) -> int:
+    return max(rate for rate in range(1, COMMANDER_MAX_HZ + 1) if tick_hz % rate == 0)
+
+
+class Commander:
+    """The vehicle logic of one board: `state` is the board's BOARD_STATE record (read the
+    estimate, write the drive and the law's start), `emit(kind, severity, text)` reports."""
+
+    def __init__(self, params, state: np.void, model: Callable[[], np.void],
+                 emit: Callable[[EventKind, Severity, str], None], refuse: Callable[[Outcome, str], CommandResult],
+                 count: Callable[[str], None]) -> None:
+        self.params = params
+        self._s = state
+        self._model = model
+        self._emit = emit
+        self._refuse = refuse
+        self._count = count
+        self.mode = FlightMode.HOLD
+        self.phase = Phase.DISARMED
+        self.failsafe = False
+        self.offboard = OffboardInput(params)
+        self.reference = self._reference_here()
+        self._phase_start_us = 0
+        self._armed_at_us: int | None = None
+        self._landed_at_us: int | None = 0
+        self._landing_candidate_us: int | None = None
+        self._takeoff_altitude_m = 0.0
+        self._rotor_failed = [False] * 4
+        self._rotor_slow_since_us: list[int | None] = [None] * 4
+        self._synced: tuple = ()
+
+    # ----------------------------------------------------------------- status
+
+    @property
+    def now_us(self) -> int:
+        return int(self._s["time_us"])
+
+    @property
+    def armed(self) -> bool:
+        return self.phase is not Phase.DISARMED
+
+    @property
+    def in_air(self) -> bool:
+        return self.phase is Phase.FLYING or (self.armed and not self._s["truth"]["on_ground"])
+
+    @property
+    def landed_state(self) -> LandedState:
+        if self.phase is Phase.SPINUP or (self.mode is FlightMode.TAKEOFF and self.phase is Phase.FLYING):
+            return LandedState.TAKEOFF
+        if self.phase is Phase.FLYING:
+            return LandedState.LANDING if self.mode is FlightMode.LAND else LandedState.IN_AIR
+        return LandedState.ON_GROUND
+
+    def prearm_check(self) -> str:
+        """'' when the vehicle may arm, else the reason it may not."""
+        p = self.params
+        if not p["MOT_W_MIN"] < p["MOT_W_REST"] < p["MOT_W_MAX"] <= p["ESC_W_MAX_HW"]:
+            return "rotor speeds: need MOT_W_MIN < MOT_W_REST < MOT_W_MAX <= ESC_W_MAX_HW"
+        hover = hover_rotor_speed_radps(self._model())
+        if not p["MOT_W_MIN"] < hover < p["MOT_W_MAX"]:
+            return f"hover speed {hover:.0f} rad/s outside MOT_W_MIN..MOT_W_MAX"
+        if not self._s["truth"]["on_ground"]:
+            return "not on the ground"
+        faults = actuators.fault_lines(self._s["esc"], self._s["servo"])
+        if faults:
+            return "actuator fault: " + "; ".join(faults)
+        if tilt_angle(self._s["estimate"]["q_WB"]) > _MAX_LEVEL_TILT_RAD:
+            return "attitude not level"
+        return ""
+
+    # ----------------------------------------------------------------- commands
+
+    def arm(self, force: bool = False) -> CommandResult:
+        if self.armed:
+            return ACCEPTED
+        reason = self.prearm_check()
+        if reason and not force:
+            return self._refuse(Outcome.DENIED, f"Arming denied: {reason}")
+        self._set_phase(Phase.IDLE)
+        self._armed_at_us = self.now_us
+        self._landed_at_us = None
+        self.failsafe = False
+        self._emit(EventKind.ARMED, Severity.INFO, "Armed" + (" (forced)" if force else ""))
+        return ACCEPTED
+
+    def disarm(self, force: bool = False) -> CommandResult:
+        if not self.armed:
+            return ACCEPTED
+        if self.phase in (Phase.SPINUP, Phase.FLYING, Phase.SPINDOWN) and not force:
+            return self._refuse(Outcome.DENIED, "Disarming denied: in flight (land first, or force)")
+        self._disarm("Disarmed" + (" (forced)" if force else ""))
+        return ACCEPTED
+
+    def set_mode(self, mode: FlightMode) -> CommandResult:
+        if mode is self.mode:
+            return ACCEPTED
+        if mode is FlightMode.OFFBOARD and not self.offboard.streaming(self.now_us):
+            return self._refuse(Outcome.TEMPORARILY_REJECTED,
+                                "Offboard denied: no setpoints streaming (send setpoints first)")
+        if mode is FlightMode.TAKEOFF:
+            return self.takeoff(None)
+        if mode is FlightMode.LAND:
+            return self.land()
+        if mode is FlightMode.TRAJECTORY:
+            return self._refuse(Outcome.DENIED, "Trajectory mode: give the vehicle a trajectory to follow")
+        self._enter_mode(mode)
+        return ACCEPTED
+
+    def takeoff(self, altitude_m: float | None = None) -> CommandResult:
+        p = self.params
+        altitude = p["MIS_TAKEOFF_ALT"] if altitude_m is None or not math.isfinite(altitude_m) else altitude_m
+        if not 0.2 <= altitude <= p["REF_POS_MAX"]:
+            return self._refuse(Outcome.DENIED, f"Takeoff denied: altitude {altitude:g} m out of range")
+        if not self.armed:
+            return self._refuse(Outcome.TEMPORARILY_REJECTED, "Takeoff denied: arm first")
+        self._takeoff_altitude_m = altitude
+        self._enter_mode(FlightMode.TAKEOFF)
+        if self.phase is Phase.FLYING:
+            retarget_position(self.reference, self.now_us * 1e-6,
+                              np.array([*self.reference.target_position[:2], altitude]))
+        return ACCEPTED
+
+    def land(self) -> CommandResult:
+        self._enter_mode(FlightMode.LAND)
+        return ACCEPTED
+
+    def follow(self, trajectory: PoseTrajectory) -> None:
+        """Fly `trajectory` from now in TRAJECTORY mode, from wherever the vehicle is (it should
+        be at the first waypoint, in the air: see start_flying)."""
+        self.reference = trajectory.reference(self.now_us * 1e-6)[0]
+        self._enter_mode(FlightMode.TRAJECTORY)
+
+    def start_flying(self, w: np.ndarray) -> None:
+        """Flying where the estimate says the vehicle is (in the air, at rest), armed, the law
+        running from w (4,) [rad^2/s^2] and the tilts at zero (the paper's start)."""
+        s = self._s
+        law.start(s["control"], np.asarray(w, dtype=float), np.zeros(4))
+        s["drive"]["mode"] = DRIVE_LAW
+        self.phase = Phase.FLYING
+        self._armed_at_us = self.now_us
+        self._landed_at_us = None
+        self.reference = self._reference_here()
+
+    def set_position_setpoint(self, sp: PositionSetpoint) -> CommandResult:
+        """Validate and store a position target; flown in OFFBOARD, proof of life in every mode."""
+        reason = check_position(sp, self.params)
+        if reason:
+            return self._refuse(Outcome.DENIED, f"Setpoint refused: {reason}")
+        self.offboard.position, self.offboard.position_us = sp, self.now_us
+        if self.mode is FlightMode.OFFBOARD and self.phase is Phase.FLYING:
+            self.offboard.apply_position(self.reference, self.now_us, self._s)
+        return ACCEPTED
+
+    def set_attitude_setpoint(self, sp: AttitudeSetpoint) -> CommandResult:
+        """Validate and store an attitude target (tracked while fresh, independently of position)."""
+        reason = check_attitude(sp, self.params)
+        if reason:
+            return self._refuse(Outcome.DENIED, f"Attitude setpoint refused: {reason}")
+        self.offboard.attitude, self.offboard.attitude_us = sp, self.now_us
+        if self.mode is FlightMode.OFFBOARD and self.phase is Phase.FLYING:
+            self.offboard.apply_attitude(self.reference, self.now_us, self._s, self._model())
+        return ACCEPTED
+
+    def on_lost_rank(self) -> None:
+        """A(alpha, w) lost row rank: the law cannot go on. Flight termination, as PX4's."""
+        self._s["counters"]["lost_rank"] = 0
+        self.failsafe = True
+        self._count("failsafes")
+        self._emit(EventKind.FAILSAFE, Severity.EMERGENCY, "Control lost (A lost rank): terminating flight")
+        self._disarm("Disarmed: flight terminated")
+
+    def sync_status(self) -> None:
+        """The board's status record from the commander's state: after a command, and every step
+        where something changed or the pre-arm checks may have (disarmed)."""
+        key = (self.mode, self.phase, self.failsafe)
+        if key == self._synced and self.armed:
+            return
+        self._synced = key
+        status = self._s["status"]
+        status["armed"], status["failsafe"] = self.armed, self.failsafe
+        status["mode"], status["phase"] = _MODE_CODE[self.mode], _PHASE_CODE[self.phase]
+        status["landed_state"] = self.landed_state.value
+        status["prearm_ok"] = self.armed or not self.prearm_check()
+
+    # ----------------------------------------------------------------- the periodic logic
+
+    def step(self, now_us: int) -> None:
+        """The commander's decisions at its rate (see the module docstring)."""
+        self._decide(now_us)
+        self.sync_status()
+
+    def _decide(self, now_us: int) -> None:
+        if self.mode is FlightMode.OFFBOARD and not self.offboard.streaming(now_us):
+            self._count("failsafes")
+            self.failsafe = True
+            self._emit(EventKind.FAILSAFE, Severity.CRITICAL,
+                       f"Offboard setpoints lost for {self.params['COM_OF_LOSS_T']:g} s: holding position")
+            self._enter_mode(FlightMode.HOLD)
+        phase = self.phase
+        if phase is Phase.IDLE:
+            offboard_climb = self.mode is FlightMode.OFFBOARD and self.offboard.wants_air(now_us)
+            if self.mode is FlightMode.TAKEOFF or offboard_climb:
+                self._set_phase(Phase.SPINUP)
+            elif self._landed_at_us is not None:
+                limit = self.params["COM_DISARM_LAND"]
+                if limit >= 0 and now_us - self._landed_at_us >= limit * 1e6:
+                    self._disarm("Disarmed after landing")
+            elif self._armed_at_us is not None:
+                limit = self.params["COM_DISARM_PRFLT"]
+                if limit >= 0 and now_us - self._armed_at_us >= limit * 1e6:
+                    self._disarm(f"Disarmed: no take-off within {limit:g} s of arming")
+        elif phase is Phase.SPINUP:
+            if now_us - self._phase_start_us >= self.params["MOT_SPINUP_T"] * 1e6:
+                self._hand_over_to_law()
+        elif phase is Phase.FLYING:
+            self._detect_rotor_failures(now_us)
+            self._flying(now_us)
+        elif phase is Phase.SPINDOWN:
+            if now_us - self._phase_start_us >= _SPINDOWN_TIME_S * 1e6:
+                self._set_phase(Phase.IDLE)
+                self._landed_at_us = now_us
+                self._emit(EventKind.LANDED, Severity.INFO, "Landed")
+
+    def _flying(self, now_us: int) -> None:
+        est = self._s["estimate"]
+        if self.mode is FlightMode.TAKEOFF:
+            z = est["p_W_m"][2]
+            if abs(z - self._takeoff_altitude_m) < _TAKEOFF_DONE_M and self.reference.is_settled(now_us * 1e-6):
+                self._emit(EventKind.TAKEOFF, Severity.INFO, f"Takeoff complete at {z:.2f} m")
+                self._enter_mode(FlightMode.HOLD)
+        elif self.mode is FlightMode.LAND:
+            z = est["p_W_m"][2]
+            lag = z - self._s["reference"]["p_W_m"][2]
+            if abs(est["v_W_mps"][2]) < _LANDED_SPEED_MPS and lag > _LANDED_LAG_M and z < 0.2:
+                if self._landing_candidate_us is None:
+                    self._landing_candidate_us = now_us
+                elif now_us - self._landing_candidate_us >= _LANDED_TIME_S * 1e6:
+                    self._set_phase(Phase.SPINDOWN)
+            else:
+                self._landing_candidate_us = None
+
+    def _detect_rotor_failures(self, now_us: int) -> None:
+        """ESC telemetry: a rotor far below its command for a while has failed.
+
+        Three rotors keep rank(A) = 6 (the paper's Appendix), but with this geometry they cannot
+        hold a level hover: without rotor 2 or 4 nothing balances the x force, without 1 or 3
+        nothing the y force. So the vehicle says so and lands at once.
+        """
+        speed = self._s["esc"]["speed_radps"].tolist()
+        cmd = self._s["commands"]["rotor_speed_radps"].tolist()
+        for i in range(4):
+            if self._rotor_failed[i]:
+                continue
+            if abs(speed[i]) < _ROTOR_FAILED_FRACTION * abs(cmd[i]):
+                since = self._rotor_slow_since_us[i]
+                if since is None:
+                    self._rotor_slow_since_us[i] = now_us
+                elif now_us - since >= _ROTOR_FAILED_TIME_S * 1e6:
+                    self._rotor_failed[i] = True
+                    self.failsafe = True
+                    self._count("failsafes")
+                    self._emit(EventKind.FAILSAFE, Severity.EMERGENCY,
+                               f"Rotor {i + 1} failed (ESC reports {abs(speed[i]):.0f} rad/s): landing")
+                    if self.mode is not FlightMode.LAND:
+                        self._enter_mode(FlightMode.LAND)
+            else:
+                self._rotor_slow_since_us[i] = None
+
+    # ----------------------------------------------------------------- transitions
+
+    def _enter_mode(self, mode: FlightMode) -> None:
+        previous = self.mode
+        self.mode = mode
+        flying = self.phase is Phase.FLYING
+        t = self.now_us * 1e-6
+        if mode in (FlightMode.HOLD, FlightMode.POSITION) and flying:
+            self.reference.hold_position(t)
+            self.reference.hold_orientation(t)
+        if mode is FlightMode.LAND and flying:
+            target = self._s["estimate"]["p_W_m"].copy()
+            target[2] = -_LAND_TARGET_BELOW_GROUND_M
+            self.reference.set_limits(v_max_mps=self.params["LNDMC_Z_VEL_MAX"])
+            retarget_position(self.reference, t, target)
+            self._landing_candidate_us = None
+        if mode is not FlightMode.LAND:
+            self.reference.set_limits(v_max_mps=self.params["REF_VEL_MAX"])
+        if mode is FlightMode.OFFBOARD and flying:
+            # Fly to the setpoints already streaming, not only to the next ones.
+            self.offboard.apply_fresh(self.reference, self.now_us, self._s, self._model())
+        self._emit(EventKind.MODE_CHANGED, Severity.INFO, f"Mode {previous.value} -> {mode.value}")
+
+    def _set_phase(self, phase: Phase) -> None:
+        """Enter a phase and set what drives the rotors in it."""
+        drive, cmd = self._s["drive"], self._s["commands"]
+        self.phase = phase
+        self._phase_start_us = self.now_us
+        if phase is Phase.IDLE:
+            drive["mode"] = DRIVE_IDLE
+            drive["idle_speed_radps"] = self.params["MOT_W_IDLE"]
+        elif phase in (Phase.SPINUP, Phase.SPINDOWN):
+            drive["mode"] = DRIVE_RAMP
+            drive["ramp_from_radps"] = cmd["rotor_speed_radps"]
+            drive["ramp_tilt_from_rad"] = cmd["tilt_rad"]
+            drive["ramp_start_us"] = self.now_us
+            if phase is Phase.SPINUP:
+                drive["ramp_to_radps"] = hover_rotor_speed_radps(self._model()) * SPIN_DIRECTION
+                drive["ramp_duration_s"] = self.params["MOT_SPINUP_T"]
+                self._landed_at_us = None
+            else:
+                drive["ramp_to_radps"] = self.params["MOT_W_IDLE"] * SPIN_DIRECTION
+                drive["ramp_duration_s"] = _SPINDOWN_TIME_S
+
+    def _hand_over_to_law(self) -> None:
+        """Spin-up done: the law starts from the speeds the ramp reached, at rest where we are."""
+        s = self._s
+        self.phase = Phase.FLYING
+        speeds = s["commands"]["rotor_speed_radps"]
+        law.start(s["control"], speeds * np.abs(speeds), s["commands"]["tilt_rad"].copy())
+        s["drive"]["mode"] = DRIVE_LAW
+        self.reference = self._reference_here()
+        if self.mode is FlightMode.TAKEOFF:
+            target = s["estimate"]["p_W_m"].copy()
+            target[2] = self._takeoff_altitude_m
+            retarget_position(self.reference, self.now_us * 1e-6, target)
+        elif self.mode is FlightMode.OFFBOARD:
+            self.offboard.apply_fresh(self.reference, self.now_us, s, self._model())
+
+    def _disarm(self, text: str) -> None:
+        self.phase = Phase.DISARMED
+        self._s["drive"]["mode"] = DRIVE_DISARMED
+        self._armed_at_us = None
+        if self.mode in (FlightMode.LAND, FlightMode.TAKEOFF, FlightMode.OFFBOARD, FlightMode.TRAJECTORY):
+            self.mode = FlightMode.HOLD
+        self._emit(EventKind.DISARMED, Severity.INFO, text)
+
+    def _reference_here(self) -> Retargetable:
+        """A reference at rest at the estimated pose, with the REF_* limits."""
+        p, est = self.params, self._s["estimate"]
+        limits = MotionLimits(v_max_mps=p["REF_VEL_MAX"], a_max_mps2=p["REF_ACC_MAX"],
+                              w_max_radps=p["REF_ANGVEL_MAX"], wdot_max_radps2=p["REF_ANGACC_MAX"])
+        return Retargetable(est["p_W_m"].copy(), quat_to_rot(est["q_WB"].copy()), limits)

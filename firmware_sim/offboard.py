@@ -1,0 +1,223 @@
+"""Offboard setpoints: what a client streams, whether it can be flown, and what it does to the
+reference (PX4's offboard rules: any valid setpoint is proof of life in every mode, it is flown
+only in OFFBOARD, and a stream older than COM_OF_LOSS_T is lost).
+
+The fully actuated extension: a position setpoint and an attitude setpoint are tracked
+independently while both are fresh. Validation loops on plain floats: a stream runs it at 20-50
+Hz, and a repeated fixed target is not applied again while the reference is as it left it.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from controller.reference import Retargetable
+from controller.rotations import quat_to_rot, rot_z
+from firmware_sim.api import AttitudeSetpoint, PositionSetpoint, SetpointFrame, SetpointStatus
+
+_UNIT_QUAT_TOLERANCE = 1e-3
+
+
+def _used_entries(values, valid: tuple[bool, bool, bool]) -> list[float] | None:
+    """The entries of a 3-vector where valid is True, as floats (None: not 3 values)."""
+    values = np.asarray(values, dtype=float)
+    if values.shape != (3,):
+        return None
+    return [v for v, ok in zip(values.tolist(), valid) if ok]
+
+
+def _within(a: np.ndarray, b: np.ndarray, tolerance: float) -> bool:
+    """max |a - b| <= tolerance, elementwise over arrays of one shape."""
+    return all(abs(x - y) <= tolerance for x, y in zip(a.ravel().tolist(), b.ravel().tolist()))
+
+
+def check_position(sp: PositionSetpoint, params) -> str:
+    """'' if the vehicle can fly sp, else why not."""
+    fields = ((_used_entries(sp.position_W_m, sp.position_valid), "position", "REF_POS_MAX = ",
+               params["REF_POS_MAX"], " m"),
+              (_used_entries(sp.velocity_W_mps, sp.velocity_valid), "velocity", "", 4.0 * params["REF_VEL_MAX"],
+               " m/s"),
+              (_used_entries(sp.acceleration_W_mps2, sp.acceleration_valid), "acceleration", "",
+               4.0 * params["REF_ACC_MAX"], " m/s^2"))
+    if (True not in sp.position_valid and True not in sp.velocity_valid and True not in sp.acceleration_valid
+            and sp.yaw_rad is None and sp.yaw_rate_radps is None):
+        return "every field ignored"
+    for used, what, *_ in fields:
+        if used is None:
+            return f"{what} needs 3 values"
+        if not all(math.isfinite(v) for v in used):
+            return f"{what} not finite"
+    for value, what in ((sp.yaw_rad, "yaw"), (sp.yaw_rate_radps, "yaw rate")):
+        if value is not None and not math.isfinite(value):
+            return f"{what} not finite"
+    for used, what, name, limit, unit in fields:
+        if any(abs(v) > limit for v in used):
+            return f"{what} beyond {name}{limit:g}{unit}"
+    if sp.yaw_rate_radps is not None and abs(sp.yaw_rate_radps) > 4.0 * params["REF_ANGVEL_MAX"]:
+        return "yaw rate beyond limits"
+    return ""
+
+
+def check_attitude(sp: AttitudeSetpoint, params) -> str:
+    """'' if the vehicle can fly sp, else why not."""
+    if sp.q_WB is None and True not in sp.omega_valid and sp.thrust_B is None:
+        return "every field ignored"
+    if sp.q_WB is not None:
+        q = np.asarray(sp.q_WB, dtype=float)
+        if q.shape != (4,):
+            return "quaternion needs 4 values"
+        if not all(math.isfinite(v) for v in q.tolist()):
+            return "quaternion not finite"
+        norm = math.sqrt(sum(v * v for v in q.tolist()))
+        if abs(norm - 1.0) > _UNIT_QUAT_TOLERANCE:
+            return f"quaternion not unit (norm {norm:.4f})"
+    omega = _used_entries(sp.omega_B_radps, sp.omega_valid)
+    if omega is None:
+        return "body rates need 3 values"
+    rate_limit = 4.0 * params["REF_ANGVEL_MAX"]
+    if not all(math.isfinite(v) for v in omega):
+        return "body rates not finite"
+    if any(abs(v) > rate_limit for v in omega):
+        return f"body rate beyond {rate_limit:g} rad/s"
+    if sp.thrust_B is not None:
+        t = np.asarray(sp.thrust_B, dtype=float)
+        if t.shape != (3,) or not np.all(np.isfinite(t)) or np.any(np.abs(t) > 1.0):
+            return "thrust_body must be 3 finite values in -1..1"
+    return ""
+
+
+class OffboardInput:
+    """The last accepted setpoints, when they arrived, and how they move the reference."""
+
+    def __init__(self, params) -> None:
+        self._params = params
+        self.position: PositionSetpoint | None = None
+        self.position_us: int | None = None
+        self.attitude: AttitudeSetpoint | None = None
+        self.attitude_us: int | None = None
+        # (reference, its revision, the setpoint's values) after the last fixed target applied
+        self._steady_position: tuple = (None, -1)
+        self._steady_attitude: tuple = (None, -1)
+        self._status: SetpointStatus | None = None
+        self._status_of: tuple = (None, -1)
+
+    def fresh(self, stamp_us: int | None, now_us: int) -> bool:
+        return stamp_us is not None and now_us - stamp_us <= self._params["COM_OF_LOSS_T"] * 1e6
+
+    def streaming(self, now_us: int) -> bool:
+        """Whether any setpoint is fresh: the proof of life OFFBOARD needs."""
+        return self.fresh(self.position_us, now_us) or self.fresh(self.attitude_us, now_us)
+
+    def newest_us(self) -> int | None:
+        stamps = [t for t in (self.position_us, self.attitude_us) if t is not None]
+        return max(stamps) if stamps else None
+
+    def wants_air(self, now_us: int) -> bool:
+        """Whether a fresh position setpoint asks for the vehicle to climb off the ground."""
+        sp = self.position
+        if sp is None or not self.fresh(self.position_us, now_us):
+            return False
+        return ((sp.position_valid[2] and sp.position_W_m[2] > 0.2)
+                or (sp.velocity_valid[2] and sp.velocity_W_mps[2] > 0.05))
+
+    def status(self, ref: Retargetable) -> SetpointStatus:
+        """The last accepted setpoints and the reference's targets: the same object (its arrays
+        read-only) until one of them changes."""
+        status = self._status
+        of_ref, of_revision = self._status_of
+        if (status is not None and of_ref is ref and of_revision == ref.revision
+                and status.position is self.position and status.position_time_us == self.position_us
+                and status.attitude is self.attitude and status.attitude_time_us == self.attitude_us):
+            return status
+        target_p, target_R = ref.target_position, ref.target_orientation
+        target_p.flags.writeable = target_R.flags.writeable = False
+        self._status = SetpointStatus(target_p, target_R, self.position, self.position_us, self.attitude,
+                                      self.attitude_us)
+        self._status_of = (ref, ref.revision)
+        return self._status
+
+    # ----------------------------------------------------------------- applying
+
+    def apply_fresh(self, ref: Retargetable, now_us: int, board_state, model) -> None:
+        """Fly the setpoints that are fresh (on entering OFFBOARD, or at the hand-over to the law)."""
+        if self.fresh(self.position_us, now_us):
+            self.apply_position(ref, now_us, board_state)
+        if self.fresh(self.attitude_us, now_us):
+            self.apply_attitude(ref, now_us, board_state, model)
+
+    def apply_position(self, ref: Retargetable, now_us: int, board_state) -> None:
+        sp = self.position
+        steady = None
+        if (sp.frame is SetpointFrame.WORLD and True not in sp.velocity_valid and True not in sp.acceleration_valid
+                and sp.yaw_rate_radps is None):
+            # A fixed target, as a stream repeats it: while the reference is as the last such
+            # setpoint left it, the same one again changes nothing.
+            steady = (ref, ref.revision, _used_entries(sp.position_W_m, sp.position_valid), sp.position_valid,
+                      sp.yaw_rad, self.fresh(self.attitude_us, now_us))
+            if steady == self._steady_position:
+                return
+        t = now_us * 1e-6
+        now = board_state["reference"]
+        if sp.frame is SetpointFrame.BODY:
+            target_R = ref.target_orientation
+            heading = rot_z(math.atan2(target_R[1, 0], target_R[0, 0]))
+            position = board_state["estimate"]["p_W_m"] + heading @ np.asarray(sp.position_W_m, dtype=float)
+            velocity = heading @ np.asarray(sp.velocity_W_mps, dtype=float)
+            acceleration = heading @ np.asarray(sp.acceleration_W_mps2, dtype=float)
+        else:
+            position = np.asarray(sp.position_W_m, dtype=float)
+            velocity = np.asarray(sp.velocity_W_mps, dtype=float)
+            acceleration = np.asarray(sp.acceleration_W_mps2, dtype=float)
+        if any(sp.velocity_valid) or any(sp.acceleration_valid):
+            ref.stream_position(t, np.where(sp.position_valid, position, now["p_W_m"]),
+                                np.where(sp.velocity_valid, velocity, 0.0),
+                                np.where(sp.acceleration_valid, acceleration, 0.0))
+        elif any(sp.position_valid):
+            retarget_position(ref, t, np.where(sp.position_valid, position, ref.target_position))
+        if not self.fresh(self.attitude_us, now_us):
+            if sp.yaw_rad is not None:
+                retarget_orientation(ref, t, rot_z(sp.yaw_rad))
+            elif sp.yaw_rate_radps is not None:
+                ref.stream_orientation(t, now["R_WD"].copy(), np.array([0.0, 0.0, sp.yaw_rate_radps]))
+        if steady is not None:
+            self._steady_position = (ref, ref.revision, *steady[2:])
+
+    def apply_attitude(self, ref: Retargetable, now_us: int, board_state, model) -> None:
+        sp = self.attitude
+        t = now_us * 1e-6
+        if sp.q_WB is not None:
+            q = np.asarray(sp.q_WB, dtype=float)
+            R = quat_to_rot(q / np.linalg.norm(q))
+            if True in sp.omega_valid:
+                ref.stream_orientation(t, R, np.where(sp.omega_valid, sp.omega_B_radps, 0.0))
+            else:
+                # As for a fixed position target (apply_position).
+                steady = (ref, ref.revision, q.tolist())
+                if steady != self._steady_attitude:
+                    retarget_orientation(ref, t, R)
+                    self._steady_attitude = (ref, ref.revision, steady[2])
+        elif any(sp.omega_valid):
+            ref.stream_orientation(t, board_state["reference"]["R_WD"].copy(),
+                                   np.where(sp.omega_valid, sp.omega_B_radps, 0.0))
+        if sp.thrust_B is not None and not self.fresh(self.position_us, now_us):
+            # Force mode: the body-frame force (normalised to twice the weight) drives the
+            # translational reference directly; the law tracks the resulting motion.
+            m, g = model["mass_kg"], model["gravity_mps2"]
+            force_B = np.asarray(sp.thrust_B, dtype=float) * 2.0 * m * g
+            a = board_state["estimate"]["R_WB"] @ force_B / m - np.array([0.0, 0.0, g])
+            now = board_state["reference"]
+            ref.stream_position(t, now["p_W_m"].copy(), now["v_W_mps"].copy(), a)
+
+
+# A streamed setpoint repeats its target: these compare on plain floats before retargeting.
+
+def retarget_position(ref: Retargetable, t_s: float, target_W_m: np.ndarray) -> None:
+    if not _within(target_W_m, ref.target_position, 1e-6):
+        ref.retarget_position(t_s, target_W_m)
+
+
+def retarget_orientation(ref: Retargetable, t_s: float, R_target: np.ndarray) -> None:
+    if not _within(R_target, ref.target_orientation, 1e-9):
+        ref.retarget_orientation(t_s, R_target)

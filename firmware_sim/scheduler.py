@@ -1,0 +1,70 @@
+"""The scheduler: which tasks run between which ticks.
+
+A periodic task runs after every tick whose index is `phase_ticks` modulo its divisor of the
+tick rate (rate_hz must divide it); tasks due after the same tick run in the order they were
+added. A wakeup runs after every tick that ends at or after its due time (a callable, asked
+before every run of ticks and after it; math.inf: not due). Between those, the board runs its
+ticks in one call: `ticks_until_due` says how many.
+
+Phases: the commander and zenoh's topics run on tick 0 of their periods (the commander costs a
+few microseconds; in lockstep, every tick a task falls due on ends a run of ticks), the MAVLink
+links 3 and 6 ms later in real time (gcs_bridge.sitl), so that no slot carries two bursts.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+_NEVER = 1 << 62          # a tick index no run reaches
+
+
+class Scheduler:
+    """Tasks and wakeups of one board ticking at tick_hz (ticks of dt_us)."""
+
+    def __init__(self, tick_hz: int, dt_us: int) -> None:
+        self.tick_hz = tick_hz
+        self.dt_us = dt_us
+        self._tasks: list[list] = []          # [next tick, divisor, fn]
+        self._next_tick = _NEVER              # the earliest of the tasks' next ticks
+        self._wakeups: list[tuple[Callable[[], float], Callable[[int], None]]] = []
+
+    def add_task(self, rate_hz: float, fn: Callable[[int], None], tick: int, phase_ticks: int = 0) -> None:
+        """Run fn(time_us) after every tick whose index is phase_ticks modulo tick_hz / rate_hz,
+        from the first such tick after `tick` (the present tick index)."""
+        divisor = self.tick_hz / rate_hz if rate_hz > 0 else 0.0
+        if rate_hz <= 0 or abs(divisor - round(divisor)) > 1e-9 or round(divisor) < 1:
+            raise ValueError(f"task rate {rate_hz} Hz is not an integer divisor of the {self.tick_hz} Hz tick")
+        divisor = int(round(divisor))
+        phase = phase_ticks % divisor
+        first = (tick - phase) // divisor * divisor + divisor + phase
+        self._tasks.append([first, divisor, fn])
+        self._next_tick = min(self._next_tick, first)
+
+    def add_wakeup(self, due_us: Callable[[], float], fn: Callable[[int], None]) -> None:
+        """Run fn(time_us) after every tick that ends at or after due_us() [us, simulated]."""
+        self._wakeups.append((due_us, fn))
+
+    def ticks_until_due(self, tick: int, time_us: int, limit: int) -> int:
+        """How many ticks (1..limit) may run from `tick` before a task or a wakeup is due."""
+        n = min(limit, self._next_tick - tick)
+        for due_us, _ in self._wakeups:
+            wait_us = due_us() - time_us
+            if wait_us < math.inf:
+                n = min(n, -(-int(wait_us) // self.dt_us))         # ticks until due, rounded up
+        return max(n, 1)
+
+    def run_due(self, tick: int, time_us: int) -> None:
+        """After the tick that made the index `tick`: the tasks due now, then the wakeups."""
+        if tick >= self._next_tick:
+            next_tick = _NEVER
+            for task in self._tasks:
+                if task[0] <= tick:
+                    task[0] += task[1] * ((tick - task[0]) // task[1] + 1)
+                    task[2](time_us)
+                if task[0] < next_tick:
+                    next_tick = task[0]
+            self._next_tick = next_tick
+        for due_us, fn in self._wakeups:
+            if time_us >= due_us():
+                fn(time_us)

@@ -1,0 +1,108 @@
+"""The board's typed state and configuration: what the tick reads and writes, and what the
+outside world (telemetry, zenoh, tests) reads back.
+
+BOARD_STATE is a numpy structured dtype, one record per vehicle, whose fields carry frame and
+unit in their names; BOARD_CONFIG holds the parameter table packed for the tick. Readers take
+`Vehicle.state` (a read-only view of the live record) and read fields by name, e.g.
+state["truth"]["p_W_m"] or state["control"]["e_R_rad"]; nothing outside firmware_sim writes it.
+
+    time_us, tick       the simulated clock [us] and the ticks run
+    truth               the plant (plant.PLANT): p, v, q, omega, a, specific force, on_ground
+    propellers          the propeller groups' motion the plant is driven by (plant.PROPELLERS)
+    esc, servo          the actuator models' state (actuators.ESC, actuators.SERVO)
+    estimate            what the law feeds back (controller.law.ESTIMATE)
+    imu_memory          the last tick's velocity and body rate, from which the estimate's
+                        accelerations are differenced
+    reference           the reference sample of the tick (controller.reference_eval.REFERENCE)
+    control             the law's state and outputs (controller.law.CONTROL)
+    drive               what drives the rotors (DRIVE_*) and the ramp it follows
+    commands            the rotor-speed and tilt commands of the tick, before the mixer
+    outputs             the mixer's 8 outputs and what they stand for (mixer.MIXER_OUTPUT)
+    counters            saturations, rotor_min_clamps, lost_rank
+    status              the commander's mode, phase, arming, landed state, failsafe, pre-arm
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from controller.law import CONTROL, ESTIMATE, GAINS
+from controller.reference_eval import REFERENCE
+from controller.vehicle_model import MODEL
+from firmware_sim.actuators import ACTUATORS, ESC, SERVO
+from firmware_sim.mixer import MIXER, MIXER_OUTPUT
+from firmware_sim.plant import PLANT, PROPELLERS
+
+#: What drives the rotors (drive["mode"]).
+DRIVE_DISARMED = 0      # outputs at their disarmed values, rotors stopped
+DRIVE_IDLE = 1          # armed on the ground: rotors at drive["idle_speed_radps"], tilts at zero
+DRIVE_RAMP = 2          # a smoothstep from ramp_from to ramp_to (spin-up, spin-down), tilts to zero
+DRIVE_LAW = 3           # the feedback-linearizing law
+
+DRIVE = np.dtype([
+    ("mode", "i8"),
+    ("idle_speed_radps", "f8"),
+    ("ramp_from_radps", "f8", (4,)),        # signed rotor speeds at the ramp's start
+    ("ramp_to_radps", "f8", (4,)),          # and at its end
+    ("ramp_tilt_from_rad", "f8", (4,)),     # tilts at its start (they go to zero)
+    ("ramp_start_us", "i8"),
+    ("ramp_duration_s", "f8"),
+])
+
+COMMANDS = np.dtype([
+    ("rotor_speed_radps", "f8", (4,)),      # signed, SPIN_DIRECTION
+    ("tilt_rad", "f8", (4,)),
+])
+
+IMU_MEMORY = np.dtype([
+    ("v_W_mps", "f8", (3,)),
+    ("omega_B_radps", "f8", (3,)),
+])
+
+COUNTERS = np.dtype([
+    ("saturations", "i8"),                  # outputs clamped by the mixer
+    ("rotor_min_clamps", "i8"),             # times the law's w_i was held at MOT_W_MIN
+    ("lost_rank", "u1"),                    # 1: A(alpha, w) lost row rank; the law stopped
+])
+
+#: The commander's state as codes (it keeps them current): what telemetry reports.
+STATUS = np.dtype([
+    ("armed", "u1"),
+    ("mode", "u1"),                         # index in list(api.FlightMode)
+    ("phase", "u1"),                        # index in list(commander.Phase)
+    ("landed_state", "u1"),                 # MAV_LANDED_STATE (api.LandedState values)
+    ("failsafe", "u1"),                     # 1 while a failsafe is active
+    ("prearm_ok", "u1"),                    # 1 if the pre-arm checks pass (or the vehicle is armed)
+])
+
+BOARD_STATE = np.dtype([
+    ("time_us", "i8"),
+    ("tick", "i8"),
+    ("truth", PLANT),
+    ("propellers", PROPELLERS),
+    ("esc", ESC),
+    ("servo", SERVO),
+    ("estimate", ESTIMATE),
+    ("imu_memory", IMU_MEMORY),
+    ("reference", REFERENCE),
+    ("control", CONTROL),
+    ("drive", DRIVE),
+    ("commands", COMMANDS),
+    ("outputs", MIXER_OUTPUT),
+    ("counters", COUNTERS),
+    ("status", STATUS),
+])
+
+BOARD_CONFIG = np.dtype([
+    ("dt_us", "i8"),                        # the tick [us]
+    ("dt_s", "f8"),
+    ("model", MODEL),                       # the controller's model of the vehicle
+    ("plant", MODEL),                       # the simulated vehicle (SIM_*_SCALE mismatch)
+    ("gains", GAINS),
+    ("mixer", MIXER),
+    ("actuators", ACTUATORS),
+    ("measured_accelerations", "u1"),       # CTL_ACC_FB
+    ("compensate", "u1"),                   # CTL_COMP
+    ("ground", "u1"),                       # the plant has a ground at z = 0
+    ("diagnostic_ticks", "i8"),             # sigma_min_A every this many ticks
+])

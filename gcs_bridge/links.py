@@ -1,0 +1,97 @@
+"""The links of a bridge: one MAVLink channel each, its peers, and how frames share datagrams.
+
+A link has its own sequence numbers and signing (its Codec), stream schedule and peers. Every
+address that sends a valid message becomes a peer: telemetry goes to the link's default remote
+and all its peers, replies to the sender only. A peer that has sent GCS heartbeats and stops is
+reported lost; one silent for PEER_TIMEOUT_US is dropped; at most MAX_PEERS_PER_LINK are kept.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+from typing import Hashable, Mapping
+
+from gcs_bridge.codec import Codec
+from gcs_bridge.telemetry import StreamScheduler
+
+Address = Hashable
+
+#: No GCS heartbeat from a peer that sent them for this long: the GCS is gone (logged).
+GCS_HEARTBEAT_LOSS_US = 5_000_000
+#: A peer silent this long gets no more telemetry (the default remote always does).
+PEER_TIMEOUT_US = 60_000_000
+#: At most this many peers per link; a new one evicts the longest silent.
+MAX_PEERS_PER_LINK = 8
+
+
+@dataclass(frozen=True)
+class LinkConfig:
+    """One MAVLink channel: its name, default stream rates [Hz], default remote, and the phase of
+    its streams [us] (see StreamScheduler)."""
+
+    name: str
+    rates_hz: Mapping[int, float]
+    default_remote: Address | None = None
+    phase_us: int = 0
+
+
+@dataclass
+class Peer:
+    address: Address
+    last_rx_us: int                     # on the link clock
+    system_id: int = 0
+    component_id: int = 0
+    heartbeat_us: int | None = None     # the last GCS heartbeat
+    lost: bool = False
+
+
+class Link:
+    """State of one channel: codec, stream schedule, peers and pending parameter values."""
+
+    def __init__(self, index: int, config: LinkConfig, system_id: int, tick_us: int) -> None:
+        self.index = index
+        self.name = config.name
+        self.codec = Codec(system_id)
+        self.scheduler = StreamScheduler(config.rates_hz, tick_us, config.phase_us)
+        self.default_remote = config.default_remote
+        self.peers: dict[Address, Peer] = {}
+        self.param_queue: deque[tuple[Address, int]] = deque()      # (to, parameter index)
+
+    def destinations(self) -> list[Address]:
+        out = [] if self.default_remote is None else [self.default_remote]
+        out += [a for a in self.peers if a != self.default_remote]
+        return out
+
+    def touch(self, address: Address, system_id: int, component_id: int, now_us: int) -> tuple[bool, bool]:
+        """A message from `address`: (it is a new peer, which evicted the longest silent)."""
+        peer = self.peers.get(address)
+        new, evicted = peer is None, False
+        if new:
+            if len(self.peers) >= MAX_PEERS_PER_LINK:
+                oldest = min(self.peers.values(), key=lambda p: p.last_rx_us)
+                del self.peers[oldest.address]
+                evicted = True
+            peer = self.peers[address] = Peer(address, now_us)
+        peer.last_rx_us = now_us
+        peer.system_id, peer.component_id = system_id, component_id
+        return new, evicted
+
+    def check_liveness(self, now_us: int) -> tuple[list[Peer], list[Peer]]:
+        """(peers whose GCS heartbeats stopped, peers silent too long, now dropped)."""
+        lost, dropped = [], []
+        for peer in list(self.peers.values()):
+            silent_us = None if peer.heartbeat_us is None else now_us - peer.heartbeat_us
+            if silent_us is not None and not peer.lost and silent_us > GCS_HEARTBEAT_LOSS_US:
+                peer.lost = True
+                lost.append(peer)
+            if now_us - peer.last_rx_us > PEER_TIMEOUT_US:
+                del self.peers[peer.address]
+                self.forget_params_for(peer.address)
+                dropped.append(peer)
+        return lost, dropped
+
+    def forget_params_for(self, address: Address) -> None:
+        """Drop the parameter values still queued for `address`."""
+        self.param_queue = deque(item for item in self.param_queue if item[0] != address)
+

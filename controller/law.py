@@ -15,6 +15,12 @@ pseudo-inverse depends on the units of w and, in rad^2/s^2, buys vertical jerk b
 arms 1e10 times more readily than by changing speed. u = z + S A_s^+ (r - b - A z). A = J_R M
 with J_R = blockdiag(R_WB / m, I_B^-1) invertible, so A_s^+ = (M S)^+ J_R^-1: the minimum-norm
 solution is found in the body frame, from the 6x6 normal matrix N N^T (N = M S) by Cholesky.
+
+The inputs are bounded (ACTUATOR_LIMITS and the locks in CONTROL): the rotor speeds stay in
+[w_min, w_max] over the next tick, the tilts in the servos' travel and under their rate limit, and
+a locked actuator (a failed rotor, a stuck servo) does not move. controller.allocation solves
+the bounded problem; its result, which limits are active and the part of the demand it could
+not meet are in CONTROL.
 """
 
 from __future__ import annotations
@@ -24,8 +30,9 @@ import math
 import numpy as np
 from numba import njit
 
+from controller import allocation
 from controller.model import accelerations, neglected_torque, propeller_columns
-from controller.nullspace import cost, gradient_component
+from controller.nullspace import gradient_component, h_and_slope
 
 GAINS = np.dtype([
     ("k_p1", "f8"), ("k_p2", "f8"), ("k_p3", "f8"),     # eq (15): acceleration, velocity, position error
@@ -47,7 +54,14 @@ ESTIMATE = np.dtype([
     ("omega_dot_B_radps2", "f8", (3,)),     # measured angular acceleration [rad/s^2; B]
 ])
 
-#: The law's state (w, alpha_rad) and what it computed on its last evaluation.
+#: The tilt servos' limits the allocation respects (the rotor speeds' are the model's w_min, w_max).
+ACTUATOR_LIMITS = np.dtype([
+    ("tilt_min_rad", "f8", (4,)),           # the servo's travel (its pulse range, SRV_ANG_* if enabled)
+    ("tilt_max_rad", "f8", (4,)),
+    ("tilt_rate_max_radps", "f8"),          # SRV_RATE_MAX
+])
+
+#: The law's state (w, alpha_rad), its actuators' locks, and what it computed on its last evaluation.
 CONTROL = np.dtype([
     ("w", "f8", (4,)),                      # dynamic extension: signed squared rotor speeds [rad^2/s^2]
     ("alpha_rad", "f8", (4,)),              # commanded tilt angles [rad]
@@ -62,12 +76,24 @@ CONTROL = np.dtype([
     ("torque_ff_B_Nm", "f8", (3,)),         # the neglected torque fed forward (CTL_COMP)
     ("prev_tilt_rate_radps", "f8", (4,)),   # the feedforward's memory of the last tilt rates
     ("has_output", "u1"),                   # 1 once the law has run since its last start
+    ("rotor_locked", "u1", (4,)),           # 1: the rotor cannot change speed (failed: w_i held)
+    ("tilt_locked", "u1", (4,)),            # 1: the servo cannot move (stuck: alpha_i held)
+    ("allocation", "u1"),                   # controller.allocation: EXACT, BOUNDED, UNREACHABLE
+    ("at_limit", "u1", (8,)),               # inputs (w_dot, tilt rates) at a limit
+    ("unmet_jerk_W_mps3", "f8", (3,)),      # the part of jerk_ref the actuators could not deliver
+    ("unmet_omega_ddot_B_radps3", "f8", (3,)),  # and of omega_ddot_ref
 ])
 
-# A Cholesky pivot below this fraction of the largest diagonal entry: A has lost row rank. (Not of
-# its own entry: a row whose every entry is round-off, sin(pi) say, has a tiny diagonal of its own.)
-_RANK_TOLERANCE = 1e-12
 _JACOBI_SWEEPS = 30
+_SPIN = (1.0, -1.0, 1.0, -1.0)              # controller.vehicle_model.SPIN_DIRECTION
+
+
+def make_limits(tilt_min_rad=-math.inf, tilt_max_rad=math.inf, tilt_rate_max_radps=math.inf) -> np.void:
+    """An ACTUATOR_LIMITS record (tilt bounds: a float for all four, or (4,)); unlimited by default."""
+    limits = np.zeros(1, ACTUATOR_LIMITS)[0]
+    limits["tilt_min_rad"], limits["tilt_max_rad"] = tilt_min_rad, tilt_max_rad
+    limits["tilt_rate_max_radps"] = tilt_rate_max_radps
+    return limits
 
 
 def make_gains(**values) -> np.void:
@@ -80,7 +106,8 @@ def make_gains(**values) -> np.void:
 
 @njit(cache=True)
 def start(ctl, w: np.ndarray, alpha_rad: np.ndarray) -> None:
-    """(Re)start the law from w (4,) [rad^2/s^2] and tilts alpha (4,) [rad], with no memory."""
+    """(Re)start the law from w (4,) [rad^2/s^2] and tilts alpha (4,) [rad], with no memory (the
+    locks stay: a failed actuator stays failed)."""
     for i in range(4):
         ctl["w"][i] = w[i]
         ctl["alpha_rad"][i] = alpha_rad[i]
@@ -91,9 +118,9 @@ def start(ctl, w: np.ndarray, alpha_rad: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def compute(model, gains, est, ref, ctl, measured_accelerations: bool, compensate: bool, dt_s: float) -> bool:
-    """One evaluation of the law (13) into ctl's outputs; False (outputs partly written) where
-    A has lost row rank, as Proposition 1 says it does when a rotor stops."""
+def compute(model, gains, limits, est, ref, ctl, measured_accelerations: bool, compensate: bool, dt_s: float) -> int:
+    """One evaluation of the law (13) into ctl's outputs, the inputs bounded for a step of dt_s;
+    returns the allocation's status (controller.allocation: EXACT, BOUNDED, UNREACHABLE)."""
     w, alpha = ctl["w"], ctl["alpha_rad"]
     R, omega = est["R_WB"], est["omega_B_radps"]
     m, i_b = model["mass_kg"], model["I_B_kgm2"]
@@ -130,81 +157,81 @@ def compute(model, gains, est, ref, ctl, measured_accelerations: bool, compensat
         omega_ddot[r] = (ref["omega_ddot_D_radps3"][r] + gains["k_w1"] * (ref["omega_dot_D_radps2"][r] - omega_dot[r])
                          + gains["k_w2"] * (ref["omega_D_radps"][r] - omega[r]) + gains["k_w3"] * e_R[r])  # eq (17)
 
-    # z = -k_H [grad H; 0] (eq (19)); F w, tau w and F z, tau z (eq (8)); N N^T.
-    ctl["H"] = cost(w, model, gains)
-    z = (-gains["k_h"] * gradient_component(w[0], model, gains), -gains["k_h"] * gradient_component(w[1], model, gains),
-         -gains["k_h"] * gradient_component(w[2], model, gains), -gains["k_h"] * gradient_component(w[3], model, gains))
+    # z = -k_H [grad H; 0] (eq (19)), not for a locked rotor; F w, F z, tau z (eq (8)); M = N S.
+    locked = ctl["rotor_locked"]
+    z = np.zeros(4)
+    H = 0.0
+    for i in range(4):
+        if not locked[i]:
+            z[i] = -gains["k_h"] * gradient_component(w[i], model, gains)
+            H += h_and_slope(math.sqrt(abs(w[i])), model, gains)[0]
+    ctl["H"] = H
     fw = np.zeros(3)
     jz = np.zeros(6)
-    g = np.zeros((6, 6))
+    cols = np.empty((6, 8))
     for i in range(4):
         jb, dj = propeller_columns(i, sin_a[i], cos_a[i], kf, km, arm)
         for r in range(3):
             fw[r] += jb[r] * w[i]
         for r in range(6):
             jz[r] += jb[r] * z[i]
-        for r in range(6):
-            a_r, b_r = jb[r] * w_scale, dj[r] * w[i]
-            if a_r == 0.0 and b_r == 0.0:
-                continue
-            for c in range(r + 1):
-                g[r, c] += a_r * jb[c] * w_scale + b_r * dj[c] * w[i]
+            cols[r, i] = jb[r] * w_scale
+            cols[r, 4 + i] = dj[r] * w[i]
 
     # J_R^-1 (r - b) - Jbar z = [m R^T jerk_r - omega x (F w) - F z; I_B omega_ddot_r - tau z].
     d = np.empty(6)
     cross = (omega[1] * fw[2] - omega[2] * fw[1], omega[2] * fw[0] - omega[0] * fw[2],
              omega[0] * fw[1] - omega[1] * fw[0])
+    row_weight = np.empty(6)
     for r in range(3):
         d[r] = m * (R[0, r] * jerk[0] + R[1, r] * jerk[1] + R[2, r] * jerk[2]) - cross[r] - jz[r]
         d[3 + r] = i_b[r] * omega_ddot[r] - jz[3 + r]
-    if not _cholesky_solve(g, d):
-        return False
+        row_weight[r] = allocation.POSITION_WEIGHT / m
+        row_weight[3 + r] = 1.0 / i_b[r]
+    lo, hi = np.empty(8), np.empty(8)
+    _input_bounds(model, limits, ctl, z, w_scale, dt_s, lo, hi)
+    v, unmet = np.empty(8), np.empty(6)
+    status = allocation.solve(cols, d, lo, hi, row_weight, v, ctl["at_limit"], unmet)
 
-    # y = N^T lambda; u = z + S y (eq (13)).
+    # u = z + S v (eq (13)); what was not met, back in the reference's frames.
     for i in range(4):
-        jb, dj = propeller_columns(i, sin_a[i], cos_a[i], kf, km, arm)
-        y_w = y_alpha = 0.0
-        for r in range(6):
-            y_w += jb[r] * d[r]
-            y_alpha += dj[r] * d[r]
-        ctl["w_dot"][i] = z[i] + w_scale * w_scale * y_w
-        ctl["tilt_rate_radps"][i] = y_alpha * w[i]
+        ctl["w_dot"][i] = z[i] + w_scale * v[i]
+        ctl["tilt_rate_radps"][i] = v[4 + i]
+    for r in range(3):
+        ctl["unmet_jerk_W_mps3"][r] = (R[r, 0] * unmet[0] + R[r, 1] * unmet[1] + R[r, 2] * unmet[2]) / m
+        ctl["unmet_omega_ddot_B_radps3"][r] = unmet[3 + r] / i_b[r]
+    ctl["allocation"] = status
     ctl["has_output"] = 1
-    return True
+    return status
 
 
 @njit(cache=True)
-def _cholesky_solve(g: np.ndarray, d: np.ndarray) -> bool:
-    """Solve g x = d in place (x into d) for symmetric g (lower triangle filled), overwritten by
-    its Cholesky factor; False if g is not positive definite to _RANK_TOLERANCE."""
-    n = d.size
-    scale = 0.0
-    for j in range(n):
-        scale = max(scale, g[j, j])
-    for j in range(n):
-        acc = g[j, j]
-        for k in range(j):
-            acc -= g[j, k] * g[j, k]
-        if not acc > _RANK_TOLERANCE * scale:
-            return False
-        pivot = math.sqrt(acc)
-        g[j, j] = pivot
-        for i in range(j + 1, n):
-            acc = g[i, j]
-            for k in range(j):
-                acc -= g[i, k] * g[j, k]
-            g[i, j] = acc / pivot
-    for i in range(n):
-        acc = d[i]
-        for k in range(i):
-            acc -= g[i, k] * d[k]
-        d[i] = acc / g[i, i]
-    for i in range(n - 1, -1, -1):
-        acc = d[i]
-        for k in range(i + 1, n):
-            acc -= g[k, i] * d[k]
-        d[i] = acc / g[i, i]
-    return True
+def _input_bounds(model, limits, ctl, z, w_scale: float, dt_s: float, lo: np.ndarray, hi: np.ndarray) -> None:
+    """The box of the scaled inputs v (u = z + S v) for a step of dt_s: each w_i stays in
+    [w_min^2, w_max^2] in its own spin direction, each alpha_i in its travel and under the rate
+    limit; a locked input stays where it is. A tilt outside its travel is driven back at the
+    rate limit."""
+    w_lo, w_hi = model["rotor_speed_min_radps"] ** 2, model["rotor_speed_max_radps"] ** 2
+    rate = limits["tilt_rate_max_radps"]
+    for i in range(4):
+        if ctl["rotor_locked"][i]:
+            lo[i] = hi[i] = 0.0
+        else:
+            size = abs(ctl["w"][i])
+            down, up = (w_lo - size) / dt_s, (w_hi - size) / dt_s      # the rate of |w_i|
+            if _SPIN[i] > 0.0:
+                lo[i], hi[i] = (down - z[i]) / w_scale, (up - z[i]) / w_scale
+            else:
+                lo[i], hi[i] = (-up - z[i]) / w_scale, (-down - z[i]) / w_scale
+        k = 4 + i
+        if ctl["tilt_locked"][i]:
+            lo[k] = hi[k] = 0.0
+            continue
+        alpha = ctl["alpha_rad"][i]
+        lo[k] = max(-rate, (limits["tilt_min_rad"][i] - alpha) / dt_s)
+        hi[k] = min(rate, (limits["tilt_max_rad"][i] - alpha) / dt_s)
+        if lo[k] > hi[k]:
+            lo[k] = hi[k] = min(rate, lo[k]) if alpha < limits["tilt_min_rad"][i] else max(-rate, hi[k])
 
 
 @njit(cache=True)
@@ -231,19 +258,12 @@ def _feed_forward(model, ctl, omega: np.ndarray, R: np.ndarray, dt_s: float) -> 
 
 
 @njit(cache=True)
-def integrate(model, ctl, dt_s: float) -> int:
-    """Advance w and the commanded tilts by one step (explicit Euler). A w_i that would fall
-    below w_min is held there (Proposition 1: A loses rank when a rotor stops); returns how many."""
-    floor = model["rotor_speed_min_radps"] ** 2
-    held = 0
+def integrate(ctl, dt_s: float) -> None:
+    """Advance w and the commanded tilts by one step (explicit Euler); the bounds of compute
+    keep them inside the actuators' limits."""
     for i in range(4):
-        w = ctl["w"][i] + ctl["w_dot"][i] * dt_s
-        if abs(w) < floor:
-            w = (1.0 if i % 2 == 0 else -1.0) * floor          # SPIN_DIRECTION
-            held += 1
-        ctl["w"][i] = w
+        ctl["w"][i] += ctl["w_dot"][i] * dt_s
         ctl["alpha_rad"][i] += ctl["tilt_rate_radps"][i] * dt_s
-    return held
 
 
 @njit(cache=True)

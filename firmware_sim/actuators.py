@@ -40,7 +40,6 @@ ACTUATORS = np.dtype([
     ("dt_s", "f8"),
     ("esc_gain", "f8"),                     # 1 - exp(-dt / ESC_TAU)
     ("esc_w_max_radps", "f8"),              # ESC_W_MAX_HW
-    ("servo_lag", "u1"),                    # SRV_TAU > 0
     ("servo_gain", "f8"),                   # 1 - exp(-dt / SRV_TAU)
     ("servo_step_max_rad", "f8"),           # SRV_RATE_MAX dt
     ("servo_limited", "u1"),                # SRV_ANG_LIM_EN
@@ -62,7 +61,6 @@ def configure(params, dt_s: float) -> np.void:
     cfg["dt_s"] = dt_s
     cfg["esc_gain"] = lag_gain(dt_s, params["ESC_TAU"])
     cfg["esc_w_max_radps"] = params["ESC_W_MAX_HW"]
-    cfg["servo_lag"] = params["SRV_TAU"] > 0.0
     cfg["servo_gain"] = lag_gain(dt_s, params["SRV_TAU"])
     cfg["servo_step_max_rad"] = params["SRV_RATE_MAX"] * dt_s
     cfg["servo_limited"] = bool(params["SRV_ANG_LIM_EN"])
@@ -92,8 +90,7 @@ def servo_step(cfg, servo, target_tilt_rad: np.ndarray) -> None:
         if cfg["servo_limited"]:
             target = min(max(target, cfg["servo_min_rad"]), cfg["servo_max_rad"])
         change = target - servo["tilt_rad"][i]
-        if cfg["servo_lag"]:
-            change = min(max(change * cfg["servo_gain"], -step_max), step_max)
+        change = min(max(change * cfg["servo_gain"], -step_max), step_max)
         servo["tilt_rad"][i] += change
         rate = change / dt
         servo["accel_radps2"][i] = (rate - servo["rate_radps"][i]) / dt

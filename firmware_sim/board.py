@@ -3,8 +3,10 @@
 Tick order (each tick advances the simulated clock by BOARD_CONFIG.dt_us):
   1. reference: the sample of the reference program at the tick's time;
   2. controller: what drives the rotors (state.DRIVE_*): the feedback-linearizing law (13) in
-     flight, its state integrated; a rotor-speed ramp during spin-up and spin-down, where A is
-     singular or about to be (Proposition 1); idle speed or the disarmed outputs on the ground;
+     flight, its inputs bounded by the actuators' limits (controller.allocation; bounded and
+     unreachable demands counted), its state integrated; a rotor-speed ramp during spin-up and
+     spin-down, where A is singular or about to be (Proposition 1); idle speed or the disarmed
+     outputs on the ground;
   3. mixer: 4 rotor speeds + 4 tilts -> 8 quantized outputs, saturation counted and fed back into
      the law's state (anti-windup);
   4. actuator models: ESCs and tilt servos driven by what the outputs stand for;
@@ -25,8 +27,8 @@ import math
 import numpy as np
 from numba import njit
 
-from controller import law, reference_eval
-from controller.law import make_gains
+from controller import allocation, law, reference_eval
+from controller.law import make_gains, make_limits
 from controller.rotations import quat_to_rot_into
 from controller.vehicle_model import SPIN_DIRECTION
 from firmware_sim import actuators, mixer, plant
@@ -57,16 +59,18 @@ def estimate(cfg, s) -> None:
 
 
 @njit(cache=True)
-def _drive(cfg, s) -> bool:
-    """The tick's commands (stage 2) and outputs (stage 3); False where A lost rank."""
+def _drive(cfg, s) -> None:
+    """The tick's commands (stage 2) and outputs (stage 3)."""
     drive, cmd, ctl, out = s["drive"], s["commands"], s["control"], s["outputs"]
     mode = drive["mode"]
     if mode == DRIVE_LAW:
-        if not law.compute(cfg["model"], cfg["gains"], s["estimate"], s["reference"], ctl,
-                           cfg["measured_accelerations"] != 0, cfg["compensate"] != 0, cfg["dt_s"]):
-            s["counters"]["lost_rank"] = 1
-            return False
-        s["counters"]["rotor_min_clamps"] += law.integrate(cfg["model"], ctl, cfg["dt_s"])
+        status = law.compute(cfg["model"], cfg["gains"], cfg["limits"], s["estimate"], s["reference"], ctl,
+                             cfg["measured_accelerations"] != 0, cfg["compensate"] != 0, cfg["dt_s"])
+        if status == allocation.BOUNDED:
+            s["counters"]["allocation_bounded"] += 1
+        elif status == allocation.UNREACHABLE:
+            s["counters"]["allocation_unreachable"] += 1
+        law.integrate(ctl, cfg["dt_s"])
         for i in range(4):
             w = ctl["w"][i]
             cmd["rotor_speed_radps"][i] = math.copysign(math.sqrt(abs(w)), w)
@@ -85,7 +89,7 @@ def _drive(cfg, s) -> bool:
             cmd["tilt_rad"][i] = 0.0
     if mode == DRIVE_DISARMED:
         mixer.disarmed(cfg["mixer"], out)
-        return True
+        return
     n_saturated = mixer.mix(cfg["mixer"], cmd["rotor_speed_radps"], cmd["tilt_rad"], out)
     s["counters"]["saturations"] += n_saturated
     if n_saturated and mode == DRIVE_LAW:
@@ -96,14 +100,13 @@ def _drive(cfg, s) -> bool:
                 ctl["w"][i] = speed * abs(speed)
             if out["saturated"][4 + i]:
                 ctl["alpha_rad"][i] = out["tilt_rad"][i]
-    return True
 
 
 @njit(cache=True)
 def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_ticks: int) -> int:
     """Up to n_ticks ticks of the board (config, state: 1-record arrays of BOARD_CONFIG,
     BOARD_STATE; program: the reference's), stopping before a tick at or after the program's next
-    fold and where A loses rank (counters.lost_rank, before the mixer). Returns the ticks run."""
+    fold. Returns the ticks run."""
     cfg, s = config[0], state[0]
     done = 0
     while done < n_ticks:
@@ -111,8 +114,7 @@ def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_tick
         if done > 0 and t_s >= program[reference_eval.H_FOLD]:
             break
         reference_eval.sample(program, t_s, s["reference"])
-        if not _drive(cfg, s):
-            break
+        _drive(cfg, s)
         actuators.esc_step(cfg["actuators"], s["esc"], s["outputs"]["rotor_speed_radps"])
         actuators.servo_step(cfg["actuators"], s["servo"], s["outputs"]["tilt_rad"])
         actuators.propeller_motion(s["esc"], s["servo"], s["propellers"])
@@ -163,6 +165,7 @@ class Board:
                                   k_w1=params["CTL_KW1"], k_w2=params["CTL_KW2"], k_w3=params["CTL_KW3"],
                                   k_h=params["CTL_KH"], k_h1=params["CTL_KH1"], k_h2=params["CTL_KH2"])
         cfg["mixer"] = mixer.calibrate(params)
+        cfg["limits"] = make_limits(*mixer.tilt_travel_rad(cfg["mixer"]), params["SRV_RATE_MAX"])
         cfg["actuators"] = actuators.configure(params, float(cfg["dt_s"]))
         cfg["measured_accelerations"] = bool(params["CTL_ACC_FB"])
         cfg["compensate"] = bool(params["CTL_COMP"])

@@ -12,7 +12,6 @@ rate, commands (arm, modes, take-off, land) act when they arrive:
     FLYING --LAND: touchdown held 0.2 s--> SPINDOWN     ramp the law's speeds -> idle in 0.5 s
     SPINDOWN --ramp done--> IDLE            "Landed"
     any armed --disarm (forced in the air)--> DISARMED
-    FLYING --A lost rank--> DISARMED        flight termination: "control lost"
 
 Modes: HOLD and POSITION brake and hold; TAKEOFF climbs to its altitude, then HOLD; LAND
 descends at LNDMC_Z_VEL_MAX; OFFBOARD flies streamed setpoints (offboard.OffboardInput);
@@ -232,14 +231,6 @@ class Commander:
         if self.mode is FlightMode.OFFBOARD and self.phase is Phase.FLYING:
             self.offboard.apply_attitude(self.reference, self.now_us, self._s, self._model())
         return ACCEPTED
-
-    def on_lost_rank(self) -> None:
-        """A(alpha, w) lost row rank: the law cannot go on. Flight termination, as PX4's."""
-        self._s["counters"]["lost_rank"] = 0
-        self.failsafe = True
-        self._count("failsafes")
-        self._emit(EventKind.FAILSAFE, Severity.EMERGENCY, "Control lost (A lost rank): terminating flight")
-        self._disarm("Disarmed: flight terminated")
 
     def sync_status(self) -> None:
         """The board's status record from the commander's state: after a command, and every step

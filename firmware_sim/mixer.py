@@ -139,6 +139,14 @@ def disarmed(cal, out) -> None:
         out["saturated"][i] = 0
 
 
+def tilt_travel_rad(cal: np.void) -> tuple[np.ndarray, np.ndarray]:
+    """The tilt angles (4,), (4,) [rad] at the ends of the pulses a servo can be sent unflagged
+    (its whole steps): the travel the allocation keeps the commands in."""
+    ends = [(cal["servo_lo_step_us"] - cal["servo_trim_us"]) * cal["servo_rad_per_us"],
+            (cal["servo_hi_step_us"] - cal["servo_trim_us"]) * cal["servo_rad_per_us"]]
+    return np.minimum(*ends), np.maximum(*ends)
+
+
 def to_physical(cal: np.void, outputs_us: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pulses (8,) [us] to ((4,) signed rotor speeds [rad/s], (4,) tilt angles [rad])."""
     speeds = np.array([esc_speed_radps(cal, i, float(outputs_us[i])) for i in range(4)])

@@ -18,7 +18,7 @@ state["truth"]["p_W_m"] or state["control"]["e_R_rad"]; nothing outside firmware
     drive               what drives the rotors (DRIVE_*) and the ramp it follows
     commands            the rotor-speed and tilt commands of the tick, before the mixer
     outputs             the mixer's 8 outputs and what they stand for (mixer.MIXER_OUTPUT)
-    counters            saturations, rotor_min_clamps, lost_rank
+    counters            outputs saturated, bounded and unreachable allocations
     status              the commander's mode, phase, arming, landed state, failsafe, pre-arm
 """
 
@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from controller.law import CONTROL, ESTIMATE, GAINS
+from controller.law import ACTUATOR_LIMITS, CONTROL, ESTIMATE, GAINS
 from controller.reference_eval import REFERENCE
 from controller.vehicle_model import MODEL
 from firmware_sim.actuators import ACTUATORS, ESC, SERVO
@@ -61,8 +61,8 @@ IMU_MEMORY = np.dtype([
 
 COUNTERS = np.dtype([
     ("saturations", "i8"),                  # outputs clamped by the mixer
-    ("rotor_min_clamps", "i8"),             # times the law's w_i was held at MOT_W_MIN
-    ("lost_rank", "u1"),                    # 1: A(alpha, w) lost row rank; the law stopped
+    ("allocation_bounded", "i8"),           # ticks the law's demand was met with inputs at a limit
+    ("allocation_unreachable", "i8"),       # ticks it was out of the actuators' reach (priority solution)
 ])
 
 #: The commander's state as codes (it keeps them current): what telemetry reports.
@@ -99,6 +99,7 @@ BOARD_CONFIG = np.dtype([
     ("model", MODEL),                       # the controller's model of the vehicle
     ("plant", MODEL),                       # the simulated vehicle (SIM_*_SCALE mismatch)
     ("gains", GAINS),
+    ("limits", ACTUATOR_LIMITS),
     ("mixer", MIXER),
     ("actuators", ACTUATORS),
     ("measured_accelerations", "u1"),       # CTL_ACC_FB

@@ -70,7 +70,7 @@ class Vehicle:
     def step(self, ticks: int = 1) -> None:
         """Run `ticks` ticks; the tasks due between them run after the tick they are due after."""
         run, config, state = board.run_ticks, self._board.config, self._board.state
-        scheduler, commander, counters, dt_us = self._scheduler, self.commander, self._s["counters"], self.dt_us
+        scheduler, commander, dt_us = self._scheduler, self.commander, self.dt_us
         tick, time_us = self.tick_index, self.time_us
         while ticks > 0:
             reference = commander.reference
@@ -80,9 +80,6 @@ class Vehicle:
             ticks -= done
             tick += done
             time_us += done * dt_us
-            if counters["lost_rank"]:
-                commander.on_lost_rank()
-                commander.sync_status()
             if done:
                 scheduler.run_due(tick, time_us)
 
@@ -128,10 +125,11 @@ class Vehicle:
     @property
     def counters(self) -> dict[str, int]:
         """Ticks run, outputs saturated, commands refused, ticks late and overrun (real-time
-        pacing), failsafes, rotor-speed clamps."""
+        pacing), failsafes, ticks whose allocation had inputs at a limit or was out of reach."""
         c = self._s["counters"]
         return {"ticks": self.tick_index, "saturations": int(c["saturations"]), **self._counters,
-                "rotor_min_clamps": int(c["rotor_min_clamps"])}
+                "allocation_bounded": int(c["allocation_bounded"]),
+                "allocation_unreachable": int(c["allocation_unreachable"])}
 
     def count(self, name: str, n: int = 1) -> None:
         """Add to a counter of the pacing (late_ticks, overruns)."""

@@ -223,8 +223,8 @@ def test_servo_angle_limits_clamp_the_target_when_enabled():
 
 
 def test_servo_ideal_mode_sets_the_angle_and_differences_rate_and_acceleration():
-    servos = ServoBank(ParameterTable({"SRV_TAU": 0.0}))
-    angles = [np.array([0.001, 0.0, -0.002, 0.5]), np.array([0.003, 0.0, -0.002, 0.5])]
+    servos = ServoBank(ParameterTable({"SRV_TAU": 0.0, "SRV_RATE_MAX": 100.0}))
+    angles = [np.array([0.001, 0.0, -0.002, 0.05]), np.array([0.003, 0.0, -0.002, 0.05])]
     servos.step(angles[0], DT_S)
     np.testing.assert_array_equal(servos.tilt_rad, angles[0])
     np.testing.assert_allclose(servos.tilt_rate_radps, angles[0] / DT_S)
@@ -233,6 +233,16 @@ def test_servo_ideal_mode_sets_the_angle_and_differences_rate_and_acceleration()
     np.testing.assert_array_equal(servos.tilt_rad, angles[1])
     np.testing.assert_allclose(servos.tilt_rate_radps, (angles[1] - angles[0]) / DT_S, atol=1e-9)
     np.testing.assert_allclose(servos.tilt_accel_radps2, (servos.tilt_rate_radps - rate_before) / DT_S, atol=1e-6)
+
+
+def test_an_ideal_servo_still_turns_no_faster_than_its_rate_limit():
+    """SRV_TAU = 0 removes the lag, not the servo's top speed (the allocation plans with it)."""
+    servos = ServoBank(ParameterTable({"SRV_TAU": 0.0, "SRV_RATE_MAX": 8.0}))
+    target = np.array([0.5, -0.5, 0.004, 0.0])
+    servos.step(target, DT_S)
+    np.testing.assert_allclose(servos.tilt_rad, [0.008, -0.008, 0.004, 0.0], rtol=1e-12)
+    run(servos, target, 100)
+    np.testing.assert_allclose(servos.tilt_rad, target, rtol=1e-12)
 
 
 def test_servo_acceleration_is_the_rate_change_over_the_tick():

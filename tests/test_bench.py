@@ -44,7 +44,8 @@ def test_bench_json_has_every_key_and_the_markdown_page_says_the_same(capsys, tm
     text = page.read_text()
     for key, value in results.items():
         if key in bench.TARGETS:
-            assert f"| {key} | {value:.3g} |" in text, key
+            shown = f"{value:.3g}" if isinstance(value, float) else str(value)
+            assert f"| {key} | {shown} |" in text, key
     assert "lockstep figures: median of 1 runs" in text
 
 

@@ -1,29 +1,31 @@
 """The law (controller.law): eqs (15)-(17) and the inversion (13) with the null-space term (19),
 against the numpy oracle (explicit pseudo-inverse) to 1e-12, and the properties it must have
 for all states: it inverts eq (11) (A u + b = [pdddot_r; omegaddot_r]), its particular part is the
-minimum-norm solution in the scaled inputs, the null-space term does not disturb the outputs,
-it refuses where A loses rank, and the Euler step keeps every rotor at w_min or faster."""
+minimum-norm solution in the scaled inputs, the null-space term does not disturb the outputs, and
+where A loses rank it says the demand is out of reach. (Inside the actuators' limits; at them,
+tests/test_allocation.py.)"""
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import assume, given
 from hypothesis import strategies as st
 from oracle import SETTINGS, assert_close, normwise_error
 from oracle import law as oracle
 from oracle.strategies import flight_w, rotations, tilts, vectors
 from scipy.spatial.transform import Rotation
 
-from controller import law
+from controller import allocation, law
 from controller.model import decoupling_matrix, drift
 from controller.nullspace import null_space_step
 from controller.reference_eval import REFERENCE
 from controller.rotations import rot_x
-from controller.vehicle_model import SPIN_DIRECTION, hover_w, make_model
+from controller.vehicle_model import hover_w, make_model
 
 MODEL = make_model()
 ODD_MODEL = make_model(mass_kg=1.3, k_f_Ns2=2.5e-5, k_m_Nms2=4e-7, arm_length_m=0.35, I_B_kgm2=(0.03, 0.02, 0.05),
                        rotor_speed_rest_radps=380.0)
 GAINS = law.make_gains()
+UNLIMITED = law.make_limits()
 ODD_GAINS = law.make_gains(k_p1=9.0, k_p2=20.0, k_p3=12.0, k_w1=6.0, k_w2=15.0, k_w3=20.0, k_h=1e4, k_h1=2.0,
                            k_h2=5.0)
 DT_S = 1e-3
@@ -57,11 +59,12 @@ def law_inputs(draw, models=(MODEL, ODD_MODEL), gains=(GAINS, ODD_GAINS)):
 
 
 def run(model, gains, w, alpha_rad, est, ref, measured=False, compensate=False):
-    """A started CONTROL record after one compute, and what compute returned."""
+    """A started CONTROL record after one compute (no tilt limits), and the allocation's status."""
     ctl = np.zeros(1, law.CONTROL)[0]
     law.start(ctl, w, alpha_rad)
-    ok = law.compute(model, gains, estimate_record(est), record(REFERENCE, ref), ctl, measured, compensate, DT_S)
-    return ctl, ok
+    status = law.compute(model, gains, UNLIMITED, estimate_record(est), record(REFERENCE, ref), ctl, measured,
+                         compensate, DT_S)
+    return ctl, status
 
 
 @SETTINGS
@@ -81,7 +84,8 @@ def test_law_matches_the_oracle(inputs, measured, compensate, has_output, last_w
         ctl["prev_tilt_rate_radps"], ctl["has_output"] = prev_tilt_rate_radps, 1
     else:
         last_w_dot, last_tilt_rate_radps, prev_tilt_rate_radps = np.zeros(4), np.zeros(4), np.zeros(4)
-    assert law.compute(model, gains, estimate_record(est), record(REFERENCE, ref), ctl, measured, compensate, DT_S)
+    assert law.compute(model, gains, UNLIMITED, estimate_record(est), record(REFERENCE, ref), ctl, measured,
+                       compensate, DT_S) == allocation.EXACT
 
     torque = None
     if compensate:
@@ -104,8 +108,8 @@ def test_law_matches_the_oracle(inputs, measured, compensate, has_output, last_w
 @given(law_inputs(), st.booleans())
 def test_the_law_inverts_eq11_with_the_minimum_norm_particular_part(inputs, measured):
     model, gains, w, alpha_rad, est, ref = inputs
-    ctl, ok = run(model, gains, w, alpha_rad, est, ref, measured=measured)
-    assert ok
+    ctl, status = run(model, gains, w, alpha_rad, est, ref, measured=measured)
+    assert status == allocation.EXACT
     u = np.concatenate([ctl["w_dot"], ctl["tilt_rate_radps"]])
     A = decoupling_matrix(model, est["R_WB"], alpha_rad, w)
     b = drift(model, est["R_WB"], alpha_rad, w, est["omega_B_radps"])
@@ -143,32 +147,57 @@ def test_the_null_space_term_leaves_the_outputs_alone_and_lowers_H(inputs):
     assert grad_H @ du[:4] <= 1e-9 * np.linalg.norm(grad_H) * scale[0] * size
 
 
-def solves_eq11(model, gains, w, alpha_rad, est, ref) -> bool:
-    """compute succeeds and A u + b = [pdddot_r; omegaddot_r] to 1e-6."""
-    ctl, ok = run(model, gains, w, alpha_rad, est, ref)
+def solves_eq11(model, gains, w, alpha_rad, est, ref, locked=()) -> bool:
+    """compute meets the demand and A u + b = [pdddot_r; omegaddot_r] to 1e-6."""
+    ctl = np.zeros(1, law.CONTROL)[0]
+    law.start(ctl, w, alpha_rad)
+    ctl["rotor_locked"][list(locked)] = 1
+    status = law.compute(model, gains, UNLIMITED, estimate_record(est), record(REFERENCE, ref), ctl, False, False,
+                         DT_S)
     u = np.concatenate([ctl["w_dot"], ctl["tilt_rate_radps"]])
     r = np.concatenate([ctl["jerk_ref_W_mps3"], ctl["omega_ddot_ref_radps3"]])
     A = decoupling_matrix(model, est["R_WB"], alpha_rad, w)
     b = drift(model, est["R_WB"], alpha_rad, w, est["omega_B_radps"])
-    return ok and normwise_error(A @ u + b, r, floor=1e-3) < 1e-6
+    met = normwise_error(A @ u + b, r, floor=1e-3) < 1e-6
+    assert met == (status != allocation.UNREACHABLE)
+    return met
+
+
+def out_of_range(model, w, alpha_rad, est, ref, locked=()) -> bool:
+    """Whether the demand r - b of these inputs lies off the range of A's movable columns."""
+    ctl, _ = run(model, GAINS, w, alpha_rad, est, ref)
+    A = decoupling_matrix(model, est["R_WB"], alpha_rad, w)
+    A[:, list(locked)] = 0.0
+    rhs = np.concatenate([ctl["jerk_ref_W_mps3"], ctl["omega_ddot_ref_radps3"]]) - drift(
+        model, est["R_WB"], alpha_rad, w, est["omega_B_radps"])
+    x, *_ = np.linalg.lstsq(A, rhs, rcond=1e-12)
+    return np.linalg.norm(A @ x - rhs) > 1e-6 * max(1e-3, np.linalg.norm(rhs))
 
 
 @SETTINGS
-@given(law_inputs(), st.sampled_from(((0, 2), (1, 3))), st.floats(0.1, 3.0))
-def test_compute_refuses_where_A_loses_rank(inputs, pair, apart_rad):
-    # Opposite rotors stopped with equal tilts: rank 5 (test_model); apart, rank 6 again.
+@given(law_inputs(), st.sampled_from(((0, 2), (1, 3))))
+def test_stopped_rotors_whose_thrust_axes_align_leave_the_demand_out_of_reach(inputs, pair):
+    # Opposite rotors stopped with equal tilts: rank 5 (test_model).
     model, gains, w, alpha_rad, est, ref = inputs
     i, j = pair
     w[[i, j]] = 0.0
     alpha_rad[j] = alpha_rad[i]
-    assert not run(model, gains, w, alpha_rad, est, ref)[1]
-    assert not run(model, gains, np.zeros(4), alpha_rad, est, ref)[1]        # A(alpha, 0) = J: rank 4
-    alpha_rad[j] += apart_rad
-    assert solves_eq11(model, gains, w, alpha_rad, est, ref)
+    assume(out_of_range(model, w, alpha_rad, est, ref))
+    assert not solves_eq11(model, gains, w, alpha_rad, est, ref)
+
+
+@SETTINGS
+@given(law_inputs(), st.sampled_from(((0, 2), (1, 3))))
+def test_two_failed_rotors_leave_the_demand_out_of_reach(inputs, pair):
+    # Locked at zero, as after a failure, their tilts do nothing either: four columns for six rows.
+    model, gains, w, alpha_rad, est, ref = inputs
+    w[list(pair)] = 0.0
+    assume(out_of_range(model, w, alpha_rad, est, ref, locked=list(pair) + [4 + k for k in pair]))
+    assert not solves_eq11(model, gains, w, alpha_rad, est, ref, locked=pair)
 
 
 @pytest.mark.parametrize("alpha_1_rad", [0.3, 0.0])
-def test_compute_refuses_opposite_stopped_rotors_tilted_half_a_turn_apart(alpha_1_rad):
+def test_stopped_rotors_tilted_half_a_turn_apart_leave_the_demand_out_of_reach(alpha_1_rad):
     """alpha_3 = alpha_1 + pi aligns the thrust axes as well (rank 5). At alpha_1 = 0, sin(alpha_3) is
     the rounding of sin(pi), 1.2e-16: the row of N N^T for the force across the arm is that small
     but not zero, and a pivot test relative to its own diagonal entry would take it for full rank
@@ -182,33 +211,19 @@ def test_compute_refuses_opposite_stopped_rotors_tilted_half_a_turn_apart(alpha_
     singular_values = np.linalg.svd(decoupling_matrix(MODEL, np.eye(3), alpha_rad, w) * oracle.input_scale(MODEL),
                                     compute_uv=False)
     assert singular_values[-1] < 1e-15 * singular_values[0]
-    ctl, ok = run(MODEL, GAINS, w, alpha_rad, est, ref)
-    assert not ok, f"accepted: w_dot {ctl['w_dot']}, tilt rates {ctl['tilt_rate_radps']} rad/s"
+    assert not solves_eq11(MODEL, GAINS, w, alpha_rad, est, ref)
 
 
 @SETTINGS
 @given(flight_w(121.0, 640.0), tilts(), vectors(4, -3e7, 3e7), vectors(4, -3.0, 3.0))
-def test_integrate_steps_w_and_the_tilts_and_holds_w_at_w_min(w, alpha_rad, w_dot, tilt_rate_radps):
+def test_integrate_steps_w_and_the_tilts(w, alpha_rad, w_dot, tilt_rate_radps):
     ctl = np.zeros(1, law.CONTROL)[0]
     law.start(ctl, w, alpha_rad)
     ctl["w_dot"], ctl["tilt_rate_radps"] = w_dot, tilt_rate_radps
-    held = law.integrate(MODEL, ctl, DT_S)
-    expected_w, expected_alpha, expected_held = oracle.integrate(MODEL, w, alpha_rad, w_dot, tilt_rate_radps, DT_S)
-    assert held == expected_held
+    law.integrate(ctl, DT_S)
+    expected_w, expected_alpha = oracle.integrate(w, alpha_rad, w_dot, tilt_rate_radps, DT_S)
     np.testing.assert_allclose(ctl["w"], expected_w, rtol=1e-15, atol=0.0)
     np.testing.assert_allclose(ctl["alpha_rad"], expected_alpha, rtol=1e-15, atol=1e-15)
-    assert np.all(np.abs(ctl["w"]) >= MODEL["rotor_speed_min_radps"] ** 2)
-
-
-def test_integrate_holds_a_rotor_driven_through_zero_at_w_min_in_its_own_direction():
-    ctl = np.zeros(1, law.CONTROL)[0]
-    w0 = hover_w(MODEL)
-    law.start(ctl, w0, np.zeros(4))
-    floor = MODEL["rotor_speed_min_radps"] ** 2
-    # rotor 1 driven through zero to -floor / 2, rotor 4 nearly stopped
-    ctl["w_dot"] = [-(w0[0] + 0.5 * floor) / DT_S, 0.0, 0.0, -0.999 * w0[3] / DT_S]
-    assert law.integrate(MODEL, ctl, DT_S) == 2
-    np.testing.assert_array_equal(ctl["w"], [SPIN_DIRECTION[0] * floor, w0[1], w0[2], SPIN_DIRECTION[3] * floor])
 
 
 def smallest_singular_value_of_A_S(model, R_WB, alpha_rad, w) -> float:
@@ -239,8 +254,8 @@ def test_golden_reference_errors_of_eqs_15_to_17():
     est["R_WB"] = np.eye(3)
     ref = {name: np.zeros(3) for name in REFERENCE.names}
     ref["p_W_m"], ref["R_WD"] = np.array([1.0, 0.0, 0.0]), rot_x(0.5)
-    ctl, ok = run(MODEL, GAINS, hover_w(MODEL), np.zeros(4), est, ref)
-    assert ok
+    ctl, status = run(MODEL, GAINS, hover_w(MODEL), np.zeros(4), est, ref)
+    assert status == allocation.EXACT
     np.testing.assert_allclose(ctl["jerk_ref_W_mps3"], [15.62, 0.0, 0.0], rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(ctl["e_R_rad"], [np.sin(0.5), 0.0, 0.0], rtol=1e-15, atol=1e-16)
     np.testing.assert_allclose(ctl["omega_ddot_ref_radps3"], [15.62 * np.sin(0.5), 0.0, 0.0], rtol=1e-12, atol=1e-12)

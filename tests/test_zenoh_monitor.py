@@ -67,7 +67,7 @@ def test_monitor_once_on_the_command_line():
     vehicle = Vehicle(system_id=4)
     with ZenohPublisher.open(session_config(listen=[f"tcp/127.0.0.1:{port}"], vehicle=True), vehicle) as publisher:
         publisher.attach()
-        proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "monitor", "--once", "--interval", "0.5",
+        proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "monitor", "--once",
                                  "--connect", f"tcp/127.0.0.1:{port}"], stdout=subprocess.PIPE,
                                 stderr=subprocess.STDOUT, text=True)
         while proc.poll() is None:          # keep the vehicle alive and publishing until it printed

@@ -66,6 +66,12 @@ class LiveState:
             if name == "events":
                 view.events.append(payload)
 
+    def complete(self) -> bool:
+        """Whether some vehicle is seen and every vehicle seen has sent what a frame shows first:
+        its status and its true state."""
+        with self._lock:
+            return bool(self.vehicles) and all({"status", "truth"} <= v.latest.keys() for v in self.vehicles.values())
+
     def subscribe(self, session: zs.Session, key: str = schema.selector()) -> zs.Subscriber:
         """Feed from a subscriber on `session` (undeclare the result to stop)."""
         return zs.subscribe(session, key, self.add)
@@ -146,7 +152,8 @@ def render_vehicle(view: VehicleView, now_s: float) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--system-id", type=int, default=None, help="only this vehicle (default: all)")
     parser.add_argument("--interval", type=float, default=0.5, help="redraw period [s]")
-    parser.add_argument("--once", action="store_true", help="print one frame once data arrives, then exit")
+    parser.add_argument("--once", action="store_true",
+                        help="print one frame once each vehicle's status and state arrived, then exit")
     parser.add_argument("--timeout", type=float, default=10.0, help="with --once: give up after this long [s]")
     zs.add_client_arguments(parser)
 
@@ -163,12 +170,11 @@ def run(args: argparse.Namespace) -> int:
         try:
             if args.once:
                 deadline = time.monotonic() + args.timeout
-                while not state.vehicles and time.monotonic() < deadline and not stop.is_set():
+                while not state.complete() and time.monotonic() < deadline and not stop.is_set():
                     stop.wait(0.05)
                 if not state.vehicles:
                     print(f"tiltquad monitor: nothing on {key} within {args.timeout:g} s")
                     return 1
-                stop.wait(args.interval)     # let every topic deliver once
                 print(state.render(), flush=True)
                 return 0
             while not stop.is_set():

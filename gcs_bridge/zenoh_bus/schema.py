@@ -137,6 +137,12 @@ _CONTROLLER = (
     state_field("control.sigma_min_A", "smallest singular value of the decoupling matrix A, eq (11)", unit=""),
     state_field("control.e_p_W_m", "position tracking error p_d - p, W"),
     state_field("control.e_R_rad", "orientation tracking error e_R, eq (16)"),
+    state_field("control.allocation", "allocation: 0 exact, 1 inputs at a limit, 2 demand out of reach", unit=""),
+    state_field("control.at_limit", "1 where an input (w_dot 1-4, tilt rates 1-4) is at its limit", unit=""),
+    state_field("control.unmet_jerk_W_mps3", "the part of the jerk demand the actuators could not deliver, W"),
+    state_field("control.unmet_omega_ddot_B_radps3", "the part of the angular-jerk demand not delivered, B"),
+    state_field("control.rotor_locked", "1 where a rotor has failed and the law holds it", unit=""),
+    state_field("control.tilt_locked", "1 where a tilt servo is stuck and the law holds it", unit=""),
 )
 _ACTUATORS = (
     state_field("outputs.outputs_us", "the 8 outputs: 1-4 ESCs, 5-8 tilt servos (pulse widths)"),
@@ -149,7 +155,7 @@ _ACTUATORS = (
 )
 #: The vehicle's counters (Vehicle.counters) on the status topic, after its six states.
 STATUS_COUNTERS: tuple[str, ...] = ("ticks", "saturations", "refusals", "late_ticks", "overruns", "failsafes",
-                                    "rotor_min_clamps")
+                                    "allocation_bounded", "allocation_unreachable")
 _STATUS = (
     value_field("armed", "1 armed, 0 disarmed"),
     value_field("mode", "flight mode: index in FLIGHT_MODES"),

@@ -69,11 +69,26 @@ def feed_forward_torque(model, w: np.ndarray, alpha_rad: np.ndarray, R_WB: np.nd
                                (last_tilt_rate_radps - prev_tilt_rate_radps) / dt_s, speed, rotor_accel)
 
 
-def integrate(model, w: np.ndarray, alpha_rad: np.ndarray, w_dot: np.ndarray, tilt_rate_radps: np.ndarray,
-              dt_s: float) -> tuple[np.ndarray, np.ndarray, int]:
-    """Explicit Euler; a w_i below w_min^2 in magnitude is held at SPIN_DIRECTION_i w_min^2.
-    Returns (w, alpha, how many were held)."""
-    w = w + w_dot * dt_s
-    low = np.abs(w) < model["rotor_speed_min_radps"] ** 2
-    w[low] = SPIN_DIRECTION[low] * model["rotor_speed_min_radps"] ** 2
-    return w, alpha_rad + tilt_rate_radps * dt_s, int(low.sum())
+def integrate(w: np.ndarray, alpha_rad: np.ndarray, w_dot: np.ndarray, tilt_rate_radps: np.ndarray,
+              dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Explicit Euler: (w, alpha) after dt_s."""
+    return w + w_dot * dt_s, alpha_rad + tilt_rate_radps * dt_s
+
+
+def input_box(model, w: np.ndarray, alpha_rad: np.ndarray, tilt_min_rad: np.ndarray, tilt_max_rad: np.ndarray,
+              tilt_rate_max_radps: float, rotor_locked: np.ndarray, tilt_locked: np.ndarray,
+              dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """The limits (8,), (8,) of u = [w_dot; tilt rates] over a step of dt_s: |w_i + w_dot_i dt| in
+    [w_min^2, w_max^2] with w_i's sign, alpha_i + rate_i dt in the travel and |rate_i| under the
+    limit; zero for a locked input."""
+    w_lo, w_hi = model["rotor_speed_min_radps"] ** 2, model["rotor_speed_max_radps"] ** 2
+    size = np.abs(w)
+    rate_lo, rate_hi = (w_lo - size) / dt_s, (w_hi - size) / dt_s          # of |w_i|
+    lo_w = np.where(SPIN_DIRECTION > 0, rate_lo, -rate_hi)
+    hi_w = np.where(SPIN_DIRECTION > 0, rate_hi, -rate_lo)
+    lo_t = np.maximum(-tilt_rate_max_radps, (tilt_min_rad - alpha_rad) / dt_s)
+    hi_t = np.minimum(tilt_rate_max_radps, (tilt_max_rad - alpha_rad) / dt_s)
+    locked = np.concatenate([rotor_locked, tilt_locked]).astype(bool)
+    lo, hi = np.concatenate([lo_w, lo_t]), np.concatenate([hi_w, hi_t])
+    lo[locked] = hi[locked] = 0.0
+    return lo, hi

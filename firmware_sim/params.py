@@ -127,11 +127,35 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _int("ZN_RATE_ACT", 100, "Hz", 0, 2000, "zenoh: rate of the actuator outputs", live=False),
     _int("ZN_RATE_STATUS", 10, "Hz", 0, 2000, "zenoh: rate of mode, arming and counters", live=False),
     _int("ZN_RATE_LINK", 1, "Hz", 0, 2000, "zenoh: rate of the link statistics", live=False),
-] + _mixer_specs())
+] + _mixer_specs() + [
+    # What QGroundControl reads from a PX4 vehicle once the parameters are in (its setup pages'
+    # "complete" checks, the guided-speed limit), with PX4 SITL's values (ROMFS init.d-posix/rcS
+    # and PX4's defaults): without them it warns "Parameters are missing from firmware". Kept for
+    # the clients; the vehicle does not act on them.
+    _int("SYS_AUTOSTART", 10040, "", 0, 9999999, "Airframe id (PX4 SITL's SIH quadcopter; nonzero: set up)"),
+    _int("SYS_AUTOCONFIG", 0, "", 0, 1, "1: reset the parameters to the airframe's at the next start"),
+    _int("SYS_HITL", 0, "", -1, 2, "Hardware in the loop: -1 external, 0 off, 1 HITL, 2 SIH"),
+    _int("SYS_HAS_MAG", 1, "", 0, 4, "Magnetometers the pre-flight checks expect"),
+    _int("CAL_GYRO0_ID", 1310988, "", -2147483648, 2147483647, "Device id of the calibrated gyro (simulated)"),
+    _int("CAL_ACC0_ID", 1310988, "", -2147483648, 2147483647, "Device id of the calibrated accelerometer"),
+    _int("CAL_MAG0_ID", 197388, "", -2147483648, 2147483647, "Device id of the calibrated magnetometer"),
+    _int("COM_RC_IN_MODE", 1, "", 0, 8, "Manual control source: 0 RC, 1 MAVLink (PX4 SITL), 2-3 either, 4 none"),
+    *(_int(f"RC_MAP_{axis}", 0, "", 0, 18, f"RC channel of {what} (0: unassigned)")
+      for axis, what in (("ROLL", "roll"), ("PITCH", "pitch"), ("YAW", "yaw"), ("THROTTLE", "throttle"),
+                         ("FLTMODE", "the flight-mode switch"))),
+    _int("BAT1_N_CELLS", 4, "", 0, 16, "Battery cells (PX4 SITL: 4)"),
+    _float("BAT1_V_EMPTY", 3.6, "V", 2.5, 4.5, "Cell voltage of an empty battery"),
+    _float("BAT1_V_CHARGED", 4.05, "V", 2.5, 4.5, "Cell voltage of a full battery"),
+    _float("BAT1_CAPACITY", -1.0, "mAh", -1.0, 100000.0, "Battery capacity (-1: unknown)"),
+    _int("BAT1_SOURCE", 0, "", -1, 2, "Battery monitor: -1 none, 0 power module, 1 external, 2 ESCs"),
+    _float("MPC_XY_VEL_MAX", 12.0, "m/s", 0.0, 20.0, "Largest horizontal speed (QGroundControl's guided limit)"),
+])
 
 SPECS_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}
 if any(len(s.name) > 16 for s in PARAM_SPECS):
     raise RuntimeError("a parameter name is longer than MAVLink's 16 characters")
+if len(SPECS_BY_NAME) != len(PARAM_SPECS):
+    raise RuntimeError("a parameter name appears twice in PARAM_SPECS")
 
 
 class ParameterTable:

@@ -24,6 +24,7 @@ from firmware_sim.api import (ACCEPTED, AttitudeSetpoint, CommandResult, Event, 
 from firmware_sim import board
 from firmware_sim.board import Board
 from firmware_sim.commander import Commander, Phase, commander_hz
+from firmware_sim.mission import Plans
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.scheduler import Scheduler
 
@@ -50,6 +51,7 @@ class Vehicle:
         self.events: deque[Event] = deque(maxlen=1000)
         self._counters = {"refusals": 0, "late_ticks": 0, "overruns": 0, "failsafes": 0}
         self._scheduler = Scheduler(self.tick_hz, self.dt_us)
+        self.plans = Plans()
         self.commander = Commander(self.params, self._s, lambda: self._board.config[0]["model"], self._emit,
                                    self._refuse, self._count)
         self._scheduler.add_task(commander_hz(self.tick_hz), self.commander.step, 0)

@@ -2,7 +2,8 @@
 
 core        the sans-I/O bridge: datagrams in -> vehicle calls; vehicle state -> datagrams out
 handlers    what each accepted message does; commands, setpoints, param_protocol, modes: the
-            message families they use
+            message families they use; mission_protocol (one per link) and mission_items: the
+            mission microservice over the vehicle's plans (firmware_sim.mission)
 links       one MAVLink channel each: peers, liveness, datagrams; statustext: texts for people
 telemetry   what each link streams and when; streams: the high-rate messages, compiled
 udp         the thin UDP adapter, polled from a vehicle task; sitl: PX4 SITL's two links

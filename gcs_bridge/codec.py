@@ -4,10 +4,11 @@ Wraps pymavlink's generated codec (its MAVLink class writing into a buffer), whi
 the sequence numbers and the signing state. Each UDP datagram is parsed on its own: a
 truncated frame is dropped at the end of its datagram instead of swallowing the next one.
 
-Also the two MAVLink 2 extension fields this project needs and the installed pymavlink's
-common.xml may lack: SET_ATTITUDE_TARGET.thrust_body[3] and TIMESYNC.target_system/
-target_component. Extensions travel after the base payload, so they are read from and
-written to the raw payload; the CRC_EXTRA covers base fields only and stays the same.
+Also what the installed pymavlink's dialect (2.4.50) lacks and this project needs: the MAVLink 2
+extension fields SET_ATTITUDE_TARGET.thrust_body[3], TIMESYNC.target_system/target_component,
+MISSION_COUNT/MISSION_ACK.opaque_id and MISSION_CURRENT's plan ids, and the message
+PROTOCOL_VERSION (minimal.xml). Extensions travel after the base payload, so they are read from
+and written to the raw payload; the CRC_EXTRA covers base fields only and stays the same.
 """
 
 from __future__ import annotations
@@ -240,3 +241,78 @@ class Timesync(mavlink.MAVLink_timesync_message):
         base = _TIMESYNC_BASE.pack(self.tc1, self.ts1)
         extension = struct.pack("<BB", self.target_system, self.target_component)
         return self._pack(mav, self.crc_extra, base + extension, force_mavlink1)
+
+
+class _Extended:
+    """Mixin for a dialect message class: packs the extension fields `extensions` (name, struct
+    code) that the class itself lacks after its own payload. Receivers that predate them read
+    zeros, as MAVLink 2 intends."""
+
+    extensions: tuple[tuple[str, str], ...] = ()
+
+    def pack(self, mav: mavlink.MAVLink, force_mavlink1: bool = False) -> bytes:
+        base = self.unpacker.pack(*(getattr(self, name) for name in self.ordered_fieldnames))
+        missing = [(name, code) for name, code in self.extensions if name not in self.ordered_fieldnames]
+        extension = struct.pack("<" + "".join(code for _, code in missing), *(getattr(self, n) for n, _ in missing))
+        return self._pack(mav, self.crc_extra, base + extension, force_mavlink1)
+
+
+class MissionCount(_Extended, mavlink.MAVLink_mission_count_message):
+    """MISSION_COUNT with opaque_id (the plan's id, 0: unknown)."""
+
+    extensions = (("opaque_id", "I"),)
+
+    def __init__(self, target_system: int, target_component: int, count: int, mission_type: int,
+                 opaque_id: int = 0) -> None:
+        super().__init__(target_system, target_component, count, mission_type)
+        self.opaque_id = opaque_id
+
+
+class MissionAck(_Extended, mavlink.MAVLink_mission_ack_message):
+    """MISSION_ACK with opaque_id (the plan's id after an accepted upload)."""
+
+    extensions = (("opaque_id", "I"),)
+
+    def __init__(self, target_system: int, target_component: int, type: int, mission_type: int,
+                 opaque_id: int = 0) -> None:
+        super().__init__(target_system, target_component, type, mission_type)
+        self.opaque_id = opaque_id
+
+
+class MissionCurrent(_Extended, mavlink.MAVLink_mission_current_message):
+    """MISSION_CURRENT with the ids of the mission, fence and rally plans."""
+
+    extensions = (("mission_id", "I"), ("fence_id", "I"), ("rally_points_id", "I"))
+
+    def __init__(self, seq: int, total: int, mission_state: int, mission_mode: int, mission_id: int,
+                 fence_id: int, rally_points_id: int) -> None:
+        super().__init__(seq, total, mission_state, mission_mode)
+        self.mission_id, self.fence_id, self.rally_points_id = mission_id, fence_id, rally_points_id
+
+
+MAVLINK_MSG_ID_PROTOCOL_VERSION = 300
+_PROTOCOL_VERSION_PAYLOAD = struct.Struct("<HHH8s8s")
+
+
+class ProtocolVersion(mavlink.MAVLink_message):
+    """PROTOCOL_VERSION (300, minimal.xml): the MAVLink versions spoken, times 100."""
+
+    id = MAVLINK_MSG_ID_PROTOCOL_VERSION
+    msgname = "PROTOCOL_VERSION"
+    crc_extra = 217            # of minimal.xml's definition (pymavlink's mavparse computes the same)
+
+    def __init__(self, version: int, min_version: int, max_version: int, spec_version_hash: bytes = bytes(8),
+                 library_version_hash: bytes = bytes(8)) -> None:
+        super().__init__(self.id, self.msgname)
+        self.version, self.min_version, self.max_version = version, min_version, max_version
+        self.spec_version_hash, self.library_version_hash = spec_version_hash, library_version_hash
+
+    def pack(self, mav: mavlink.MAVLink, force_mavlink1: bool = False) -> bytes:
+        payload = _PROTOCOL_VERSION_PAYLOAD.pack(self.version, self.min_version, self.max_version,
+                                                 self.spec_version_hash, self.library_version_hash)
+        return self._pack(mav, self.crc_extra, payload, force_mavlink1)
+
+    @staticmethod
+    def unpack(payload: bytes) -> "ProtocolVersion":
+        """From a received frame's payload (pymavlink 2.4.50 cannot decode it)."""
+        return ProtocolVersion(*_PROTOCOL_VERSION_PAYLOAD.unpack(payload.ljust(_PROTOCOL_VERSION_PAYLOAD.size, b"\0")))

@@ -3,7 +3,13 @@
 A Command carries the seven parameters with NaN for "unset" (the MAVLink rule, and what
 MAVSDK sends in unused fields). execute() returns a Reply: the MAV_RESULT, the reason
 when refused, and any messages the requester asked for (REQUEST_MESSAGE and friends),
-which the handlers send after the ACK.
+which the handlers send before the ACK, as PX4 does.
+
+The results are PX4's (mavlink_receiver.cpp, Commander.cpp): a mode switch, an arm or disarm,
+a takeoff or a landing the vehicle refuses is TEMPORARILY_REJECTED, whatever the reason; an
+ARM_DISARM whose param1 rounds to neither 0 nor 1 is UNSUPPORTED; a message that cannot be sent
+on request is DENIED; a SET_MESSAGE_INTERVAL that cannot be done FAILED; an unknown command
+UNSUPPORTED.
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ from dataclasses import dataclass, field
 
 from firmware_sim.api import CommandResult
 from gcs_bridge import modes
-from gcs_bridge.codec import mavlink
+from gcs_bridge.codec import MAVLINK_MSG_ID_PROTOCOL_VERSION, mavlink
 from gcs_bridge.telemetry import StreamScheduler
 
 M = mavlink
@@ -24,14 +30,23 @@ MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_GET_MESSAGE_INTERVAL = 510
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_REQUEST_PROTOCOL_VERSION = 519
 MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 FORCE_MAGIC = 21196
 #: Commands that only ask something of the link they came on (its streams, a message): cheap,
 #: and nothing the vehicle does changes with them.
 LINK_COMMANDS = frozenset({MAV_CMD_GET_MESSAGE_INTERVAL, MAV_CMD_SET_MESSAGE_INTERVAL, MAV_CMD_REQUEST_MESSAGE,
-                           MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})
+                           MAV_CMD_REQUEST_PROTOCOL_VERSION, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})
+#: Commands PX4 takes addressed to any of its components (evaluate_target_ok).
+ANY_COMPONENT_COMMANDS = frozenset({MAV_CMD_REQUEST_PROTOCOL_VERSION, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})
 
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+#: MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME (pymavlink 2.4.50 stops at 8): PX4 main's answer to a
+#: COMMAND_INT in a frame the command cannot take.
+UNSUPPORTED_MAV_FRAME = 9
+#: The commands whose every refusal PX4's commander answers TEMPORARILY_REJECTED.
+_TEMPORARY_REFUSALS = frozenset({MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_TAKEOFF,
+                                 MAV_CMD_NAV_LAND})
 
 # COMMAND_INT frames for NAV_TAKEOFF's altitude (z)
 _FRAMES_AMSL = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
@@ -74,9 +89,20 @@ class Reply:
     def of(result: CommandResult) -> "Reply":
         return Reply(result.outcome.value, "" if result.accepted else result.reason)
 
+    def as_px4(self, command: int) -> "Reply":
+        """This reply with PX4's result for `command` (see _TEMPORARY_REFUSALS)."""
+        if command in _TEMPORARY_REFUSALS and self.result == DENIED:
+            self.result = TEMPORARILY_REJECTED
+        return self
+
 
 def _unset(value: float) -> bool:
     return not math.isfinite(value)
+
+
+def _uint8(value: float) -> int:
+    """A float parameter as PX4 casts it to a uint8_t; NaN and values outside 0..255: 0."""
+    return int(value) & 0xFF if math.isfinite(value) and 0 <= value < 256 else 0
 
 
 class CommandDispatcher:
@@ -95,6 +121,7 @@ class CommandDispatcher:
             MAV_CMD_SET_MESSAGE_INTERVAL: self._set_interval,
             MAV_CMD_GET_MESSAGE_INTERVAL: self._get_interval,
             MAV_CMD_REQUEST_MESSAGE: self._request_message,
+            MAV_CMD_REQUEST_PROTOCOL_VERSION: self._request_protocol_version,
             MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._request_capabilities,
         }
 
@@ -103,28 +130,39 @@ class CommandDispatcher:
         handler = self._handlers.get(cmd.command)
         if handler is None:
             return Reply(UNSUPPORTED, f"Command {_command_name(cmd.command)} unsupported")
-        return handler(cmd, scheduler)
+        return handler(cmd, scheduler).as_px4(cmd.command)
 
     def set_mode(self, base_mode: float, main: float, sub: float) -> Reply:
-        """DO_SET_MODE's (or SET_MODE's) base mode and PX4 main/sub mode."""
-        if _unset(base_mode) or not int(base_mode) & modes.MODE_FLAG_CUSTOM:
-            return Reply(DENIED, "Set mode: set base mode flag CUSTOM (1) and a PX4 main/sub mode")
-        if _unset(main):
-            return Reply(DENIED, "Set mode: main mode not set")
-        main_i, sub_i = int(main), 0 if _unset(sub) else int(sub)
+        """DO_SET_MODE's (or SET_MODE's) base mode and PX4 main/sub mode, read as PX4's commander
+        reads them: with the CUSTOM flag the PX4 mode (AUTO without a sub mode: AUTO.MISSION),
+        without it the base mode's flags (AUTO: AUTO.MISSION; MANUAL_INPUT and GUIDED: POSCTL)."""
+        base_i = _uint8(base_mode)
+        if base_i & modes.MODE_FLAG_CUSTOM:
+            main_i, sub_i = _uint8(main), _uint8(sub)
+            if main_i == modes.Px4MainMode.AUTO and sub_i == 0:
+                sub_i = modes.Px4AutoSubMode.MISSION
+        elif base_i & modes.MODE_FLAG_AUTO:
+            main_i, sub_i = modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION
+        elif base_i & modes.MODE_FLAG_MANUAL_INPUT and base_i & modes.MODE_FLAG_GUIDED:
+            main_i, sub_i = modes.Px4MainMode.POSCTL, 0
+        else:
+            return Reply(TEMPORARILY_REJECTED, f"Set mode: base mode {base_i} unsupported (set the CUSTOM flag, 1, "
+                                               "and a PX4 main/sub mode)")
         mode = modes.mode_from_px4(main_i, sub_i)
         if mode is None:
-            return Reply(DENIED, f"Mode {modes.px4_mode_name(main_i, sub_i)} not available: "
-                                 f"this vehicle flies {modes.AVAILABLE}")
-        return Reply.of(self._vehicle.set_mode(mode))
+            return Reply(TEMPORARILY_REJECTED, f"Mode {modes.px4_mode_name(main_i, sub_i)} not available: "
+                                               f"this vehicle flies {modes.AVAILABLE}")
+        return Reply.of(self._vehicle.set_mode(mode)).as_px4(MAV_CMD_DO_SET_MODE)
 
     def _arm_disarm(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
-        arm, force = cmd.param(1), cmd.param(2) == FORCE_MAGIC
-        if arm == 1.0:
+        arm = cmd.param(1)
+        action = round(arm) if math.isfinite(arm) else None       # PX4 rounds (lroundf)
+        force = math.isfinite(cmd.param(2)) and round(cmd.param(2)) == FORCE_MAGIC
+        if action == 1:
             return Reply.of(self._vehicle.arm(force=force))
-        if arm == 0.0:
+        if action == 0:
             return Reply.of(self._vehicle.disarm(force=force))
-        return Reply(DENIED, f"Arm/disarm: param1 must be 1 (arm) or 0 (disarm), not {arm:g}")
+        return Reply(UNSUPPORTED, f"Unsupported ARM_DISARM param: {arm:.3f} (1 arms, 0 disarms)")
 
     def _do_set_mode(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
         return self.set_mode(cmd.param(1), cmd.param(2), cmd.param(3))
@@ -141,7 +179,7 @@ class CommandDispatcher:
         elif cmd.frame in _FRAMES_RELATIVE:
             relative = z
         else:
-            return Reply(DENIED, f"Takeoff: frame {cmd.frame} unsupported (use a global frame)")
+            return Reply(UNSUPPORTED_MAV_FRAME, f"Takeoff: frame {cmd.frame} unsupported (use a global frame)")
         minimum = params["MIS_TAKEOFF_ALT"]
         if relative < minimum:
             reply = Reply.of(self._vehicle.takeoff(minimum))
@@ -154,21 +192,25 @@ class CommandDispatcher:
         return Reply.of(self._vehicle.land())
 
     def _message_id(self, value: float, allowed: frozenset[int]) -> tuple[int | None, str]:
-        if _unset(value) or value < 0 or value != int(value):
+        """A message id parameter, rounded as PX4 does, if it is one of `allowed`."""
+        if _unset(value) or not 0 <= value <= 0xFFFFFF:
             return None, f"message id {value:g} invalid"
-        msg_id = int(value)
+        msg_id = round(value)
         if msg_id not in allowed:
             return None, f"message {_message_name(msg_id)} not available"
         return msg_id, ""
 
     def _set_interval(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
-        msg_id, reason = self._message_id(cmd.param(1), self._streamable)
+        """PX4's rules: a negative interval stops, 0 or NaN restores the default; the
+        heartbeat's rate is fixed; params 3, 4 and 7 (a response target) must be unset or 0."""
+        msg_id, reason = self._message_id(cmd.param(1), self._streamable - {M.MAVLINK_MSG_ID_HEARTBEAT})
         if msg_id is None:
-            return Reply(DENIED, f"Set interval: {reason}")
+            return Reply(FAILED, f"Set interval: {reason}")
+        if any(math.isfinite(cmd.param(n)) and round(cmd.param(n)) != 0 for n in (3, 4, 7)):
+            return Reply(FAILED, "Set interval: params 3, 4 and 7 unsupported")
         interval = cmd.param(2)
-        if _unset(interval) or interval < -1:
-            return Reply(DENIED, f"Set interval: interval {interval:g} us invalid (-1 stop, 0 default)")
-        scheduler.set_interval(msg_id, int(interval), self._vehicle.time_us)
+        interval_us = 0 if _unset(interval) else -1 if interval < 0 else int(interval)
+        scheduler.set_interval(msg_id, interval_us, self._vehicle.time_us)
         return Reply(ACCEPTED)
 
     def _get_interval(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
@@ -180,15 +222,24 @@ class CommandDispatcher:
             return Reply(ACCEPTED, interval=(int(value) if known else 0, 0))
         return Reply(ACCEPTED, interval=(msg_id, scheduler.interval(msg_id)))
 
-    def _request_message(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+    def _request_message(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
+        """A message once; MESSAGE_INTERVAL is answered as GET_MESSAGE_INTERVAL of p2, as by PX4.
+        Messages the vehicle has not (COMPONENT_METADATA, COMPONENT_INFORMATION, AVAILABLE_MODES:
+        QGroundControl then uses its own PX4 tables) are DENIED, PX4's answer for a message
+        without a stream."""
+        if cmd.param(1) == M.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
+            return self._get_interval(Command(MAV_CMD_GET_MESSAGE_INTERVAL, (cmd.param(2), *cmd.params[1:])),
+                                      scheduler)
         msg_id, reason = self._message_id(cmd.param(1), self._requestable)
         if msg_id is None:
-            return Reply(UNSUPPORTED, f"Request message: {reason}")
+            return Reply(DENIED, f"Request message: {reason}")
         return Reply(ACCEPTED, send=[msg_id], broadcast=cmd.param(7) == RESPONSE_BROADCAST)
 
+    def _request_protocol_version(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        return Reply(ACCEPTED, send=[MAVLINK_MSG_ID_PROTOCOL_VERSION])
+
     def _request_capabilities(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
-        if cmd.param(1) != 1.0:
-            return Reply(DENIED, "Request capabilities: param1 must be 1")
+        """The legacy request for AUTOPILOT_VERSION (PX4 reads none of its parameters)."""
         return Reply(ACCEPTED, send=[M.MAVLINK_MSG_ID_AUTOPILOT_VERSION])
 
 

@@ -30,6 +30,8 @@ from gcs_bridge import handlers, setpoints
 from gcs_bridge.codec import MAV_COMP_ID_AUTOPILOT1, FrameError, datagrams_of, mavlink, signature_state
 from gcs_bridge.commands import DENIED, LINK_COMMANDS, MAV_CMD_DO_SET_MODE, CommandDispatcher, Reply
 from gcs_bridge.links import GCS_HEARTBEAT_LOSS_US, Address, Link, LinkConfig
+from gcs_bridge.mission_protocol import MissionProtocol, Output, UploadLock
+from gcs_bridge.modes import custom_mode
 from gcs_bridge.param_protocol import ParamProtocol
 from gcs_bridge.statustext import StatusTexts
 from gcs_bridge.telemetry import Telemetry
@@ -43,12 +45,16 @@ MAV_COMP_ID_ALL = 0
 #: Parameter lists are paced: this many PARAM_VALUEs per second of simulated time.
 PARAM_VALUES_PER_S = 2000
 _LIVENESS_CHECK_US = 100_000
+#: The mission protocols' retries, timeouts and MISSION_CURRENT are looked at this often [us,
+#: simulated]: every 10 ms, as PX4's receiver thread runs its mission manager.
+MISSION_POLL_US = 10_000
 
 #: Messages that act on the vehicle: with signing on, only signed ones are obeyed.
 SIGNED_ONLY = frozenset({
     M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT, M.MAVLINK_MSG_ID_SET_MODE,
     M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET,
-    M.MAVLINK_MSG_ID_PARAM_SET,
+    M.MAVLINK_MSG_ID_PARAM_SET, M.MAVLINK_MSG_ID_MISSION_COUNT, M.MAVLINK_MSG_ID_MISSION_ITEM,
+    M.MAVLINK_MSG_ID_MISSION_ITEM_INT, M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL, M.MAVLINK_MSG_ID_MISSION_SET_CURRENT,
 })
 _COMMANDS = frozenset({M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT})
 
@@ -68,7 +74,7 @@ STAT_KEYS = (
     *(e.value for e in FrameError), "wrong_target", "own_echo", "ignored",
     "unsigned_refused", "bad_signature", "refused_commands", "refused_setpoints", "refused_params",
     "flood_dropped", "statustext_suppressed", "gcs_lost", "peers_evicted",
-    "commands", "setpoints", "internal_errors",
+    "commands", "setpoints", "internal_errors", "refused_mission",
 )
 
 
@@ -87,6 +93,11 @@ class BridgeCore:
         setpoints.load_compiled()
         self.params = ParamProtocol(vehicle.params, vehicle.set_parameter)
         self.dispatcher = CommandDispatcher(vehicle, self.telemetry.streamable, self.telemetry.requestable)
+        lock = UploadLock()
+        self.missions = [MissionProtocol(vehicle.plans, lock, vehicle.system_id, lambda: custom_mode(vehicle.mode),
+                                         self.count) for _ in self.links]
+        """Each link's mission protocol (gcs_bridge.mission_protocol), by link index."""
+        self._next_mission_poll_us = 0
         self._params_per_tick = max(1, PARAM_VALUES_PER_S // vehicle.tick_hz)
         self._outgoing: list[Batch] = []
         self._events: list[Event] = []
@@ -196,6 +207,10 @@ class BridgeCore:
         if now_link >= self._next_liveness_us:
             self._next_liveness_us = now_link + _LIVENESS_CHECK_US
             self._check_liveness(now_link)
+        if time_us >= self._next_mission_poll_us:
+            self._next_mission_poll_us = time_us + MISSION_POLL_US
+            for link, mission in zip(links, self.missions):
+                self.send_outputs(link, mission.poll(now_link, time_us))
         for link in links:
             if time_us >= link.scheduler.next_due_us:
                 self.send_frames(link, self.telemetry.frames(link.codec, link.scheduler.pop_due(time_us)))
@@ -246,6 +261,14 @@ class BridgeCore:
         self._stats["tx_datagrams"] += len(datagrams)
         self._stats["tx_bytes"] += sum(map(len, datagrams))
         self._outgoing.append((link.index, link.destinations() if to is None else [to], datagrams))
+
+    def send_outputs(self, link: Link, outputs: list[Output]) -> None:
+        """What a mission protocol produced: messages and STATUSTEXTs, to an address or the link."""
+        for out in outputs:
+            if out.message is not None:
+                self.send(link, out.message, out.to)
+            else:
+                self.statustext(out.text, int(out.severity), link, out.to)
 
     def send_all_links(self, msg) -> None:
         for link in self.links:

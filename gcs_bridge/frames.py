@@ -80,6 +80,16 @@ yaw_w_from_yaw_ned = yaw_ned_from_yaw_w
 
 
 @njit(cache=True)
+def tilt_w_from_tilt_ned(roll_rad: float, pitch_rad: float) -> tuple[float, float]:
+    """Roll and pitch of FRD relative to its heading in NED (nose up: pitch > 0) -> of B relative to
+    its heading in W (R = Ry(pitch) Rx(roll); nose up: pitch < 0), and back."""
+    return roll_rad, -pitch_rad
+
+
+tilt_ned_from_tilt_w = tilt_w_from_tilt_ned
+
+
+@njit(cache=True)
 def wrap_pi(angle_rad: float) -> float:
     """Angle -> the same angle in [-pi, pi)."""
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi

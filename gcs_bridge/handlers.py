@@ -2,9 +2,9 @@
 
 Each handler gets the core (its interface for the handlers: for_us, send, statustext, ack,
 execute, count), the link and the sender's address. Messages for another system are ignored
-(counted by for_us); refusals are answered with a COMMAND_ACK and/or a STATUSTEXT saying why.
-Messages without a handler (FILE_TRANSFER_PROTOCOL among them: no files, as on a PX4 built
-without FTP) are ignored and counted by the core.
+(counted by for_us, or by the mission protocol); refusals are answered with a COMMAND_ACK, a
+MISSION_ACK and/or a STATUSTEXT saying why. Messages without a handler (FILE_TRANSFER_PROTOCOL
+among them: no files, as on a PX4 built without FTP) are ignored and counted by the core.
 """
 
 from __future__ import annotations
@@ -16,8 +16,9 @@ from firmware_sim.api import Severity
 from firmware_sim.params import ParameterError
 from gcs_bridge import setpoints
 from gcs_bridge.codec import Timesync, mavlink, thrust_body_of, timesync_target_of
-from gcs_bridge.commands import MAV_CMD_DO_SET_MODE, Command
+from gcs_bridge.commands import ANY_COMPONENT_COMMANDS, MAV_CMD_DO_SET_MODE, Command
 from gcs_bridge.links import Address, Link
+from gcs_bridge.mission_protocol import MissionProtocol, Sender
 from gcs_bridge.modes import split_custom_mode
 
 if TYPE_CHECKING:
@@ -40,24 +41,25 @@ def on_heartbeat(core: BridgeCore, link: Link, msg, address: Address) -> None:
 
 
 def on_command_long(core: BridgeCore, link: Link, msg, address: Address) -> None:
-    if core.for_us(msg.target_system, msg.target_component):
-        _command(core, link, msg, address, Command.from_long(msg))
+    _command(core, link, msg, address, Command.from_long(msg))
 
 
 def on_command_int(core: BridgeCore, link: Link, msg, address: Address) -> None:
-    if core.for_us(msg.target_system, msg.target_component):
-        _command(core, link, msg, address, Command.from_int(msg))
+    _command(core, link, msg, address, Command.from_int(msg))
 
 
 def _command(core: BridgeCore, link: Link, msg, address: Address, cmd: Command) -> None:
-    """Run it, acknowledge it, then send what it asked for."""
+    """Run it; send what it asked for, then the acknowledgement, as PX4 does."""
+    component = None if cmd.command in ANY_COMPONENT_COMMANDS else msg.target_component
+    if not core.for_us(msg.target_system, component):
+        return
     core.count("commands")
     reply, events = core.execute(lambda: core.dispatcher.execute(cmd, link.scheduler))
-    core.ack(link, msg, address, cmd.command, reply, events)
     if reply.interval is not None:
         core.send(link, M.MAVLink_message_interval_message(*reply.interval), address)
     if reply.send:
         core.send_frames(link, core.telemetry.frames(link.codec, reply.send), None if reply.broadcast else address)
+    core.ack(link, msg, address, cmd.command, reply, events)
 
 
 def on_set_mode(core: BridgeCore, link: Link, msg, address: Address) -> None:
@@ -159,11 +161,10 @@ def on_ping(core: BridgeCore, link: Link, msg, address: Address) -> None:
                   address)
 
 
-def on_mission_request_list(core: BridgeCore, link: Link, msg, address: Address) -> None:
-    """No missions: an empty list (MAVSDK and QGroundControl ask on connect)."""
-    if core.for_us(msg.target_system, msg.target_component):
-        core.send(link, M.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
-                                                        getattr(msg, "mission_type", 0)), address)
+def on_mission(core: BridgeCore, link: Link, msg, address: Address) -> None:
+    """The mission microservice: the link's MissionProtocol answers (gcs_bridge.mission_protocol)."""
+    sender = Sender(msg.get_srcSystem(), msg.get_srcComponent(), address)
+    core.send_outputs(link, core.missions[link.index].handle(msg, sender, core.link_clock_us()))
 
 
 Handler = Callable[["BridgeCore", Link, object, Address], None]
@@ -178,6 +179,6 @@ HANDLERS: dict[int, Handler] = {
     M.MAVLINK_MSG_ID_PARAM_REQUEST_READ: on_param_request_read,
     M.MAVLINK_MSG_ID_PARAM_SET: on_param_set,
     M.MAVLINK_MSG_ID_TIMESYNC: on_timesync,
-    M.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: on_mission_request_list,
     M.MAVLINK_MSG_ID_PING: on_ping,
+    **dict.fromkeys(MissionProtocol.MESSAGE_IDS, on_mission),
 }

@@ -4,8 +4,9 @@ StreamScheduler keeps one integer-microsecond interval and due time per message 
 simulated clock (due on multiples of the interval, shifted by the link's phase), and the
 earliest due time of all, so the 1 kHz loop pays one comparison per tick when nothing is due.
 Telemetry encodes what is due on a link: every stream in compiled code (gcs_bridge.streams), the
-messages sent only on request (ACTUATOR_OUTPUT_STATUS, AUTOPILOT_VERSION) with pymavlink's
-constructors, each message in one place.
+messages sent only on request (ACTUATOR_OUTPUT_STATUS, AUTOPILOT_VERSION, PROTOCOL_VERSION) with
+pymavlink's constructors, each message in one place. (MISSION_CURRENT and MISSION_ITEM_REACHED
+come from the mission protocol, as on PX4: gcs_bridge.mission_protocol.)
 """
 
 from __future__ import annotations
@@ -17,7 +18,8 @@ from typing import Callable, Mapping, Sequence
 import numpy as np
 
 from gcs_bridge import streams
-from gcs_bridge.codec import TX_DATAGRAM_BYTES, Codec, mavlink, payload_of
+from gcs_bridge.codec import (MAVLINK_MSG_ID_PROTOCOL_VERSION, TX_DATAGRAM_BYTES, Codec, ProtocolVersion, mavlink,
+                              payload_of)
 from gcs_bridge.streams import (ATTITUDE, ATTITUDE_QUATERNION, ATTITUDE_TARGET, EXTENDED_SYS_STATE,
                                 GLOBAL_POSITION_INT, HEARTBEAT, HIGHRES_IMU, HOME_POSITION, LOCAL_POSITION_NED,
                                 POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW, SYS_STATUS, TIMESYNC)
@@ -25,6 +27,7 @@ from gcs_bridge.streams import (ATTITUDE, ATTITUDE_QUATERNION, ATTITUDE_TARGET, 
 M = mavlink
 ACTUATOR_OUTPUT_STATUS = M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
 AUTOPILOT_VERSION = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
+PROTOCOL_VERSION = MAVLINK_MSG_ID_PROTOCOL_VERSION
 
 #: PX4 SITL's GCS link (PX4's "normal" mode, with position, attitude, targets and servo
 #: outputs raised to 50 Hz by px4-rc.mavlink) [Hz].
@@ -41,11 +44,22 @@ ONBOARD_LINK_RATES_HZ: Mapping[int, float] = {
     SERVO_OUTPUT_RAW: 10.0,
 }
 
-#: Capabilities announced in AUTOPILOT_VERSION. Not FTP: the vehicle has no files, and, as a
-#: PX4 built without FTP does, ignores FILE_TRANSFER_PROTOCOL.
-CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+#: Capabilities announced in AUTOPILOT_VERSION: PX4's (0xE8FF) but for what the vehicle lacks.
+#: Not FTP: it has no files and, as a PX4 built without FTP does, ignores FILE_TRANSFER_PROTOCOL
+#: (QGroundControl then reads the parameters by PARAM_REQUEST_LIST). Not FLIGHT_TERMINATION: no
+#: MAV_CMD_DO_FLIGHTTERMINATION. FENCE and RALLY tell QGroundControl to download those plans at connect.
+CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
-                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+                | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
+#: The PX4 release the vehicle answers as (the current stable one): clients check the version
+#: (QGroundControl warns below 1.4.1) and enable features by it.
+PX4_RELEASE = (1, 16, 0)
+#: PX4 SITL's UID ("SIMULATIONID0000" as board UUID words); each instance adds its system id - 1.
+PX4_SITL_UID = 0x4954414C44494E4F
+#: PROTOCOL_VERSION as PX4 sends it: MAVLink 2 spoken, 1.0 to 2.03 understood (x 100).
+PROTOCOL_VERSION_SPOKEN, PROTOCOL_VERSION_MIN, PROTOCOL_VERSION_MAX = 200, 100, 203
 OUTPUT_COUNT = 8
 ACTUATOR_OUTPUT_STATUS_SLOTS = 32
 
@@ -151,6 +165,7 @@ class Telemetry:
         self.encoder = streams.StreamEncoder(vehicle.state, vehicle.params)
         self._build: dict[int, Callable[[], M.MAVLink_message]] = {
             ACTUATOR_OUTPUT_STATUS: self.actuator_output_status, AUTOPILOT_VERSION: self.autopilot_version,
+            PROTOCOL_VERSION: self.protocol_version,
         }
         # A link's schedule repeats a few sets of due messages: their split is kept.
         self._plans: dict[tuple[int, ...], tuple[np.ndarray, tuple[int, ...]]] = {}
@@ -158,8 +173,8 @@ class Telemetry:
 
     @property
     def streamable(self) -> frozenset[int]:
-        """Every message a link can stream (AUTOPILOT_VERSION only on request, as on PX4)."""
-        return self.requestable - {AUTOPILOT_VERSION}
+        """Every message a link can stream (the versions only on request)."""
+        return self.requestable - {AUTOPILOT_VERSION, PROTOCOL_VERSION}
 
     @property
     def requestable(self) -> frozenset[int]:
@@ -200,15 +215,28 @@ class Telemetry:
             self._vehicle.time_us, OUTPUT_COUNT, outputs_us + [0.0] * (ACTUATOR_OUTPUT_STATUS_SLOTS - OUTPUT_COUNT))
 
     def autopilot_version(self) -> M.MAVLink_autopilot_version_message:
-        major, minor, patch = _version_triplet()
+        """As PX4 SITL fills it: the release as flight and middleware version, (major << 24 |
+        minor << 16 | patch << 8 | FIRMWARE_VERSION_TYPE_OFFICIAL); in flight_custom_version, where PX4
+        puts its git hash and vendor version, bytes 0-2 carry tiltquad's version (QGroundControl
+        shows them as the custom version); vendor, product and board 0."""
+        major, minor, patch = PX4_RELEASE
         sw = major << 24 | minor << 16 | patch << 8 | M.FIRMWARE_VERSION_TYPE_OFFICIAL
-        return M.MAVLink_autopilot_version_message(CAPABILITIES, sw, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
-                                                   0, 0, self._vehicle.system_id, [0] * 18)
+        own_major, own_minor, own_patch = _version_triplet()
+        custom = [own_patch, own_minor, own_major, 0, 0, 0, 0, 0]
+        uid = PX4_SITL_UID + self._vehicle.system_id - 1
+        return M.MAVLink_autopilot_version_message(CAPABILITIES, sw, sw, 0, 0, custom, [0] * 8, [0] * 8,
+                                                   0, 0, uid, [0] * 18)
+
+    @staticmethod
+    def protocol_version() -> ProtocolVersion:
+        return ProtocolVersion(PROTOCOL_VERSION_SPOKEN, PROTOCOL_VERSION_MIN, PROTOCOL_VERSION_MAX)
 
 
 def _version_triplet() -> tuple[int, int, int]:
+    """tiltquad's own version, each part a byte (AUTOPILOT_VERSION carries them so)."""
     try:
         parts = metadata.version("tiltquad").split(".")
-        return tuple((int(p) if p.isdigit() else 0) for p in (parts + ["0", "0"])[:3])  # type: ignore[return-value]
+        return tuple((min(int(p), 255) if p.isdigit() else 0)  # type: ignore[return-value]
+                     for p in (parts + ["0", "0"])[:3])
     except metadata.PackageNotFoundError:
         return 0, 0, 0

@@ -161,8 +161,9 @@ def test_every_command_is_acknowledged(h):
     ack = h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)
     assert ack.result == M.MAV_RESULT_ACCEPTED and not h.vehicle.armed
     assert (ack.target_system, ack.target_component) == (255, 190)
-    assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 7).result == M.MAV_RESULT_DENIED
-    assert any("param1" in t for t in texts(h.gcs))
+    # PX4's answers: a param1 that rounds to neither 0 nor 1 is UNSUPPORTED; 0.6 rounds to "arm".
+    assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 7).result == M.MAV_RESULT_UNSUPPORTED
+    assert any("Unsupported ARM_DISARM param: 7.000" in t for t in texts(h.gcs))
     assert h.gcs.command(M.MAV_CMD_DO_REPOSITION).result == M.MAV_RESULT_UNSUPPORTED
     assert any("DO_REPOSITION unsupported" in t for t in texts(h.gcs))
     # COMMAND_INT too, and NaN in unused parameters (as MAVSDK sends) means "unset".
@@ -178,13 +179,15 @@ def test_modes_and_refusals(h):
     refusals = texts(h.gcs)
     assert len(refusals) == 1 and "Offboard denied" in refusals[0]     # said once, by the vehicle
     # AUTO.MISSION is the vehicle's TRAJECTORY mode, which it refuses without a trajectory to fly.
+    # Every refused mode switch is TEMPORARILY_REJECTED, as PX4's commander answers it.
     ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION)
-    assert ack.result == M.MAV_RESULT_DENIED
+    assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
     assert any("Trajectory mode: give the vehicle a trajectory" in t for t in texts(h.gcs))
     ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.RTL)
-    assert ack.result == M.MAV_RESULT_DENIED
+    assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
     assert any("AUTO.RTL not available: this vehicle flies AUTO.LOITER, POSCTL" in t for t in texts(h.gcs))
-    assert h.gcs.command(M.MAV_CMD_DO_SET_MODE, 0, 3, 0).result == M.MAV_RESULT_DENIED
+    assert h.gcs.command(M.MAV_CMD_DO_SET_MODE, 0, 3, 0).result == M.MAV_RESULT_TEMPORARILY_REJECTED
+    assert any("base mode 0 unsupported" in t for t in texts(h.gcs))
     ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.POSCTL, 0)
     assert ack.result == M.MAV_RESULT_ACCEPTED and h.vehicle.mode is FlightMode.POSITION
     assert "Mode HOLD -> POSITION" in texts(h.gcs)
@@ -216,7 +219,7 @@ def test_takeoff_altitude_is_amsl_as_on_px4(h):
     def takeoff_int(frame, z):
         h.gcs.send(M.MAVLink_command_int_message(1, 1, frame, M.MAV_CMD_NAV_TAKEOFF, 0, 0, NAN, 0, 0, NAN, 0, 0, z))
         return h.gcs.take("COMMAND_ACK")[0].result
-    assert takeoff_int(M.MAV_FRAME_LOCAL_NED, 3.0) == M.MAV_RESULT_DENIED
+    assert takeoff_int(M.MAV_FRAME_LOCAL_NED, 3.0) == 9          # MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME
     assert takeoff_int(M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 3.5) == M.MAV_RESULT_ACCEPTED
     assert not any("minimum" in t for t in texts(h.gcs))
     # An altitude below home + MIS_TAKEOFF_ALT is raised to it, and the vehicle says so.
@@ -238,8 +241,14 @@ def test_message_intervals(h):
     assert (interval.message_id, interval.interval_us) == (imu, 1000)
     h.gcs.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, 12345)
     assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == 0                   # not available
-    assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 12345, 1000).result == M.MAV_RESULT_DENIED
-    assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, imu, NAN).result == M.MAV_RESULT_DENIED
+    # What PX4 cannot do FAILED: an unknown message, the heartbeat, a response target.
+    assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 12345, 1000).result == M.MAV_RESULT_FAILED
+    assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, 1000).result == M.MAV_RESULT_FAILED
+    assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, imu, 1000, 0, 0, 0, 0, 1).result == M.MAV_RESULT_FAILED
+    # An interval of NaN (or 0) is the default, as on PX4; REQUEST_MESSAGE(MESSAGE_INTERVAL) asks for it.
+    assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, imu, NAN).result == M.MAV_RESULT_ACCEPTED
+    h.gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_MESSAGE_INTERVAL, imu)
+    assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == -1                   # not streamed on the GCS link
 
 
 def test_requested_messages(h):
@@ -253,7 +262,10 @@ def test_requested_messages(h):
     assert len(h.api.take("AUTOPILOT_VERSION")) == 1
     assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION).result == 0
     assert len(h.api.take("HOME_POSITION")) == 1
-    assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, 397).result == M.MAV_RESULT_UNSUPPORTED
+    # What the vehicle has not is DENIED, PX4's answer for a message without a stream: QGroundControl
+    # then goes on without component metadata (397, 395) and with its own PX4 mode table (435).
+    for msg_id in (397, 395, 435):
+        assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, msg_id, 1).result == M.MAV_RESULT_DENIED
     # A streamed message on request: to the requester only, or to the whole link (p7 = 2).
     assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HIGHRES_IMU).result == 0
     (imu,) = h.api.take("HIGHRES_IMU")
@@ -440,7 +452,7 @@ def test_offboard_position_and_attitude_tracked_independently():
     p = h.api.take("LOCAL_POSITION_NED")[-1]
     assert math.dist((p.x, p.y, p.z), target) < 0.2
     # In the air a disarm is refused unless forced.
-    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == M.MAV_RESULT_DENIED
+    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == M.MAV_RESULT_TEMPORARILY_REJECTED
     assert any("in flight" in t for t in texts(h.api)) and h.vehicle.armed
     assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 21196).result == M.MAV_RESULT_ACCEPTED
     assert not h.vehicle.armed

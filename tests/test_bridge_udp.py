@@ -143,13 +143,13 @@ def test_close_to_the_next_tick_what_asks_of_the_links_is_answered_and_the_rest_
     bridge.wait(EARLY_ANSWER_MIN_S / 2)
     answered = receive_all(listener, codec)
     assert [(m.get_type(), getattr(m, "message_id", None)) for m in answered
-            if m.get_type() in ("COMMAND_ACK", "MESSAGE_INTERVAL")] == [("COMMAND_ACK", None), ("MESSAGE_INTERVAL", 30)]
+            if m.get_type() in ("COMMAND_ACK", "MESSAGE_INTERVAL")] == [("MESSAGE_INTERVAL", 30), ("COMMAND_ACK", None)]
     assert not vehicle.armed and vehicle.tick_index == 1
     vehicle.step(1)
     assert vehicle.armed
     later = [m for m in receive_all(listener, codec) if m.get_type() in ("COMMAND_ACK", "MESSAGE_INTERVAL")]
     assert [(m.get_type(), getattr(m, "command", None), getattr(m, "message_id", None)) for m in later] == [
-        ("COMMAND_ACK", 400, None), ("COMMAND_ACK", 510, None), ("MESSAGE_INTERVAL", None, 31)]
+        ("COMMAND_ACK", 400, None), ("MESSAGE_INTERVAL", None, 31), ("COMMAND_ACK", 510, None)]   # as PX4 orders them
 
 
 def test_nothing_is_answered_in_the_final_busy_wait(rig):

@@ -108,6 +108,10 @@ def expected_fields(msg_type, vehicle, state, params):
         return {"latitude": round(params["SIM_HOME_LAT"] * 1e7), "longitude": round(params["SIM_HOME_LON"] * 1e7),
                 "altitude": round(home_alt * 1000), "x": 0.0, "y": 0.0, "z": 0.0, "q": [1.0, 0.0, 0.0, 0.0],
                 "approach_x": 0.0, "approach_y": 0.0, "approach_z": 0.0, "time_usec": t_us}
+    if msg_type == "MISSION_CURRENT":              # no mission in this flight; AUTO.TAKEOFF counts as mission mode
+        main, sub, _flags = PX4_MODES[vehicle.mode]
+        in_mission = (main, sub) in ((4, 2), (4, 4), (4, 6))
+        return {"seq": 0, "total": 0xFFFF, "mission_state": 1, "mission_mode": 1 if in_mission else 2}
     raise AssertionError(f"{msg_type} is not a telemetry message")
 
 
@@ -217,5 +221,6 @@ def test_every_streamed_field_is_the_states(home):
     f.fly(2.0, tilted_hover)
     # Every message both links stream, at their rates, over the 22.5 s.
     streamed = {M.mavlink_map[msg_id].msgname for msg_id in set(GCS_LINK_RATES_HZ) | set(ONBOARD_LINK_RATES_HZ)}
-    assert set(f.checked) == streamed
+    assert set(f.checked) == streamed | {"MISSION_CURRENT"}         # that one from the mission protocol, 1 Hz
+    assert 2 * 22 <= f.checked["MISSION_CURRENT"] <= 2 * 23
     assert f.checked["ATTITUDE"] >= 22 * 150 and f.checked["HIGHRES_IMU"] >= 22 * 50

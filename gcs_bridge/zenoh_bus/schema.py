@@ -14,7 +14,7 @@ phase) are indices in the tuples below.
 Any change to a topic or to an enumeration tuple must increase SCHEMA_VERSION; decoders refuse
 other versions. Version 2: the "estimate" topic is gone (there is no estimator yet: "truth" carries
 the plant's state), topics carry the state's fields by name, type and shape (reference R_WD is a
-3x3 matrix), TRAJECTORY mode.
+3x3 matrix), TRAJECTORY mode. Version 3: the link counter refused_mission.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from firmware_sim.api import EventKind, FlightMode, LandedState
 from firmware_sim.commander import Phase
 from firmware_sim.state import BOARD_STATE
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 KEY_ROOT = "tiltquad"
 
 # Enumeration codes (the index is the code). Append only, with a version bump.
@@ -165,7 +165,7 @@ LINK_MAVLINK_STATS: tuple[str, ...] = (
     "bad_crc", "bad_prefix", "malformed", "truncated", "unknown_message", "wrong_target", "own_echo", "ignored",
     "unsigned_refused", "bad_signature", "refused_commands", "refused_setpoints", "refused_params",
     "flood_dropped", "statustext_suppressed", "gcs_lost", "peers_evicted", "commands", "setpoints",
-    "internal_errors",
+    "internal_errors", "refused_mission",
 )
 _LINK = (
     *(value_field(name, f"MAVLink: {name.replace('_', ' ')} (NaN: no MAVLink link)") for name in LINK_MAVLINK_STATS),

@@ -20,6 +20,7 @@ SUBCOMMANDS: dict[str, str] = {
     "router": "tools.router",
     "bench": "tools.bench",
     "compile": "tools.compile",
+    "campaign": "tools.campaign",
 }
 
 

@@ -1,4 +1,5 @@
 """`tiltquad record`: the flight recorder. Subscribes to tiltquad/** and writes an MCAP file.
+(McapSink writes the same file from a vehicle in this process, without zenoh.)
 
 Each key expression (tiltquad/<system id>/<topic>) becomes an MCAP channel; each topic has a
 JSON Schema (jsonschema encoding, JSON messages), so standard MCAP readers and viewers
@@ -23,7 +24,7 @@ from collections import deque
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 from mcap.reader import make_reader
@@ -80,6 +81,101 @@ class RecordingReport:
         return out
 
 
+class McapFile:
+    """One MCAP file of tiltquad samples: each key expression a channel with its topic's JSON Schema,
+    each payload decoded and written as JSON at its simulated time, its sequence numbers counted."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="tiltquad recorder")
+        self._schema_ids: dict[str, int] = {}
+        self._channel_ids: dict[str, int] = {}
+        self.channels: dict[str, ChannelStats] = {}
+        self.undecodable = 0
+
+    def write(self, key: str, payload: bytes | bytearray) -> None:
+        """One sample published on `key`; a payload not of this schema is counted, not written."""
+        try:
+            schema.parse_key(key)
+            sample = encoding.decode(payload)
+        except schema.SchemaError:
+            self.undecodable += 1
+            return
+        channel_id = self._channel_ids.get(key)
+        if channel_id is None:
+            channel_id = self._channel(key, sample.topic)
+        self.channels[key].add(sample.seq)
+        t_ns = sample.time_us * 1000
+        data = json.dumps(encoding.to_json_dict(sample), separators=(",", ":")).encode()
+        self._writer.add_message(channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=sample.seq)
+
+    def add_metadata(self, name: str, metadata: dict[str, str]) -> None:
+        self._writer.add_metadata(name, metadata)
+
+    def finish(self, wall_s: float) -> None:
+        """Store the report of what was written in wall_s [s] (metadata METADATA_NAME), finish and
+        close the file."""
+        report = RecordingReport(self.path, dict(self.channels), self.undecodable, wall_s)
+        self._writer.add_metadata(METADATA_NAME, report.metadata())
+        self._writer.finish()
+        self._file.close()
+
+    def _channel(self, key: str, topic: schema.Topic) -> int:
+        schema_id = self._schema_ids.get(topic.name)
+        if schema_id is None:
+            schema_id = self._writer.register_schema(f"tiltquad.{topic.name}", SCHEMA_ENCODING,
+                                                     json.dumps(encoding.json_schema(topic)).encode())
+            self._schema_ids[topic.name] = schema_id
+        system_id, _ = schema.parse_key(key)
+        channel_id = self._writer.register_channel(key, MESSAGE_ENCODING, schema_id, {
+            "system_id": str(system_id), "topic": topic.name, "schema_version": str(schema.SCHEMA_VERSION)})
+        self._channel_ids[key] = channel_id
+        self.channels[key] = ChannelStats(key)
+        return channel_id
+
+
+class McapSink:
+    """A StatePublisher's sink (gcs_bridge.zenoh_bus.publisher.Sink) that writes the same file as
+    `tiltquad record` would have recorded from zenoh, for a lockstep vehicle in this process.
+
+    The payloads are held in memory and the file is written at close (with `metadata`, name ->
+    {key: text}, beside the recorder's report): a lockstep run is short, and a run that turns out
+    not to need its recording (a campaign's passed scenario) then costs no encoding: `discard()`.
+    """
+
+    errors: tuple[type[BaseException], ...] = ()       # nothing to count: appending does not fail
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self.metadata: dict[str, dict[str, str]] = {}
+        self._payloads: list[tuple[str, bytes | bytearray]] = []
+        self._keep = True
+
+    def declare(self, key: str, *, event: bool) -> Callable[[bytes | bytearray], None]:
+        payloads = self._payloads
+        return lambda payload: payloads.append((key, payload))
+
+    def discard(self) -> None:
+        """Write no file at close."""
+        self._keep = False
+        self._payloads.clear()
+
+    def close(self) -> None:
+        if not self._keep:
+            return
+        started = time.monotonic()
+        file = McapFile(self.path)
+        for key, payload in self._payloads:
+            file.write(key, payload)
+        for name, metadata in self.metadata.items():
+            file.add_metadata(name, metadata)
+        file.finish(time.monotonic() - started)
+        self._payloads.clear()
+
+
 class Recorder:
     """Records every tiltquad sample matching `key` seen by `session` into an MCAP file."""
 
@@ -91,24 +187,26 @@ class Recorder:
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         self._subscriber: zs.Subscriber | None = None
-        self.channels: dict[str, ChannelStats] = {}
-        self.undecodable = 0
+        self._file: McapFile | None = None
         self._started = 0.0
         self._wall_s = 0.0
         self._error: BaseException | None = None
 
     def start(self) -> Recorder:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
-        self._writer.start(profile="", library="tiltquad recorder")
-        self._schema_ids: dict[str, int] = {}
-        self._channel_ids: dict[str, int] = {}
+        self._file = McapFile(self.path)
         self._started = time.monotonic()
         self._thread = threading.Thread(target=self._write_loop, name="mcap-writer", daemon=True)
         self._thread.start()
         self._subscriber = zs.subscribe(self.session, self.key, lambda key, payload: self._queue.append((key, payload)))
         return self
+
+    @property
+    def channels(self) -> dict[str, ChannelStats]:
+        return self._file.channels if self._file is not None else {}
+
+    @property
+    def undecodable(self) -> int:
+        return self._file.undecodable if self._file is not None else 0
 
     @property
     def samples(self) -> int:
@@ -125,10 +223,7 @@ class Recorder:
             self._thread.join()
             self._thread = None
             self._wall_s = time.monotonic() - self._started
-            report = self.report()
-            self._writer.add_metadata(METADATA_NAME, report.metadata())
-            self._writer.finish()
-            self._file.close()
+            self._file.finish(self._wall_s)
             if self._error is not None:
                 raise RuntimeError(f"recorder failed writing {self.path}") from self._error
         return self.report()
@@ -146,7 +241,7 @@ class Recorder:
     # ----------------------------------------------------------------- writer thread
 
     def _write_loop(self) -> None:
-        queue = self._queue
+        queue, write = self._queue, self._file.write
         try:
             while True:
                 try:
@@ -156,37 +251,9 @@ class Recorder:
                         return
                     time.sleep(_IDLE_SLEEP_S)
                     continue
-                self._write(key, payload)
+                write(key, payload)
         except BaseException as exc:      # reported by stop(); the file is still finished
             self._error = exc
-
-    def _write(self, key: str, payload: bytes) -> None:
-        try:
-            schema.parse_key(key)
-            sample = encoding.decode(payload)
-        except schema.SchemaError:
-            self.undecodable += 1
-            return
-        channel_id = self._channel_ids.get(key)
-        if channel_id is None:
-            channel_id = self._channel(key, sample.topic)
-        self.channels[key].add(sample.seq)
-        t_ns = sample.time_us * 1000
-        data = json.dumps(encoding.to_json_dict(sample), separators=(",", ":")).encode()
-        self._writer.add_message(channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=sample.seq)
-
-    def _channel(self, key: str, topic: schema.Topic) -> int:
-        schema_id = self._schema_ids.get(topic.name)
-        if schema_id is None:
-            schema_id = self._writer.register_schema(f"tiltquad.{topic.name}", SCHEMA_ENCODING,
-                                                     json.dumps(encoding.json_schema(topic)).encode())
-            self._schema_ids[topic.name] = schema_id
-        system_id, _ = schema.parse_key(key)
-        channel_id = self._writer.register_channel(key, MESSAGE_ENCODING, schema_id, {
-            "system_id": str(system_id), "topic": topic.name, "schema_version": str(schema.SCHEMA_VERSION)})
-        self._channel_ids[key] = channel_id
-        self.channels[key] = ChannelStats(key)
-        return channel_id
 
 
 # --------------------------------------------------------------------- reading back

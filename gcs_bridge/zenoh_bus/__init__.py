@@ -5,6 +5,7 @@ encoding    the versioned binary layout with sequence numbers, the compiled gath
             state, decoding, the JSON form of a recording, loss accounting (no zenoh import)
 session     explicit session configs (multicast scouting off), their command-line options, and
             the subscribing helpers the recorder, monitor and router use
-publisher   ZenohPublisher: the vehicle's topics from vehicle tasks, never stalling the loop
+publisher   StatePublisher: the vehicle's topics from vehicle tasks into a sink, never stalling the loop;
+            ZenohSink and ZenohPublisher put them on zenoh
 Nothing outside this package imports zenoh.
 """

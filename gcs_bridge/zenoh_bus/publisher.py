@@ -7,6 +7,11 @@ schema gives) into one preallocated block and stamps their headers; the topics n
 put per topic. Rates come from the ZN_RATE_* parameters (each a divisor of SYS_LOOP_HZ, 0 = off,
 read at attach). Events are published as they happen.
 
+StatePublisher makes the samples; a Sink takes them, one put function per key expression.
+ZenohSink puts them on a zenoh session (ZenohPublisher is the two together); any other sink gets
+the same payloads, e.g. the recorder's McapSink, which writes them straight into an MCAP file for
+a lockstep run that needs no network (tools/record.py).
+
 Congestion policy, on purpose: a slow or absent subscriber must never stall the loop.
   - Periodic topics: CongestionControl.DROP at priority DATA, batched. With nobody subscribed
     a put is routed nowhere; with a subscriber that falls behind, the session's transmit queue
@@ -23,7 +28,7 @@ put that raises is counted (zn_errors on the link topic) and the loop carries on
 from __future__ import annotations
 
 import math
-from typing import Callable, Mapping
+from typing import Callable, Mapping, Protocol
 
 import numpy as np
 import zenoh
@@ -41,29 +46,59 @@ RATE_GROUPS: dict[str, tuple[str, ...]] = {
     "ZN_RATE_ACT": ("actuators",), "ZN_RATE_STATUS": ("status",), "ZN_RATE_LINK": ("link",)}
 
 
-class ZenohPublisher:
-    """Publishes one vehicle's state on an open zenoh session (which the caller owns, unless made
-    with `open`)."""
+class Sink(Protocol):
+    """Where a StatePublisher's samples go."""
 
-    def __init__(self, session: zenoh.Session, vehicle: Vehicle, *,
-                 link_stats: Callable[[], Mapping[str, int]] | None = None, owns_session: bool = False) -> None:
+    #: What a put may raise that is counted (zn_errors) rather than stopping the loop.
+    errors: tuple[type[BaseException], ...]
+
+    def declare(self, key: str, *, event: bool) -> Callable[[bytes | bytearray], object]:
+        """The put function of one key expression (event: the events topic, else a periodic one)."""
+
+    def close(self) -> None:
+        """Release what the sink holds (called once, by StatePublisher.close)."""
+
+
+class ZenohSink:
+    """Puts on an open zenoh session (closed with the sink if owns_session), with the congestion
+    policy of the module docstring."""
+
+    errors = (zenoh.ZError,)
+
+    def __init__(self, session: zenoh.Session, owns_session: bool = False) -> None:
+        self.session = session
+        self._owns_session = owns_session
+        self.publishers: dict[str, zenoh.Publisher] = {}
+
+    def declare(self, key: str, *, event: bool) -> Callable[[bytes | bytearray], object]:
+        priority = zenoh.Priority.INTERACTIVE_HIGH if event else zenoh.Priority.DATA
+        pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                             priority=priority, express=event)
+        self.publishers[key] = pub
+        return pub.put
+
+    def close(self) -> None:
+        for pub in self.publishers.values():
+            pub.undeclare()
+        if self._owns_session:
+            self.session.close()
+
+
+class StatePublisher:
+    """Publishes one vehicle's state into a sink (which it closes with itself)."""
+
+    def __init__(self, sink: Sink, vehicle: Vehicle, *,
+                 link_stats: Callable[[], Mapping[str, int]] | None = None) -> None:
         """link_stats: returns the MAVLink link's counters (BridgeCore.stats); None for a vehicle
         without MAVLink (those fields are NaN)."""
-        self.session = session
+        self.sink = sink
         self.vehicle = vehicle
         self._link_stats = link_stats
-        self._owns_session = owns_session
         self._closed = False
         self._state = encoding.state_bytes(vehicle.state)
         sid = vehicle.system_id
-        self._pub = {
-            t.name: session.declare_publisher(key_expr(sid, t.name), congestion_control=zenoh.CongestionControl.DROP,
-                                              priority=zenoh.Priority.DATA, express=False)
-            for t in TOPICS if not t.is_event
-        }
-        self._event_pub = session.declare_publisher(key_expr(sid, "events"),
-                                                    congestion_control=zenoh.CongestionControl.DROP,
-                                                    priority=zenoh.Priority.INTERACTIVE_HIGH, express=True)
+        self._puts = {t.name: sink.declare(key_expr(sid, t.name), event=t.is_event) for t in TOPICS}
+        self._sink_errors = sink.errors
         self._event_seq = 0
         self.samples = 0          # puts, all topics
         self.errors = 0           # puts that raised
@@ -73,12 +108,6 @@ class ZenohPublisher:
         # Compile, or load from numba's cache, the gathering kernel now: not in the loop's first
         # publishing tick (milliseconds: overruns in real time).
         encoding.SampleBlock((TOPICS_BY_NAME["truth"],)).stamp(self._state, 0)
-
-    @classmethod
-    def open(cls, config: zenoh.Config, vehicle: Vehicle, *,
-             link_stats: Callable[[], Mapping[str, int]] | None = None) -> ZenohPublisher:
-        """Open a session with `config` (session.session_config) owned by the publisher."""
-        return cls(zenoh.open(config), vehicle, link_stats=link_stats, owns_session=True)
 
     def attach(self) -> dict[str, int]:
         """Register the publishing tasks and the event listener; returns topic -> rate [Hz].
@@ -98,22 +127,14 @@ class ZenohPublisher:
         self.vehicle.add_event_listener(self._on_event)
         return rates
 
-    def matching(self, topic: str) -> bool:
-        """Whether a subscriber for this topic is known to the session (zenoh's matching status)."""
-        pub = self._event_pub if topic == "events" else self._pub[topic]
-        return pub.matching_status.matching
-
     def close(self) -> None:
-        """Stop publishing (the vehicle's tasks become no-ops) and release zenoh resources."""
+        """Stop publishing (the vehicle's tasks become no-ops) and close the sink."""
         if self._closed:
             return
         self._closed = True
-        for pub in (*self._pub.values(), self._event_pub):
-            pub.undeclare()
-        if self._owns_session:
-            self.session.close()
+        self.sink.close()
 
-    def __enter__(self) -> ZenohPublisher:
+    def __enter__(self) -> StatePublisher:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -124,8 +145,8 @@ class ZenohPublisher:
     def _task(self, topics: tuple[str, ...]) -> Callable[[int], None]:
         block = encoding.SampleBlock([TOPICS_BY_NAME[name] for name in topics])
         fills = [(self._fills[name], block.values(name)) for name in topics if name in self._fills]
-        puts = [(self._pub[name], name) for name in topics]
-        state = self._state
+        puts = [(self._puts[name], name) for name in topics]
+        state, sink_errors = self._state, self._sink_errors
 
         def publish(time_us: int) -> None:
             if self._closed:
@@ -134,27 +155,24 @@ class ZenohPublisher:
                 fill(values, time_us)
             block.stamp(state, time_us)
             failed = 0
-            for pub, name in puts:
+            for put, name in puts:
                 try:
-                    pub.put(block.payload(name))
-                except zenoh.ZError:
+                    put(block.payload(name))
+                except sink_errors:
                     failed += 1
             self.samples += len(puts) - failed
             self.errors += failed
         return publish
 
-    def _put(self, pub: zenoh.Publisher, payload: bytes | bytearray) -> None:
-        try:
-            pub.put(payload)
-            self.samples += 1
-        except zenoh.ZError:
-            self.errors += 1
-
     def _on_event(self, event: Event) -> None:
         if self._closed:
             return
-        self._put(self._event_pub, encoding.encode_event(self._event_seq, event.time_us, event.severity, event.kind,
-                                                         event.text))
+        try:
+            self._puts["events"](encoding.encode_event(self._event_seq, event.time_us, event.severity, event.kind,
+                                                       event.text))
+            self.samples += 1
+        except self._sink_errors:
+            self.errors += 1
         self._event_seq += 1
 
     # ----------------------------------------------------------------- the topics not in the state
@@ -187,6 +205,27 @@ class ZenohPublisher:
     def _fill_link(self, values: np.ndarray, _time_us: int) -> None:
         stats = self._link_stats() if self._link_stats is not None else {}
         values[:] = [*(stats.get(name, math.nan) for name in LINK_MAVLINK_STATS), self.samples, self.errors]
+
+
+
+class ZenohPublisher(StatePublisher):
+    """Publishes one vehicle's state on an open zenoh session (which the caller owns, unless made
+    with `open`)."""
+
+    def __init__(self, session: zenoh.Session, vehicle: Vehicle, *,
+                 link_stats: Callable[[], Mapping[str, int]] | None = None, owns_session: bool = False) -> None:
+        super().__init__(ZenohSink(session, owns_session), vehicle, link_stats=link_stats)
+        self.session = session
+
+    @classmethod
+    def open(cls, config: zenoh.Config, vehicle: Vehicle, *,
+             link_stats: Callable[[], Mapping[str, int]] | None = None) -> ZenohPublisher:
+        """Open a session with `config` (session.session_config) owned by the publisher."""
+        return cls(zenoh.open(config), vehicle, link_stats=link_stats, owns_session=True)
+
+    def matching(self, topic: str) -> bool:
+        """Whether a subscriber for this topic is known to the session (zenoh's matching status)."""
+        return self.sink.publishers[key_expr(self.vehicle.system_id, topic)].matching_status.matching
 
 
 _SP = encoding.value_slices(TOPICS_BY_NAME["setpoint"])

@@ -41,7 +41,7 @@ def test_header_layout_is_the_documented_one():
     block.stamp(enc.state_bytes(state[0]), 2**40 + 5)
     payload = bytes(block.payload("truth"))
     assert payload[:2] == b"TQ"
-    assert payload[2] == schema.SCHEMA_VERSION == 3
+    assert payload[2] == schema.SCHEMA_VERSION == 4
     assert payload[3] == truth.id
     assert struct.unpack_from("<I", payload, 4)[0] == 0
     assert struct.unpack_from("<Q", payload, 8)[0] == 2**40 + 5

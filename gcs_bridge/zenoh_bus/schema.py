@@ -27,7 +27,7 @@ from firmware_sim.api import EventKind, FlightMode, LandedState
 from firmware_sim.commander import Phase
 from firmware_sim.state import BOARD_STATE
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 4
 KEY_ROOT = "tiltquad"
 
 # Enumeration codes (the index is the code). Append only, with a version bump.

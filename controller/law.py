@@ -17,10 +17,11 @@ with J_R = blockdiag(R_WB / m, I_B^-1) invertible, so A_s^+ = (M S)^+ J_R^-1: th
 solution is found in the body frame, from the 6x6 normal matrix N N^T (N = M S) by Cholesky.
 
 The inputs are bounded (ACTUATOR_LIMITS and the locks in CONTROL): the rotor speeds stay in
-[w_min, w_max] over the next tick, the tilts in the servos' travel and under their rate limit, and
-a locked actuator (a failed rotor, a stuck servo) does not move. controller.allocation solves
-the bounded problem; its result, which limits are active and the part of the demand it could
-not meet are in CONTROL.
+[w_min, w_max] over the next tick, the tilts in the servos' travel and under their rate limit, a
+locked actuator (a failed rotor, a stuck servo) does not move, and a scheduled one moves as its
+schedule says (the swing of an arm into the three-rotor hover, firmware_sim.failure_detector).
+controller.allocation solves the bounded problem; its result, which limits are active and the part
+of the demand it could not meet are in CONTROL.
 """
 
 from __future__ import annotations
@@ -78,6 +79,11 @@ CONTROL = np.dtype([
     ("has_output", "u1"),                   # 1 once the law has run since its last start
     ("rotor_locked", "u1", (4,)),           # 1: the rotor cannot change speed (failed: w_i held)
     ("tilt_locked", "u1", (4,)),            # 1: the servo cannot move (stuck: alpha_i held)
+    ("scheduled", "u1", (8,)),              # 1: the input (w_i, alpha_i) moves to scheduled_target at
+    ("scheduled_rate", "f8", (8,)),         # |scheduled_rate| [rad^2/s^3, rad/s], then is free again
+    ("scheduled_target", "f8", (8,)),
+    ("tilt_windowed", "u1", (4,)),          # 1: alpha_i also stays in tilt_window_rad (lo, hi), inside
+    ("tilt_window_rad", "f8", (4, 2)),      # the travel (the three-rotor hover's opposite arm)
     ("allocation", "u1"),                   # controller.allocation: EXACT, BOUNDED, UNREACHABLE
     ("at_limit", "u1", (8,)),               # inputs (w_dot, tilt rates) at a limit
     ("unmet_jerk_W_mps3", "f8", (3,)),      # the part of jerk_ref the actuators could not deliver
@@ -162,7 +168,7 @@ def compute(model, gains, limits, est, ref, ctl, measured_accelerations: bool, c
     z = np.zeros(4)
     H = 0.0
     for i in range(4):
-        if not locked[i]:
+        if not locked[i] and not ctl["scheduled"][i]:
             z[i] = -gains["k_h"] * gradient_component(w[i], model, gains)
             H += h_and_slope(math.sqrt(abs(w[i])), model, gains)[0]
     ctl["H"] = H
@@ -209,13 +215,15 @@ def compute(model, gains, limits, est, ref, ctl, measured_accelerations: bool, c
 def _input_bounds(model, limits, ctl, z, w_scale: float, dt_s: float, lo: np.ndarray, hi: np.ndarray) -> None:
     """The box of the scaled inputs v (u = z + S v) for a step of dt_s: each w_i stays in
     [w_min^2, w_max^2] in its own spin direction, each alpha_i in its travel and under the rate
-    limit; a locked input stays where it is. A tilt outside its travel is driven back at the
-    rate limit."""
+    limit; a locked input stays where it is, a scheduled one moves as scheduled. A tilt outside
+    its travel is driven back at the rate limit."""
     w_lo, w_hi = model["rotor_speed_min_radps"] ** 2, model["rotor_speed_max_radps"] ** 2
     rate = limits["tilt_rate_max_radps"]
     for i in range(4):
         if ctl["rotor_locked"][i]:
             lo[i] = hi[i] = 0.0
+        elif ctl["scheduled"][i]:
+            lo[i] = hi[i] = (_scheduled_rate(ctl, i, ctl["w"][i], dt_s) - z[i]) / w_scale
         else:
             size = abs(ctl["w"][i])
             down, up = (w_lo - size) / dt_s, (w_hi - size) / dt_s      # the rate of |w_i|
@@ -227,11 +235,17 @@ def _input_bounds(model, limits, ctl, z, w_scale: float, dt_s: float, lo: np.nda
         if ctl["tilt_locked"][i]:
             lo[k] = hi[k] = 0.0
             continue
+        if ctl["scheduled"][k]:
+            lo[k] = hi[k] = _scheduled_rate(ctl, k, ctl["alpha_rad"][i], dt_s)
+            continue
         alpha = ctl["alpha_rad"][i]
-        lo[k] = max(-rate, (limits["tilt_min_rad"][i] - alpha) / dt_s)
-        hi[k] = min(rate, (limits["tilt_max_rad"][i] - alpha) / dt_s)
+        least, most = limits["tilt_min_rad"][i], limits["tilt_max_rad"][i]
+        if ctl["tilt_windowed"][i]:
+            least, most = max(least, ctl["tilt_window_rad"][i, 0]), min(most, ctl["tilt_window_rad"][i, 1])
+        lo[k] = max(-rate, (least - alpha) / dt_s)
+        hi[k] = min(rate, (most - alpha) / dt_s)
         if lo[k] > hi[k]:
-            lo[k] = hi[k] = min(rate, lo[k]) if alpha < limits["tilt_min_rad"][i] else max(-rate, hi[k])
+            lo[k] = hi[k] = min(rate, lo[k]) if alpha < least else max(-rate, hi[k])
 
 
 @njit(cache=True)
@@ -258,12 +272,25 @@ def _feed_forward(model, ctl, omega: np.ndarray, R: np.ndarray, dt_s: float) -> 
 
 
 @njit(cache=True)
+def _scheduled_rate(ctl, k: int, now: float, dt_s: float) -> float:
+    """The rate of scheduled input k this tick: towards its target at its rate, landing on it."""
+    step = ctl["scheduled_target"][k] - now
+    limit = abs(ctl["scheduled_rate"][k]) * dt_s
+    return min(max(step, -limit), limit) / dt_s
+
+
+@njit(cache=True)
 def integrate(ctl, dt_s: float) -> None:
     """Advance w and the commanded tilts by one step (explicit Euler); the bounds of compute
-    keep them inside the actuators' limits."""
+    keep them inside the actuators' limits. A scheduled input that reached its target is free."""
     for i in range(4):
         ctl["w"][i] += ctl["w_dot"][i] * dt_s
         ctl["alpha_rad"][i] += ctl["tilt_rate_radps"][i] * dt_s
+    for k in range(8):
+        if ctl["scheduled"][k]:
+            now = ctl["w"][k] if k < 4 else ctl["alpha_rad"][k - 4]
+            if abs(now - ctl["scheduled_target"][k]) <= 1e-9 * max(abs(now), 1.0):
+                ctl["scheduled"][k] = 0
 
 
 @njit(cache=True)

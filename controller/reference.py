@@ -28,7 +28,7 @@ from controller.reference_eval import REFERENCE
 from controller.reference_parts import (E_AXES, EULER_MIDDLE_MAX_RAD, AxisFactor, ExpPoly, MotionLimits,
                                         ProfileAt, RestToRestProfile, VecExpPoly, brake_limit, euler_chain,
                                         euler_derivatives, euler_xyz, orthonormalize, relative_rates)
-from controller.rotations import so3_exp, so3_log
+from controller.rotations import rot_z, so3_exp, so3_log
 
 # Peak of |d/ds e^-s (1 + s + s^2/2)| = e^-s s^2/2 (at s = 2): the largest deceleration of a
 # (s + lam)^3 velocity decay from v0 is this times lam * v0 (used to pick the braking rate).
@@ -71,6 +71,7 @@ class Retargetable:
         self._factors: list[AxisFactor] = []
         self._r_target = self._r_base.copy()
         self._r_streaming = False
+        self._tilt: np.ndarray | None = None
         self._revision = 0
         self._program: np.ndarray | None = None
         self._fold_p_s = self._fold_r_s = math.inf
@@ -164,6 +165,27 @@ class Retargetable:
         if segment is not None:
             self._add_position_segment(segment, p)
 
+    @property
+    def tilt_constraint(self) -> np.ndarray | None:
+        """(3, 3) the body's attitude relative to its heading when only the heading is free (None:
+        any attitude): see constrain_tilt."""
+        return None if self._tilt is None else self._tilt.copy()
+
+    def constrain_tilt(self, t_s: float, R_tilt: np.ndarray | None) -> None:
+        """From t_s on only the heading is free: every attitude target becomes R_Z(its heading)
+        R_tilt (a vehicle that lost a rotor hovers only so tilted), and the reference turns to the
+        present target's at once, under the limits. None: any attitude again (the present target
+        stays)."""
+        self._tilt = None if R_tilt is None else orthonormalize(R_tilt)
+        if self._tilt is not None:
+            self.retarget_orientation(t_s, self._r_target)
+
+    def _reachable(self, R_WD: np.ndarray) -> np.ndarray:
+        if self._tilt is None:
+            return R_WD
+        R = np.asarray(R_WD, dtype=float)
+        return rot_z(math.atan2(R[1, 0], R[0, 0])) @ self._tilt
+
     def retarget_orientation(self, t_s: float, R_WD: np.ndarray) -> None:
         """Turn to R_WD (3, 3) from time t_s on along a geodesic, rest to rest under the limits.
 
@@ -172,6 +194,7 @@ class Retargetable:
         self._fold(t_s)
         if self._r_streaming:
             self.hold_orientation(t_s)
+        R_WD = self._reachable(R_WD)
         factor = self._orientation_factor(t_s, R_WD)
         if factor is not None:
             self._add_orientation_factor(factor, R_WD)
@@ -191,6 +214,7 @@ class Retargetable:
         starting at start_s (now or later, not before a move queued earlier starts); returns when
         it arrives [s]. A trajectory is a sequence of these."""
         p = np.array(p_W_m, dtype=float).reshape(3)
+        R_WD = self._reachable(R_WD)
         segment = self._position_segment(start_s, p)
         factor = self._orientation_factor(start_s, R_WD)
         duration = max(segment[1].duration_s if segment else 0.0, factor.fn.profile.duration_s if factor else 0.0)
@@ -276,9 +300,12 @@ class Retargetable:
         self._fold(t_s)
         now = self._state_at(t_s)
         r, w = now["R_WD"].copy(), _rates(now)
-        target = r if R_WD is None else orthonormalize(R_WD)
+        target = self._reachable(r if R_WD is None else orthonormalize(R_WD))
         omega = np.zeros(3) if omega_D_radps is None else np.nan_to_num(
             np.array(omega_D_radps, dtype=float).reshape(3), nan=0.0)
+        if self._tilt is not None:          # only a turn about the vertical
+            up_D = target[2]
+            omega = (omega @ up_D) * up_D
         lam = self.stream_bandwidth_radps
         factors: list[AxisFactor] = []
         rate = float(np.linalg.norm(omega))

@@ -24,6 +24,8 @@ ESC = np.dtype([
     ("accel_radps2", "f8", (4,)),           # mean over the last tick
     ("thrust_scale", "f8", (4,)),           # factor on k_f (propeller damage); 1 = healthy
     ("stopped", "u1", (4,)),                # 1: the motor is off (a fault) and spins down
+    ("stuck", "u1", (4,)),                  # 1: the motor holds stuck_radps whatever it is commanded
+    ("stuck_radps", "f8", (4,)),
 ])
 
 #: The four tilt servos.
@@ -33,6 +35,7 @@ SERVO = np.dtype([
     ("accel_radps2", "f8", (4,)),
     ("stuck", "u1", (4,)),                  # 1: holds stuck_rad whatever it is commanded
     ("stuck_rad", "f8", (4,)),
+    ("rate_scale", "f8", (4,)),             # factor on its rate limit (a slow servo); 1 = healthy
 ])
 
 #: The actuator parameters for one tick length.
@@ -71,11 +74,17 @@ def configure(params, dt_s: float) -> np.void:
 @njit(cache=True)
 def esc_step(cfg, esc, target_speed_radps: np.ndarray) -> None:
     """The four lags one tick towards the signed target speeds (4,) [rad/s]; a target of the
-    wrong sign for its rotor means zero speed, and a stopped motor is driven to zero."""
+    wrong sign for its rotor means zero speed, a stopped motor is driven to zero and a stuck one
+    holds its speed."""
     for i in range(4):
         target = min(max(target_speed_radps[i] * _SPIN[i], 0.0), cfg["esc_w_max_radps"])
         if esc["stopped"][i]:
             target = 0.0
+        if esc["stuck"][i]:
+            change = esc["stuck_radps"][i] - esc["speed_radps"][i]
+            esc["speed_radps"][i] = esc["stuck_radps"][i]
+            esc["accel_radps2"][i] = change / cfg["dt_s"]
+            continue
         change = (target * _SPIN[i] - esc["speed_radps"][i]) * cfg["esc_gain"]
         esc["speed_radps"][i] += change
         esc["accel_radps2"][i] = change / cfg["dt_s"]
@@ -90,7 +99,8 @@ def servo_step(cfg, servo, target_tilt_rad: np.ndarray) -> None:
         if cfg["servo_limited"]:
             target = min(max(target, cfg["servo_min_rad"]), cfg["servo_max_rad"])
         change = target - servo["tilt_rad"][i]
-        change = min(max(change * cfg["servo_gain"], -step_max), step_max)
+        limit = step_max * servo["rate_scale"][i]
+        change = min(max(change * cfg["servo_gain"], -limit), limit)
         servo["tilt_rad"][i] += change
         rate = change / dt
         servo["accel_radps2"][i] = (rate - servo["rate_radps"][i]) / dt
@@ -109,6 +119,12 @@ def propeller_motion(esc, servo, props) -> None:
         props["tilt_accel_radps2"][i] = servo["accel_radps2"][i]
 
 
+def healthy(esc: np.void, servo: np.void) -> None:
+    """Clear every fault of the ESCs and servos."""
+    esc["stopped"], esc["stuck"], esc["thrust_scale"] = 0, 0, 1.0
+    servo["stuck"], servo["rate_scale"] = 0, 1.0
+
+
 def fault_lines(esc: np.void, servo: np.void) -> tuple[str, ...]:
     """One line per faulty actuator, numbered 1..4 as the propellers."""
     lines = []
@@ -116,9 +132,18 @@ def fault_lines(esc: np.void, servo: np.void) -> tuple[str, ...]:
         what = []
         if esc["stopped"][i]:
             what.append("stopped")
+        if esc["stuck"][i]:
+            what.append(f"stuck at {abs(esc['stuck_radps'][i]):.0f} rad/s")
         if esc["thrust_scale"][i] != 1.0:
             what.append(f"thrust x{esc['thrust_scale'][i]:.2f}")
         if what:
             lines.append(f"rotor {i + 1}: {', '.join(what)}")
-    lines += [f"tilt servo {i + 1}: stuck at {servo['stuck_rad'][i]:.3f} rad" for i in range(4) if servo["stuck"][i]]
+    for i in range(4):
+        what = []
+        if servo["stuck"][i]:
+            what.append(f"stuck at {servo['stuck_rad'][i]:.3f} rad")
+        if servo["rate_scale"][i] != 1.0:
+            what.append(f"slow (rate x{servo['rate_scale'][i]:.2f})")
+        if what:
+            lines.append(f"tilt servo {i + 1}: {', '.join(what)}")
     return tuple(lines)

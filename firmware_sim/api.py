@@ -77,6 +77,7 @@ class EventKind(enum.Enum):
     FAULT = "fault"
     LANDED = "landed"
     TAKEOFF = "takeoff"
+    CRASH = "crash"
     INFO = "info"
 
 

@@ -4,13 +4,18 @@ Tick order (each tick advances the simulated clock by BOARD_CONFIG.dt_us):
   1. reference: the sample of the reference program at the tick's time;
   2. controller: what drives the rotors (state.DRIVE_*): the feedback-linearizing law (13) in
      flight, its inputs bounded by the actuators' limits (controller.allocation; bounded and
-     unreachable demands counted), its state integrated; a rotor-speed ramp during spin-up and
+     unreachable demands counted), with faster attitude gains once a rotor has failed
+     (CTL_FAIL_POLE), its state integrated; a rotor-speed ramp during spin-up and
      spin-down, where A is singular or about to be (Proposition 1); idle speed or the disarmed
      outputs on the ground;
   3. mixer: 4 rotor speeds + 4 tilts -> 8 quantized outputs, saturation counted and fed back into
      the law's state (anti-windup);
-  4. actuator models: ESCs and tilt servos driven by what the outputs stand for;
-  5. plant: the multi-body model advances one tick;
+  4. actuator models: ESCs and tilt servos driven by what the outputs stand for; the failure
+     detector checks their feedback (firmware_sim.failure_detector) and locks a failed one in
+     the law;
+  5. plant: the multi-body model on its gear advances one tick; a state that leaves the valid
+     range (not finite, or faster than any flight) is not taken: the plant stays where it last
+     was valid, at rest, and the tick counts it for the commander to terminate the flight;
   6. estimator: the estimate the law, the commander and the links read next. It is perfect
      here: the plant's true state, with the accelerations the law feeds back (CTL_ACC_FB)
      differenced from the velocity and the body rate over the tick, as from an IMU; and, at
@@ -31,13 +36,15 @@ from controller import allocation, law, reference_eval
 from controller.law import make_gains, make_limits
 from controller.rotations import quat_to_rot_into
 from controller.vehicle_model import SPIN_DIRECTION
-from firmware_sim import actuators, mixer, plant
+from firmware_sim import actuators, failure_detector, mixer, plant
 from firmware_sim.state import (BOARD_CONFIG, BOARD_STATE, DRIVE_DISARMED, DRIVE_IDLE, DRIVE_LAW, DRIVE_RAMP)
 
 _SPIN = (1.0, -1.0, 1.0, -1.0)              # SPIN_DIRECTION
 #: sigma_min(A S), a diagnostic the law does not use (zenoh's controller topic shows it), is
 #: computed at this rate [Hz] (a Jacobi eigenvalue sweep costs about as much as the law).
 DIAGNOSTIC_HZ = 100
+#: Beyond these the plant has left any flight this vehicle can make (a numerical blow-up).
+MAX_RANGE_M, MAX_SPEED_MPS, MAX_RATE_RADPS = 1e6, 500.0, 500.0
 
 
 @njit(cache=True)
@@ -64,12 +71,18 @@ def _drive(cfg, s) -> None:
     drive, cmd, ctl, out = s["drive"], s["commands"], s["control"], s["outputs"]
     mode = drive["mode"]
     if mode == DRIVE_LAW:
-        status = law.compute(cfg["model"], cfg["gains"], cfg["limits"], s["estimate"], s["reference"], ctl,
+        gains = cfg["gains_degraded"] if ctl["rotor_locked"].any() else cfg["gains"]
+        status = law.compute(cfg["model"], gains, cfg["limits"], s["estimate"], s["reference"], ctl,
                              cfg["measured_accelerations"] != 0, cfg["compensate"] != 0, cfg["dt_s"])
         if status == allocation.BOUNDED:
             s["counters"]["allocation_bounded"] += 1
         elif status == allocation.UNREACHABLE:
             s["counters"]["allocation_unreachable"] += 1
+        if not _finite(ctl["w_dot"]) or not _finite(ctl["tilt_rate_radps"]):
+            # A NaN in the estimate or the reference: the law holds its state, the commander terminates.
+            s["counters"]["control_invalid"] += 1
+            ctl["w_dot"][:] = 0.0
+            ctl["tilt_rate_radps"][:] = 0.0
         law.integrate(ctl, cfg["dt_s"])
         for i in range(4):
             w = ctl["w"][i]
@@ -103,11 +116,32 @@ def _drive(cfg, s) -> None:
 
 
 @njit(cache=True)
+def _finite(values: np.ndarray) -> bool:
+    for v in values:
+        if not math.isfinite(v):
+            return False
+    return True
+
+
+@njit(cache=True)
+def _plant_valid(truth) -> bool:
+    """Finite, and inside any flight: within MAX_RANGE_M of the origin, slower than MAX_SPEED_MPS
+    and MAX_RATE_RADPS."""
+    p, v, w = truth["p_W_m"], truth["v_W_mps"], truth["omega_B_radps"]
+    if not (_finite(p) and _finite(v) and _finite(truth["q_WB"]) and _finite(w)):
+        return False
+    return (p[0] ** 2 + p[1] ** 2 + p[2] ** 2 < MAX_RANGE_M ** 2
+            and v[0] ** 2 + v[1] ** 2 + v[2] ** 2 < MAX_SPEED_MPS ** 2
+            and w[0] ** 2 + w[1] ** 2 + w[2] ** 2 < MAX_RATE_RADPS ** 2)
+
+
+@njit(cache=True)
 def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_ticks: int) -> int:
     """Up to n_ticks ticks of the board (config, state: 1-record arrays of BOARD_CONFIG,
     BOARD_STATE; program: the reference's), stopping before a tick at or after the program's next
     fold. Returns the ticks run."""
     cfg, s = config[0], state[0]
+    last_p, last_q = np.empty(3), np.empty(4)
     done = 0
     while done < n_ticks:
         t_s = s["time_us"] * 1e-6
@@ -117,8 +151,24 @@ def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_tick
         _drive(cfg, s)
         actuators.esc_step(cfg["actuators"], s["esc"], s["outputs"]["rotor_speed_radps"])
         actuators.servo_step(cfg["actuators"], s["servo"], s["outputs"]["tilt_rad"])
+        if failure_detector.step(cfg["fd"], cfg["actuators"], cfg["model"], s["fd"], s["esc"], s["servo"],
+                                 s["outputs"], s["control"], s["truth"]["specific_force_B_mps2"],
+                                 s["drive"]["mode"] == DRIVE_LAW):
+            s["counters"]["actuator_failures"] += 1
         actuators.propeller_motion(s["esc"], s["servo"], s["propellers"])
-        plant.step(cfg["plant"], s["propellers"], s["truth"], cfg["dt_s"], cfg["ground"] != 0)
+        truth = s["truth"]
+        for i in range(3):
+            last_p[i] = truth["p_W_m"][i]
+        for i in range(4):
+            last_q[i] = truth["q_WB"][i]
+        plant.step(cfg["plant"], cfg["ground"], s["propellers"], truth, cfg["dt_s"])
+        if not _plant_valid(truth):
+            s["counters"]["plant_invalid"] += 1
+            for i in range(3):
+                truth["p_W_m"][i] = last_p[i]
+                truth["v_W_mps"][i] = truth["omega_B_radps"][i] = truth["a_W_mps2"][i] = 0.0
+            for i in range(4):
+                truth["q_WB"][i] = last_q[i]
         s["time_us"] += cfg["dt_us"]
         s["tick"] += 1
         estimate(cfg, s)
@@ -131,7 +181,8 @@ def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_tick
 
 class Board:
     """The records the tick runs on (`config`, `state`: 1-record arrays), configured from the
-    parameter table, starting at rest on the ground at the origin, disarmed."""
+    parameter table, starting at rest on its gear at the origin, disarmed (ground=False: in free
+    space, no ground at all)."""
 
     def __init__(self, params, ground: bool = True) -> None:
         self.tick_hz = int(params["SYS_LOOP_HZ"])
@@ -142,11 +193,11 @@ class Board:
         cfg, s = self.config[0], self.state[0]
         cfg["dt_us"] = 1_000_000 // self.tick_hz
         cfg["dt_s"] = cfg["dt_us"] * 1e-6
-        cfg["ground"] = ground
         cfg["diagnostic_ticks"] = max(1, self.tick_hz // DIAGNOSTIC_HZ)
+        self._has_ground = ground
         self.configure(params)
         s["truth"] = plant.make_plant_state(gravity_mps2=cfg["plant"]["gravity_mps2"])
-        s["esc"]["thrust_scale"] = 1.0
+        actuators.healthy(s["esc"], s["servo"])
         law.start(s["control"], SPIN_DIRECTION * 0.0, np.zeros(4))
         s["reference"]["R_WD"] = np.eye(3)
         mixer.disarmed(cfg["mixer"], s["outputs"])
@@ -161,12 +212,18 @@ class Board:
         """Pack the parameter table into the config (after any change)."""
         cfg = self.config[0]
         cfg["model"], cfg["plant"] = params.vehicle_model(), params.plant_model()
-        cfg["gains"] = make_gains(k_p1=params["CTL_KP1"], k_p2=params["CTL_KP2"], k_p3=params["CTL_KP3"],
-                                  k_w1=params["CTL_KW1"], k_w2=params["CTL_KW2"], k_w3=params["CTL_KW3"],
-                                  k_h=params["CTL_KH"], k_h1=params["CTL_KH1"], k_h2=params["CTL_KH2"])
+        position = {"k_p1": params["CTL_KP1"], "k_p2": params["CTL_KP2"], "k_p3": params["CTL_KP3"],
+                    "k_h": params["CTL_KH"], "k_h1": params["CTL_KH1"], "k_h2": params["CTL_KH2"]}
+        cfg["gains"] = make_gains(**position, k_w1=params["CTL_KW1"], k_w2=params["CTL_KW2"], k_w3=params["CTL_KW3"])
+        pole = params["CTL_FAIL_POLE"]
+        cfg["gains_degraded"] = make_gains(**position, k_w1=3.0 * pole, k_w2=3.0 * pole ** 2, k_w3=pole ** 3)
+        if self._has_ground:
+            cfg["ground"] = plant.make_ground(cfg["plant"], params["VEH_GEAR_R"], params["VEH_GEAR_H"],
+                                              params["SIM_GND_K"], params["SIM_GND_C"], params["SIM_GND_MU"])
         cfg["mixer"] = mixer.calibrate(params)
         cfg["limits"] = make_limits(*mixer.tilt_travel_rad(cfg["mixer"]), params["SRV_RATE_MAX"])
         cfg["actuators"] = actuators.configure(params, float(cfg["dt_s"]))
+        cfg["fd"] = failure_detector.configure(params, float(cfg["dt_s"]))
         cfg["measured_accelerations"] = bool(params["CTL_ACC_FB"])
         cfg["compensate"] = bool(params["CTL_COMP"])
 

@@ -12,12 +12,18 @@ rate, commands (arm, modes, take-off, land) act when they arrive:
     FLYING --LAND: touchdown held 0.2 s--> SPINDOWN     ramp the law's speeds -> idle in 0.5 s
     SPINDOWN --ramp done--> IDLE            "Landed"
     any armed --disarm (forced in the air)--> DISARMED
+    any armed --crash, flight termination--> DISARMED   crashed / terminated until a reboot
 
 Modes: HOLD and POSITION brake and hold; TAKEOFF climbs to its altitude, then HOLD; LAND
 descends at LNDMC_Z_VEL_MAX; OFFBOARD flies streamed setpoints (offboard.OffboardInput);
 TRAJECTORY flies a PoseTrajectory queued on the reference (the paper's simulations).
-Failsafes: offboard loss (COM_OF_LOSS_T, then COM_OBL_RC_ACT 0: hold), a rotor failed (the
-ESC's speed far below its command: land).
+Failsafes: offboard loss (COM_OF_LOSS_T, then COM_OBL_RC_ACT 0: hold); an actuator failed
+(firmware_sim.failures): the allocation goes on without it (CA_FAILURE_MODE 1); without a rotor
+only the heading stays free, the body tilted as the three-rotor hover needs (reference
+constrain_tilt), and COM_ACT_FAIL_ACT says what else (PX4's: 0 nothing, 1 hold, 2 land, 3 return
+(land here), 4 terminate); two rotors out: land, attitude first. A crash (impact, tipped over)
+disarms and keeps the vehicle from arming until a reboot; a state the tick cannot take (the law's
+output not finite, the plant out of range) terminates the flight.
 """
 
 from __future__ import annotations
@@ -31,10 +37,11 @@ import numpy as np
 from controller import law
 from controller.reference import Retargetable
 from controller.reference_parts import MotionLimits
-from controller.rotations import quat_to_rot, tilt_angle
+from controller.rotations import quat_to_rot, rot_z, tilt_angle
 from controller.trajectories import PoseTrajectory
 from controller.vehicle_model import SPIN_DIRECTION, hover_rotor_speed_radps
-from firmware_sim import actuators
+from firmware_sim import actuators, failure_detector
+from firmware_sim.failures import ActuatorFailure, FailureMonitor
 from firmware_sim.api import (ACCEPTED, CommandResult, EventKind, FlightMode, LandedState, Outcome,
                               PositionSetpoint, AttitudeSetpoint, Severity)
 from firmware_sim.offboard import OffboardInput, check_attitude, check_position, retarget_position
@@ -61,8 +68,7 @@ _LANDED_TIME_S = 0.2                # ... for this long
 _SPINDOWN_TIME_S = 0.5
 _TAKEOFF_DONE_M = 0.05              # take-off complete within this of the take-off altitude
 _MAX_LEVEL_TILT_RAD = math.radians(10.0)    # pre-arm: attitude within this of level
-_ROTOR_FAILED_FRACTION = 0.5        # ESC telemetry: a rotor below this fraction of its command ...
-_ROTOR_FAILED_TIME_S = 0.05         # ... for this long has failed
+_FAIL_ACTIONS = {1: "HOLD", 2: "LAND", 3: "LAND", 4: "TERMINATE"}      # COM_ACT_FAIL_ACT
 
 
 _MODE_CODE = {mode: i for i, mode in enumerate(FlightMode)}
@@ -90,14 +96,16 @@ class Commander:
         self.phase = Phase.DISARMED
         self.failsafe = False
         self.offboard = OffboardInput(params)
+        self._tilt_constraint: np.ndarray | None = None
         self.reference = self._reference_here()
         self._phase_start_us = 0
         self._armed_at_us: int | None = None
         self._landed_at_us: int | None = 0
         self._landing_candidate_us: int | None = None
         self._takeoff_altitude_m = 0.0
-        self._rotor_failed = [False] * 4
-        self._rotor_slow_since_us: list[int | None] = [None] * 4
+        self.failures = FailureMonitor(params, state, model)
+        self.crashed = False
+        self.terminated = False
         self._synced: tuple = ()
 
     # ----------------------------------------------------------------- status
@@ -125,6 +133,11 @@ class Commander:
     def prearm_check(self) -> str:
         """'' when the vehicle may arm, else the reason it may not."""
         p = self.params
+        if self.crashed or self.terminated:
+            what = "crashed" if self.crashed else "flight terminated"
+            return f"{what}: reboot the vehicle (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN) to arm again"
+        if self._s["fd"]["rotor_failed"].any() or self._s["fd"]["servo_failed"].any():
+            return "an actuator failed in flight: reboot the vehicle to arm again"
         if not p["MOT_W_MIN"] < p["MOT_W_REST"] < p["MOT_W_MAX"] <= p["ESC_W_MAX_HW"]:
             return "rotor speeds: need MOT_W_MIN < MOT_W_REST < MOT_W_MAX <= ESC_W_MAX_HW"
         hover = hover_rotor_speed_radps(self._model())
@@ -199,6 +212,8 @@ class Commander:
         """Fly `trajectory` from now in TRAJECTORY mode, from wherever the vehicle is (it should
         be at the first waypoint, in the air: see start_flying)."""
         self.reference = trajectory.reference(self.now_us * 1e-6)[0]
+        if self._tilt_constraint is not None:
+            self.reference.constrain_tilt(self.now_us * 1e-6, self._tilt_constraint)
         self._enter_mode(FlightMode.TRAJECTORY)
 
     def start_flying(self, w: np.ndarray) -> None:
@@ -206,6 +221,7 @@ class Commander:
         running from w (4,) [rad^2/s^2] and the tilts at zero (the paper's start)."""
         s = self._s
         law.start(s["control"], np.asarray(w, dtype=float), np.zeros(4))
+        failure_detector.follow(s["fd"], s["esc"], s["servo"])
         s["drive"]["mode"] = DRIVE_LAW
         self.phase = Phase.FLYING
         self._armed_at_us = self.now_us
@@ -235,12 +251,13 @@ class Commander:
     def sync_status(self) -> None:
         """The board's status record from the commander's state: after a command, and every step
         where something changed or the pre-arm checks may have (disarmed)."""
-        key = (self.mode, self.phase, self.failsafe)
+        key = (self.mode, self.phase, self.failsafe, self.crashed, self.terminated)
         if key == self._synced and self.armed:
             return
         self._synced = key
         status = self._s["status"]
         status["armed"], status["failsafe"] = self.armed, self.failsafe
+        status["crashed"], status["terminated"] = self.crashed, self.terminated
         status["mode"], status["phase"] = _MODE_CODE[self.mode], _PHASE_CODE[self.phase]
         status["landed_state"] = self.landed_state.value
         status["prearm_ok"] = self.armed or not self.prearm_check()
@@ -249,6 +266,7 @@ class Commander:
 
     def step(self, now_us: int) -> None:
         """The commander's decisions at its rate (see the module docstring)."""
+        self._handle_failures(now_us)
         self._decide(now_us)
         self.sync_status()
 
@@ -276,7 +294,6 @@ class Commander:
             if now_us - self._phase_start_us >= self.params["MOT_SPINUP_T"] * 1e6:
                 self._hand_over_to_law()
         elif phase is Phase.FLYING:
-            self._detect_rotor_failures(now_us)
             self._flying(now_us)
         elif phase is Phase.SPINDOWN:
             if now_us - self._phase_start_us >= _SPINDOWN_TIME_S * 1e6:
@@ -302,32 +319,79 @@ class Commander:
             else:
                 self._landing_candidate_us = None
 
-    def _detect_rotor_failures(self, now_us: int) -> None:
-        """ESC telemetry: a rotor far below its command for a while has failed.
+    def _handle_failures(self, now_us: int) -> None:
+        crash = self.failures.crash(self.armed)
+        if crash and not self.crashed:
+            self.crashed = True
+            self._failsafe(EventKind.CRASH, f"Crash detected: {crash}")
+            if self.armed:
+                self._disarm("Disarmed: crashed")
+            return
+        invalid = self.failures.invalid()
+        if invalid and self.armed:
+            self.terminate(invalid)
+        if self.phase is Phase.FLYING:
+            for failure in self.failures.new_actuator_failures():
+                self._on_actuator_failure(failure, now_us)
 
-        Three rotors keep rank(A) = 6 (the paper's Appendix), but with this geometry they cannot
-        hold a level hover: without rotor 2 or 4 nothing balances the x force, without 1 or 3
-        nothing the y force. So the vehicle says so and lands at once.
-        """
-        speed = self._s["esc"]["speed_radps"].tolist()
-        cmd = self._s["commands"]["rotor_speed_radps"].tolist()
-        for i in range(4):
-            if self._rotor_failed[i]:
-                continue
-            if abs(speed[i]) < _ROTOR_FAILED_FRACTION * abs(cmd[i]):
-                since = self._rotor_slow_since_us[i]
-                if since is None:
-                    self._rotor_slow_since_us[i] = now_us
-                elif now_us - since >= _ROTOR_FAILED_TIME_S * 1e6:
-                    self._rotor_failed[i] = True
-                    self.failsafe = True
-                    self._count("failsafes")
-                    self._emit(EventKind.FAILSAFE, Severity.EMERGENCY,
-                               f"Rotor {i + 1} failed (ESC reports {abs(speed[i]):.0f} rad/s): landing")
-                    if self.mode is not FlightMode.LAND:
-                        self._enter_mode(FlightMode.LAND)
-            else:
-                self._rotor_slow_since_us[i] = None
+    def _on_actuator_failure(self, failure: ActuatorFailure, now_us: int) -> None:
+        """A failed actuator: what the vehicle can still do, and COM_ACT_FAIL_ACT."""
+        stopped = self.failures.stopped_rotors()
+        if self.params["CA_FAILURE_MODE"] != 1:
+            self._failsafe(EventKind.FAILSAFE, f"{failure.text}: not compensated (CA_FAILURE_MODE 0)")
+        elif failure.what == "rotor" and len(stopped) >= 2:
+            self._failsafe(EventKind.FAILSAFE, f"{failure.text}: {len(stopped)} rotors out, attitude cannot be "
+                                               "held: descending")
+            if self.mode is not FlightMode.LAND:
+                self._enter_mode(FlightMode.LAND)
+            return
+        elif failure.what == "rotor" and stopped == [failure.index]:
+            hover = self.failures.three_rotor_tilt(failure.index)
+            if hover is None:
+                self._failsafe(EventKind.FAILSAFE, f"{failure.text}: no hover on three rotors: descending")
+                self._enter_mode(FlightMode.LAND)
+                return
+            self._tilt_constraint, tilt_rad = hover
+            self.reference.constrain_tilt(now_us * 1e-6, self._tilt_constraint)
+            self._failsafe(EventKind.FAILSAFE, f"{failure.text}: flying on three rotors, tilted "
+                                               f"{math.degrees(tilt_rad):.1f} deg, heading free")
+        else:
+            self._failsafe(EventKind.FAILSAFE, f"{failure.text}: flying without it")
+        action = _FAIL_ACTIONS.get(int(self.params["COM_ACT_FAIL_ACT"]))
+        if action == "TERMINATE":
+            self.terminate(failure.text)
+        elif action is not None and self.mode is not FlightMode[action]:
+            self._enter_mode(FlightMode[action])
+
+    def terminate(self, reason: str) -> None:
+        """Flight termination (PX4's): the outputs off wherever the vehicle is; it falls."""
+        self.terminated = True
+        self._failsafe(EventKind.FAILSAFE, f"Flight termination: {reason}")
+        if self.armed:
+            self._disarm("Disarmed: flight terminated")
+
+    def reboot(self) -> CommandResult:
+        """The firmware restarts (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN): what it knew of crashes,
+        terminations and failed actuators is gone; the simulated vehicle stays as it is (injected
+        faults and all)."""
+        if self.armed:
+            return self._refuse(Outcome.TEMPORARILY_REJECTED, "Reboot denied: disarm first")
+        s = self._s
+        self.crashed = self.terminated = self.failsafe = False
+        s["fd"]["rotor_failed"], s["fd"]["servo_failed"] = 0, 0
+        s["control"]["rotor_locked"], s["control"]["tilt_locked"] = 0, 0
+        failure_detector.follow(s["fd"], s["esc"], s["servo"])
+        self.failures.reset()
+        self._tilt_constraint = None
+        self.mode = FlightMode.HOLD
+        self.reference = self._reference_here()
+        self._emit(EventKind.INFO, Severity.NOTICE, "Rebooted")
+        return ACCEPTED
+
+    def _failsafe(self, kind: EventKind, text: str) -> None:
+        self.failsafe = True
+        self._count("failsafes")
+        self._emit(kind, Severity.EMERGENCY, text)
 
     # ----------------------------------------------------------------- transitions
 
@@ -344,6 +408,8 @@ class Commander:
             target[2] = -_LAND_TARGET_BELOW_GROUND_M
             self.reference.set_limits(v_max_mps=self.params["LNDMC_Z_VEL_MAX"])
             retarget_position(self.reference, t, target)
+            heading = self.reference.target_orientation
+            self.reference.retarget_orientation(t, rot_z(math.atan2(heading[1, 0], heading[0, 0])))   # level
             self._landing_candidate_us = None
         if mode is not FlightMode.LAND:
             self.reference.set_limits(v_max_mps=self.params["REF_VEL_MAX"])
@@ -379,6 +445,7 @@ class Commander:
         self.phase = Phase.FLYING
         speeds = s["commands"]["rotor_speed_radps"]
         law.start(s["control"], speeds * np.abs(speeds), s["commands"]["tilt_rad"].copy())
+        failure_detector.follow(s["fd"], s["esc"], s["servo"])
         s["drive"]["mode"] = DRIVE_LAW
         self.reference = self._reference_here()
         if self.mode is FlightMode.TAKEOFF:
@@ -401,4 +468,7 @@ class Commander:
         p, est = self.params, self._s["estimate"]
         limits = MotionLimits(v_max_mps=p["REF_VEL_MAX"], a_max_mps2=p["REF_ACC_MAX"],
                               w_max_radps=p["REF_ANGVEL_MAX"], wdot_max_radps2=p["REF_ANGACC_MAX"])
-        return Retargetable(est["p_W_m"].copy(), quat_to_rot(est["q_WB"].copy()), limits)
+        reference = Retargetable(est["p_W_m"].copy(), quat_to_rot(est["q_WB"].copy()), limits)
+        if self._tilt_constraint is not None:
+            reference.constrain_tilt(self.now_us * 1e-6, self._tilt_constraint)
+        return reference

@@ -69,6 +69,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("VEH_IPXX", 3.5e-5, "kg m^2", 0.0, 1e-2, "Propeller-group inertia I_P, xx (tilt axis)"),
     _float("VEH_IPYY", 3.5e-5, "kg m^2", 0.0, 1e-2, "Propeller-group inertia I_P, yy"),
     _float("VEH_IPZZ", 6e-5, "kg m^2", 0.0, 1e-2, "Propeller-group inertia I_P, zz (spin axis)"),
+    _float("VEH_GEAR_R", 0.2, "m", 0.02, 2.0, "Landing gear: feet this far out, on the diagonals between the arms"),
+    _float("VEH_GEAR_H", 0.15, "m", 0.01, 1.0, "Landing gear: feet this far below the body centre"),
     # Rotor speeds (the paper, Fig. 4)
     _float("MOT_W_MIN", 120.0, "rad/s", 10.0, 1000.0, "Lowest rotor speed in flight (h(w) barrier)"),
     _float("MOT_W_REST", 350.0, "rad/s", 20.0, 1500.0, "Rest rotor speed (minimum of h(w))"),
@@ -95,6 +97,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("CTL_KH", 3.0e5, "rad^4/s^5", 0.0, 1e7, "k_H: step size of the null-space gradient term, eq (19)"),
     _float("CTL_KH1", 1.0, "", 0.0, 1e3, "k_h1: weight of h(w) below rest speed, eq (18)"),
     _float("CTL_KH2", 10.0, "s^2/rad^2", 0.0, 1e3, "k_h2: weight of h(w) above rest speed, eq (18)"),
+    _float("CTL_FAIL_POLE", 5.0, "rad/s", 1.0, 30.0, "After a rotor failure the attitude loop's gains are "
+           "(s + this)^3: faster than the paper's, for the roll its one rotor must hold"),
     _int("CTL_COMP", 0, "", 0, 1, "1: feed forward the propeller groups' gyroscopic and reaction torques"),
     _int("CTL_ACC_FB", 1, "", 0, 1, "Acceleration fed back in eqs (15), (17): 0 the control model's, 1 measured (IMU)"),
     # Reference generation
@@ -111,12 +115,27 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("COM_DISARM_LAND", 2.0, "s", -1.0, 20.0, "Disarm this long after landing (-1: never)"),
     _float("COM_DISARM_PRFLT", 10.0, "s", -1.0, 60.0, "Disarm this long after arming without take-off (-1: never)"),
     _float("LNDMC_Z_VEL_MAX", 0.3, "m/s", 0.05, 5.0, "Landing descent speed"),
+    # Failures (PX4 names where PX4 has them; detection from ESC and servo feedback is this board's)
+    _int("SYS_FAILURE_EN", 0, "", 0, 1, "1: MAV_CMD_INJECT_FAILURE is accepted (failure injection)"),
+    _int("FD_ACT_EN", 1, "", 0, 1, "1: check the actuators' feedback for failures"),
+    _int("CA_FAILURE_MODE", 1, "", 0, 1, "1: a failed actuator leaves the allocation (three-rotor flight); 0: kept"),
+    _int("COM_ACT_FAIL_ACT", 0, "", 0, 4, "After an actuator failure: 0 carry on, 1 hold, 2 land, 3 return, "
+         "4 terminate"),
+    _float("FD_ROTOR_DEV", 0.2, "", 0.02, 1.0, "A rotor this far off its expected speed (fraction) ..."),
+    _float("FD_ROTOR_TIME", 0.005, "s", 0.001, 1.0, "... for this long has failed"),
+    _float("FD_SERVO_DEV", 0.1, "rad", 0.005, 1.0, "A tilt servo this far off its expected angle ..."),
+    _float("FD_SERVO_TIME", 0.05, "s", 0.001, 1.0, "... for this long has failed"),
+    _float("FD_CRASH_ACC", 120.0, "m/s^2", 20.0, 1000.0, "An impact above this specific force is a crash"),
+    _float("FD_CRASH_TILT", 60.0, "deg", 10.0, 180.0, "Armed on the ground tilted beyond this: tipped over, a crash"),
     # The loop
     _int("SYS_LOOP_HZ", 1000, "Hz", 250, 2000, "Tick rate of the emulated microcontroller", live=False),
     # The simulated world (plant only)
     _float("SIM_MASS_SCALE", 1.0, "", 0.5, 2.0, "Plant mass = VEH_MASS x this (model mismatch)"),
     _float("SIM_IB_SCALE", 1.0, "", 0.5, 2.0, "Plant I_B = VEH_IB* x this (model mismatch)"),
     _float("SIM_KF_SCALE", 1.0, "", 0.5, 2.0, "Plant k_f = VEH_KF x this (model mismatch)"),
+    _float("SIM_GND_K", 1000.0, "N/m", 50.0, 1e5, "Ground contact: stiffness of each foot"),
+    _float("SIM_GND_C", 15.0, "N s/m", 0.0, 1e3, "Ground contact: damping of each foot"),
+    _float("SIM_GND_MU", 0.8, "", 0.0, 2.0, "Ground contact: Coulomb friction coefficient"),
     _float("SIM_HOME_LAT", 47.397742, "deg", -90.0, 90.0, "Geodetic latitude of the local origin"),
     _float("SIM_HOME_LON", 8.545594, "deg", -180.0, 180.0, "Geodetic longitude of the local origin"),
     _float("SIM_HOME_ALT", 488.0, "m", -500.0, 9000.0, "Altitude (AMSL) of the local origin"),

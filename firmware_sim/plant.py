@@ -1,4 +1,4 @@
-"""The simulated vehicle: the paper's full multi-body model, eqs (1)-(6), and a ground plane.
+"""The simulated vehicle: the paper's full multi-body model, eqs (1)-(6), on its landing gear.
 
 Five rigid bodies: the body B and four propeller groups P_i (tilt arm + spinning propeller,
 inertia I_P). The actuator models supply the propeller groups' relative motion (PROPELLERS:
@@ -16,6 +16,12 @@ that spins with the propeller. F_Pi tilts with the arm but does not spin, so its
 omega_P - [0, 0, wbar]; with it (and an axisymmetric propeller, I_Px = I_Py, so that I_P is
 constant in F_Pi) the total angular momentum is conserved in free flight, which the printed
 form violates by about I_Px wbar |omega| (0.01 N m per propeller at 1 rad/s).
+
+Ground contact (GROUND): four feet of the landing gear, each a spring-damper normal to a level
+ground plane with Coulomb friction (regularised below slip_speed_mps, so that RK4 integrates it
+as it does the rest), entering the derivatives like any other force: the vehicle rests on its
+feet, a tilted touchdown tips it over, a hard one bounces and is felt by the accelerometer. The
+plane lies where the untilted vehicle at rest on its gear has its centre at z = 0.
 """
 
 from __future__ import annotations
@@ -36,7 +42,20 @@ PLANT = np.dtype([
     ("omega_B_radps", "f8", (3,)),              # body rates [rad/s; B]
     ("a_W_mps2", "f8", (3,)),                   # acceleration at the start of the last step [m/s^2; W]
     ("specific_force_B_mps2", "f8", (3,)),      # what an accelerometer reads [m/s^2; B]
-    ("on_ground", "u1"),                        # 1 while resting on the ground
+    ("on_ground", "u1"),                        # 1 while a foot touches the ground
+    ("feet_in_contact", "u1"),                  # how many
+])
+
+#: The landing gear and the ground (all zero: no ground, free space).
+GROUND = np.dtype([
+    ("enabled", "u1"),
+    ("z_m", "f8"),                              # height of the ground plane [m; W]
+    ("feet_B_m", "f8", (4, 3)),                 # the feet [m; B]
+    ("stiffness_Npm", "f8"),                    # per foot
+    ("damping_Nspm", "f8"),                     # per foot
+    ("friction", "f8"),                         # Coulomb coefficient
+    ("slip_speed_mps", "f8"),                   # below this the friction grows linearly with speed
+    ("reach_m", "f8"),                          # the farthest a foot is from the centre
 ])
 
 #: The propeller groups' motion relative to B, held over a step (the actuator models' output).
@@ -54,14 +73,33 @@ _N_STATE = 13                                   # p (3), v (3), q (4), omega (3)
 
 
 def make_plant_state(p_W_m=(0.0, 0.0, 0.0), q_WB=(1.0, 0.0, 0.0, 0.0), gravity_mps2: float = 9.81) -> np.void:
-    """A PLANT record at rest at p_W_m with attitude q_WB, on the ground if p_W_m[2] <= 0."""
+    """A PLANT record at rest at p_W_m with attitude q_WB, feeling gravity, on the ground if
+    p_W_m[2] <= 0 (as it rests on its gear at z = 0, untilted)."""
     s = np.zeros(1, PLANT)[0]
     s["p_W_m"], s["q_WB"] = p_W_m, q_WB
     r = np.empty((3, 3))
     quat_to_rot_into(s["q_WB"], r)
     s["specific_force_B_mps2"] = r.T @ np.array([0.0, 0.0, gravity_mps2])
+    s["feet_in_contact"] = 4 * (s["p_W_m"][2] <= 0.0)
     s["on_ground"] = s["p_W_m"][2] <= 0.0
     return s
+
+
+def make_ground(model: np.void, gear_radius_m: float, gear_height_m: float, stiffness_Npm: float,
+                damping_Nspm: float, friction: float, slip_speed_mps: float = 0.02) -> np.void:
+    """A GROUND record: four feet gear_height_m below the centre, gear_radius_m out on the
+    diagonals between the arms, the plane where the untilted vehicle rests with its centre at 0."""
+    ground = np.zeros(1, GROUND)[0]
+    ground["enabled"] = 1
+    d = gear_radius_m / math.sqrt(2.0)
+    ground["feet_B_m"] = [(d, d, -gear_height_m), (-d, d, -gear_height_m), (-d, -d, -gear_height_m),
+                          (d, -d, -gear_height_m)]
+    sag_m = model["mass_kg"] * model["gravity_mps2"] / (4.0 * stiffness_Npm)
+    ground["z_m"] = -gear_height_m + sag_m              # the feet sink sag_m into it at rest
+    ground["stiffness_Npm"], ground["damping_Nspm"] = stiffness_Npm, damping_Nspm
+    ground["friction"], ground["slip_speed_mps"] = friction, slip_speed_mps
+    ground["reach_m"] = math.hypot(gear_radius_m, gear_height_m)
+    return ground
 
 
 @njit(cache=True)
@@ -101,13 +139,63 @@ def _input_terms(model, props, rp: np.ndarray, wrench: np.ndarray, j_inv: np.nda
 
 
 @njit(cache=True)
-def _derivatives(model, props, rp, wrench, j_inv, x: np.ndarray, x_dot: np.ndarray) -> None:
-    """x_dot = f(x) of eqs (1), (3), (6) for x = [p, v, q, omega] (13,), inputs held."""
+def _foot_depth(ground, x: np.ndarray, r, i: int) -> float:
+    """How far foot i is below the ground plane [m] (negative: above it), r row-major R_WB."""
+    f = ground["feet_B_m"][i]
+    return ground["z_m"] - (x[2] + r[6] * f[0] + r[7] * f[1] + r[8] * f[2])
+
+
+@njit(cache=True)
+def _contact(ground, x: np.ndarray, r, contact: np.ndarray) -> int:
+    """The feet's contact force [N; W] (3) and torque [N m; B] (3) into contact (6,) at the state
+    x with attitude r (row-major R_WB); returns how many feet touch."""
+    for k in range(6):
+        contact[k] = 0.0
+    feet = ground["feet_B_m"]
+    touching = 0
+    for i in range(4):
+        depth = _foot_depth(ground, x, r, i)
+        if depth <= 0.0:
+            continue
+        f0, f1, f2 = feet[i, 0], feet[i, 1], feet[i, 2]
+        touching += 1
+        w0, w1, w2 = x[10], x[11], x[12]
+        c0, c1, c2 = w1 * f2 - w2 * f1, w2 * f0 - w0 * f2, w0 * f1 - w1 * f0       # omega x r [B]
+        vx = x[3] + r[0] * c0 + r[1] * c1 + r[2] * c2
+        vy = x[4] + r[3] * c0 + r[4] * c1 + r[5] * c2
+        vz = x[5] + r[6] * c0 + r[7] * c1 + r[8] * c2
+        normal = max(ground["stiffness_Npm"] * depth - ground["damping_Nspm"] * vz, 0.0)   # it cannot pull
+        slip = math.sqrt(vx * vx + vy * vy + ground["slip_speed_mps"] ** 2)
+        fx, fy = -ground["friction"] * normal * vx / slip, -ground["friction"] * normal * vy / slip
+        contact[0] += fx
+        contact[1] += fy
+        contact[2] += normal
+        b0 = r[0] * fx + r[3] * fy + r[6] * normal                                  # R^T f [B]
+        b1 = r[1] * fx + r[4] * fy + r[7] * normal
+        b2 = r[2] * fx + r[5] * fy + r[8] * normal
+        contact[3] += f1 * b2 - f2 * b1
+        contact[4] += f2 * b0 - f0 * b2
+        contact[5] += f0 * b1 - f1 * b0
+    return touching
+
+
+@njit(cache=True)
+def _derivatives(model, ground, props, rp, wrench, j_inv, x: np.ndarray, x_dot: np.ndarray) -> int:
+    """x_dot = f(x) of eqs (1), (3), (6) for x = [p, v, q, omega] (13,), inputs held, with the
+    ground's contact; returns how many feet touch."""
     i_b, i_p, km = model["I_B_kgm2"], model["I_P_kgm2"], model["k_m_Nms2"]
     w0, w1, w2 = x[10], x[11], x[12]
-    t0 = wrench[3] - (w1 * i_b[2] * w2 - w2 * i_b[1] * w1)        # tau_B - omega x I_B omega
-    t1 = wrench[4] - (w2 * i_b[0] * w0 - w0 * i_b[2] * w2)
-    t2 = wrench[5] - (w0 * i_b[1] * w1 - w1 * i_b[0] * w0)
+    q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
+    r = (1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 - q0 * q3), 2.0 * (q1 * q3 + q0 * q2),
+         2.0 * (q1 * q2 + q0 * q3), 1.0 - 2.0 * (q1 * q1 + q3 * q3), 2.0 * (q2 * q3 - q0 * q1),
+         2.0 * (q1 * q3 - q0 * q2), 2.0 * (q2 * q3 + q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2))
+    contact = np.zeros(6)
+    touching = 0
+    if ground["enabled"] and x[2] - ground["z_m"] < ground["reach_m"]:
+        touching = _contact(ground, x, r, contact)
+    t0 = wrench[3] - (w1 * i_b[2] * w2 - w2 * i_b[1] * w1) + contact[3]     # tau_B - omega x I_B omega
+    t1 = wrench[4] - (w2 * i_b[0] * w0 - w0 * i_b[2] * w2) + contact[4]
+    t2 = wrench[5] - (w0 * i_b[1] * w1 - w1 * i_b[0] * w0) + contact[5]
     for i in range(4):
         tilt_rate = props["tilt_rate_radps"][i]
         v0 = rp[i, 0] * w0 + rp[i, 3] * w1 + rp[i, 6] * w2         # B_R_Pi^T omega_B
@@ -127,20 +215,18 @@ def _derivatives(model, props, rp, wrench, j_inv, x: np.ndarray, x_dot: np.ndarr
         t0 -= rp[i, 0] * r0 + rp[i, 1] * r1 + rp[i, 2] * r2
         t1 -= rp[i, 3] * r0 + rp[i, 4] * r1 + rp[i, 5] * r2
         t2 -= rp[i, 6] * r0 + rp[i, 7] * r1 + rp[i, 8] * r2
-    q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
-    r = (1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 - q0 * q3), 2.0 * (q1 * q3 + q0 * q2),
-         2.0 * (q1 * q2 + q0 * q3), 1.0 - 2.0 * (q1 * q1 + q3 * q3), 2.0 * (q2 * q3 - q0 * q1),
-         2.0 * (q1 * q3 - q0 * q2), 2.0 * (q2 * q3 + q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2))
     m = model["mass_kg"]
     for k in range(3):
         x_dot[k] = x[3 + k]
-        x_dot[3 + k] = (r[3 * k] * wrench[0] + r[3 * k + 1] * wrench[1] + r[3 * k + 2] * wrench[2]) / m    # eq (6)
+        x_dot[3 + k] = (r[3 * k] * wrench[0] + r[3 * k + 1] * wrench[1] + r[3 * k + 2] * wrench[2]
+                        + contact[k]) / m                                                           # eq (6)
         x_dot[10 + k] = j_inv[3 * k] * t0 + j_inv[3 * k + 1] * t1 + j_inv[3 * k + 2] * t2                  # eq (3)
     x_dot[5] -= model["gravity_mps2"]
     x_dot[6] = 0.5 * (-q1 * w0 - q2 * w1 - q3 * w2)
     x_dot[7] = 0.5 * (q0 * w0 + q2 * w2 - q3 * w1)
     x_dot[8] = 0.5 * (q0 * w1 - q1 * w2 + q3 * w0)
     x_dot[9] = 0.5 * (q0 * w2 + q1 * w1 - q2 * w0)
+    return touching
 
 
 @njit(cache=True)
@@ -152,29 +238,29 @@ def wrench(model, props) -> np.ndarray:
 
 
 @njit(cache=True)
-def derivatives(model, props, x: np.ndarray) -> np.ndarray:
-    """(13,) time derivative of x = [p (3), v (3), q (4), omega (3)] (eqs (1), (3), (6))."""
+def derivatives(model, ground, props, x: np.ndarray) -> np.ndarray:
+    """(13,) time derivative of x = [p (3), v (3), q (4), omega (3)] (eqs (1), (3), (6), contact)."""
     rp, w, j_inv, x_dot = np.empty((4, 9)), np.empty(6), np.empty(9), np.empty(_N_STATE)
     _input_terms(model, props, rp, w, j_inv)
-    _derivatives(model, props, rp, w, j_inv, x, x_dot)
+    _derivatives(model, ground, props, rp, w, j_inv, x, x_dot)
     return x_dot
 
 
 @njit(cache=True)
-def step(model, props, s, dt_s: float, ground: bool) -> None:
-    """Advance the PLANT record s by dt_s with the propellers held (classic RK4), then the ground."""
+def step(model, ground, props, s, dt_s: float) -> None:
+    """Advance the PLANT record s by dt_s with the propellers held (classic RK4)."""
     rp, w, j_inv = np.empty((4, 9)), np.empty(6), np.empty(9)
     _input_terms(model, props, rp, w, j_inv)
     x = np.empty(_N_STATE)
     x[0:3], x[3:6], x[6:10], x[10:13] = s["p_W_m"], s["v_W_mps"], s["q_WB"], s["omega_B_radps"]
     k = np.empty((4, _N_STATE))
     stage = np.empty(_N_STATE)
-    _derivatives(model, props, rp, w, j_inv, x, k[0])
+    _derivatives(model, ground, props, rp, w, j_inv, x, k[0])
     for n in range(1, 4):
         h = dt_s if n == 3 else 0.5 * dt_s
         for i in range(_N_STATE):
             stage[i] = x[i] + h * k[n - 1, i]
-        _derivatives(model, props, rp, w, j_inv, stage, k[n])
+        _derivatives(model, ground, props, rp, w, j_inv, stage, k[n])
     for i in range(_N_STATE):
         stage[i] = x[i] + (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i]) * (dt_s / 6.0)
     norm = math.sqrt(stage[6] ** 2 + stage[7] ** 2 + stage[8] ** 2 + stage[9] ** 2)
@@ -183,37 +269,19 @@ def step(model, props, s, dt_s: float, ground: bool) -> None:
     a_W = s["a_W_mps2"]
     for i in range(3):
         a_W[i] = k[0, 3 + i]                                # v_dot at the start of the step
-    if ground:
-        _ground(model, w, x, stage, s)
     s["p_W_m"][:] = stage[0:3]
     s["v_W_mps"][:] = stage[3:6]
     s["q_WB"][:] = stage[6:10]
     s["omega_B_radps"][:] = stage[10:13]
     r = np.empty((3, 3))
     quat_to_rot_into(s["q_WB"], r)
+    touching = 0
+    if ground["enabled"]:
+        flat = (r[0, 0], r[0, 1], r[0, 2], r[1, 0], r[1, 1], r[1, 2], r[2, 0], r[2, 1], r[2, 2])
+        for i in range(4):
+            touching += _foot_depth(ground, stage, flat, i) > 0.0
+    s["feet_in_contact"] = touching
+    s["on_ground"] = touching > 0
     g = model["gravity_mps2"]
     for i in range(3):                                      # R_WB^T (a_W + g e_z)
         s["specific_force_B_mps2"][i] = r[0, i] * a_W[0] + r[1, i] * a_W[1] + r[2, i] * (a_W[2] + g)
-
-
-@njit(cache=True)
-def _ground(model, wrench_B, x_before: np.ndarray, x: np.ndarray, s) -> None:
-    """A rigid, level ground at z = 0: the vehicle rests on it until the thrust carries it."""
-    if x[2] > 0.0:
-        s["on_ground"] = 0
-        return
-    q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
-    lift = (2.0 * (q1 * q3 - q0 * q2) * wrench_B[0] + 2.0 * (q2 * q3 + q0 * q1) * wrench_B[1]
-            + (1.0 - 2.0 * (q1 * q1 + q2 * q2)) * wrench_B[2])
-    x[2] = 0.0
-    x[5] = max(x[5], 0.0)
-    if lift < model["mass_kg"] * model["gravity_mps2"]:
-        # Resting: friction holds it in place and the landing gear levels it (yaw kept).
-        yaw = math.atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3))
-        x[6], x[7], x[8], x[9] = math.cos(yaw / 2.0), 0.0, 0.0, math.sin(yaw / 2.0)
-        x[0], x[1] = x_before[0], x_before[1]
-        for i in range(3):
-            x[3 + i] = 0.0
-            x[10 + i] = 0.0
-            s["a_W_mps2"][i] = 0.0
-        s["on_ground"] = 1

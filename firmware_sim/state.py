@@ -18,7 +18,9 @@ state["truth"]["p_W_m"] or state["control"]["e_R_rad"]; nothing outside firmware
     drive               what drives the rotors (DRIVE_*) and the ramp it follows
     commands            the rotor-speed and tilt commands of the tick, before the mixer
     outputs             the mixer's 8 outputs and what they stand for (mixer.MIXER_OUTPUT)
-    counters            outputs saturated, bounded and unreachable allocations
+    fd                  the failure detector (firmware_sim.failure_detector.FD)
+    counters            outputs saturated, bounded and unreachable allocations, actuator failures,
+                        invalid states of the law and the plant
     status              the commander's mode, phase, arming, landed state, failsafe, pre-arm
 """
 
@@ -30,8 +32,9 @@ from controller.law import ACTUATOR_LIMITS, CONTROL, ESTIMATE, GAINS
 from controller.reference_eval import REFERENCE
 from controller.vehicle_model import MODEL
 from firmware_sim.actuators import ACTUATORS, ESC, SERVO
+from firmware_sim.failure_detector import FD, FD_CONFIG
 from firmware_sim.mixer import MIXER, MIXER_OUTPUT
-from firmware_sim.plant import PLANT, PROPELLERS
+from firmware_sim.plant import GROUND, PLANT, PROPELLERS
 
 #: What drives the rotors (drive["mode"]).
 DRIVE_DISARMED = 0      # outputs at their disarmed values, rotors stopped
@@ -63,6 +66,9 @@ COUNTERS = np.dtype([
     ("saturations", "i8"),                  # outputs clamped by the mixer
     ("allocation_bounded", "i8"),           # ticks the law's demand was met with inputs at a limit
     ("allocation_unreachable", "i8"),       # ticks it was out of the actuators' reach (priority solution)
+    ("actuator_failures", "i8"),            # ticks the failure detector found an actuator failed
+    ("control_invalid", "i8"),              # ticks the law's output was not finite (it held)
+    ("plant_invalid", "i8"),                # ticks the plant left its valid range (it was held)
 ])
 
 #: The commander's state as codes (it keeps them current): what telemetry reports.
@@ -73,6 +79,8 @@ STATUS = np.dtype([
     ("landed_state", "u1"),                 # MAV_LANDED_STATE (api.LandedState values)
     ("failsafe", "u1"),                     # 1 while a failsafe is active
     ("prearm_ok", "u1"),                    # 1 if the pre-arm checks pass (or the vehicle is armed)
+    ("crashed", "u1"),                      # 1 from a detected crash until a reboot
+    ("terminated", "u1"),                   # 1 after a flight termination until a reboot
 ])
 
 BOARD_STATE = np.dtype([
@@ -82,6 +90,7 @@ BOARD_STATE = np.dtype([
     ("propellers", PROPELLERS),
     ("esc", ESC),
     ("servo", SERVO),
+    ("fd", FD),
     ("estimate", ESTIMATE),
     ("imu_memory", IMU_MEMORY),
     ("reference", REFERENCE),
@@ -99,11 +108,13 @@ BOARD_CONFIG = np.dtype([
     ("model", MODEL),                       # the controller's model of the vehicle
     ("plant", MODEL),                       # the simulated vehicle (SIM_*_SCALE mismatch)
     ("gains", GAINS),
+    ("gains_degraded", GAINS),              # after a rotor failure (CTL_FAIL_POLE)
     ("limits", ACTUATOR_LIMITS),
     ("mixer", MIXER),
     ("actuators", ACTUATORS),
+    ("fd", FD_CONFIG),
     ("measured_accelerations", "u1"),       # CTL_ACC_FB
     ("compensate", "u1"),                   # CTL_COMP
-    ("ground", "u1"),                       # the plant has a ground at z = 0
+    ("ground", GROUND),                     # the landing gear and the ground (zeros: free space)
     ("diagnostic_ticks", "i8"),             # sigma_min_A every this many ticks
 ])

@@ -28,6 +28,7 @@ from firmware_sim.mission import Plans
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.scheduler import Scheduler
 
+_FAULT_KINDS = ("motor_stop", "motor_stuck", "thrust_scale", "servo_stuck", "servo_slow")
 #: Parameters of the physics that may not change in flight (the geodetic home may).
 _LIVE_IN_FLIGHT = ("SIM_HOME_LAT", "SIM_HOME_LON", "SIM_HOME_ALT")
 
@@ -205,31 +206,45 @@ class Vehicle:
         self.commander.sync_status()
 
     def inject_fault(self, kind: str, index: int, value: float | None = None) -> CommandResult:
-        """Actuator faults of propeller group `index` (0..3): "motor_stop", "thrust_scale" (value:
-        the factor on k_f), "servo_stuck" (value: angle [rad], None: where it is); "clear"."""
+        """A fault of the simulated hardware, propeller group `index` (0..3): "motor_stop",
+        "motor_stuck" (value: speed [rad/s], None: where it is), "thrust_scale" (value: the factor
+        on k_f), "servo_stuck" (value: angle [rad], None: where it is), "servo_slow" (value: the
+        factor on the servo's rate limit, default 0.2); "clear" (every actuator healthy)."""
         esc, servo = self._s["esc"], self._s["servo"]
         if kind == "clear":
-            esc["stopped"], esc["thrust_scale"], servo["stuck"] = 0, 1.0, 0
+            actuators.healthy(esc, servo)
             self._emit(EventKind.FAULT, Severity.NOTICE, "actuator faults cleared")
             return self._command(ACCEPTED)
-        if kind not in ("motor_stop", "thrust_scale", "servo_stuck"):
-            return CommandResult(Outcome.UNSUPPORTED, f"unknown fault kind {kind!r}")
+        if kind not in _FAULT_KINDS:
+            return CommandResult(Outcome.UNSUPPORTED, f"unknown fault kind {kind!r} (one of {', '.join(_FAULT_KINDS)})")
         if index not in range(4):
             return CommandResult(Outcome.DENIED, f"actuator index {index} outside 0..3")
+        if value is not None and not np.isfinite(value):
+            return CommandResult(Outcome.DENIED, f"{kind}: value must be finite, got {value}")
         if kind == "motor_stop":
             esc["stopped"][index] = 1
+        elif kind == "motor_stuck":
+            speed = abs(float(esc["speed_radps"][index])) if value is None else abs(float(value))
+            esc["stuck"][index], esc["stuck_radps"][index] = 1, SPIN_DIRECTION[index] * speed
         elif kind == "thrust_scale":
-            scale = 0.0 if value is None else float(value)
-            if not (np.isfinite(scale) and scale >= 0.0):
-                return CommandResult(Outcome.DENIED, f"thrust_scale must be finite and >= 0, got {scale}")
-            esc["thrust_scale"][index] = scale
-        else:
+            if value is None or value < 0.0:
+                return CommandResult(Outcome.DENIED, f"thrust_scale must be given and >= 0, got {value}")
+            esc["thrust_scale"][index] = value
+        elif kind == "servo_stuck":
             angle = float(servo["tilt_rad"][index]) if value is None else float(value)
-            if not np.isfinite(angle):
-                return CommandResult(Outcome.DENIED, f"stuck angle must be finite, got {angle}")
             servo["stuck"][index], servo["stuck_rad"][index] = 1, angle
-        self._emit(EventKind.FAULT, Severity.CRITICAL, "fault: " + "; ".join(self.faults))
+        else:
+            scale = 0.2 if value is None else float(value)
+            if not 0.0 < scale <= 1.0:
+                return CommandResult(Outcome.DENIED, f"servo_slow: the rate factor must be in (0, 1], got {scale}")
+            servo["rate_scale"][index] = scale
+        self._emit(EventKind.FAULT, Severity.CRITICAL, "fault injected: " + "; ".join(self.faults))
         return self._command(ACCEPTED)
+
+    def reboot(self) -> CommandResult:
+        """Restart the firmware (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN): crashed, terminated and the
+        failed actuators it knew of are forgotten; the simulated vehicle stays as it is."""
+        return self._command(self.commander.reboot())
 
     # ----------------------------------------------------------------- events
 

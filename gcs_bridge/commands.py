@@ -26,7 +26,9 @@ M = mavlink
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
 MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
 MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_INJECT_FAILURE = 420
 MAV_CMD_GET_MESSAGE_INTERVAL = 510
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MAV_CMD_REQUEST_MESSAGE = 512
@@ -123,6 +125,8 @@ class CommandDispatcher:
             MAV_CMD_REQUEST_MESSAGE: self._request_message,
             MAV_CMD_REQUEST_PROTOCOL_VERSION: self._request_protocol_version,
             MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._request_capabilities,
+            MAV_CMD_INJECT_FAILURE: self._inject_failure,
+            MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._reboot,
         }
 
     def execute(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
@@ -191,6 +195,34 @@ class CommandDispatcher:
     def _land(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
         return Reply.of(self._vehicle.land())
 
+    def _inject_failure(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        """PX4's failure injection, gated by SYS_FAILURE_EN: p1 FAILURE_UNIT, p2 FAILURE_TYPE, p3 the
+        1-based instance (0: all). Motors: ok, off, stuck (the rotor holds its speed; on PX4 the
+        ESC telemetry goes missing); servos: ok, stuck, off (stuck where it is), slow."""
+        if not self._vehicle.params["SYS_FAILURE_EN"]:
+            return Reply(DENIED, "Failure injection disabled (SYS_FAILURE_EN 0)")
+        unit, kind, instance = (round(cmd.param(n)) if math.isfinite(cmd.param(n)) else -1 for n in (1, 2, 3))
+        faults = _FAILURES.get((unit, kind))
+        if faults is None:
+            return Reply(UNSUPPORTED, f"Failure injection: unit {unit} type {kind} unsupported")
+        if instance not in range(5):
+            return Reply(DENIED, f"Failure injection: instance {instance} outside 0 (all) .. 4")
+        if faults == "clear":
+            return Reply.of(self._vehicle.inject_fault("clear", 0))
+        for index in range(4) if instance == 0 else (instance - 1,):
+            result = self._vehicle.inject_fault(faults, index)
+            if not result.accepted:
+                return Reply.of(result)
+        return Reply(ACCEPTED)
+
+    def _reboot(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        """p1 = 1 restarts the firmware (the simulated vehicle stays where it is); shut-down and the
+        bootloader are not emulated."""
+        what = cmd.param(1)
+        if not (math.isfinite(what) and round(what) == 1):
+            return Reply(UNSUPPORTED, "Reboot: only p1 = 1 (reboot the autopilot) is emulated")
+        return Reply.of(self._vehicle.reboot())
+
     def _message_id(self, value: float, allowed: frozenset[int]) -> tuple[int | None, str]:
         """A message id parameter, rounded as PX4 does, if it is one of `allowed`."""
         if _unset(value) or not 0 <= value <= 0xFFFFFF:
@@ -241,6 +273,18 @@ class CommandDispatcher:
     def _request_capabilities(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
         """The legacy request for AUTOPILOT_VERSION (PX4 reads none of its parameters)."""
         return Reply(ACCEPTED, send=[M.MAVLINK_MSG_ID_AUTOPILOT_VERSION])
+
+
+#: (FAILURE_UNIT, FAILURE_TYPE) -> the vehicle's fault kind ("clear": every actuator healthy).
+_FAILURES = {
+    (M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_OK): "clear",
+    (M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_OFF): "motor_stop",
+    (M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_STUCK): "motor_stuck",
+    (M.FAILURE_UNIT_SYSTEM_SERVO, M.FAILURE_TYPE_OK): "clear",
+    (M.FAILURE_UNIT_SYSTEM_SERVO, M.FAILURE_TYPE_OFF): "servo_stuck",
+    (M.FAILURE_UNIT_SYSTEM_SERVO, M.FAILURE_TYPE_STUCK): "servo_stuck",
+    (M.FAILURE_UNIT_SYSTEM_SERVO, M.FAILURE_TYPE_SLOW): "servo_slow",
+}
 
 
 def _command_name(command: int) -> str:

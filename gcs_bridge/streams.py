@@ -76,6 +76,7 @@ STREAM_CONFIG = np.dtype([
 MAV_TYPE_QUADROTOR = 2
 MAV_AUTOPILOT_PX4 = 12
 MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
+MAV_STATE_EMERGENCY, MAV_STATE_FLIGHT_TERMINATION = 6, 7
 MAVLINK_VERSION = 3
 MODE_FLAG_SAFETY_ARMED = 128
 # MAV_SYS_STATUS_SENSOR bits the vehicle has (all simulated, always healthy but pre-arm).
@@ -257,12 +258,15 @@ def timesync(s, cfg, out) -> None:
 
 @njit(cache=True)
 def heartbeat(s, cfg, out) -> None:
-    """A PX4 quadrotor in its mode; system status CRITICAL in a failsafe, ACTIVE armed, STANDBY."""
+    """A PX4 quadrotor in its mode; system status FLIGHT_TERMINATION after a termination, EMERGENCY
+    after a crash (until a reboot), CRITICAL in a failsafe, ACTIVE armed, else STANDBY."""
     status = s["status"]
     out["type"], out["autopilot"], out["mavlink_version"] = MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, MAVLINK_VERSION
     out["base_mode"] = cfg["base_mode"][status["mode"]] | (MODE_FLAG_SAFETY_ARMED if status["armed"] else 0)
     out["custom_mode"] = cfg["custom_mode"][status["mode"]]
-    out["system_status"] = (MAV_STATE_CRITICAL if status["failsafe"] else
+    out["system_status"] = (MAV_STATE_FLIGHT_TERMINATION if status["terminated"] else
+                            MAV_STATE_EMERGENCY if status["crashed"] else
+                            MAV_STATE_CRITICAL if status["failsafe"] else
                             MAV_STATE_ACTIVE if status["armed"] else MAV_STATE_STANDBY)
 
 

@@ -39,7 +39,9 @@ class EscBank:
 
     @property
     def faults(self):
-        return fault_lines(self.state, np.zeros(1, SERVO)[0])
+        servo = np.zeros(1, SERVO)[0]
+        servo["rate_scale"] = 1.0
+        return fault_lines(self.state, servo)
 
 
 class ServoBank:
@@ -48,6 +50,7 @@ class ServoBank:
     def __init__(self, params: ParameterTable) -> None:
         self.params = params
         self.state = np.zeros(1, SERVO)[0]
+        self.state["rate_scale"] = 1.0
 
     def step(self, target, dt_s):
         servo_step(configure(self.params, dt_s), self.state, np.asarray(target, dtype=float))
@@ -171,7 +174,7 @@ def test_faults_are_injected_checked_reported_and_cleared_on_the_vehicle():
     assert v.faults[-1] == "tilt servo 2: stuck at 0.250 rad"
     for bad in (("thrust_scale", 0, -0.1), ("motor_stop", 4, None), ("servo_stuck", 0, math.inf)):
         assert not v.inject_fault(*bad).accepted, bad
-    assert v.inject_fault("wings_off", 0).reason == "unknown fault kind 'wings_off'"
+    assert v.inject_fault("wings_off", 0).reason.startswith("unknown fault kind 'wings_off' (one of motor_stop")
     assert v.inject_fault("clear", 0).accepted and v.faults == ()
     np.testing.assert_array_equal(v.state["esc"]["thrust_scale"], 1.0)
 

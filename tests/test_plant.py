@@ -1,7 +1,8 @@
-"""The simulated vehicle in the air (firmware_sim.plant, the multi-body model of eqs (1)-(6)):
-its wrench, derivatives and RK4 step against the numpy oracle to 1e-12; the control model's
-eq (8) and neglected torque against it; the hover equilibrium; and free flight conserving
-angular momentum and energy."""
+"""The simulated vehicle (firmware_sim.plant, the multi-body model of eqs (1)-(6) on its landing
+gear): its wrench, derivatives (in the air and in contact) and RK4 step against the numpy oracle
+to 1e-12; the control model's eq (8) and neglected torque against it; the hover equilibrium; free
+flight conserving angular momentum and energy; and the gear: resting, a drop that bounces and
+settles, friction, and a tilted vehicle that rights itself or tips over."""
 
 import numpy as np
 import pytest
@@ -21,6 +22,9 @@ ODD_MODEL = make_model(mass_kg=1.4, k_f_Ns2=2.6e-5, k_m_Nms2=5.1e-7, arm_length_
                        I_P_kgm2=(5e-5, 5e-5, 1.1e-4), gravity_mps2=9.8)
 models = st.sampled_from((MODEL, ODD_MODEL))
 DT_S = 1e-3
+FREE_SPACE = np.zeros(1, plant.GROUND)[0]
+GEAR = dict(gear_radius_m=0.2, gear_height_m=0.15, stiffness_Npm=1000.0, damping_Nspm=15.0, friction=0.8)
+GROUND = plant.make_ground(MODEL, **GEAR)
 PROPELLER_FIELDS = ("rotor_speed_radps", "rotor_accel_radps2", "tilt_rad", "tilt_rate_radps", "tilt_accel_radps2",
                     "thrust_scale")
 
@@ -67,7 +71,19 @@ def test_wrench_and_derivatives_match_the_oracle(model, inputs, x):
     props, values = inputs
     force_B, tau_B = oracle.wrench(model, values)
     assert_close(plant.wrench(model, props), np.concatenate([force_B, tau_B]), what="wrench")
-    assert_close(plant.derivatives(model, props, x), oracle.derivatives(model, values, x), what="x_dot")
+    assert_close(plant.derivatives(model, FREE_SPACE, props, x), oracle.derivatives(model, values, x), what="x_dot")
+
+
+@SETTINGS
+@given(models, propeller_inputs(), plant_states(), st.floats(-0.3, 0.1))
+def test_derivatives_in_contact_match_the_oracle(model, inputs, x, height_m):
+    props, values = inputs
+    x[2] = height_m                             # from deep in the ground to just above it
+    ground = plant.make_ground(model, **GEAR)
+    wrench = oracle.contact(ground["feet_B_m"], ground["z_m"], GEAR["stiffness_Npm"], GEAR["damping_Nspm"],
+                            GEAR["friction"], ground["slip_speed_mps"], x)
+    assert_close(plant.derivatives(model, ground, props, x), oracle.derivatives(model, values, x, wrench),
+                 what="x_dot")
 
 
 @SETTINGS
@@ -76,9 +92,9 @@ def test_step_in_the_air_matches_the_oracle(model, inputs, x):
     props, values = inputs
     x[2] = 5.0                                  # well above the ground
     expected_x, expected_a_W, expected_specific_force_B = oracle.step(model, values, x, DT_S)
-    for ground in (False, True):                # in the air the ground changes nothing
+    for ground in (FREE_SPACE, GROUND):         # in the air the ground changes nothing
         s = plant_record(x)
-        plant.step(model, props, s, DT_S, ground)
+        plant.step(model, ground, props, s, DT_S)
         assert_close(state_of(s), expected_x, what="x")
         assert_close(s["a_W_mps2"], expected_a_W, what="a_W")
         assert_close(s["specific_force_B_mps2"], expected_specific_force_B, what="specific force")
@@ -96,7 +112,8 @@ def test_force_and_torque_of_eq8_match_the_plant(model, alpha_rad, speed_radps):
     props, values = propellers(rotor_speed_radps=speeds, tilt_rad=alpha_rad)
     wrench_B = plant.wrench(model, props)
     np.testing.assert_allclose(wrench_B[:3], om.force_matrix(model, alpha_rad) @ w, rtol=0.0, atol=1e-12)
-    omega_dot_B = plant.derivatives(model, props, np.array([0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0]))[10:13]
+    omega_dot_B = plant.derivatives(model, FREE_SPACE, props,
+                                    np.array([0, 0, 0, 0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0]))[10:13]
     np.testing.assert_allclose(oracle.total_inertia(model, values) @ omega_dot_B,
                                om.torque_matrix(model, alpha_rad) @ w, rtol=0.0, atol=1e-12)
 
@@ -111,7 +128,7 @@ def test_the_neglected_torque_is_what_the_plant_adds_to_the_control_model(model,
     speeds, alpha_rad = values["rotor_speed_radps"], values["tilt_rad"]
     w = speeds * np.abs(speeds)
     x = np.concatenate([np.zeros(6), [1.0, 0.0, 0.0, 0.0], omega_B_radps])      # attitude does not enter
-    omega_dot_B = plant.derivatives(model, props, x)[10:13]
+    omega_dot_B = plant.derivatives(model, FREE_SPACE, props, x)[10:13]
     neglected = cm.neglected_torque(model, omega_B_radps, tuple(omega_dot_B), alpha_rad, values["tilt_rate_radps"],
                                     values["tilt_accel_radps2"], speeds, values["rotor_accel_radps2"])
     drag_of_body_rate = np.zeros(3)
@@ -127,7 +144,7 @@ def test_hover_equilibrium_of_the_plant():
     props, _ = propellers(rotor_speed_radps=SPIN_DIRECTION * hover_rotor_speed_radps(MODEL))
     s = plant.make_plant_state((0.0, 0.0, 1.0))
     for _ in range(1000):
-        plant.step(MODEL, props, s, DT_S, False)
+        plant.step(MODEL, FREE_SPACE, props, s, DT_S)
     np.testing.assert_allclose(s["p_W_m"], [0.0, 0.0, 1.0], rtol=0.0, atol=1e-9)
     np.testing.assert_allclose(s["omega_B_radps"], 0.0, atol=1e-9)
     np.testing.assert_allclose(s["specific_force_B_mps2"], [0.0, 0.0, MODEL["gravity_mps2"]], rtol=1e-12,
@@ -164,7 +181,7 @@ def test_free_flight_conserves_angular_momentum_and_energy(spinning):
 
     E0 = energy()
     for _ in range(2000):
-        plant.step(model, props, s, DT_S, False)
+        plant.step(model, FREE_SPACE, props, s, DT_S)
     assert np.linalg.norm(s["omega_B_radps"] - [1.5, -0.7, 2.0]) > 0.1        # it tumbled
     np.testing.assert_allclose(angular_momentum_W(model, values, s), L0, rtol=1e-8, atol=1e-10)
     if not spinning:
@@ -181,3 +198,66 @@ def test_a_new_plant_state_is_at_rest_and_feels_gravity(q_WB, height_m):
     np.testing.assert_array_equal(s["omega_B_radps"], 0.0)
     np.testing.assert_allclose(s["specific_force_B_mps2"], oracle.quat_to_rot(q_WB).T @ [0.0, 0.0, 9.81],
                                rtol=0.0, atol=1e-14)
+
+
+def run_on_gear(s, seconds, props=None, ground=GROUND):
+    """Step the plant on the ground for `seconds` (rotors stopped unless props); the largest |specific
+    force| felt [m/s^2] and the largest tilt from level [rad] on the way."""
+    props = propellers()[0] if props is None else props
+    peak, tilt = 0.0, 0.0
+    for _ in range(int(round(seconds / DT_S))):
+        plant.step(MODEL, ground, props, s, DT_S)
+        peak = max(peak, float(np.linalg.norm(s["specific_force_B_mps2"])))
+        tilt = max(tilt, float(np.arccos(np.clip(oracle.quat_to_rot(s["q_WB"])[2, 2], -1.0, 1.0))))
+    return peak, tilt
+
+
+def test_the_vehicle_rests_on_its_feet_with_its_centre_at_zero():
+    s = plant.make_plant_state()
+    run_on_gear(s, 2.0)
+    np.testing.assert_allclose(s["p_W_m"], 0.0, atol=1e-9)
+    np.testing.assert_allclose(s["q_WB"], [1.0, 0.0, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(s["specific_force_B_mps2"], [0.0, 0.0, MODEL["gravity_mps2"]], atol=1e-6)
+    assert s["feet_in_contact"] == 4 and s["on_ground"] == 1
+
+
+@pytest.mark.parametrize("drop_m, impact_g", [(0.02, (1.5, 6.0)), (0.8, (6.0, 30.0))])
+def test_a_drop_bounces_is_felt_and_settles(drop_m, impact_g):
+    """Nothing levels or stops it: the gear takes the impact, which the accelerometer feels
+    (more the harder it lands), and the damping brings it to rest on its feet."""
+    s = plant.make_plant_state((0.0, 0.0, drop_m))
+    assert s["on_ground"] == 0
+    peak, _ = run_on_gear(s, 3.0)
+    lo, hi = impact_g
+    assert lo * 9.81 < peak < hi * 9.81, peak / 9.81
+    np.testing.assert_allclose(s["p_W_m"], 0.0, atol=1e-6)
+    np.testing.assert_allclose(s["v_W_mps"], 0.0, atol=1e-6)
+
+
+def test_friction_stops_a_sliding_vehicle_in_the_distance_coulomb_says():
+    s = plant.make_plant_state()
+    s["v_W_mps"] = [1.0, 0.0, 0.0]
+    run_on_gear(s, 1.0)
+    stopping_m = 1.0 / (2.0 * GEAR["friction"] * 9.81)          # v^2 / (2 mu g)
+    assert abs(s["p_W_m"][0] - stopping_m) < 0.2 * stopping_m, s["p_W_m"]
+    assert abs(s["v_W_mps"][0]) < 1e-3
+    frictionless = plant.make_ground(MODEL, **(GEAR | {"friction": 0.0}))
+    s = plant.make_plant_state()
+    s["v_W_mps"] = [1.0, 0.0, 0.0]
+    run_on_gear(s, 1.0, ground=frictionless)
+    np.testing.assert_allclose(s["p_W_m"][0], 1.0, rtol=1e-6)
+
+
+@pytest.mark.parametrize("tilt_deg, tips_over", [(20.0, False), (55.0, True)])
+def test_a_tilted_vehicle_on_its_feet_rights_itself_or_tips_over(tilt_deg, tips_over):
+    """The gear's feet span atan(0.2 / sqrt(2) / 0.15) = 43 deg: within it the vehicle falls back
+    onto its feet, beyond it over the edge."""
+    half = np.radians(tilt_deg) / 2.0
+    q = np.array([np.cos(half), np.sin(half) / np.sqrt(2.0), np.sin(half) / np.sqrt(2.0), 0.0])   # over a foot
+    s = plant.make_plant_state((0.0, 0.0, 0.05), q)
+    _, tilt = run_on_gear(s, 3.0)
+    final_tilt = np.degrees(np.arccos(np.clip(oracle.quat_to_rot(s["q_WB"])[2, 2], -1.0, 1.0)))
+    if tips_over:
+        assert final_tilt > 80.0, final_tilt
+    else:
+        assert final_tilt < 1.0 and s["feet_in_contact"] == 4, final_tilt

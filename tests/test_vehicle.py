@@ -48,7 +48,9 @@ def test_starts_disarmed_on_the_ground_and_arms_to_idle():
     run_lockstep(v, 0.5)
     assert v.phase is Phase.IDLE
     np.testing.assert_allclose(np.abs(s["esc"]["speed_radps"]), v.params["MOT_W_IDLE"], atol=1.0)
-    np.testing.assert_allclose(s["truth"]["p_W_m"], 0.0)
+    # the idle thrust unloads the landing gear's springs a little; the feet stay down
+    np.testing.assert_allclose(s["truth"]["p_W_m"], 0.0, atol=1e-3)
+    assert s["truth"]["feet_in_contact"] == 4
 
 
 def test_the_state_view_is_live_and_read_only():
@@ -162,7 +164,7 @@ def test_takeoff_hold_tilted_hover_square_path_land_and_disarm():
         assert np.linalg.norm(truth["p_W_m"] - target) < 0.05
     assert v.land().accepted
     assert run_until(v, lambda: not v.armed, 30.0)
-    assert truth["p_W_m"][2] == 0.0 and v.landed_state is LandedState.ON_GROUND
+    assert abs(truth["p_W_m"][2]) < 1e-3 and truth["feet_in_contact"] == 4 and v.landed_state is LandedState.ON_GROUND
     assert v.counters["saturations"] == 0 and v.counters["late_ticks"] == 0
     kinds = [e.kind for e in v.events]
     assert EventKind.LANDED in kinds and kinds[-1] is EventKind.DISARMED
@@ -242,12 +244,14 @@ def test_the_setpoint_status_is_one_object_until_a_setpoint_or_a_target_changes(
     assert np.linalg.norm(seen[-1].target_position_W_m - target) > 0.1       # HOLD stopped short of it
 
 
-def test_a_stopped_motor_is_detected_reported_and_the_vehicle_lands():
+def test_a_stopped_motor_is_detected_reported_and_com_act_fail_act_lands():
     v = airborne(2.0)
+    v.set_parameter("COM_ACT_FAIL_ACT", 2)
     v.inject_fault("motor_stop", 3)
     assert any(e.kind is EventKind.FAULT and "rotor 4" in e.text for e in v.events)
     run_lockstep(v, 0.2)
-    assert any(e.kind is EventKind.FAILSAFE and "Rotor 4 failed" in e.text for e in v.events)
+    assert any(e.kind is EventKind.FAILSAFE and "Rotor 4 failed" in e.text and "three rotors" in e.text
+               for e in v.events)
     assert v.mode is FlightMode.LAND and v.failsafe
 
 

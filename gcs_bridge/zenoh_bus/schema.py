@@ -35,7 +35,7 @@ FLIGHT_MODES: tuple[str, ...] = ("HOLD", "POSITION", "TAKEOFF", "LAND", "OFFBOAR
 LANDED_STATES: tuple[str, ...] = ("UNDEFINED", "ON_GROUND", "IN_AIR", "TAKEOFF", "LANDING")  # = MAV_LANDED_STATE
 PHASES: tuple[str, ...] = ("disarmed", "idle", "spinup", "flying", "spindown")
 EVENT_KINDS: tuple[str, ...] = ("armed", "disarmed", "mode_changed", "refused", "failsafe", "fault", "landed",
-                                "takeoff", "info")
+                                "takeoff", "info", "crash")
 
 #: The unit a state field's name ends in.
 _UNIT_OF_SUFFIX = {"m": "m", "mps": "m/s", "mps2": "m/s^2", "mps3": "m/s^3", "rad": "rad", "radps": "rad/s",

@@ -1,6 +1,7 @@
 """Oracle of the simulated vehicle in the air: the multi-body model of eqs (1)-(6) (body B and four
 propeller groups P_i, with thrust (4), drag torque (2) and the groups' inertial, gyroscopic and
-reaction torques) and one classic RK4 step with the quaternion renormalised. No ground.
+reaction torques) and one classic RK4 step with the quaternion renormalised; and the landing
+gear's contact with the ground as forces.
 
 The old numpy specification (firmware_sim/plant.py's Plant before the compiled rewrite). The
 state is x = [p (3) m; W, v (3) m/s; W, q_WB (4) [w, x, y, z], omega (3) rad/s; B]; the propeller
@@ -51,13 +52,33 @@ def wrench(model, props: dict) -> tuple[np.ndarray, np.ndarray]:
     return forces_B.sum(axis=0), np.cross(arm_origins(model), forces_B).sum(axis=0)
 
 
-def derivatives(model, props: dict, x: np.ndarray) -> np.ndarray:
-    """dx/dt (13,) of eqs (1), (3), (6), the propellers' motion held."""
+def contact(feet_B_m: np.ndarray, z_ground_m: float, stiffness: float, damping: float, friction: float,
+            slip_speed_mps: float, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The gear's contact: (force (3) [N; W], torque about the centre (3) [N m; B]) of spring-damper
+    feet (4, 3) [m; B] on a level plane, with regularised Coulomb friction."""
+    p, v, R, omega = x[0:3], x[3:6], quat_to_rot(x[6:10]), x[10:13]
+    force_W, torque_B = np.zeros(3), np.zeros(3)
+    for foot_B in feet_B_m:
+        depth = z_ground_m - (p + R @ foot_B)[2]
+        if depth <= 0.0:
+            continue
+        v_foot = v + R @ np.cross(omega, foot_B)
+        normal = max(stiffness * depth - damping * v_foot[2], 0.0)
+        tangential = -friction * normal * v_foot[:2] / np.sqrt(v_foot[:2] @ v_foot[:2] + slip_speed_mps ** 2)
+        f_W = np.array([*tangential, normal])
+        force_W += f_W
+        torque_B += np.cross(foot_B, R.T @ f_W)
+    return force_W, torque_B
+
+
+def derivatives(model, props: dict, x: np.ndarray, contact_wrench=(np.zeros(3), np.zeros(3))) -> np.ndarray:
+    """dx/dt (13,) of eqs (1), (3), (6), the propellers' motion held, with a contact force [N; W]
+    and torque [N m; B]."""
     i_b, i_p = inertia_B(model), inertia_P(model)
     e_x = np.array([1.0, 0.0, 0.0])
     v, q, omega = x[3:6], x[6:10], x[10:13]
     force_B, tau_B = wrench(model, props)
-    torque = tau_B - np.cross(omega, i_b @ omega)
+    torque = tau_B - np.cross(omega, i_b @ omega) + contact_wrench[1]
     for i, r_p in enumerate(propeller_rotations(props)):
         tilt_rate = props["tilt_rate_radps"][i]
         omega_in_P = r_p.T @ omega
@@ -69,7 +90,8 @@ def derivatives(model, props: dict, x: np.ndarray) -> np.ndarray:
         frame_rate = omega_in_P + np.array([tilt_rate, 0.0, 0.0])
         torque -= r_p @ (i_p @ omega_dot_P_rest + np.cross(frame_rate, i_p @ omega_P) - tau_ext)
     omega_dot = np.linalg.solve(total_inertia(model, props), torque)                              # eq (3)
-    v_dot = quat_to_rot(q) @ force_B / model["mass_kg"] - np.array([0.0, 0.0, model["gravity_mps2"]])   # eq (6)
+    v_dot = ((quat_to_rot(q) @ force_B + contact_wrench[0]) / model["mass_kg"]
+             - np.array([0.0, 0.0, model["gravity_mps2"]]))                                        # eq (6)
     q_dot = 0.5 * quat_multiply(q, np.concatenate([[0.0], omega]))
     return np.concatenate([v, v_dot, q_dot, omega_dot])
 

@@ -1,0 +1,103 @@
+"""What the commander learns about failures, at its rate: actuators the failure detector found
+failed, a crash, and a state the tick could not take (firmware_sim.board); and what the vehicle
+can still do without a rotor (controller.equilibrium).
+
+The commander decides what to do (firmware_sim.commander); this module finds and words it:
+- a failed actuator (the tick has locked it in the law where CA_FAILURE_MODE = 1);
+- a crash: an impact the accelerometer felt above FD_CRASH_ACC (at any time), or the vehicle on
+  the ground tilted beyond FD_CRASH_TILT while armed (it tipped over);
+- the law's output or the plant's state not valid (counted by the tick): unrecoverable.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from controller.equilibrium import three_rotor_hover
+from controller.rotations import tilt_angle
+from firmware_sim.failure_detector import OPPOSITE_SPEED_MARGIN
+
+
+@dataclass(frozen=True)
+class ActuatorFailure:
+    what: str               # "rotor" or "tilt servo"
+    index: int              # 0-3
+    text: str
+
+
+class FailureMonitor:
+    """Reads the board's state record `state` (failure detector, counters, truth contact,
+    estimate) for the commander; `model()` is the controller's model."""
+
+    def __init__(self, params, state: np.void, model) -> None:
+        self.params = params
+        self._s = state
+        self._model = model
+        self.reset()
+
+    def reset(self) -> None:
+        """Nothing known (at a reboot)."""
+        self._known_rotors = [False] * 4
+        self._known_servos = [False] * 4
+        c = self._s["counters"]
+        self._invalid_seen = (int(c["control_invalid"]), int(c["plant_invalid"]))
+
+    def new_actuator_failures(self) -> list[ActuatorFailure]:
+        """Actuators the failure detector found failed since the last call."""
+        fd, esc, servo = self._s["fd"], self._s["esc"], self._s["servo"]
+        found = []
+        for i in range(4):
+            if fd["rotor_failed"][i] and not self._known_rotors[i]:
+                self._known_rotors[i] = True
+                speed, expected = abs(esc["speed_radps"][i]), abs(fd["esc_model"]["speed_radps"][i])
+                found.append(ActuatorFailure("rotor", i, f"Rotor {i + 1} failed: ESC reports {speed:.0f} rad/s, "
+                                                        f"{expected:.0f} commanded"))
+            if fd["servo_failed"][i] and not self._known_servos[i]:
+                self._known_servos[i] = True
+                angle, expected = math.degrees(servo["tilt_rad"][i]), math.degrees(fd["servo_model"]["tilt_rad"][i])
+                found.append(ActuatorFailure("tilt servo", i, f"Tilt servo {i + 1} failed: at {angle:.1f} deg, "
+                                                              f"{expected:.1f} commanded"))
+        return found
+
+    def stopped_rotors(self) -> list[int]:
+        """The rotors the law holds at zero (failed and stopped)."""
+        ctl = self._s["control"]
+        return [i for i in range(4) if ctl["rotor_locked"][i] and ctl["w"][i] == 0.0]
+
+    def three_rotor_tilt(self, failed: int) -> tuple[np.ndarray, float] | None:
+        """The body's tilt relative to its heading (3, 3) in which the vehicle hovers without rotor
+        `failed`, and that tilt [rad]; None if there is no such hover within the rotor speeds."""
+        model = self._model()
+        w_min, w_rest = model["rotor_speed_min_radps"], model["rotor_speed_rest_radps"]
+        w, _, r_tilt, residual = three_rotor_hover(model, failed, w_min + OPPOSITE_SPEED_MARGIN * (w_rest - w_min))
+        speeds = np.sqrt(np.abs(np.delete(w, failed)))
+        feasible = np.all(speeds >= w_min) and np.all(speeds <= model["rotor_speed_max_radps"])
+        if not (feasible and residual < 1e-6 * model["mass_kg"] * model["gravity_mps2"]):
+            return None
+        return r_tilt, float(math.acos(min(1.0, r_tilt[2, 2])))
+
+    def crash(self, armed: bool) -> str:
+        """'' or why the vehicle has crashed; resets the detector's impact memory."""
+        fd = self._s["fd"]
+        peak = float(fd["peak_specific_force_mps2"])
+        fd["peak_specific_force_mps2"] = 0.0
+        if peak > self.params["FD_CRASH_ACC"]:
+            return f"impact of {peak / 9.81:.0f} g"
+        tilt = tilt_angle(self._s["estimate"]["q_WB"])
+        if armed and self._s["truth"]["on_ground"] and tilt > math.radians(self.params["FD_CRASH_TILT"]):
+            return f"tipped over, {math.degrees(tilt):.0f} deg on the ground"
+        return ""
+
+    def invalid(self) -> str:
+        """'' or what the tick could not take since the last call."""
+        c = self._s["counters"]
+        now = (int(c["control_invalid"]), int(c["plant_invalid"]))
+        seen, self._invalid_seen = self._invalid_seen, now
+        if now[0] > seen[0]:
+            return "the control law's output is not finite (the estimate or the reference is not)"
+        if now[1] > seen[1]:
+            return "the simulated vehicle left its valid range (it is held where it last was valid)"
+        return ""

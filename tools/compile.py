@@ -103,7 +103,8 @@ def invalidate() -> int:
 
 def warm() -> None:
     """Call every kernel with the types a flight calls it with: a vehicle through its phases and
-    modes, streamed setpoints of every kind, the paper's trajectory, and the links' telemetry."""
+    modes, streamed setpoints of every kind, a rotor failure, the paper's trajectory, and the
+    links' telemetry."""
     import numpy as np
 
     from controller.trajectories import paper_simulation_2
@@ -129,6 +130,8 @@ def warm() -> None:
             vehicle.set_mode(FlightMode.OFFBOARD)
         vehicle.step(100)
     vehicle.set_mode(FlightMode.HOLD)
+    vehicle.inject_fault("motor_stop", 3)             # the failure detector, the three-rotor hover
+    vehicle.step(500)
     vehicle.land()
     vehicle.step(8000)
     bridge.close()

@@ -70,6 +70,7 @@ PROPELLERS = np.dtype([
 
 _SPIN = (1.0, -1.0, 1.0, -1.0)                  # controller.vehicle_model.SPIN_DIRECTION
 _N_STATE = 13                                   # p (3), v (3), q (4), omega (3)
+_NO_CONTACT = np.zeros(6)                       # the contact wrench in the air (read only)
 
 
 def make_plant_state(p_W_m=(0.0, 0.0, 0.0), q_WB=(1.0, 0.0, 0.0, 0.0), gravity_mps2: float = 9.81) -> np.void:
@@ -189,9 +190,10 @@ def _derivatives(model, ground, props, rp, wrench, j_inv, x: np.ndarray, x_dot: 
     r = (1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 - q0 * q3), 2.0 * (q1 * q3 + q0 * q2),
          2.0 * (q1 * q2 + q0 * q3), 1.0 - 2.0 * (q1 * q1 + q3 * q3), 2.0 * (q2 * q3 - q0 * q1),
          2.0 * (q1 * q3 - q0 * q2), 2.0 * (q2 * q3 + q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2))
-    contact = np.zeros(6)
+    contact = _NO_CONTACT
     touching = 0
     if ground["enabled"] and x[2] - ground["z_m"] < ground["reach_m"]:
+        contact = np.empty(6)
         touching = _contact(ground, x, r, contact)
     t0 = wrench[3] - (w1 * i_b[2] * w2 - w2 * i_b[1] * w1) + contact[3]     # tau_B - omega x I_B omega
     t1 = wrench[4] - (w2 * i_b[0] * w0 - w0 * i_b[2] * w2) + contact[4]
@@ -276,7 +278,7 @@ def step(model, ground, props, s, dt_s: float) -> None:
     r = np.empty((3, 3))
     quat_to_rot_into(s["q_WB"], r)
     touching = 0
-    if ground["enabled"]:
+    if ground["enabled"] and stage[2] - ground["z_m"] < ground["reach_m"]:
         flat = (r[0, 0], r[0, 1], r[0, 2], r[1, 0], r[1, 1], r[1, 2], r[2, 0], r[2, 1], r[2, 2])
         for i in range(4):
             touching += _foot_depth(ground, stage, flat, i) > 0.0

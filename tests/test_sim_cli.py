@@ -41,18 +41,19 @@ def test_bad_pacing_options_are_refused_before_the_vehicle_starts(args, why):
     assert code == 2 and why in output and "system id" not in output
 
 
-def start_sim(*args) -> subprocess.Popen:
-    gcs, gcs_remote, api, api_remote = free_ports(4)
+def start_sim(*args, zenoh: bool = False) -> subprocess.Popen:
+    gcs, gcs_remote, api, api_remote, zenoh_port = free_ports(5)
+    bus = ("--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}") if zenoh else ("--no-zenoh",)
     return subprocess.Popen([sys.executable, "-m", "tools.cli", "sim", "--gcs-port", str(gcs), "--gcs-remote-port",
                              str(gcs_remote), "--api-port", str(api), "--api-remote-port", str(api_remote),
-                             "--no-zenoh", "--status-interval", "0", *args],
+                             *bus, "--status-interval", "0", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
-def threads_while_flying(*args) -> tuple[list[tuple[int, int, int, set[int]]], str]:
+def threads_while_flying(*args, zenoh: bool = False) -> tuple[list[tuple[int, int, int, set[int]]], str]:
     """`tiltquad sim` with args for 3 s of real time: (its threads as (id, policy, priority, CPUs)
     once it flies, everything it printed)."""
-    proc = start_sim(*args, "--duration", "3")
+    proc = start_sim(*args, "--duration", "3", zenoh=zenoh)
     try:
         banner = [proc.stdout.readline() for _ in range(2)]
         time.sleep(0.5)                             # past the first ticks: the loop runs as it will
@@ -104,7 +105,9 @@ def test_a_run_with_its_loop_on_a_cpu_of_its_own_keeps_every_other_thread_off_it
     cpu = max(os.sched_getaffinity(0))
     if len(os.sched_getaffinity(0)) < 2:
         pytest.skip("one CPU: the loop cannot have one to itself (sim warns and leaves the affinity)")
-    threads, output = threads_while_flying("--loop-cpu", str(cpu))
+    # With zenoh on, its runtime's threads are the others that must keep off the loop's CPU (how
+    # many threads numpy's BLAS starts depends on the environment).
+    threads, output = threads_while_flying("--loop-cpu", str(cpu), zenoh=True)
     assert f"loop on CPU {cpu}" in output and "stopped at t      3.0 s" in output
     on_cpu = [tid for tid, _, _, cpus in threads if cpu in cpus]
     assert len(on_cpu) == 1 and len(threads) > 1, threads

@@ -170,3 +170,9 @@ def rot_to_euler_rpy(r: np.ndarray) -> np.ndarray:
 def tilt_angle(q: np.ndarray) -> float:
     """Angle between the body's z axis and the world's (up) [rad] of attitude q [w, x, y, z]."""
     return math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (q[1] * q[1] + q[2] * q[2]))))
+
+
+@njit(cache=True)
+def wrap_pi(angle_rad: float) -> float:
+    """Angle -> the same angle in [-pi, pi)."""
+    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi

@@ -9,10 +9,13 @@ Tick order (each tick advances the simulated clock by BOARD_CONFIG.dt_us):
      the law's state (anti-windup);
   4. actuator models: ESCs and tilt servos driven by what the outputs stand for;
   5. plant: the multi-body model advances one tick;
-  6. estimator: the estimate the law, the commander and the links read next. It is perfect
-     here: the plant's true state, with the accelerations the law feeds back (CTL_ACC_FB)
-     differenced from the velocity and the body rate over the tick, as from an IMU; and, at
-     DIAGNOSTIC_HZ, sigma_min of the decoupling matrix.
+  6. sensors: the IMU samples the plant, and the magnetometer, barometer and GPS when due
+     (firmware_sim.sensors);
+  7. estimator: the estimate the law, the commander and the links read next: the complementary
+     filter's (firmware_sim.estimator), or, with SIM_EST_TRUTH = 1 (the paper's assumption),
+     the plant's true state with the accelerations the law feeds back (CTL_ACC_FB) differenced
+     from the velocity and the body rate over the tick; and, at DIAGNOSTIC_HZ, sigma_min of the
+     decoupling matrix.
 The commander and the other tasks run between ticks (firmware_sim.scheduler): `run_ticks` runs
 up to n ticks in one call, stopping before a tick at or after the reference program's next fold,
 and the ticks are the same however they are batched.
@@ -29,7 +32,7 @@ from controller import law, reference_eval
 from controller.law import make_gains
 from controller.rotations import quat_to_rot_into
 from controller.vehicle_model import SPIN_DIRECTION
-from firmware_sim import actuators, mixer, plant
+from firmware_sim import actuators, estimator, mixer, plant, sensors
 from firmware_sim.state import (BOARD_CONFIG, BOARD_STATE, DRIVE_DISARMED, DRIVE_IDLE, DRIVE_LAW, DRIVE_RAMP)
 
 _SPIN = (1.0, -1.0, 1.0, -1.0)              # SPIN_DIRECTION
@@ -54,6 +57,16 @@ def estimate(cfg, s) -> None:
     for i in range(4):
         est["q_WB"][i] = truth["q_WB"][i]
     quat_to_rot_into(est["q_WB"], est["R_WB"])
+
+
+@njit(cache=True)
+def sense_and_estimate(cfg, s) -> None:
+    """Stages 6 and 7: the sensors' samples of the plant, then the estimate."""
+    sensors.sample(cfg["sensors"], s["sensors"], s["truth"], s["tick"], s["time_us"])
+    if cfg["estimator"]["truth"]:
+        estimate(cfg, s)
+    else:
+        estimator.update(cfg["estimator"], s["estimator"], s["sensors"], s["estimate"], s["time_us"])
 
 
 @njit(cache=True)
@@ -119,7 +132,7 @@ def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_tick
         plant.step(cfg["plant"], s["propellers"], s["truth"], cfg["dt_s"], cfg["ground"] != 0)
         s["time_us"] += cfg["dt_us"]
         s["tick"] += 1
-        estimate(cfg, s)
+        sense_and_estimate(cfg, s)
         if s["drive"]["mode"] == DRIVE_LAW and s["tick"] % cfg["diagnostic_ticks"] == 0:
             ctl = s["control"]
             ctl["sigma_min_A"] = law.sigma_min_scaled(cfg["model"], s["estimate"]["R_WB"], ctl["alpha_rad"], ctl["w"])
@@ -127,11 +140,42 @@ def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_tick
     return done
 
 
+#: The tick's stages, as run_stage runs them alone.
+STAGES = ("reference", "law_mixer", "actuators", "plant", "sensors", "sensors_estimator")
+
+
+@njit(cache=True)
+def run_stage(config: np.ndarray, state: np.ndarray, program: np.ndarray, stage: int, n: int) -> None:
+    """One stage of the tick (its index in STAGES), n times over, on the records: the benchmark's
+    cost of each (on a copy of a vehicle's state: the repetitions change it). The sensors and the
+    estimator advance the clock as the tick does, so that their samples fall due as in flight."""
+    cfg, s = config[0], state[0]
+    for _ in range(n):
+        if stage == 0:
+            reference_eval.sample(program, s["time_us"] * 1e-6, s["reference"])
+        elif stage == 1:
+            _drive(cfg, s)
+        elif stage == 2:
+            actuators.esc_step(cfg["actuators"], s["esc"], s["outputs"]["rotor_speed_radps"])
+            actuators.servo_step(cfg["actuators"], s["servo"], s["outputs"]["tilt_rad"])
+            actuators.propeller_motion(s["esc"], s["servo"], s["propellers"])
+        elif stage == 3:
+            plant.step(cfg["plant"], s["propellers"], s["truth"], cfg["dt_s"], cfg["ground"] != 0)
+        else:
+            s["time_us"] += cfg["dt_us"]
+            s["tick"] += 1
+            if stage == 4:
+                sensors.sample(cfg["sensors"], s["sensors"], s["truth"], s["tick"], s["time_us"])
+            else:
+                sense_and_estimate(cfg, s)
+
+
 class Board:
     """The records the tick runs on (`config`, `state`: 1-record arrays), configured from the
-    parameter table, starting at rest on the ground at the origin, disarmed."""
+    parameter table, starting at rest on the ground at the origin, disarmed, its estimator
+    aligning; the sensors' noise seeded from SIM_SEED and the system id."""
 
-    def __init__(self, params, ground: bool = True) -> None:
+    def __init__(self, params, ground: bool = True, system_id: int = 1) -> None:
         self.tick_hz = int(params["SYS_LOOP_HZ"])
         if 1_000_000 % self.tick_hz:
             raise ValueError(f"SYS_LOOP_HZ = {self.tick_hz} does not divide one second in whole microseconds")
@@ -142,14 +186,20 @@ class Board:
         cfg["dt_s"] = cfg["dt_us"] * 1e-6
         cfg["ground"] = ground
         cfg["diagnostic_ticks"] = max(1, self.tick_hz // DIAGNOSTIC_HZ)
+        self._powered = False
         self.configure(params)
         s["truth"] = plant.make_plant_state(gravity_mps2=cfg["plant"]["gravity_mps2"])
+        s["sensors"]["rng"]["state"] = sensors.seed_state(int(params["SIM_SEED"]), system_id)
         s["esc"]["thrust_scale"] = 1.0
         law.start(s["control"], SPIN_DIRECTION * 0.0, np.zeros(4))
         s["reference"]["R_WD"] = np.eye(3)
         mixer.disarmed(cfg["mixer"], s["outputs"])
         actuators.propeller_motion(s["esc"], s["servo"], s["propellers"])
+        sensors.start(cfg["sensors"], s["sensors"], s["time_us"])
         self.restart_estimator()
+        if not cfg["estimator"]["truth"]:
+            estimator.start(cfg["estimator"], s["estimator"], s["sensors"], s["estimate"], s["time_us"])
+        self._powered = True
 
     @property
     def dt_us(self) -> int:
@@ -166,13 +216,24 @@ class Board:
         cfg["actuators"] = actuators.configure(params, float(cfg["dt_s"]))
         cfg["measured_accelerations"] = bool(params["CTL_ACC_FB"])
         cfg["compensate"] = bool(params["CTL_COMP"])
+        was_truth = bool(cfg["estimator"]["truth"])
+        cfg["sensors"] = sensors.configure(params, float(cfg["dt_s"]))
+        cfg["estimator"] = estimator.configure(params, float(cfg["dt_s"]), sensors.EARTH_FIELD_W_GAUSS)
+        if self._powered and was_truth != bool(cfg["estimator"]["truth"]):
+            self.restart_estimator()        # switched: from the true state now, not a stale filter
 
     def restart_estimator(self) -> None:
-        """The estimate of the plant's state now, with no acceleration remembered."""
-        s = self.state[0]
+        """The sensors' readings and the estimate of the plant's state now: the truth path with no
+        acceleration remembered, the filter restarted from the true state (estimator.reset)."""
+        cfg, s = self.config[0], self.state[0]
+        sensors.resample(cfg["sensors"], s["sensors"], s["truth"], s["time_us"])
         s["imu_memory"]["v_W_mps"] = s["truth"]["v_W_mps"]
         s["imu_memory"]["omega_B_radps"] = s["truth"]["omega_B_radps"]
-        estimate(self.config[0], s)
+        if cfg["estimator"]["truth"]:
+            estimate(cfg, s)
+            estimator.mark_truth(s["estimator"])
+        else:
+            estimator.reset(cfg["estimator"], s["estimator"], s["sensors"], s["truth"], s["estimate"], s["time_us"])
 
     def run(self, program: np.ndarray, n_ticks: int) -> int:
         """Up to n_ticks ticks (see run_ticks); returns how many ran."""

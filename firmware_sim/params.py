@@ -1,9 +1,10 @@
 """The one parameter table: name, default, unit, range and description of every parameter.
 
 The plant, the controller's model and the MAVLink parameter protocol all read this table.
-Names follow PX4 where PX4 has the same parameter (COM_*, MIS_*, PWM_MAIN_*), so that
-clients that write PX4 names work. The plant differs from the controller's model only
-through the SIM_*_SCALE parameters (model mismatch on purpose).
+Names follow PX4 where PX4 has the same parameter (COM_*, MIS_*, PWM_MAIN_*, SENS_*, ATT_*,
+EKF2_*, IMU_*), so that clients that write PX4 names work. The plant differs from the
+controller's model only through the SIM_*_SCALE parameters of the vehicle (model mismatch on
+purpose); the other SIM_* parameters are the simulated world and its sensors.
 """
 
 from __future__ import annotations
@@ -120,8 +121,66 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("SIM_HOME_LAT", 47.397742, "deg", -90.0, 90.0, "Geodetic latitude of the local origin"),
     _float("SIM_HOME_LON", 8.545594, "deg", -180.0, 180.0, "Geodetic longitude of the local origin"),
     _float("SIM_HOME_ALT", 488.0, "m", -500.0, 9000.0, "Altitude (AMSL) of the local origin"),
+    # Simulated sensors (firmware_sim/sensors.py; docs/sensors.md gives each default's source)
+    _int("SIM_SEED", 0, "", 0, 2**31 - 1, "Seed of the sensors' noise (with the system id)", live=False),
+    _float("SIM_GYRO_NOISE", 3.394e-4, "rad/s/sqrt(Hz)", 0.0, 0.1, "Gyro white-noise density (Gazebo ADIS16448)"),
+    _float("SIM_GYRO_RW", 3.879e-5, "rad/s^2/sqrt(Hz)", 0.0, 0.01, "Gyro bias random walk (Gazebo ADIS16448)"),
+    _float("SIM_GYRO_TAU", 1000.0, "s", 1.0, 1e6, "Gyro bias correlation time (Gazebo ADIS16448)"),
+    _float("SIM_GYRO_BIAS0", 8.727e-3, "rad/s", 0.0, 0.5, "Gyro turn-on bias, standard deviation (Gazebo)"),
+    _float("SIM_GYRO_SCALE", 1.0, "", 0.5, 1.5, "Gyro scale factor"),
+    _float("SIM_GYRO_RANGE", 34.9, "rad/s", 1.0, 100.0, "Gyro range, +- (2000 deg/s)"),
+    _float("SIM_ACC_NOISE", 4.0e-3, "m/s^2/sqrt(Hz)", 0.0, 1.0, "Accelerometer white-noise density (Gazebo)"),
+    _float("SIM_ACC_RW", 6.0e-3, "m/s^3/sqrt(Hz)", 0.0, 1.0, "Accelerometer bias random walk (Gazebo ADIS16448)"),
+    _float("SIM_ACC_TAU", 300.0, "s", 1.0, 1e6, "Accelerometer bias correlation time (Gazebo ADIS16448)"),
+    _float("SIM_ACC_BIAS0", 0.196, "m/s^2", 0.0, 5.0, "Accelerometer turn-on bias, standard deviation (Gazebo)"),
+    _float("SIM_ACC_SCALE", 1.0, "", 0.5, 1.5, "Accelerometer scale factor"),
+    _float("SIM_ACC_RANGE", 156.9, "m/s^2", 10.0, 2000.0, "Accelerometer range, +- (16 g)"),
+    _int("SENS_EN_MAGSIM", 1, "", 0, 1, "1: the simulated magnetometer is fitted", live=False),
+    _float("SIM_MAG_RATE", 50.0, "Hz", 1.0, 200.0, "Magnetometer sample rate (PX4 SIH)", live=False),
+    _float("SIM_MAG_NOISE", 0.02, "gauss", 0.0, 1.0, "Magnetometer noise, standard deviation (PX4 sensor_mag_sim)"),
+    _float("SIM_MAG_OFFSET_X", 0.0, "gauss", -2.0, 2.0, "Magnetometer offset, body x"),
+    _float("SIM_MAG_OFFSET_Y", 0.0, "gauss", -2.0, 2.0, "Magnetometer offset, body y"),
+    _float("SIM_MAG_OFFSET_Z", 0.0, "gauss", -2.0, 2.0, "Magnetometer offset, body z"),
+    _int("SENS_EN_BAROSIM", 1, "", 0, 1, "1: the simulated barometer is fitted", live=False),
+    _float("SENS_BARO_RATE", 20.0, "Hz", 1.0, 200.0, "Barometer sample rate (PX4 default)", live=False),
+    _float("SIM_BARO_NOISE", 1.0, "Pa", 0.0, 100.0, "Barometer noise, standard deviation (PX4 sensor_baro_sim)"),
+    _float("SIM_BARO_DRIFT", 0.0, "Pa/s", -100.0, 100.0, "Barometer pressure drift"),
+    _float("SIM_BARO_OFF_P", 0.0, "Pa", -10000.0, 10000.0, "Barometer pressure offset"),
+    _int("SENS_EN_GPSSIM", 1, "", 0, 1, "1: the simulated GPS is fitted", live=False),
+    _float("SIM_GPS_RATE", 8.0, "Hz", 1.0, 20.0, "GPS sample rate (PX4 sensor_gps_sim)", live=False),
+    _float("SIM_GPS_DELAY", 120.0, "ms", 0.0, 500.0, "GPS latency (Gazebo GPS plugin)", live=False),
+    _int("SIM_GPS_USED", 10, "", 0, 50, "GPS satellites used; fewer than 4: no fix"),
+    _float("SIM_GPS_P_NOISE", 0.2, "m", 0.0, 100.0, "GPS horizontal position noise, standard deviation"),
+    _float("SIM_GPS_Z_NOISE", 0.5, "m", 0.0, 100.0, "GPS vertical position noise, standard deviation"),
+    _float("SIM_GPS_V_NOISE", 0.07, "m/s", 0.0, 10.0, "GPS horizontal velocity noise, standard deviation"),
+    _float("SIM_GPS_VZ_NOISE", 0.158, "m/s", 0.0, 10.0, "GPS vertical velocity noise, standard deviation"),
+    # State estimator (firmware_sim/estimator.py): PX4's names where PX4 has the quantity
+    _int("SIM_EST_TRUTH", 0, "", 0, 1, "1: fly on the true state (the paper's assumption), 0: on the estimator"),
+    _float("EST_ALIGN_T", 1.0, "s", 0.1, 30.0, "Alignment at rest after power-on", live=False),
+    _float("ATT_W_ACC", 0.2, "1/s", 0.0, 10.0, "Complementary filter: accelerometer weight"),
+    _float("ATT_W_MAG", 0.1, "1/s", 0.0, 10.0, "Complementary filter: magnetometer (heading) weight"),
+    _float("ATT_W_GYRO_BIAS", 0.1, "1/s", 0.0, 10.0, "Complementary filter: gyro bias weight"),
+    _float("ATT_BIAS_MAX", 0.05, "rad/s", 0.0, 2.0, "Gyro bias limit"),
+    _float("EST_W_XY_GPS_P", 0.5, "1/s", 0.0, 10.0, "Position filter: GPS horizontal position weight"),
+    _float("EST_W_XY_GPS_V", 2.0, "1/s", 0.0, 10.0, "Position filter: GPS horizontal velocity weight"),
+    _float("EST_W_Z_BARO", 1.0, "1/s", 0.0, 10.0, "Position filter: barometric height weight"),
+    _float("EST_W_Z_GPS_P", 0.05, "1/s", 0.0, 10.0, "Position filter: GPS height weight"),
+    _float("EST_W_Z_GPS_V", 1.0, "1/s", 0.0, 10.0, "Position filter: GPS vertical velocity weight"),
+    _float("EST_W_ACC_BIAS", 0.05, "1/s", 0.0, 10.0, "Position filter: vertical accelerometer bias weight"),
+    _float("EKF2_GPS_DELAY", 110.0, "ms", 0.0, 300.0, "GPS measurement delay relative to the IMU"),
+    _float("EKF2_GPS_P_NOISE", 0.5, "m", 0.01, 10.0, "GPS position measurement noise (its gate)"),
+    _float("EKF2_GPS_V_NOISE", 0.3, "m/s", 0.01, 5.0, "GPS velocity measurement noise (its gate)"),
+    _float("EKF2_GPS_P_GATE", 5.0, "SD", 1.0, 100.0, "Gate of the GPS position innovation"),
+    _float("EKF2_GPS_V_GATE", 5.0, "SD", 1.0, 100.0, "Gate of the GPS velocity innovation"),
+    _float("EKF2_BARO_NOISE", 3.5, "m", 0.01, 15.0, "Barometric height measurement noise (its gate)"),
+    _float("EKF2_BARO_GATE", 5.0, "SD", 1.0, 100.0, "Gate of the barometric height innovation"),
+    _float("EKF2_HEAD_NOISE", 0.3, "rad", 0.01, 1.0, "Magnetic heading measurement noise (its gate)"),
+    _float("EKF2_HDG_GATE", 2.6, "SD", 1.0, 100.0, "Gate of the heading innovation"),
+    _float("IMU_GYRO_CUTOFF", 40.0, "Hz", 0.0, 1000.0, "Low-pass (2nd-order Butterworth) of the rates the law reads"),
+    _float("IMU_ACCEL_CUTOFF", 30.0, "Hz", 0.0, 1000.0, "Low-pass of the accelerations the law reads"),
+    _float("IMU_DGYRO_CUTOFF", 20.0, "Hz", 0.0, 1000.0, "Low-pass of the angular accelerations the law reads"),
     # State on zenoh (gcs_bridge/zenoh_bus): per-topic rates, each a divisor of SYS_LOOP_HZ, 0 = off
-    _int("ZN_RATE_STATE", 100, "Hz", 0, 2000, "zenoh: rate of the truth topic", live=False),
+    _int("ZN_RATE_STATE", 100, "Hz", 0, 2000, "zenoh: rate of the truth and estimate topics", live=False),
     _int("ZN_RATE_REF", 100, "Hz", 0, 2000, "zenoh: rate of setpoint and reference", live=False),
     _int("ZN_RATE_CTRL", 100, "Hz", 0, 2000, "zenoh: rate of the controller internals", live=False),
     _int("ZN_RATE_ACT", 100, "Hz", 0, 2000, "zenoh: rate of the actuator outputs", live=False),

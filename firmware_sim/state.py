@@ -10,8 +10,11 @@ state["truth"]["p_W_m"] or state["control"]["e_R_rad"]; nothing outside firmware
     truth               the plant (plant.PLANT): p, v, q, omega, a, specific force, on_ground
     propellers          the propeller groups' motion the plant is driven by (plant.PROPELLERS)
     esc, servo          the actuator models' state (actuators.ESC, actuators.SERVO)
-    estimate            what the law feeds back (controller.law.ESTIMATE)
-    imu_memory          the last tick's velocity and body rate, from which the estimate's
+    sensors             the sensors' readings, generator, faults and health (sensors.SENSORS)
+    estimator           the complementary filter's state and status (estimator.ESTIMATOR)
+    estimate            what the law feeds back (controller.law.ESTIMATE): the estimator's
+                        output, or the truth (SIM_EST_TRUTH)
+    imu_memory          the truth path's last velocity and body rate, from which its
                         accelerations are differenced
     reference           the reference sample of the tick (controller.reference_eval.REFERENCE)
     control             the law's state and outputs (controller.law.CONTROL)
@@ -30,8 +33,10 @@ from controller.law import CONTROL, ESTIMATE, GAINS
 from controller.reference_eval import REFERENCE
 from controller.vehicle_model import MODEL
 from firmware_sim.actuators import ACTUATORS, ESC, SERVO
+from firmware_sim.estimator import ESTIMATOR, ESTIMATOR_CONFIG
 from firmware_sim.mixer import MIXER, MIXER_OUTPUT
 from firmware_sim.plant import PLANT, PROPELLERS
+from firmware_sim.sensors import SENSOR_CONFIG, SENSORS
 
 #: What drives the rotors (drive["mode"]).
 DRIVE_DISARMED = 0      # outputs at their disarmed values, rotors stopped
@@ -82,6 +87,8 @@ BOARD_STATE = np.dtype([
     ("propellers", PROPELLERS),
     ("esc", ESC),
     ("servo", SERVO),
+    ("sensors", SENSORS),
+    ("estimator", ESTIMATOR),
     ("estimate", ESTIMATE),
     ("imu_memory", IMU_MEMORY),
     ("reference", REFERENCE),
@@ -101,6 +108,8 @@ BOARD_CONFIG = np.dtype([
     ("gains", GAINS),
     ("mixer", MIXER),
     ("actuators", ACTUATORS),
+    ("sensors", SENSOR_CONFIG),
+    ("estimator", ESTIMATOR_CONFIG),
     ("measured_accelerations", "u1"),       # CTL_ACC_FB
     ("compensate", "u1"),                   # CTL_COMP
     ("ground", "u1"),                       # the plant has a ground at z = 0

@@ -37,7 +37,7 @@ class Vehicle:
     def __init__(self, params: ParameterTable | None = None, system_id: int = 1, ground: bool = True) -> None:
         self.params = params or ParameterTable()
         self.system_id = system_id
-        self._board = Board(self.params, ground=ground)
+        self._board = Board(self.params, ground=ground, system_id=system_id)
         self.tick_hz = self._board.tick_hz
         self.dt_us = self._board.dt_us
         self.dt_s = self.dt_us * 1e-6

@@ -19,7 +19,7 @@ import math
 import numpy as np
 from numba import njit
 
-from controller.rotations import quat_to_rot
+from controller.rotations import quat_to_rot, wrap_pi  # noqa: F401  (wrap_pi: the frames' callers use it)
 
 _GIMBAL_LOCK_RAD = 1e-3
 
@@ -77,9 +77,3 @@ def yaw_ned_from_yaw_w(yaw_W_rad: float) -> float:
 
 
 yaw_w_from_yaw_ned = yaw_ned_from_yaw_w
-
-
-@njit(cache=True)
-def wrap_pi(angle_rad: float) -> float:
-    """Angle -> the same angle in [-pi, pi)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi

@@ -9,9 +9,9 @@ encode_frames encodes every streamed message due on a link on one tick; a signed
 same payloads to pymavlink's signing packer (Codec.encode_payload).
 
 What the messages report, as PX4 reports it: the state messages the estimate (PX4's EKF output),
-the targets the reference, HIGHRES_IMU the sensors (the plant's specific force, body rates,
-attitude and altitude), SERVO_OUTPUT_RAW the mixer's outputs. NED/FRD through gcs_bridge.frames,
-geodetic coordinates through gcs_bridge.geo.
+the targets the reference, SERVO_OUTPUT_RAW the mixer's outputs, the sensors' and the
+estimator's own messages their readings and status (gcs_bridge.sensor_streams). NED/FRD
+through gcs_bridge.frames, geodetic coordinates through gcs_bridge.geo.
 """
 
 from __future__ import annotations
@@ -21,12 +21,14 @@ import math
 import numpy as np
 from numba import njit
 
-from controller.rotations import quat_to_rot, rot_to_quat
+from controller.rotations import rot_to_quat
 from firmware_sim.api import FlightMode
 from gcs_bridge import frames, modes
 from gcs_bridge.codec import CRC_BYTES, V2_HEADER_BYTES
 from gcs_bridge.codec import mavlink as M
 from gcs_bridge.geo import geodetic_from_local
+from gcs_bridge.sensor_streams import (SENSOR_PREARM_CHECK, estimator_status, gps_raw_int, highres_imu, odometry,
+                                       rounded, scaled_imu, scaled_pressure, sensor_bits, time_boot_ms)
 
 ATTITUDE = M.MAVLINK_MSG_ID_ATTITUDE
 ATTITUDE_QUATERNION = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
@@ -41,11 +43,17 @@ HEARTBEAT = M.MAVLINK_MSG_ID_HEARTBEAT
 SYS_STATUS = M.MAVLINK_MSG_ID_SYS_STATUS
 EXTENDED_SYS_STATE = M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 HOME_POSITION = M.MAVLINK_MSG_ID_HOME_POSITION
+SCALED_IMU = M.MAVLINK_MSG_ID_SCALED_IMU
+SCALED_PRESSURE = M.MAVLINK_MSG_ID_SCALED_PRESSURE
+GPS_RAW_INT = M.MAVLINK_MSG_ID_GPS_RAW_INT
+ESTIMATOR_STATUS = M.MAVLINK_MSG_ID_ESTIMATOR_STATUS
+ODOMETRY = M.MAVLINK_MSG_ID_ODOMETRY
 
-#: The messages encoded here: every stream of PX4 SITL's two links.
+#: The messages encoded here: every stream of PX4 SITL's two links, and SCALED_IMU (PX4 streams
+#: it on USB links only; here on request).
 STREAMED = (HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
             ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW, HIGHRES_IMU, TIMESYNC, HOME_POSITION,
-            EXTENDED_SYS_STATE)
+            EXTENDED_SYS_STATE, SCALED_IMU, SCALED_PRESSURE, GPS_RAW_INT, ESTIMATOR_STATUS, ODOMETRY)
 N_MODES = 16
 
 _NUMPY_TYPE = {"float": "<f4", "double": "<f8", "char": "S1", "int8_t": "i1", "uint8_t": "u1", "int16_t": "<i2",
@@ -71,6 +79,7 @@ STREAM_CONFIG = np.dtype([
     ("base_mode", "u1", (N_MODES,)),                    # HEARTBEAT's of each mode code (disarmed)
     ("custom_mode", "u4", (N_MODES,)),                  # and its PX4 custom mode (gcs_bridge.modes)
     ("errors_comm", "u2"),                              # SYS_STATUS: bad frames received so far
+    ("highres_since_us", "i8"),                         # HIGHRES_IMU: when the last was written
 ])
 
 MAV_TYPE_QUADROTOR = 2
@@ -78,19 +87,6 @@ MAV_AUTOPILOT_PX4 = 12
 MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
 MAVLINK_VERSION = 3
 MODE_FLAG_SAFETY_ARMED = 128
-# MAV_SYS_STATUS_SENSOR bits the vehicle has (all simulated, always healthy but pre-arm).
-SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_ABS_PRESSURE, SENSOR_GPS = 0x1, 0x2, 0x4, 0x8, 0x20
-SENSOR_RATE_CONTROL, SENSOR_ATTITUDE, SENSOR_YAW, SENSOR_Z, SENSOR_XY = 0x400, 0x800, 0x1000, 0x2000, 0x4000
-SENSOR_MOTOR_OUTPUTS, SENSOR_AHRS, SENSOR_PREARM_CHECK = 0x8000, 0x200000, 0x10000000
-SENSORS_PRESENT = (SENSOR_GYRO | SENSOR_ACCEL | SENSOR_MAG | SENSOR_ABS_PRESSURE | SENSOR_GPS
-                   | SENSOR_RATE_CONTROL | SENSOR_ATTITUDE | SENSOR_YAW | SENSOR_Z | SENSOR_XY
-                   | SENSOR_MOTOR_OUTPUTS | SENSOR_AHRS | SENSOR_PREARM_CHECK)
-
-#: Earth's magnetic field at the default home (Zurich) [gauss; NED].
-EARTH_FIELD_NED_GAUSS = (0.216, 0.011, 0.426)
-SEA_LEVEL_PRESSURE_HPA = 1013.25
-AIR_TEMPERATURE_DEGC = 25.0
-HIGHRES_IMU_ALL_FIELDS = 0x1FFF
 MAV_FRAME_LOCAL_NED = 1
 
 MAX_FRAME_BYTES = V2_HEADER_BYTES + 255 + CRC_BYTES
@@ -125,24 +121,19 @@ def _layout() -> np.ndarray:
 # ----------------------------------------------------------------------------- the writers
 
 @njit(cache=True)
-def _time_boot_ms(s) -> int:
-    return (s["time_us"] // 1000) & 0xFFFFFFFF
-
-
-@njit(cache=True)
 def _int16(value: float) -> int:
-    return max(-32768, min(32767, int(np.rint(value))))
+    return rounded(value, -32768, 32767)
 
 
 @njit(cache=True)
 def _pulse_us(value: float) -> int:
-    return max(0, min(0xFFFF, int(np.rint(value))))
+    return rounded(value, 0, 0xFFFF)
 
 
 @njit(cache=True)
 def attitude(s, cfg, out) -> None:
     est = s["estimate"]
-    out["time_boot_ms"] = _time_boot_ms(s)
+    out["time_boot_ms"] = time_boot_ms(s)
     out["roll"], out["pitch"], out["yaw"] = frames.euler_ned_frd_from_q_wb(est["q_WB"])
     omega = frames.frd_from_body(est["omega_B_radps"])
     out["rollspeed"], out["pitchspeed"], out["yawspeed"] = omega[0], omega[1], omega[2]
@@ -151,7 +142,7 @@ def attitude(s, cfg, out) -> None:
 @njit(cache=True)
 def attitude_quaternion(s, cfg, out) -> None:
     est = s["estimate"]
-    out["time_boot_ms"] = _time_boot_ms(s)
+    out["time_boot_ms"] = time_boot_ms(s)
     q = frames.q_ned_frd_from_q_wb(est["q_WB"])
     out["q1"], out["q2"], out["q3"], out["q4"] = q[0], q[1], q[2], q[3]
     omega = frames.frd_from_body(est["omega_B_radps"])
@@ -162,7 +153,7 @@ def attitude_quaternion(s, cfg, out) -> None:
 @njit(cache=True)
 def local_position_ned(s, cfg, out) -> None:
     est = s["estimate"]
-    out["time_boot_ms"] = _time_boot_ms(s)
+    out["time_boot_ms"] = time_boot_ms(s)
     p, v = frames.ned_from_world(est["p_W_m"]), frames.ned_from_world(est["v_W_mps"])
     out["x"], out["y"], out["z"] = p[0], p[1], p[2]
     out["vx"], out["vy"], out["vz"] = v[0], v[1], v[2]
@@ -174,7 +165,7 @@ def global_position_int(s, cfg, out) -> None:
     p, v = frames.ned_from_world(est["p_W_m"]), frames.ned_from_world(est["v_W_mps"])
     lat_deg, lon_deg = geodetic_from_local(cfg["home_lat_deg"], cfg["home_lon_deg"], p[0], p[1])
     yaw = frames.euler_ned_frd_from_q_wb(est["q_WB"])[2]
-    out["time_boot_ms"] = _time_boot_ms(s)
+    out["time_boot_ms"] = time_boot_ms(s)
     out["lat"], out["lon"] = int(np.rint(lat_deg * 1e7)), int(np.rint(lon_deg * 1e7))
     out["alt"] = int(np.rint((cfg["home_alt_m"] - p[2]) * 1000.0))       # AMSL [mm]
     out["relative_alt"] = int(np.rint(-p[2] * 1000.0))                   # above home [mm]
@@ -189,7 +180,7 @@ def attitude_target(s, cfg, out) -> None:
     ref = s["reference"]
     R, a, g = ref["R_WD"], ref["a_W_mps2"], cfg["gravity_mps2"]
     omega = frames.frd_from_body(ref["omega_D_radps"])
-    out["time_boot_ms"] = _time_boot_ms(s)
+    out["time_boot_ms"] = time_boot_ms(s)
     out["q"][:] = frames.q_ned_frd_from_q_wb(rot_to_quat(R))
     out["body_roll_rate"], out["body_pitch_rate"], out["body_yaw_rate"] = omega[0], omega[1], omega[2]
     out["thrust"] = (R[0, 2] * a[0] + R[1, 2] * a[1] + R[2, 2] * (a[2] + g)) / (2.0 * g)    # (R_WD^T (a + g))_z
@@ -204,7 +195,7 @@ def position_target_local_ned(s, cfg, out) -> None:
                frames.ned_from_world(ref["a_W_mps2"]))
     R, omega_D = ref["R_WD"], ref["omega_D_radps"]
     yaw_rate_W = R[2, 0] * omega_D[0] + R[2, 1] * omega_D[1] + R[2, 2] * omega_D[2]      # (R_WD omega_D)[2]
-    out["time_boot_ms"] = _time_boot_ms(s)
+    out["time_boot_ms"] = time_boot_ms(s)
     out["x"], out["y"], out["z"] = p[0], p[1], p[2]
     out["vx"], out["vy"], out["vz"] = v[0], v[1], v[2]
     out["afx"], out["afy"], out["afz"] = a[0], a[1], a[2]
@@ -223,28 +214,6 @@ def servo_output_raw(s, cfg, out) -> None:
     out["servo3_raw"], out["servo4_raw"] = _pulse_us(us[2]), _pulse_us(us[3])
     out["servo5_raw"], out["servo6_raw"] = _pulse_us(us[4]), _pulse_us(us[5])
     out["servo7_raw"], out["servo8_raw"] = _pulse_us(us[6]), _pulse_us(us[7])
-
-
-@njit(cache=True)
-def highres_imu(s, cfg, out) -> None:
-    """The sensors: accelerometer (specific force), gyro, magnetometer (Earth's field in the
-    body), barometer (the standard atmosphere at the plant's altitude)."""
-    truth = s["truth"]
-    acc = frames.frd_from_body(truth["specific_force_B_mps2"])
-    gyro = frames.frd_from_body(truth["omega_B_radps"])
-    R_NED_FRD, field = frames.r_ned_frd_from_r_wb(quat_to_rot(truth["q_WB"])), EARTH_FIELD_NED_GAUSS
-    mag = field[0] * R_NED_FRD[0] + field[1] * R_NED_FRD[1] + field[2] * R_NED_FRD[2]      # R_NED_FRD^T field
-    alt_m = cfg["home_alt_m"] + truth["p_W_m"][2]
-    out["time_usec"] = s["time_us"]
-    out["xacc"], out["yacc"], out["zacc"] = acc[0], acc[1], acc[2]
-    out["xgyro"], out["ygyro"], out["zgyro"] = gyro[0], gyro[1], gyro[2]
-    out["xmag"], out["ymag"], out["zmag"] = mag[0], mag[1], mag[2]
-    out["abs_pressure"] = SEA_LEVEL_PRESSURE_HPA * (1.0 - 2.25577e-5 * alt_m) ** 5.25588
-    out["diff_pressure"] = 0.0
-    out["pressure_alt"] = alt_m
-    out["temperature"] = AIR_TEMPERATURE_DEGC
-    out["fields_updated"] = HIGHRES_IMU_ALL_FIELDS
-    out["id"] = 0
 
 
 @njit(cache=True)
@@ -268,11 +237,13 @@ def heartbeat(s, cfg, out) -> None:
 
 @njit(cache=True)
 def sys_status(s, cfg, out) -> None:
-    """The sensors present, enabled and healthy (pre-arm as the checks say); no battery (voltage
-    0xFFFF, current and remaining -1: unknown); the bad frames received."""
-    out["onboard_control_sensors_present"] = out["onboard_control_sensors_enabled"] = SENSORS_PRESENT
-    out["onboard_control_sensors_health"] = (SENSORS_PRESENT if s["status"]["prearm_ok"]
-                                             else SENSORS_PRESENT & ~SENSOR_PREARM_CHECK)
+    """The sensors present, enabled and healthy (sensor_bits; pre-arm as the checks say); no
+    battery (voltage 0xFFFF, current and remaining -1: unknown); the bad frames received."""
+    present, enabled, health = sensor_bits(s)
+    prearm = SENSOR_PREARM_CHECK if s["status"]["prearm_ok"] else 0
+    out["onboard_control_sensors_present"] = present | SENSOR_PREARM_CHECK
+    out["onboard_control_sensors_enabled"] = enabled | SENSOR_PREARM_CHECK
+    out["onboard_control_sensors_health"] = health | prearm
     out["voltage_battery"], out["current_battery"], out["battery_remaining"] = 0xFFFF, -1, -1
     out["errors_comm"] = cfg["errors_comm"]
 
@@ -321,6 +292,16 @@ def write_payload(msg_id: int, s, cfg, payloads) -> None:
         highres_imu(s, cfg, payloads["HIGHRES_IMU"])
     elif msg_id == TIMESYNC:
         timesync(s, cfg, payloads["TIMESYNC"])
+    elif msg_id == SCALED_IMU:
+        scaled_imu(s, cfg, payloads["SCALED_IMU"])
+    elif msg_id == SCALED_PRESSURE:
+        scaled_pressure(s, cfg, payloads["SCALED_PRESSURE"])
+    elif msg_id == GPS_RAW_INT:
+        gps_raw_int(s, cfg, payloads["GPS_RAW_INT"])
+    elif msg_id == ESTIMATOR_STATUS:
+        estimator_status(s, cfg, payloads["ESTIMATOR_STATUS"])
+    elif msg_id == ODOMETRY:
+        odometry(s, cfg, payloads["ODOMETRY"])
 
 
 # ----------------------------------------------------------------------------- the framer

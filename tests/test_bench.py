@@ -16,7 +16,8 @@ KEYS = {"lockstep_rtf", "lockstep_rtf_links", "tick_us", "realtime_lateness_p50_
         "machine_overruns", "realtime_rt_priority", "realtime_loop_cpu", "realtime_idle_poll", "machine_rt_priority",
         "machine_loop_cpu", "machine_steal_ms", "command_ack_p50_ms", "command_ack_p99_ms",
         "startup_to_heartbeat_s", "rss_mb"}
-STAGES = {"tick", "vehicle_tick", "bridge", "publishing"}
+STAGES = {"tick", "vehicle_tick", "bridge", "publishing", "reference", "law_mixer", "actuators", "plant", "sensors",
+          "estimator"}
 
 
 def test_bench_json_has_every_key_and_the_markdown_page_says_the_same(capsys, tmp_path, monkeypatch):

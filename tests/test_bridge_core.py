@@ -152,7 +152,9 @@ def test_telemetry_content_at_rest(h):
     outputs = [getattr(servo, f"servo{i}_raw") for i in range(1, 9)]
     assert all(800 <= v <= 2200 for v in outputs)
     imu = h.api.take("HIGHRES_IMU")[-1]
-    assert imu.zacc == pytest.approx(-9.81, abs=0.05)          # FRD: at rest the accelerometer reads -g on z
+    # FRD: at rest the accelerometer reads -g on z, and its bias (SIM_ACC_BIAS0, 0.2 m/s^2) and noise.
+    assert imu.zacc == pytest.approx(-9.81, abs=0.7)
+    assert imu.zacc == pytest.approx(-h.vehicle.state["sensors"]["imu"]["accel_B_mps2"][2], rel=1e-6)
 
 
 def test_every_command_is_acknowledged(h):
@@ -435,8 +437,8 @@ def test_offboard_position_and_attitude_tracked_independently():
     h.step(1.5)
     assert h.vehicle.mode is FlightMode.HOLD
     assert any("Offboard setpoints lost" in t for t in texts(h.api))
+    h.step(1.0)                                                 # a heartbeat (1 Hz) since the switch
     assert h.api.take("HEARTBEAT")[-1].custom_mode == modes.custom_mode(FlightMode.HOLD)
-    h.step(1.0)
     p = h.api.take("LOCAL_POSITION_NED")[-1]
     assert math.dist((p.x, p.y, p.z), target) < 0.2
     # In the air a disarm is refused unless forced.

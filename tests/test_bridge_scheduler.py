@@ -87,11 +87,16 @@ def test_the_sitl_links_stream_on_other_ticks_than_each_other_and_zenoh():
     # zenoh publishes its topics on the multiples of their periods, the fastest at ZN_RATE_* [Hz].
     table = ParameterTable()
     zenoh_period_us = 1_000_000 // max(int(table[spec.name]) for spec in table if spec.name.startswith("ZN_RATE_"))
+    # The 30 Hz streams (LOCAL_POSITION_NED, ODOMETRY), whose period is no multiple of the others',
+    # may join a burst: their grid drifts through every other.
+    drifting = {msg_id for msg_id, hz in ONBOARD_LINK_RATES_HZ.items() if hz == 30.0}
+    assert len(drifting) == 2
     busy = []
     for t in range(0, 2_000_000, TICK_US):
         gcs_due, api_due = gcs.pop_due(t), api.pop_due(t)
-        bursts = [n for n in (len(gcs_due), len(api_due)) if n > 1] + ([1] if t % zenoh_period_us == 0 else [])
-        assert len(bursts) <= 1, (t, gcs_due, api_due)      # a lone 30 Hz message may join one
+        bursts = ([n for n, due in ((len(gcs_due), gcs_due), (len(api_due), api_due)) if n > 1 and set(due) - drifting]
+                  + ([1] if t % zenoh_period_us == 0 else []))
+        assert len(bursts) <= 1, (t, gcs_due, api_due)
         busy.append(bool(gcs_due or api_due))
     assert sum(busy) > 2 * 150          # both links did stream
 

@@ -10,7 +10,9 @@ from controller.rotations import euler_rpy_to_rot, quat_to_rot
 from tools import gcs_demo
 from tools.record import read_recording
 
-AT_REST_M, AT_REST_RAD = 0.03, math.radians(1.5)     # the demo's own "arrived" tolerances
+#: The truth at rest on a pose: the demo's "arrived" (0.1 m, 2 deg of the estimate) and the estimate's
+#: own error (docs/sensors.md).
+AT_REST_M, AT_REST_RAD = 0.25, math.radians(3.0)
 HELD_S = 1.5                                         # it holds each pose 2 s once arrived
 ALTITUDE_M = 2.0                                     # the demo's default
 

@@ -15,6 +15,8 @@ M = mavutil.mavlink
 TARGET_NED = (1.0, -0.5, -2.0)
 ROLL_RAD = math.radians(30.0)
 POSITION_ONLY = 0b110111111000          # x, y, z used; velocity, acceleration, yaw rate ignored
+#: What the telemetry (the estimate) may be from the targets at an instant: its noise (docs/sensors.md).
+AT_M, AT_RAD = 0.2, math.radians(2.0)
 
 
 class Flight:
@@ -95,7 +97,7 @@ def test_pymavlink_flies_the_vehicle(tiltquad_sim):
         assert flight.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
         master.set_mode("OFFBOARD")                     # pymavlink's own PX4 mode switch
         flight.until(lambda: master.flightmode == "OFFBOARD", 10, "OFFBOARD")
-        flight.until(lambda: flight.at(TARGET_NED, 0.05), 40, "the position target")
+        flight.until(lambda: flight.at(TARGET_NED, AT_M), 40, "the position target")
 
         # Tilted hover: the same position with a 30 deg roll, from the attitude target alone.
         q = [math.cos(ROLL_RAD / 2), math.sin(ROLL_RAD / 2), 0.0, 0.0]
@@ -105,17 +107,17 @@ def test_pymavlink_flies_the_vehicle(tiltquad_sim):
             master.mav.send(SetAttitudeTarget(0, 1, 1, 0b01000111, q, 0, 0, 0, 0))   # attitude only
 
         flight.stream = position_and_attitude
-        flight.until(lambda: flight.at(TARGET_NED, 0.05) and flight.attitude(ROLL_RAD, math.radians(1.0)), 40,
+        flight.until(lambda: flight.at(TARGET_NED, AT_M) and flight.attitude(ROLL_RAD, AT_RAD), 40,
                      "the tilted hover")
         flight.pump(1.0)
-        assert flight.at(TARGET_NED, 0.05) and flight.attitude(ROLL_RAD, math.radians(1.0))
+        assert flight.at(TARGET_NED, AT_M) and flight.attitude(ROLL_RAD, AT_RAD)
 
         flight.stream = lambda: None
         assert flight.command(M.MAV_CMD_NAV_LAND) == M.MAV_RESULT_ACCEPTED
         flight.until(lambda: master.flightmode == "LAND", 5, "LAND")
         flight.until(lambda: not master.motors_armed(), 60, "landed and disarmed")
         assert flight.latest["EXTENDED_SYS_STATE"].landed_state == M.MAV_LANDED_STATE_ON_GROUND
-        assert abs(flight.latest["LOCAL_POSITION_NED"].z) < 0.05
+        assert abs(flight.latest["LOCAL_POSITION_NED"].z) < AT_M
     finally:
         master.close()
         code, out = sim.stop()

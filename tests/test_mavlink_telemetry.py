@@ -18,7 +18,6 @@ from firmware_sim.vehicle import Vehicle
 from gcs_bridge.codec import Codec, mavlink, signature_state, signing_key_from_passphrase
 from gcs_bridge.core import BridgeCore
 from gcs_bridge.links import LinkConfig
-from gcs_bridge.streams import EARTH_FIELD_NED_GAUSS
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
 
 M = mavlink
@@ -29,7 +28,32 @@ HOMES = {"zurich": {}, "south-west": {"SIM_HOME_LAT": -33.45, "SIM_HOME_LON": -7
 PX4_MODES = {FlightMode.HOLD: (4, 3, 29), FlightMode.POSITION: (3, 0, 89), FlightMode.TAKEOFF: (4, 2, 29),
              FlightMode.LAND: (4, 6, 29), FlightMode.OFFBOARD: (6, 0, 29), FlightMode.TRAJECTORY: (4, 4, 29)}
 SENSORS = 0x1020FC2F        # gyro, accel, mag, baro, GPS, rate, attitude, yaw, z, xy, motors, AHRS, pre-arm
+#: SYS_STATUS health bits and what says each is healthy: the sensor (gyro, accel, mag, baro;
+#: GPS while fused), the controls the estimate's validity.
+HEALTH_OF = {0x1: ("sensor", 0), 0x2: ("sensor", 1), 0x4: ("sensor", 2), 0x8: ("sensor", 3),
+             0x20: ("gps", 4), 0x400: ("attitude_valid",), 0x800: ("attitude_valid",), 0x1000: ("attitude_valid",),
+             0x200000: ("attitude_valid",), 0x2000: ("vertical_valid",), 0x4000: ("horizontal_valid",)}
 F32 = {"rel": 2e-7, "abs": 2e-6}    # float32 on the wire
+
+
+def health_bits(state, armable):
+    sensors, status = state["sensors"], state["estimator"]["status"]
+    health = 0x8000 | (M.MAV_SYS_STATUS_PREARM_CHECK if armable else 0)      # motors always
+    for bit, (what, *index) in HEALTH_OF.items():
+        ok = (sensors["healthy"][index[0]] and (what != "gps" or status["gps_fusing"]) if index else status[what])
+        health |= bit if ok else 0
+    return health
+
+
+def estimator_flags(status):
+    flags = M.ESTIMATOR_ATTITUDE if status["attitude_valid"] else 0
+    if status["horizontal_valid"]:
+        flags |= M.ESTIMATOR_VELOCITY_HORIZ | M.ESTIMATOR_POS_HORIZ_REL | M.ESTIMATOR_PRED_POS_HORIZ_REL
+    if status["gps_fusing"]:
+        flags |= M.ESTIMATOR_POS_HORIZ_ABS | M.ESTIMATOR_PRED_POS_HORIZ_ABS
+    if status["vertical_valid"]:
+        flags |= M.ESTIMATOR_VELOCITY_VERT | M.ESTIMATOR_POS_VERT_ABS
+    return flags | (M.ESTIMATOR_GPS_GLITCH if status["gps_glitch"] else 0)
 
 
 def euler_rpy(R):
@@ -41,10 +65,11 @@ def quaternion(R):
     return Rotation.from_matrix(R).as_quat(scalar_first=True)
 
 
-def expected_fields(msg_type, vehicle, state, params):
-    """Every field of a telemetry message, from the state record (and the vehicle's status)."""
+def expected_fields(msg_type, vehicle, state, params, highres_since_us=0):
+    """Every field of a telemetry message, from the state record (and the vehicle's status);
+    HIGHRES_IMU's fields_updated: what sampled after highres_since_us."""
     t_us = int(state["time_us"])
-    est, ref, truth = state["estimate"], state["reference"], state["truth"]
+    est, ref = state["estimate"], state["reference"]
     g = params["VEH_GRAVITY"]
     home_alt = params["SIM_HOME_ALT"]
     p, v = D @ est["p_W_m"], D @ est["v_W_mps"]
@@ -77,14 +102,47 @@ def expected_fields(msg_type, vehicle, state, params):
         outputs = [round(x) for x in state["outputs"]["outputs_us"]]
         return {"time_usec": t_us & 0xFFFFFFFF, "port": 0, **{f"servo{i + 1}_raw": x for i, x in enumerate(outputs)},
                 **{f"servo{i}_raw": 0 for i in range(9, 17)}}
+    sensors = state["sensors"]
+    imu, baro, gps = sensors["imu"], sensors["baro"], sensors["gps"]
     if msg_type == "HIGHRES_IMU":
-        R_true = D @ Rotation.from_quat(truth["q_WB"], scalar_first=True).as_matrix() @ D
-        alt = home_alt + truth["p_W_m"][2]
-        return {"time_usec": t_us, **dict(zip(("xacc", "yacc", "zacc"), D @ truth["specific_force_B_mps2"])),
-                **dict(zip(("xgyro", "ygyro", "zgyro"), D @ truth["omega_B_radps"])),
-                **dict(zip(("xmag", "ymag", "zmag"), R_true.T @ EARTH_FIELD_NED_GAUSS)),
-                "abs_pressure": 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588, "diff_pressure": 0.0,
-                "pressure_alt": alt, "temperature": 25.0, "fields_updated": 0x1FFF, "id": 0}
+        updated = [sensors["sample_us"][k] > highres_since_us for k in range(4)]      # gyro, accel, mag, baro
+        bits = 0x38 * updated[0] | 0x7 * updated[1] | 0x1C0 * updated[2] | 0x1A00 * updated[3]
+        return {"time_usec": t_us, **dict(zip(("xacc", "yacc", "zacc"), D @ imu["accel_B_mps2"])),
+                **dict(zip(("xgyro", "ygyro", "zgyro"), D @ imu["gyro_B_radps"])),
+                **dict(zip(("xmag", "ymag", "zmag"), D @ sensors["mag_B_gauss"])),
+                "abs_pressure": baro["pressure_Pa"] / 100.0, "diff_pressure": 0.0,
+                "pressure_alt": baro["pressure_alt_m"], "temperature": baro["temperature_degC"],
+                "fields_updated": int(bits), "id": 0}
+    if msg_type == "SCALED_PRESSURE":
+        return {"time_boot_ms": t_us // 1000, "press_abs": baro["pressure_Pa"] / 100.0, "press_diff": 0.0,
+                "temperature": round(baro["temperature_degC"] * 100), "temperature_press_diff": 0}
+    if msg_type == "GPS_RAW_INT":
+        taken = int(sensors["sample_us"][4])
+        if t_us - taken > 1_000_000:                    # none for a second: no GPS
+            return {"time_usec": 0, "fix_type": 0, "lat": 0, "lon": 0, "alt": 0, "alt_ellipsoid": 0,
+                    "eph": 0xFFFF, "epv": 0xFFFF, "vel": 0xFFFF, "cog": 0xFFFF, "satellites_visible": 0xFF,
+                    "h_acc": 0, "v_acc": 0, "vel_acc": 0, "hdg_acc": 0, "yaw": 0}
+        p_gps, v_gps = D @ gps["p_W_m"], D @ gps["v_W_mps"]
+        return {"time_usec": taken, "fix_type": int(gps["fix_type"]), "lat": ("north_m", p_gps[0]),
+                "lon": ("east_m", p_gps[1]), "alt": round((home_alt - p_gps[2]) * 1000),
+                "alt_ellipsoid": round((home_alt - p_gps[2]) * 1000), "eph": round(gps["hdop"] * 100),
+                "epv": round(gps["vdop"] * 100), "vel": round(math.hypot(v_gps[0], v_gps[1]) * 100),
+                "cog": min(round(math.degrees(math.atan2(v_gps[1], v_gps[0]) % (2 * math.pi)) * 100), 35999),
+                "satellites_visible": int(gps["satellites_used"]), "h_acc": round(gps["eph_m"] * 1000),
+                "v_acc": round(gps["epv_m"] * 1000), "vel_acc": round(gps["speed_accuracy_mps"] * 1000), "hdg_acc": 0,
+                "yaw": 0}
+    status = state["estimator"]["status"]
+    if msg_type == "ESTIMATOR_STATUS":
+        return {"time_usec": t_us, "vel_ratio": status["vel_test_ratio"], "pos_horiz_ratio": status["pos_test_ratio"],
+                "pos_vert_ratio": status["hgt_test_ratio"], "mag_ratio": status["mag_test_ratio"], "hagl_ratio": 0.0,
+                "tas_ratio": 0.0, "pos_horiz_accuracy": status["pos_horiz_accuracy_m"],
+                "pos_vert_accuracy": status["pos_vert_accuracy_m"], "flags": estimator_flags(status)}
+    if msg_type == "ODOMETRY":
+        return {"time_usec": t_us, "frame_id": M.MAV_FRAME_LOCAL_NED, "child_frame_id": M.MAV_FRAME_LOCAL_NED,
+                **dict(zip("xyz", p)), "q": list(quaternion(R)), **dict(zip(("vx", "vy", "vz"), v)), **rates,
+                "pose_covariance": [math.nan] + [0.0] * 20, "velocity_covariance": [math.nan] + [0.0] * 20,
+                "reset_counter": int(status["reset_count"]) & 0xFF, "estimator_type": M.MAV_ESTIMATOR_TYPE_AUTOPILOT,
+                "quality": 0}
     if msg_type == "TIMESYNC":
         return {"tc1": 0, "ts1": t_us * 1000}
     if msg_type == "HEARTBEAT":
@@ -96,9 +154,8 @@ def expected_fields(msg_type, vehicle, state, params):
                 "system_status": status, "mavlink_version": 3}
     if msg_type == "SYS_STATUS":
         armable = vehicle.armed or not vehicle.prearm_check()         # armed: the checks passed
-        health = SENSORS if armable else SENSORS & ~M.MAV_SYS_STATUS_PREARM_CHECK
         return {"onboard_control_sensors_present": SENSORS, "onboard_control_sensors_enabled": SENSORS,
-                "onboard_control_sensors_health": health, "load": 0, "voltage_battery": 0xFFFF,
+                "onboard_control_sensors_health": health_bits(state, armable), "load": 0, "voltage_battery": 0xFFFF,
                 "current_battery": -1, "battery_remaining": -1, "drop_rate_comm": 0, "errors_comm": 0,
                 **{f"errors_count{i}": 0 for i in range(1, 5)},
                 **{f"onboard_control_sensors_{k}_extended": 0 for k in ("present", "enabled", "health")}}
@@ -111,15 +168,15 @@ def expected_fields(msg_type, vehicle, state, params):
     raise AssertionError(f"{msg_type} is not a telemetry message")
 
 
-def check(msg, vehicle, params):
+def check(msg, vehicle, params, highres_since_us=0):
     """Every field of msg equals what the state says, to the wire's precision."""
     state = vehicle.state
-    expected = expected_fields(msg.get_type(), vehicle, state, params)
+    expected = expected_fields(msg.get_type(), vehicle, state, params, highres_since_us)
     assert set(expected) == set(msg.get_fieldnames()), msg.get_type()
     for name, want in expected.items():
         got = getattr(msg, name)
         what = f"{msg.get_type()}.{name}"
-        if name in ("lat", "lon"):          # geodetic: back to local north/east [m] by the inverse projection
+        if name in ("lat", "lon") and isinstance(want, tuple):     # geodetic: back to local north/east [m]
             north, east = local_from_geodetic(params["SIM_HOME_LAT"], params["SIM_HOME_LON"], msg.lat * 1e-7,
                                               msg.lon * 1e-7)
             assert (north if name == "lat" else east) == pytest.approx(want[1], abs=0.012), what   # 1e-7 deg
@@ -134,7 +191,7 @@ def check(msg, vehicle, params):
         elif isinstance(want, float) or isinstance(want, np.floating):
             assert got == pytest.approx(want, **F32), what
         elif isinstance(want, list):
-            np.testing.assert_allclose(got, want, rtol=2e-7, atol=2e-6, err_msg=what)
+            np.testing.assert_allclose(got, want, rtol=2e-7, atol=2e-6, err_msg=what, equal_nan=True)
         elif name in ("alt", "relative_alt", "vx", "vy", "vz"):
             assert abs(got - want) <= 1, what                  # rounded from float32-free values
         else:
@@ -155,6 +212,7 @@ class Flight:
         self.checked = Counter()
         self.seq = [None, None]
         self.signed = False
+        self.highres_since_us = 0           # the bridge's first (warming) encoding, at its start
 
     def send(self, msg):
         self.core.receive(1, self.client.encode(msg), API)
@@ -174,8 +232,10 @@ class Flight:
                     self.seq[link] = msg.get_seq()
                     assert signature_state(msg) == ((True, True) if self.signed else (False, False))
                     if msg.get_type() not in ("COMMAND_ACK", "STATUSTEXT"):
-                        check(msg, self.vehicle, self.params)
+                        check(msg, self.vehicle, self.params, self.highres_since_us)
                         self.checked[msg.get_type()] += 1
+                        if msg.get_type() == "HIGHRES_IMU":
+                            self.highres_since_us = self.vehicle.time_us
 
     def fly(self, seconds, stream=None, stream_every_ticks=50):
         for tick in range(int(seconds * self.vehicle.tick_hz)):
@@ -219,3 +279,4 @@ def test_every_streamed_field_is_the_states(home):
     streamed = {M.mavlink_map[msg_id].msgname for msg_id in set(GCS_LINK_RATES_HZ) | set(ONBOARD_LINK_RATES_HZ)}
     assert set(f.checked) == streamed
     assert f.checked["ATTITUDE"] >= 22 * 150 and f.checked["HIGHRES_IMU"] >= 22 * 50
+    assert f.checked["GPS_RAW_INT"] >= 22 * (8 + 5) and f.checked["ODOMETRY"] >= 22 * 30

@@ -60,7 +60,7 @@ def test_tiltquad_paper_flies_the_vehicles_own_tick_bit_for_bit():
     same reference into the same history, bit for bit."""
     trajectory = paper_simulation_2(hover_end_s=1.0)
     log = paper.fly(trajectory, {})
-    vehicle = Vehicle(ParameterTable(paper.PAPER_OUTPUTS))
+    vehicle = Vehicle(ParameterTable({**paper.PAPER_OUTPUTS, **paper.PAPER_TRUTH}))
     vehicle.fly_trajectory(trajectory.lifted(paper.PAPER_ALTITUDE_M))
     seen = []
 

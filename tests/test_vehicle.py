@@ -126,8 +126,9 @@ def test_physics_parameters_refused_in_flight_and_ranges_checked(flying):
 
 
 def test_takeoff_hold_tilted_hover_square_path_land_and_disarm():
-    """The issue's headline flight, in lockstep through the Python API."""
-    v = airborne(1.5)
+    """The issue's headline flight, in lockstep through the Python API, on the true state: the law's
+    precision (on the sensors: tests/test_estimator.py)."""
+    v = airborne(1.5, SIM_EST_TRUTH=1)
     truth = v.state["truth"]
     home = truth["p_W_m"].copy()
     assert abs(home[2] - 1.5) < 0.01
@@ -169,7 +170,7 @@ def test_takeoff_hold_tilted_hover_square_path_land_and_disarm():
 
 
 def test_offboard_loss_holds_position_and_says_so():
-    v = airborne(1.0)
+    v = airborne(1.0, SIM_EST_TRUTH=1)              # to the millimetre: the true state
     target = v.state["truth"]["p_W_m"] + np.array([0.5, 0.0, 0.0])
     for _ in range(10):
         v.set_position_setpoint(position_sp(target))
@@ -265,7 +266,7 @@ def test_lockstep_is_bit_identical():
 
 def scripted_flight(chunk_ticks: int, motor_stop_at_s: float | None = None) -> tuple:
     """Take-off, OFFBOARD to two vertices of the square with position and attitude setpoints at
-    50 Hz, the ground station gone (loss failsafe), land, auto-disarm: 18 s stepped in chunks.
+    50 Hz, the ground station gone (loss failsafe), land, auto-disarm: 21 s stepped in chunks.
     With motor_stop_at_s, rotor 4 stops then, and the vehicle lands on three."""
     v = Vehicle()
     states = []
@@ -290,7 +291,7 @@ def scripted_flight(chunk_ticks: int, motor_stop_at_s: float | None = None) -> t
     v.add_task(50, feed)
     v.add_task(40, script)
     assert v.arm().accepted and v.takeoff(1.0).accepted
-    ticks = 18_000
+    ticks = 21_000
     while ticks:
         n = min(chunk_ticks, ticks)
         v.step(n)
@@ -310,7 +311,7 @@ def test_runs_of_quiet_ticks_in_one_kernel_call_are_the_same_ticks_bit_for_bit(m
         assert any(mode is FlightMode.OFFBOARD for _, _, mode, _ in states)
     else:
         assert any("Rotor 4 failed" in text for _, _, text in events)
-    for chunk in (37, 18_000):
+    for chunk in (37, 21_000):
         assert scripted_flight(chunk, motor_stop_at_s) == one_by_one, chunk
 
 

@@ -19,8 +19,30 @@ FILLED = [t for t in PERIODIC if not any(f.source for f in t.fields)]       # se
 GATHERED = [t for t in PERIODIC if all(f.source for f in t.fields)]         # truth, reference, ...
 LOOSE = settings(deadline=None, max_examples=60)        # the first example may compile the kernel
 
-state_records = st.binary(min_size=BOARD_STATE.itemsize, max_size=BOARD_STATE.itemsize).map(
-    lambda raw: np.frombuffer(raw, dtype=BOARD_STATE)[0])
+
+
+def _span(path) -> tuple[int, int]:
+    """(offset, size) of a BOARD_STATE field in the record's bytes."""
+    dtype, offset = BOARD_STATE, 0
+    for part in path:
+        dtype, at_ = dtype.fields[part][:2]
+        offset += at_
+    return offset, dtype.itemsize
+
+
+#: Every byte a topic gathers, anywhere else zero (the whole record is larger than hypothesis draws).
+SPANS = sorted({_span(f.source) for t in GATHERED for f in t.fields})
+
+
+def _record(raw: bytes) -> np.void:
+    data, k = bytearray(BOARD_STATE.itemsize), 0
+    for offset, size in SPANS:
+        data[offset:offset + size] = raw[k:k + size]
+        k += size
+    return np.frombuffer(bytes(data), dtype=BOARD_STATE)[0]
+
+
+state_records = st.binary(min_size=sum(n for _, n in SPANS), max_size=sum(n for _, n in SPANS)).map(_record)
 
 
 def at(record, path):
@@ -41,7 +63,7 @@ def test_header_layout_is_the_documented_one():
     block.stamp(enc.state_bytes(state[0]), 2**40 + 5)
     payload = bytes(block.payload("truth"))
     assert payload[:2] == b"TQ"
-    assert payload[2] == schema.SCHEMA_VERSION == 2
+    assert payload[2] == schema.SCHEMA_VERSION == 3
     assert payload[3] == truth.id
     assert struct.unpack_from("<I", payload, 4)[0] == 0
     assert struct.unpack_from("<Q", payload, 8)[0] == 2**40 + 5
@@ -141,8 +163,8 @@ def _payload(name: str = "reference") -> bytes:
 @pytest.mark.parametrize("mutate, message", [
     (lambda p: b"XX" + p[2:], "magic"),
     (lambda p: p[:2] + bytes([schema.SCHEMA_VERSION + 1]) + p[3:], "version"),
-    (lambda p: p[:2] + bytes([1]) + p[3:], "version"),         # version 1 had the estimate topic
-    (lambda p: p[:3] + bytes([2]) + p[4:], "topic id"),        # 2 was the estimate topic: never reused
+    (lambda p: p[:2] + bytes([2]) + p[3:], "version"),         # version 2 had no estimate topic
+    (lambda p: p[:3] + bytes([2]) + p[4:], "topic id"),        # 2 was version 1's estimate topic: never reused
     (lambda p: p[:-8], "bytes, expected"),
     (lambda p: p[:10], "shorter than the header"),
 ])
@@ -170,7 +192,7 @@ def test_enumerations_cover_the_firmware_types_and_only_grew():
 
 
 def test_topics_name_state_fields_that_exist_with_their_units():
-    assert "estimate" not in schema.TOPICS_BY_NAME          # no estimator yet: truth carries the plant's state
+    assert schema.TOPICS_BY_NAME["estimate"].id not in (1, 2)          # its own topic, not version 1's id
     assert len({t.id for t in schema.TOPICS}) == len({t.name for t in schema.TOPICS}) == len(schema.TOPICS)
     for topic in schema.TOPICS:
         names = [f.name for f in topic.fields]
@@ -192,7 +214,8 @@ def test_key_expressions_round_trip_and_foreign_keys_are_refused():
     assert schema.key_expr(3, "truth") == "tiltquad/3/truth"
     assert schema.parse_key("tiltquad/3/truth") == (3, "truth")
     assert schema.selector() == "tiltquad/**" and schema.selector(4) == "tiltquad/4/**"
-    for bad in ("tiltquad/x/truth", "tiltquad/1/nope", "tiltquad/1/estimate", "other/1/truth",
+    assert schema.parse_key("tiltquad/3/estimate") == (3, "estimate")
+    for bad in ("tiltquad/x/truth", "tiltquad/1/nope", "tiltquad/1/sensors", "other/1/truth",
                 "tiltquad/1/truth/extra"):
         with pytest.raises(schema.SchemaError):
             schema.parse_key(bad)

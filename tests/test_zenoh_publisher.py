@@ -85,8 +85,8 @@ def test_topics_arrive_at_their_parameter_rates_with_consecutive_seq(link):
         collector = Collector(sub_session)
         wait_matched(publisher, sub_session)
         rates = publisher.attach()
-        assert rates == {"truth": 200, "setpoint": 100, "reference": 100, "controller": 100, "actuators": 100,
-                         "status": 20, "link": 1}
+        assert rates == {"truth": 200, "estimate": 200, "setpoint": 100, "reference": 100, "controller": 100,
+                         "actuators": 100, "status": 20, "link": 1}
         vehicle.step(vehicle.tick_hz)               # one simulated second
         for topic, rate in rates.items():
             key = f"tiltquad/3/{topic}"
@@ -150,6 +150,29 @@ def test_samples_carry_the_vehicles_typed_state_field_by_field(link):
             assert status.values[name] == counters[name]
 
 
+@pytest.mark.parametrize("truth_state", [0, 1])
+def test_the_estimate_topic_is_the_estimators_and_the_truth_only_on_the_truth_path(link, truth_state):
+    config, sub_session = link
+    vehicle, publisher = publishing_vehicle(config, {"SIM_EST_TRUTH": truth_state})
+    with publisher:
+        collector = Collector(sub_session)
+        wait_matched(publisher, sub_session, ("truth", "estimate"))
+        publisher.attach()
+        assert vehicle.arm().accepted and vehicle.takeoff(1.0).accepted
+        vehicle.step(3000)
+        assert collector.wait_for("tiltquad/1/estimate", 300) and collector.wait_for("tiltquad/1/truth", 300)
+        estimate, truth = (collector.samples[f"tiltquad/1/{topic}"] for topic in ("estimate", "truth"))
+        assert [s.time_us for s in estimate] == [s.time_us for s in truth]
+        p_error = np.array([e.values["p_W_m"] - t.values["p_W_m"] for e, t in zip(estimate, truth)])
+        q_error = np.array([e.values["q_WB"] - t.values["q_WB"] for e, t in zip(estimate, truth)])
+        if truth_state:
+            assert not p_error.any() and not q_error.any()
+            assert estimate[-1].values["phase"] == 3
+        else:
+            assert 0.001 < np.abs(p_error).max() < 0.5 and 1e-5 < np.abs(q_error).max() < 0.05
+            assert estimate[-1].values["gps_fusing"] == 1 and estimate[-1].values["attitude_valid"] == 1
+
+
 def test_the_status_topic_shows_trajectory_mode(link):
     config, sub_session = link
     vehicle, publisher = publishing_vehicle(config, {"ZN_RATE_STATUS": 100})
@@ -188,9 +211,10 @@ def test_the_setpoint_topic_carries_the_last_accepted_setpoints_as_they_change(l
         assert collector.wait_for("tiltquad/1/setpoint", 4)
         none, position, both, replaced = (s.values for s in collector.samples["tiltquad/1/setpoint"][:4])
         nan = np.nan
-        for sample in (none, position, both, replaced):
+        for sample in (none, position, both, replaced):       # not flying: unmoved from the aligning estimate
             np.testing.assert_array_equal(sample["target_p_W_m"], vehicle.setpoints.target_position_W_m)
-            np.testing.assert_array_equal(sample["target_q_WB"], [1.0, 0.0, 0.0, 0.0])     # not flying: unmoved
+            np.testing.assert_array_equal(sample["target_q_WB"], none["target_q_WB"])
+            assert abs(none["target_q_WB"][0]) > 0.999
         assert np.all(np.isnan(none["pos_p_m"])) and np.isnan(none["pos_age_s"])
         for sample in (position, both):
             np.testing.assert_array_equal(sample["pos_p_m"], [1.0, nan, 3.0])
@@ -324,10 +348,10 @@ def test_with_no_subscriber_the_loop_runs_and_every_put_succeeds():
             publisher.attach()
             vehicle.arm()
             vehicle.step(1000)
-            assert publisher.samples == 5 * 100 + 10 + 1 + 1     # periodic topics + the arming event
+            assert publisher.samples == 6 * 100 + 10 + 1 + 1     # periodic topics + the arming event
             assert publisher.errors == 0
         vehicle.step(10)                                         # closed: the tasks are no-ops
-        assert publisher.samples == 512
+        assert publisher.samples == 612
 
 
 def test_a_stalled_subscriber_costs_samples_not_ticks():

@@ -46,7 +46,7 @@ def test_a_vehicle_and_a_recorder_that_only_know_the_router(tmp_path):
     finally:
         proc.send_signal(signal.SIGINT)
         output, _ = proc.communicate(timeout=30)
-    assert report.samples == 5 * 100 + 10 + 1 + 1 and report.lossless
+    assert report.samples == 6 * 100 + 10 + 1 + 1 and report.lossless
     assert report.channels["tiltquad/7/truth"].first_seq == 0
     assert proc.returncode == 0, output
     assert lines[0].startswith("tiltquad router: zid") and "stopped" in output

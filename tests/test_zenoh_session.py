@@ -104,5 +104,5 @@ def test_a_recorder_on_another_host_records_a_vehicle_over_tcp(tmp_path, who_lis
         while recorder.samples < publisher.samples and time.monotonic() < deadline + WAIT_S:
             time.sleep(0.02)
         report = recorder.stop()
-    assert report.lossless and report.samples == publisher.samples == 5 * 100 + 10 + 1 + 1
+    assert report.lossless and report.samples == publisher.samples == 6 * 100 + 10 + 1 + 1
     assert report.channels["tiltquad/5/truth"].first_seq == 0

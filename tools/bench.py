@@ -3,16 +3,20 @@
 Everything is measured in one run on this machine (JSON keys; `runs` in the JSON says what
 each figure ran):
   lockstep_rtf          the vehicle (firmware_sim.vehicle: the board tick with its commander,
-                        reference, law, mixer, ESC and servo models and the full plant) flying the
-                        paper's square (simulation 2, TRAJECTORY mode, from in the air) in lockstep,
-                        nothing attached: simulated s per wall s, the median of --repeats runs;
+                        reference, law, mixer, ESC and servo models, the full plant, the sensors and
+                        the estimator, as a default vehicle flies) flying the paper's square
+                        (simulation 2, TRAJECTORY mode, from in the air) in lockstep, nothing
+                        attached: simulated s per wall s, the median of --repeats runs;
   lockstep_rtf_links    the same flight with MAVLink on both PX4 SITL links (UDP on loopback, PX4's
                         default rates) and zenoh publishing at the ZN_RATE_* defaults with a
                         subscriber, stepped as `tiltquad sim --lockstep --loop-cpu N` steps;
   tick_us               median and p99 [us]: the board's compiled tick ("tick", in the runs of ticks
                         lockstep makes), and, from the links' flight stepped one tick at a time as
                         in real time, the whole vehicle tick ("vehicle_tick") and the tasks in it
-                        ("bridge", "publishing");
+                        ("bridge", "publishing"); and each stage of the board's tick alone
+                        (firmware_sim.board.run_stage: "reference", "law_mixer", "actuators",
+                        "plant", "sensors", and "estimator", the sensors and estimator less the
+                        sensors), on copies of the flying vehicle's state;
   the rest              tools.bench_realtime: realtime_*, machine_*, command_ack_*,
                         startup_to_heartbeat_s, compile_s, rss_mb.
 `--markdown` writes the table of figures and targets to docs/performance.md (the README links it).
@@ -46,8 +50,8 @@ TARGETS: dict[str, tuple[str, float]] = {
     "startup_to_heartbeat_s": ("<=", 2.0), "rss_mb": ("<=", 200.0),
 }
 RUNS = {
-    "lockstep_rtf": "the vehicle's board tick (commander, reference, law, mixer, ESC/servo models, full plant) "
-                    "flying the paper's square in lockstep, no links",
+    "lockstep_rtf": "the vehicle's board tick (commander, reference, law, mixer, ESC/servo models, full plant, "
+                    "sensors, estimator) flying the paper's square in lockstep, no links",
     "lockstep_rtf_links": "the same flight with MAVLink on both PX4 SITL links and zenoh publishing to a subscriber",
     "realtime_lateness_p99_us": "`tiltquad sim` in real time (SCHED_FIFO, its own CPU kept from idling), a pymavlink "
                                 "ground station streaming setpoints at 50 Hz",
@@ -176,7 +180,31 @@ def measure_lockstep(flight_s: float | None, repeats: int) -> dict:
         run_lockstep(vehicle, flight_s)
     finally:
         board.run_ticks = run_ticks
-    return {"lockstep_rtf": float(np.median(rtfs)), "tick_us": {"tick": _stats_us(tick_ns)}}
+    return {"lockstep_rtf": float(np.median(rtfs)), "tick_us": {"tick": _stats_us(tick_ns), **measure_stages()}}
+
+
+STAGE_REPEATS, STAGE_CALLS = 30, 1000
+
+
+def measure_stages() -> dict[str, dict[str, float]]:
+    """Each stage of the board's tick alone, per call [us]: STAGE_REPEATS runs of STAGE_CALLS calls,
+    each on a fresh copy of the state of a vehicle 5 s into the square."""
+    from firmware_sim import board
+
+    vehicle = _flying_vehicle()
+    vehicle.step(5 * vehicle.tick_hz)
+    config, program = board.Board(vehicle.params).config, vehicle.commander.reference.program   # its config
+    per_call: dict[str, list[float]] = {}
+    for index, name in enumerate(board.STAGES):
+        samples = per_call[name] = []
+        for _ in range(STAGE_REPEATS):
+            state = vehicle.state.base.copy()           # the live record's 1-record array
+            t0 = time.perf_counter_ns()
+            board.run_stage(config, state, program, index, STAGE_CALLS)
+            samples.append((time.perf_counter_ns() - t0) / STAGE_CALLS)
+    both = per_call.pop("sensors_estimator")
+    per_call["estimator"] = [total - alone for total, alone in zip(both, per_call["sensors"])]
+    return {name: _stats_us(samples) for name, samples in per_call.items()}
 
 
 def _links_rig(stack: ExitStack, lockstep: bool, bridge_timer: _Timer | None = None,

@@ -1,8 +1,9 @@
 """`tiltquad monitor`: the live state of one or more vehicles in the terminal, from zenoh.
 
-Subscribes to tiltquad/** and redraws a text panel per vehicle: mode, arming, pose,
-reference and tracking errors, H(w) and the conditioning of A, rotors, tilts, the 8 outputs,
-link statistics, sequence gaps and the latest events. The zenoh callback only reads the
+Subscribes to tiltquad/** and redraws a text panel per vehicle: mode, arming, pose (true, and
+estimated with the aids the estimator fuses), reference and tracking errors, H(w) and the
+conditioning of A, rotors, tilts, the 8 outputs, link statistics, sequence gaps and the latest
+events. The zenoh callback only reads the
 header and keeps the newest payload per key; decoding happens when a frame is drawn.
 """
 
@@ -112,6 +113,13 @@ def render_vehicle(view: VehicleView, now_s: float) -> str:
         lines.append(f"  attitude  r p y  {_deg(rpy)} deg  rates    {_deg(truth.values['omega_B_radps'])} deg/s")
         lines.append(f"  rotors           {_vec(truth.values['rotor_speed_radps'], '{:8.1f}')} rad/s   "
                      f"tilts {_deg(truth.values['tilt_rad'])} deg")
+    est = view.sample("estimate")
+    if est is not None:
+        v = est.values
+        aids = " ".join(name if v[f"{name}_fusing"] else name.upper() + " LOST" for name in ("gps", "baro", "mag"))
+        rpy_e = rot_to_euler_rpy(quat_to_rot(v["q_WB"]))
+        lines.append(f"  estimate  x y z  {_vec(v['p_W_m'])} m    r p y {_deg(rpy_e)} deg  {aids}"
+                     f"{'' if v['attitude_valid'] else '  ATTITUDE INVALID'}")
     ref = view.sample("reference")
     if ref is not None:
         rpy_d = rot_to_euler_rpy(np.ascontiguousarray(ref.values["R_WD"]))

@@ -2,10 +2,10 @@
 
 From a `tiltquad record` MCAP file, per vehicle: tracking errors e_p, e_R (the paper's Figs.
 6e-f, 9c-d), the reference p_d and eta_d against the flown pose (Fig. 9a-b), H(w) (Fig. 6a),
-||w|| (Fig. 6b), the tilt angles alpha (Figs. 6c-d), the 8 actuator outputs, and a timeline
-of modes and events. Every time axis is simulated time, shaded by flight mode, with the
-events marked. One vehicle: the figures go into the output folder; several: into
-<out>/system<id>/.
+||w|| (Fig. 6b), the tilt angles alpha (Figs. 6c-d), the 8 actuator outputs, the estimator's
+errors against the truth, and a timeline of modes and events. Every time axis is simulated
+time, shaded by flight mode, with the events marked. One vehicle: the figures go into the
+output folder; several: into <out>/system<id>/.
 """
 
 from __future__ import annotations
@@ -117,6 +117,28 @@ def fig_reference(rec, spans) -> Figure:
                    "Reference p_d, eta_d (solid) and flown (dashed) (Fig. 9a-b)")
 
 
+def fig_estimate(rec, spans) -> Figure:
+    """The estimate against the truth (both topics are published on the same ticks)."""
+    e, s = rec.topics["estimate"], rec.topics["truth"]
+    n = min(len(e.time_s), len(s.time_s))
+    t = e.time_s[:n]
+    dq = [quat_to_rot(a).T @ quat_to_rot(b) for a, b in zip(s.fields["q_WB"][:n], e.fields["q_WB"][:n])]
+    angle = np.degrees(np.arccos(np.clip((np.trace(np.array(dq), axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)))
+
+    def position(ax) -> None:
+        for i, a in enumerate(AXES):
+            ax.plot(t, e.fields["p_W_m"][:n, i] - s.fields["p_W_m"][:n, i], lw=1.0, color=f"C{i}", label=f"p_{a}")
+
+    def velocity(ax) -> None:
+        for i, a in enumerate(AXES):
+            ax.plot(t, e.fields["v_W_mps"][:n, i] - s.fields["v_W_mps"][:n, i], lw=1.0, color=f"C{i}", label=f"v_{a}")
+
+    return _series(_figure(7), rec, spans, [
+        ("position [m]", position), ("velocity [m/s]", velocity),
+        ("attitude [deg]", lambda ax: ax.plot(t, angle, lw=1.0, color="C3")),
+    ], "Estimate less truth")
+
+
 def fig_h(rec, spans) -> Figure:
     c = rec.topics["controller"]
     return _series(_figure(3.5), rec, spans, [
@@ -182,6 +204,7 @@ FIGURES: dict[str, tuple[tuple[str, ...], Callable]] = {
     "H": (("controller",), fig_h),
     "w_norm": (("controller",), fig_w_norm),
     "tilt": (("truth", "controller"), fig_tilt),
+    "estimate": (("estimate", "truth"), fig_estimate),
     "outputs": (("actuators",), fig_outputs),
     "timeline": ((), fig_timeline),
 }

@@ -12,9 +12,9 @@ link counter of a vehicle without MAVLink). Enumerations inside float fields (mo
 phase) are indices in the tuples below.
 
 Any change to a topic or to an enumeration tuple must increase SCHEMA_VERSION; decoders refuse
-other versions. Version 2: the "estimate" topic is gone (there is no estimator yet: "truth" carries
-the plant's state), topics carry the state's fields by name, type and shape (reference R_WD is a
-3x3 matrix), TRAJECTORY mode.
+other versions. Version 2: topics carry the state's fields by name, type and shape (reference R_WD
+is a 3x3 matrix), TRAJECTORY mode. Version 3: "estimate" (a new id: ids are never reused), what
+the law flies on and the estimator's status, beside "truth", the plant's state.
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from firmware_sim.api import EventKind, FlightMode, LandedState
 from firmware_sim.commander import Phase
 from firmware_sim.state import BOARD_STATE
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 KEY_ROOT = "tiltquad"
 
 # Enumeration codes (the index is the code). Append only, with a version bump.
@@ -103,6 +103,32 @@ _TRUTH = (
     state_field("propellers.rotor_speed_radps", "signed rotor speeds of propellers 1-4 driving the plant"),
     state_field("propellers.tilt_rad", "tilt angles alpha_1..4 about the arms driving the plant"),
 )
+_ESTIMATE = (
+    state_field("estimate.p_W_m", "estimated position of the body centre in W"),
+    state_field("estimate.v_W_mps", "estimated velocity in W"),
+    state_field("estimate.q_WB", "estimated attitude [w, x, y, z], B to W", unit=""),
+    state_field("estimate.omega_B_radps", "body rates the law reads (low-passed, bias removed)"),
+    state_field("estimate.a_W_mps2", "acceleration the law reads (CTL_ACC_FB), W"),
+    state_field("estimate.omega_dot_B_radps2", "angular acceleration the law reads (CTL_ACC_FB), B"),
+    state_field("estimator.gyro_bias_B_radps", "the estimator's gyro bias"),
+    state_field("estimator.accel_bias_B_mps2", "the estimator's accelerometer bias"),
+    state_field("estimator.phase", "1 aligning, 2 navigating, 3 the true state (SIM_EST_TRUTH)", unit=""),
+    *(state_field(f"estimator.status.{name}", f"1: {what}", unit="") for name, what in (
+        ("attitude_valid", "attitude valid"), ("horizontal_valid", "horizontal position valid"),
+        ("vertical_valid", "height valid"), ("gps_fusing", "GPS fused within 1 s"),
+        ("baro_fusing", "barometer fused within 1 s"), ("mag_fusing", "magnetometer fused within 1 s"),
+        ("gps_glitch", "the last GPS sample failed its gate"))),
+    state_field("estimator.status.gps_pos_innov_W_m", "GPS position innovation (against the delayed estimate)"),
+    state_field("estimator.status.gps_vel_innov_W_mps", "GPS velocity innovation"),
+    state_field("estimator.status.baro_innov_m", "barometric height innovation"),
+    state_field("estimator.status.heading_innov_rad", "magnetic heading innovation"),
+    *(state_field(f"estimator.status.{name}", f"{what} test ratio (> 1: rejected)", unit="") for name, what in (
+        ("pos_test_ratio", "GPS position"), ("vel_test_ratio", "GPS velocity"), ("hgt_test_ratio", "height"),
+        ("mag_test_ratio", "heading"))),
+    state_field("estimator.status.reset_count", "resets of the estimate to an aid", unit=""),
+    state_field("sensors.healthy", "1 where gyro, accel, mag, baro, GPS sample (firmware_sim.sensors order)",
+                unit=""),
+)
 _SETPOINT = (
     value_field("target_p_W_m", "position the reference generator is heading for, W", "m", 3),
     value_field("target_q_WB", "attitude the reference generator is heading for [w, x, y, z]", "", 4),
@@ -173,9 +199,11 @@ _LINK = (
     value_field("zn_errors", "zenoh: puts that raised (the sample is lost)"),
 )
 
-# Topic ids are never reused: 2 was "estimate".
+# Topic ids are never reused: 2 was "estimate" (version 1).
 TOPICS: tuple[Topic, ...] = (
     Topic(1, "truth", "the simulated world: the plant's state and the propellers' motion driving it", _TRUTH),
+    Topic(10, "estimate", "what the law flies on (the estimator's output, or the truth: SIM_EST_TRUTH), and the "
+          "estimator's status", _ESTIMATE),
     Topic(3, "setpoint", "what the vehicle was asked to do: the generator's target and the last setpoints",
           _SETPOINT),
     Topic(4, "reference", "the reference the law tracks, with its derivatives, eqs (15)-(17)", _REFERENCE),

@@ -24,9 +24,11 @@ from firmware_sim.api import (ACCEPTED, AttitudeSetpoint, CommandResult, Event, 
 from firmware_sim import board
 from firmware_sim.board import Board
 from firmware_sim.commander import Commander, Phase, commander_hz
+from firmware_sim.mission import Plans
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.scheduler import Scheduler
 
+_FAULT_KINDS = ("motor_stop", "motor_stuck", "thrust_scale", "servo_stuck", "servo_slow")
 #: Parameters of the physics that may not change in flight (the geodetic home may).
 _LIVE_IN_FLIGHT = ("SIM_HOME_LAT", "SIM_HOME_LON", "SIM_HOME_ALT")
 
@@ -50,6 +52,7 @@ class Vehicle:
         self.events: deque[Event] = deque(maxlen=1000)
         self._counters = {"refusals": 0, "late_ticks": 0, "overruns": 0, "failsafes": 0}
         self._scheduler = Scheduler(self.tick_hz, self.dt_us)
+        self.plans = Plans()
         self.commander = Commander(self.params, self._s, lambda: self._board.config[0]["model"], self._emit,
                                    self._refuse, self._count)
         self._scheduler.add_task(commander_hz(self.tick_hz), self.commander.step, 0)
@@ -70,7 +73,7 @@ class Vehicle:
     def step(self, ticks: int = 1) -> None:
         """Run `ticks` ticks; the tasks due between them run after the tick they are due after."""
         run, config, state = board.run_ticks, self._board.config, self._board.state
-        scheduler, commander, counters, dt_us = self._scheduler, self.commander, self._s["counters"], self.dt_us
+        scheduler, commander, dt_us = self._scheduler, self.commander, self.dt_us
         tick, time_us = self.tick_index, self.time_us
         while ticks > 0:
             reference = commander.reference
@@ -80,9 +83,6 @@ class Vehicle:
             ticks -= done
             tick += done
             time_us += done * dt_us
-            if counters["lost_rank"]:
-                commander.on_lost_rank()
-                commander.sync_status()
             if done:
                 scheduler.run_due(tick, time_us)
 
@@ -128,10 +128,11 @@ class Vehicle:
     @property
     def counters(self) -> dict[str, int]:
         """Ticks run, outputs saturated, commands refused, ticks late and overrun (real-time
-        pacing), failsafes, rotor-speed clamps."""
+        pacing), failsafes, ticks whose allocation had inputs at a limit or was out of reach."""
         c = self._s["counters"]
         return {"ticks": self.tick_index, "saturations": int(c["saturations"]), **self._counters,
-                "rotor_min_clamps": int(c["rotor_min_clamps"])}
+                "allocation_bounded": int(c["allocation_bounded"]),
+                "allocation_unreachable": int(c["allocation_unreachable"])}
 
     def count(self, name: str, n: int = 1) -> None:
         """Add to a counter of the pacing (late_ticks, overruns)."""
@@ -205,31 +206,49 @@ class Vehicle:
         self.commander.sync_status()
 
     def inject_fault(self, kind: str, index: int, value: float | None = None) -> CommandResult:
-        """Actuator faults of propeller group `index` (0..3): "motor_stop", "thrust_scale" (value:
-        the factor on k_f), "servo_stuck" (value: angle [rad], None: where it is); "clear"."""
+        """A fault of the simulated hardware, propeller group `index` (0..3): "motor_stop",
+        "motor_stuck" (value: speed [rad/s], None: where it is), "thrust_scale" (value: the factor
+        on k_f), "servo_stuck" (value: angle [rad], None: where it is), "servo_slow" (value: the
+        factor on the servo's rate limit, default 0.2); "clear" (every actuator healthy)."""
         esc, servo = self._s["esc"], self._s["servo"]
         if kind == "clear":
-            esc["stopped"], esc["thrust_scale"], servo["stuck"] = 0, 1.0, 0
+            actuators.healthy(esc, servo)
             self._emit(EventKind.FAULT, Severity.NOTICE, "actuator faults cleared")
             return self._command(ACCEPTED)
-        if kind not in ("motor_stop", "thrust_scale", "servo_stuck"):
-            return CommandResult(Outcome.UNSUPPORTED, f"unknown fault kind {kind!r}")
+        if kind not in _FAULT_KINDS:
+            return CommandResult(Outcome.UNSUPPORTED, f"unknown fault kind {kind!r} (one of {', '.join(_FAULT_KINDS)})")
         if index not in range(4):
             return CommandResult(Outcome.DENIED, f"actuator index {index} outside 0..3")
+        if value is not None and not np.isfinite(value):
+            return CommandResult(Outcome.DENIED, f"{kind}: value must be finite, got {value}")
         if kind == "motor_stop":
             esc["stopped"][index] = 1
+        elif kind == "motor_stuck":
+            speed = abs(float(esc["speed_radps"][index])) if value is None else abs(float(value))
+            esc["stuck"][index], esc["stuck_radps"][index] = 1, SPIN_DIRECTION[index] * speed
         elif kind == "thrust_scale":
-            scale = 0.0 if value is None else float(value)
-            if not (np.isfinite(scale) and scale >= 0.0):
-                return CommandResult(Outcome.DENIED, f"thrust_scale must be finite and >= 0, got {scale}")
-            esc["thrust_scale"][index] = scale
-        else:
+            if value is None or value < 0.0:
+                return CommandResult(Outcome.DENIED, f"thrust_scale must be given and >= 0, got {value}")
+            esc["thrust_scale"][index] = value
+        elif kind == "servo_stuck":
             angle = float(servo["tilt_rad"][index]) if value is None else float(value)
-            if not np.isfinite(angle):
-                return CommandResult(Outcome.DENIED, f"stuck angle must be finite, got {angle}")
             servo["stuck"][index], servo["stuck_rad"][index] = 1, angle
-        self._emit(EventKind.FAULT, Severity.CRITICAL, "fault: " + "; ".join(self.faults))
+        else:
+            scale = 0.2 if value is None else float(value)
+            if not 0.0 < scale <= 1.0:
+                return CommandResult(Outcome.DENIED, f"servo_slow: the rate factor must be in (0, 1], got {scale}")
+            servo["rate_scale"][index] = scale
+        self._emit(EventKind.FAULT, Severity.CRITICAL, "fault injected: " + "; ".join(self.faults))
         return self._command(ACCEPTED)
+
+    def reboot(self) -> CommandResult:
+        """Restart the firmware (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN): crashed, terminated and the
+        failed actuators it knew of are forgotten, the estimator aligns again as at power-on; the
+        simulated vehicle stays as it is."""
+        result = self.commander.reboot()
+        if result.accepted:
+            self._board.power_on_estimator()
+        return self._command(result)
 
     # ----------------------------------------------------------------- events
 

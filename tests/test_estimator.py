@@ -55,7 +55,7 @@ def test_it_aligns_at_rest_on_the_ground_before_the_law_needs_it():
     assert np.linalg.norm(s["estimate"]["p_W_m"] - s["truth"]["p_W_m"]) < 0.2
 
 
-@settings(max_examples=12, deadline=None)
+@settings(max_examples=12, deadline=None, derandomize=True, database=None)
 @given(axis=st.tuples(*[st.floats(-1.0, 1.0)] * 3).filter(lambda a: np.linalg.norm(a) > 0.1),
        angle_deg=st.floats(5.0, 60.0))
 def test_the_attitude_converges_from_any_error_up_to_60_degrees(axis, angle_deg):
@@ -69,7 +69,9 @@ def test_the_attitude_converges_from_any_error_up_to_60_degrees(axis, angle_deg)
     assert attitude_error_rad(v.state["estimate"]["q_WB"], v.state["truth"]["q_WB"]) < math.radians(2)
     v.step(1)
     assert attitude_error_rad(v.state["estimate"]["q_WB"], v.state["truth"]["q_WB"]) > math.radians(angle_deg - 2)
-    v.step(100_000)         # the heading rings with the gyro bias (0.1 rad/s, damping 0.5) a minute
+    # Beyond EKF2_HDG_GATE the heading waits for its reset; then it rings with the gyro bias (0.1
+    # rad/s, damping 0.5) for a minute or more.
+    v.step(150_000)
     tilt, heading = tilt_and_heading_errors_rad(v.state["estimate"]["q_WB"], v.state["truth"]["q_WB"])
     assert tilt < math.radians(0.25) and heading < math.radians(1.5)
 

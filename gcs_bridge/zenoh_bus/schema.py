@@ -12,9 +12,11 @@ link counter of a vehicle without MAVLink). Enumerations inside float fields (mo
 phase) are indices in the tuples below.
 
 Any change to a topic or to an enumeration tuple must increase SCHEMA_VERSION; decoders refuse
-other versions. Version 2: topics carry the state's fields by name, type and shape (reference R_WD
-is a 3x3 matrix), TRAJECTORY mode. Version 3: "estimate" (a new id: ids are never reused), what
-the law flies on and the estimator's status, beside "truth", the plant's state.
+other versions. Version 2: the "estimate" topic is gone (there is no estimator yet: "truth" carries
+the plant's state), topics carry the state's fields by name, type and shape (reference R_WD is a
+3x3 matrix), TRAJECTORY mode. Version 3: the link counter refused_mission. Version 4: the
+allocation's counters on the status topic. Version 5: "estimate" again, with a new id (ids are
+never reused): what the law flies on and the estimator's status, beside "truth", the plant's.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from firmware_sim.api import EventKind, FlightMode, LandedState
 from firmware_sim.commander import Phase
 from firmware_sim.state import BOARD_STATE
 
-SCHEMA_VERSION = 3
+SCHEMA_VERSION = 5
 KEY_ROOT = "tiltquad"
 
 # Enumeration codes (the index is the code). Append only, with a version bump.
@@ -35,7 +37,7 @@ FLIGHT_MODES: tuple[str, ...] = ("HOLD", "POSITION", "TAKEOFF", "LAND", "OFFBOAR
 LANDED_STATES: tuple[str, ...] = ("UNDEFINED", "ON_GROUND", "IN_AIR", "TAKEOFF", "LANDING")  # = MAV_LANDED_STATE
 PHASES: tuple[str, ...] = ("disarmed", "idle", "spinup", "flying", "spindown")
 EVENT_KINDS: tuple[str, ...] = ("armed", "disarmed", "mode_changed", "refused", "failsafe", "fault", "landed",
-                                "takeoff", "info")
+                                "takeoff", "info", "crash")
 
 #: The unit a state field's name ends in.
 _UNIT_OF_SUFFIX = {"m": "m", "mps": "m/s", "mps2": "m/s^2", "mps3": "m/s^3", "rad": "rad", "radps": "rad/s",
@@ -163,6 +165,12 @@ _CONTROLLER = (
     state_field("control.sigma_min_A", "smallest singular value of the decoupling matrix A, eq (11)", unit=""),
     state_field("control.e_p_W_m", "position tracking error p_d - p, W"),
     state_field("control.e_R_rad", "orientation tracking error e_R, eq (16)"),
+    state_field("control.allocation", "allocation: 0 exact, 1 inputs at a limit, 2 demand out of reach", unit=""),
+    state_field("control.at_limit", "1 where an input (w_dot 1-4, tilt rates 1-4) is at its limit", unit=""),
+    state_field("control.unmet_jerk_W_mps3", "the part of the jerk demand the actuators could not deliver, W"),
+    state_field("control.unmet_omega_ddot_B_radps3", "the part of the angular-jerk demand not delivered, B"),
+    state_field("control.rotor_locked", "1 where a rotor has failed and the law holds it", unit=""),
+    state_field("control.tilt_locked", "1 where a tilt servo is stuck and the law holds it", unit=""),
 )
 _ACTUATORS = (
     state_field("outputs.outputs_us", "the 8 outputs: 1-4 ESCs, 5-8 tilt servos (pulse widths)"),
@@ -175,7 +183,7 @@ _ACTUATORS = (
 )
 #: The vehicle's counters (Vehicle.counters) on the status topic, after its six states.
 STATUS_COUNTERS: tuple[str, ...] = ("ticks", "saturations", "refusals", "late_ticks", "overruns", "failsafes",
-                                    "rotor_min_clamps")
+                                    "allocation_bounded", "allocation_unreachable")
 _STATUS = (
     value_field("armed", "1 armed, 0 disarmed"),
     value_field("mode", "flight mode: index in FLIGHT_MODES"),
@@ -191,7 +199,7 @@ LINK_MAVLINK_STATS: tuple[str, ...] = (
     "bad_crc", "bad_prefix", "malformed", "truncated", "unknown_message", "wrong_target", "own_echo", "ignored",
     "unsigned_refused", "bad_signature", "refused_commands", "refused_setpoints", "refused_params",
     "flood_dropped", "statustext_suppressed", "gcs_lost", "peers_evicted", "commands", "setpoints",
-    "internal_errors",
+    "internal_errors", "refused_mission",
 )
 _LINK = (
     *(value_field(name, f"MAVLink: {name.replace('_', ' ')} (NaN: no MAVLink link)") for name in LINK_MAVLINK_STATS),

@@ -39,7 +39,7 @@ class Vehicle:
     def __init__(self, params: ParameterTable | None = None, system_id: int = 1, ground: bool = True) -> None:
         self.params = params or ParameterTable()
         self.system_id = system_id
-        self._board = Board(self.params, ground=ground)
+        self._board = Board(self.params, ground=ground, system_id=system_id)
         self.tick_hz = self._board.tick_hz
         self.dt_us = self._board.dt_us
         self.dt_s = self.dt_us * 1e-6
@@ -243,8 +243,12 @@ class Vehicle:
 
     def reboot(self) -> CommandResult:
         """Restart the firmware (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN): crashed, terminated and the
-        failed actuators it knew of are forgotten; the simulated vehicle stays as it is."""
-        return self._command(self.commander.reboot())
+        failed actuators it knew of are forgotten, the estimator aligns again as at power-on; the
+        simulated vehicle stays as it is."""
+        result = self.commander.reboot()
+        if result.accepted:
+            self._board.power_on_estimator()
+        return self._command(result)
 
     # ----------------------------------------------------------------- events
 

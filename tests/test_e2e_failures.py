@@ -49,7 +49,7 @@ def test_a_rotor_lost_at_a_5m_hover_over_mavlink_holds_then_lands_on_command(til
             return gl.sim_time_s - failed_at_s > 8.0
         link.wait_until(hold, 12.0, "8 s on three rotors")
         assert worst[0] < 0.5, worst[0]
-        assert link.armed and link.mode == "OFFBOARD"
+        assert link.armed and link.mode == "OFFBOARD", list(link.statustexts)
         assert any("Rotor 4 failed" in t for t in link.statustexts)
         assert link.land() == M.MAV_RESULT_ACCEPTED
     link.wait_until(lambda gl: not gl.armed, 40.0, "landed and disarmed")
@@ -79,6 +79,9 @@ def test_two_rotors_lost_crash_is_reported_and_the_sim_keeps_answering(tiltquad_
         link.wait_until(lambda gl: any(t.startswith("Crash detected") for t in gl.statustexts), 10.0, "crash")
     link.wait_until(lambda gl: gl.latest["HEARTBEAT"].system_status == M.MAV_STATE_EMERGENCY, 3.0,
                     "heartbeat EMERGENCY")
+    crashed_s = link.sim_time_s
+    # On its springy gear it bounces, and each hard bounce is an impact: a reboot waits for rest.
+    link.wait_until(lambda gl: gl.sim_time_s - crashed_s >= 3.0, 5.0, "at rest")
     assert not link.armed
     assert link.arm() == M.MAV_RESULT_TEMPORARILY_REJECTED                  # until a reboot
     assert link.set_parameter("MIS_TAKEOFF_ALT", 3.0) == 3.0               # it still answers

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from controller.rotations import quat_to_rot, tilt_angle
-from firmware_sim import board
+from firmware_sim import board, estimator
 from firmware_sim.api import EventKind, FlightMode, LandedState, PositionSetpoint, Severity
 from firmware_sim.board import Board
 from firmware_sim.params import ParameterTable
@@ -28,7 +28,7 @@ def hovering(**params) -> Vehicle:
     v.set_position_setpoint(HOLD)
     assert v.set_mode(FlightMode.OFFBOARD).accepted and v.arm().accepted
     fly(v, 10.0)
-    assert abs(v.state["truth"]["p_W_m"][2] - HOVER_M) < 0.01
+    assert abs(v.state["truth"]["p_W_m"][2] - HOVER_M) < 0.3          # on the sensors: their noise and drift
     return v
 
 
@@ -105,7 +105,12 @@ def test_a_dive_into_the_ground_is_a_crash_not_a_landing():
     crash_checks(v)
     assert "impact" in texts_of(v, EventKind.CRASH)[0]
     assert EventKind.LANDED not in {e.kind for e in v.events}
+    fly(v, 3.0, setpoint=None)                                   # at rest, the estimate astray after the impact
     assert v.reboot().accepted and not v.commander.crashed and v.prearm_check() == ""
+    assert v.state["estimator"]["phase"] == estimator.PHASE_ALIGNING       # the firmware's estimator restarts
+    fly(v, 2.0, setpoint=None)
+    assert v.state["estimator"]["phase"] == estimator.PHASE_NAVIGATING
+    assert np.linalg.norm(v.state["estimate"]["p_W_m"] - v.state["truth"]["p_W_m"]) < 1.0
 
 
 def test_two_adjacent_rotors_out_the_vehicle_says_so_falls_and_crashes():
@@ -140,7 +145,7 @@ def test_a_stuck_rotor_and_a_stuck_servo_are_flown_around():
     fly(v, 12.0, setpoint=target)
     failed = texts_of(v, EventKind.FAILSAFE)
     assert any("Rotor 2 failed" in t and "without it" in t for t in failed), failed
-    assert np.linalg.norm(v.state["truth"]["p_W_m"] - target.position_W_m) < 0.1
+    assert np.linalg.norm(v.state["truth"]["p_W_m"] - target.position_W_m) < 0.3    # on the sensors
     assert v.armed and not v.commander.crashed
 
 

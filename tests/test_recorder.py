@@ -102,7 +102,7 @@ def test_the_report_is_stored_in_the_file_and_reads_back_as_arrays(flight):
     assert rec.topics["reference"].fields["R_WD"].shape == (600, 3, 3)       # the state's own shape
     np.testing.assert_array_equal(rec.topics["status"].fields["armed"][-5:], 1.0)
     np.testing.assert_allclose(truth.time_s[:2], [0.01, 0.02])
-    assert truth.fields["p_W_m"][-1, 2] == pytest.approx(1.0, abs=0.05)       # it took off to 1 m
+    assert truth.fields["p_W_m"][-1, 2] == pytest.approx(1.0, abs=0.15)       # it took off to 1 m (on its barometer)
     assert np.all(np.isnan(rec.topics["setpoint"].fields["pos_p_m"]))          # NaN survives as null
     assert [e.kind for e in rec.events][:3] == ["refused", "armed", "mode_changed"]
     assert "arm first" in rec.events[0].text

@@ -1,4 +1,5 @@
-"""Pacing policies around Vehicle.step(): lockstep (as fast as possible) or paced to a clock.
+"""Pacing policies around the step() of a Vehicle or a Fleet of them: lockstep (as fast as
+possible) or paced to a clock.
 
 The vehicle never reads a clock; pacing is the only place that does, and the clock and the
 sleep are injected so the policy itself can be tested. Also here: how the loop's thread is
@@ -15,11 +16,9 @@ import sys
 import threading
 import time
 from contextlib import contextmanager
-from typing import Callable, Iterator
+from typing import Callable, Iterator, Protocol
 
 import numpy as np
-
-from firmware_sim.vehicle import Vehicle
 
 log = logging.getLogger(__name__)
 
@@ -27,12 +26,26 @@ log = logging.getLogger(__name__)
 RT_PRIORITY_RANGE = (1, 99)
 
 
-def run_lockstep(vehicle: Vehicle, duration_s: float) -> None:
+class Stepped(Protocol):
+    """What pacing steps: a firmware_sim Vehicle, or a Fleet of them."""
+
+    tick_hz: int
+    dt_us: int
+
+    @property
+    def time_us(self) -> int: ...
+
+    def step(self, ticks: int = 1) -> None: ...
+
+    def count(self, name: str, n: int = 1) -> None: ...
+
+
+def run_lockstep(vehicle: Stepped, duration_s: float) -> None:
     """Advance the vehicle by duration_s of simulated time, as fast as the machine allows."""
     vehicle.step(int(round(duration_s * vehicle.tick_hz)))
 
 
-def run_lockstep_until(vehicle: Vehicle, stop: Callable[[], bool], max_speed: float = 0.0, batch_ticks: int = 50,
+def run_lockstep_until(vehicle: Stepped, stop: Callable[[], bool], max_speed: float = 0.0, batch_ticks: int = 50,
                        clock_ns: Callable[[], int] = time.monotonic_ns,
                        sleep_s: Callable[[float], None] = time.sleep, end_us: int | None = None) -> None:
     """Lockstep in batches of batch_ticks until stop() (checked between batches) or, if given,
@@ -52,7 +65,7 @@ def run_lockstep_until(vehicle: Vehicle, stop: Callable[[], bool], max_speed: fl
                 sleep_s(ahead_s)
 
 
-def run_until(vehicle: Vehicle, condition: Callable[[], bool], timeout_s: float) -> bool:
+def run_until(vehicle: Stepped, condition: Callable[[], bool], timeout_s: float) -> bool:
     """Lockstep until condition() holds (checked every tick) or timeout_s simulated seconds pass."""
     for _ in range(int(round(timeout_s * vehicle.tick_hz))):
         if condition():
@@ -250,11 +263,11 @@ def realtime_priority(priority: int) -> Iterator[bool]:
 
 
 class RealtimePacer:
-    """Runs ticks at wall-clock time x speed.
+    """Runs ticks of a vehicle (or of every vehicle of a fleet, in one slot) at wall-clock time x speed.
 
     A tick that starts later than its slot by more than `late_threshold_us` is late; a tick
     that starts after the next tick's slot has already begun is an overrun. Both are counted
-    in vehicle.counters. The pacer never skips ticks to catch up: simulated time stays exact,
+    (vehicle.count). The pacer never skips ticks to catch up: simulated time stays exact,
     and lateness shows up in the counters instead.
 
     sleep_s waits between ticks and may return early (the UDP bridge's wait does, once it has
@@ -265,7 +278,7 @@ class RealtimePacer:
     system granted it is in `rt_priority_granted` once run() has started.
     """
 
-    def __init__(self, vehicle: Vehicle, speed: float = 1.0, clock_ns: Callable[[], int] = time.monotonic_ns,
+    def __init__(self, vehicle: Stepped, speed: float = 1.0, clock_ns: Callable[[], int] = time.monotonic_ns,
                  sleep_s: Callable[[float], None] = time.sleep, late_threshold_us: float = 500.0,
                  keep_lateness: int = 0, rt_priority: int = 0) -> None:
         if not speed > 0.0:
@@ -274,9 +287,11 @@ class RealtimePacer:
         self.rt_priority_granted = False
         self.vehicle = vehicle
         self.speed = speed
+        self.period_us = vehicle.dt_us / speed
+        """The slots' length [us of wall time]: a tick later than this overran."""
+        self.late_threshold_us = late_threshold_us
         self._clock_ns = clock_ns
         self._sleep_s = sleep_s
-        self._late_threshold_us = late_threshold_us
         self._lateness_us = np.zeros(keep_lateness)
         self.lateness_count = 0
 
@@ -293,7 +308,7 @@ class RealtimePacer:
 
     def _run(self, stop: Callable[[], bool], max_ticks: int | None) -> None:
         v = self.vehicle
-        period_ns = v.dt_us * 1000.0 / self.speed
+        period_ns = self.period_us * 1000.0
         start_ns = self._clock_ns()
         n = 0
         spin_ns = 200_000     # busy-wait the last 0.2 ms: sleep() is too coarse for 1 kHz
@@ -309,7 +324,7 @@ class RealtimePacer:
             if self.lateness_count < len(self._lateness_us):
                 self._lateness_us[self.lateness_count] = late_us
             self.lateness_count += 1
-            if late_us > self._late_threshold_us:
+            if late_us > self.late_threshold_us:
                 v.count("late_ticks")
             if late_us * 1000.0 > period_ns:
                 v.count("overruns")

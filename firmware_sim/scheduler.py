@@ -3,8 +3,11 @@
 A periodic task runs after every tick whose index is `phase_ticks` modulo its divisor of the
 tick rate (rate_hz must divide it); tasks due after the same tick run in the order they were
 added. A wakeup runs after every tick that ends at or after its due time (a callable, asked
-before every run of ticks and after it; math.inf: not due). Between those, the board runs its
-ticks in one call: `ticks_until_due` says how many.
+before every run of ticks, and after it once a task or a wakeup has run; math.inf: not due).
+Between those, the board runs its ticks in one call: `ticks_until_due` says how many. A due
+time may change only with what Python does between runs (a task, a wakeup, a message handled),
+never with the ticks: so until something runs after a run, the times asked before it hold (a
+real-time fleet steps each vehicle one tick at a time, and asks once per tick instead of twice).
 
 Phases: the commander and zenoh's topics run on tick 0 of their periods (the commander costs a
 few microseconds; in lockstep, every tick a task falls due on ends a run of ticks), the MAVLink
@@ -28,6 +31,7 @@ class Scheduler:
         self._tasks: list[list] = []          # [next tick, divisor, fn]
         self._next_tick = _NEVER              # the earliest of the tasks' next ticks
         self._wakeups: list[tuple[Callable[[], float], Callable[[int], None]]] = []
+        self._due_us: list[float] = []            # the wakeups' due times, as last asked
 
     def add_task(self, rate_hz: float, fn: Callable[[int], None], tick: int, phase_ticks: int = 0) -> None:
         """Run fn(time_us) after every tick whose index is phase_ticks modulo tick_hz / rate_hz,
@@ -48,14 +52,17 @@ class Scheduler:
     def ticks_until_due(self, tick: int, time_us: int, limit: int) -> int:
         """How many ticks (1..limit) may run from `tick` before a task or a wakeup is due."""
         n = min(limit, self._next_tick - tick)
-        for due_us, _ in self._wakeups:
-            wait_us = due_us() - time_us
+        self._due_us = [due_us() for due_us, _ in self._wakeups]
+        for due in self._due_us:
+            wait_us = due - time_us
             if wait_us < math.inf:
                 n = min(n, -(-int(wait_us) // self.dt_us))         # ticks until due, rounded up
         return max(n, 1)
 
     def run_due(self, tick: int, time_us: int) -> None:
-        """After the tick that made the index `tick`: the tasks due now, then the wakeups."""
+        """After the tick that made the index `tick` (a run that ticks_until_due allowed): the
+        tasks due now, then the wakeups."""
+        fresh = True            # whether the times asked before the run still hold
         if tick >= self._next_tick:
             next_tick = _NEVER
             for task in self._tasks:
@@ -65,6 +72,9 @@ class Scheduler:
                 if task[0] < next_tick:
                     next_tick = task[0]
             self._next_tick = next_tick
-        for due_us, fn in self._wakeups:
-            if time_us >= due_us():
+            fresh = False
+        asked = self._due_us
+        for i, (due_us, fn) in enumerate(self._wakeups):
+            if time_us >= (asked[i] if fresh and i < len(asked) else due_us()):
                 fn(time_us)
+                fresh = False

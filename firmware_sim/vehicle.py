@@ -35,7 +35,10 @@ _LIVE_IN_FLIGHT = ("SIM_HOME_LAT", "SIM_HOME_LON", "SIM_HOME_ALT")
 class Vehicle:
     """One emulated vehicle, stepped tick by tick; disarmed on the ground at the origin."""
 
-    def __init__(self, params: ParameterTable | None = None, system_id: int = 1, ground: bool = True) -> None:
+    def __init__(self, params: ParameterTable | None = None, system_id: int = 1, ground: bool = True,
+                 commander_phase_ticks: int = 0) -> None:
+        """commander_phase_ticks: the commander runs after the ticks that are this modulo its
+        period (a real-time fleet staggers its vehicles' commanders over the ticks)."""
         self.params = params or ParameterTable()
         self.system_id = system_id
         self._board = Board(self.params, ground=ground)
@@ -43,6 +46,9 @@ class Vehicle:
         self.dt_us = self._board.dt_us
         self.dt_s = self.dt_us * 1e-6
         self._s = self._board.state[0]
+        # The clock as 1-element arrays: .item() reads one in a tenth of a record field's time,
+        # and step() reads both on every call (a real-time fleet: once per vehicle per tick).
+        self._time_us, self._tick = self._board.state["time_us"], self._board.state["tick"]
         view = self._board.state.view()
         view.flags.writeable = False
         self.state = view[0]
@@ -54,7 +60,7 @@ class Vehicle:
         self.plans = Plans()
         self.commander = Commander(self.params, self._s, lambda: self._board.config[0]["model"], self._emit,
                                    self._refuse, self._count)
-        self._scheduler.add_task(commander_hz(self.tick_hz), self.commander.step, 0)
+        self._scheduler.add_task(commander_hz(self.tick_hz), self.commander.step, 0, commander_phase_ticks)
         self.params.subscribe(self._on_param_changed)
         self.commander.sync_status()
         self._board.run(self.commander.reference.program, 0)   # loads (or compiles) the tick now
@@ -63,11 +69,11 @@ class Vehicle:
 
     @property
     def time_us(self) -> int:
-        return int(self._s["time_us"])
+        return self._time_us.item()
 
     @property
     def tick_index(self) -> int:
-        return int(self._s["tick"])
+        return self._tick.item()
 
     def step(self, ticks: int = 1) -> None:
         """Run `ticks` ticks; the tasks due between them run after the tick they are due after."""

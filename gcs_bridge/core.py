@@ -21,7 +21,6 @@ and/or a STATUSTEXT, and counted.
 from __future__ import annotations
 
 import logging
-import math
 import struct
 from typing import Callable, Sequence, TypeVar
 
@@ -98,6 +97,9 @@ class BridgeCore:
                                          self.count) for _ in self.links]
         """Each link's mission protocol (gcs_bridge.mission_protocol), by link index."""
         self._next_mission_poll_us = 0
+        # The mission protocols look on the first link's grid: with its 100 Hz streams in real
+        # time, and on the ticks a lockstep poll rate that divides 100 Hz reads the sockets.
+        self._mission_phase_us = links[0].phase_us % MISSION_POLL_US if links else 0
         self._params_per_tick = max(1, PARAM_VALUES_PER_S // vehicle.tick_hz)
         self._outgoing: list[Batch] = []
         self._events: list[Event] = []
@@ -208,7 +210,8 @@ class BridgeCore:
             self._next_liveness_us = now_link + _LIVENESS_CHECK_US
             self._check_liveness(now_link)
         if time_us >= self._next_mission_poll_us:
-            self._next_mission_poll_us = time_us + MISSION_POLL_US
+            phase = self._mission_phase_us
+            self._next_mission_poll_us = ((time_us - phase) // MISSION_POLL_US + 1) * MISSION_POLL_US + phase
             for link, mission in zip(links, self.missions):
                 self.send_outputs(link, mission.poll(now_link, time_us))
         for link in links:
@@ -216,12 +219,12 @@ class BridgeCore:
                 self.send_frames(link, self.telemetry.frames(link.codec, link.scheduler.pop_due(time_us)))
 
     def next_due_us(self) -> float:
-        """When tick() next has something to send [us, simulated]: now (0) while events or
-        parameter values wait, else the next stream's due time (math.inf: no stream). Peers'
-        liveness is judged on whichever tick it runs."""
+        """When tick() next has something to do [us, simulated]: now (0) while events or
+        parameter values wait, else the next stream's due time or the mission protocols' next
+        look, whichever comes first. Peers' liveness is judged on whichever tick it runs."""
         if self._events:
             return 0
-        due_us = math.inf
+        due_us = self._next_mission_poll_us
         for link in self.links:
             if link.param_queue:
                 return 0

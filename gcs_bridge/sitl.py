@@ -2,7 +2,10 @@
 
 Instance i is system i + 1 with two links: the GCS link listens on 18570 + i and sends to
 14550 (QGroundControl, MAVProxy), the API/offboard link listens on 14580 + i and sends to
-14540 + i (MAVSDK, offboard scripts). Loopback only unless another host is given.
+14540 + i (MAVSDK, offboard scripts), as PX4's px4-rc.mavlink numbers them. Loopback only
+unless another host is given. The vehicles of a fleet are consecutive instances: every GCS
+link sends to the same port (one ground station sees them all, by system id), and each API
+link to a port of its own.
 """
 
 from __future__ import annotations
@@ -12,7 +15,7 @@ from dataclasses import dataclass
 from gcs_bridge.core import BridgeCore
 from gcs_bridge.links import LinkConfig
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
-from gcs_bridge.udp import UdpBridge
+from gcs_bridge.udp import UdpBridge, UdpHub
 
 GCS_LOCAL_PORT = 18570
 GCS_REMOTE_PORT = 14550
@@ -41,23 +44,36 @@ class SitlPorts:
         return SitlPorts(GCS_LOCAL_PORT + instance, GCS_REMOTE_PORT, API_LOCAL_PORT + instance,
                          API_REMOTE_PORT + instance)
 
+    def for_vehicle(self, index: int) -> "SitlPorts":
+        """The ports of vehicle `index` of a fleet whose vehicle 0 has these, as PX4 SITL numbers
+        instances: the listen ports and the API link's send-to port one up per vehicle (0, any
+        port, stays 0), the GCS link's send-to port shared (for_instance(i).for_vehicle(k) is
+        for_instance(i + k))."""
+        def up(port: int) -> int:
+            return port + index if port else 0
+        return SitlPorts(up(self.gcs_local), self.gcs_remote, up(self.api_local), up(self.api_remote))
+
 
 def system_id_for_instance(instance: int) -> int:
     return instance + 1
 
 
 def sitl_bridge(vehicle, ports: SitlPorts, host: str = LOOPBACK, remote_host: str = LOOPBACK,
-                link_clock_us=None, spread_bursts: bool = True) -> UdpBridge:
-    """A BridgeCore for `vehicle` with PX4 SITL's two links, on UDP sockets bound to `host`.
+                link_clock_us=None, spread_bursts: bool = True, stagger_us: int = 0,
+                hub: UdpHub | None = None) -> UdpBridge:
+    """A BridgeCore for `vehicle` with PX4 SITL's two links, on UDP sockets bound to `host`,
+    polled by `hub` (None: one of its own).
 
-    spread_bursts: the links stream at GCS_LINK_PHASE_US and API_LINK_PHASE_US; False: on the
-    multiples of their periods, with zenoh's topics. That suits lockstep: it has no slot to keep
-    short, and with the bursts on the same ticks, fewer ticks have work and the quiet ones
-    between run in one kernel call (15-20 % faster).
-    Not yet attached: call .attach(vehicle) to poll it from the loop.
+    spread_bursts: the links stream at GCS_LINK_PHASE_US and API_LINK_PHASE_US, later by
+    stagger_us (a fleet gives each vehicle its own, so that their bursts fall on different
+    ticks); False: on the multiples of their periods, with zenoh's topics. That suits
+    lockstep: it has no slot to keep short, and with the bursts on the same ticks, fewer ticks
+    have work and the quiet ones between run in one kernel call (15-20 % faster).
+    Not yet attached: call .attach(vehicle) (or the hub's attach) to poll it from the loop.
     """
-    gcs_phase_us, api_phase_us = (GCS_LINK_PHASE_US, API_LINK_PHASE_US) if spread_bursts else (0, 0)
+    gcs_phase_us, api_phase_us = ((GCS_LINK_PHASE_US + stagger_us, API_LINK_PHASE_US + stagger_us)
+                                  if spread_bursts else (0, 0))
     links = [LinkConfig("gcs", GCS_LINK_RATES_HZ, (remote_host, ports.gcs_remote), gcs_phase_us),
              LinkConfig("api", ONBOARD_LINK_RATES_HZ, (remote_host, ports.api_remote), api_phase_us)]
     core = BridgeCore(vehicle, links, link_clock_us=link_clock_us)
-    return UdpBridge(core, [(host, ports.gcs_local), (host, ports.api_local)])
+    return UdpBridge(core, [(host, ports.gcs_local), (host, ports.api_local)], hub=hub)

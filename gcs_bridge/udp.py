@@ -1,8 +1,9 @@
-"""The UDP adapter: one non-blocking socket per link, polled from a vehicle task.
+"""The UDP adapter: one non-blocking socket per link, polled from a task of the loop by a hub
+that a fleet's bridges share (one poll syscall for all their sockets; a lone bridge has its own).
 
 Everything received is handed to the core between ticks, so every input takes effect at a
 tick boundary (and a lockstep run stays deterministic for a given arrival order). A lockstep
-run polls less often than every tick (`attach`'s poll_hz): the ticks between polls then run
+run polls less often than every tick (`UdpHub.attach`'s poll_hz): the ticks between polls then run
 in one call of the compiled kernel, and telemetry still goes out on the tick it is due. Work
 per poll is bounded: after `max_datagrams_per_poll` datagrams on a link, up to
 `max_drain_per_poll` more are read and dropped (counted as flood_dropped); the rest wait
@@ -36,66 +37,64 @@ RECEIVE_BUFFER_BYTES = 1 << 20
 EARLY_ANSWER_MIN_S = 0.0005
 
 
-class UdpBridge:
-    """Sockets bound to `binds[i]` (host, port) for link i of `core`; port 0 picks a free port."""
+class UdpHub:
+    """One poller over the sockets of any number of bridges (a fleet's, or one bridge's own).
 
-    def __init__(self, core: BridgeCore, binds: Sequence[tuple[str, int]], *, max_datagrams_per_poll: int = 16,
-                 max_drain_per_poll: int = 256) -> None:
-        if len(binds) != len(core.links):
-            raise ValueError(f"{len(core.links)} links need {len(core.links)} addresses, got {len(binds)}")
-        self.core = core
-        self._max_datagrams = max_datagrams_per_poll
-        self._max_drain = max_drain_per_poll
-        self._sockets: list[socket.socket] = []
+    `attach(loop)` polls them from one task of the loop (a Vehicle, or a Fleet of them): one
+    poll syscall for every socket, then the tick of each bridge that received something; and
+    each bridge's vehicle wakes its bridge on the ticks it has something due (telemetry, the
+    mission protocol's look, events). `wait` is the pacer's sleep, over every socket.
+    """
+
+    def __init__(self) -> None:
+        self.bridges: list[UdpBridge] = []
         self._poller = select.poll()      # one cheap syscall per tick tells which sockets have data
-        self._index_of_fd: dict[int, int] = {}
+        self._owner_of_fd: dict[int, tuple[UdpBridge, int]] = {}
+        self._sockets: list[socket.socket] = []
         self._answered_early = False
-        try:
-            for host, port in binds:
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
-                sock.setblocking(False)
-                self._sockets.append(sock)
-                sock.bind((host, port))
-                self._poller.register(sock, select.POLLIN)
-                self._index_of_fd[sock.fileno()] = len(self._sockets) - 1
-        except OSError:
-            self.close()
-            raise
+        self._deferring: set[UdpBridge] = set()
 
-    @property
-    def stats(self) -> dict[str, int]:
-        """The link statistics (see BridgeCore.stats)."""
-        return self.core.stats
+    def add(self, bridge: UdpBridge) -> None:
+        """Poll a bridge's sockets from now on (UdpBridge does it when made)."""
+        self.bridges.append(bridge)
+        for index, sock in enumerate(bridge.sockets):
+            self._poller.register(sock, select.POLLIN)
+            self._owner_of_fd[sock.fileno()] = (bridge, index)
+            self._sockets.append(sock)
 
-    @property
-    def local_addresses(self) -> list[tuple[str, int]]:
-        """(host, port) each link listens and sends on."""
-        return [s.getsockname()[:2] for s in self._sockets]
+    def remove(self, bridge: UdpBridge) -> None:
+        """Stop polling a bridge's sockets (before they are closed)."""
+        if bridge not in self.bridges:
+            return
+        self.bridges.remove(bridge)
+        self._deferring.discard(bridge)
+        for sock in bridge.sockets:
+            self._poller.unregister(sock)
+            del self._owner_of_fd[sock.fileno()]
+            self._sockets.remove(sock)
 
-    def attach(self, vehicle, poll_hz: int | None = None) -> None:
-        """Poll poll_hz times a (simulated) second, by default after every tick, and after
-        every tick on which the core has something to send (telemetry, events, parameters)."""
-        vehicle.add_task(poll_hz or vehicle.tick_hz, self.poll)
-        vehicle.add_wakeup(self.core.next_due_us, self.poll)
+    def attach(self, loop, poll_hz: int | None = None) -> None:
+        """Poll poll_hz times a (simulated) second from a task of `loop` (a Vehicle or a Fleet),
+        by default after every tick; each bridge also runs its tick after every tick on which its
+        core has something to send (telemetry, events, parameters)."""
+        loop.add_task(poll_hz or loop.tick_hz, self.poll)
+        for bridge in self.bridges:
+            bridge.core.vehicle.add_wakeup(bridge.core.next_due_us, bridge.service)
 
     def poll(self, time_us: int) -> None:
-        """Receive what has arrived, let the core run its tick, send what it produced."""
+        """What waited since the last poll, then what has arrived; then the tick of each bridge
+        that received something (the others' vehicles wake them when they have something due)."""
         self._answered_early = False
-        try:
-            self.core.handle_deferred()
-        except Exception:       # a bug must not stop the vehicle: log it, count it, fly on
-            log.exception("bridge failed on a message kept back from the wait")
-            self.core.count("internal_errors")
+        touched = list(self._deferring)
+        for bridge in touched:
+            bridge.handle_deferred()
+        self._deferring.clear()
         for fd, _events in self._poller.poll(0):
-            index = self._index_of_fd[fd]
-            self._receive(index, self._sockets[index])
-        try:
-            self.core.tick(time_us)
-        except Exception:
-            log.exception("bridge tick failed")
-            self.core.count("internal_errors")
-        self.flush()
+            bridge, index = self._owner_of_fd[fd]
+            bridge.receive(index)
+            touched.append(bridge)
+        for bridge in dict.fromkeys(touched):
+            bridge.service(time_us)
 
     def wait(self, timeout_s: float) -> None:
         """Sleep up to timeout_s between ticks; if datagrams arrive (the first time since the
@@ -115,14 +114,82 @@ class UdpBridge:
         if left_s < 0.0:            # the pacer's final busy-wait: the next poll answers
             return
         self._answered_early = True
+        answered = []
         for sock in readable:
-            self._receive(self._index_of_fd[sock.fileno()], sock,
-                          None if left_s >= EARLY_ANSWER_MIN_S else deadline_s)
+            bridge, index = self._owner_of_fd[sock.fileno()]
+            bridge.receive(index, None if left_s >= EARLY_ANSWER_MIN_S else deadline_s)
+            if bridge.core.deferring:
+                self._deferring.add(bridge)
+            answered.append(bridge)
+        for bridge in dict.fromkeys(answered):
+            bridge.flush()
+
+
+class UdpBridge:
+    """Sockets bound to `binds[i]` (host, port) for link i of `core`; port 0 picks a free port.
+    They are polled by `hub` (by default one of the bridge's own)."""
+
+    def __init__(self, core: BridgeCore, binds: Sequence[tuple[str, int]], *, hub: UdpHub | None = None,
+                 max_datagrams_per_poll: int = 16, max_drain_per_poll: int = 256) -> None:
+        if len(binds) != len(core.links):
+            raise ValueError(f"{len(core.links)} links need {len(core.links)} addresses, got {len(binds)}")
+        self.core = core
+        self.hub = UdpHub() if hub is None else hub
+        self._max_datagrams = max_datagrams_per_poll
+        self._max_drain = max_drain_per_poll
+        self.sockets: list[socket.socket] = []
+        try:
+            for host, port in binds:
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+                sock.setblocking(False)
+                self.sockets.append(sock)
+                sock.bind((host, port))
+        except OSError:
+            self.close()
+            raise
+        self.hub.add(self)
+
+    @property
+    def stats(self) -> dict[str, int]:
+        """The link statistics (see BridgeCore.stats)."""
+        return self.core.stats
+
+    @property
+    def local_addresses(self) -> list[tuple[str, int]]:
+        """(host, port) each link listens and sends on."""
+        return [s.getsockname()[:2] for s in self.sockets]
+
+    def attach(self, vehicle, poll_hz: int | None = None) -> None:
+        """A bridge alone in its hub: poll it from `vehicle` (see UdpHub.attach)."""
+        if self.hub.bridges != [self]:
+            raise ValueError("this bridge shares its hub: attach the hub to the loop that ticks its vehicles")
+        self.hub.attach(vehicle, poll_hz)
+
+    def wait(self, timeout_s: float) -> None:
+        """The hub's wait (UdpHub.wait): the pacer's sleep, answering what arrives meanwhile."""
+        self.hub.wait(timeout_s)
+
+    def handle_deferred(self) -> None:
+        """What the core kept back from a wait, now (a bug must not stop the vehicle)."""
+        try:
+            self.core.handle_deferred()
+        except Exception:       # a bug must not stop the vehicle: log it, count it, fly on
+            log.exception("bridge failed on a message kept back from the wait")
+            self.core.count("internal_errors")
+
+    def service(self, time_us: int) -> None:
+        """Let the core run its tick, send what it produced."""
+        try:
+            self.core.tick(time_us)
+        except Exception:
+            log.exception("bridge tick failed")
+            self.core.count("internal_errors")
         self.flush()
 
     def flush(self) -> None:
         for index, destinations, datagrams in self.core.take_outgoing():
-            sock = self._sockets[index]
+            sock = self.sockets[index]
             for address in destinations:
                 for datagram in datagrams:
                     try:
@@ -131,12 +198,10 @@ class UdpBridge:
                         self.core.count("tx_errors")
 
     def close(self) -> None:
-        for sock in self._sockets:
-            if sock.fileno() in self._index_of_fd:
-                self._poller.unregister(sock)
+        self.hub.remove(self)
+        for sock in self.sockets:
             sock.close()
-        self._sockets = []
-        self._index_of_fd = {}
+        self.sockets = []
 
     def __enter__(self) -> "UdpBridge":
         return self
@@ -144,10 +209,11 @@ class UdpBridge:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _receive(self, index: int, sock: socket.socket, asks_until_s: float | None = None) -> None:
-        """Read and hand to the core up to max_datagrams, then drain a flood. asks_until_s [s,
-        time.monotonic]: only what asks something of the links is answered, and no datagram is
-        read after that time or once the core keeps one back; no drain (the poll's)."""
+    def receive(self, index: int, asks_until_s: float | None = None) -> None:
+        """Read link `index`'s socket: hand the core up to max_datagrams, then drain a flood.
+        asks_until_s [s, time.monotonic]: only what asks something of the links is answered, and
+        no datagram is read after that time or once the core keeps one back; no drain (the poll's)."""
+        sock = self.sockets[index]
         for _ in range(self._max_datagrams):
             if asks_until_s is not None and (self.core.deferring or time.monotonic() >= asks_until_s):
                 return

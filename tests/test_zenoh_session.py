@@ -106,3 +106,35 @@ def test_a_recorder_on_another_host_records_a_vehicle_over_tcp(tmp_path, who_lis
         report = recorder.stop()
     assert report.lossless and report.samples == publisher.samples == 5 * 100 + 10 + 1 + 1
     assert report.channels["tiltquad/5/truth"].first_seq == 0
+
+
+def test_a_recorder_on_another_host_subscribes_to_a_whole_fleet_over_tcp(tmp_path):
+    """`tiltquad sim --count 3 --zenoh-listen tcp/0.0.0.0:PORT`'s one session, with every vehicle's
+    keys, and `tiltquad record --connect tcp/<host>:PORT` on tiltquad/**: every sample of every
+    vehicle arrives, in order."""
+    from gcs_bridge.sitl import SitlPorts
+    from tools import fleet
+
+    port = free_port("tcp")
+    vehicle_conf = zs.vehicle_config(parse(zs.add_vehicle_arguments, ["--zenoh-listen", f"tcp/0.0.0.0:{port}"]), 0)
+    tool_conf = zs.client_config(parse(zs.add_client_arguments, ["--connect", f"tcp/127.0.0.1:{port}"]))
+    vehicles = fleet.make_vehicles(0, {}, fleet.grid_positions(3))
+    with fleet.FleetLinks(vehicles, SitlPorts(0, free_port(), 0, free_port()), lockstep=True) as links, \
+            zs.open_session(tool_conf) as session:
+        links.publish(zs.open_session(vehicle_conf))
+        recorder = Recorder(session, tmp_path / "fleet.mcap").start()
+        assert zs.wait_connected(session, WAIT_S)
+        deadline = time.monotonic() + WAIT_S
+        while not all(p.matching("truth") and p.matching("events") for p in links.publishers):
+            assert time.monotonic() < deadline
+            time.sleep(0.01)
+        links.attach(100)
+        for v in vehicles:
+            v.arm()
+        links.fleet.step(1000)
+        published = sum(p.samples for p in links.publishers)
+        while recorder.samples < published and time.monotonic() < deadline + WAIT_S:
+            time.sleep(0.02)
+        report = recorder.stop()
+    assert report.lossless and report.samples == published == 3 * (5 * 100 + 10 + 1 + 1)
+    assert {key.split("/")[1] for key in report.channels} == {"1", "2", "3"}

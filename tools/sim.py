@@ -1,8 +1,11 @@
-"""`tiltquad sim`: one vehicle in real time (or faster), MAVLink on PX4 SITL's ports.
+"""`tiltquad sim`: one vehicle, or a fleet of them in one process, in real time (or faster),
+MAVLink on PX4 SITL's ports.
 
 Instance i is system i + 1; its GCS link listens on 18570 + i and sends to 14550, its
-API/offboard link listens on 14580 + i and sends to 14540 + i. Loopback only unless
---address says otherwise. Prints where to connect, then a one-line status; Ctrl-C stops.
+API/offboard link listens on 14580 + i and sends to 14540 + i. --count N runs instances
+i..i+N-1 in this process (tools.fleet: each at its own start position and geodetic home),
+ticked together by one loop. Loopback only unless --address says otherwise. Prints where to
+connect, then a one-line status; Ctrl-C stops.
 """
 
 from __future__ import annotations
@@ -18,14 +21,13 @@ from datetime import datetime, timezone
 
 from firmware_sim.pacing import (RealtimePacer, check_loop_cpu, check_rt_priority, idle_poll, loop_cpu,
                                  run_lockstep_until)
-from firmware_sim.params import ParameterError, ParameterTable
-from firmware_sim.vehicle import Vehicle
+from firmware_sim.params import ParameterError
 from gcs_bridge.codec import SIGNATURE_KEY_BYTES, signing_key_from_passphrase
-from gcs_bridge.sitl import LOOPBACK, SitlPorts, sitl_bridge, system_id_for_instance
+from gcs_bridge.sitl import LOOPBACK, SitlPorts
 from gcs_bridge.zenoh_bus import session as zenoh_config
-from tools import compile as kernels
+from tools import compile as kernels, fleet
 
-HELP = "run one vehicle with MAVLink on PX4 SITL's UDP ports (Ctrl-C stops)"
+HELP = "run a vehicle (or --count N of them) with MAVLink on PX4 SITL's UDP ports (Ctrl-C stops)"
 
 STATUS_TASK_HZ = 10
 LOCKSTEP_BATCH_TICKS = 50
@@ -43,6 +45,15 @@ def lockstep_poll_hz(tick_hz: int) -> int:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--instance", type=int, default=0, help="vehicle instance i: system id i+1, ports +i")
+    parser.add_argument("--count", type=int, default=1, metavar="N",
+                        help="run N vehicles in this process: instances i..i+N-1, each with its own system id, "
+                             "ports and zenoh key prefix (default 1)")
+    place = parser.add_mutually_exclusive_group()
+    place.add_argument("--spacing", type=float, default=fleet.DEFAULT_SPACING_M, metavar="M",
+                       help="with --count: start the vehicles on a square grid M metres apart "
+                            f"(default {fleet.DEFAULT_SPACING_M:g})")
+    place.add_argument("--positions", default=None, metavar="N,E;N,E;...",
+                       help="with --count: each vehicle's start position north, east [m] of instance i's")
     pace = parser.add_mutually_exclusive_group()
     pace.add_argument("--speed", type=float, default=1.0, help="real-time factor (default 1)")
     pace.add_argument("--lockstep", action="store_true", help="run as fast as possible (deterministic ticks)")
@@ -62,15 +73,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=int, default=None, help="loop rate SYS_LOOP_HZ [Hz] (default 1000)")
     parser.add_argument("--address", default=LOOPBACK, help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--remote", default=LOOPBACK, help="host the links send telemetry to (default 127.0.0.1)")
-    for name, what in (("gcs-port", "GCS link listen"), ("gcs-remote-port", "GCS link send-to"),
-                       ("api-port", "API link listen"), ("api-remote-port", "API link send-to")):
-        parser.add_argument(f"--{name}", type=int, default=None, help=f"{what} port (default: PX4 SITL's; 0 = any)")
-    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE", help="set a parameter")
+    for name, what, each in (("gcs-port", "GCS link listen", "; vehicle k: +k"),
+                             ("gcs-remote-port", "GCS link send-to", "; every vehicle's"),
+                             ("api-port", "API link listen", "; vehicle k: +k"),
+                             ("api-remote-port", "API link send-to", "; vehicle k: +k")):
+        parser.add_argument(f"--{name}", type=int, default=None,
+                            help=f"{what} port (default: PX4 SITL's; 0 = any{each})")
+    parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
+                        help="set a parameter (every vehicle's)")
     parser.add_argument("--signing-key", default=None,
                         help="turn MAVLink 2 signing on: 64 hex digits, or a passphrase (SHA-256, as MAVProxy)")
     parser.add_argument("--fault", action="append", default=[], metavar="KIND:INDEX[=VALUE]@TIME_S",
                         help="inject an actuator fault at a simulated time: motor_stop, thrust_scale (VALUE: "
-                             "k_f factor), servo_stuck (VALUE: angle [rad]); INDEX 0-3 (repeatable)")
+                             "k_f factor), servo_stuck (VALUE: angle [rad]); INDEX 0-3 (repeatable; every vehicle)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this much simulated time [s]")
     parser.add_argument("--status-interval", type=float, default=1.0, help="status line period [s] (0: none)")
     parser.add_argument("-v", "--verbose", action="store_true", help="log link events (new peers, losses)")
@@ -123,7 +138,8 @@ def signing_timestamp_10us() -> int:
     return int((time.time() - _SIGNING_EPOCH) * 1e5)
 
 
-def make_params(args: argparse.Namespace) -> ParameterTable:
+def parameter_overrides(args: argparse.Namespace) -> dict[str, float]:
+    """--param NAME=VALUE and --rate as overrides of the parameter table."""
     overrides: dict[str, float] = {}
     for item in args.param:
         name, sep, value = item.partition("=")
@@ -132,77 +148,145 @@ def make_params(args: argparse.Namespace) -> ParameterTable:
         overrides[name.strip()] = float(value)
     if args.rate is not None:
         overrides["SYS_LOOP_HZ"] = args.rate
-    return ParameterTable(overrides)
+    return overrides
 
 
-def status_line(vehicle, bridge) -> str:
-    s = bridge.core.stats
-    n, w, u = (float(c) + 0.0 for c in vehicle.state["estimate"]["p_W_m"])      # + 0.0: no "-0.00"
-    bad = s["bad_crc"] + s["bad_prefix"] + s["malformed"] + s["truncated"] + s["unknown_message"]
-    refused = s["refused_commands"] + s["refused_setpoints"] + s["refused_params"] + s["unsigned_refused"]
-    peers = "/".join(str(len(link.peers)) for link in bridge.core.links)
-    return (f"t {vehicle.time_us / 1e6:8.1f} s | {'ARMED' if vehicle.armed else 'disarmed'} {vehicle.mode.value} "
-            f"{vehicle.landed_state.name}{' FAILSAFE' if vehicle.failsafe else ''} | N {n:6.2f} E {0.0 - w:6.2f} "
-            f"U {u:6.2f} m | peers {peers} rx {s['rx_messages']} tx {s['tx_datagrams']} bad {bad} "
-            f"refused {refused} dropped {s['flood_dropped']} | late {vehicle.counters['late_ticks']} "
-            f"overruns {vehicle.counters['overruns']}")
+def _bad_input(stats: dict[str, int]) -> tuple[int, int]:
+    """(bad frames, refused messages) of link statistics."""
+    s = stats
+    return (s["bad_crc"] + s["bad_prefix"] + s["malformed"] + s["truncated"] + s["unknown_message"],
+            s["refused_commands"] + s["refused_setpoints"] + s["refused_params"] + s["unsigned_refused"])
+
+
+def status_line(links: fleet.FleetLinks) -> str:
+    """One line: the vehicle's time, mode, position and link counters; for a fleet, how many are
+    armed, flying and in failsafe, and the links' counters summed."""
+    f, s = links.fleet, links.stats()
+    bad, refused = _bad_input(s)
+    if len(f) == 1:
+        vehicle, bridge = f.vehicles[0], links.bridges[0]
+        n, w, u = (float(c) + 0.0 for c in vehicle.state["estimate"]["p_W_m"])      # + 0.0: no "-0.00"
+        peers = "/".join(str(len(link.peers)) for link in bridge.core.links)
+        what = (f"{'ARMED' if vehicle.armed else 'disarmed'} {vehicle.mode.value} {vehicle.landed_state.name}"
+                f"{' FAILSAFE' if vehicle.failsafe else ''} | N {n:6.2f} E {0.0 - w:6.2f} U {u:6.2f} m "
+                f"| peers {peers} ")
+    else:
+        what = (f"{len(f)} vehicles: {sum(v.armed for v in f.vehicles)} armed, {sum(v.in_air for v in f.vehicles)} "
+                f"in the air, {sum(v.failsafe for v in f.vehicles)} in failsafe | ")
+    c = f.counters
+    return (f"t {f.time_us / 1e6:8.1f} s | {what}rx {s['rx_messages']} tx {s['tx_datagrams']} bad {bad} "
+            f"refused {refused} dropped {s['flood_dropped']} | late {c['late_ticks']} overruns {c['overruns']}")
+
+
+def _check_pacing(args: argparse.Namespace) -> None:
+    if not args.speed > 0:
+        raise ValueError(f"--speed {args.speed:g}: must be > 0")
+    check_rt_priority(args.rt_priority)
+    check_loop_cpu(args.loop_cpu)
+    if args.rt_priority and args.lockstep:
+        raise ValueError("--rt-priority paces real time; a --lockstep run takes all the processor it can")
+    if args.idle_poll and args.lockstep:
+        raise ValueError("--idle-poll keeps real time's CPU awake for its ticks; a --lockstep run has no slots")
+    if args.idle_poll and args.loop_cpu is None:
+        raise ValueError("--idle-poll keeps the loop's CPU busy between ticks: give that CPU with --loop-cpu")
+    if args.max_speed and not args.lockstep:
+        raise ValueError("--max-speed limits a --lockstep run; real time runs at --speed")
+    if args.max_speed < 0:
+        raise ValueError(f"--max-speed {args.max_speed:g}: must be >= 0")
+
+
+def _positions(args: argparse.Namespace) -> list[tuple[float, float]]:
+    if args.positions is not None:
+        return fleet.parse_positions(args.positions, args.count)
+    return fleet.grid_positions(args.count, args.spacing)
+
+
+def _ports(args: argparse.Namespace) -> SitlPorts:
+    """Vehicle 0's ports: PX4 SITL's for --instance, or as given."""
+    default = SitlPorts.for_instance(args.instance)
+    return SitlPorts(default.gcs_local if args.gcs_port is None else args.gcs_port,
+                     default.gcs_remote if args.gcs_remote_port is None else args.gcs_remote_port,
+                     default.api_local if args.api_port is None else args.api_port,
+                     default.api_remote if args.api_remote_port is None else args.api_remote_port)
+
+
+def _print_banner(args: argparse.Namespace, links: fleet.FleetLinks, ports: SitlPorts,
+                  positions: list[tuple[float, float]]) -> None:
+    f = links.fleet
+    if args.lockstep:
+        pacing = f"lockstep (at most x{args.max_speed:g})" if args.max_speed else "lockstep (as fast as possible)"
+    else:
+        pacing = f"real time x{args.speed:g}"
+    if args.rt_priority:
+        pacing += f", SCHED_FIFO priority {args.rt_priority}"
+    if args.loop_cpu is not None:
+        pacing += f", loop on CPU {args.loop_cpu}"
+    if args.idle_poll:
+        pacing += " (kept from idling)"
+    signing = ", signing on" if args.signing_key else ""
+    if len(f) == 1:
+        (gcs_host, gcs_port), (api_host, api_port) = links.bridges[0].local_addresses
+        print(f"tiltquad sim: instance {args.instance}, system id {f.vehicles[0].system_id}, {f.tick_hz} Hz loop, "
+              f"{pacing}{signing}")
+        print(f"  GCS link: vehicle at udp {gcs_host}:{gcs_port}, sends to {args.remote}:{ports.gcs_remote}  "
+              f"(QGroundControl; mavproxy.py --master=udpin:{args.remote}:{ports.gcs_remote})")
+        print(f"  API link: vehicle at udp {api_host}:{api_port}, sends to {args.remote}:{ports.api_remote}  "
+              f"(MAVSDK udpin://{args.remote}:{ports.api_remote}; pymavlink udpin:{args.remote}:{ports.api_remote})")
+    else:
+        last = args.instance + len(f) - 1
+        print(f"tiltquad sim: {len(f)} vehicles, instances {args.instance}-{last}, system ids "
+              f"{f.vehicles[0].system_id}-{f.vehicles[-1].system_id}, {f.tick_hz} Hz loop, {pacing}{signing}")
+        for k, (vehicle, bridge) in enumerate(zip(f.vehicles, links.bridges)):
+            (gcs_host, gcs_port), (_, api_port) = bridge.local_addresses
+            p, home = ports.for_vehicle(k), vehicle.params
+            print(f"  system id {vehicle.system_id}: GCS link udp {gcs_host}:{gcs_port} -> {p.gcs_remote}, "
+                  f"API link udp {gcs_host}:{api_port} -> {p.api_remote}; starts N {positions[k][0]:g} "
+                  f"E {positions[k][1]:g} m, home {home['SIM_HOME_LAT']:.7f}, {home['SIM_HOME_LON']:.7f}")
+        print(f"  ground stations on {args.remote}:{ports.gcs_remote} see every vehicle (by system id); each "
+              f"API link sends to its own port (MAVSDK udpin://{args.remote}:PORT; pymavlink udpin:{args.remote}:PORT)")
+    print("  or send to the vehicle's address from anywhere (pymavlink udpout:HOST:PORT): it answers the sender")
+    if links.publishers:
+        listen = args.zenoh_listen or [zenoh_config.vehicle_endpoint(args.instance)]
+        ids = (f"{f.vehicles[0].system_id}" if len(f) == 1
+               else f"{{{f.vehicles[0].system_id}..{f.vehicles[-1].system_id}}}")
+        print(f"  zenoh: tiltquad/{ids}/... on {', '.join(listen)}"
+              f"{' -> ' + ', '.join(args.zenoh_connect) if args.zenoh_connect else ''}")
+    sys.stdout.flush()
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
     try:
-        if not args.speed > 0:
-            raise ValueError(f"--speed {args.speed:g}: must be > 0")
-        check_rt_priority(args.rt_priority)
-        check_loop_cpu(args.loop_cpu)
-        if args.rt_priority and args.lockstep:
-            raise ValueError("--rt-priority paces real time; a --lockstep run takes all the processor it can")
-        if args.idle_poll and args.lockstep:
-            raise ValueError("--idle-poll keeps real time's CPU awake for its ticks; a --lockstep run has no slots")
-        if args.idle_poll and args.loop_cpu is None:
-            raise ValueError("--idle-poll keeps the loop's CPU busy between ticks: give that CPU with --loop-cpu")
-        if args.max_speed and not args.lockstep:
-            raise ValueError("--max-speed limits a --lockstep run; real time runs at --speed")
-        if args.max_speed < 0:
-            raise ValueError(f"--max-speed {args.max_speed:g}: must be >= 0")
-        params = make_params(args)
+        _check_pacing(args)
+        positions = _positions(args)
+        overrides = parameter_overrides(args)
         faults = [parse_fault(f) for f in args.fault]
         kernels.ensure(lambda text: print(f"tiltquad sim: {text}", flush=True))
-        vehicle = Vehicle(params=params, system_id=system_id_for_instance(args.instance))
+        vehicles = fleet.make_vehicles(args.instance, overrides, positions, realtime=not args.lockstep)
     except (ParameterError, ValueError) as exc:
         print(f"tiltquad sim: {exc}", file=sys.stderr)
         return 2
-    default = SitlPorts.for_instance(args.instance)
-    ports = SitlPorts(
-        default.gcs_local if args.gcs_port is None else args.gcs_port,
-        default.gcs_remote if args.gcs_remote_port is None else args.gcs_remote_port,
-        default.api_local if args.api_port is None else args.api_port,
-        default.api_remote if args.api_remote_port is None else args.api_remote_port)
+    ports = _ports(args)
     try:
-        bridge = sitl_bridge(vehicle, ports, host=args.address, remote_host=args.remote,
-                             link_clock_us=lambda: time.monotonic_ns() // 1000, spread_bursts=not args.lockstep)
+        links = fleet.FleetLinks(vehicles, ports, lockstep=args.lockstep, host=args.address, remote_host=args.remote)
     except OSError as exc:
         print(f"tiltquad sim: cannot open the UDP ports ({exc}); is another instance running? "
-              f"try --instance {args.instance + 1}", file=sys.stderr)
+              f"try --instance {args.instance + len(vehicles)}", file=sys.stderr)
         return 1
     if args.signing_key:
-        bridge.core.enable_signing(signing_key(args.signing_key), signing_timestamp_10us())
-    bridge.attach(vehicle, lockstep_poll_hz(vehicle.tick_hz) if args.lockstep else None)
-    schedule_faults(vehicle, faults)
-    publisher = None
+        links.enable_signing(signing_key(args.signing_key), signing_timestamp_10us())
     if not args.no_zenoh:
-        from gcs_bridge.zenoh_bus.publisher import ZenohPublisher
         try:
-            publisher = ZenohPublisher.open(zenoh_config.vehicle_config(args, args.instance), vehicle,
-                                            link_stats=lambda: bridge.core.stats)
-            publisher.attach()
+            links.publish(zenoh_config.open_session(zenoh_config.vehicle_config(args, args.instance)))
         except Exception as exc:        # zenoh raises its own error types: port taken, bad endpoint
-            bridge.close()
-            if publisher is not None:
-                publisher.close()
+            links.close()
             print(f"tiltquad sim: cannot start zenoh ({exc}); --no-zenoh runs without it", file=sys.stderr)
             return 1
+    f = links.fleet
+    links.attach(lockstep_poll_hz(f.tick_hz) if args.lockstep else None)
+    for vehicle in vehicles:
+        schedule_faults(vehicle, faults)
 
     stop_requested = False
 
@@ -216,32 +300,9 @@ def run(args: argparse.Namespace) -> int:
     end_us = None if args.duration is None else int(args.duration * 1e6)
 
     def stop() -> bool:
-        return stop_requested or (end_us is not None and vehicle.time_us >= end_us)
+        return stop_requested or (end_us is not None and f.time_us >= end_us)
 
-    (gcs_host, gcs_port), (api_host, api_port) = bridge.local_addresses
-    if args.lockstep:
-        pacing = f"lockstep (at most x{args.max_speed:g})" if args.max_speed else "lockstep (as fast as possible)"
-    else:
-        pacing = f"real time x{args.speed:g}"
-    if args.rt_priority:
-        pacing += f", SCHED_FIFO priority {args.rt_priority}"
-    if args.loop_cpu is not None:
-        pacing += f", loop on CPU {args.loop_cpu}"
-    if args.idle_poll:
-        pacing += " (kept from idling)"
-    print(f"tiltquad sim: instance {args.instance}, system id {vehicle.system_id}, {vehicle.tick_hz} Hz loop, "
-          f"{pacing}{', signing on' if args.signing_key else ''}")
-    print(f"  GCS link: vehicle at udp {gcs_host}:{gcs_port}, sends to {args.remote}:{ports.gcs_remote}  "
-          f"(QGroundControl; mavproxy.py --master=udpin:{args.remote}:{ports.gcs_remote})")
-    print(f"  API link: vehicle at udp {api_host}:{api_port}, sends to {args.remote}:{ports.api_remote}  "
-          f"(MAVSDK udpin://{args.remote}:{ports.api_remote}; pymavlink udpin:{args.remote}:{ports.api_remote})")
-    print("  or send to the vehicle's address from anywhere (pymavlink udpout:HOST:PORT): it answers the sender")
-    if publisher is not None:
-        listen = args.zenoh_listen or [zenoh_config.vehicle_endpoint(args.instance)]
-        print(f"  zenoh: tiltquad/{vehicle.system_id}/... on {', '.join(listen)}"
-              f"{' -> ' + ', '.join(args.zenoh_connect) if args.zenoh_connect else ''}")
-    sys.stdout.flush()
-
+    _print_banner(args, links, ports, positions)
     interactive = sys.stdout.isatty()
     last_status = [time.monotonic()]
 
@@ -249,10 +310,10 @@ def run(args: argparse.Namespace) -> int:
         now = time.monotonic()
         if args.status_interval > 0 and now - last_status[0] >= args.status_interval:
             last_status[0] = now
-            line = status_line(vehicle, bridge)
+            line = status_line(links)
             print("\r" + line if interactive else line, end="" if interactive else "\n", flush=True)
 
-    vehicle.add_task(STATUS_TASK_HZ, show_status)
+    f.add_task(STATUS_TASK_HZ, show_status)
     # What start-up made (numba, pymavlink, zenoh: ~120,000 objects) leaves the cyclic
     # collector's view: a full collection of it takes ~35 ms, 35 ticks of the loop. (No
     # collection first: that would cost the same 35 ms before the first HEARTBEAT.)
@@ -260,16 +321,13 @@ def run(args: argparse.Namespace) -> int:
     try:
         with loop_cpu(args.loop_cpu), idle_poll(args.loop_cpu if args.idle_poll else None):
             if args.lockstep:
-                run_lockstep_until(vehicle, stop, args.max_speed, LOCKSTEP_BATCH_TICKS, sleep_s=bridge.wait,
-                                   end_us=end_us)
+                run_lockstep_until(f, stop, args.max_speed, LOCKSTEP_BATCH_TICKS, sleep_s=links.wait, end_us=end_us)
             else:
-                RealtimePacer(vehicle, speed=args.speed, sleep_s=bridge.wait, rt_priority=args.rt_priority).run(stop)
+                RealtimePacer(f, speed=args.speed, sleep_s=links.wait, rt_priority=args.rt_priority).run(stop)
     finally:
-        bridge.close()
-        if publisher is not None:
-            publisher.close()
+        links.close()
     if interactive:
         print()
-    print("tiltquad sim: stopped at " + status_line(vehicle, bridge))
-    print("  link statistics: " + " ".join(f"{k}={v}" for k, v in bridge.core.stats.items() if v), flush=True)
+    print("tiltquad sim: stopped at " + status_line(links))
+    print("  link statistics: " + " ".join(f"{k}={v}" for k, v in links.stats().items() if v), flush=True)
     return 0

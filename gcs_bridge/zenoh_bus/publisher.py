@@ -109,8 +109,10 @@ class StatePublisher:
         # publishing tick (milliseconds: overruns in real time).
         encoding.SampleBlock((TOPICS_BY_NAME["truth"],)).stamp(self._state, 0)
 
-    def attach(self) -> dict[str, int]:
+    def attach(self, phase_ticks: int = 0) -> dict[str, int]:
         """Register the publishing tasks and the event listener; returns topic -> rate [Hz].
+        phase_ticks: each rate's topics go out on the ticks that are phase_ticks modulo its period
+        (a fleet staggers its vehicles' bursts so).
 
         ValueError if a ZN_RATE_* does not divide the tick rate.
         """
@@ -123,7 +125,7 @@ class StatePublisher:
             if rate:
                 rates.update(dict.fromkeys(RATE_GROUPS[param], rate))
         for rate in dict.fromkeys(rates.values()):        # one task per rate, topics in RATE_GROUPS order
-            self.vehicle.add_task(rate, self._task(tuple(t for t, r in rates.items() if r == rate)))
+            self.vehicle.add_task(rate, self._task(tuple(t for t, r in rates.items() if r == rate)), phase_ticks)
         self.vehicle.add_event_listener(self._on_event)
         return rates
 

@@ -9,7 +9,11 @@ import math
 import os
 from pathlib import Path
 
+import pytest
+
 from tools import bench, bench_realtime, cli
+
+pytestmark = pytest.mark.serial          # the bench pins its loops to a CPU, under SCHED_FIFO, and measures
 
 KEYS = {"lockstep_rtf", "lockstep_rtf_links", "tick_us", "realtime_lateness_p50_us", "realtime_lateness_p99_us",
         "realtime_lateness_max_us", "realtime_overruns", "machine_lateness_p99_us", "machine_lateness_max_us",
@@ -25,9 +29,17 @@ def test_bench_json_has_every_key_and_the_markdown_page_says_the_same(capsys, tm
     page = tmp_path / "performance.md"
     monkeypatch.setattr(bench, "MARKDOWN_PATH", page)
     assert cli.main(["bench", "--json", "--markdown", "--no-compile", "--flight-s", "0.3", "--realtime-s", "1.5",
-                     "--repeats", "1", "--startups", "1"]) == 0
+                     "--repeats", "1", "--startups", "1", "--fleet-realtime-s", "1", "--fleet-step", "2",
+                     "--fleet-max", "2", "--fleet-counts", "1,3", "--fleet-flight-s", "0.2"]) == 0
     results = json.loads(capsys.readouterr().out)
     assert KEYS <= set(results) and "compile_s" not in results
+    # The fleets: one real-time run of 2 vehicles, both flying; lockstep fleets of 1 and 3.
+    run = results["fleet_realtime"]["2"]
+    assert list(results["fleet_realtime"]) == ["2"] and run["in_air"] == 2 and run["ticks"] >= 1000
+    assert results["fleet_realtime_vehicles"] == (2 if run["kept_up"] else 0)
+    assert run["kept_up"] == (run["late_fraction"] <= 0.01 and run["lateness_p99_us"] < 500.0)
+    rates = results["fleet_lockstep_vehicle_s_per_s"]
+    assert list(rates) == ["1", "3"] and all(math.isfinite(r) and r > 0.0 for r in rates.values())
     assert set(results["tick_us"]) == STAGES
     for key in KEYS - {"tick_us"}:
         assert math.isfinite(results[key]), key
@@ -47,6 +59,7 @@ def test_bench_json_has_every_key_and_the_markdown_page_says_the_same(capsys, tm
             shown = f"{value:.3g}" if isinstance(value, float) else str(value)
             assert f"| {key} | {shown} |" in text, key
     assert "lockstep figures: median of 1 runs" in text
+    assert "| fleet_realtime.2 | late " in text and f"| fleet_lockstep_vehicle_s_per_s.3 | {rates['3']:.3g} |" in text
 
 
 def test_targets_are_judged_as_targets_says():
@@ -64,6 +77,14 @@ def test_targets_are_judged_as_targets_says():
     assert "tick_us.vehicle_tick" in table and ">= 200" in table
     rows = {line.split()[0]: line.split()[-1] for line in table.splitlines()[2:-1]}
     assert rows["lockstep_rtf"] == "yes" and rows["lockstep_rtf_links"] == "NO"
+
+
+def test_the_fleet_figures_can_be_left_out(capsys):
+    assert cli.main(["bench", "--json", "--no-compile", "--no-fleet", "--flight-s", "0.1", "--realtime-s", "1",
+                     "--repeats", "1", "--startups", "1"]) == 0
+    results = json.loads(capsys.readouterr().out)
+    assert not any(key.startswith("fleet") for key in results)
+    assert "fleet_realtime_vehicles" not in results["targets_met"]
 
 
 def test_a_loop_cpu_this_process_may_not_use_is_refused_before_anything_runs(capsys):

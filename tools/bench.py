@@ -14,7 +14,8 @@ each figure ran):
                         in real time, the whole vehicle tick ("vehicle_tick") and the tasks in it
                         ("bridge", "publishing");
   the rest              tools.bench_realtime: realtime_*, machine_*, command_ack_*,
-                        startup_to_heartbeat_s, compile_s, rss_mb.
+                        startup_to_heartbeat_s, compile_s, rss_mb; tools.bench_fleet:
+                        fleet_realtime_vehicles, fleet_realtime, fleet_lockstep_vehicle_s_per_s.
 `--markdown` writes the table of figures and targets to docs/performance.md (the README links it).
 """
 
@@ -34,7 +35,7 @@ from typing import Callable
 import numpy as np
 
 import gcs_bridge  # noqa: F401  (MAVLink 2 before pymavlink is imported)
-from tools import bench_realtime
+from tools import bench_fleet, bench_realtime
 from tools.ports import free_port
 
 HELP = "measure the loop: lockstep speed, real-time lateness, command round trip, start-up, memory"
@@ -43,7 +44,7 @@ TARGETS: dict[str, tuple[str, float]] = {
     "lockstep_rtf": (">=", 200.0), "lockstep_rtf_links": (">=", 100.0),
     "realtime_lateness_p99_us": ("<=", 200.0), "realtime_lateness_max_us": ("<=", 2000.0),
     "realtime_overruns": ("<=", 0.0), "command_ack_p99_ms": ("<=", 2.0),
-    "startup_to_heartbeat_s": ("<=", 2.0), "rss_mb": ("<=", 200.0),
+    "startup_to_heartbeat_s": ("<=", 2.0), "rss_mb": ("<=", 200.0), "fleet_realtime_vehicles": (">=", 20.0),
 }
 RUNS = {
     "lockstep_rtf": "the vehicle's board tick (commander, reference, law, mixer, ESC/servo models, full plant) "
@@ -57,6 +58,14 @@ RUNS = {
     "startup_to_heartbeat_s": "`tiltquad sim` started, to its first HEARTBEAT, kernels cached",
     "compile_s": "`tiltquad compile` into an empty numba cache",
     "rss_mb": "the largest resident memory of the real-time `tiltquad sim`",
+    "fleet_realtime_vehicles": "the most vehicles one `tiltquad sim --count N` keeps at 1 kHz in real time (<= 1 % of "
+                               "the ticks over 500 us late, p99 lateness < 500 us), every vehicle hovering with both "
+                               "links streaming PX4's default rates to a ground station and zenoh on; N in steps of "
+                               "--fleet-step, the loop scheduled as the real-time run's",
+    "fleet_realtime": "each N of that search: late ticks, lateness p50/p99/max, overruns, vehicles in the air",
+    "fleet_lockstep_vehicle_s_per_s": "N vehicles stepped as `tiltquad sim --count N --lockstep` steps them, each "
+                                      "flying the paper's square, links to sinks, zenoh to a subscriber: simulated "
+                                      "vehicle-seconds per wall second",
 }
 ARDUPILOT_LINUX_MAIN_PRIORITY = 12
 PAPER_LIFT_M = 5.0
@@ -82,6 +91,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--startups", type=int, default=3, help="starts timed for startup_to_heartbeat_s")
     parser.add_argument("--compile", action=argparse.BooleanOptionalAction, default=True,
                         help="time `tiltquad compile` into an empty cache (compile_s; about a minute)")
+    fleet = parser.add_argument_group("fleets (tools.bench_fleet)")
+    fleet.add_argument("--fleet", action=argparse.BooleanOptionalAction, default=True,
+                       help="measure fleets in one process (fleet_*; several minutes)")
+    fleet.add_argument("--fleet-realtime-s", type=float, default=60.0, help="length of each real-time fleet run [s]")
+    fleet.add_argument("--fleet-step", type=int, default=10, metavar="N",
+                       help="real-time fleets of N, 2N, ... vehicles until one falls behind (default 10)")
+    fleet.add_argument("--fleet-max", type=int, default=200, metavar="N", help="the largest real-time fleet tried")
+    fleet.add_argument("--fleet-counts", default=",".join(map(str, bench_fleet.FLEET_LOCKSTEP_COUNTS)), metavar="N,N",
+                       help="lockstep fleets measured (default %(default)s)")
+    fleet.add_argument("--fleet-flight-s", type=float, default=5.0,
+                       help="simulated seconds of each lockstep fleet's flight (default 5)")
 
 
 def bench_loop_cpu(requested: int | None) -> int | None:
@@ -253,9 +273,12 @@ def measure_links(flight_s: float | None, repeats: int, cpu: int | None = None) 
 # ----------------------------------------------------------------------------- report
 
 def targets_met(results: dict) -> dict[str, bool]:
+    """Each target of a figure that was measured: met or not."""
     met = {}
     for key, (op, limit) in TARGETS.items():
-        value = results.get(key, math.nan)
+        if key not in results:
+            continue
+        value = results[key]
         met[key] = bool(value >= limit) if op == ">=" else bool(value <= limit)
     return met
 
@@ -264,13 +287,20 @@ def _rows(results: dict) -> list[tuple[str, str, str, str]]:
     rows = []
     met = results["targets_met"]
     for key, value in results.items():
-        if key in ("tick_us", "targets_met", "context", "runs"):
+        if key in ("tick_us", "targets_met", "context", "runs", "fleet_realtime", "fleet_lockstep_vehicle_s_per_s"):
             continue
         target = " ".join((TARGETS[key][0], f"{TARGETS[key][1]:g}")) if key in TARGETS else ""
         rows.append((key, f"{value:.3g}" if isinstance(value, float) else str(value), target,
                      ("yes" if met[key] else "NO") if key in met else ""))
     for stage, s in results["tick_us"].items():
         rows.append((f"tick_us.{stage}", f"median {s['median']:.2f}, p99 {s['p99']:.2f}", "", ""))
+    for count, r in results.get("fleet_realtime", {}).items():
+        lateness = "/".join(f"{r[f'lateness_{p}_us']:.3g}" for p in ("p50", "p99", "max"))
+        rows.append((f"fleet_realtime.{count}", f"late {100 * r['late_fraction']:.3g} %, lateness p50/p99/max "
+                     f"{lateness} us, overruns {r['overruns']}, {r['in_air']} in the air", "",
+                     "yes" if r["kept_up"] else "NO"))
+    for count, rate in results.get("fleet_lockstep_vehicle_s_per_s", {}).items():
+        rows.append((f"fleet_lockstep_vehicle_s_per_s.{count}", f"{rate:.3g}", "", ""))
     return rows
 
 
@@ -310,6 +340,11 @@ def run_all(args: argparse.Namespace) -> dict:
     results.update(bench_realtime.measure_startup(args.startups))
     if args.compile:
         results.update(bench_realtime.measure_compile())
+    if args.fleet:
+        results.update(bench_fleet.measure_fleet_realtime(args.fleet_step, args.fleet_max, args.fleet_realtime_s,
+                                                          args.rt_priority, cpu, args.idle_poll))
+        counts = tuple(int(n) for n in args.fleet_counts.split(","))
+        results.update(bench_fleet.measure_fleet_lockstep(counts, args.fleet_flight_s, cpu))
     results["tick_us"] = tick_us
     results["targets_met"] = targets_met(results)
     results["runs"] = RUNS

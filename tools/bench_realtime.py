@@ -8,7 +8,8 @@ realtime_*   `tiltquad sim` at 1 kHz for --realtime-s while a ground station str
              the next slot had begun). The loop runs under SCHED_FIFO (--rt-priority, as
              ArduPilot's Linux main loop), alone on --loop-cpu, which a spinner under SCHED_IDLE
              keeps from idling (`tiltquad sim --idle-poll`). Run as `python -m tools.bench_realtime
-             --sim-child`, which records the pacer's lateness samples: the only difference.
+             --sim-child` (sim_child_command), which records the pacer's lateness samples: the only
+             difference.
 machine_*    the control, at the same time in a process of its own: a loop that only sleeps to
              its next slot (every 997 us, so that its wakes drift across the loop's slots), on the
              loop's CPU one SCHED_FIFO priority above it. Its overruns are the host's stalls;
@@ -59,6 +60,13 @@ def square_vertices() -> list[tuple[np.ndarray, np.ndarray]]:
     return [(np.array(p) + [0.0, 0.0, SQUARE_LIFT_M], rot_to_quat(euler_rpy_to_rot(*eta)))
             for p, eta in PAPER_SIM2_VERTICES]
 
+
+
+def loop_options(cpu: int | None, idle_poll: bool) -> list[str]:
+    """`tiltquad sim`'s options for a loop alone on `cpu` (None: anywhere), kept from idling if idle_poll."""
+    if cpu is None:
+        return []
+    return ["--loop-cpu", str(cpu), *(["--idle-poll"] if idle_poll else [])]
 
 
 def _sim_command(ports: tuple[int, int, int, int], zenoh_port: int, *extra: str) -> list[str]:
@@ -172,10 +180,9 @@ def measure_realtime(realtime_s: float, rt_priority: int, cpu: int | None = None
         result_path = Path(tmp) / "realtime.json"
         gcs = _GroundStation(ports[3])
         warmup_s = 2.0
-        cmd = [sys.executable, "-m", "tools.bench_realtime", "--sim-child", str(result_path), "--",
-               *_sim_command(ports, free_port("tcp"), "--duration", f"{realtime_s + warmup_s:g}",
-                             "--rt-priority", str(rt_priority), *(() if cpu is None else ("--loop-cpu", str(cpu))),
-                             *(("--idle-poll",) if idle_poll and cpu is not None else ()))]
+        cmd = sim_child_command(result_path, _sim_command(
+            ports, free_port("tcp"), "--duration", f"{realtime_s + warmup_s:g}", "--rt-priority", str(rt_priority),
+            *loop_options(cpu, idle_poll)))
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         probe_path = Path(tmp) / "machine.json"
         probe = subprocess.Popen([sys.executable, "-m", "tools.bench_realtime", "--stall-probe", str(probe_path), "--",
@@ -280,8 +287,17 @@ def _steal_ms(cpu: int = -1) -> float:
     return math.nan
 
 
-def _sim_child(result_path: str, sim_argv: list[str]) -> int:
-    """`tiltquad sim` with its pacer keeping every tick's lateness, written to result_path at the end."""
+def sim_child_command(result_path: Path, argv: list[str], measure_after_s: float = 0.0) -> list[str]:
+    """The command that runs `tiltquad argv` (a `sim` command line) as _sim_child: its ticks from
+    measure_after_s [s of wall time] on measured, written to result_path."""
+    return [sys.executable, "-m", "tools.bench_realtime", "--sim-child", str(result_path), f"{measure_after_s:g}",
+            "--", *argv]
+
+
+def _sim_child(result_path: str, measure_after_s: float, sim_argv: list[str]) -> int:
+    """`tiltquad sim` with its pacer keeping every tick's lateness, written to result_path at the end:
+    of the ticks from measure_after_s on, how many ran, how late (p50, p99, max), how many were late
+    or overran; and how many of its vehicles were armed and in the air at the end."""
     from firmware_sim import pacing
     from tools import cli, sim
 
@@ -309,14 +325,18 @@ def _sim_child(result_path: str, sim_argv: list[str]) -> int:
     sim.idle_poll = recording_idle_poll
     code = cli.main(sim_argv)
     pacer = pacers[0]
-    lateness = pacer.lateness_us
+    fleet = pacer.vehicle
+    lateness = pacer.lateness_us[int(round(measure_after_s * pacer.speed * fleet.tick_hz)):]
     Path(result_path).write_text(json.dumps({
-        "ticks": int(pacer.lateness_count), "lateness_p50_us": float(np.median(lateness)),
+        "ticks": int(lateness.size), "lateness_p50_us": float(np.median(lateness)),
         "lateness_p99_us": float(np.percentile(lateness, 99)), "lateness_max_us": float(lateness.max()),
-        "overruns": int(pacer.vehicle.counters["overruns"]), "late_ticks": int(pacer.vehicle.counters["late_ticks"]),
+        "overruns": int(np.count_nonzero(lateness > pacer.period_us)),
+        "late_ticks": int(np.count_nonzero(lateness > pacer.late_threshold_us)),
         "rt_priority": pacer.rt_priority if pacer.rt_priority_granted else 0,
         "loop_cpu": min(loop_cpus[0]) if len(loop_cpus[0]) == 1 < len(allowed) else -1,
         "idle_poll": bool(spinners) and spinners[0] is not None,
+        "vehicles": len(fleet), "armed": sum(v.armed for v in fleet.vehicles),
+        "in_air": sum(v.in_air for v in fleet.vehicles),
     }))
     return code
 
@@ -388,9 +408,9 @@ def measure_compile() -> dict:
 
 if __name__ == "__main__":
     argv = sys.argv[1:]
-    if len(argv) >= 3 and argv[0] == "--sim-child" and argv[2] == "--":
-        sys.exit(_sim_child(argv[1], argv[3:]))
+    if len(argv) >= 4 and argv[0] == "--sim-child" and argv[3] == "--":
+        sys.exit(_sim_child(argv[1], float(argv[2]), argv[4:]))
     if len(argv) == 6 and argv[0] == "--stall-probe" and argv[2] == "--":
         sys.exit(_stall_probe(argv[1], float(argv[3]), int(argv[4]), int(argv[5])))
-    sys.exit("usage: python -m tools.bench_realtime --sim-child RESULT_JSON -- sim [sim options]\n"
+    sys.exit("usage: python -m tools.bench_realtime --sim-child RESULT_JSON MEASURE_AFTER_S -- sim [sim options]\n"
              "       python -m tools.bench_realtime --stall-probe RESULT_JSON -- DURATION_S RT_PRIORITY LOOP_CPU")

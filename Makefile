@@ -24,14 +24,16 @@ run: $(STAMP)
 	MAVLINK20=1 $(BIN)/python -m tools.gcs_demo --start-sim
 
 # The kernels first (quick when the cache is current): numba would otherwise compile them in
-# every test process that meets them.
+# every test process that meets them. One pytest-xdist worker per CPU; the tests marked serial
+# share one worker, one after another (tests/conftest.py).
+PYTEST_PARALLEL := -n auto --dist loadgroup
 test: $(STAMP)
 	$(BIN)/tiltquad compile
-	MAVLINK20=1 $(BIN)/python -m pytest -q
+	MAVLINK20=1 $(BIN)/python -m pytest -q $(PYTEST_PARALLEL)
 
 # The same suite with numba off: the kernels run as the plain Python they are written in.
 test-python: $(STAMP)
-	NUMBA_DISABLE_JIT=1 MAVLINK20=1 $(BIN)/python -m pytest -q
+	NUMBA_DISABLE_JIT=1 MAVLINK20=1 $(BIN)/python -m pytest -q $(PYTEST_PARALLEL)
 
 bench: $(STAMP)
 	$(BIN)/tiltquad bench --markdown

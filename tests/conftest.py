@@ -1,4 +1,5 @@
-"""Shared test set-up: MAVLink 2 for pymavlink, and `tiltquad sim` as a process on free ports."""
+"""Shared test set-up: MAVLink 2 for pymavlink, `tiltquad sim` as a process on free ports, and the
+serial tests kept off each other under pytest-xdist."""
 
 import os
 
@@ -65,6 +66,14 @@ def kernel_calls(monkeypatch):
 
     monkeypatch.setattr(board, "run_ticks", counted)
     return calls
+
+
+def pytest_collection_modifyitems(config, items):
+    """Tests marked serial (they pin the loop to a CPU, run it under SCHED_FIFO, or measure) all go
+    to one pytest-xdist worker, one after another (`--dist loadgroup`, as `make test` runs)."""
+    for item in items:
+        if item.get_closest_marker("serial"):
+            item.add_marker(pytest.mark.xdist_group("serial"))
 
 
 def pytest_sessionstart(session):

@@ -117,6 +117,7 @@ def test_a_failed_test_keeps_its_recording_and_prints_the_path(pytester):
     assert not list((pytester.path / "base").rglob("test_passes*.mcap"))
 
 
+@pytest.mark.serial
 def test_real_time_vehicles_run_under_sched_fifo_with_the_rt_priority_option(pytester):
     pytester.makepyfile(
         """

@@ -71,6 +71,7 @@ def threads_while_flying(*args) -> tuple[list[tuple[int, int, int, set[int]]], s
     return threads, "".join(banner) + out
 
 
+@pytest.mark.serial
 @linux_only
 def test_the_loop_runs_under_sched_fifo_when_the_kernel_grants_it():
     threads, output = threads_while_flying("--rt-priority", "12")
@@ -99,6 +100,7 @@ def test_a_lockstep_run_at_other_loop_rates_reads_its_sockets_at_a_divisor_of_th
     assert f"{rate} Hz loop" in output and "stopped at t      0.5 s" in output
 
 
+@pytest.mark.serial
 @linux_only
 def test_a_run_with_its_loop_on_a_cpu_of_its_own_keeps_every_other_thread_off_it():
     cpu = max(os.sched_getaffinity(0))
@@ -125,6 +127,7 @@ def _alive(pid: int) -> bool:
         return False
 
 
+@pytest.mark.serial
 @linux_only
 def test_idle_poll_spins_on_its_cpu_at_the_lowest_priority_until_the_loop_is_done():
     cpu = max(os.sched_getaffinity(0))
@@ -147,6 +150,7 @@ def test_a_spinner_that_cannot_start_leaves_the_cpu_idle_and_says_why(caplog):
     assert "idle poll on CPU 4096: the spinner did not start (OSError: [Errno 22] Invalid argument)" in caplog.text
 
 
+@pytest.mark.serial
 @linux_only
 def test_the_spinner_ends_when_the_process_it_kept_awake_is_killed_outright():
     cpu = max(os.sched_getaffinity(0))
@@ -166,6 +170,7 @@ def test_the_spinner_ends_when_the_process_it_kept_awake_is_killed_outright():
     assert not _alive(spinner)
 
 
+@pytest.mark.serial
 @linux_only
 def test_a_real_time_run_with_its_cpu_kept_from_idling_says_so_and_flies_to_its_duration():
     cpu = max(os.sched_getaffinity(0))

@@ -409,6 +409,7 @@ def test_the_real_time_pacer_narrows_the_timer_slack_while_it_runs():
     assert prctl(get_timer_slack_ns, 0, 0, 0, 0) == before
 
 
+@pytest.mark.serial
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="SCHED_FIFO is a Linux scheduling policy")
 def test_the_real_time_pacer_runs_under_sched_fifo_when_asked_and_permitted(caplog):
     before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority

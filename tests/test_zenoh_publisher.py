@@ -263,6 +263,7 @@ def _thread_affinities() -> dict[str, set[int]]:
     return out
 
 
+@pytest.mark.serial
 @linux_only
 def test_with_a_loop_cpu_the_loop_has_its_cpu_to_itself_and_zenohs_threads_the_others(link, caplog):
     config, sub_session = link

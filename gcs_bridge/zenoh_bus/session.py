@@ -5,7 +5,9 @@ Every config is explicit: multicast scouting is always off (a default zenoh conf
 the network), and endpoints are given, never discovered.
 
 One host (the default, no router to install):
-  - vehicle instance i (system id i+1) is a peer listening on tcp/127.0.0.1:7448+i;
+  - vehicle instance i (system id i+1) is a peer listening on tcp/127.0.0.1:7448+i; a fleet
+    (`tiltquad sim --instance i --count N`) is one session there, with every vehicle's keys
+    (tiltquad/<i+1>/... to tiltquad/<i+N>/...): a tool subscribing to tiltquad/** gets them all;
   - `tiltquad record` and `tiltquad monitor` are peers connecting to instance 0's endpoint (or to
     every endpoint given with --connect, e.g. one per vehicle).
 A recorder or monitor on another host, straight to the vehicle (peers, no router):

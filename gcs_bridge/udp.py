@@ -43,7 +43,8 @@ class UdpHub:
     `attach(loop)` polls them from one task of the loop (a Vehicle, or a Fleet of them): one
     poll syscall for every socket, then the tick of each bridge that received something; and
     each bridge's vehicle wakes its bridge on the ticks it has something due (telemetry, the
-    mission protocol's look, events). `wait` is the pacer's sleep, over every socket.
+    mission protocol's look, events). `wait` is the pacer's sleep, over every socket (select(),
+    for its microseconds: descriptors below FD_SETSIZE, 1024, so fleets of a few hundred).
     """
 
     def __init__(self) -> None:

@@ -111,6 +111,7 @@ class _FleetGroundStation:
         self.vehicle_addresses = [("127.0.0.1", api_local + k) for k in range(count)]
         self.gcs = self._bind(gcs_remote)
         self.api = [self._bind(api_remote + k) for k in range(count)]
+        self._index = {sock: k for k, sock in enumerate(self.api)}
         self._parsers = [self._parser() for _ in range(count)]
         self._encoder = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         self.heard = [False] * count
@@ -163,7 +164,7 @@ class _FleetGroundStation:
                 self._receive(sock)
 
     def _receive(self, sock: socket.socket) -> None:
-        k = None if sock is self.gcs else self.api.index(sock)
+        k = self._index.get(sock)              # None: the GCS link's port
         while True:
             try:
                 data = sock.recv(65535)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 import time
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Sequence
 
 from firmware_sim.fleet import Fleet
 from firmware_sim.params import ParameterTable
@@ -21,6 +21,11 @@ from firmware_sim.vehicle import Vehicle
 from gcs_bridge.geo import geodetic_from_local
 from gcs_bridge.sitl import LOOPBACK, SitlPorts, sitl_bridge, system_id_for_instance
 from gcs_bridge.udp import UdpBridge, UdpHub
+
+if TYPE_CHECKING:           # for the annotations: a fleet without zenoh does not load it
+    import zenoh
+
+    from gcs_bridge.zenoh_bus.publisher import ZenohPublisher
 
 #: The grid's spacing when none is given [m]: well clear of each other's rotors (0.29 m arms).
 DEFAULT_SPACING_M = 2.0
@@ -73,15 +78,17 @@ class FleetLinks:
     on one session: what `tiltquad sim` runs. Close it (or use `with`) to release the sockets."""
 
     def __init__(self, vehicles: Sequence[Vehicle], ports: SitlPorts, *, lockstep: bool, host: str = LOOPBACK,
-                 remote_host: str = LOOPBACK, link_clock_us: Callable[[], int] | None = None) -> None:
+                 remote_host: str = LOOPBACK) -> None:
         """ports: vehicle 0's (SitlPorts.for_vehicle gives the others'). OSError if a port is taken."""
         self.fleet = Fleet(vehicles)
         self.lockstep = lockstep
         self.hub = UdpHub()
         self.bridges: list[UdpBridge] = []
-        self.publishers: list = []
-        self.session = None
-        clock = link_clock_us or (lambda: time.monotonic_ns() // 1000)
+        self.publishers: list[ZenohPublisher] = []
+        self.session: zenoh.Session | None = None
+
+        def clock() -> int:            # peers' liveness, judged in wall time as ground stations live
+            return time.monotonic_ns() // 1000
         try:
             for k, vehicle in enumerate(vehicles):
                 self.bridges.append(sitl_bridge(vehicle, ports.for_vehicle(k), host=host, remote_host=remote_host,
@@ -96,7 +103,7 @@ class FleetLinks:
         make_vehicles; 0 in lockstep)."""
         return 0 if self.lockstep else index
 
-    def publish(self, session) -> None:
+    def publish(self, session: zenoh.Session) -> None:
         """A ZenohPublisher per vehicle on `session` (the fleet's; closed with it)."""
         from gcs_bridge.zenoh_bus.publisher import ZenohPublisher
 

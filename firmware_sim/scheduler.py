@@ -11,7 +11,8 @@ real-time fleet steps each vehicle one tick at a time, and asks once per tick in
 
 Phases: the commander and zenoh's topics run on tick 0 of their periods (the commander costs a
 few microseconds; in lockstep, every tick a task falls due on ends a run of ticks), the MAVLink
-links 3 and 6 ms later in real time (gcs_bridge.sitl), so that no slot carries two bursts.
+links 3 and 6 ms later in real time (gcs_bridge.sitl), so that no slot carries two bursts; in a
+real-time fleet, vehicle k's all k ticks later (tools.fleet).
 """
 
 from __future__ import annotations

@@ -70,8 +70,8 @@ def test_a_fleet_runs_each_vehicle_s_ticks_bit_for_bit_as_it_runs_alone(kernel_c
     each alone: the same ticks, byte for byte."""
     params = [{}, {"CTL_KP3": 14.0, "SIM_HOME_LAT": 48.0}]
     alone = []
-    for p in params:
-        v = flying(p)
+    for k, p in enumerate(params):
+        v = flying(p, system_id=k + 1)          # its own system id: its own sensors' noise
         v.step(3000)
         alone.append(v.state.tobytes())
     f = Fleet([flying(p, system_id=k + 1) for k, p in enumerate(params)])

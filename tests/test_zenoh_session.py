@@ -136,5 +136,5 @@ def test_a_recorder_on_another_host_subscribes_to_a_whole_fleet_over_tcp(tmp_pat
         while recorder.samples < published and time.monotonic() < deadline + WAIT_S:
             time.sleep(0.02)
         report = recorder.stop()
-    assert report.lossless and report.samples == published == 3 * (5 * 100 + 10 + 1 + 1)
+    assert report.lossless and report.samples == published == 3 * (6 * 100 + 10 + 1 + 1)
     assert {key.split("/")[1] for key in report.channels} == {"1", "2", "3"}

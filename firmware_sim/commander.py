@@ -105,6 +105,7 @@ class Commander:
         self._takeoff_altitude_m = 0.0
         self.failures = FailureMonitor(params, state, model)
         self.crashed = False
+        self._estimate_lost = False                 # the estimator's validity lost, its failsafe taken
         self.terminated = False
         self._synced: tuple = ()
 
@@ -148,6 +149,9 @@ class Commander:
         faults = actuators.fault_lines(self._s["esc"], self._s["servo"])
         if faults:
             return "actuator fault: " + "; ".join(faults)
+        silent = self.failures.silent_sensors()
+        if silent:
+            return "no data from the " + ", ".join(silent)
         if tilt_angle(self._s["estimate"]["q_WB"]) > _MAX_LEVEL_TILT_RAD:
             return "attitude not level"
         return ""
@@ -333,6 +337,13 @@ class Commander:
         if self.phase is Phase.FLYING:
             for failure in self.failures.new_actuator_failures():
                 self._on_actuator_failure(failure, now_us)
+        lost = self.failures.estimate_lost()
+        if lost and self.phase is Phase.FLYING and not self._estimate_lost:
+            # PX4's mode fallback without a position or height: descend on what is left.
+            self._failsafe(EventKind.FAILSAFE, f"{lost}: descending")
+            if self.mode is not FlightMode.LAND:
+                self._enter_mode(FlightMode.LAND)
+        self._estimate_lost = bool(lost)
 
     def _on_actuator_failure(self, failure: ActuatorFailure, now_us: int) -> None:
         """A failed actuator: what the vehicle can still do, and COM_ACT_FAIL_ACT."""

@@ -6,7 +6,8 @@ The commander decides what to do (firmware_sim.commander); this module finds and
 - a failed actuator (the tick has locked it in the law where CA_FAILURE_MODE = 1);
 - a crash: an impact the accelerometer felt above FD_CRASH_ACC (at any time), or the vehicle on
   the ground tilted beyond FD_CRASH_TILT while armed (it tipped over);
-- the law's output or the plant's state not valid (counted by the tick): unrecoverable.
+- the law's output or the plant's state not valid (counted by the tick): unrecoverable;
+- a sensor fitted that has gone silent (pre-arm), and the estimate no longer valid (in flight).
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ import numpy as np
 
 from controller.equilibrium import three_rotor_hover
 from controller.rotations import tilt_angle
+from firmware_sim.estimator import PHASE_ALIGNING
 from firmware_sim.failure_detector import OPPOSITE_SPEED_MARGIN
+from firmware_sim.sensors import SENSOR_NAMES
 
 
 @dataclass(frozen=True)
@@ -89,6 +92,25 @@ class FailureMonitor:
         tilt = tilt_angle(self._s["estimate"]["q_WB"])
         if armed and self._s["truth"]["on_ground"] and tilt > math.radians(self.params["FD_CRASH_TILT"]):
             return f"tipped over, {math.degrees(tilt):.0f} deg on the ground"
+        return ""
+
+    def silent_sensors(self) -> list[str]:
+        """The sensors fitted whose samples have stopped arriving. One that has not delivered since
+        power-on (sensors.start dates its last sample before time 0) is starting, not silent."""
+        sen = self._s["sensors"]
+        return [name for k, name in enumerate(SENSOR_NAMES)
+                if sen["present"][k] and not sen["healthy"][k] and sen["sample_us"][k] >= 0]
+
+    def estimate_lost(self) -> str:
+        """'' or what of the estimate the estimator no longer holds valid (after its alignment)."""
+        est = self._s["estimator"]
+        if est["phase"] == PHASE_ALIGNING:
+            return ""
+        st = est["status"]
+        for flag, what in (("attitude_valid", "Attitude"), ("vertical_valid", "Height"),
+                           ("horizontal_valid", "Position")):
+            if not st[flag]:
+                return f"{what} estimate lost"
         return ""
 
     def invalid(self) -> str:

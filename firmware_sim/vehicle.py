@@ -18,7 +18,7 @@ import numpy as np
 from controller.rotations import rot_to_quat
 from controller.trajectories import PoseTrajectory
 from controller.vehicle_model import SPIN_DIRECTION
-from firmware_sim import actuators
+from firmware_sim import actuators, sensors
 from firmware_sim.api import (ACCEPTED, AttitudeSetpoint, CommandResult, Event, EventKind, FlightMode, LandedState,
                               Outcome, PositionSetpoint, SetpointStatus, Severity)
 from firmware_sim import board
@@ -29,6 +29,8 @@ from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.scheduler import Scheduler
 
 _FAULT_KINDS = ("motor_stop", "motor_stuck", "thrust_scale", "servo_stuck", "servo_slow")
+#: "<sensor>_<kind>": gyro_off, baro_drift, gps_stuck, ... ("<sensor>_ok" clears one).
+SENSOR_FAULT_KINDS = tuple(f"{name}_{kind}" for name in sensors.SENSOR_NAMES for kind in sensors.FAULT_KINDS)
 #: Parameters of the physics that may not change in flight (the geodetic home may).
 _LIVE_IN_FLIGHT = ("SIM_HOME_LAT", "SIM_HOME_LON", "SIM_HOME_ALT")
 
@@ -151,7 +153,10 @@ class Vehicle:
 
     @property
     def faults(self) -> tuple[str, ...]:
-        return actuators.fault_lines(self._s["esc"], self._s["servo"])
+        """One line per faulty actuator and sensor."""
+        return actuators.fault_lines(self._s["esc"], self._s["servo"]) + tuple(
+            f"{name}: {kind}" + ("" if np.isnan(value) else f" {value:g}")
+            for name, (kind, value) in sensors.sensor_faults(self._s).items())
 
     # ----------------------------------------------------------------- commands
 
@@ -215,14 +220,19 @@ class Vehicle:
         """A fault of the simulated hardware, propeller group `index` (0..3): "motor_stop",
         "motor_stuck" (value: speed [rad/s], None: where it is), "thrust_scale" (value: the factor
         on k_f), "servo_stuck" (value: angle [rad], None: where it is), "servo_slow" (value: the
-        factor on the servo's rate limit, default 0.2); "clear" (every actuator healthy)."""
+        factor on the servo's rate limit, default 0.2); "clear" (every actuator healthy). Or of a
+        sensor (SENSOR_FAULT_KINDS, index 0: each has one): off, stuck, garbage (value: amplitude),
+        drift (value: rate per second), in the reading's unit (firmware_sim.sensors); ok clears."""
         esc, servo = self._s["esc"], self._s["servo"]
         if kind == "clear":
             actuators.healthy(esc, servo)
             self._emit(EventKind.FAULT, Severity.NOTICE, "actuator faults cleared")
             return self._command(ACCEPTED)
+        if kind in SENSOR_FAULT_KINDS:
+            return self._inject_sensor_fault(kind, index, value)
         if kind not in _FAULT_KINDS:
-            return CommandResult(Outcome.UNSUPPORTED, f"unknown fault kind {kind!r} (one of {', '.join(_FAULT_KINDS)})")
+            return CommandResult(Outcome.UNSUPPORTED, f"unknown fault kind {kind!r} (one of "
+                                                      f"{', '.join(_FAULT_KINDS)}, clear, <sensor>_<kind>)")
         if index not in range(4):
             return CommandResult(Outcome.DENIED, f"actuator index {index} outside 0..3")
         if value is not None and not np.isfinite(value):
@@ -245,6 +255,20 @@ class Vehicle:
                 return CommandResult(Outcome.DENIED, f"servo_slow: the rate factor must be in (0, 1], got {scale}")
             servo["rate_scale"][index] = scale
         self._emit(EventKind.FAULT, Severity.CRITICAL, "fault injected: " + "; ".join(self.faults))
+        return self._command(ACCEPTED)
+
+    def _inject_sensor_fault(self, kind: str, index: int, value: float | None) -> CommandResult:
+        sensor, _, what = kind.partition("_")
+        if index != 0:
+            return CommandResult(Outcome.DENIED, f"{sensor} index {index}: the vehicle has one (index 0)")
+        try:
+            sensors.set_sensor_fault(self._s, sensor, 1, what, value)
+        except ValueError as error:
+            return CommandResult(Outcome.DENIED, str(error))
+        if what == "ok":
+            self._emit(EventKind.FAULT, Severity.NOTICE, f"{sensor} fault cleared")
+        else:
+            self._emit(EventKind.FAULT, Severity.CRITICAL, "fault injected: " + "; ".join(self.faults))
         return self._command(ACCEPTED)
 
     def reboot(self) -> CommandResult:

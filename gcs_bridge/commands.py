@@ -198,7 +198,8 @@ class CommandDispatcher:
     def _inject_failure(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
         """PX4's failure injection, gated by SYS_FAILURE_EN: p1 FAILURE_UNIT, p2 FAILURE_TYPE, p3 the
         1-based instance (0: all). Motors: ok, off, stuck (the rotor holds its speed; on PX4 the
-        ESC telemetry goes missing); servos: ok, stuck, off (stuck where it is), slow."""
+        ESC telemetry goes missing); servos: ok, stuck, off (stuck where it is), slow; gyro,
+        accelerometer, magnetometer, barometer, GPS: ok, off, stuck, garbage, wrong (a drift)."""
         if not self._vehicle.params["SYS_FAILURE_EN"]:
             return Reply(DENIED, "Failure injection disabled (SYS_FAILURE_EN 0)")
         unit, kind, instance = (round(cmd.param(n)) if math.isfinite(cmd.param(n)) else -1 for n in (1, 2, 3))
@@ -209,6 +210,11 @@ class CommandDispatcher:
             return Reply(DENIED, f"Failure injection: instance {instance} outside 0 (all) .. 4")
         if faults == "clear":
             return Reply.of(self._vehicle.inject_fault("clear", 0))
+        if unit in _SENSOR_UNITS:                           # one of each sensor: instance 0 (all) or 1
+            if instance > 1:
+                return Reply(DENIED, f"Failure injection: {faults.partition('_')[0]} instance {instance}: "
+                                     "the vehicle has one")
+            return Reply.of(self._vehicle.inject_fault(faults, 0))
         for index in range(4) if instance == 0 else (instance - 1,):
             result = self._vehicle.inject_fault(faults, index)
             if not result.accepted:
@@ -275,8 +281,17 @@ class CommandDispatcher:
         return Reply(ACCEPTED, send=[M.MAVLINK_MSG_ID_AUTOPILOT_VERSION])
 
 
+#: FAILURE_UNIT_SENSOR_* -> the sensor's name in the vehicle's fault kinds.
+_SENSOR_UNITS = {M.FAILURE_UNIT_SENSOR_GYRO: "gyro", M.FAILURE_UNIT_SENSOR_ACCEL: "accel",
+                 M.FAILURE_UNIT_SENSOR_MAG: "mag", M.FAILURE_UNIT_SENSOR_BARO: "baro",
+                 M.FAILURE_UNIT_SENSOR_GPS: "gps"}
+#: FAILURE_TYPE -> the sensor fault it injects (PX4's "wrong" value: a drift away from the truth).
+_SENSOR_TYPES = {M.FAILURE_TYPE_OK: "ok", M.FAILURE_TYPE_OFF: "off", M.FAILURE_TYPE_STUCK: "stuck",
+                 M.FAILURE_TYPE_GARBAGE: "garbage", M.FAILURE_TYPE_WRONG: "drift"}
 #: (FAILURE_UNIT, FAILURE_TYPE) -> the vehicle's fault kind ("clear": every actuator healthy).
 _FAILURES = {
+    **{(unit, kind): f"{sensor}_{fault}" for unit, sensor in _SENSOR_UNITS.items()
+       for kind, fault in _SENSOR_TYPES.items()},
     (M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_OK): "clear",
     (M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_OFF): "motor_stop",
     (M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_STUCK): "motor_stuck",

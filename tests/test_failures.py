@@ -14,7 +14,7 @@ from firmware_sim import board, estimator
 from firmware_sim.api import EventKind, FlightMode, LandedState, PositionSetpoint, Severity
 from firmware_sim.board import Board
 from firmware_sim.params import ParameterTable
-from firmware_sim.vehicle import Vehicle
+from firmware_sim.vehicle import SENSOR_FAULT_KINDS, Vehicle
 from test_bridge_core import Harness, M, texts
 
 HOVER_M = 5.0
@@ -218,7 +218,8 @@ def test_a_law_output_that_is_not_finite_is_held_by_the_tick():
     assert np.all(np.isfinite(s["control"]["w"]))
 
 
-FAULTS = st.sampled_from(("motor_stop", "motor_stuck", "thrust_scale", "servo_stuck", "servo_slow", "clear"))
+FAULTS = st.sampled_from(("motor_stop", "motor_stuck", "thrust_scale", "servo_stuck", "servo_slow", "clear",
+                          "gyro_garbage", "accel_stuck", "mag_drift", "baro_off", "gps_garbage"))
 
 
 @settings(max_examples=25, deadline=None, derandomize=True, database=None)
@@ -232,7 +233,8 @@ def test_random_fault_sequences_never_stop_the_emulator(faults, setpoint):
     for _ in range(300):
         while pending and v.time_us * 1e-6 - t0 >= pending[0][0]:
             _, kind, index, value = pending.pop(0)
-            v.inject_fault(kind, index, value if kind in ("thrust_scale", "servo_slow") else None)
+            v.inject_fault(kind, 0 if kind in SENSOR_FAULT_KINDS else index,
+                           value if kind in ("thrust_scale", "servo_slow") else None)
         v.set_position_setpoint(setpoint)
         v.step(20)
     s = v.state

@@ -84,8 +84,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--signing-key", default=None,
                         help="turn MAVLink 2 signing on: 64 hex digits, or a passphrase (SHA-256, as MAVProxy)")
     parser.add_argument("--fault", action="append", default=[], metavar="KIND:INDEX[=VALUE]@TIME_S",
-                        help="inject an actuator fault at a simulated time: motor_stop, thrust_scale (VALUE: "
-                             "k_f factor), servo_stuck (VALUE: angle [rad]); INDEX 0-3 (repeatable; every vehicle)")
+                        help="inject a fault at a simulated time: motor_stop, motor_stuck, thrust_scale (VALUE: "
+                             "k_f factor), servo_stuck (VALUE: angle [rad]), servo_slow, INDEX 0-3; or a sensor's, "
+                             "INDEX 0: {gyro,accel,mag,baro,gps}_{off,stuck,garbage,drift} (repeatable; every vehicle)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this much simulated time [s]")
     parser.add_argument("--status-interval", type=float, default=1.0, help="status line period [s] (0: none)")
     parser.add_argument("-v", "--verbose", action="store_true", help="log link events (new peers, losses)")

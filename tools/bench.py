@@ -265,7 +265,7 @@ def measure_links(flight_s: float | None, repeats: int, cpu: int | None = None) 
     """lockstep_rtf_links, stepped as `tiltquad sim --lockstep --loop-cpu cpu` steps; then the vehicle
     tick's cost with the same links, one tick at a time, polled after every tick as in real time."""
     from firmware_sim.pacing import loop_cpu, run_lockstep_until
-    from gcs_bridge.zenoh_bus.session import drain
+    from gcs_bridge.zenoh_bus.session import check_received
     from tools.sim import LOCKSTEP_BATCH_TICKS
 
     flight_s = _flight_s(flight_s)
@@ -278,8 +278,7 @@ def measure_links(flight_s: float | None, repeats: int, cpu: int | None = None) 
             t0 = time.perf_counter()
             run_lockstep_until(vehicle, lambda: False, 0.0, LOCKSTEP_BATCH_TICKS, end_us=end_us)
             rtfs.append(flight_s / (time.perf_counter() - t0))
-            if not drain(subscriber):
-                raise RuntimeError("the zenoh subscriber received nothing")
+            check_received(subscriber)
     with ExitStack() as stack:
         bridge_timer, publish_timer = _Timer(), _Timer()
         vehicle, subscriber = _links_rig(stack, False, bridge_timer, publish_timer)

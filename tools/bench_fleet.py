@@ -80,7 +80,7 @@ def _lockstep_rig(stack: ExitStack, count: int):
 def measure_fleet_lockstep(counts: tuple[int, ...], flight_s: float, cpu: int | None = None) -> dict:
     """fleet_lockstep_vehicle_s_per_s: {str(N): simulated vehicle-seconds per wall second}."""
     from firmware_sim.pacing import loop_cpu, run_lockstep_until
-    from gcs_bridge.zenoh_bus.session import drain
+    from gcs_bridge.zenoh_bus.session import check_received
     from tools.sim import LOCKSTEP_BATCH_TICKS
 
     rates = {}
@@ -93,8 +93,7 @@ def measure_fleet_lockstep(counts: tuple[int, ...], flight_s: float, cpu: int | 
             t0 = time.perf_counter()
             run_lockstep_until(f, lambda: False, 0.0, LOCKSTEP_BATCH_TICKS, end_us=end_us)
             rates[str(count)] = count * flight_s / (time.perf_counter() - t0)
-            if not drain(subscriber):
-                raise RuntimeError("the zenoh subscriber received nothing")
+            check_received(subscriber)
     return {"fleet_lockstep_vehicle_s_per_s": rates}
 
 

@@ -152,6 +152,16 @@ def drain(subscriber: Subscriber) -> list[tuple[str, bytes]]:
     return out
 
 
+def check_received(subscriber: Subscriber, timeout_s: float = 10.0) -> None:
+    """Wait (wall clock) until a subscriber holds a sample, and drain it; RuntimeError if none comes
+    (delivery is asynchronous: on a loaded machine the last samples land after the run)."""
+    deadline = time.monotonic() + timeout_s
+    while not drain(subscriber):
+        if time.monotonic() >= deadline:
+            raise RuntimeError("the zenoh subscriber received nothing")
+        time.sleep(0.01)
+
+
 def wait_connected(session: Session, timeout_s: float, poll_s: float = 0.02) -> bool:
     """Wait (wall clock) until the session has a peer or router; True if it has one."""
     deadline = time.monotonic() + timeout_s

@@ -222,6 +222,14 @@ class Retargetable:
             self._rebuild_position()
         return self._p_target.copy()
 
+    def stop_point(self, t_s: float) -> np.ndarray:
+        """Where hold_position(t_s) would bring the reference to rest (3,) [m; W]; nothing changes."""
+        now = self._state_at(t_s)
+        p, v, a, j = (now[name].copy() for name in ("p_W_m", "v_W_mps", "a_W_mps2", "j_W_mps3"))
+        if not (np.any(v) or np.any(a) or np.any(j)):
+            return p
+        return brake_limit(p, v, a, j, self._brake_rate(v))
+
     def hold_orientation(self, t_s: float) -> np.ndarray:
         """Stop turning smoothly and hold the attitude where the reference stops; returns that.
 
@@ -337,11 +345,16 @@ class Retargetable:
         self._r_target = orthonormalize(R_WD)
         self._rebuild_orientation()
 
-    def _brake_position(self, t_s: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray) -> None:
+    def _brake_rate(self, v: np.ndarray) -> float:
+        """The braking's lam from a velocity (see hold_position)."""
         speed = float(np.linalg.norm(v))
         lam = self.stream_bandwidth_radps
         if speed > 0.0:
             lam = min(lam, self.limits.a_max_mps2 / (_BRAKE_ACC_PEAK * speed))
+        return lam
+
+    def _brake_position(self, t_s: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray) -> None:
+        lam = self._brake_rate(v)
         stop = brake_limit(p, v, a, j, lam)
         self._p_base = np.zeros(3)
         self._p_piece = VecExpPoly(t_s, lam, (p, v, a, j), (stop, np.zeros(3), np.zeros(3)))

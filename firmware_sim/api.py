@@ -22,6 +22,49 @@ class FlightMode(enum.Enum):
     LAND = "LAND"            # AUTO.LAND: descend, touch down, disarm after COM_DISARM_LAND
     OFFBOARD = "OFFBOARD"    # follow streamed setpoints
     TRAJECTORY = "TRAJECTORY"    # fly a pose trajectory (the paper's simulations); AUTO.MISSION on MAVLink
+    MISSION = "MISSION"      # AUTO.MISSION: fly the uploaded mission (firmware_sim.mission_flight)
+    RTL = "RTL"              # AUTO.RTL: climb, return home (or to the closest rally point), land
+    ALTITUDE = "ALTITUDE"    # ALTCTL: sticks tilt and climb, no horizontal position hold
+    ORBIT = "ORBIT"          # POSCTL.ORBIT: circle a point (MAV_CMD_DO_ORBIT)
+
+
+class FailsafeCause(enum.Enum):
+    """What triggered the active failsafe (PX4's failsafe causes)."""
+
+    NONE = "none"
+    OFFBOARD_LOSS = "offboard setpoints lost"
+    GCS_LOSS = "GCS connection lost"
+    MANUAL_CONTROL_LOSS = "manual control lost"
+    GEOFENCE = "geofence breached"
+    BATTERY_LOW = "low battery"
+    BATTERY_CRITICAL = "critical battery"
+    BATTERY_EMERGENCY = "emergency battery level"
+
+
+class FailsafeAction(enum.IntEnum):
+    """What a failsafe does, in PX4's order: the worst active one wins (failsafe/framework.h)."""
+
+    NONE = 0
+    WARN = 1
+    POSITION = 2         # PX4's FallbackPosCtrl: POSCTL, flown by the sticks
+    ALTITUDE = 3         # FallbackAltCtrl
+    HOLD = 4
+    RTL = 5
+    LAND = 6
+    DISARM = 7
+    TERMINATE = 8
+
+
+@dataclass(frozen=True)
+class ManualControl:
+    """Stick inputs as PX4's manual_control_setpoint: each in -1..1; pitch forward, roll right,
+    yaw clockwise (seen from above) and throttle up positive; throttle 0 is the centre (hold the
+    altitude in the altitude and position modes)."""
+
+    pitch: float = 0.0
+    roll: float = 0.0
+    yaw: float = 0.0
+    throttle: float = 0.0
 
 
 class LandedState(enum.Enum):

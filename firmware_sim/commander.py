@@ -14,17 +14,19 @@ rate, commands (arm, modes, take-off, land) act when they arrive:
     any armed --disarm (forced in the air)--> DISARMED
 
 Modes: HOLD and POSITION brake and hold; TAKEOFF climbs to its altitude, then HOLD; LAND
-descends at LNDMC_Z_VEL_MAX; OFFBOARD flies streamed setpoints (offboard.OffboardInput);
-TRAJECTORY flies a PoseTrajectory queued on the reference (the paper's simulations).
-Failsafes: offboard loss (COM_OF_LOSS_T, then COM_OBL_RC_ACT 0: hold), a rotor failed (the
-ESC's speed far below its command: land).
+descends; OFFBOARD flies streamed setpoints (offboard.OffboardInput); TRAJECTORY flies a
+PoseTrajectory queued on the reference (the paper's simulations). What the automatic and manual
+modes fly (takeoff and landing speeds, MISSION, RTL, ORBIT, POSITION and ALTITUDE with sticks,
+reposition), home and the failsafes (offboard, GCS and manual control loss, geofence, battery) are
+the navigator's (firmware_sim.navigator), which the hooks marked "navigator" call. A rotor
+failed (the ESC's speed far below its command): land.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
@@ -40,6 +42,9 @@ from firmware_sim.api import (ACCEPTED, CommandResult, EventKind, FlightMode, La
 from firmware_sim.offboard import OffboardInput, check_attitude, check_position, retarget_position
 from firmware_sim.state import DRIVE_DISARMED, DRIVE_IDLE, DRIVE_LAW, DRIVE_RAMP
 
+if TYPE_CHECKING:
+    from firmware_sim.navigator import Navigator
+
 
 class Phase(enum.Enum):
     """What drives the rotors, beneath the flight mode."""
@@ -54,7 +59,6 @@ class Phase(enum.Enum):
 #: The commander's rate [Hz]: the largest divisor of the tick rate up to this (PX4's land
 #: detector runs at 50 Hz).
 COMMANDER_MAX_HZ = 50
-_LAND_TARGET_BELOW_GROUND_M = 0.5   # the landing reference descends this far below the ground
 _LANDED_SPEED_MPS = 0.05            # touchdown: vertical speed below this ...
 _LANDED_LAG_M = 0.1                 # ... while the reference is this far below the vehicle ...
 _LANDED_TIME_S = 0.2                # ... for this long
@@ -99,6 +103,7 @@ class Commander:
         self._rotor_failed = [False] * 4
         self._rotor_slow_since_us: list[int | None] = [None] * 4
         self._synced: tuple = ()
+        self.navigator: Navigator           # navigator: attached by the vehicle
 
     # ----------------------------------------------------------------- status
 
@@ -119,7 +124,8 @@ class Commander:
         if self.phase is Phase.SPINUP or (self.mode is FlightMode.TAKEOFF and self.phase is Phase.FLYING):
             return LandedState.TAKEOFF
         if self.phase is Phase.FLYING:
-            return LandedState.LANDING if self.mode is FlightMode.LAND else LandedState.IN_AIR
+            landing = self.mode is FlightMode.LAND or self.navigator.landing          # navigator
+            return LandedState.LANDING if landing else LandedState.IN_AIR
         return LandedState.ON_GROUND
 
     def prearm_check(self) -> str:
@@ -137,7 +143,7 @@ class Commander:
             return "actuator fault: " + "; ".join(faults)
         if tilt_angle(self._s["estimate"]["q_WB"]) > _MAX_LEVEL_TILT_RAD:
             return "attitude not level"
-        return ""
+        return self.navigator.prearm_check()                                          # navigator
 
     # ----------------------------------------------------------------- commands
 
@@ -165,6 +171,9 @@ class Commander:
     def set_mode(self, mode: FlightMode) -> CommandResult:
         if mode is self.mode:
             return ACCEPTED
+        refusal = self.navigator.check_mode(mode)                                     # navigator
+        if refusal:
+            return self._refuse(Outcome.TEMPORARILY_REJECTED, refusal)
         if mode is FlightMode.OFFBOARD and not self.offboard.streaming(self.now_us):
             return self._refuse(Outcome.TEMPORARILY_REJECTED,
                                 "Offboard denied: no setpoints streaming (send setpoints first)")
@@ -235,12 +244,13 @@ class Commander:
     def sync_status(self) -> None:
         """The board's status record from the commander's state: after a command, and every step
         where something changed or the pre-arm checks may have (disarmed)."""
-        key = (self.mode, self.phase, self.failsafe)
+        failsafe = self.failsafe or self.navigator.failsafe_active                    # navigator
+        key = (self.mode, self.phase, failsafe)
         if key == self._synced and self.armed:
             return
         self._synced = key
         status = self._s["status"]
-        status["armed"], status["failsafe"] = self.armed, self.failsafe
+        status["armed"], status["failsafe"] = self.armed, failsafe
         status["mode"], status["phase"] = _MODE_CODE[self.mode], _PHASE_CODE[self.phase]
         status["landed_state"] = self.landed_state.value
         status["prearm_ok"] = self.armed or not self.prearm_check()
@@ -253,16 +263,11 @@ class Commander:
         self.sync_status()
 
     def _decide(self, now_us: int) -> None:
-        if self.mode is FlightMode.OFFBOARD and not self.offboard.streaming(now_us):
-            self._count("failsafes")
-            self.failsafe = True
-            self._emit(EventKind.FAILSAFE, Severity.CRITICAL,
-                       f"Offboard setpoints lost for {self.params['COM_OF_LOSS_T']:g} s: holding position")
-            self._enter_mode(FlightMode.HOLD)
+        self.navigator.step(now_us)                                                   # navigator
         phase = self.phase
         if phase is Phase.IDLE:
             offboard_climb = self.mode is FlightMode.OFFBOARD and self.offboard.wants_air(now_us)
-            if self.mode is FlightMode.TAKEOFF or offboard_climb:
+            if self.mode is FlightMode.TAKEOFF or offboard_climb or self.navigator.wants_air():   # navigator
                 self._set_phase(Phase.SPINUP)
             elif self._landed_at_us is not None:
                 limit = self.params["COM_DISARM_LAND"]
@@ -291,7 +296,7 @@ class Commander:
             if abs(z - self._takeoff_altitude_m) < _TAKEOFF_DONE_M and self.reference.is_settled(now_us * 1e-6):
                 self._emit(EventKind.TAKEOFF, Severity.INFO, f"Takeoff complete at {z:.2f} m")
                 self._enter_mode(FlightMode.HOLD)
-        elif self.mode is FlightMode.LAND:
+        elif self.mode is FlightMode.LAND or self.navigator.landing:                  # navigator
             z = est["p_W_m"][2]
             lag = z - self._s["reference"]["p_W_m"][2]
             if abs(est["v_W_mps"][2]) < _LANDED_SPEED_MPS and lag > _LANDED_LAG_M and z < 0.2:
@@ -340,10 +345,6 @@ class Commander:
             self.reference.hold_position(t)
             self.reference.hold_orientation(t)
         if mode is FlightMode.LAND and flying:
-            target = self._s["estimate"]["p_W_m"].copy()
-            target[2] = -_LAND_TARGET_BELOW_GROUND_M
-            self.reference.set_limits(v_max_mps=self.params["LNDMC_Z_VEL_MAX"])
-            retarget_position(self.reference, t, target)
             self._landing_candidate_us = None
         if mode is not FlightMode.LAND:
             self.reference.set_limits(v_max_mps=self.params["REF_VEL_MAX"])
@@ -351,6 +352,7 @@ class Commander:
             # Fly to the setpoints already streaming, not only to the next ones.
             self.offboard.apply_fresh(self.reference, self.now_us, self._s, self._model())
         self._emit(EventKind.MODE_CHANGED, Severity.INFO, f"Mode {previous.value} -> {mode.value}")
+        self.navigator.enter(previous, mode)                                          # navigator
 
     def _set_phase(self, phase: Phase) -> None:
         """Enter a phase and set what drives the rotors in it."""
@@ -381,6 +383,7 @@ class Commander:
         law.start(s["control"], speeds * np.abs(speeds), s["commands"]["tilt_rad"].copy())
         s["drive"]["mode"] = DRIVE_LAW
         self.reference = self._reference_here()
+        self.navigator.airborne()                                                     # navigator
         if self.mode is FlightMode.TAKEOFF:
             target = s["estimate"]["p_W_m"].copy()
             target[2] = self._takeoff_altitude_m

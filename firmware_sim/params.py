@@ -105,12 +105,75 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("REF_POS_MAX", 500.0, "m", 1.0, 1e5, "Setpoints farther than this from home are refused"),
     # Commander (PX4 names)
     _float("MIS_TAKEOFF_ALT", 2.5, "m", 0.2, 100.0, "Default take-off altitude above home"),
-    _float("RTL_RETURN_ALT", 30.0, "m", 0.0, 150.0, "Return altitude (accepted for client compatibility)"),
-    _float("COM_OF_LOSS_T", 1.0, "s", 0.2, 60.0, "Offboard setpoint loss timeout, then hold"),
-    _int("COM_OBL_RC_ACT", 0, "", 0, 5, "Action on offboard loss (only 0, position hold, is implemented)"),
+    _float("COM_OF_LOSS_T", 1.0, "s", 0.2, 60.0, "Offboard setpoint loss timeout, then COM_OBL_RC_ACT"),
+    _int("COM_OBL_RC_ACT", 0, "", 0, 7, "Offboard loss: 0 Position (no sticks: Hold), 1 Altitude (no sticks: Hold), "
+         "2 Stabilized (as 1), 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm"),
     _float("COM_DISARM_LAND", 2.0, "s", -1.0, 20.0, "Disarm this long after landing (-1: never)"),
     _float("COM_DISARM_PRFLT", 10.0, "s", -1.0, 60.0, "Disarm this long after arming without take-off (-1: never)"),
-    _float("LNDMC_Z_VEL_MAX", 0.3, "m/s", 0.05, 5.0, "Landing descent speed"),
+    # The navigator (PX4 names; multicopter defaults, ROMFS rc.mc_defaults, where PX4 has them)
+    _float("NAV_ACC_RAD", 2.0, "m", 0.05, 200.0, "Horizontal acceptance radius of waypoints that give none"),
+    _float("NAV_MC_ALT_RAD", 0.8, "m", 0.05, 200.0, "Vertical acceptance radius of waypoints"),
+    _float("MIS_YAW_ERR", 12.0, "deg", 1.0, 90.0, "Heading error within which a waypoint's yaw counts as reached"),
+    _float("RTL_RETURN_ALT", 30.0, "m", 0.0, 1000.0, "Return altitude above the destination (RTL)"),
+    _float("RTL_DESCEND_ALT", 10.0, "m", 2.0, 500.0, "Altitude above the destination RTL waits at (RTL_LAND_DELAY)"),
+    _float("RTL_LAND_DELAY", 0.0, "s", -1.0, 300.0, "Wait at RTL_DESCEND_ALT before landing (0: land at once, -1: "
+           "loiter there)"),
+    _float("RTL_MIN_DIST", 10.0, "m", 0.5, 100.0, "Within this of the destination the return altitude follows "
+           "RTL_CONE_ANG"),
+    _int("RTL_CONE_ANG", 45, "deg", 0, 90, "Half-angle of the cone above the destination (0: always climb to "
+         "RTL_RETURN_ALT)"),
+    _float("MPC_XY_CRUISE", 5.0, "m/s", 0.5, 20.0, "Horizontal speed of automatic flight (missions, RTL, goto)"),
+    _float("MPC_XY_VEL_MAX", 12.0, "m/s", 0.5, 20.0, "Largest horizontal speed of automatic flight"),
+    _float("MPC_Z_VEL_MAX_UP", 3.0, "m/s", 0.5, 8.0, "Largest climb rate"),
+    _float("MPC_Z_VEL_MAX_DN", 1.5, "m/s", 0.5, 4.0, "Largest descent rate (landing: above MPC_LAND_ALT1)"),
+    _float("MPC_Z_V_AUTO_UP", 3.0, "m/s", 0.5, 8.0, "Climb rate of automatic flight"),
+    _float("MPC_Z_V_AUTO_DN", 1.5, "m/s", 0.5, 4.0, "Descent rate of automatic flight"),
+    _float("MPC_TKO_SPEED", 1.5, "m/s", 1.0, 5.0, "Take-off climb rate"),
+    _float("MPC_LAND_SPEED", 0.7, "m/s", 0.6, 4.0, "Landing descent rate below MPC_LAND_ALT2"),
+    _float("MPC_LAND_ALT1", 10.0, "m", 0.0, 122.0, "Above this, landings descend at MPC_Z_VEL_MAX_DN"),
+    _float("MPC_LAND_ALT2", 5.0, "m", 0.0, 122.0, "Below this, landings descend at MPC_LAND_SPEED"),
+    _float("MPC_ACC_UP_MAX", 4.0, "m/s^2", 2.0, 15.0, "Largest upward acceleration of automatic flight"),
+    _float("MPC_ACC_DOWN_MAX", 3.0, "m/s^2", 2.0, 15.0, "Largest downward acceleration of automatic flight"),
+    _float("MPC_JERK_MAX", 8.0, "m/s^3", 0.5, 500.0, "Largest jerk of the sticks' speed changes"),
+    _float("MPC_VEL_MANUAL", 10.0, "m/s", 3.0, 20.0, "Horizontal speed at full stick (position mode)"),
+    _float("MPC_ACC_HOR", 3.0, "m/s^2", 2.0, 15.0, "Horizontal acceleration of automatic flight (position mode's "
+           "sticks: twice this)"),
+    _float("MPC_HOLD_MAX_XY", 0.8, "m/s", 0.0, 3.0, "Sticks centred below this speed: hold the position"),
+    _float("MPC_HOLD_MAX_Z", 0.6, "m/s", 0.0, 3.0, "Throttle centred below this climb rate: hold the altitude"),
+    _float("MPC_MAN_TILT_MAX", 35.0, "deg", 1.0, 85.0, "Tilt at full stick (altitude mode)"),
+    _float("MPC_MAN_Y_MAX", 150.0, "deg/s", 0.0, 400.0, "Yaw rate at full stick"),
+    _float("MAN_DEADZONE", 0.1, "", 0.0, 1.0, "Stick deadzone (then PX4's expo 0.6)"),
+    _float("MC_ORBIT_RAD_MAX", 1000.0, "m", 1.0, 10000.0, "Largest orbit radius"),
+    _int("COM_HOME_EN", 1, "", 0, 1, "1: home set automatically (at arming) and settable by DO_SET_HOME"),
+    # Failsafes (PX4 names and defaults: commander_params.c, geofence_params.c)
+    _int("NAV_DLL_ACT", 0, "", 0, 6, "GCS connection loss: 0 disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, "
+         "6 Disarm"),
+    _int("COM_DL_LOSS_T", 10, "s", 5, 300, "No GCS heartbeat this long: the GCS connection is lost"),
+    _int("NAV_RCL_ACT", 2, "", 0, 6, "Manual control loss (POSCTL, ALTCTL): 0 disabled, 1 Hold, 2 Return, 3 Land, "
+         "5 Terminate, 6 Disarm"),
+    _float("COM_RC_LOSS_T", 0.5, "s", 0.0, 35.0, "No manual control input this long: manual control is lost"),
+    _int("COM_RCL_EXCEPT", 0, "", 0, 7, "Bitmask: ignore manual control loss in 0 Mission, 1 Hold/RTL/Land/Takeoff, "
+         "2 Offboard"),
+    _int("COM_DLL_EXCEPT", 0, "", 0, 7, "Bitmask: ignore GCS connection loss in the same modes"),
+    _float("COM_FAIL_ACT_T", 5.0, "s", 0.0, 25.0, "Hold this long before a failsafe's Return or Land (0: at once)"),
+    _int("GF_ACTION", 2, "", 0, 5, "Geofence breach: 0 none, 1 warning, 2 Hold, 3 Return, 4 Terminate, 5 Land"),
+    _float("GF_MAX_HOR_DIST", 0.0, "m", 0.0, 10000.0, "Largest horizontal distance from home (0: no limit)"),
+    _float("GF_MAX_VER_DIST", 0.0, "m", 0.0, 10000.0, "Largest altitude above home (0: no limit)"),
+    _int("GF_SOURCE", 0, "", 0, 1, "Position the fence is checked with: 0 estimate, 1 GPS (the same here)"),
+    _int("GF_PREDICT", 0, "", 0, 1, "1: check where the vehicle would stop if it braked now"),
+    _float("BAT_LOW_THR", 0.15, "", 0.12, 0.5, "Battery remaining below this: low (warning)"),
+    _float("BAT_CRIT_THR", 0.07, "", 0.05, 0.5, "Battery remaining below this: critical (COM_LOW_BAT_ACT)"),
+    _float("BAT_EMERGEN_THR", 0.05, "", 0.03, 0.5, "Battery remaining below this: emergency (COM_LOW_BAT_ACT)"),
+    _int("COM_LOW_BAT_ACT", 3, "", 0, 3, "Battery action: 0 warning, 1 Return, 2 Land at critical, 3 Return at "
+         "critical, Land at emergency (PX4 SITL)"),
+    # The battery (firmware_sim.battery): the pack and its monitor
+    _int("BAT1_N_CELLS", 4, "", 0, 16, "Battery cells (PX4 SITL: 4)"),
+    _float("BAT1_V_EMPTY", 3.6, "V", 2.5, 4.5, "Cell voltage of an empty battery"),
+    _float("BAT1_V_CHARGED", 4.05, "V", 2.5, 4.5, "Cell voltage of a full battery"),
+    _float("BAT1_CAPACITY", 2200.0, "mAh", 10.0, 100000.0, "Battery capacity (the pack's; PX4's default -1, "
+           "unknown, leaves a simulated pack undefined)"),
+    _float("BAT1_R_INTERNAL", 0.02, "Ohm", 0.0, 0.2, "Battery internal resistance (the pack's; PX4: -1, estimated)"),
+    _int("BAT1_SOURCE", 0, "", -1, 2, "Battery monitor: -1 none, 0 power module, 1 external, 2 ESCs"),
     # The loop
     _int("SYS_LOOP_HZ", 1000, "Hz", 250, 2000, "Tick rate of the emulated microcontroller", live=False),
     # The simulated world (plant only)
@@ -120,6 +183,12 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("SIM_HOME_LAT", 47.397742, "deg", -90.0, 90.0, "Geodetic latitude of the local origin"),
     _float("SIM_HOME_LON", 8.545594, "deg", -180.0, 180.0, "Geodetic longitude of the local origin"),
     _float("SIM_HOME_ALT", 488.0, "m", -500.0, 9000.0, "Altitude (AMSL) of the local origin"),
+    _int("SIM_BAT_ENABLE", 1, "", 0, 1, "1: simulate the battery (0: none, as PX4 SITL without its simulator)"),
+    _float("SIM_BAT_DRAIN", 0.0, "s", 0.0, 86400.0, "PX4 SITL's battery: empty after this long armed (floor "
+           "SIM_BAT_MIN_PCT); 0: the pack, drained by the motors' power"),
+    _float("SIM_BAT_MIN_PCT", 50.0, "%", 0.0, 100.0, "PX4 SITL's battery (SIM_BAT_DRAIN > 0) stops draining here"),
+    _float("SIM_MOTOR_EFF", 0.7, "", 0.1, 1.0, "Motor and ESC efficiency: mechanical over electrical power"),
+    _float("SIM_AVIONICS_W", 5.0, "W", 0.0, 100.0, "Electrical power of everything but the motors"),
     # State on zenoh (gcs_bridge/zenoh_bus): per-topic rates, each a divisor of SYS_LOOP_HZ, 0 = off
     _int("ZN_RATE_STATE", 100, "Hz", 0, 2000, "zenoh: rate of the truth topic", live=False),
     _int("ZN_RATE_REF", 100, "Hz", 0, 2000, "zenoh: rate of setpoint and reference", live=False),
@@ -143,12 +212,6 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     *(_int(f"RC_MAP_{axis}", 0, "", 0, 18, f"RC channel of {what} (0: unassigned)")
       for axis, what in (("ROLL", "roll"), ("PITCH", "pitch"), ("YAW", "yaw"), ("THROTTLE", "throttle"),
                          ("FLTMODE", "the flight-mode switch"))),
-    _int("BAT1_N_CELLS", 4, "", 0, 16, "Battery cells (PX4 SITL: 4)"),
-    _float("BAT1_V_EMPTY", 3.6, "V", 2.5, 4.5, "Cell voltage of an empty battery"),
-    _float("BAT1_V_CHARGED", 4.05, "V", 2.5, 4.5, "Cell voltage of a full battery"),
-    _float("BAT1_CAPACITY", -1.0, "mAh", -1.0, 100000.0, "Battery capacity (-1: unknown)"),
-    _int("BAT1_SOURCE", 0, "", -1, 2, "Battery monitor: -1 none, 0 power module, 1 external, 2 ESCs"),
-    _float("MPC_XY_VEL_MAX", 12.0, "m/s", 0.0, 20.0, "Largest horizontal speed (QGroundControl's guided limit)"),
 ])
 
 SPECS_BY_NAME: dict[str, ParamSpec] = {s.name: s for s in PARAM_SPECS}

@@ -20,6 +20,8 @@ state["truth"]["p_W_m"] or state["control"]["e_R_rad"]; nothing outside firmware
     outputs             the mixer's 8 outputs and what they stand for (mixer.MIXER_OUTPUT)
     counters            outputs saturated, bounded and unreachable allocations
     status              the commander's mode, phase, arming, landed state, failsafe, pre-arm
+    navigator           home and the active failsafe (firmware_sim.navigator, failsafe)
+    battery             the pack as its monitor reports it (firmware_sim.battery.BATTERY)
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from controller.law import ACTUATOR_LIMITS, CONTROL, ESTIMATE, GAINS
 from controller.reference_eval import REFERENCE
 from controller.vehicle_model import MODEL
 from firmware_sim.actuators import ACTUATORS, ESC, SERVO
+from firmware_sim.battery import BATTERY
 from firmware_sim.mixer import MIXER, MIXER_OUTPUT
 from firmware_sim.plant import PLANT, PROPELLERS
 
@@ -75,6 +78,16 @@ STATUS = np.dtype([
     ("prearm_ok", "u1"),                    # 1 if the pre-arm checks pass (or the vehicle is armed)
 ])
 
+#: The navigator's state that telemetry reports: home and which failsafe acts (api.FailsafeCause,
+#: api.FailsafeAction, as indices in list(api.FailsafeCause) and the action's value).
+NAVIGATOR = np.dtype([
+    ("home_p_W_m", "f8", (3,)),
+    ("home_yaw_rad", "f8"),
+    ("home_time_us", "i8"),                 # when home was set
+    ("failsafe_cause", "u1"),
+    ("failsafe_action", "u1"),
+])
+
 BOARD_STATE = np.dtype([
     ("time_us", "i8"),
     ("tick", "i8"),
@@ -91,6 +104,8 @@ BOARD_STATE = np.dtype([
     ("outputs", MIXER_OUTPUT),
     ("counters", COUNTERS),
     ("status", STATUS),
+    ("navigator", NAVIGATOR),
+    ("battery", BATTERY),
 ])
 
 BOARD_CONFIG = np.dtype([

@@ -10,6 +10,7 @@ record (firmware_sim.state).
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from typing import Callable
 
@@ -19,12 +20,15 @@ from controller.rotations import rot_to_quat
 from controller.trajectories import PoseTrajectory
 from controller.vehicle_model import SPIN_DIRECTION
 from firmware_sim import actuators
-from firmware_sim.api import (ACCEPTED, AttitudeSetpoint, CommandResult, Event, EventKind, FlightMode, LandedState,
-                              Outcome, PositionSetpoint, SetpointStatus, Severity)
+from firmware_sim.api import (ACCEPTED, AttitudeSetpoint, CommandResult, Event, EventKind, FailsafeAction,
+                              FailsafeCause, FlightMode, LandedState, ManualControl, Outcome, PositionSetpoint,
+                              SetpointStatus, Severity)
 from firmware_sim import board
+from firmware_sim.battery import Battery
 from firmware_sim.board import Board
 from firmware_sim.commander import Commander, Phase, commander_hz
 from firmware_sim.mission import Plans
+from firmware_sim.navigator import Navigator
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.scheduler import Scheduler
 
@@ -54,7 +58,12 @@ class Vehicle:
         self.plans = Plans()
         self.commander = Commander(self.params, self._s, lambda: self._board.config[0]["model"], self._emit,
                                    self._refuse, self._count)
+        self.navigator = Navigator(self.commander, self.plans, self.params, self._s, self._emit, self._refuse,
+                                   self._count)
+        self.commander.navigator = self.navigator
         self._scheduler.add_task(commander_hz(self.tick_hz), self.commander.step, 0)
+        self.battery = Battery(self.params, self._s, lambda: self._board.config[0]["plant"])
+        self._scheduler.add_task(commander_hz(self.tick_hz), self.battery.step, 0)
         self.params.subscribe(self._on_param_changed)
         self.commander.sync_status()
         self._board.run(self.commander.reference.program, 0)   # loads (or compiles) the tick now
@@ -114,7 +123,12 @@ class Vehicle:
 
     @property
     def failsafe(self) -> bool:
-        return self.commander.failsafe
+        return self.commander.failsafe or self.navigator.failsafe_active
+
+    @property
+    def failsafe_cause(self) -> tuple[FailsafeCause, FailsafeAction]:
+        """The navigator's failsafe that acts (or only warned last), and its action."""
+        return self.navigator.failsafes.cause, self.navigator.failsafes.action
 
     @property
     def landed_state(self) -> LandedState:
@@ -162,6 +176,37 @@ class Vehicle:
 
     def land(self) -> CommandResult:
         return self._command(self.commander.land())
+
+    def start_mission(self, first_seq: int | None = None) -> CommandResult:
+        """MAV_CMD_MISSION_START: AUTO.MISSION from item first_seq (None: the current one), armed."""
+        return self._command(self.navigator.start_mission(first_seq))
+
+    def set_home(self, lat_deg: float | None = None, lon_deg: float | None = None, alt_amsl_m: float | None = None,
+                 yaw_rad: float | None = None) -> CommandResult:
+        """MAV_CMD_DO_SET_HOME: where the vehicle is (no coordinates), or there."""
+        return self._command(self.navigator.set_home(lat_deg, lon_deg, alt_amsl_m, yaw_rad))
+
+    def reposition(self, x_W_m: float, y_W_m: float, z_W_m: float, speed_mps: float = math.nan,
+                   yaw_rad: float = math.nan) -> CommandResult:
+        """MAV_CMD_DO_REPOSITION in the local frame (NaN: not given; see Navigator.reposition)."""
+        return self._command(self.navigator.reposition(x_W_m, y_W_m, z_W_m, speed_mps, yaw_rad))
+
+    def change_speed(self, speed_mps: float, ground_speed: bool = True) -> CommandResult:
+        """MAV_CMD_DO_CHANGE_SPEED: the cruise speed of automatic flight (<= 0: MPC_XY_CRUISE)."""
+        return self._command(self.navigator.change_speed(speed_mps, ground_speed))
+
+    def orbit(self, radius_m: float, speed_mps: float = math.nan, yaw_behaviour: float = math.nan,
+              x_W_m: float = math.nan, y_W_m: float = math.nan, z_W_m: float = math.nan) -> CommandResult:
+        """MAV_CMD_DO_ORBIT in the local frame (NaN: not given; see firmware_sim.orbit)."""
+        return self._command(self.navigator.orbit.request(radius_m, speed_mps, yaw_behaviour, x_W_m, y_W_m, z_W_m))
+
+    def manual_control(self, sticks: ManualControl, source: str = "mavlink") -> CommandResult:
+        """A manual control input: MANUAL_CONTROL ("mavlink") or RC_CHANNELS_OVERRIDE ("rc")."""
+        return self.navigator.manual_control(sticks, source)
+
+    def gcs_heartbeat(self) -> None:
+        """A ground station's heartbeat arrived (the GCS connection's proof of life, NAV_DLL_ACT)."""
+        self.navigator.gcs_heartbeat()
 
     def _command(self, result: CommandResult) -> CommandResult:
         self.commander.sync_status()

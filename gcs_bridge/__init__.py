@@ -7,7 +7,7 @@ handlers    what each accepted message does; commands, setpoints, param_protocol
 links       one MAVLink channel each: peers, liveness, datagrams; statustext: texts for people
 telemetry   what each link streams and when; streams: the high-rate messages, compiled
 udp         the thin UDP adapter, polled from a vehicle task; sitl: PX4 SITL's two links
-frames      the one NED/FRD conversion; geo: local -> geodetic around the home origin
+frames      the one NED/FRD conversion (geodetic coordinates: firmware_sim.geodesy)
 codec       one MAVLink 2 channel (pymavlink's generated codec), signing, missing extensions
 """
 

@@ -10,6 +10,11 @@ a takeoff or a landing the vehicle refuses is TEMPORARILY_REJECTED, whatever the
 ARM_DISARM whose param1 rounds to neither 0 nor 1 is UNSUPPORTED; a message that cannot be sent
 on request is DENIED; a SET_MESSAGE_INTERVAL that cannot be done FAILED; an unknown command
 UNSUPPORTED.
+
+Global coordinates (DO_REPOSITION, DO_ORBIT, DO_SET_HOME): COMMAND_LONG's p5, p6 in degrees,
+COMMAND_INT's x, y in degrees x 1e7 (INT32_MAX: not given), the altitude above sea level in either,
+whatever the COMMAND_INT frame of 0, 3, 5 and 6 says, as PX4 v1.16 reads them (PX4 main answers
+UNSUPPORTED_MAV_FRAME to anything but 5; MAVSDK sends 3 for orbit and home, QGroundControl 0).
 """
 
 from __future__ import annotations
@@ -17,15 +22,23 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from firmware_sim.api import CommandResult
-from gcs_bridge import modes
+from firmware_sim.api import CommandResult, FlightMode
+from firmware_sim.geodesy import local_from_geodetic
+from gcs_bridge import frames, modes
 from gcs_bridge.codec import MAVLINK_MSG_ID_PROTOCOL_VERSION, mavlink
 from gcs_bridge.telemetry import StreamScheduler
 
 M = mavlink
+MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
 MAV_CMD_NAV_LAND = 21
 MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_ORBIT = 34
 MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_DO_CHANGE_SPEED = 178
+MAV_CMD_DO_SET_HOME = 179
+MAV_CMD_DO_REPOSITION = 192
+MAV_CMD_MISSION_START = 300
+MAV_CMD_GET_HOME_POSITION = 410
 MAV_CMD_COMPONENT_ARM_DISARM = 400
 MAV_CMD_GET_MESSAGE_INTERVAL = 510
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
@@ -46,11 +59,20 @@ ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
 UNSUPPORTED_MAV_FRAME = 9
 #: The commands whose every refusal PX4's commander answers TEMPORARILY_REJECTED.
 _TEMPORARY_REFUSALS = frozenset({MAV_CMD_COMPONENT_ARM_DISARM, MAV_CMD_DO_SET_MODE, MAV_CMD_NAV_TAKEOFF,
-                                 MAV_CMD_NAV_LAND})
+                                 MAV_CMD_NAV_LAND, MAV_CMD_NAV_RETURN_TO_LAUNCH})
 
 # COMMAND_INT frames for NAV_TAKEOFF's altitude (z)
 _FRAMES_AMSL = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_INT)
 _FRAMES_RELATIVE = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+
+#: COMMAND_INT frames whose x, y, z are latitude, longitude [deg x 1e7] and altitude (read as AMSL).
+_FRAMES_GLOBAL = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_INT,
+                  M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
+_INT32_MAX = 2**31 - 1
+#: COMMAND_INT x = y = a float NaN's bits, which PX4 refuses (DENIED).
+_NAN_AS_INT = 0x7FF80000
+#: DO_REPOSITION p2: MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, the only flag PX4 takes.
+REPOSITION_CHANGE_MODE = 1
 
 #: REQUEST_MESSAGE p7 (response target): 2 = broadcast on the link, else the requester.
 RESPONSE_BROADCAST = 2
@@ -65,6 +87,17 @@ class Command:
     def param(self, n: int) -> float:
         """Parameter n (1..7); NaN when unset."""
         return float(self.params[n - 1])
+
+    def lat_lon_deg(self) -> tuple[float, float] | None:
+        """p5, p6 as degrees (NaN: not given); None if COMMAND_INT carries a NaN's bits (PX4: DENIED)."""
+        if self.frame is None:
+            return self.param(5), self.param(6)
+        x, y = int(self.params[4]), int(self.params[5])
+        if x == y == _NAN_AS_INT:
+            return None
+        if x == y == _INT32_MAX:
+            return math.nan, math.nan
+        return x / 1e7, y / 1e7
 
     @staticmethod
     def from_long(msg: M.MAVLink_command_long_message) -> "Command":
@@ -118,6 +151,13 @@ class CommandDispatcher:
             MAV_CMD_DO_SET_MODE: self._do_set_mode,
             MAV_CMD_NAV_TAKEOFF: self._takeoff,
             MAV_CMD_NAV_LAND: self._land,
+            MAV_CMD_NAV_RETURN_TO_LAUNCH: self._return_to_launch,
+            MAV_CMD_MISSION_START: self._mission_start,
+            MAV_CMD_DO_SET_HOME: self._set_home,
+            MAV_CMD_GET_HOME_POSITION: self._get_home_position,
+            MAV_CMD_DO_REPOSITION: self._reposition,
+            MAV_CMD_DO_CHANGE_SPEED: self._change_speed,
+            MAV_CMD_DO_ORBIT: self._orbit,
             MAV_CMD_SET_MESSAGE_INTERVAL: self._set_interval,
             MAV_CMD_GET_MESSAGE_INTERVAL: self._get_interval,
             MAV_CMD_REQUEST_MESSAGE: self._request_message,
@@ -190,6 +230,81 @@ class CommandDispatcher:
 
     def _land(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
         return Reply.of(self._vehicle.land())
+
+    def _return_to_launch(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        reply = Reply.of(self._vehicle.set_mode(FlightMode.RTL))
+        if reply.result == ACCEPTED:
+            reply.text = "Returning to launch"
+        return reply
+
+    def _mission_start(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        """p1 the first item (-1: the current one), as PX4 takes it; p2 (the last) ignored, as by PX4."""
+        first = cmd.param(1)
+        if not (math.isfinite(first) and first >= -1):
+            return Reply(DENIED, f"Mission start denied: first item {first:g} (-1: the current one)")
+        return Reply.of(self._vehicle.start_mission(None if first < 0 else int(first)))
+
+    def _set_home(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        """p1 > 0.5: here; else p5-p7 (global, AMSL) and p4 the heading [deg]."""
+        if cmd.frame is not None and cmd.frame not in _FRAMES_GLOBAL:
+            return Reply(UNSUPPORTED_MAV_FRAME, f"Set home: frame {cmd.frame} unsupported (use a global frame)")
+        if math.isfinite(cmd.param(1)) and cmd.param(1) > 0.5:
+            return Reply.of(self._vehicle.set_home())
+        lat_lon = cmd.lat_lon_deg()
+        if lat_lon is None:
+            return Reply(DENIED, "Set home denied: latitude and longitude are NaN")
+        yaw = cmd.param(4)
+        yaw_W = frames.yaw_w_from_yaw_ned(math.radians(yaw)) if math.isfinite(yaw) else None
+        return Reply.of(self._vehicle.set_home(*lat_lon, cmd.param(7), yaw_W))
+
+    def _get_home_position(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        return Reply(ACCEPTED, send=[M.MAVLINK_MSG_ID_HOME_POSITION])
+
+    def _reposition(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        """PX4's: p2 must be exactly the change-mode flag (else UNSUPPORTED); p1 ground speed, p4 yaw
+        [rad], p5-p7 the position (global, AMSL); NaN: not given."""
+        flags = int(cmd.param(2)) if math.isfinite(cmd.param(2)) and cmd.param(2) >= 0 else 0
+        if flags != REPOSITION_CHANGE_MODE:
+            return Reply(UNSUPPORTED, f"DO_REPOSITION: flags {cmd.param(2):g} unsupported (param2 must be "
+                                      f"{REPOSITION_CHANGE_MODE}, MAV_DO_REPOSITION_FLAGS_CHANGE_MODE)")
+        local = self._local(cmd)
+        if isinstance(local, Reply):
+            return local
+        yaw = cmd.param(4)
+        yaw_W = frames.yaw_w_from_yaw_ned(yaw) if math.isfinite(yaw) else math.nan
+        speed = cmd.param(1) if math.isfinite(cmd.param(1)) else -1.0
+        return Reply.of(self._vehicle.reposition(*local, speed, yaw_W))
+
+    def _change_speed(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        """PX4's navigator: p2 > 0 the cruise speed, else back to MPC_XY_CRUISE; p1 = 1 (ground speed)
+        changes the move under way; always ACCEPTED."""
+        speed = cmd.param(2) if math.isfinite(cmd.param(2)) else -1.0
+        return Reply.of(self._vehicle.change_speed(speed, cmd.param(1) == 1.0))
+
+    def _orbit(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        """p1 radius [m] (> 0 clockwise), p2 speed [m/s], p3 yaw behaviour, p5-p7 the centre."""
+        local = self._local(cmd)
+        if isinstance(local, Reply):
+            return local
+        return Reply.of(self._vehicle.orbit(cmd.param(1), cmd.param(2), cmd.param(3), *local))
+
+    def _local(self, cmd: Command) -> tuple[float, float, float] | Reply:
+        """p5-p7 in the local frame [m; W] (NaN where not given), or the refusal."""
+        if cmd.frame is not None and cmd.frame not in _FRAMES_GLOBAL:
+            return Reply(UNSUPPORTED_MAV_FRAME, f"{_command_name(cmd.command)}: frame {cmd.frame} unsupported "
+                                                "(use a global frame)")
+        lat_lon = cmd.lat_lon_deg()
+        if lat_lon is None:
+            return Reply(DENIED, f"{_command_name(cmd.command)}: latitude and longitude are NaN")
+        lat, lon = lat_lon
+        if math.isfinite(lat) != math.isfinite(lon) or (math.isfinite(lat) and (abs(lat) > 90.0 or abs(lon) > 180.0)):
+            return Reply(DENIED, f"{_command_name(cmd.command)}: position {lat:g}, {lon:g} invalid")
+        params = self._vehicle.params
+        x = y = math.nan
+        if math.isfinite(lat):
+            x, y = local_from_geodetic(params["SIM_HOME_LAT"], params["SIM_HOME_LON"], lat, lon)
+        alt = cmd.param(7)
+        return x, y, alt - params["SIM_HOME_ALT"] if math.isfinite(alt) else math.nan
 
     def _message_id(self, value: float, allowed: frozenset[int]) -> tuple[int | None, str]:
         """A message id parameter, rounded as PX4 does, if it is one of `allowed`."""

@@ -12,7 +12,7 @@ from __future__ import annotations
 import logging
 from typing import TYPE_CHECKING, Callable
 
-from firmware_sim.api import Severity
+from firmware_sim.api import ManualControl, Severity
 from firmware_sim.params import ParameterError
 from gcs_bridge import setpoints
 from gcs_bridge.codec import Timesync, mavlink, thrust_body_of, timesync_target_of
@@ -27,12 +27,21 @@ if TYPE_CHECKING:
 log = logging.getLogger(__name__)
 M = mavlink
 MAV_TYPE_GCS = 6
+#: MANUAL_CONTROL's stick range, and the throttle's (PX4: 0..1000, 500 the centre).
+STICK_FULL = 1000
+THROTTLE_CENTRE = 500
+#: RC_CHANNELS_OVERRIDE pulses as PX4's default RC calibration reads them (RCn_MIN, _TRIM, _MAX) [us].
+RC_TRIM_US, RC_SPAN_US = 1500, 500
+#: A channel value meaning "release" (0) or "ignore" (UINT16_MAX): flown as the centre.
+_RC_UNSET = (0, 0xFFFF)
 
 
 def on_heartbeat(core: BridgeCore, link: Link, msg, address: Address) -> None:
-    """A ground station's heartbeat keeps it alive (links.GCS_HEARTBEAT_LOSS_US)."""
+    """A ground station's heartbeat keeps it alive (links.GCS_HEARTBEAT_LOSS_US) and tells the vehicle
+    a GCS is there (PX4's data link check, NAV_DLL_ACT)."""
     if msg.type != MAV_TYPE_GCS:
         return
+    core.vehicle.gcs_heartbeat()
     peer = link.peers[address]
     peer.heartbeat_us = core.link_clock_us()
     if peer.lost:
@@ -106,6 +115,61 @@ def on_attitude_target(core: BridgeCore, link: Link, msg, address: Address) -> N
         core.count("refused_setpoints")
 
 
+def on_position_target_global(core: BridgeCore, link: Link, msg, address: Address) -> None:
+    """SET_POSITION_TARGET_GLOBAL_INT: as the local one, its position projected around the local origin."""
+    if not core.for_us(msg.target_system, msg.target_component):
+        return
+    core.count("setpoints")
+    params, vehicle = core.vehicle.params, core.vehicle
+    try:
+        sp = setpoints.global_position_setpoint(
+            msg.coordinate_frame, msg.type_mask, (msg.lat_int, msg.lon_int, msg.alt), (msg.vx, msg.vy, msg.vz),
+            (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate,
+            (params["SIM_HOME_LAT"], params["SIM_HOME_LON"], params["SIM_HOME_ALT"]), vehicle.navigator.home_W_m)
+    except setpoints.SetpointError as exc:
+        _refuse_setpoint(core, link, address, f"SET_POSITION_TARGET_GLOBAL_INT refused: {exc}")
+        return
+    if not vehicle.set_position_setpoint(sp).accepted:
+        core.count("refused_setpoints")
+
+
+def on_manual_control(core: BridgeCore, link: Link, msg, address: Address) -> None:
+    """PX4's reading: each axis in range or left centred; x pitch, y roll, r yaw in -1000..1000, z the
+    throttle in 0..1000 (500: the centre, hold the altitude)."""
+    if not core.for_us(msg.target):
+        return
+    core.count("setpoints")
+
+    def axis(value: int) -> float:
+        return value / STICK_FULL if -STICK_FULL <= value <= STICK_FULL else 0.0
+    throttle = msg.z / THROTTLE_CENTRE - 1.0 if 0 <= msg.z <= STICK_FULL else 0.0
+    sticks = ManualControl(pitch=axis(msg.x), roll=axis(msg.y), yaw=axis(msg.r), throttle=throttle)
+    if not core.vehicle.manual_control(sticks, "mavlink").accepted:
+        core.count("refused_setpoints")
+
+
+def on_rc_channels_override(core: BridgeCore, link: Link, msg, address: Address) -> None:
+    """An RC input, as PX4 takes it (COM_RC_IN_MODE must allow RC): the channels RC_MAP_ROLL, _PITCH,
+    _YAW and _THROTTLE, each 1000..2000 us to -1..1 about 1500 (released or ignored channels: 1500)."""
+    if not core.for_us(msg.target_system, msg.target_component):
+        return
+    core.count("setpoints")
+    params = core.vehicle.params
+    channels = [getattr(msg, f"chan{i}_raw") for i in range(1, 19)]
+    values = {}
+    for name in ("ROLL", "PITCH", "YAW", "THROTTLE"):
+        channel = int(params[f"RC_MAP_{name}"])
+        if channel == 0:
+            _refuse_setpoint(core, link, address, f"RC_CHANNELS_OVERRIDE refused: RC_MAP_{name} is 0 (unassigned)")
+            return
+        pulse = channels[channel - 1]
+        pulse = RC_TRIM_US if pulse in _RC_UNSET else pulse
+        values[name] = min(max((pulse - RC_TRIM_US) / RC_SPAN_US, -1.0), 1.0)
+    sticks = ManualControl(pitch=values["PITCH"], roll=values["ROLL"], yaw=values["YAW"], throttle=values["THROTTLE"])
+    if not core.vehicle.manual_control(sticks, "rc").accepted:
+        core.count("refused_setpoints")
+
+
 def on_param_request_list(core: BridgeCore, link: Link, msg, address: Address) -> None:
     """The whole table, paced by the core (PARAM_VALUES_PER_S); a repeated request restarts it."""
     if core.for_us(msg.target_system, msg.target_component):
@@ -175,6 +239,9 @@ HANDLERS: dict[int, Handler] = {
     M.MAVLINK_MSG_ID_SET_MODE: on_set_mode,
     M.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: on_position_target,
     M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: on_attitude_target,
+    M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT: on_position_target_global,
+    M.MAVLINK_MSG_ID_MANUAL_CONTROL: on_manual_control,
+    M.MAVLINK_MSG_ID_RC_CHANNELS_OVERRIDE: on_rc_channels_override,
     M.MAVLINK_MSG_ID_PARAM_REQUEST_LIST: on_param_request_list,
     M.MAVLINK_MSG_ID_PARAM_REQUEST_READ: on_param_request_read,
     M.MAVLINK_MSG_ID_PARAM_SET: on_param_set,

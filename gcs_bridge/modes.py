@@ -1,8 +1,9 @@
 """PX4's flight-mode encoding in HEARTBEAT.custom_mode and DO_SET_MODE, for this vehicle's modes.
 
-custom_mode = main << 16 | sub << 24 (PX4's px4_custom_mode.h). The vehicle has six of
-PX4's modes (TRAJECTORY, the paper's pose trajectories, shows as AUTO.MISSION); requests for the
-others are refused with the list of what it does have.
+custom_mode = main << 16 | sub << 24 (PX4's px4_custom_mode.h). The vehicle has nine of
+PX4's modes (TRAJECTORY, the paper's pose trajectories, shows as AUTO.MISSION too, but a request
+for AUTO.MISSION is one for MISSION); requests for the others are refused with the list of what
+it does have.
 """
 
 from __future__ import annotations
@@ -21,6 +22,11 @@ class Px4MainMode(enum.IntEnum):
     OFFBOARD = 6
     STABILIZED = 7
     RATTITUDE = 8
+
+
+class Px4PosctlSubMode(enum.IntEnum):
+    POSCTL = 0
+    ORBIT = 1
 
 
 class Px4AutoSubMode(enum.IntEnum):
@@ -50,8 +56,12 @@ _PX4_OF_MODE: dict[FlightMode, tuple[int, int]] = {
     FlightMode.LAND: (Px4MainMode.AUTO, Px4AutoSubMode.LAND),
     FlightMode.OFFBOARD: (Px4MainMode.OFFBOARD, 0),
     FlightMode.TRAJECTORY: (Px4MainMode.AUTO, Px4AutoSubMode.MISSION),
+    FlightMode.MISSION: (Px4MainMode.AUTO, Px4AutoSubMode.MISSION),
+    FlightMode.RTL: (Px4MainMode.AUTO, Px4AutoSubMode.RTL),
+    FlightMode.ALTITUDE: (Px4MainMode.ALTCTL, 0),
+    FlightMode.ORBIT: (Px4MainMode.POSCTL, Px4PosctlSubMode.ORBIT),
 }
-_MODE_OF_PX4 = {v: k for k, v in _PX4_OF_MODE.items()}
+_MODE_OF_PX4 = {v: k for k, v in _PX4_OF_MODE.items() if k is not FlightMode.TRAJECTORY}
 
 # As pymavlink's px4_map and PX4's commander set them.
 _AUTO_FLAGS = MODE_FLAG_CUSTOM | MODE_FLAG_AUTO | MODE_FLAG_GUIDED | MODE_FLAG_STABILIZE
@@ -61,7 +71,11 @@ _BASE_FLAGS: dict[FlightMode, int] = {
     FlightMode.LAND: _AUTO_FLAGS,
     FlightMode.OFFBOARD: _AUTO_FLAGS,
     FlightMode.TRAJECTORY: _AUTO_FLAGS,
+    FlightMode.MISSION: _AUTO_FLAGS,
+    FlightMode.RTL: _AUTO_FLAGS,
     FlightMode.POSITION: MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE | MODE_FLAG_MANUAL_INPUT | MODE_FLAG_GUIDED,
+    FlightMode.ALTITUDE: MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE | MODE_FLAG_MANUAL_INPUT,
+    FlightMode.ORBIT: MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE,     # PX4: no AUTO or GUIDED flag in an orbit
 }
 
 def custom_mode(mode: FlightMode) -> int:
@@ -100,4 +114,4 @@ def px4_mode_name(main: int, sub: int) -> str:
 
 
 #: The PX4 modes the vehicle has, for refusal texts.
-AVAILABLE = ", ".join(px4_mode_name(main, sub) for main, sub in _PX4_OF_MODE.values())
+AVAILABLE = ", ".join(px4_mode_name(main, sub) for main, sub in _MODE_OF_PX4)

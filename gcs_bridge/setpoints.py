@@ -1,4 +1,5 @@
-"""SET_POSITION_TARGET_LOCAL_NED and SET_ATTITUDE_TARGET -> the firmware's setpoints.
+"""SET_POSITION_TARGET_LOCAL_NED, SET_POSITION_TARGET_GLOBAL_INT and SET_ATTITUDE_TARGET -> the
+firmware's setpoints.
 
 Pure functions: a message's fields in, a PositionSetpoint/AttitudeSetpoint in the internal
 frames out, or SetpointError with a reason a person can act on. The bridge checks form
@@ -13,11 +14,16 @@ import math
 import numpy as np
 
 from firmware_sim.api import AttitudeSetpoint, PositionSetpoint, SetpointFrame
+from firmware_sim.geodesy import local_from_geodetic
 from gcs_bridge import frames
 
-# MAV_FRAME values PX4 accepts in SET_POSITION_TARGET_LOCAL_NED.
+# MAV_FRAME values PX4 accepts in SET_POSITION_TARGET_LOCAL_NED, and in _GLOBAL_INT.
 MAV_FRAME_LOCAL_NED = 1
 MAV_FRAME_BODY_NED = 8
+MAV_FRAME_GLOBAL_INT = 5
+MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+MAV_FRAME_GLOBAL_TERRAIN_ALT_INT = 11
+DEG_E7 = 1e7
 
 # POSITION_TARGET_TYPEMASK: a set bit means "ignore this field".
 POS_IGNORE_X, POS_IGNORE_Y, POS_IGNORE_Z = 1, 2, 4
@@ -92,6 +98,33 @@ def position_setpoint(coordinate_frame: int, type_mask: int, position_ned: tuple
         acceleration_valid=acc_used,
         yaw_rad=yaw, yaw_rate_radps=yaw_rate, frame=frame,
     )
+
+
+def global_position_setpoint(coordinate_frame: int, type_mask: int, position: tuple[int, int, float],
+                             velocity_ned: tuple[float, float, float], acceleration_ned: tuple[float, float, float],
+                             yaw_ned_rad: float, yaw_rate_ned_radps: float, origin: tuple[float, float, float],
+                             home_W_m: np.ndarray) -> PositionSetpoint:
+    """SET_POSITION_TARGET_GLOBAL_INT fields -> PositionSetpoint (W), as PX4 reads them: lat, lon
+    [deg x 1e7] projected around the local origin (lat0, lon0 [deg], alt0 [m AMSL]); the altitude
+    above sea level (GLOBAL_INT) or above home (GLOBAL_RELATIVE_ALT_INT, home_W_m (3,) [m; W]); the
+    position used only if none of its three ignore bits is set; the rest as the local message."""
+    if coordinate_frame == MAV_FRAME_GLOBAL_TERRAIN_ALT_INT:
+        raise SetpointError("GLOBAL_TERRAIN_ALT_INT (11) needs a terrain estimate, which this vehicle has not")
+    if coordinate_frame not in (MAV_FRAME_GLOBAL_INT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+        raise SetpointError(f"invalid coordinate frame {coordinate_frame}: use GLOBAL_INT (5) or "
+                            "GLOBAL_RELATIVE_ALT_INT (6)")
+    position_ned = (0.0, 0.0, 0.0)
+    if type_mask & (POS_IGNORE_X | POS_IGNORE_Y | POS_IGNORE_Z):
+        type_mask |= POS_IGNORE_X | POS_IGNORE_Y | POS_IGNORE_Z
+    else:
+        lat, lon, alt = position[0] / DEG_E7, position[1] / DEG_E7, float(position[2])
+        if not (abs(lat) <= 90.0 and abs(lon) <= 180.0 and math.isfinite(alt)):
+            raise SetpointError(f"position {lat:g} deg, {lon:g} deg, {alt:g} m invalid")
+        x, y = local_from_geodetic(origin[0], origin[1], lat, lon)
+        z = alt - origin[2] if coordinate_frame == MAV_FRAME_GLOBAL_INT else float(home_W_m[2]) + alt
+        position_ned = tuple(frames.ned_from_world(np.array([x, y, z])).tolist())
+    return position_setpoint(MAV_FRAME_LOCAL_NED, type_mask, position_ned, velocity_ned, acceleration_ned,
+                             yaw_ned_rad, yaw_rate_ned_radps)
 
 
 def attitude_setpoint(type_mask: int, q_ned_frd: tuple[float, float, float, float],

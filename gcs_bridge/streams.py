@@ -11,7 +11,7 @@ same payloads to pymavlink's signing packer (Codec.encode_payload).
 What the messages report, as PX4 reports it: the state messages the estimate (PX4's EKF output),
 the targets the reference, HIGHRES_IMU the sensors (the plant's specific force, body rates,
 attitude and altitude), SERVO_OUTPUT_RAW the mixer's outputs. NED/FRD through gcs_bridge.frames,
-geodetic coordinates through gcs_bridge.geo.
+geodetic coordinates through firmware_sim.geodesy.
 """
 
 from __future__ import annotations
@@ -21,12 +21,12 @@ import math
 import numpy as np
 from numba import njit
 
-from controller.rotations import quat_to_rot, rot_to_quat
+from controller.rotations import quat_to_rot, rot_to_quat, rot_z
 from firmware_sim.api import FlightMode
+from firmware_sim.geodesy import geodetic_from_local
 from gcs_bridge import frames, modes
 from gcs_bridge.codec import CRC_BYTES, V2_HEADER_BYTES
 from gcs_bridge.codec import mavlink as M
-from gcs_bridge.geo import geodetic_from_local
 
 ATTITUDE = M.MAVLINK_MSG_ID_ATTITUDE
 ATTITUDE_QUATERNION = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
@@ -41,11 +41,12 @@ HEARTBEAT = M.MAVLINK_MSG_ID_HEARTBEAT
 SYS_STATUS = M.MAVLINK_MSG_ID_SYS_STATUS
 EXTENDED_SYS_STATE = M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE
 HOME_POSITION = M.MAVLINK_MSG_ID_HOME_POSITION
+BATTERY_STATUS = M.MAVLINK_MSG_ID_BATTERY_STATUS
 
 #: The messages encoded here: every stream of PX4 SITL's two links.
 STREAMED = (HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
             ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW, HIGHRES_IMU, TIMESYNC, HOME_POSITION,
-            EXTENDED_SYS_STATE)
+            EXTENDED_SYS_STATE, BATTERY_STATUS)
 N_MODES = 16
 
 _NUMPY_TYPE = {"float": "<f4", "double": "<f8", "char": "S1", "int8_t": "i1", "uint8_t": "u1", "int16_t": "<i2",
@@ -82,6 +83,7 @@ MODE_FLAG_SAFETY_ARMED = 128
 SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_ABS_PRESSURE, SENSOR_GPS = 0x1, 0x2, 0x4, 0x8, 0x20
 SENSOR_RATE_CONTROL, SENSOR_ATTITUDE, SENSOR_YAW, SENSOR_Z, SENSOR_XY = 0x400, 0x800, 0x1000, 0x2000, 0x4000
 SENSOR_MOTOR_OUTPUTS, SENSOR_AHRS, SENSOR_PREARM_CHECK = 0x8000, 0x200000, 0x10000000
+SENSOR_BATTERY = 0x2000000
 SENSORS_PRESENT = (SENSOR_GYRO | SENSOR_ACCEL | SENSOR_MAG | SENSOR_ABS_PRESSURE | SENSOR_GPS
                    | SENSOR_RATE_CONTROL | SENSOR_ATTITUDE | SENSOR_YAW | SENSOR_Z | SENSOR_XY
                    | SENSOR_MOTOR_OUTPUTS | SENSOR_AHRS | SENSOR_PREARM_CHECK)
@@ -92,6 +94,8 @@ SEA_LEVEL_PRESSURE_HPA = 1013.25
 AIR_TEMPERATURE_DEGC = 25.0
 HIGHRES_IMU_ALL_FIELDS = 0x1FFF
 MAV_FRAME_LOCAL_NED = 1
+MAV_BATTERY_FUNCTION_ALL, MAV_BATTERY_TYPE_LIPO = 1, 1
+UINT16_MAX, INT16_MAX = 0xFFFF, 0x7FFF
 
 MAX_FRAME_BYTES = V2_HEADER_BYTES + 255 + CRC_BYTES
 _MAGIC_V2 = 0xFD
@@ -172,12 +176,12 @@ def local_position_ned(s, cfg, out) -> None:
 def global_position_int(s, cfg, out) -> None:
     est = s["estimate"]
     p, v = frames.ned_from_world(est["p_W_m"]), frames.ned_from_world(est["v_W_mps"])
-    lat_deg, lon_deg = geodetic_from_local(cfg["home_lat_deg"], cfg["home_lon_deg"], p[0], p[1])
+    lat_deg, lon_deg = geodetic_from_local(cfg["home_lat_deg"], cfg["home_lon_deg"], est["p_W_m"][0], est["p_W_m"][1])
     yaw = frames.euler_ned_frd_from_q_wb(est["q_WB"])[2]
     out["time_boot_ms"] = _time_boot_ms(s)
     out["lat"], out["lon"] = int(np.rint(lat_deg * 1e7)), int(np.rint(lon_deg * 1e7))
     out["alt"] = int(np.rint((cfg["home_alt_m"] - p[2]) * 1000.0))       # AMSL [mm]
-    out["relative_alt"] = int(np.rint(-p[2] * 1000.0))                   # above home [mm]
+    out["relative_alt"] = int(np.rint((est["p_W_m"][2] - s["navigator"]["home_p_W_m"][2]) * 1000.0))   # above home
     out["vx"], out["vy"], out["vz"] = _int16(v[0] * 100.0), _int16(v[1] * 100.0), _int16(v[2] * 100.0)
     out["hdg"] = int(np.rint(math.degrees(yaw) * 100.0)) % 36000      # [cdeg], 0..35999
 
@@ -268,13 +272,43 @@ def heartbeat(s, cfg, out) -> None:
 
 @njit(cache=True)
 def sys_status(s, cfg, out) -> None:
-    """The sensors present, enabled and healthy (pre-arm as the checks say); no battery (voltage
-    0xFFFF, current and remaining -1: unknown); the bad frames received."""
-    out["onboard_control_sensors_present"] = out["onboard_control_sensors_enabled"] = SENSORS_PRESENT
-    out["onboard_control_sensors_health"] = (SENSORS_PRESENT if s["status"]["prearm_ok"]
-                                             else SENSORS_PRESENT & ~SENSOR_PREARM_CHECK)
-    out["voltage_battery"], out["current_battery"], out["battery_remaining"] = 0xFFFF, -1, -1
+    """The sensors present, enabled and healthy (pre-arm as the checks say; the battery from its low
+    warning on unhealthy, as PX4's); the battery [mV, cA, %, rounded up as PX4 does], or none
+    (0xFFFF, -1, -1); the bad frames received."""
+    bat = s["battery"]
+    present = SENSORS_PRESENT | (SENSOR_BATTERY if bat["connected"] else 0)
+    out["onboard_control_sensors_present"] = out["onboard_control_sensors_enabled"] = present
+    unhealthy = (0 if s["status"]["prearm_ok"] else SENSOR_PREARM_CHECK) | (SENSOR_BATTERY if bat["warning"] else 0)
+    out["onboard_control_sensors_health"] = present & ~unhealthy
+    if bat["connected"]:
+        out["voltage_battery"] = min(int(np.rint(bat["voltage_V"] * 1000.0)), UINT16_MAX - 1)
+        out["current_battery"] = _int16(bat["current_A"] * 100.0)
+        out["battery_remaining"] = int(math.ceil(bat["remaining"] * 100.0))
+    else:
+        out["voltage_battery"], out["current_battery"], out["battery_remaining"] = UINT16_MAX, -1, -1
     out["errors_comm"] = cfg["errors_comm"]
+
+
+@njit(cache=True)
+def battery_status(s, cfg, out) -> None:
+    """As PX4 SITL sends it (streams/BATTERY_STATUS.hpp): the whole pack's voltage in voltages[0],
+    the others unknown; remaining rounded; charge state from the warning; no temperature."""
+    bat = s["battery"]
+    out["id"], out["battery_function"], out["type"] = 0, MAV_BATTERY_FUNCTION_ALL, MAV_BATTERY_TYPE_LIPO
+    out["temperature"] = INT16_MAX
+    out["voltages"][:] = UINT16_MAX
+    out["energy_consumed"] = -1
+    if bat["connected"]:
+        out["voltages"][0] = min(int(np.rint(bat["voltage_V"] * 1000.0)), UINT16_MAX - 1)
+        out["current_battery"] = _int16(bat["current_A"] * 100.0)
+        out["current_consumed"] = int(np.rint(bat["discharged_mAh"]))
+        out["battery_remaining"] = int(np.rint(bat["remaining"] * 100.0))
+        remaining_s = bat["time_remaining_s"]
+        out["time_remaining"] = int(remaining_s) if remaining_s == remaining_s else 0     # NaN: unknown
+        out["charge_state"] = bat["warning"] + 1        # MAV_BATTERY_CHARGE_STATE_OK 1, LOW 2, CRITICAL 3, ...
+    else:
+        out["current_battery"], out["current_consumed"], out["battery_remaining"] = -1, -1, -1
+        out["time_remaining"], out["charge_state"] = 0, 0
 
 
 @njit(cache=True)
@@ -285,11 +319,16 @@ def extended_sys_state(s, cfg, out) -> None:
 
 @njit(cache=True)
 def home_position(s, cfg, out) -> None:
-    """The geodetic origin of the local frame (SIM_HOME_*), its local position zero."""
-    out["latitude"], out["longitude"] = int(np.rint(cfg["home_lat_deg"] * 1e7)), int(np.rint(cfg["home_lon_deg"] * 1e7))
-    out["altitude"] = int(np.rint(cfg["home_alt_m"] * 1000.0))
-    out["q"][0] = 1.0
-    out["time_usec"] = s["time_us"]
+    """Home (the navigator's): geodetic around the local origin (SIM_HOME_*), local NED, its heading."""
+    nav = s["navigator"]
+    home = nav["home_p_W_m"]
+    lat_deg, lon_deg = geodetic_from_local(cfg["home_lat_deg"], cfg["home_lon_deg"], home[0], home[1])
+    out["latitude"], out["longitude"] = int(np.rint(lat_deg * 1e7)), int(np.rint(lon_deg * 1e7))
+    out["altitude"] = int(np.rint((cfg["home_alt_m"] + home[2]) * 1000.0))        # AMSL [mm]
+    p = frames.ned_from_world(home)
+    out["x"], out["y"], out["z"] = p[0], p[1], p[2]
+    out["q"][:] = frames.q_ned_frd_from_q_wb(rot_to_quat(rot_z(nav["home_yaw_rad"])))
+    out["time_usec"] = nav["home_time_us"]
 
 
 @njit(cache=True)
@@ -303,6 +342,8 @@ def write_payload(msg_id: int, s, cfg, payloads) -> None:
         extended_sys_state(s, cfg, payloads["EXTENDED_SYS_STATE"])
     elif msg_id == HOME_POSITION:
         home_position(s, cfg, payloads["HOME_POSITION"])
+    elif msg_id == BATTERY_STATUS:
+        battery_status(s, cfg, payloads["BATTERY_STATUS"])
     elif msg_id == ATTITUDE:
         attitude(s, cfg, payloads["ATTITUDE"])
     elif msg_id == ATTITUDE_QUATERNION:

@@ -164,8 +164,8 @@ def test_every_command_is_acknowledged(h):
     # PX4's answers: a param1 that rounds to neither 0 nor 1 is UNSUPPORTED; 0.6 rounds to "arm".
     assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 7).result == M.MAV_RESULT_UNSUPPORTED
     assert any("Unsupported ARM_DISARM param: 7.000" in t for t in texts(h.gcs))
-    assert h.gcs.command(M.MAV_CMD_DO_REPOSITION).result == M.MAV_RESULT_UNSUPPORTED
-    assert any("DO_REPOSITION unsupported" in t for t in texts(h.gcs))
+    assert h.gcs.command(M.MAV_CMD_DO_PARACHUTE).result == M.MAV_RESULT_UNSUPPORTED
+    assert any("DO_PARACHUTE unsupported" in t for t in texts(h.gcs))
     # COMMAND_INT too, and NaN in unused parameters (as MAVSDK sends) means "unset".
     h.gcs.send(M.MAVLink_command_int_message(1, 1, 0, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 1, NAN, NAN, NAN,
                                              0, 0, NAN))
@@ -178,16 +178,20 @@ def test_modes_and_refusals(h):
     assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
     refusals = texts(h.gcs)
     assert len(refusals) == 1 and "Offboard denied" in refusals[0]     # said once, by the vehicle
-    # AUTO.MISSION is the vehicle's TRAJECTORY mode, which it refuses without a trajectory to fly.
+    # AUTO.MISSION without a mission, and POSCTL without manual control: refused with PX4's text and why.
     # Every refused mode switch is TEMPORARILY_REJECTED, as PX4's commander answers it.
     ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION)
     assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
-    assert any("Trajectory mode: give the vehicle a trajectory" in t for t in texts(h.gcs))
-    ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.RTL)
+    assert "Switching to Mission is currently not available: no valid mission" in texts(h.gcs)
+    ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.FOLLOW_TARGET)
     assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
-    assert any("AUTO.RTL not available: this vehicle flies AUTO.LOITER, POSCTL" in t for t in texts(h.gcs))
+    assert any("AUTO.FOLLOW_TARGET not available: this vehicle flies AUTO.LOITER, POSCTL" in t for t in texts(h.gcs))
     assert h.gcs.command(M.MAV_CMD_DO_SET_MODE, 0, 3, 0).result == M.MAV_RESULT_TEMPORARILY_REJECTED
     assert any("base mode 0 unsupported" in t for t in texts(h.gcs))
+    ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.POSCTL, 0)
+    assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED and h.vehicle.mode is FlightMode.HOLD
+    assert any("Switching to Position is currently not available: no manual control" in t for t in texts(h.gcs))
+    h.gcs.send(M.MAVLink_manual_control_message(1, 0, 0, 500, 0, 0))        # sticks centred
     ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.POSCTL, 0)
     assert ack.result == M.MAV_RESULT_ACCEPTED and h.vehicle.mode is FlightMode.POSITION
     assert "Mode HOLD -> POSITION" in texts(h.gcs)

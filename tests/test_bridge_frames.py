@@ -1,4 +1,4 @@
-"""gcs_bridge.frames and gcs_bridge.geo: golden values, pymavlink's and scipy's own conventions, and
+"""gcs_bridge.frames and firmware_sim.geodesy: golden values, pymavlink's and scipy's own conventions, and
 round trips between the internal frames and NED/FRD for all inputs (hypothesis)."""
 
 import math
@@ -14,7 +14,8 @@ from scipy.spatial.transform import Rotation
 
 from controller.rotations import euler_rpy_to_rot, quat_to_rot, rot_to_quat
 from gcs_bridge import frames
-from gcs_bridge.geo import EARTH_RADIUS_M, geodetic_from_local
+from firmware_sim import geodesy
+from firmware_sim.geodesy import EARTH_RADIUS_M
 
 D = np.diag([1.0, -1.0, -1.0])          # the flip, written out independently of frames.py
 HOME = (47.397742, 8.545594)
@@ -136,6 +137,11 @@ def test_yaw_and_wrap(angle):
     assert math.isclose(math.cos(wrapped), math.cos(angle), abs_tol=1e-9)
 
 
+def geodetic_from_local(lat0_deg, lon0_deg, north_m, east_m):
+    """firmware_sim.geodesy takes the world frame W (x north, y west)."""
+    return geodesy.geodetic_from_local(lat0_deg, lon0_deg, north_m, -east_m)
+
+
 def test_geodetic_scale_and_origin():
     # 1 km north is 1000 / R radians of latitude.
     lat, lon = geodetic_from_local(*HOME, 1000.0, 0.0)
@@ -154,3 +160,14 @@ def test_geodetic_round_trip(lat0, lon0, north, east):
     lat, lon = geodetic_from_local(lat0, lon0, north, east)
     assert -180.0 <= lon < 180.0
     assert local_from_geodetic(lat0, lon0, lat, lon) == (pytest.approx(north, abs=1e-6), pytest.approx(east, abs=1e-6))
+    # The firmware's own inverse (W: y west), to the oracle's within a micrometre, and exact near the origin.
+    x_W, y_W = geodesy.local_from_geodetic(lat0, lon0, lat, lon)
+    assert (x_W, -y_W) == (pytest.approx(north, abs=1e-6), pytest.approx(east, abs=1e-6))
+
+
+def test_the_inverse_keeps_its_digits_next_to_the_origin():
+    """acos, as PX4 writes the inverse, is off by millimetres a metre from the origin; atan2 is not."""
+    lat, lon = geodetic_from_local(*HOME, 0.6, -0.8)
+    x_W, y_W = geodesy.local_from_geodetic(*HOME, lat, lon)
+    assert abs(x_W - 0.6) < 1e-9 and abs(-y_W + 0.8) < 1e-9
+    assert geodesy.local_from_geodetic(*HOME, *HOME) == (0.0, 0.0)

@@ -80,9 +80,10 @@ def test_mavproxy_connects_downloads_parameters_and_arms(tiltquad_sim, tmp_path)
         else:
             raise AssertionError("CTL_KP1 did not change")
         # MAVProxy 1.8's `mode NAME` passes PX4's mode tuple where a number belongs and fails before
-        # sending anything; its raw command sender works: DO_SET_MODE, custom, POSCTL.
-        console.send("long DO_SET_MODE 1 3 0")
-        console.expect("Mode POSCTL")
+        # sending anything; its raw command sender works: DO_SET_MODE, custom, AUTO.RTL (POSCTL would
+        # need manual control, which MAVProxy does not send).
+        console.send("long DO_SET_MODE 1 4 5")
+        console.expect("Mode RTL")
         console.send("arm throttle")
         console.expect("COMPONENT_ARM_DISARM: ACCEPTED")
         console.expect("ARMED")

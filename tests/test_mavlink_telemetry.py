@@ -12,6 +12,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 from test_bridge_frames import local_from_geodetic
 
+from firmware_sim import geodesy
 from firmware_sim.api import FlightMode
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
@@ -27,8 +28,11 @@ GCS, API = ("127.0.0.1", 14550), ("127.0.0.1", 14540)
 HOMES = {"zurich": {}, "south-west": {"SIM_HOME_LAT": -33.45, "SIM_HOME_LON": -70.66, "SIM_HOME_ALT": 520.0}}
 #: PX4's (main, sub) mode and HEARTBEAT.base_mode flags but SAFETY_ARMED, per vehicle mode.
 PX4_MODES = {FlightMode.HOLD: (4, 3, 29), FlightMode.POSITION: (3, 0, 89), FlightMode.TAKEOFF: (4, 2, 29),
-             FlightMode.LAND: (4, 6, 29), FlightMode.OFFBOARD: (6, 0, 29), FlightMode.TRAJECTORY: (4, 4, 29)}
+             FlightMode.LAND: (4, 6, 29), FlightMode.OFFBOARD: (6, 0, 29), FlightMode.TRAJECTORY: (4, 4, 29),
+             FlightMode.MISSION: (4, 4, 29), FlightMode.RTL: (4, 5, 29), FlightMode.ALTITUDE: (2, 0, 81),
+             FlightMode.ORBIT: (3, 1, 17)}
 SENSORS = 0x1020FC2F        # gyro, accel, mag, baro, GPS, rate, attitude, yaw, z, xy, motors, AHRS, pre-arm
+BATTERY = 0x2000000
 F32 = {"rel": 2e-7, "abs": 2e-6}    # float32 on the wire
 
 
@@ -48,6 +52,7 @@ def expected_fields(msg_type, vehicle, state, params):
     g = params["VEH_GRAVITY"]
     home_alt = params["SIM_HOME_ALT"]
     p, v = D @ est["p_W_m"], D @ est["v_W_mps"]
+    home, bat = state["navigator"]["home_p_W_m"], state["battery"]
     R, omega = D @ est["R_WB"] @ D, D @ est["omega_B_radps"]
     rates = dict(zip(("rollspeed", "pitchspeed", "yawspeed"), omega))
     if msg_type == "ATTITUDE":
@@ -59,7 +64,7 @@ def expected_fields(msg_type, vehicle, state, params):
         return {"time_boot_ms": t_us // 1000, **dict(zip("xyz", p)), **dict(zip(("vx", "vy", "vz"), v))}
     if msg_type == "GLOBAL_POSITION_INT":
         return {"time_boot_ms": t_us // 1000, "lat": ("north_m", p[0]), "lon": ("east_m", p[1]),
-                "alt": round((home_alt - p[2]) * 1000), "relative_alt": round(-p[2] * 1000),
+                "alt": round((home_alt - p[2]) * 1000), "relative_alt": round((-p[2] - home[2]) * 1000),
                 **{k: round(x * 100) for k, x in zip(("vx", "vy", "vz"), v)},
                 "hdg": round(math.degrees(euler_rpy(R)[2]) * 100) % 36000}
     R_WD, omega_D = ref["R_WD"], ref["omega_D_radps"]
@@ -96,18 +101,32 @@ def expected_fields(msg_type, vehicle, state, params):
                 "system_status": status, "mavlink_version": 3}
     if msg_type == "SYS_STATUS":
         armable = vehicle.armed or not vehicle.prearm_check()         # armed: the checks passed
-        health = SENSORS if armable else SENSORS & ~M.MAV_SYS_STATUS_PREARM_CHECK
-        return {"onboard_control_sensors_present": SENSORS, "onboard_control_sensors_enabled": SENSORS,
-                "onboard_control_sensors_health": health, "load": 0, "voltage_battery": 0xFFFF,
-                "current_battery": -1, "battery_remaining": -1, "drop_rate_comm": 0, "errors_comm": 0,
+        sensors = SENSORS | BATTERY
+        health = sensors if armable else sensors & ~M.MAV_SYS_STATUS_PREARM_CHECK
+        health &= ~BATTERY if bat["warning"] else ~0
+        return {"onboard_control_sensors_present": sensors, "onboard_control_sensors_enabled": sensors,
+                "onboard_control_sensors_health": health, "load": 0,
+                "voltage_battery": round(bat["voltage_V"] * 1000), "current_battery": round(bat["current_A"] * 100),
+                "battery_remaining": math.ceil(bat["remaining"] * 100),
+                "drop_rate_comm": 0, "errors_comm": 0,
                 **{f"errors_count{i}": 0 for i in range(1, 5)},
                 **{f"onboard_control_sensors_{k}_extended": 0 for k in ("present", "enabled", "health")}}
     if msg_type == "EXTENDED_SYS_STATE":
         return {"vtol_state": 0, "landed_state": vehicle.landed_state.value}
     if msg_type == "HOME_POSITION":
-        return {"latitude": round(params["SIM_HOME_LAT"] * 1e7), "longitude": round(params["SIM_HOME_LON"] * 1e7),
-                "altitude": round(home_alt * 1000), "x": 0.0, "y": 0.0, "z": 0.0, "q": [1.0, 0.0, 0.0, 0.0],
-                "approach_x": 0.0, "approach_y": 0.0, "approach_z": 0.0, "time_usec": t_us}
+        yaw = state["navigator"]["home_yaw_rad"]
+        return {"latitude": ("north_m", home[0]), "longitude": ("east_m", -home[1]),
+                "altitude": round((home_alt + home[2]) * 1000), **dict(zip("xyz", D @ home)),
+                "q": list(quaternion(D @ Rotation.from_euler("z", yaw).as_matrix() @ D)),
+                "approach_x": 0.0, "approach_y": 0.0, "approach_z": 0.0,
+                "time_usec": state["navigator"]["home_time_us"]}
+    if msg_type == "BATTERY_STATUS":
+        return {"id": 0, "battery_function": 1, "type": 1, "temperature": 0x7FFF,
+                "voltages": [round(bat["voltage_V"] * 1000)] + [0xFFFF] * 9,
+                "current_battery": round(bat["current_A"] * 100),
+                "current_consumed": round(bat["discharged_mAh"]), "energy_consumed": -1,
+                "battery_remaining": round(bat["remaining"] * 100), "time_remaining": int(bat["time_remaining_s"]),
+                "charge_state": bat["warning"] + 1, "voltages_ext": [0] * 4, "mode": 0, "fault_bitmask": 0}
     if msg_type == "MISSION_CURRENT":              # no mission in this flight; AUTO.TAKEOFF counts as mission mode
         main, sub, _flags = PX4_MODES[vehicle.mode]
         in_mission = (main, sub) in ((4, 2), (4, 4), (4, 6))
@@ -123,10 +142,10 @@ def check(msg, vehicle, params):
     for name, want in expected.items():
         got = getattr(msg, name)
         what = f"{msg.get_type()}.{name}"
-        if name in ("lat", "lon"):          # geodetic: back to local north/east [m] by the inverse projection
-            north, east = local_from_geodetic(params["SIM_HOME_LAT"], params["SIM_HOME_LON"], msg.lat * 1e-7,
-                                              msg.lon * 1e-7)
-            assert (north if name == "lat" else east) == pytest.approx(want[1], abs=0.012), what   # 1e-7 deg
+        if name in ("lat", "lon", "latitude", "longitude"):    # geodetic: back to local north/east [m], inversely
+            lat, lon = (msg.lat, msg.lon) if name in ("lat", "lon") else (msg.latitude, msg.longitude)
+            north, east = local_from_geodetic(params["SIM_HOME_LAT"], params["SIM_HOME_LON"], lat * 1e-7, lon * 1e-7)
+            assert (north if name in ("lat", "latitude") else east) == pytest.approx(want[1], abs=0.012), what
         elif name in ("q", "q1", "q2", "q3", "q4"):
             names = ("q1", "q2", "q3", "q4")
             q_got = np.array(got if name == "q" else [getattr(msg, n) for n in names])
@@ -139,7 +158,7 @@ def check(msg, vehicle, params):
             assert got == pytest.approx(want, **F32), what
         elif isinstance(want, list):
             np.testing.assert_allclose(got, want, rtol=2e-7, atol=2e-6, err_msg=what)
-        elif name in ("alt", "relative_alt", "vx", "vy", "vz"):
+        elif name in ("alt", "relative_alt", "vx", "vy", "vz", "altitude"):
             assert abs(got - want) <= 1, what                  # rounded from float32-free values
         else:
             assert got == want, what
@@ -212,6 +231,14 @@ def test_every_streamed_field_is_the_states(home):
     np.testing.assert_allclose(euler_rpy(R_NED_FRD), (math.radians(30.0), 0.0, math.radians(40.0)), atol=0.02)
     # Across the north: heading through 180 deg, velocities of both signs.
     f.fly(6.0, lambda: tilted_hover((-1.0, 1.0, -3.5), math.radians(-20.0), math.radians(-170.0)))
+    # Home moved (DO_SET_HOME at a position 30 m north, 20 m west, 4 m up, heading 120 deg): HOME_POSITION and
+    # GLOBAL_POSITION_INT's relative altitude follow it.
+    lat, lon = geodesy.geodetic_from_local(f.params["SIM_HOME_LAT"], f.params["SIM_HOME_LON"], 30.0, 20.0)
+    f.send(M.MAVLink_command_int_message(1, 1, M.MAV_FRAME_GLOBAL_INT, M.MAV_CMD_DO_SET_HOME, 0, 0, 0, 0, 0, 120.0,
+                                         round(lat * 1e7), round(lon * 1e7), f.params["SIM_HOME_ALT"] + 4.0))
+    np.testing.assert_allclose(f.vehicle.state["navigator"]["home_p_W_m"], (30.0, 20.0, 4.0), atol=0.01)   # 1e-7 deg
+    assert f.vehicle.state["navigator"]["home_yaw_rad"] == pytest.approx(math.radians(-120.0))     # W: z up
+    f.fly(2.5, lambda: tilted_hover((-1.0, 1.0, -3.5), math.radians(-20.0), math.radians(-170.0)))
     key = signing_key_from_passphrase("tiltquad")
     f.core.enable_signing(key, 10)
     f.client.enable_signing(key, 20)
@@ -219,8 +246,8 @@ def test_every_streamed_field_is_the_states(home):
         reader.enable_signing(key, 30)
     f.signed = True
     f.fly(2.0, tilted_hover)
-    # Every message both links stream, at their rates, over the 22.5 s.
+    # Every message both links stream, at their rates, over the 25 s.
     streamed = {M.mavlink_map[msg_id].msgname for msg_id in set(GCS_LINK_RATES_HZ) | set(ONBOARD_LINK_RATES_HZ)}
     assert set(f.checked) == streamed | {"MISSION_CURRENT"}         # that one from the mission protocol, 1 Hz
-    assert 2 * 22 <= f.checked["MISSION_CURRENT"] <= 2 * 23
+    assert 2 * 24 <= f.checked["MISSION_CURRENT"] <= 2 * 25
     assert f.checked["ATTITUDE"] >= 22 * 150 and f.checked["HIGHRES_IMU"] >= 22 * 50

@@ -43,7 +43,7 @@ from gcs_bridge.zenoh_bus.schema import (LINK_MAVLINK_STATS, STATUS_COUNTERS, TO
 #: Rate parameter -> the topics published together at that rate.
 RATE_GROUPS: dict[str, tuple[str, ...]] = {
     "ZN_RATE_STATE": ("truth",), "ZN_RATE_REF": ("setpoint", "reference"), "ZN_RATE_CTRL": ("controller",),
-    "ZN_RATE_ACT": ("actuators",), "ZN_RATE_STATUS": ("status",), "ZN_RATE_LINK": ("link",)}
+    "ZN_RATE_ACT": ("actuators",), "ZN_RATE_STATUS": ("status", "navigator"), "ZN_RATE_LINK": ("link",)}
 
 
 class Sink(Protocol):

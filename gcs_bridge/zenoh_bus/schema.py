@@ -14,7 +14,8 @@ phase) are indices in the tuples below.
 Any change to a topic or to an enumeration tuple must increase SCHEMA_VERSION; decoders refuse
 other versions. Version 2: the "estimate" topic is gone (there is no estimator yet: "truth" carries
 the plant's state), topics carry the state's fields by name, type and shape (reference R_WD is a
-3x3 matrix), TRAJECTORY mode. Version 3: the link counter refused_mission.
+3x3 matrix), TRAJECTORY mode. Version 3: the link counter refused_mission. Version 5: the modes MISSION, RTL,
+ALTITUDE and ORBIT; the navigator topic (home, the acting failsafe, the battery).
 """
 
 from __future__ import annotations
@@ -23,19 +24,22 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from firmware_sim.api import EventKind, FlightMode, LandedState
+from firmware_sim.api import EventKind, FailsafeAction, FailsafeCause, FlightMode, LandedState
 from firmware_sim.commander import Phase
 from firmware_sim.state import BOARD_STATE
 
-SCHEMA_VERSION = 4
+SCHEMA_VERSION = 5
 KEY_ROOT = "tiltquad"
 
 # Enumeration codes (the index is the code). Append only, with a version bump.
-FLIGHT_MODES: tuple[str, ...] = ("HOLD", "POSITION", "TAKEOFF", "LAND", "OFFBOARD", "TRAJECTORY")
+FLIGHT_MODES: tuple[str, ...] = ("HOLD", "POSITION", "TAKEOFF", "LAND", "OFFBOARD", "TRAJECTORY", "MISSION", "RTL",
+                                 "ALTITUDE", "ORBIT")
 LANDED_STATES: tuple[str, ...] = ("UNDEFINED", "ON_GROUND", "IN_AIR", "TAKEOFF", "LANDING")  # = MAV_LANDED_STATE
 PHASES: tuple[str, ...] = ("disarmed", "idle", "spinup", "flying", "spindown")
 EVENT_KINDS: tuple[str, ...] = ("armed", "disarmed", "mode_changed", "refused", "failsafe", "fault", "landed",
                                 "takeoff", "info")
+FAILSAFE_CAUSES: tuple[str, ...] = tuple(cause.name for cause in FailsafeCause)     # = the state's codes
+FAILSAFE_ACTIONS: tuple[str, ...] = tuple(action.name for action in FailsafeAction)
 
 #: The unit a state field's name ends in.
 _UNIT_OF_SUFFIX = {"m": "m", "mps": "m/s", "mps2": "m/s^2", "mps3": "m/s^3", "rad": "rad", "radps": "rad/s",
@@ -165,6 +169,15 @@ _STATUS = (
     value_field("prearm_ok", "1 if the pre-arm checks pass (or the vehicle is armed)"),
     *(value_field(name, f"counter: {name.replace('_', ' ')} (Vehicle.counters)") for name in STATUS_COUNTERS),
 )
+_NAVIGATOR = (
+    state_field("navigator.home_p_W_m", "home position, W"),
+    state_field("navigator.failsafe_cause", "the acting failsafe's cause: index in FAILSAFE_CAUSES", unit=""),
+    state_field("navigator.failsafe_action", "its action: index in FAILSAFE_ACTIONS", unit=""),
+    state_field("battery.voltage_V", "battery voltage at the terminals", unit="V"),
+    state_field("battery.current_A", "battery current (-1: PX4 SITL's battery, no current sensor)", unit="A"),
+    state_field("battery.remaining", "battery remaining, 0..1", unit=""),
+    state_field("battery.warning", "battery warning: 0 none, 1 low, 2 critical, 3 emergency", unit=""),
+)
 #: The MAVLink bridge's counters (gcs_bridge.core.STAT_KEYS) on the link topic.
 LINK_MAVLINK_STATS: tuple[str, ...] = (
     "rx_datagrams", "rx_bytes", "rx_messages", "tx_datagrams", "tx_bytes", "tx_errors",
@@ -190,13 +203,15 @@ TOPICS: tuple[Topic, ...] = (
     Topic(7, "status", "mode, arming, phase, failsafe and the vehicle's counters", _STATUS),
     Topic(8, "events", "arming, mode changes, refusals with reasons, failsafes, faults (one per event)"),
     Topic(9, "link", "link statistics: MAVLink counters and the publisher's own", _LINK),
+    Topic(10, "navigator", "home, the acting failsafe and the battery", _NAVIGATOR),
 )
 TOPICS_BY_NAME: dict[str, Topic] = {t.name: t for t in TOPICS}
 TOPICS_BY_ID: dict[int, Topic] = {t.id: t for t in TOPICS}
 EVENTS = TOPICS_BY_NAME["events"]
 #: Enumerations inside float fields: (topic, field) -> the names of the codes.
 ENUM_FIELDS: dict[tuple[str, str], tuple[str, ...]] = {
-    ("status", "mode"): FLIGHT_MODES, ("status", "landed_state"): LANDED_STATES, ("status", "phase"): PHASES}
+    ("status", "mode"): FLIGHT_MODES, ("status", "landed_state"): LANDED_STATES, ("status", "phase"): PHASES,
+    ("navigator", "failsafe_cause"): FAILSAFE_CAUSES, ("navigator", "failsafe_action"): FAILSAFE_ACTIONS}
 
 _MODE_CODE = {FlightMode(name): i for i, name in enumerate(FLIGHT_MODES)}
 _PHASE_CODE = {Phase(name): i for i, name in enumerate(PHASES)}

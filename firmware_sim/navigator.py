@@ -391,6 +391,8 @@ class Navigator:
         elif mode is FlightMode.ORBIT:
             self.orbit.activate(self.now_us)
         elif mode in MANUAL_MODES:
+            ref.hold_position(t)               # as the commander brakes for POSITION, for ALTITUDE too
+            ref.hold_orientation(t)
             self._manual_flight.activate(ref, t, self.heading_rad)
 
     def _leave(self, mode: FlightMode) -> None:
@@ -404,7 +406,7 @@ class Navigator:
         """The move under way again, at the present speeds."""
         ref, t = self.commander.reference, self.now_us * 1e-6
         if (self.commander.mode in (FlightMode.HOLD, FlightMode.MISSION, FlightMode.RTL) and self.flying
-                and not ref.is_streaming_position and not ref.is_settled(t)):
+                and not self._descending and not ref.is_streaming_position and not ref.is_settled(t)):
             target = ref.target_position
             ref.hold_position(t)
             self.move_to(t, target)

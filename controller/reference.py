@@ -26,23 +26,14 @@ import numpy as np
 from controller import reference_eval
 from controller.reference_eval import REFERENCE
 from controller.reference_parts import (E_AXES, EULER_MIDDLE_MAX_RAD, AxisFactor, ExpPoly, MotionLimits,
-                                        ProfileAt, RestToRestProfile, VecExpPoly, brake_limit, euler_chain,
-                                        euler_derivatives, euler_xyz, orthonormalize, relative_rates)
-from controller.rotations import so3_exp, so3_log
+                                        ProfileAt, RestToRestProfile, VecExpPoly, brake_limit, brake_rate,
+                                        euler_chain, euler_derivatives, euler_xyz, orthonormalize, rates_of,
+                                        relative_rates)
+from controller.rotations import rot_z, so3_exp, so3_log
 
-# Peak of |d/ds e^-s (1 + s + s^2/2)| = e^-s s^2/2 (at s = 2): the largest deceleration of a
-# (s + lam)^3 velocity decay from v0 is this times lam * v0 (used to pick the braking rate).
-_BRAKE_ACC_PEAK = 2.0 * math.exp(-2.0)
 # A change smaller than this (m or rad) is no change: no segment is started for it.
 _NOOP_TOL = 1e-12
 _DEFAULT_STREAM_BANDWIDTH_RADPS = 10.0
-
-
-def rest_reference(p_W_m: np.ndarray, R_WD: np.ndarray) -> np.void:
-    """A REFERENCE record at p_W_m (3,) [m; W] with attitude R_WD (3, 3), every derivative zero."""
-    ref = np.zeros(1, REFERENCE)[0]
-    ref["p_W_m"], ref["R_WD"] = p_W_m, R_WD
-    return ref
 
 
 class Retargetable:
@@ -71,6 +62,7 @@ class Retargetable:
         self._factors: list[AxisFactor] = []
         self._r_target = self._r_base.copy()
         self._r_streaming = False
+        self._tilt: np.ndarray | None = None
         self._revision = 0
         self._program: np.ndarray | None = None
         self._fold_p_s = self._fold_r_s = math.inf
@@ -164,6 +156,27 @@ class Retargetable:
         if segment is not None:
             self._add_position_segment(segment, p)
 
+    @property
+    def tilt_constraint(self) -> np.ndarray | None:
+        """(3, 3) the body's attitude relative to its heading when only the heading is free (None:
+        any attitude): see constrain_tilt."""
+        return None if self._tilt is None else self._tilt.copy()
+
+    def constrain_tilt(self, t_s: float, R_tilt: np.ndarray | None) -> None:
+        """From t_s on only the heading is free: every attitude target becomes R_Z(its heading)
+        R_tilt (a vehicle that lost a rotor hovers only so tilted), and the reference turns to the
+        present target's at once, under the limits. None: any attitude again (the present target
+        stays)."""
+        self._tilt = None if R_tilt is None else orthonormalize(R_tilt)
+        if self._tilt is not None:
+            self.retarget_orientation(t_s, self._r_target)
+
+    def _reachable(self, R_WD: np.ndarray) -> np.ndarray:
+        if self._tilt is None:
+            return R_WD
+        R = np.asarray(R_WD, dtype=float)
+        return rot_z(math.atan2(R[1, 0], R[0, 0])) @ self._tilt
+
     def retarget_orientation(self, t_s: float, R_WD: np.ndarray) -> None:
         """Turn to R_WD (3, 3) from time t_s on along a geodesic, rest to rest under the limits.
 
@@ -172,6 +185,7 @@ class Retargetable:
         self._fold(t_s)
         if self._r_streaming:
             self.hold_orientation(t_s)
+        R_WD = self._reachable(R_WD)
         factor = self._orientation_factor(t_s, R_WD)
         if factor is not None:
             self._add_orientation_factor(factor, R_WD)
@@ -191,6 +205,7 @@ class Retargetable:
         starting at start_s (now or later, not before a move queued earlier starts); returns when
         it arrives [s]. A trajectory is a sequence of these."""
         p = np.array(p_W_m, dtype=float).reshape(3)
+        R_WD = self._reachable(R_WD)
         segment = self._position_segment(start_s, p)
         factor = self._orientation_factor(start_s, R_WD)
         duration = max(segment[1].duration_s if segment else 0.0, factor.fn.profile.duration_s if factor else 0.0)
@@ -238,7 +253,7 @@ class Retargetable:
         self._fold(t_s)
         now = self._state_at(t_s)
         self._r_streaming = False
-        self._brake_orientation(t_s, now["R_WD"].copy(), _rates(now))
+        self._brake_orientation(t_s, now["R_WD"].copy(), rates_of(now))
         return self._r_target.copy()
 
     def stream_position(self, t_s: float, p_W_m: np.ndarray, v_W_mps: np.ndarray | None = None,
@@ -283,10 +298,13 @@ class Retargetable:
         """
         self._fold(t_s)
         now = self._state_at(t_s)
-        r, w = now["R_WD"].copy(), _rates(now)
-        target = r if R_WD is None else orthonormalize(R_WD)
+        r, w = now["R_WD"].copy(), rates_of(now)
+        target = self._reachable(r if R_WD is None else orthonormalize(R_WD))
         omega = np.zeros(3) if omega_D_radps is None else np.nan_to_num(
             np.array(omega_D_radps, dtype=float).reshape(3), nan=0.0)
+        if self._tilt is not None:          # only a turn about the vertical
+            up_D = target[2]
+            omega = (omega @ up_D) * up_D
         lam = self.stream_bandwidth_radps
         factors: list[AxisFactor] = []
         rate = float(np.linalg.norm(omega))
@@ -301,7 +319,7 @@ class Retargetable:
             angles = (0.0, 0.0, 0.0)
         self._r_base, self._factors = target.copy(), factors
         self._rebuild_orientation()
-        wa = _rates(self._state_at(t_s))
+        wa = rates_of(self._state_at(t_s))
         f_now = euler_chain(angles, np.zeros(3), np.zeros(3), np.zeros(3))[0].reshape(3, 3)
         rates = relative_rates(w, wa, f_now)
         for i, d in enumerate(zip(*euler_derivatives(angles, rates))):
@@ -346,12 +364,7 @@ class Retargetable:
         self._rebuild_orientation()
 
     def _brake_rate(self, v: np.ndarray) -> float:
-        """The braking's lam from a velocity (see hold_position)."""
-        speed = float(np.linalg.norm(v))
-        lam = self.stream_bandwidth_radps
-        if speed > 0.0:
-            lam = min(lam, self.limits.a_max_mps2 / (_BRAKE_ACC_PEAK * speed))
-        return lam
+        return brake_rate(float(np.linalg.norm(v)), self.limits.a_max_mps2, self.stream_bandwidth_radps)
 
     def _brake_position(self, t_s: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray) -> None:
         lam = self._brake_rate(v)
@@ -367,10 +380,7 @@ class Retargetable:
         self._factors = []
         self._r_target = r.copy()
         if np.any(w):
-            rate = float(np.linalg.norm(w[:, 0]))
-            lam = self.stream_bandwidth_radps
-            if rate > 0.0:
-                lam = min(lam, self.limits.wdot_max_radps2 / (_BRAKE_ACC_PEAK * rate))
+            lam = brake_rate(float(np.linalg.norm(w[:, 0])), self.limits.wdot_max_radps2, self.stream_bandwidth_radps)
             hold = r
             for i, d in enumerate(zip(*euler_derivatives((0.0, 0.0, 0.0), w))):
                 if any(d):
@@ -479,8 +489,3 @@ class Retargetable:
                 words += [float(f.axis), *f.u, kind, *values]
             parts.append(words)
         return np.concatenate(parts, dtype=float)
-
-
-def _rates(ref: np.void) -> np.ndarray:
-    """(3, 3): the columns omega_D, omega_dot_D, omega_ddot_D of a REFERENCE record."""
-    return np.column_stack((ref["omega_D_radps"], ref["omega_dot_D_radps2"], ref["omega_ddot_D_radps3"]))

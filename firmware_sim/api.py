@@ -120,6 +120,7 @@ class EventKind(enum.Enum):
     FAULT = "fault"
     LANDED = "landed"
     TAKEOFF = "takeoff"
+    CRASH = "crash"
     INFO = "info"
 
 

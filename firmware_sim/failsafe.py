@@ -16,7 +16,10 @@ The worst action active wins (api.FailsafeAction's order). Return and Land hold 
 first ("Failsafe activated: entering Hold for 5 seconds"), but after offboard loss; Hold, Disarm
 and Terminate act at once. A mode picked by anyone else (the pilot, a command, the commander) ends
 the failsafe, as PX4's user takeover, and so does disarming; Terminate never ends. In RTL a Return,
-in a landing a Return or Land, only warns. Terminate stops the motors (a forced disarm).
+in a landing a Return or Land, only warns. Terminate is the commander's flight termination (the
+motors off until a reboot). A crash, a flight termination and an actuator failure's action
+(COM_ACT_FAIL_ACT, a landing without two rotors) come first: while one decides, every failsafe here
+only warns, and a delayed action is dropped.
 """
 
 from __future__ import annotations
@@ -102,6 +105,10 @@ class Failsafes:
         if self.action is not A.TERMINATE:
             self._clear()
 
+    def reboot(self) -> None:
+        self._on.clear()
+        self._clear()
+
     def prearm_check(self) -> str:
         """PX4's arming checks of what the failsafes watch."""
         nav = self._nav
@@ -122,6 +129,8 @@ class Failsafes:
         self._watch_gcs(now_us)
         if self.active and self.action is not A.TERMINATE and commander.mode is not self._mode:
             self._clear()                                 # taken over
+        if commander.overrides_failsafes:
+            self._delayed = None
         if self._delayed is not None and now_us >= self._delayed[1]:
             action, self._delayed = self._delayed[0], None
             self._act(action, now_us)
@@ -209,13 +218,18 @@ class Failsafes:
         if action <= self.action or action is A.NONE:
             return
         mode = nav.commander.mode
+        if nav.commander.overrides_failsafes and action is not A.WARN:
+            nav.emit(EventKind.FAILSAFE, Severity.WARNING, f"{cause.value}: no {_NAME_OF[action]}, the vehicle's "
+                                                           "failure decides")
+            return
         if action is A.WARN or (action is A.RTL and mode is FlightMode.RTL) or (
                 action in (A.RTL, A.LAND) and (mode is FlightMode.LAND or nav.landing)):
             if action is not A.WARN:
                 nav.emit(EventKind.FAILSAFE, Severity.WARNING, f"{cause.value}: already {_NAME_OF[action]}")
             return
         self.cause = cause
-        nav.count("failsafes")
+        if action is not A.TERMINATE:
+            nav.count("failsafes")                        # the commander's terminate counts its own
         delay_s = nav.params["COM_FAIL_ACT_T"]
         if self._delayed is not None and action in (A.RTL, A.LAND):
             # Worse while holding: the same delay ends in the worse action.
@@ -239,8 +253,11 @@ class Failsafes:
         nav = self._nav
         commander = nav.commander
         self.action = action
-        if action in (A.DISARM, A.TERMINATE):
+        if action is A.TERMINATE:
+            commander.terminate(self.cause.value)
+        elif action is A.DISARM:
             commander.disarm(force=True)
+        if action in (A.DISARM, A.TERMINATE):
             self._mode = commander.mode
             return
         mode = _MODE_OF[action]

@@ -203,6 +203,10 @@ class Navigator:
     def failsafe_active(self) -> bool:
         return self.failsafes.active
 
+    def reboot(self) -> None:
+        """The firmware restarted (the commander's reboot): no failsafe survives it, not even Terminate."""
+        self.failsafes.reboot()
+
     def step(self, now_us: int) -> None:
         """At the commander's rate, before its phase logic."""
         dt_s = (now_us - self._last_step_us) * 1e-6
@@ -265,7 +269,7 @@ class Navigator:
         fast, slow = p["MPC_Z_VEL_MAX_DN"], p["MPC_LAND_SPEED"]
         home_z = float(self.state["navigator"]["home_p_W_m"][2])
         high, low = home_z + max(p["MPC_LAND_ALT1"], p["MPC_LAND_ALT2"]), home_z + p["MPC_LAND_ALT2"]
-        R, start = ref.target_orientation, ref.target_position
+        R, start = rot_z(heading_rad(ref.target_orientation)), ref.target_position    # land level
         ground = np.array([x_W_m, y_W_m, LAND_TARGET_Z_W_M])
         transition_s = 2.0 * (high - low) / (fast + slow)    # the speed change's time over its span
         end_fast = high - 0.5 * fast * transition_s          # where the fast part would come to rest

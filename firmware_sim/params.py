@@ -1,9 +1,10 @@
 """The one parameter table: name, default, unit, range and description of every parameter.
 
 The plant, the controller's model and the MAVLink parameter protocol all read this table.
-Names follow PX4 where PX4 has the same parameter (COM_*, MIS_*, PWM_MAIN_*), so that
-clients that write PX4 names work. The plant differs from the controller's model only
-through the SIM_*_SCALE parameters (model mismatch on purpose).
+Names follow PX4 where PX4 has the same parameter (COM_*, MIS_*, PWM_MAIN_*, SENS_*, ATT_*,
+EKF2_*, IMU_*), so that clients that write PX4 names work. The plant differs from the
+controller's model only through the SIM_*_SCALE parameters of the vehicle (model mismatch on
+purpose); the other SIM_* parameters are the simulated world and its sensors.
 """
 
 from __future__ import annotations
@@ -69,6 +70,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("VEH_IPXX", 3.5e-5, "kg m^2", 0.0, 1e-2, "Propeller-group inertia I_P, xx (tilt axis)"),
     _float("VEH_IPYY", 3.5e-5, "kg m^2", 0.0, 1e-2, "Propeller-group inertia I_P, yy"),
     _float("VEH_IPZZ", 6e-5, "kg m^2", 0.0, 1e-2, "Propeller-group inertia I_P, zz (spin axis)"),
+    _float("VEH_GEAR_R", 0.2, "m", 0.02, 2.0, "Landing gear: feet this far out, on the diagonals between the arms"),
+    _float("VEH_GEAR_H", 0.15, "m", 0.01, 1.0, "Landing gear: feet this far below the body centre"),
     # Rotor speeds (the paper, Fig. 4)
     _float("MOT_W_MIN", 120.0, "rad/s", 10.0, 1000.0, "Lowest rotor speed in flight (h(w) barrier)"),
     _float("MOT_W_REST", 350.0, "rad/s", 20.0, 1500.0, "Rest rotor speed (minimum of h(w))"),
@@ -95,6 +98,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("CTL_KH", 3.0e5, "rad^4/s^5", 0.0, 1e7, "k_H: step size of the null-space gradient term, eq (19)"),
     _float("CTL_KH1", 1.0, "", 0.0, 1e3, "k_h1: weight of h(w) below rest speed, eq (18)"),
     _float("CTL_KH2", 10.0, "s^2/rad^2", 0.0, 1e3, "k_h2: weight of h(w) above rest speed, eq (18)"),
+    _float("CTL_FAIL_POLE", 5.0, "rad/s", 1.0, 30.0, "After a rotor failure the attitude loop's gains are "
+           "(s + this)^3: faster than the paper's, for the roll its one rotor must hold"),
     _int("CTL_COMP", 0, "", 0, 1, "1: feed forward the propeller groups' gyroscopic and reaction torques"),
     _int("CTL_ACC_FB", 1, "", 0, 1, "Acceleration fed back in eqs (15), (17): 0 the control model's, 1 measured (IMU)"),
     # Reference generation
@@ -174,12 +179,27 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
            "unknown, leaves a simulated pack undefined)"),
     _float("BAT1_R_INTERNAL", 0.02, "Ohm", 0.0, 0.2, "Battery internal resistance (the pack's; PX4: -1, estimated)"),
     _int("BAT1_SOURCE", 0, "", -1, 2, "Battery monitor: -1 none, 0 power module, 1 external, 2 ESCs"),
+    # Failures (PX4 names where PX4 has them; detection from ESC and servo feedback is this board's)
+    _int("SYS_FAILURE_EN", 0, "", 0, 1, "1: MAV_CMD_INJECT_FAILURE is accepted (failure injection)"),
+    _int("FD_ACT_EN", 1, "", 0, 1, "1: check the actuators' feedback for failures"),
+    _int("CA_FAILURE_MODE", 1, "", 0, 1, "1: a failed actuator leaves the allocation (three-rotor flight); 0: kept"),
+    _int("COM_ACT_FAIL_ACT", 0, "", 0, 4, "After an actuator failure: 0 carry on, 1 hold, 2 land, 3 return (RTL), "
+         "4 terminate"),
+    _float("FD_ROTOR_DEV", 0.2, "", 0.02, 1.0, "A rotor this far off its expected speed (fraction) ..."),
+    _float("FD_ROTOR_TIME", 0.005, "s", 0.001, 1.0, "... for this long has failed"),
+    _float("FD_SERVO_DEV", 0.1, "rad", 0.005, 1.0, "A tilt servo this far off its expected angle ..."),
+    _float("FD_SERVO_TIME", 0.05, "s", 0.001, 1.0, "... for this long has failed"),
+    _float("FD_CRASH_ACC", 120.0, "m/s^2", 20.0, 1000.0, "An impact above this specific force is a crash"),
+    _float("FD_CRASH_TILT", 60.0, "deg", 10.0, 180.0, "Armed on the ground tilted beyond this: tipped over, a crash"),
     # The loop
     _int("SYS_LOOP_HZ", 1000, "Hz", 250, 2000, "Tick rate of the emulated microcontroller", live=False),
     # The simulated world (plant only)
     _float("SIM_MASS_SCALE", 1.0, "", 0.5, 2.0, "Plant mass = VEH_MASS x this (model mismatch)"),
     _float("SIM_IB_SCALE", 1.0, "", 0.5, 2.0, "Plant I_B = VEH_IB* x this (model mismatch)"),
     _float("SIM_KF_SCALE", 1.0, "", 0.5, 2.0, "Plant k_f = VEH_KF x this (model mismatch)"),
+    _float("SIM_GND_K", 1000.0, "N/m", 50.0, 1e5, "Ground contact: stiffness of each foot"),
+    _float("SIM_GND_C", 15.0, "N s/m", 0.0, 1e3, "Ground contact: damping of each foot"),
+    _float("SIM_GND_MU", 0.8, "", 0.0, 2.0, "Ground contact: Coulomb friction coefficient"),
     _float("SIM_HOME_LAT", 47.397742, "deg", -90.0, 90.0, "Geodetic latitude of the local origin"),
     _float("SIM_HOME_LON", 8.545594, "deg", -180.0, 180.0, "Geodetic longitude of the local origin"),
     _float("SIM_HOME_ALT", 488.0, "m", -500.0, 9000.0, "Altitude (AMSL) of the local origin"),
@@ -189,8 +209,66 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("SIM_BAT_MIN_PCT", 50.0, "%", 0.0, 100.0, "PX4 SITL's battery (SIM_BAT_DRAIN > 0) stops draining here"),
     _float("SIM_MOTOR_EFF", 0.7, "", 0.1, 1.0, "Motor and ESC efficiency: mechanical over electrical power"),
     _float("SIM_AVIONICS_W", 5.0, "W", 0.0, 100.0, "Electrical power of everything but the motors"),
+    # Simulated sensors (firmware_sim/sensors.py; docs/sensors.md gives each default's source)
+    _int("SIM_SEED", 0, "", 0, 2**31 - 1, "Seed of the sensors' noise (with the system id)", live=False),
+    _float("SIM_GYRO_NOISE", 3.394e-4, "rad/s/sqrt(Hz)", 0.0, 0.1, "Gyro white-noise density (Gazebo ADIS16448)"),
+    _float("SIM_GYRO_RW", 3.879e-5, "rad/s^2/sqrt(Hz)", 0.0, 0.01, "Gyro bias random walk (Gazebo ADIS16448)"),
+    _float("SIM_GYRO_TAU", 1000.0, "s", 1.0, 1e6, "Gyro bias correlation time (Gazebo ADIS16448)"),
+    _float("SIM_GYRO_BIAS0", 8.727e-3, "rad/s", 0.0, 0.5, "Gyro turn-on bias, standard deviation (Gazebo)"),
+    _float("SIM_GYRO_SCALE", 1.0, "", 0.5, 1.5, "Gyro scale factor"),
+    _float("SIM_GYRO_RANGE", 34.9, "rad/s", 1.0, 100.0, "Gyro range, +- (2000 deg/s)"),
+    _float("SIM_ACC_NOISE", 4.0e-3, "m/s^2/sqrt(Hz)", 0.0, 1.0, "Accelerometer white-noise density (Gazebo)"),
+    _float("SIM_ACC_RW", 6.0e-3, "m/s^3/sqrt(Hz)", 0.0, 1.0, "Accelerometer bias random walk (Gazebo ADIS16448)"),
+    _float("SIM_ACC_TAU", 300.0, "s", 1.0, 1e6, "Accelerometer bias correlation time (Gazebo ADIS16448)"),
+    _float("SIM_ACC_BIAS0", 0.196, "m/s^2", 0.0, 5.0, "Accelerometer turn-on bias, standard deviation (Gazebo)"),
+    _float("SIM_ACC_SCALE", 1.0, "", 0.5, 1.5, "Accelerometer scale factor"),
+    _float("SIM_ACC_RANGE", 156.9, "m/s^2", 10.0, 2000.0, "Accelerometer range, +- (16 g)"),
+    _int("SENS_EN_MAGSIM", 1, "", 0, 1, "1: the simulated magnetometer is fitted", live=False),
+    _float("SIM_MAG_RATE", 50.0, "Hz", 1.0, 200.0, "Magnetometer sample rate (PX4 SIH)", live=False),
+    _float("SIM_MAG_NOISE", 0.02, "gauss", 0.0, 1.0, "Magnetometer noise, standard deviation (PX4 sensor_mag_sim)"),
+    _float("SIM_MAG_OFFSET_X", 0.0, "gauss", -2.0, 2.0, "Magnetometer offset, body x"),
+    _float("SIM_MAG_OFFSET_Y", 0.0, "gauss", -2.0, 2.0, "Magnetometer offset, body y"),
+    _float("SIM_MAG_OFFSET_Z", 0.0, "gauss", -2.0, 2.0, "Magnetometer offset, body z"),
+    _int("SENS_EN_BAROSIM", 1, "", 0, 1, "1: the simulated barometer is fitted", live=False),
+    _float("SENS_BARO_RATE", 20.0, "Hz", 1.0, 200.0, "Barometer sample rate (PX4 default)", live=False),
+    _float("SIM_BARO_NOISE", 1.0, "Pa", 0.0, 100.0, "Barometer noise, standard deviation (PX4 sensor_baro_sim)"),
+    _float("SIM_BARO_DRIFT", 0.0, "Pa/s", -100.0, 100.0, "Barometer pressure drift"),
+    _float("SIM_BARO_OFF_P", 0.0, "Pa", -10000.0, 10000.0, "Barometer pressure offset"),
+    _int("SENS_EN_GPSSIM", 1, "", 0, 1, "1: the simulated GPS is fitted", live=False),
+    _float("SIM_GPS_RATE", 8.0, "Hz", 1.0, 20.0, "GPS sample rate (PX4 sensor_gps_sim)", live=False),
+    _float("SIM_GPS_DELAY", 120.0, "ms", 0.0, 500.0, "GPS latency (Gazebo GPS plugin)", live=False),
+    _int("SIM_GPS_USED", 10, "", 0, 50, "GPS satellites used; fewer than 4: no fix"),
+    _float("SIM_GPS_P_NOISE", 0.2, "m", 0.0, 100.0, "GPS horizontal position noise, standard deviation"),
+    _float("SIM_GPS_Z_NOISE", 0.5, "m", 0.0, 100.0, "GPS vertical position noise, standard deviation"),
+    _float("SIM_GPS_V_NOISE", 0.07, "m/s", 0.0, 10.0, "GPS horizontal velocity noise, standard deviation"),
+    _float("SIM_GPS_VZ_NOISE", 0.158, "m/s", 0.0, 10.0, "GPS vertical velocity noise, standard deviation"),
+    # State estimator (firmware_sim/estimator.py): PX4's names where PX4 has the quantity
+    _int("SIM_EST_TRUTH", 0, "", 0, 1, "1: fly on the true state (the paper's assumption), 0: on the estimator"),
+    _float("EST_ALIGN_T", 1.0, "s", 0.1, 30.0, "Alignment at rest after power-on", live=False),
+    _float("ATT_W_ACC", 0.2, "1/s", 0.0, 10.0, "Complementary filter: accelerometer weight"),
+    _float("ATT_W_MAG", 0.1, "1/s", 0.0, 10.0, "Complementary filter: magnetometer (heading) weight"),
+    _float("ATT_W_GYRO_BIAS", 0.1, "1/s", 0.0, 10.0, "Complementary filter: gyro bias weight"),
+    _float("ATT_BIAS_MAX", 0.05, "rad/s", 0.0, 2.0, "Gyro bias limit"),
+    _float("EST_W_XY_GPS_P", 0.5, "1/s", 0.0, 10.0, "Position filter: GPS horizontal position weight"),
+    _float("EST_W_XY_GPS_V", 2.0, "1/s", 0.0, 10.0, "Position filter: GPS horizontal velocity weight"),
+    _float("EST_W_Z_BARO", 1.0, "1/s", 0.0, 10.0, "Position filter: barometric height weight"),
+    _float("EST_W_Z_GPS_P", 0.05, "1/s", 0.0, 10.0, "Position filter: GPS height weight"),
+    _float("EST_W_Z_GPS_V", 1.0, "1/s", 0.0, 10.0, "Position filter: GPS vertical velocity weight"),
+    _float("EST_W_ACC_BIAS", 0.05, "1/s", 0.0, 10.0, "Position filter: vertical accelerometer bias weight"),
+    _float("EKF2_GPS_DELAY", 110.0, "ms", 0.0, 300.0, "GPS measurement delay relative to the IMU"),
+    _float("EKF2_GPS_P_NOISE", 0.5, "m", 0.01, 10.0, "GPS position measurement noise (its gate)"),
+    _float("EKF2_GPS_V_NOISE", 0.3, "m/s", 0.01, 5.0, "GPS velocity measurement noise (its gate)"),
+    _float("EKF2_GPS_P_GATE", 5.0, "SD", 1.0, 100.0, "Gate of the GPS position innovation"),
+    _float("EKF2_GPS_V_GATE", 5.0, "SD", 1.0, 100.0, "Gate of the GPS velocity innovation"),
+    _float("EKF2_BARO_NOISE", 3.5, "m", 0.01, 15.0, "Barometric height measurement noise (its gate)"),
+    _float("EKF2_BARO_GATE", 5.0, "SD", 1.0, 100.0, "Gate of the barometric height innovation"),
+    _float("EKF2_HEAD_NOISE", 0.3, "rad", 0.01, 1.0, "Magnetic heading measurement noise (its gate)"),
+    _float("EKF2_HDG_GATE", 2.6, "SD", 1.0, 100.0, "Gate of the heading innovation"),
+    _float("IMU_GYRO_CUTOFF", 40.0, "Hz", 0.0, 1000.0, "Low-pass (2nd-order Butterworth) of the rates the law reads"),
+    _float("IMU_ACCEL_CUTOFF", 30.0, "Hz", 0.0, 1000.0, "Low-pass of the accelerations the law reads"),
+    _float("IMU_DGYRO_CUTOFF", 20.0, "Hz", 0.0, 1000.0, "Low-pass of the angular accelerations the law reads"),
     # State on zenoh (gcs_bridge/zenoh_bus): per-topic rates, each a divisor of SYS_LOOP_HZ, 0 = off
-    _int("ZN_RATE_STATE", 100, "Hz", 0, 2000, "zenoh: rate of the truth topic", live=False),
+    _int("ZN_RATE_STATE", 100, "Hz", 0, 2000, "zenoh: rate of the truth and estimate topics", live=False),
     _int("ZN_RATE_REF", 100, "Hz", 0, 2000, "zenoh: rate of setpoint and reference", live=False),
     _int("ZN_RATE_CTRL", 100, "Hz", 0, 2000, "zenoh: rate of the controller internals", live=False),
     _int("ZN_RATE_ACT", 100, "Hz", 0, 2000, "zenoh: rate of the actuator outputs", live=False),

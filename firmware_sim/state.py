@@ -10,15 +10,20 @@ state["truth"]["p_W_m"] or state["control"]["e_R_rad"]; nothing outside firmware
     truth               the plant (plant.PLANT): p, v, q, omega, a, specific force, on_ground
     propellers          the propeller groups' motion the plant is driven by (plant.PROPELLERS)
     esc, servo          the actuator models' state (actuators.ESC, actuators.SERVO)
-    estimate            what the law feeds back (controller.law.ESTIMATE)
-    imu_memory          the last tick's velocity and body rate, from which the estimate's
+    sensors             the sensors' readings, generator, faults and health (sensors.SENSORS)
+    estimator           the complementary filter's state and status (estimator.ESTIMATOR)
+    estimate            what the law feeds back (controller.law.ESTIMATE): the estimator's
+                        output, or the truth (SIM_EST_TRUTH)
+    imu_memory          the truth path's last velocity and body rate, from which its
                         accelerations are differenced
     reference           the reference sample of the tick (controller.reference_eval.REFERENCE)
     control             the law's state and outputs (controller.law.CONTROL)
     drive               what drives the rotors (DRIVE_*) and the ramp it follows
     commands            the rotor-speed and tilt commands of the tick, before the mixer
     outputs             the mixer's 8 outputs and what they stand for (mixer.MIXER_OUTPUT)
-    counters            outputs saturated, bounded and unreachable allocations
+    fd                  the failure detector (firmware_sim.failure_detector.FD)
+    counters            outputs saturated, bounded and unreachable allocations, actuator failures,
+                        invalid states of the law and the plant
     status              the commander's mode, phase, arming, landed state, failsafe, pre-arm
     navigator           home and the active failsafe (firmware_sim.navigator, failsafe)
     battery             the pack as its monitor reports it (firmware_sim.battery.BATTERY)
@@ -33,8 +38,11 @@ from controller.reference_eval import REFERENCE
 from controller.vehicle_model import MODEL
 from firmware_sim.actuators import ACTUATORS, ESC, SERVO
 from firmware_sim.battery import BATTERY
+from firmware_sim.estimator import ESTIMATOR, ESTIMATOR_CONFIG
+from firmware_sim.failure_detector import FD, FD_CONFIG
 from firmware_sim.mixer import MIXER, MIXER_OUTPUT
-from firmware_sim.plant import PLANT, PROPELLERS
+from firmware_sim.plant import GROUND, PLANT, PROPELLERS
+from firmware_sim.sensors import SENSOR_CONFIG, SENSORS
 
 #: What drives the rotors (drive["mode"]).
 DRIVE_DISARMED = 0      # outputs at their disarmed values, rotors stopped
@@ -66,6 +74,9 @@ COUNTERS = np.dtype([
     ("saturations", "i8"),                  # outputs clamped by the mixer
     ("allocation_bounded", "i8"),           # ticks the law's demand was met with inputs at a limit
     ("allocation_unreachable", "i8"),       # ticks it was out of the actuators' reach (priority solution)
+    ("actuator_failures", "i8"),            # ticks the failure detector found an actuator failed
+    ("control_invalid", "i8"),              # ticks the law's output was not finite (it held)
+    ("plant_invalid", "i8"),                # ticks the plant left its valid range (it was held)
 ])
 
 #: The commander's state as codes (it keeps them current): what telemetry reports.
@@ -76,6 +87,8 @@ STATUS = np.dtype([
     ("landed_state", "u1"),                 # MAV_LANDED_STATE (api.LandedState values)
     ("failsafe", "u1"),                     # 1 while a failsafe is active
     ("prearm_ok", "u1"),                    # 1 if the pre-arm checks pass (or the vehicle is armed)
+    ("crashed", "u1"),                      # 1 from a detected crash until a reboot
+    ("terminated", "u1"),                   # 1 after a flight termination until a reboot
 ])
 
 #: The navigator's state that telemetry reports: home and which failsafe acts (api.FailsafeCause,
@@ -95,6 +108,9 @@ BOARD_STATE = np.dtype([
     ("propellers", PROPELLERS),
     ("esc", ESC),
     ("servo", SERVO),
+    ("fd", FD),
+    ("sensors", SENSORS),
+    ("estimator", ESTIMATOR),
     ("estimate", ESTIMATE),
     ("imu_memory", IMU_MEMORY),
     ("reference", REFERENCE),
@@ -114,11 +130,15 @@ BOARD_CONFIG = np.dtype([
     ("model", MODEL),                       # the controller's model of the vehicle
     ("plant", MODEL),                       # the simulated vehicle (SIM_*_SCALE mismatch)
     ("gains", GAINS),
+    ("gains_degraded", GAINS),              # after a rotor failure (CTL_FAIL_POLE)
     ("limits", ACTUATOR_LIMITS),
     ("mixer", MIXER),
     ("actuators", ACTUATORS),
+    ("fd", FD_CONFIG),
+    ("sensors", SENSOR_CONFIG),
+    ("estimator", ESTIMATOR_CONFIG),
     ("measured_accelerations", "u1"),       # CTL_ACC_FB
     ("compensate", "u1"),                   # CTL_COMP
-    ("ground", "u1"),                       # the plant has a ground at z = 0
+    ("ground", GROUND),                     # the landing gear and the ground (zeros: free space)
     ("diagnostic_ticks", "i8"),             # sigma_min_A every this many ticks
 ])

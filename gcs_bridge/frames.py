@@ -19,7 +19,7 @@ import math
 import numpy as np
 from numba import njit
 
-from controller.rotations import quat_to_rot
+from controller.rotations import quat_to_rot, wrap_pi  # noqa: F401  (wrap_pi: the frames' callers use it)
 
 _GIMBAL_LOCK_RAD = 1e-3
 
@@ -88,8 +88,3 @@ def tilt_w_from_tilt_ned(roll_rad: float, pitch_rad: float) -> tuple[float, floa
 
 tilt_ned_from_tilt_w = tilt_w_from_tilt_ned
 
-
-@njit(cache=True)
-def wrap_pi(angle_rad: float) -> float:
-    """Angle -> the same angle in [-pi, pi)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi

@@ -27,6 +27,9 @@ from test_e2e_mavsdk import first
 M = mavutil.mavlink
 LAT0, LON0, ALT0 = 47.397742, 8.545594, 488.0          # SIM_HOME_*: the local origin, and home
 LOCKSTEP = ("--lockstep", "--max-speed", "4", "--status-interval", "0")
+#: Flown on the true state: for the tests that hold the tracked speeds to a few per cent, finer than
+#: the estimate's velocity error (some 0.05 m/s on GPS).
+TRUE_STATE = ("--param", "SIM_EST_TRUTH=1")
 #: A 20 m square, 10 m up: (north, east) [m] of its corners.
 SQUARE_NE = ((20.0, 0.0), (20.0, 20.0), (0.0, 20.0), (0.0, 0.0))
 PX4_RTL, PX4_LAND, PX4_HOLD = (4, 5), (4, 6), (4, 3)
@@ -227,7 +230,7 @@ def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
         await action.return_to_launch()
         await first(telemetry.subscribe_armed(), lambda armed: not armed, 120, "landed and disarmed")
 
-    run(tiltquad_sim(*LOCKSTEP), flight)
+    run(tiltquad_sim(*LOCKSTEP, *TRUE_STATE), flight)
     for name, limit in (("set_current_speed 2", 2.0), ("MPC_XY_CRUISE 3", 3.0), ("MPC_XY_VEL_MAX 2.5", 2.5)):
         planned, flown = (max(speeds) for speeds in legs[name])
         assert limit - 1e-3 <= planned <= limit + 1e-3, (name, planned)      # the reference: the speed, exactly
@@ -308,7 +311,7 @@ def test_mavsdk_manual_control_flies_position_and_altitude_modes(tiltquad_sim):
             stop.set()
             await streaming
 
-    watcher = run(tiltquad_sim(*LOCKSTEP, "--param", "COM_RC_LOSS_T=2"), flight)
+    watcher = run(tiltquad_sim(*LOCKSTEP, *TRUE_STATE, "--param", "COM_RC_LOSS_T=2"), flight)
     assert (3, 0) in watcher.modes and (2, 0) in watcher.modes             # POSCTL, then ALTCTL
     # Full stick is MPC_VEL_MANUAL (10 m/s); 0.6 shaped (deadzone 0.1, expo 0.6) is 0.325: 3.25 m/s,
     # approached with a time constant of MPC_VEL_MANUAL / (2 MPC_ACC_HOR) = 1.7 s.

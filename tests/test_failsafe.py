@@ -129,7 +129,7 @@ def global_at(north_m, east_m):
     ("inclusion circle", [FenceCircle(position=global_at(0, 0), inclusion=True, radius_m=6.0)], 6.0),
 ])
 def test_a_fence_breach_takes_gf_action(name, zones, breach_north_m):
-    v = airborne(GF_ACTION=5, REF_VEL_MAX=1.0)                         # Land
+    v = airborne(GF_ACTION=5, REF_VEL_MAX=1.0, SIM_EST_TRUTH=1)        # Land; the breach to centimetres
     v.plans.replace(PlanKind.FENCE, zones)
     offboard(v, (20.0, 0.0, 3.0))
     assert run_until(v, lambda: v.mode is not FlightMode.OFFBOARD, 30.0)
@@ -224,3 +224,30 @@ def test_no_battery_when_the_simulator_is_off():
     v = Vehicle(ParameterTable({"SIM_BAT_ENABLE": 0}))
     run_lockstep(v, 0.1)
     assert v.state["battery"]["connected"] == 0
+
+
+@pytest.mark.parametrize("action, mode", [(1, FlightMode.HOLD), (3, FlightMode.RTL)])
+def test_an_actuator_failures_action_comes_before_the_navigators_failsafes(action, mode):
+    v = airborne(5.0, COM_ACT_FAIL_ACT=action, GF_ACTION=2)           # a breach: Hold
+    v.inject_fault("motor_stop", 3)
+    run_lockstep(v, 1.0)
+    assert any("Rotor 4 failed" in t for t in texts(v)) and v.mode is mode
+    v.set_parameter("GF_MAX_VER_DIST", 2.0)                           # 5 m up: outside at once
+    run_lockstep(v, 2.0 * v.params["COM_FAIL_ACT_T"])
+    assert "geofence breached: no Hold, the vehicle's failure decides" in texts(v)
+    assert v.mode is mode and not v.commander.crashed and v.failsafe_cause[0] is FailsafeCause.NONE
+
+
+def test_a_crashed_vehicle_is_not_sent_home_by_a_later_failsafe():
+    v = airborne(5.0, gcs=True, NAV_DLL_ACT=2, COM_DL_LOSS_T=5)       # GCS loss: Return
+    v.inject_fault("motor_stop", 3)
+    v.inject_fault("motor_stop", 0)                                   # two rotors out: it falls
+    assert run_until(v, lambda: v.commander.crashed, 10.0)
+    crashed_at = len(v.events)
+    v.gcs_on[0] = False
+    run_lockstep(v, 15.0)                                             # far past COM_DL_LOSS_T
+    later = [e.text for e in list(v.events)[crashed_at:]]
+    assert "Connection to ground station lost" in later
+    assert not any(t.startswith("Failsafe activated") for t in later), later
+    assert v.mode is not FlightMode.RTL and not v.armed and v.state["status"]["crashed"] == 1
+    assert not v.arm().accepted

@@ -49,15 +49,21 @@ class Recorder:
                    if t0 <= t <= t1)
 
 
+def vehicle(**params):
+    """A vehicle flying on the true state (SIM_EST_TRUTH): these tests hold the navigator's moves to
+    centimetres, far inside the estimate's GPS-level error."""
+    return Vehicle(ParameterTable({"SIM_EST_TRUTH": 1, **params}))
+
+
 def airborne(altitude_m=3.0, **params):
-    v = Vehicle(ParameterTable(params))
+    v = vehicle(**params)
     assert v.arm().accepted and v.takeoff(altitude_m).accepted
     assert run_until(v, lambda: v.mode is FlightMode.HOLD, 20.0)
     return v
 
 
 def test_a_mission_flies_its_items_in_order_and_survives_a_mode_switch():
-    v = Vehicle()
+    v = vehicle()
     items = [Takeoff(position=here(0, 0, 3)), Waypoint(position=here(5, 0, 3)),
              BodyTilt(roll_rad=0.3, pitch_rad=0.0), Waypoint(position=here(5, 5, 3), hold_s=1.0),
              Jump(target_seq=1, repeat_count=1),
@@ -92,7 +98,7 @@ def test_a_mission_flies_its_items_in_order_and_survives_a_mode_switch():
 
 def test_a_waypoint_is_reached_within_its_radius_and_yaw_then_after_its_hold():
     lat, lon = geodetic_from_local(47.397742, 8.545594, 12.0, 0.0)
-    v = Vehicle()
+    v = vehicle()
     v.plans.replace(PlanKind.MISSION, [Waypoint(position=GlobalPosition(lat, lon, 6.0, AltitudeReference.HOME),
                                                 acceptance_radius_m=3.0, yaw_rad=math.radians(90.0), hold_s=2.0)])
     rec = Recorder(v)
@@ -108,7 +114,7 @@ def test_a_waypoint_is_reached_within_its_radius_and_yaw_then_after_its_hold():
 
 
 def test_missions_px4_would_not_fly_are_refused_with_its_texts():
-    v = Vehicle()
+    v = vehicle()
     result = v.set_mode(FlightMode.MISSION)
     assert result.outcome is Outcome.TEMPORARILY_REJECTED
     assert result.reason == "Switching to Mission is currently not available: no valid mission"
@@ -134,7 +140,10 @@ def test_rtl_climbs_to_the_return_altitude_returns_at_cruise_speed_and_lands_at_
     rec = Recorder(v)
     assert v.set_mode(FlightMode.RTL).accepted
     assert run_until(v, lambda: not v.armed, 120.0)
-    assert "RTL: start return at 518 m (30 m above destination)" in texts(v)       # 488 m + RTL_RETURN_ALT
+    # Home AMSL + RTL_RETURN_ALT, rounded up: home is where the vehicle was at arming, a few micrometres
+    # above 488 m once the spinning rotors unload the landing gear's springs.
+    home_amsl_m = v.params["SIM_HOME_ALT"] + v.state["navigator"]["home_p_W_m"][2]
+    assert f"RTL: start return at {math.ceil(home_amsl_m + 30.0)} m (30 m above destination)" in texts(v)
     assert "RTL: land at destination" in texts(v)
     assert max(p[2] for _t, p, *_ in rec.samples) == pytest.approx(30.0, abs=0.05)
     assert rec.max_ref_speed() == pytest.approx(5.0, abs=1e-6)                      # MPC_XY_CRUISE
@@ -163,7 +172,7 @@ def test_rtl_waits_at_rtl_descend_alt_for_rtl_land_delay_or_loiters_there():
 
 
 def test_rtl_return_altitude_is_px4s_cone():
-    v = Vehicle()
+    v = vehicle()
     rtl, home = v.navigator.rtl, np.zeros(3)
     assert rtl.return_altitude_m(home, np.array([1.5, 0.0, 1.0])) == pytest.approx(3.0)    # within NAV_ACC_RAD: 2 d
     assert rtl.return_altitude_m(home, np.array([6.0, 0.0, 1.0])) == pytest.approx(6.0)    # under the 45 deg cone
@@ -186,7 +195,7 @@ def test_rtl_goes_to_the_closest_rally_point():
 
 
 def test_home_is_set_at_arming_and_by_do_set_home():
-    v = Vehicle()
+    v = vehicle()
     nav = v.state["navigator"]
     lat, lon = geodetic_from_local(47.397742, 8.545594, 10.0, 5.0)
     assert v.set_home(lat, lon, 490.0, math.radians(30.0)).accepted
@@ -280,7 +289,7 @@ def test_stick_shaping_is_px4s():
 
 
 def test_position_mode_flies_the_sticks_and_altitude_mode_tilts_the_body():
-    v = Vehicle(ParameterTable({"COM_RC_LOSS_T": 1.0}))
+    v = vehicle(COM_RC_LOSS_T=1.0)
     sticks = [ManualControl()]
     v.add_task(50, lambda _t: v.manual_control(sticks[0]))
     assert v.set_mode(FlightMode.POSITION).outcome is Outcome.TEMPORARILY_REJECTED       # no sticks yet
@@ -304,6 +313,13 @@ def test_position_mode_flies_the_sticks_and_altitude_mode_tilts_the_body():
     R = v.state["reference"]["R_WD"]
     assert math.degrees(math.atan2(R[2, 1], R[2, 2])) == pytest.approx(35.0, abs=0.5)   # MPC_MAN_TILT_MAX, right down
     assert v.state["truth"]["v_W_mps"][1] < -1.0                         # and it accelerates to the right (-y)
+    # Altitude mode holds no horizontal speed: brake in Position first, as touching down sliding
+    # sideways at several m/s would tip the vehicle over (a crash).
+    sticks[0] = ManualControl()
+    run_lockstep(v, 2.0)                                                 # centred: drifting, no acceleration
+    assert v.set_mode(FlightMode.POSITION).accepted
+    assert run_until(v, lambda: np.linalg.norm(v.state["truth"]["v_W_mps"]) < 0.05, 60.0)
+    assert v.set_mode(FlightMode.ALTITUDE).accepted
     sticks[0] = ManualControl(throttle=-1.0)
     assert run_until(v, lambda: not v.armed, 30.0)                       # down to the ground: landed, disarmed
     assert EventKind.LANDED in [e.kind for e in v.events]

@@ -48,7 +48,9 @@ def test_starts_disarmed_on_the_ground_and_arms_to_idle():
     run_lockstep(v, 0.5)
     assert v.phase is Phase.IDLE
     np.testing.assert_allclose(np.abs(s["esc"]["speed_radps"]), v.params["MOT_W_IDLE"], atol=1.0)
-    np.testing.assert_allclose(s["truth"]["p_W_m"], 0.0)
+    # the idle thrust unloads the landing gear's springs a little; the feet stay down
+    np.testing.assert_allclose(s["truth"]["p_W_m"], 0.0, atol=1e-3)
+    assert s["truth"]["feet_in_contact"] == 4
 
 
 def test_the_state_view_is_live_and_read_only():
@@ -126,8 +128,9 @@ def test_physics_parameters_refused_in_flight_and_ranges_checked(flying):
 
 
 def test_takeoff_hold_tilted_hover_square_path_land_and_disarm():
-    """The issue's headline flight, in lockstep through the Python API."""
-    v = airborne(1.5)
+    """The issue's headline flight, in lockstep through the Python API, on the true state: the law's
+    precision (on the sensors: tests/test_estimator.py)."""
+    v = airborne(1.5, SIM_EST_TRUTH=1)
     truth = v.state["truth"]
     home = truth["p_W_m"].copy()
     assert abs(home[2] - 1.5) < 0.01
@@ -162,14 +165,14 @@ def test_takeoff_hold_tilted_hover_square_path_land_and_disarm():
         assert np.linalg.norm(truth["p_W_m"] - target) < 0.05
     assert v.land().accepted
     assert run_until(v, lambda: not v.armed, 30.0)
-    assert truth["p_W_m"][2] == 0.0 and v.landed_state is LandedState.ON_GROUND
+    assert abs(truth["p_W_m"][2]) < 1e-3 and truth["feet_in_contact"] == 4 and v.landed_state is LandedState.ON_GROUND
     assert v.counters["saturations"] == 0 and v.counters["late_ticks"] == 0
     kinds = [e.kind for e in v.events]
     assert EventKind.LANDED in kinds and kinds[-1] is EventKind.DISARMED
 
 
 def test_offboard_loss_holds_position_and_says_so():
-    v = airborne(1.0)
+    v = airborne(1.0, SIM_EST_TRUTH=1)              # to the millimetre: the true state
     target = v.state["truth"]["p_W_m"] + np.array([0.5, 0.0, 0.0])
     for _ in range(10):
         v.set_position_setpoint(position_sp(target))
@@ -242,12 +245,14 @@ def test_the_setpoint_status_is_one_object_until_a_setpoint_or_a_target_changes(
     assert np.linalg.norm(seen[-1].target_position_W_m - target) > 0.1       # HOLD stopped short of it
 
 
-def test_a_stopped_motor_is_detected_reported_and_the_vehicle_lands():
+def test_a_stopped_motor_is_detected_reported_and_com_act_fail_act_lands():
     v = airborne(2.0)
+    v.set_parameter("COM_ACT_FAIL_ACT", 2)
     v.inject_fault("motor_stop", 3)
     assert any(e.kind is EventKind.FAULT and "rotor 4" in e.text for e in v.events)
     run_lockstep(v, 0.2)
-    assert any(e.kind is EventKind.FAILSAFE and "Rotor 4 failed" in e.text for e in v.events)
+    assert any(e.kind is EventKind.FAILSAFE and "Rotor 4 failed" in e.text and "three rotors" in e.text
+               for e in v.events)
     assert v.mode is FlightMode.LAND and v.failsafe
 
 
@@ -265,7 +270,7 @@ def test_lockstep_is_bit_identical():
 
 def scripted_flight(chunk_ticks: int, motor_stop_at_s: float | None = None) -> tuple:
     """Take-off, OFFBOARD to two vertices of the square with position and attitude setpoints at
-    50 Hz, the ground station gone (loss failsafe), land, auto-disarm: 18 s stepped in chunks.
+    50 Hz, the ground station gone (loss failsafe), land, auto-disarm: 21 s stepped in chunks.
     With motor_stop_at_s, rotor 4 stops then, and the vehicle lands on three."""
     v = Vehicle()
     states = []
@@ -290,7 +295,7 @@ def scripted_flight(chunk_ticks: int, motor_stop_at_s: float | None = None) -> t
     v.add_task(50, feed)
     v.add_task(40, script)
     assert v.arm().accepted and v.takeoff(1.0).accepted
-    ticks = 18_000
+    ticks = 21_000
     while ticks:
         n = min(chunk_ticks, ticks)
         v.step(n)
@@ -310,7 +315,7 @@ def test_runs_of_quiet_ticks_in_one_kernel_call_are_the_same_ticks_bit_for_bit(m
         assert any(mode is FlightMode.OFFBOARD for _, _, mode, _ in states)
     else:
         assert any("Rotor 4 failed" in text for _, _, text in events)
-    for chunk in (37, 18_000):
+    for chunk in (37, 21_000):
         assert scripted_flight(chunk, motor_stop_at_s) == one_by_one, chunk
 
 

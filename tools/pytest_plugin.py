@@ -56,13 +56,11 @@ _POSITION_ONLY = 0x1F8 | 0x800          # ignore velocity, acceleration and yaw 
 _IGNORE_YAW = 0x400
 #: A lockstep vehicle in a test runs at most this many times real time: a script living in
 #: wall time (setpoints at 20-50 Hz, PX4's 1 s offboard loss timeout) cannot follow a vehicle
-#: that flies a simulated second in 15 ms of wall time. At 20x, the API link's 330 messages a
-#: simulated second are 6,600 a wall second for GroundLink's reader to parse in Python: on a
-#: loaded 2-core machine it fell behind, the setpoint stream paced by it with it, and the
-#: offboard timeout (50 ms of wall time at 20x) fired in most runs. Since the reader wakes its
-#: waiters once per batch of messages, 2 runs in 7 still failed: the test process's one
-#: interpreter (reader, setpoint stream, recorder) is what limits it.
-LOCKSTEP_MAX_SPEED = 10.0
+#: that flies a simulated second in 15 ms of wall time. At S times real time the offboard
+#: timeout is 1/S s of wall time, and GroundLink's reader parses the API link's hundreds of messages a
+#: simulated second in Python; on a loaded 2-core machine (pytest -n 2, a vehicle per worker) a
+#: test process that is not scheduled for 1/S s loses its stream. 5 leaves it 200 ms.
+LOCKSTEP_MAX_SPEED = 5.0
 _READ_BATCH = 64                        # messages the reader takes in before it wakes the waiters
 _STREAM_CHECK_S = 0.001                 # how often a setpoint stream looks at the clocks [s]
 

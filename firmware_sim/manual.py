@@ -122,8 +122,12 @@ class ManualFlight:
         return shaped(sticks.throttle, self._params["MAN_DEADZONE"])
 
     def activate(self, ref: Retargetable, t_s: float, heading_rad: float) -> None:
-        """Start at rest where the reference is going (the commander braked it)."""
-        self._p, self._v, self._a = ref.target_position, np.zeros(3), np.zeros(3)
+        """Start from the reference's present motion. Its braking (the commander's) may be under
+        way: the sticks' first stream carries on from it, where one from the braking's end point at
+        rest would pull the reference there at the stream's bandwidth (and braking again from that
+        pull would go farther still)."""
+        now = ref.sample(t_s)
+        self._p, self._v, self._a = now["p_W_m"].copy(), now["v_W_mps"].copy(), now["a_W_mps2"].copy()
         self._heading_rad = heading_rad
         self._held = [True, True]
         self._streaming = self.descending = False

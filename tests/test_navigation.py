@@ -323,3 +323,25 @@ def test_position_mode_flies_the_sticks_and_altitude_mode_tilts_the_body():
     sticks[0] = ManualControl(throttle=-1.0)
     assert run_until(v, lambda: not v.armed, 30.0)                       # down to the ground: landed, disarmed
     assert EventKind.LANDED in [e.kind for e in v.events]
+
+
+def test_position_mode_entered_while_accelerating_slows_down_from_where_the_vehicle_is():
+    v = vehicle(COM_RC_LOSS_T=1.0)
+    sticks = [ManualControl()]
+    v.add_task(50, lambda _t: v.manual_control(sticks[0]))
+    run_lockstep(v, 0.1)
+    assert v.set_mode(FlightMode.ALTITUDE).accepted and v.arm().accepted
+    sticks[0] = ManualControl(throttle=0.8)
+    assert run_until(v, lambda: v.state["truth"]["p_W_m"][2] > 3.0, 20.0)
+    sticks[0] = ManualControl(roll=1.0)                                  # tilted 35 deg: accelerating at g tan 35
+    run_lockstep(v, 1.0)
+    speed_mps = np.linalg.norm(v.state["reference"]["v_W_mps"])
+    assert v.set_mode(FlightMode.POSITION).accepted                      # the roll stick still held
+    sticks[0] = ManualControl()
+    speeds = []
+    v.add_task(50, lambda _t: speeds.append(np.linalg.norm(v.state["reference"]["v_W_mps"])))
+    assert run_until(v, lambda: v.commander.reference.is_settled(v.time_us * 1e-6), 60.0)
+    # It goes on accelerating until the jerk-limited stick's acceleration has turned, then slows:
+    # no faster than that acceleration allows over its ramp (g tan 35 = 6.9 m/s^2, MPC_JERK_MAX 8).
+    assert max(speeds) < speed_mps + 4.0, (speed_mps, max(speeds))
+    assert v.armed and v.state["truth"]["p_W_m"][2] > 2.0

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 from firmware_sim.api import FailsafeAction, FailsafeCause, EventKind, FlightMode, Severity
 from firmware_sim.battery import WARNING_CRITICAL, WARNING_EMERGENCY, WARNING_LOW, WARNING_NONE
 from firmware_sim.geofence import Breach
+from firmware_sim.sensors import GPS_FIX_3D
 
 if TYPE_CHECKING:
     from firmware_sim.navigator import Navigator
@@ -177,8 +178,12 @@ class Failsafes:
             yield _BATTERY_CAUSE[level], warning >= level > self._battery_at_arming, action
 
     def _checked_position(self):
-        """Where the fence is checked: the estimate, or with GF_PREDICT where braking now would stop."""
+        """Where the fence is checked: the estimate, or with GF_PREDICT where braking now would stop;
+        with GF_SOURCE 1 the GPS receiver's last fix (the estimate while it has none)."""
         nav = self._nav
+        gps = nav.state["sensors"]["gps"]
+        if nav.params["GF_SOURCE"] == 1 and gps["fix_type"] >= GPS_FIX_3D:
+            return gps["p_W_m"].copy()
         if not nav.params["GF_PREDICT"]:
             return nav.position_W_m
         return nav.commander.reference.stop_point(nav.now_us * 1e-6)

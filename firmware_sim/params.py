@@ -164,7 +164,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _int("GF_ACTION", 2, "", 0, 5, "Geofence breach: 0 none, 1 warning, 2 Hold, 3 Return, 4 Terminate, 5 Land"),
     _float("GF_MAX_HOR_DIST", 0.0, "m", 0.0, 10000.0, "Largest horizontal distance from home (0: no limit)"),
     _float("GF_MAX_VER_DIST", 0.0, "m", 0.0, 10000.0, "Largest altitude above home (0: no limit)"),
-    _int("GF_SOURCE", 0, "", 0, 1, "Position the fence is checked with: 0 estimate, 1 GPS (the same here)"),
+    _int("GF_SOURCE", 0, "", 0, 1, "Position the fence is checked with: 0 estimate, 1 the GPS fix"),
     _int("GF_PREDICT", 0, "", 0, 1, "1: check where the vehicle would stop if it braked now"),
     _float("BAT_LOW_THR", 0.15, "", 0.12, 0.5, "Battery remaining below this: low (warning)"),
     _float("BAT_CRIT_THR", 0.07, "", 0.05, 0.5, "Battery remaining below this: critical (COM_LOW_BAT_ACT)"),

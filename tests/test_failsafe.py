@@ -251,3 +251,12 @@ def test_a_crashed_vehicle_is_not_sent_home_by_a_later_failsafe():
     assert not any(t.startswith("Failsafe activated") for t in later), later
     assert v.mode is not FlightMode.RTL and not v.armed and v.state["status"]["crashed"] == 1
     assert not v.arm().accepted
+
+
+def test_gf_source_1_checks_the_fence_on_the_gps_fix():
+    v = airborne(GF_ACTION=2, GF_MAX_HOR_DIST=8.0, GF_SOURCE=1, REF_VEL_MAX=1.0)     # Hold
+    offboard(v, (20.0, 0.0, 3.0))
+    assert run_until(v, lambda: v.mode is not FlightMode.OFFBOARD, 30.0)
+    assert v.failsafe_cause == (FailsafeCause.GEOFENCE, FailsafeAction.HOLD)
+    gps_m = math.hypot(*v.state["sensors"]["gps"]["p_W_m"][:2])
+    assert 8.0 <= gps_m < 8.0 + 0.5                                  # the fix that crossed: 8 Hz at 1 m/s, noisy

@@ -21,12 +21,12 @@ modes fly (takeoff and landing speeds, MISSION, RTL, ORBIT, POSITION and ALTITUD
 reposition), home and the failsafes (offboard, GCS and manual control loss, geofence, battery) are
 the navigator's (firmware_sim.navigator), which the hooks marked "navigator" call.
 An actuator failed (firmware_sim.failures): the allocation goes on without it (CA_FAILURE_MODE 1);
-without a rotor only the heading stays free, the body tilted as the three-rotor hover needs
-(reference constrain_tilt), and COM_ACT_FAIL_ACT says what else (PX4's: 0 nothing, 1 hold, 2 land,
-3 return, 4 terminate); two rotors out: land, attitude first. A crash (impact, tipped over)
-disarms and keeps the vehicle from arming until a reboot; a state the tick cannot take (the law's
-output not finite, the plant out of range) terminates the flight. These come before the
-navigator's failsafes, which act on neither a crashed nor a terminated vehicle.
+without a rotor only the heading stays free, tilted as the three-rotor hover needs (reference
+constrain_tilt), and COM_ACT_FAIL_ACT acts (PX4's: 0 nothing, 1 hold, 2 land, 3 return, 4
+terminate); two rotors out: land, attitude first; the estimate lost in flight: land. A crash
+(impact, tipped over) disarms until a reboot; a state the tick cannot take (the law's output not
+finite, the plant out of range) terminates the flight. These come first: the navigator's
+failsafes then only warn.
 """
 
 from __future__ import annotations
@@ -110,6 +110,7 @@ class Commander:
         self._takeoff_altitude_m = 0.0
         self.failures = FailureMonitor(params, state, model)
         self.crashed = False
+        self._estimate_lost = False                 # the estimator's validity lost, its failsafe taken
         self.terminated = False
         self._failure_mode: FlightMode | None = None    # the mode an actuator failure chose
         self._synced: tuple = ()
@@ -156,6 +157,9 @@ class Commander:
         faults = actuators.fault_lines(self._s["esc"], self._s["servo"])
         if faults:
             return "actuator fault: " + "; ".join(faults)
+        silent = self.failures.silent_sensors()
+        if silent:
+            return "no data from the " + ", ".join(silent)
         if tilt_angle(self._s["estimate"]["q_WB"]) > _MAX_LEVEL_TILT_RAD:
             return "attitude not level"
         return self.navigator.prearm_check()                                          # navigator
@@ -340,6 +344,12 @@ class Commander:
         if self.phase is Phase.FLYING:
             for failure in self.failures.new_actuator_failures():
                 self._on_actuator_failure(failure, now_us)
+        lost = self.failures.estimate_lost()
+        if lost and self.phase is Phase.FLYING and not self._estimate_lost:
+            # PX4's mode fallback without a position or height: descend on what is left.
+            self._failsafe(EventKind.FAILSAFE, f"{lost}: descending")
+            self._enter_failure_mode(FlightMode.LAND)
+        self._estimate_lost = bool(lost)
 
     def _on_actuator_failure(self, failure: ActuatorFailure, now_us: int) -> None:
         """A failed actuator: what the vehicle can still do, and COM_ACT_FAIL_ACT."""

@@ -265,7 +265,7 @@ def test_mavsdk_geofence_breach_returns_before_going_far(tiltquad_sim):
     farthest = max(x for _t, x, *_ in watcher.track)
     assert 15.0 < farthest < 19.0, farthest                    # 2 m/s, braked in Hold at REF_ACC_MAX
     _t, x, y, z, *_v = watcher.track[-1]
-    assert math.hypot(x, y) < 0.3 and abs(z) < 0.05
+    assert math.hypot(x, y) < 0.3 and abs(z) < 0.3           # the estimate at home: GPS and barometer noise
 
 
 def test_mavsdk_manual_control_flies_position_and_altitude_modes(tiltquad_sim):

@@ -49,6 +49,7 @@ class Watcher(threading.Thread):
         self.master = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=250, source_component=190)
         self.heartbeats = True
         self.reached, self.texts, self.track, self.modes, self.targets = [], [], [], [], []
+        self.acks = []                  # (command, result): this thread reads the link, command() waits here
         self.armed = False
         self._closing = threading.Event()
         self.start()
@@ -67,6 +68,8 @@ class Watcher(threading.Thread):
                 self.reached.append(msg.seq)
             elif kind == "STATUSTEXT":
                 self.texts.append(msg.text)
+            elif kind == "COMMAND_ACK":
+                self.acks.append((msg.command, msg.result))
             elif kind == "LOCAL_POSITION_NED":
                 self.track.append((msg.time_boot_ms * 1e-3, msg.x, msg.y, msg.z, msg.vx, msg.vy, msg.vz))
             elif kind == "POSITION_TARGET_LOCAL_NED":
@@ -92,12 +95,14 @@ class Watcher(threading.Thread):
         """COMMAND_LONG, resent until acknowledged; its result."""
         p = list(params) + [0.0] * (7 - len(params))
         for attempt in range(5):
+            seen = len(self.acks)
             self.master.mav.command_long_send(1, 1, command, attempt, *p)
             deadline = time.monotonic() + 1.0
             while time.monotonic() < deadline:
-                ack = self.master.recv_match(type="COMMAND_ACK", blocking=True, timeout=0.1)
-                if ack is not None and ack.command == command:
-                    return ack.result
+                for acked, result in self.acks[seen:]:
+                    if acked == command:
+                        return result
+                time.sleep(0.01)
         raise AssertionError(f"no COMMAND_ACK for {command}")
 
     def now_s(self):

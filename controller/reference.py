@@ -26,23 +26,14 @@ import numpy as np
 from controller import reference_eval
 from controller.reference_eval import REFERENCE
 from controller.reference_parts import (E_AXES, EULER_MIDDLE_MAX_RAD, AxisFactor, ExpPoly, MotionLimits,
-                                        ProfileAt, RestToRestProfile, VecExpPoly, brake_limit, euler_chain,
-                                        euler_derivatives, euler_xyz, orthonormalize, relative_rates)
+                                        ProfileAt, RestToRestProfile, VecExpPoly, brake_limit, brake_rate,
+                                        euler_chain, euler_derivatives, euler_xyz, orthonormalize, rates_of,
+                                        relative_rates)
 from controller.rotations import rot_z, so3_exp, so3_log
 
-# Peak of |d/ds e^-s (1 + s + s^2/2)| = e^-s s^2/2 (at s = 2): the largest deceleration of a
-# (s + lam)^3 velocity decay from v0 is this times lam * v0 (used to pick the braking rate).
-_BRAKE_ACC_PEAK = 2.0 * math.exp(-2.0)
 # A change smaller than this (m or rad) is no change: no segment is started for it.
 _NOOP_TOL = 1e-12
 _DEFAULT_STREAM_BANDWIDTH_RADPS = 10.0
-
-
-def rest_reference(p_W_m: np.ndarray, R_WD: np.ndarray) -> np.void:
-    """A REFERENCE record at p_W_m (3,) [m; W] with attitude R_WD (3, 3), every derivative zero."""
-    ref = np.zeros(1, REFERENCE)[0]
-    ref["p_W_m"], ref["R_WD"] = p_W_m, R_WD
-    return ref
 
 
 class Retargetable:
@@ -246,6 +237,14 @@ class Retargetable:
             self._rebuild_position()
         return self._p_target.copy()
 
+    def stop_point(self, t_s: float) -> np.ndarray:
+        """Where hold_position(t_s) would bring the reference to rest (3,) [m; W]; nothing changes."""
+        now = self._state_at(t_s)
+        p, v, a, j = (now[name].copy() for name in ("p_W_m", "v_W_mps", "a_W_mps2", "j_W_mps3"))
+        if not (np.any(v) or np.any(a) or np.any(j)):
+            return p
+        return brake_limit(p, v, a, j, self._brake_rate(v))
+
     def hold_orientation(self, t_s: float) -> np.ndarray:
         """Stop turning smoothly and hold the attitude where the reference stops; returns that.
 
@@ -254,7 +253,7 @@ class Retargetable:
         self._fold(t_s)
         now = self._state_at(t_s)
         self._r_streaming = False
-        self._brake_orientation(t_s, now["R_WD"].copy(), _rates(now))
+        self._brake_orientation(t_s, now["R_WD"].copy(), rates_of(now))
         return self._r_target.copy()
 
     def stream_position(self, t_s: float, p_W_m: np.ndarray, v_W_mps: np.ndarray | None = None,
@@ -299,7 +298,7 @@ class Retargetable:
         """
         self._fold(t_s)
         now = self._state_at(t_s)
-        r, w = now["R_WD"].copy(), _rates(now)
+        r, w = now["R_WD"].copy(), rates_of(now)
         target = self._reachable(r if R_WD is None else orthonormalize(R_WD))
         omega = np.zeros(3) if omega_D_radps is None else np.nan_to_num(
             np.array(omega_D_radps, dtype=float).reshape(3), nan=0.0)
@@ -320,7 +319,7 @@ class Retargetable:
             angles = (0.0, 0.0, 0.0)
         self._r_base, self._factors = target.copy(), factors
         self._rebuild_orientation()
-        wa = _rates(self._state_at(t_s))
+        wa = rates_of(self._state_at(t_s))
         f_now = euler_chain(angles, np.zeros(3), np.zeros(3), np.zeros(3))[0].reshape(3, 3)
         rates = relative_rates(w, wa, f_now)
         for i, d in enumerate(zip(*euler_derivatives(angles, rates))):
@@ -364,11 +363,11 @@ class Retargetable:
         self._r_target = orthonormalize(R_WD)
         self._rebuild_orientation()
 
+    def _brake_rate(self, v: np.ndarray) -> float:
+        return brake_rate(float(np.linalg.norm(v)), self.limits.a_max_mps2, self.stream_bandwidth_radps)
+
     def _brake_position(self, t_s: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray) -> None:
-        speed = float(np.linalg.norm(v))
-        lam = self.stream_bandwidth_radps
-        if speed > 0.0:
-            lam = min(lam, self.limits.a_max_mps2 / (_BRAKE_ACC_PEAK * speed))
+        lam = self._brake_rate(v)
         stop = brake_limit(p, v, a, j, lam)
         self._p_base = np.zeros(3)
         self._p_piece = VecExpPoly(t_s, lam, (p, v, a, j), (stop, np.zeros(3), np.zeros(3)))
@@ -381,10 +380,7 @@ class Retargetable:
         self._factors = []
         self._r_target = r.copy()
         if np.any(w):
-            rate = float(np.linalg.norm(w[:, 0]))
-            lam = self.stream_bandwidth_radps
-            if rate > 0.0:
-                lam = min(lam, self.limits.wdot_max_radps2 / (_BRAKE_ACC_PEAK * rate))
+            lam = brake_rate(float(np.linalg.norm(w[:, 0])), self.limits.wdot_max_radps2, self.stream_bandwidth_radps)
             hold = r
             for i, d in enumerate(zip(*euler_derivatives((0.0, 0.0, 0.0), w))):
                 if any(d):
@@ -493,8 +489,3 @@ class Retargetable:
                 words += [float(f.axis), *f.u, kind, *values]
             parts.append(words)
         return np.concatenate(parts, dtype=float)
-
-
-def _rates(ref: np.void) -> np.ndarray:
-    """(3, 3): the columns omega_D, omega_dot_D, omega_ddot_D of a REFERENCE record."""
-    return np.column_stack((ref["omega_D_radps"], ref["omega_dot_D_radps2"], ref["omega_ddot_D_radps3"]))

@@ -156,6 +156,16 @@ def decay_time(lam: float, dc: list[list], tol: float) -> float:
     return s / lam
 
 
+#: Peak of |d/ds e^-s (1 + s + s^2/2)| = e^-s s^2/2 (at s = 2): the largest deceleration of a
+#: (s + lam)^3 velocity decay from v0 is this times lam * v0 (used to pick the braking rate).
+BRAKE_ACC_PEAK = 2.0 * math.exp(-2.0)
+
+
+def brake_rate(speed: float, acc_max: float, bandwidth: float) -> float:
+    """The braking's lam: the bandwidth, or slower so that braking from `speed` stays within acc_max."""
+    return min(bandwidth, acc_max / (BRAKE_ACC_PEAK * speed)) if speed > 0.0 else bandwidth
+
+
 def brake_limit(x0, x1, x2, x3, lam: float):
     """Where the filter comes to rest when the tracked target is frozen at that point.
 
@@ -297,3 +307,8 @@ def orthonormalize(r: np.ndarray) -> np.ndarray:
     if np.linalg.det(out) < 0.0:
         raise ValueError("not a rotation matrix (det < 0)")
     return out
+
+
+def rates_of(ref: np.void) -> np.ndarray:
+    """(3, 3): the columns omega_D, omega_dot_D, omega_ddot_D of a REFERENCE record."""
+    return np.column_stack((ref["omega_D_radps"], ref["omega_dot_D_radps2"], ref["omega_ddot_D_radps3"]))

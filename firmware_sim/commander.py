@@ -15,29 +15,32 @@ rate, commands (arm, modes, take-off, land) act when they arrive:
     any armed --crash, flight termination--> DISARMED   crashed / terminated until a reboot
 
 Modes: HOLD and POSITION brake and hold; TAKEOFF climbs to its altitude, then HOLD; LAND
-descends at LNDMC_Z_VEL_MAX; OFFBOARD flies streamed setpoints (offboard.OffboardInput);
-TRAJECTORY flies a PoseTrajectory queued on the reference (the paper's simulations).
-Failsafes: offboard loss (COM_OF_LOSS_T, then COM_OBL_RC_ACT 0: hold); an actuator failed
-(firmware_sim.failures): the allocation goes on without it (CA_FAILURE_MODE 1); without a rotor
-only the heading stays free, the body tilted as the three-rotor hover needs (reference
-constrain_tilt), and COM_ACT_FAIL_ACT says what else (PX4's: 0 nothing, 1 hold, 2 land, 3 return
-(land here), 4 terminate); two rotors out: land, attitude first. A crash (impact, tipped over)
-disarms and keeps the vehicle from arming until a reboot; a state the tick cannot take (the law's
-output not finite, the plant out of range) terminates the flight.
+descends; OFFBOARD flies streamed setpoints (offboard.OffboardInput); TRAJECTORY flies a
+PoseTrajectory queued on the reference (the paper's simulations). What the automatic and manual
+modes fly (takeoff and landing speeds, MISSION, RTL, ORBIT, POSITION and ALTITUDE with sticks,
+reposition), home and the failsafes (offboard, GCS and manual control loss, geofence, battery) are
+the navigator's (firmware_sim.navigator), which the hooks marked "navigator" call.
+An actuator failed (firmware_sim.failures): the allocation goes on without it (CA_FAILURE_MODE 1);
+without a rotor only the heading stays free, tilted as the three-rotor hover needs (reference
+constrain_tilt), and COM_ACT_FAIL_ACT acts (PX4's: 0 nothing, 1 hold, 2 land, 3 return, 4
+terminate); two rotors out: land, attitude first; the estimate lost in flight: land. A crash
+(impact, tipped over) disarms until a reboot; a state the tick cannot take (the law's output not
+finite, the plant out of range) terminates the flight. These come first: the navigator's
+failsafes then only warn.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 
 from controller import law
 from controller.reference import Retargetable
 from controller.reference_parts import MotionLimits
-from controller.rotations import quat_to_rot, rot_z, tilt_angle
+from controller.rotations import quat_to_rot, tilt_angle
 from controller.trajectories import PoseTrajectory
 from controller.vehicle_model import SPIN_DIRECTION, hover_rotor_speed_radps
 from firmware_sim import actuators, failure_detector
@@ -46,6 +49,9 @@ from firmware_sim.api import (ACCEPTED, CommandResult, EventKind, FlightMode, La
                               PositionSetpoint, AttitudeSetpoint, Severity)
 from firmware_sim.offboard import OffboardInput, check_attitude, check_position, retarget_position
 from firmware_sim.state import DRIVE_DISARMED, DRIVE_IDLE, DRIVE_LAW, DRIVE_RAMP
+
+if TYPE_CHECKING:
+    from firmware_sim.navigator import Navigator
 
 
 class Phase(enum.Enum):
@@ -61,14 +67,13 @@ class Phase(enum.Enum):
 #: The commander's rate [Hz]: the largest divisor of the tick rate up to this (PX4's land
 #: detector runs at 50 Hz).
 COMMANDER_MAX_HZ = 50
-_LAND_TARGET_BELOW_GROUND_M = 0.5   # the landing reference descends this far below the ground
 _LANDED_SPEED_MPS = 0.05            # touchdown: vertical speed below this ...
 _LANDED_LAG_M = 0.1                 # ... while the reference is this far below the vehicle ...
 _LANDED_TIME_S = 0.2                # ... for this long
 _SPINDOWN_TIME_S = 0.5
 _TAKEOFF_DONE_M = 0.05              # take-off complete within this of the take-off altitude
 _MAX_LEVEL_TILT_RAD = math.radians(10.0)    # pre-arm: attitude within this of level
-_FAIL_ACTIONS = {1: "HOLD", 2: "LAND", 3: "LAND", 4: "TERMINATE"}      # COM_ACT_FAIL_ACT
+_FAIL_ACTIONS = {1: "HOLD", 2: "LAND", 3: "RTL", 4: "TERMINATE"}       # COM_ACT_FAIL_ACT
 
 
 _MODE_CODE = {mode: i for i, mode in enumerate(FlightMode)}
@@ -107,7 +112,9 @@ class Commander:
         self.crashed = False
         self._estimate_lost = False                 # the estimator's validity lost, its failsafe taken
         self.terminated = False
+        self._failure_mode: FlightMode | None = None    # the mode an actuator failure chose
         self._synced: tuple = ()
+        self.navigator: Navigator           # navigator: attached by the vehicle
 
     # ----------------------------------------------------------------- status
 
@@ -128,7 +135,8 @@ class Commander:
         if self.phase is Phase.SPINUP or (self.mode is FlightMode.TAKEOFF and self.phase is Phase.FLYING):
             return LandedState.TAKEOFF
         if self.phase is Phase.FLYING:
-            return LandedState.LANDING if self.mode is FlightMode.LAND else LandedState.IN_AIR
+            landing = self.mode is FlightMode.LAND or self.navigator.landing          # navigator
+            return LandedState.LANDING if landing else LandedState.IN_AIR
         return LandedState.ON_GROUND
 
     def prearm_check(self) -> str:
@@ -154,7 +162,7 @@ class Commander:
             return "no data from the " + ", ".join(silent)
         if tilt_angle(self._s["estimate"]["q_WB"]) > _MAX_LEVEL_TILT_RAD:
             return "attitude not level"
-        return ""
+        return self.navigator.prearm_check()                                          # navigator
 
     # ----------------------------------------------------------------- commands
 
@@ -182,6 +190,9 @@ class Commander:
     def set_mode(self, mode: FlightMode) -> CommandResult:
         if mode is self.mode:
             return ACCEPTED
+        refusal = self.navigator.check_mode(mode)                                     # navigator
+        if refusal:
+            return self._refuse(Outcome.TEMPORARILY_REJECTED, refusal)
         if mode is FlightMode.OFFBOARD and not self.offboard.streaming(self.now_us):
             return self._refuse(Outcome.TEMPORARILY_REJECTED,
                                 "Offboard denied: no setpoints streaming (send setpoints first)")
@@ -255,12 +266,13 @@ class Commander:
     def sync_status(self) -> None:
         """The board's status record from the commander's state: after a command, and every step
         where something changed or the pre-arm checks may have (disarmed)."""
-        key = (self.mode, self.phase, self.failsafe, self.crashed, self.terminated)
+        failsafe = self.failsafe or self.navigator.failsafe_active                    # navigator
+        key = (self.mode, self.phase, failsafe, self.crashed, self.terminated)
         if key == self._synced and self.armed:
             return
         self._synced = key
         status = self._s["status"]
-        status["armed"], status["failsafe"] = self.armed, self.failsafe
+        status["armed"], status["failsafe"] = self.armed, failsafe
         status["crashed"], status["terminated"] = self.crashed, self.terminated
         status["mode"], status["phase"] = _MODE_CODE[self.mode], _PHASE_CODE[self.phase]
         status["landed_state"] = self.landed_state.value
@@ -275,16 +287,11 @@ class Commander:
         self.sync_status()
 
     def _decide(self, now_us: int) -> None:
-        if self.mode is FlightMode.OFFBOARD and not self.offboard.streaming(now_us):
-            self._count("failsafes")
-            self.failsafe = True
-            self._emit(EventKind.FAILSAFE, Severity.CRITICAL,
-                       f"Offboard setpoints lost for {self.params['COM_OF_LOSS_T']:g} s: holding position")
-            self._enter_mode(FlightMode.HOLD)
+        self.navigator.step(now_us)                                                   # navigator
         phase = self.phase
         if phase is Phase.IDLE:
             offboard_climb = self.mode is FlightMode.OFFBOARD and self.offboard.wants_air(now_us)
-            if self.mode is FlightMode.TAKEOFF or offboard_climb:
+            if self.mode is FlightMode.TAKEOFF or offboard_climb or self.navigator.wants_air():   # navigator
                 self._set_phase(Phase.SPINUP)
             elif self._landed_at_us is not None:
                 limit = self.params["COM_DISARM_LAND"]
@@ -312,7 +319,7 @@ class Commander:
             if abs(z - self._takeoff_altitude_m) < _TAKEOFF_DONE_M and self.reference.is_settled(now_us * 1e-6):
                 self._emit(EventKind.TAKEOFF, Severity.INFO, f"Takeoff complete at {z:.2f} m")
                 self._enter_mode(FlightMode.HOLD)
-        elif self.mode is FlightMode.LAND:
+        elif self.mode is FlightMode.LAND or self.navigator.landing:                  # navigator
             z = est["p_W_m"][2]
             lag = z - self._s["reference"]["p_W_m"][2]
             if abs(est["v_W_mps"][2]) < _LANDED_SPEED_MPS and lag > _LANDED_LAG_M and z < 0.2:
@@ -341,8 +348,7 @@ class Commander:
         if lost and self.phase is Phase.FLYING and not self._estimate_lost:
             # PX4's mode fallback without a position or height: descend on what is left.
             self._failsafe(EventKind.FAILSAFE, f"{lost}: descending")
-            if self.mode is not FlightMode.LAND:
-                self._enter_mode(FlightMode.LAND)
+            self._enter_failure_mode(FlightMode.LAND)
         self._estimate_lost = bool(lost)
 
     def _on_actuator_failure(self, failure: ActuatorFailure, now_us: int) -> None:
@@ -353,14 +359,13 @@ class Commander:
         elif failure.what == "rotor" and len(stopped) >= 2:
             self._failsafe(EventKind.FAILSAFE, f"{failure.text}: {len(stopped)} rotors out, attitude cannot be "
                                                "held: descending")
-            if self.mode is not FlightMode.LAND:
-                self._enter_mode(FlightMode.LAND)
+            self._enter_failure_mode(FlightMode.LAND)
             return
         elif failure.what == "rotor" and stopped == [failure.index]:
             hover = self.failures.three_rotor_tilt(failure.index)
             if hover is None:
                 self._failsafe(EventKind.FAILSAFE, f"{failure.text}: no hover on three rotors: descending")
-                self._enter_mode(FlightMode.LAND)
+                self._enter_failure_mode(FlightMode.LAND)
                 return
             self._tilt_constraint, tilt_rad = hover
             self.reference.constrain_tilt(now_us * 1e-6, self._tilt_constraint)
@@ -371,8 +376,19 @@ class Commander:
         action = _FAIL_ACTIONS.get(int(self.params["COM_ACT_FAIL_ACT"]))
         if action == "TERMINATE":
             self.terminate(failure.text)
-        elif action is not None and self.mode is not FlightMode[action]:
-            self._enter_mode(FlightMode[action])
+        elif action is not None:
+            self._enter_failure_mode(FlightMode[action])
+
+    def _enter_failure_mode(self, mode: FlightMode) -> None:
+        if self.mode is not mode:
+            self._enter_mode(mode)
+        self._failure_mode = mode
+
+    @property
+    def overrides_failsafes(self) -> bool:
+        """Whether a crash, a flight termination or an actuator failure's action (until another mode
+        is picked) decides what the vehicle does: the navigator's failsafes then only warn."""
+        return self.crashed or self.terminated or (self._failure_mode is not None and self.mode is self._failure_mode)
 
     def terminate(self, reason: str) -> None:
         """Flight termination (PX4's): the outputs off wherever the vehicle is; it falls."""
@@ -393,9 +409,10 @@ class Commander:
         s["control"]["rotor_locked"], s["control"]["tilt_locked"] = 0, 0
         failure_detector.follow(s["fd"], s["esc"], s["servo"])
         self.failures.reset()
-        self._tilt_constraint = None
+        self._tilt_constraint = self._failure_mode = None
         self.mode = FlightMode.HOLD
         self.reference = self._reference_here()
+        self.navigator.reboot()                                                       # navigator
         self._emit(EventKind.INFO, Severity.NOTICE, "Rebooted")
         return ACCEPTED
 
@@ -409,18 +426,14 @@ class Commander:
     def _enter_mode(self, mode: FlightMode) -> None:
         previous = self.mode
         self.mode = mode
+        if mode is not self._failure_mode:
+            self._failure_mode = None
         flying = self.phase is Phase.FLYING
         t = self.now_us * 1e-6
         if mode in (FlightMode.HOLD, FlightMode.POSITION) and flying:
             self.reference.hold_position(t)
             self.reference.hold_orientation(t)
         if mode is FlightMode.LAND and flying:
-            target = self._s["estimate"]["p_W_m"].copy()
-            target[2] = -_LAND_TARGET_BELOW_GROUND_M
-            self.reference.set_limits(v_max_mps=self.params["LNDMC_Z_VEL_MAX"])
-            retarget_position(self.reference, t, target)
-            heading = self.reference.target_orientation
-            self.reference.retarget_orientation(t, rot_z(math.atan2(heading[1, 0], heading[0, 0])))   # level
             self._landing_candidate_us = None
         if mode is not FlightMode.LAND:
             self.reference.set_limits(v_max_mps=self.params["REF_VEL_MAX"])
@@ -428,6 +441,7 @@ class Commander:
             # Fly to the setpoints already streaming, not only to the next ones.
             self.offboard.apply_fresh(self.reference, self.now_us, self._s, self._model())
         self._emit(EventKind.MODE_CHANGED, Severity.INFO, f"Mode {previous.value} -> {mode.value}")
+        self.navigator.enter(previous, mode)                                          # navigator
 
     def _set_phase(self, phase: Phase) -> None:
         """Enter a phase and set what drives the rotors in it."""
@@ -459,6 +473,7 @@ class Commander:
         failure_detector.follow(s["fd"], s["esc"], s["servo"])
         s["drive"]["mode"] = DRIVE_LAW
         self.reference = self._reference_here()
+        self.navigator.airborne()                                                     # navigator
         if self.mode is FlightMode.TAKEOFF:
             target = s["estimate"]["p_W_m"].copy()
             target[2] = self._takeoff_altitude_m

@@ -15,15 +15,15 @@ import math
 import numpy as np
 from numba import njit
 
+from firmware_sim.geodesy import geodetic_from_local
 from firmware_sim.sensors import ACCEL, BARO, GPS, GYRO, MAG
 from gcs_bridge import frames
 from gcs_bridge.codec import mavlink as M
-from gcs_bridge.geo import geodetic_from_local
 
 # MAV_SYS_STATUS_SENSOR bits.
 SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_ABS_PRESSURE, SENSOR_GPS = 0x1, 0x2, 0x4, 0x8, 0x20
 SENSOR_RATE_CONTROL, SENSOR_ATTITUDE, SENSOR_YAW, SENSOR_Z, SENSOR_XY = 0x400, 0x800, 0x1000, 0x2000, 0x4000
-SENSOR_MOTOR_OUTPUTS, SENSOR_AHRS, SENSOR_PREARM_CHECK = 0x8000, 0x200000, 0x10000000
+SENSOR_MOTOR_OUTPUTS, SENSOR_AHRS, SENSOR_BATTERY, SENSOR_PREARM_CHECK = 0x8000, 0x200000, 0x2000000, 0x10000000
 #: The bit of each sensor (firmware_sim.sensors' codes).
 SENSOR_BIT = (SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_ABS_PRESSURE, SENSOR_GPS)
 #: The controls the firmware always has; the estimate's say whether they are healthy.
@@ -130,7 +130,7 @@ def gps_raw_int(s, cfg, out) -> None:
         return
     out["time_usec"] = sen["sample_us"][GPS]
     p, v = frames.ned_from_world(gps["p_W_m"]), frames.ned_from_world(gps["v_W_mps"])
-    lat_deg, lon_deg = geodetic_from_local(cfg["home_lat_deg"], cfg["home_lon_deg"], p[0], p[1])
+    lat_deg, lon_deg = geodetic_from_local(cfg["home_lat_deg"], cfg["home_lon_deg"], gps["p_W_m"][0], gps["p_W_m"][1])
     out["fix_type"] = gps["fix_type"]
     out["lat"], out["lon"] = int(np.rint(lat_deg * 1e7)), int(np.rint(lon_deg * 1e7))
     out["alt"] = out["alt_ellipsoid"] = int(np.rint((cfg["home_alt_m"] - p[2]) * 1000.0))
@@ -195,7 +195,8 @@ def odometry(s, cfg, out) -> None:
 def sensor_bits(s) -> tuple[int, int, int]:
     """SYS_STATUS's present, enabled and health bits (but PREARM_CHECK's): the sensors fitted and
     sampling, the GPS healthy while the estimator fuses it, the controls while the estimate their
-    loops need is valid."""
+    loops need is valid, the battery's monitor connected and unhealthy from its low warning on (as
+    PX4's)."""
     sen, st = s["sensors"], s["estimator"]["status"]
     present, health = CONTROLS, SENSOR_MOTOR_OUTPUTS
     for code in range(len(SENSOR_BIT)):
@@ -209,4 +210,8 @@ def sensor_bits(s) -> tuple[int, int, int]:
         health |= SENSOR_Z
     if st["horizontal_valid"]:
         health |= SENSOR_XY
+    if s["battery"]["connected"]:
+        present |= SENSOR_BATTERY
+        if not s["battery"]["warning"]:
+            health |= SENSOR_BATTERY
     return present, present, health

@@ -144,11 +144,13 @@ def test_int_params_written_as_plain_floats():
 def test_custom_modes_round_trip():
     for mode in FlightMode:
         main, sub = modes.split_custom_mode(modes.custom_mode(mode))
-        assert modes.mode_from_px4(main, sub) is mode
+        # TRAJECTORY shows as AUTO.MISSION, which a request means as MISSION
+        assert modes.mode_from_px4(main, sub) is (FlightMode.MISSION if mode is FlightMode.TRAJECTORY else mode)
     assert modes.custom_mode(FlightMode.OFFBOARD) == 6 << 16
     assert modes.custom_mode(FlightMode.HOLD) == 4 << 16 | 3 << 24
-    assert modes.mode_from_px4(modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION) is FlightMode.TRAJECTORY
-    assert modes.mode_from_px4(modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.RTL) is None
+    assert modes.mode_from_px4(modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION) is FlightMode.MISSION
+    assert modes.mode_from_px4(modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.RTL) is FlightMode.RTL
+    assert modes.mode_from_px4(modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.READY) is None
     assert modes.px4_mode_name(4, 4) == "AUTO.MISSION"
     assert modes.base_mode(FlightMode.HOLD, armed=True) & modes.MODE_FLAG_SAFETY_ARMED
 

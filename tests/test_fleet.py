@@ -13,17 +13,22 @@ import pytest
 
 from controller.trajectories import paper_simulation_2
 from firmware_sim.fleet import Fleet
+from firmware_sim.geodesy import geodetic_from_local
 from firmware_sim.pacing import RealtimePacer
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.codec import Codec, mavlink
-from gcs_bridge.geo import geodetic_from_local
 from gcs_bridge.sitl import SitlPorts
 from tools import fleet as fleet_tools
 from tools.ports import free_port, free_port_run
 
 M = mavlink
 LOOPBACK = "127.0.0.1"
+
+
+def geodetic_ne(lat0_deg, lon0_deg, north_m, east_m):
+    """(lat, lon) [deg] of a north/east offset (the projection takes W's x north, y west)."""
+    return geodetic_from_local(lat0_deg, lon0_deg, north_m, -east_m)
 
 
 def flying(params=None, system_id=1):
@@ -57,7 +62,7 @@ def test_each_vehicle_is_its_own_instance_with_its_home_moved_to_its_start():
     vehicles = fleet_tools.make_vehicles(4, {"SIM_HOME_LAT": 10.0, "CTL_KP3": 12.0}, positions)
     assert [v.system_id for v in vehicles] == [5, 6, 7]
     for v, (north_m, east_m) in zip(vehicles, positions):
-        assert (v.params["SIM_HOME_LAT"], v.params["SIM_HOME_LON"]) == geodetic_from_local(
+        assert (v.params["SIM_HOME_LAT"], v.params["SIM_HOME_LON"]) == geodetic_ne(
             10.0, ParameterTable()["SIM_HOME_LON"], north_m, east_m)
         assert v.params["CTL_KP3"] == 12.0
         assert v.state["truth"]["p_W_m"].tolist() == [0.0, 0.0, 0.0]          # each at its own origin
@@ -228,8 +233,8 @@ def test_a_pymavlink_script_flies_ten_vehicles_of_one_process_each_to_its_own_se
     for r, (north_m, east_m) in zip(reports, fleet_tools.grid_positions(10, 3.0)):
         assert math.dist(r["local_ned_m"], r["target_ned_m"]) < 0.1
         # Its home is its start, SIM_HOME moved north_m, east_m; it flew from there.
-        lat_deg, lon_deg = geodetic_from_local(*geodetic_from_local(home["SIM_HOME_LAT"], home["SIM_HOME_LON"],
-                                                                    north_m, east_m), *r["local_ned_m"][:2])
+        lat_deg, lon_deg = geodetic_ne(*geodetic_ne(home["SIM_HOME_LAT"], home["SIM_HOME_LON"], north_m, east_m),
+                                       *r["local_ned_m"][:2])
         assert abs(r["lat_deg"] - lat_deg) < 2e-7 and abs(r["lon_deg"] - lon_deg) < 2e-7      # ~2 cm
         assert abs(r["relative_alt_m"] + r["local_ned_m"][2]) < 0.01
     assert len({(round(r["lat_deg"], 6), round(r["lon_deg"], 6)) for r in reports}) == 10
@@ -244,8 +249,14 @@ def test_the_harness_launches_a_lockstep_fleet_and_records_every_vehicle(tiltqua
         assert link.arm() == 0 and link.takeoff() == 0
     for link in links:
         link.wait_until(lambda gl: gl.mode == "HOLD" and gl.position_ned()[2] < -2.3, 30.0, "taken off")
-    homes = [(link.latest["HOME_POSITION"].latitude, link.latest["HOME_POSITION"].longitude) for link in links]
-    assert homes[1][0] == homes[0][0] < homes[2][0] and homes[1][1] > homes[0][1] == homes[2][1]
+    # Home is where each estimate was at arming: its start (5 m apart), to the GPS-level error.
+    homes = [(link.latest["HOME_POSITION"].x, link.latest["HOME_POSITION"].y) for link in links]
+    lat_lon = [(link.latest["HOME_POSITION"].latitude * 1e-7, link.latest["HOME_POSITION"].longitude * 1e-7)
+               for link in links]
+    for (north_m, east_m), (lat_deg, lon_deg), start in zip(homes, lat_lon, ((0.0, 0.0), (0.0, 5.0), (5.0, 0.0))):
+        assert math.hypot(north_m, east_m) < 0.5                        # local: each vehicle's own origin
+        expected = geodetic_ne(ParameterTable()["SIM_HOME_LAT"], ParameterTable()["SIM_HOME_LON"], *start)
+        assert abs(lat_deg - expected[0]) < 5e-6 and abs(lon_deg - expected[1]) < 7e-6    # within 0.5 m
     report = fleet.stop()
     assert report.lossless
     assert {key.split("/")[1] for key in report.channels} == {"11", "12", "13"}

@@ -86,7 +86,7 @@ def test_topics_arrive_at_their_parameter_rates_with_consecutive_seq(link):
         wait_matched(publisher, sub_session)
         rates = publisher.attach()
         assert rates == {"truth": 200, "estimate": 200, "setpoint": 100, "reference": 100, "controller": 100,
-                         "actuators": 100, "status": 20, "link": 1}
+                         "actuators": 100, "status": 20, "navigator": 20, "link": 1}
         vehicle.step(vehicle.tick_hz)               # one simulated second
         for topic, rate in rates.items():
             key = f"tiltquad/3/{topic}"
@@ -349,10 +349,10 @@ def test_with_no_subscriber_the_loop_runs_and_every_put_succeeds():
             publisher.attach()
             vehicle.arm()
             vehicle.step(1000)
-            assert publisher.samples == 6 * 100 + 10 + 1 + 1     # periodic topics + the arming event
+            assert publisher.samples == 6 * 100 + 2 * 10 + 1 + 1   # the periodic topics + the arming event
             assert publisher.errors == 0
         vehicle.step(10)                                         # closed: the tasks are no-ops
-        assert publisher.samples == 612
+        assert publisher.samples == 622
 
 
 def test_a_stalled_subscriber_costs_samples_not_ticks():

@@ -3,7 +3,7 @@
 Vehicle k of a fleet starting at instance i is instance i + k: system id i + k + 1, PX4 SITL's
 ports for that instance (gcs_bridge.sitl), its state on zenoh under tiltquad/<system id>/ (one
 session for the process). Each starts at its own place: its local frame's origin, the geodetic
-home SIM_HOME_LAT/LON moved there (gcs_bridge.geo, the projection GLOBAL_POSITION_INT uses), so
+home SIM_HOME_LAT/LON moved there (firmware_sim.geodesy, the projection GLOBAL_POSITION_INT uses), so
 LOCAL_POSITION_NED starts at zero for every vehicle, as on PX4, and GLOBAL_POSITION_INT tells
 them apart. One Fleet ticks them; their links share one UdpHub. In real time vehicle k's links
 and topics go out k ticks after vehicle 0's, so that the fleet's bursts spread over the ticks.
@@ -16,9 +16,9 @@ import time
 from typing import TYPE_CHECKING, Sequence
 
 from firmware_sim.fleet import Fleet
+from firmware_sim.geodesy import geodetic_from_local
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
-from gcs_bridge.geo import geodetic_from_local
 from gcs_bridge.sitl import LOOPBACK, SitlPorts, sitl_bridge, system_id_for_instance
 from gcs_bridge.udp import UdpBridge, UdpHub
 
@@ -56,8 +56,8 @@ def parse_positions(text: str, count: int) -> list[tuple[float, float]]:
 
 
 def home_overrides(params: ParameterTable, north_m: float, east_m: float) -> dict[str, float]:
-    """SIM_HOME_LAT/LON moved north_m, east_m from the table's."""
-    lat_deg, lon_deg = geodetic_from_local(params["SIM_HOME_LAT"], params["SIM_HOME_LON"], north_m, east_m)
+    """SIM_HOME_LAT/LON moved north_m, east_m from the table's (the projection's y is west)."""
+    lat_deg, lon_deg = geodetic_from_local(params["SIM_HOME_LAT"], params["SIM_HOME_LON"], north_m, -east_m)
     return {"SIM_HOME_LAT": lat_deg, "SIM_HOME_LON": lon_deg}
 
 

@@ -33,6 +33,9 @@ WARNING_NONE, WARNING_LOW, WARNING_CRITICAL, WARNING_EMERGENCY = 0, 1, 2, 3
 OCV_CELL_V = (3.27, 3.69, 3.73, 3.77, 3.80, 3.84, 3.87, 3.95, 4.02, 4.11, 4.20)
 #: PX4 warns only once the battery has been connected this long (battery.cpp) [us].
 WARNING_DELAY_US = 2_000_000
+#: The pack and its monitor are sampled at most this often [Hz]: the drain is integrated over the
+#: interval, and the monitor's figures change over seconds.
+BATTERY_MAX_HZ = 10
 #: PX4 SITL's simulated current [A]: "no current sensor".
 SITL_CURRENT_A = -1.0
 _MAH_PER_AS = 1000.0 / 3600.0

@@ -52,6 +52,8 @@ class FailureMonitor:
         """Actuators the failure detector found failed since the last call."""
         fd, esc, servo = self._s["fd"], self._s["esc"], self._s["servo"]
         found = []
+        if not (fd["rotor_failed"].any() or fd["servo_failed"].any()):
+            return found
         for i in range(4):
             if fd["rotor_failed"][i] and not self._known_rotors[i]:
                 self._known_rotors[i] = True

@@ -24,7 +24,7 @@ from firmware_sim.api import (ACCEPTED, AttitudeSetpoint, CommandResult, Event, 
                               FailsafeCause, FlightMode, LandedState, ManualControl, Outcome, PositionSetpoint,
                               SetpointStatus, Severity)
 from firmware_sim import board
-from firmware_sim.battery import Battery
+from firmware_sim.battery import BATTERY_MAX_HZ, Battery
 from firmware_sim.board import Board
 from firmware_sim.commander import Commander, Phase, commander_hz
 from firmware_sim.mission import Plans
@@ -72,7 +72,9 @@ class Vehicle:
         self.commander.navigator = self.navigator
         self._scheduler.add_task(commander_hz(self.tick_hz), self.commander.step, 0, commander_phase_ticks)
         self.battery = Battery(self.params, self._s, lambda: self._board.config[0]["plant"])
-        self._scheduler.add_task(commander_hz(self.tick_hz), self.battery.step, 0, commander_phase_ticks)
+        # On the commander's ticks (a divisor of its rate): no extra break in a lockstep run of ticks.
+        battery_hz = max(r for r in range(1, BATTERY_MAX_HZ + 1) if commander_hz(self.tick_hz) % r == 0)
+        self._scheduler.add_task(battery_hz, self.battery.step, 0, commander_phase_ticks)
         self.params.subscribe(self._on_param_changed)
         self.commander.sync_status()
         self._board.run(self.commander.reference.program, 0)   # loads (or compiles) the tick now

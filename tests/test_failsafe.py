@@ -187,7 +187,8 @@ def test_the_pack_is_drained_by_the_motors_power():
     k_m = v.params["VEH_KM"]
     mechanical_W = sum(k_m * abs(w) ** 3 for w in v.state["esc"]["speed_radps"])
     power_W = mechanical_W / v.params["SIM_MOTOR_EFF"] + v.params["SIM_AVIONICS_W"]
-    assert b["voltage_V"] * b["current_A"] == pytest.approx(power_W, rel=1e-3)      # P = V I
+    # P = V I, at the monitor's last sample (at most 1 / BATTERY_MAX_HZ ago: the speeds have moved on)
+    assert b["voltage_V"] * b["current_A"] == pytest.approx(power_W, rel=1e-2)
     assert 60.0 < power_W < 80.0                                           # hovering: 4 x 11.6 W / 0.7 + 5 W
     assert b["remaining"] < b0["remaining"] and b["voltage_V"] < b0["voltage_V"]
     drawn_mAh = b["discharged_mAh"] - b0["discharged_mAh"]

@@ -195,10 +195,12 @@ def odometry(s, cfg, out) -> None:
 def sensor_bits(s) -> tuple[int, int, int]:
     """SYS_STATUS's present, enabled and health bits (but PREARM_CHECK's): the sensors fitted and
     sampling, the GPS healthy while the estimator fuses it, the controls while the estimate their
-    loops need is valid, the battery's monitor connected and unhealthy from its low warning on (as
-    PX4's)."""
-    sen, st = s["sensors"], s["estimator"]["status"]
-    present, health = CONTROLS, SENSOR_MOTOR_OUTPUTS
+    loops need is valid, the motor outputs until the failure detector finds an actuator failed,
+    the battery's monitor connected and unhealthy from its low warning on (as PX4's)."""
+    sen, st, fd = s["sensors"], s["estimator"]["status"], s["fd"]
+    present, health = CONTROLS, 0
+    if not (fd["rotor_failed"].any() or fd["servo_failed"].any()):
+        health |= SENSOR_MOTOR_OUTPUTS
     for code in range(len(SENSOR_BIT)):
         if sen["present"][code]:
             present |= SENSOR_BIT[code]

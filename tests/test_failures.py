@@ -168,6 +168,25 @@ def test_inject_failure_is_gated_by_sys_failure_en_and_takes_px4s_instances():
                          1).result == M.MAV_RESULT_UNSUPPORTED
 
 
+def test_a_failed_rotor_clears_the_motor_outputs_health_bit():
+    h = Harness(SYS_FAILURE_EN=1)
+    v = h.vehicle
+    hold = lambda: v.set_position_setpoint(HOLD)                      # noqa: E731
+    hold()
+    v.set_mode(FlightMode.OFFBOARD)
+    v.arm()
+    assert h.fly_until(lambda: v.state["truth"]["p_W_m"][2] > 4.0, 20.0, stream=hold)
+    h.step(1.5)
+    bit = M.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+    assert h.gcs.take("SYS_STATUS")[-1].onboard_control_sensors_health & bit
+    assert h.gcs.command(M.MAV_CMD_INJECT_FAILURE, M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_OFF,
+                         4).result == M.MAV_RESULT_ACCEPTED
+    assert h.fly_until(lambda: v.state["fd"]["rotor_failed"][3], 2.0, stream=hold)
+    h.fly_until(lambda: False, 1.5, stream=hold)
+    status = h.gcs.take("SYS_STATUS")[-1]
+    assert status.onboard_control_sensors_present & bit and not status.onboard_control_sensors_health & bit
+
+
 def test_a_crash_shows_in_the_heartbeat_and_a_reboot_over_mavlink_clears_it():
     h = Harness()
     v = h.vehicle

@@ -29,6 +29,14 @@ class Console:
         self._reader = threading.Thread(target=self._read, daemon=True)
         self._reader.start()
 
+    @classmethod
+    def start(cls, port: int, cwd) -> "Console":
+        """Headless MAVProxy listening for the vehicle's GCS link on `port`, run in `cwd`."""
+        return cls(subprocess.Popen([sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{port}",
+                                     "--no-state", "--cmd", "set param_ftp false"],
+                                    stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                    text=True, cwd=cwd))
+
     def close(self):
         """After the process ended: the reader has met end of file; close the pipes."""
         self._reader.join(timeout=10)
@@ -59,11 +67,8 @@ class Console:
 
 def test_mavproxy_connects_downloads_parameters_and_arms(tiltquad_sim, tmp_path):
     sim = tiltquad_sim("--status-interval", "0")
-    proc = subprocess.Popen([sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{sim.gcs_remote}",
-                             "--no-state", "--cmd", "set param_ftp false"],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=tmp_path)
-    console = Console(proc)
+    console = Console.start(sim.gcs_remote, tmp_path)
+    proc = console.proc
     try:
         console.expect("Detected vehicle 1:1")
         console.expect("Mode LOITER")                               # PX4's Hold, decoded by MAVProxy

@@ -6,8 +6,6 @@ pymavlink, completes without taking a warning path."""
 import asyncio
 import math
 import struct
-import subprocess
-import sys
 import time
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
@@ -21,7 +19,7 @@ from mavsdk.plugins.mission import MissionItem, MissionPlan
 from pymavlink import mavutil
 
 from firmware_sim.params import PARAM_SPECS
-from test_e2e_mavproxy import MAVPROXY, Console
+from test_e2e_mavproxy import Console
 
 M = mavutil.mavlink
 LAT0, LON0 = 47.397742, 8.545594
@@ -107,11 +105,8 @@ WAYPOINTS = "QGC WPL 110\n" + "".join(
 def test_mavproxy_loads_and_lists_a_waypoint_file(tiltquad_sim, tmp_path):
     (tmp_path / "square.txt").write_text(WAYPOINTS)
     sim = tiltquad_sim("--status-interval", "0")
-    proc = subprocess.Popen([sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{sim.gcs_remote}",
-                             "--no-state", "--cmd", "set param_ftp false"],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            cwd=tmp_path)
-    console = Console(proc)
+    console = Console.start(sim.gcs_remote, tmp_path)
+    proc = console.proc
     try:
         console.expect("Detected vehicle 1:1")
         console.send("wp load square.txt")

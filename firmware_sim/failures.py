@@ -21,7 +21,7 @@ from controller.equilibrium import three_rotor_hover
 from controller.rotations import tilt_angle
 from firmware_sim.estimator import PHASE_ALIGNING
 from firmware_sim.failure_detector import OPPOSITE_SPEED_MARGIN
-from firmware_sim.sensors import SENSOR_NAMES
+from firmware_sim.sensors import silent_sensors
 
 
 @dataclass(frozen=True)
@@ -97,11 +97,8 @@ class FailureMonitor:
         return ""
 
     def silent_sensors(self) -> list[str]:
-        """The sensors fitted whose samples have stopped arriving. One that has not delivered since
-        power-on (sensors.start dates its last sample before time 0) is starting, not silent."""
-        sen = self._s["sensors"]
-        return [name for k, name in enumerate(SENSOR_NAMES)
-                if sen["present"][k] and not sen["healthy"][k] and sen["sample_us"][k] >= 0]
+        """The sensors fitted whose samples have stopped arriving."""
+        return silent_sensors(self._s["sensors"])
 
     def estimate_lost(self) -> str:
         """'' or what of the estimate the estimator no longer holds valid (after its alignment)."""

@@ -476,6 +476,13 @@ def set_sensor_fault(state: np.void, sensor: str, instance: int, kind: str, valu
     fault["kind"], fault["value"], fault["since_us"] = FAULT_KINDS.index(kind), amount, state["time_us"]
 
 
+def silent_sensors(sen: np.void) -> list[str]:
+    """The sensors fitted (SENSORS record) that delivered since power-on and have stopped: one
+    that has not delivered yet (start dates its last sample before time 0) is starting."""
+    return [name for k, name in enumerate(SENSOR_NAMES)
+            if sen["present"][k] and not sen["healthy"][k] and sen["sample_us"][k] >= 0]
+
+
 def sensor_faults(state: np.void) -> dict[str, tuple[str, float]]:
     """The sensors with a fault: name -> (kind, value; NaN: the default)."""
     faults = state["sensors"]["fault"]

@@ -26,6 +26,8 @@ from typing import Callable
 
 import numpy as np
 
+from firmware_sim.records import field_view
+
 #: battery_status_s warnings (the numbers MAVLink's MAV_BATTERY_CHARGE_STATE is one more than).
 WARNING_NONE, WARNING_LOW, WARNING_CRITICAL, WARNING_EMERGENCY = 0, 1, 2, 3
 #: A typical LiPo cell's resting voltage [V] at 0, 10, ..., 100 % charge (the common RC chart, 3.27 V
@@ -90,56 +92,58 @@ class Battery:
         """state: the board's BOARD_STATE record (the ESCs' speeds, arming; writes "battery");
         plant: the simulated vehicle's model (its drag coefficient k_m)."""
         self._params = params
-        self._s = state
+        self._b = {name: field_view(state, f"battery.{name}") for name in BATTERY.names}
+        self._esc_speed_radps, self._armed = field_view(state, "esc.speed_radps"), field_view(state, "status.armed")
         self._plant = plant
         self._last_us: int | None = None
         self._sitl_charge = 1.0
         self.step(int(state["time_us"]))
 
     def step(self, time_us: int) -> None:
-        p, b = self._params, self._s["battery"]
+        p, b = self._params, self._b
         dt_s = 0.0 if self._last_us is None else (time_us - self._last_us) * 1e-6
         self._last_us = time_us
         if not p["SIM_BAT_ENABLE"] or p["BAT1_SOURCE"] < 0:
-            b["connected"], b["warning"], b["connected_us"] = 0, WARNING_NONE, 0
+            b["connected"][0], b["warning"][0], b["connected_us"][0] = 0, WARNING_NONE, 0
             return
-        if not b["connected"]:
-            b["connected"], b["connected_us"] = 1, time_us
+        if not b["connected"].item():
+            b["connected"][0], b["connected_us"][0] = 1, time_us
         cells = int(p["BAT1_N_CELLS"])
-        b["cells"] = cells
+        b["cells"][0] = cells
         if p["SIM_BAT_DRAIN"] > 0.0:
             self._sitl(dt_s, cells)
         else:
             self._pack(dt_s, cells)
-        b["warning"] = (warning_of(b["remaining"], p) if time_us - b["connected_us"] >= WARNING_DELAY_US
-                        else WARNING_NONE)
+        warming_up = time_us - b["connected_us"].item() < WARNING_DELAY_US
+        b["warning"][0] = WARNING_NONE if warming_up else warning_of(b["remaining"].item(), p)
 
     def _pack(self, dt_s: float, cells: int) -> None:
-        p, b = self._params, self._s["battery"]
+        p, b = self._params, self._b
         capacity_mAh = p["BAT1_CAPACITY"]
         k_m = float(self._plant()["k_m_Nms2"])
-        mechanical_W = sum(k_m * abs(w) ** 3 for w in self._s["esc"]["speed_radps"].tolist())
+        mechanical_W = sum(k_m * abs(w) ** 3 for w in self._esc_speed_radps.tolist())
         power_W = mechanical_W / p["SIM_MOTOR_EFF"] + p["SIM_AVIONICS_W"]
-        charge = max(1.0 - b["discharged_mAh"] / capacity_mAh, 0.0)
-        ocv = open_circuit_voltage_V(charge, cells, p["BAT1_V_EMPTY"], p["BAT1_V_CHARGED"])
+        discharged_mAh = b["discharged_mAh"].item()
+        ocv = open_circuit_voltage_V(max(1.0 - discharged_mAh / capacity_mAh, 0.0), cells, p["BAT1_V_EMPTY"],
+                                     p["BAT1_V_CHARGED"])
         voltage, current = terminal(ocv, power_W, p["BAT1_R_INTERNAL"])
-        b["voltage_V"], b["current_A"] = voltage, current
-        b["discharged_mAh"] += current * dt_s * _MAH_PER_AS
-        b["remaining"] = max(1.0 - b["discharged_mAh"] / capacity_mAh, 0.0)
-        b["time_remaining_s"] = (b["remaining"] * capacity_mAh / (current * _MAH_PER_AS) if current > 0.0
-                                 else math.nan)
+        discharged_mAh += current * dt_s * _MAH_PER_AS
+        remaining = max(1.0 - discharged_mAh / capacity_mAh, 0.0)
+        b["voltage_V"][0], b["current_A"][0], b["discharged_mAh"][0] = voltage, current, discharged_mAh
+        b["remaining"][0] = remaining
+        b["time_remaining_s"][0] = remaining * capacity_mAh / (current * _MAH_PER_AS) if current > 0.0 else math.nan
 
     def _sitl(self, dt_s: float, cells: int) -> None:
         """BatterySimulator::Run, as PX4 writes it."""
-        p, b = self._params, self._s["battery"]
-        if self._s["status"]["armed"]:
+        p, b = self._params, self._b
+        if self._armed.item():
             self._sitl_charge -= dt_s / p["SIM_BAT_DRAIN"]
         else:
             self._sitl_charge = 1.0
         self._sitl_charge = max(self._sitl_charge, p["SIM_BAT_MIN_PCT"] / 100.0)
         v_empty, v_charged = p["BAT1_V_EMPTY"], p["BAT1_V_CHARGED"]
-        b["voltage_V"] = cells * (v_empty + self._sitl_charge * (v_charged - v_empty))
-        b["current_A"] = SITL_CURRENT_A
-        b["discharged_mAh"] += SITL_CURRENT_A * dt_s * _MAH_PER_AS
-        b["remaining"] = self._sitl_charge
-        b["time_remaining_s"] = math.nan
+        b["voltage_V"][0] = cells * (v_empty + self._sitl_charge * (v_charged - v_empty))
+        b["current_A"][0] = SITL_CURRENT_A
+        b["discharged_mAh"][0] += SITL_CURRENT_A * dt_s * _MAH_PER_AS
+        b["remaining"][0] = self._sitl_charge
+        b["time_remaining_s"][0] = math.nan

@@ -48,6 +48,7 @@ from firmware_sim.failures import ActuatorFailure, FailureMonitor
 from firmware_sim.api import (ACCEPTED, CommandResult, EventKind, FlightMode, LandedState, Outcome,
                               PositionSetpoint, AttitudeSetpoint, Severity)
 from firmware_sim.offboard import OffboardInput, check_attitude, check_position, retarget_position
+from firmware_sim.records import field_view
 from firmware_sim.state import DRIVE_DISARMED, DRIVE_IDLE, DRIVE_LAW, DRIVE_RAMP
 
 if TYPE_CHECKING:
@@ -93,6 +94,9 @@ class Commander:
                  count: Callable[[str], None]) -> None:
         self.params = params
         self._s = state
+        self._time_us, self._on_ground = field_view(state, "time_us"), field_view(state, "truth.on_ground")
+        self._p_W_m, self._v_W_mps = field_view(state, "estimate.p_W_m"), field_view(state, "estimate.v_W_mps")
+        self._reference_p_W_m = field_view(state, "reference.p_W_m")
         self._model = model
         self._emit = emit
         self._refuse = refuse
@@ -120,7 +124,7 @@ class Commander:
 
     @property
     def now_us(self) -> int:
-        return int(self._s["time_us"])
+        return self._time_us.item()
 
     @property
     def armed(self) -> bool:
@@ -128,7 +132,7 @@ class Commander:
 
     @property
     def in_air(self) -> bool:
-        return self.phase is Phase.FLYING or (self.armed and not self._s["truth"]["on_ground"])
+        return self.phase is Phase.FLYING or (self.armed and not self._on_ground.item())
 
     @property
     def landed_state(self) -> LandedState:
@@ -313,16 +317,15 @@ class Commander:
                 self._emit(EventKind.LANDED, Severity.INFO, "Landed")
 
     def _flying(self, now_us: int) -> None:
-        est = self._s["estimate"]
         if self.mode is FlightMode.TAKEOFF:
-            z = est["p_W_m"][2]
+            z = self._p_W_m.item(2)
             if abs(z - self._takeoff_altitude_m) < _TAKEOFF_DONE_M and self.reference.is_settled(now_us * 1e-6):
                 self._emit(EventKind.TAKEOFF, Severity.INFO, f"Takeoff complete at {z:.2f} m")
                 self._enter_mode(FlightMode.HOLD)
         elif self.mode is FlightMode.LAND or self.navigator.landing:                  # navigator
-            z = est["p_W_m"][2]
-            lag = z - self._s["reference"]["p_W_m"][2]
-            if abs(est["v_W_mps"][2]) < _LANDED_SPEED_MPS and lag > _LANDED_LAG_M and z < 0.2:
+            z = self._p_W_m.item(2)
+            lag = z - self._reference_p_W_m.item(2)
+            if abs(self._v_W_mps.item(2)) < _LANDED_SPEED_MPS and lag > _LANDED_LAG_M and z < 0.2:
                 if self._landing_candidate_us is None:
                     self._landing_candidate_us = now_us
                 elif now_us - self._landing_candidate_us >= _LANDED_TIME_S * 1e6:

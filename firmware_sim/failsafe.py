@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING
 from firmware_sim.api import FailsafeAction, FailsafeCause, EventKind, FlightMode, Severity
 from firmware_sim.battery import WARNING_CRITICAL, WARNING_EMERGENCY, WARNING_LOW, WARNING_NONE
 from firmware_sim.geofence import Breach
+from firmware_sim.records import field_view
 from firmware_sim.sensors import GPS_FIX_3D
 
 if TYPE_CHECKING:
@@ -82,6 +83,10 @@ class Failsafes:
         self._manual_since_arming = False
         self._manual_lost_us: int | None = None
         self._battery_at_arming = WARNING_NONE
+        state = navigator.state
+        self._battery_warning = field_view(state, "battery.warning")
+        self._cause_code = field_view(state, "navigator.failsafe_cause")
+        self._action_code = field_view(state, "navigator.failsafe_action")
 
     @property
     def active(self) -> bool:
@@ -145,8 +150,7 @@ class Failsafes:
                 self._on.discard(cause)
 
     def write_state(self) -> None:
-        record = self._nav.state["navigator"]
-        record["failsafe_cause"], record["failsafe_action"] = _CAUSE_CODE[self.cause], int(self.action)
+        self._cause_code[0], self._action_code[0] = _CAUSE_CODE[self.cause], int(self.action)
 
     # ----------------------------------------------------------------- internals
 
@@ -172,7 +176,7 @@ class Failsafes:
         if nav.flying and p["GF_ACTION"] > 0:
             yield (FailsafeCause.GEOFENCE, nav.breach(self._checked_position()) is not Breach.NONE,
                    _GEOFENCE_ACTION[int(p["GF_ACTION"])])
-        warning = int(nav.state["battery"]["warning"])
+        warning = self._battery_warning.item()
         critical, emergency = _BATTERY_ACTION[int(p["COM_LOW_BAT_ACT"])]
         for level, action in ((WARNING_LOW, A.WARN), (WARNING_CRITICAL, critical), (WARNING_EMERGENCY, emergency)):
             yield _BATTERY_CAUSE[level], warning >= level > self._battery_at_arming, action

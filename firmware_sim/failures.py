@@ -21,6 +21,7 @@ from controller.equilibrium import three_rotor_hover
 from controller.rotations import tilt_angle
 from firmware_sim.estimator import PHASE_ALIGNING
 from firmware_sim.failure_detector import OPPOSITE_SPEED_MARGIN
+from firmware_sim.records import field_view
 from firmware_sim.sensors import silent_sensors
 
 
@@ -39,21 +40,29 @@ class FailureMonitor:
         self.params = params
         self._s = state
         self._model = model
+        self._peak_mps2 = field_view(state, "fd.peak_specific_force_mps2")
+        self._q_WB, self._on_ground = field_view(state, "estimate.q_WB"), field_view(state, "truth.on_ground")
+        self._failures = field_view(state, "counters.actuator_failures")
+        self._invalid = field_view(state, "counters.control_invalid"), field_view(state, "counters.plant_invalid")
+        self._estimator_phase = field_view(state, "estimator.phase")
+        self._valid = tuple((field_view(state, f"estimator.status.{flag}"), what) for flag, what in (
+            ("attitude_valid", "Attitude"), ("vertical_valid", "Height"), ("horizontal_valid", "Position")))
         self.reset()
 
     def reset(self) -> None:
         """Nothing known (at a reboot)."""
         self._known_rotors = [False] * 4
         self._known_servos = [False] * 4
-        c = self._s["counters"]
-        self._invalid_seen = (int(c["control_invalid"]), int(c["plant_invalid"]))
+        self._failures_seen = self._failures.item()
+        self._invalid_seen = (self._invalid[0].item(), self._invalid[1].item())
 
     def new_actuator_failures(self) -> list[ActuatorFailure]:
         """Actuators the failure detector found failed since the last call."""
-        fd, esc, servo = self._s["fd"], self._s["esc"], self._s["servo"]
         found = []
-        if not (fd["rotor_failed"].any() or fd["servo_failed"].any()):
+        if self._failures.item() == self._failures_seen:
             return found
+        self._failures_seen = self._failures.item()
+        fd, esc, servo = self._s["fd"], self._s["esc"], self._s["servo"]
         for i in range(4):
             if fd["rotor_failed"][i] and not self._known_rotors[i]:
                 self._known_rotors[i] = True
@@ -86,13 +95,14 @@ class FailureMonitor:
 
     def crash(self, armed: bool) -> str:
         """'' or why the vehicle has crashed; resets the detector's impact memory."""
-        fd = self._s["fd"]
-        peak = float(fd["peak_specific_force_mps2"])
-        fd["peak_specific_force_mps2"] = 0.0
+        peak = self._peak_mps2.item()
+        self._peak_mps2[0] = 0.0
         if peak > self.params["FD_CRASH_ACC"]:
             return f"impact of {peak / 9.81:.0f} g"
-        tilt = tilt_angle(self._s["estimate"]["q_WB"])
-        if armed and self._s["truth"]["on_ground"] and tilt > math.radians(self.params["FD_CRASH_TILT"]):
+        if not (armed and self._on_ground.item()):
+            return ""
+        tilt = tilt_angle(self._q_WB)
+        if tilt > math.radians(self.params["FD_CRASH_TILT"]):
             return f"tipped over, {math.degrees(tilt):.0f} deg on the ground"
         return ""
 
@@ -102,20 +112,16 @@ class FailureMonitor:
 
     def estimate_lost(self) -> str:
         """'' or what of the estimate the estimator no longer holds valid (after its alignment)."""
-        est = self._s["estimator"]
-        if est["phase"] == PHASE_ALIGNING:
+        if self._estimator_phase.item() == PHASE_ALIGNING:
             return ""
-        st = est["status"]
-        for flag, what in (("attitude_valid", "Attitude"), ("vertical_valid", "Height"),
-                           ("horizontal_valid", "Position")):
-            if not st[flag]:
+        for valid, what in self._valid:
+            if not valid.item():
                 return f"{what} estimate lost"
         return ""
 
     def invalid(self) -> str:
         """'' or what the tick could not take since the last call."""
-        c = self._s["counters"]
-        now = (int(c["control_invalid"]), int(c["plant_invalid"]))
+        now = (self._invalid[0].item(), self._invalid[1].item())
         seen, self._invalid_seen = self._invalid_seen, now
         if now[0] > seen[0]:
             return "the control law's output is not finite (the estimate or the reference is not)"

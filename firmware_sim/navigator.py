@@ -36,6 +36,7 @@ from firmware_sim.mission import AltitudeReference, GlobalPosition, PlanKind, Pl
 from firmware_sim.mission_flight import MissionFlight
 from firmware_sim.offboard import retarget_orientation, retarget_position
 from firmware_sim.orbit import Orbit
+from firmware_sim.records import field_view
 from firmware_sim.rtl import ReturnToLaunch
 
 
@@ -89,6 +90,7 @@ class Navigator:
         self.plans = plans
         self.params = params
         self.state = state
+        self._p_W_m, self._home_p_W_m = field_view(state, "estimate.p_W_m"), field_view(state, "navigator.home_p_W_m")
         self.emit = emit
         self.refuse = refuse
         self.count = count
@@ -123,7 +125,7 @@ class Navigator:
 
     @property
     def position_W_m(self) -> np.ndarray:
-        return self.state["estimate"]["p_W_m"].copy()
+        return self._p_W_m.copy()
 
     @property
     def heading_rad(self) -> float:
@@ -131,7 +133,7 @@ class Navigator:
 
     @property
     def home_W_m(self) -> np.ndarray:
-        return self.state["navigator"]["home_p_W_m"].copy()
+        return self._home_p_W_m.copy()
 
     @property
     def home_altitude_amsl_m(self) -> float:

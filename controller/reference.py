@@ -130,6 +130,14 @@ class Retargetable:
             return False
         return all(f.fn.settle_s <= t_s for f in self._factors)
 
+    def is_slowing_to_rest(self, t_s: float) -> bool:
+        """True when no position streams and every position move under way has begun its final
+        slowing down by t_s (or is over): from t_s on, its speed only falls."""
+        self._fold(t_s)
+        if self._p_streaming:
+            return False
+        return all(t_s >= start + profile.t_accel_s + profile.t_cruise_s for start, profile, _, _ in self._p_segments)
+
     def set_limits(self, *, v_max_mps: float | None = None, a_max_mps2: float | None = None,
                    w_max_radps: float | None = None, wdot_max_radps2: float | None = None) -> None:
         """Change some limits; they apply to retargets from now on (moves under way keep theirs)."""

@@ -91,6 +91,7 @@ class Navigator:
         self.params = params
         self.state = state
         self._p_W_m, self._home_p_W_m = field_view(state, "estimate.p_W_m"), field_view(state, "navigator.home_p_W_m")
+        self._reference_v_W_mps = field_view(state, "reference.v_W_mps")
         self.emit = emit
         self.refuse = refuse
         self.count = count
@@ -409,8 +410,12 @@ class Navigator:
             self.orbit.reset()
 
     def _replan(self) -> None:
-        """The move under way again, at the present speeds."""
+        """The move under way again, at the present speeds; not once it is slowing down to its end
+        within them (replanned, its last centimetres would be a new move at full acceleration)."""
         ref, t = self.commander.reference, self.now_us * 1e-6
+        v = self._reference_v_W_mps
+        if ref.is_slowing_to_rest(t) and math.hypot(v.item(0), v.item(1)) <= self.cruise_mps:
+            return
         if (self.commander.mode in (FlightMode.HOLD, FlightMode.MISSION, FlightMode.RTL) and self.flying
                 and not self._descending and not ref.is_streaming_position and not ref.is_settled(t)):
             target = ref.target_position

@@ -204,9 +204,7 @@ def test_mavsdk_flies_a_square_mission_and_returns_to_launch(tiltquad_sim):
 
 def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
     """goto_location at DO_CHANGE_SPEED's speed, then at MPC_XY_CRUISE (PARAM_SET, what MAVSDK 1.x's
-    set_maximum_speed did), then a speed above MPC_XY_VEL_MAX flown at MPC_XY_VEL_MAX. The heading stays
-    north: a half turn flown while accelerating adds up to 7 % to the speed, more or less by the way it
-    turns, and that is the attitude's tracking, not the speed limit."""
+    set_maximum_speed did), then a speed above MPC_XY_VEL_MAX flown at MPC_XY_VEL_MAX."""
     legs = {}
 
     async def flight(system, watcher):
@@ -220,7 +218,7 @@ def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
 
         async def leg(name, north):
             t0 = watcher.track[-1][0]
-            await action.goto_location(*lat_lon(north, 0.0), amsl, 0.0)    # facing north both ways
+            await action.goto_location(*lat_lon(north, 0.0), amsl, math.nan)
             await first(telemetry.subscribe_position_velocity_ned(),
                         lambda pv: abs(pv.position.north_m - north) < 0.1 and abs(pv.velocity.north_m_s) < 0.05,
                         60, f"at {north} m north")

@@ -232,6 +232,28 @@ def test_reposition_flies_at_its_speed_and_a_speed_change_applies_to_the_move_un
     np.testing.assert_allclose(v.state["truth"]["p_W_m"], (80.0, 0.0, 8.0), atol=0.01)
 
 
+
+@pytest.mark.parametrize("change", ["DO_CHANGE_SPEED", "MPC_XY_VEL_MAX"])
+def test_a_speed_change_while_the_move_slows_to_its_end_leaves_it_alone(change):
+    """What a script does between two gotos (set the next leg's speed while the last one settles):
+    the slowing down goes on as planned, not a brake and a new move of the last centimetres."""
+    v = airborne(3.0)
+    rec = Recorder(v)
+    assert v.reposition(10.0, 0.0, math.nan, speed_mps=2.0).accepted
+    ref = v.commander.reference
+    assert run_until(v, lambda: ref.is_slowing_to_rest(v.time_us * 1e-6) and not ref.is_settled(v.time_us * 1e-6)
+                     and math.hypot(*v.state["reference"]["v_W_mps"][:2]) < 0.3, 20.0)
+    t_change = v.time_us * 1e-6
+    if change == "DO_CHANGE_SPEED":
+        assert v.change_speed(6.0).accepted
+    else:
+        assert v.set_parameter("MPC_XY_VEL_MAX", 2.5) == 2.5
+    assert run_until(v, lambda: ref.is_settled(v.time_us * 1e-6), 20.0)
+    speeds = [math.hypot(*r[:2]) for t, _p, _v, r, _q, _m in rec.samples if t >= t_change]
+    assert all(later <= earlier + 1e-9 for earlier, later in zip(speeds, speeds[1:])), speeds[:20]
+    run_lockstep(v, 1.0)
+    np.testing.assert_allclose(v.state["truth"]["p_W_m"], (10.0, 0.0, 3.0), atol=0.01)
+
 def test_reposition_outside_the_geofence_is_ignored_and_said():
     v = airborne(3.0, GF_MAX_HOR_DIST=20.0)
     assert v.reposition(30.0, 0.0, math.nan).accepted                      # PX4 acknowledges it, and says why not

@@ -86,7 +86,7 @@ def cholesky_solve(g: np.ndarray, x: np.ndarray, n: int) -> bool:
 
 @njit(cache=True)
 def _gram(m: np.ndarray, use: np.ndarray, g: np.ndarray) -> None:
-    """g = sum over the columns k with use[k] of m_k m_k^T (lower triangle)."""
+    """g = sum over the columns k with use[k] (nonzero) of m_k m_k^T (lower triangle)."""
     for r in range(_N_OUT):
         for c in range(r + 1):
             acc = 0.0
@@ -206,11 +206,11 @@ def _normal_matrix(m, row_weight, scale: float, h) -> None:
 def _unbounded(m, d, lo, hi, v) -> bool:
     """The minimum-norm solution of M v = d over the inputs that can move (the others at their
     value), if it exists and lies inside the box."""
-    g = np.empty((_N_OUT, _N_OUT))
-    lam = np.empty(_N_OUT)
-    movable = np.empty(_N_IN, np.bool_)
+    work = np.empty(_N_OUT * _N_OUT + _N_OUT + _N_IN)       # one allocation (this is the common path)
+    g, lam = work[:_N_OUT * _N_OUT].reshape((_N_OUT, _N_OUT)), work[_N_OUT * _N_OUT:_N_OUT * (_N_OUT + 1)]
+    movable = work[_N_OUT * (_N_OUT + 1):]                  # 1.0 where the input can move
     for k in range(_N_IN):
-        movable[k] = lo[k] < hi[k]
+        movable[k] = 1.0 if lo[k] < hi[k] else 0.0
     _gram(m, movable, g)
     for r in range(_N_OUT):
         acc = d[r]

@@ -91,6 +91,7 @@ CONTROL = np.dtype([
 ])
 
 _JACOBI_SWEEPS = 30
+_COMPUTE_WORK = 4 + 3 + 6 + 6 + 6 + 3 * 8 + 6 + 48    # compute's z, F w, F z, d, weights, lo, hi, v, unmet, N S
 _SPIN = (1.0, -1.0, 1.0, -1.0)              # controller.vehicle_model.SPIN_DIRECTION
 
 
@@ -165,16 +166,18 @@ def compute(model, gains, limits, est, ref, ctl, measured_accelerations: bool, c
 
     # z = -k_H [grad H; 0] (eq (19)), not for a locked rotor; F w, F z, tau z (eq (8)); M = N S.
     locked = ctl["rotor_locked"]
-    z = np.zeros(4)
+    # One allocation for the evaluation's arrays (each costs some 20 ns; the law runs every tick).
+    work = np.empty(_COMPUTE_WORK)
+    z, fw, jz, d, row_weight = work[0:4], work[4:7], work[7:13], work[13:19], work[19:25]
+    lo, hi, v, unmet = work[25:33], work[33:41], work[41:49], work[49:55]
+    cols = work[55:103].reshape((6, 8))
+    z[:], fw[:], jz[:] = 0.0, 0.0, 0.0
     H = 0.0
     for i in range(4):
         if not locked[i] and not ctl["scheduled"][i]:
             z[i] = -gains["k_h"] * gradient_component(w[i], model, gains)
             H += h_and_slope(math.sqrt(abs(w[i])), model, gains)[0]
     ctl["H"] = H
-    fw = np.zeros(3)
-    jz = np.zeros(6)
-    cols = np.empty((6, 8))
     for i in range(4):
         jb, dj = propeller_columns(i, sin_a[i], cos_a[i], kf, km, arm)
         for r in range(3):
@@ -185,18 +188,14 @@ def compute(model, gains, limits, est, ref, ctl, measured_accelerations: bool, c
             cols[r, 4 + i] = dj[r] * w[i]
 
     # J_R^-1 (r - b) - Jbar z = [m R^T jerk_r - omega x (F w) - F z; I_B omega_ddot_r - tau z].
-    d = np.empty(6)
     cross = (omega[1] * fw[2] - omega[2] * fw[1], omega[2] * fw[0] - omega[0] * fw[2],
              omega[0] * fw[1] - omega[1] * fw[0])
-    row_weight = np.empty(6)
     for r in range(3):
         d[r] = m * (R[0, r] * jerk[0] + R[1, r] * jerk[1] + R[2, r] * jerk[2]) - cross[r] - jz[r]
         d[3 + r] = i_b[r] * omega_ddot[r] - jz[3 + r]
         row_weight[r] = allocation.POSITION_WEIGHT / m
         row_weight[3 + r] = 1.0 / i_b[r]
-    lo, hi = np.empty(8), np.empty(8)
     _input_bounds(model, limits, ctl, z, w_scale, dt_s, lo, hi)
-    v, unmet = np.empty(8), np.empty(6)
     status = allocation.solve(cols, d, lo, hi, row_weight, v, ctl["at_limit"], unmet)
 
     # u = z + S v (eq (13)); what was not met, back in the reference's frames.
@@ -255,10 +254,8 @@ def _feed_forward(model, ctl, omega: np.ndarray, R: np.ndarray, dt_s: float) -> 
     acceleration the law itself commands next, and differencing it closes a loop that diverged."""
     w, alpha = ctl["w"], ctl["alpha_rad"]
     has = ctl["has_output"] != 0
-    speed = np.empty(4)
-    rotor_accel = np.empty(4)
-    tilt_rate = np.empty(4)
-    tilt_accel = np.empty(4)
+    work = np.empty(16)                    # one allocation: speed, rotor_accel, tilt_rate, tilt_accel
+    speed, rotor_accel, tilt_rate, tilt_accel = work[0:4], work[4:8], work[8:12], work[12:16]
     for i in range(4):
         speed[i] = math.copysign(math.sqrt(abs(w[i])), w[i])
         rotor_accel[i] = (ctl["w_dot"][i] if has else 0.0) / (2.0 * max(abs(speed[i]), 1.0))  # d sqrt|w| / dt

@@ -173,7 +173,10 @@ def _add_row(out, q, m, r, value):
 def sample(q: np.ndarray, t_s: float, ref) -> None:
     """The reference of program q at t_s (before q's next fold) into the REFERENCE record ref."""
     rows, has_piece, n_seg, n_fac = int(q[H_ROWS]), q[H_PIECE] != 0.0, int(q[H_SEGMENTS]), int(q[H_FACTORS])
-    pvaj = np.zeros(12)
+    # One allocation for the sample's arrays (each costs some 20 ns; the loop samples every tick).
+    work = np.zeros(30)
+    pvaj, rot = work[0:12], work[12:21]
+    o0, o1, o2 = work[21:24], work[24:27], work[27:30]
     k = N_HEAD
     if rows == 0:
         for n in range(3):
@@ -206,8 +209,6 @@ def sample(q: np.ndarray, t_s: float, ref) -> None:
         ref["v_W_mps"][n] = pvaj[3 + n]
         ref["a_W_mps2"][n] = pvaj[6 + n]
         ref["j_W_mps3"][n] = pvaj[9 + n]
-    rot = np.empty(9)
-    o0, o1, o2 = np.zeros(3), np.zeros(3), np.zeros(3)
     if n_fac == 0:
         for n in range(9):
             rot[n] = q[k + n]

@@ -70,6 +70,7 @@ PROPELLERS = np.dtype([
 
 _SPIN = (1.0, -1.0, 1.0, -1.0)                  # controller.vehicle_model.SPIN_DIRECTION
 _N_STATE = 13                                   # p (3), v (3), q (4), omega (3)
+_STEP_WORK = 36 + 6 + 9 + 9 + 6 * _N_STATE      # step's B_R_Pi, wrench, J^-1, R_WB, x, stage, k (4)
 _NO_CONTACT = np.zeros(6)                       # the contact wrench in the air (read only)
 
 
@@ -108,7 +109,9 @@ def _input_terms(model, props, rp: np.ndarray, wrench: np.ndarray, j_inv: np.nda
     """B_R_Pi (4 x 9, row-major) of the tilts, the wrench (4)-(5) [force (3) N, tau_B (3) N m; B]
     and the inverse of the total inertia I_B + sum_i B_R_Pi I_P B_R_Pi^T (eq (3)), row-major."""
     i_b, i_p, kf, arm = model["I_B_kgm2"], model["I_P_kgm2"], model["k_f_Ns2"], model["arm_length_m"]
-    j = np.zeros(9)
+    j = j_inv                        # the total inertia builds up where its inverse goes (no allocation)
+    for k in range(9):
+        j[k] = 0.0
     j[0], j[4], j[8] = i_b[0], i_b[1], i_b[2]
     for k in range(6):
         wrench[k] = 0.0
@@ -251,12 +254,14 @@ def derivatives(model, ground, props, x: np.ndarray) -> np.ndarray:
 @njit(cache=True)
 def step(model, ground, props, s, dt_s: float) -> None:
     """Advance the PLANT record s by dt_s with the propellers held (classic RK4)."""
-    rp, w, j_inv = np.empty((4, 9)), np.empty(6), np.empty(9)
+    # One allocation for the step's arrays (each costs some 20 ns; the tick runs a thousand a second).
+    work = np.empty(_STEP_WORK)
+    rp, w, j_inv = work[0:36].reshape((4, 9)), work[36:42], work[42:51]
+    r = work[51:60].reshape((3, 3))
+    x, stage = work[60:60 + _N_STATE], work[60 + _N_STATE:60 + 2 * _N_STATE]
+    k = work[60 + 2 * _N_STATE:].reshape((4, _N_STATE))
     _input_terms(model, props, rp, w, j_inv)
-    x = np.empty(_N_STATE)
     x[0:3], x[3:6], x[6:10], x[10:13] = s["p_W_m"], s["v_W_mps"], s["q_WB"], s["omega_B_radps"]
-    k = np.empty((4, _N_STATE))
-    stage = np.empty(_N_STATE)
     _derivatives(model, ground, props, rp, w, j_inv, x, k[0])
     for n in range(1, 4):
         h = dt_s if n == 3 else 0.5 * dt_s
@@ -275,7 +280,6 @@ def step(model, ground, props, s, dt_s: float) -> None:
     s["v_W_mps"][:] = stage[3:6]
     s["q_WB"][:] = stage[6:10]
     s["omega_B_radps"][:] = stage[10:13]
-    r = np.empty((3, 3))
     quat_to_rot_into(s["q_WB"], r)
     touching = 0
     if ground["enabled"] and stage[2] - ground["z_m"] < ground["reach_m"]:

@@ -13,7 +13,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
-class FlightMode(enum.Enum):
+class FastEnum(enum.Enum):
+    """An Enum hashed by identity, as its members are singletons: a dict or set lookup runs at C
+    speed instead of through Enum's Python-level __hash__ (some 0.3 us; the commander looks up
+    modes, phases and causes on every step)."""
+
+    __hash__ = object.__hash__
+
+
+class FlightMode(FastEnum):
     """PX4-style modes this vehicle flies (names as PX4 shows them)."""
 
     HOLD = "HOLD"            # AUTO.LOITER: hold position and attitude
@@ -28,7 +36,7 @@ class FlightMode(enum.Enum):
     ORBIT = "ORBIT"          # POSCTL.ORBIT: circle a point (MAV_CMD_DO_ORBIT)
 
 
-class FailsafeCause(enum.Enum):
+class FailsafeCause(FastEnum):
     """What triggered the active failsafe (PX4's failsafe causes)."""
 
     NONE = "none"
@@ -67,14 +75,14 @@ class ManualControl:
     throttle: float = 0.0
 
 
-class LandedState(enum.Enum):
+class LandedState(FastEnum):
     ON_GROUND = 1
     IN_AIR = 2
     TAKEOFF = 3
     LANDING = 4
 
 
-class Outcome(enum.Enum):
+class Outcome(FastEnum):
     """Result of a command (mirrors MAV_RESULT so the bridge maps it one to one)."""
 
     ACCEPTED = 0
@@ -111,7 +119,7 @@ class Severity(enum.IntEnum):
     DEBUG = 7
 
 
-class EventKind(enum.Enum):
+class EventKind(FastEnum):
     ARMED = "armed"
     DISARMED = "disarmed"
     MODE_CHANGED = "mode_changed"
@@ -132,7 +140,7 @@ class Event:
     text: str
 
 
-class SetpointFrame(enum.Enum):
+class SetpointFrame(FastEnum):
     WORLD = "world"          # LOCAL_NED: absolute, in the local frame
     BODY = "body"            # BODY_NED: position offsets and velocities in the heading frame
 

@@ -31,7 +31,6 @@ failsafes then only warn.
 
 from __future__ import annotations
 
-import enum
 import math
 from typing import TYPE_CHECKING, Callable
 
@@ -45,7 +44,7 @@ from controller.trajectories import PoseTrajectory
 from controller.vehicle_model import SPIN_DIRECTION, hover_rotor_speed_radps
 from firmware_sim import actuators, failure_detector
 from firmware_sim.failures import ActuatorFailure, FailureMonitor
-from firmware_sim.api import (ACCEPTED, CommandResult, EventKind, FlightMode, LandedState, Outcome,
+from firmware_sim.api import (ACCEPTED, CommandResult, EventKind, FastEnum, FlightMode, LandedState, Outcome,
                               PositionSetpoint, AttitudeSetpoint, Severity)
 from firmware_sim.offboard import OffboardInput, check_attitude, check_position, retarget_position
 from firmware_sim.records import field_view
@@ -55,7 +54,7 @@ if TYPE_CHECKING:
     from firmware_sim.navigator import Navigator
 
 
-class Phase(enum.Enum):
+class Phase(FastEnum):
     """What drives the rotors, beneath the flight mode."""
 
     DISARMED = "disarmed"

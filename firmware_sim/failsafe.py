@@ -174,8 +174,8 @@ class Failsafes:
         if self._manual_since_arming and p["COM_RC_IN_MODE"] != 4 and not int(p["COM_RCL_EXCEPT"]) & excepted:
             yield FailsafeCause.MANUAL_CONTROL_LOSS, manual_lost, _LINK_LOSS_ACTION.get(int(p["NAV_RCL_ACT"]), A.NONE)
         if nav.flying and p["GF_ACTION"] > 0:
-            yield (FailsafeCause.GEOFENCE, nav.breach(self._checked_position()) is not Breach.NONE,
-                   _GEOFENCE_ACTION[int(p["GF_ACTION"])])
+            breached = not nav.geofence.is_empty and nav.breach(self._checked_position()) is not Breach.NONE
+            yield FailsafeCause.GEOFENCE, breached, _GEOFENCE_ACTION[int(p["GF_ACTION"])]
         warning = self._battery_warning.item()
         critical, emergency = _BATTERY_ACTION[int(p["COM_LOW_BAT_ACT"])]
         for level, action in ((WARNING_LOW, A.WARN), (WARNING_CRITICAL, critical), (WARNING_EMERGENCY, emergency)):
@@ -185,9 +185,8 @@ class Failsafes:
         """Where the fence is checked: the estimate, or with GF_PREDICT where braking now would stop;
         with GF_SOURCE 1 the GPS receiver's last fix (the estimate while it has none)."""
         nav = self._nav
-        gps = nav.state["sensors"]["gps"]
-        if nav.params["GF_SOURCE"] == 1 and gps["fix_type"] >= GPS_FIX_3D:
-            return gps["p_W_m"].copy()
+        if nav.params["GF_SOURCE"] == 1 and nav.state["sensors"]["gps"]["fix_type"] >= GPS_FIX_3D:
+            return nav.state["sensors"]["gps"]["p_W_m"].copy()
         if not nav.params["GF_PREDICT"]:
             return nav.position_W_m
         return nav.commander.reference.stop_point(nav.now_us * 1e-6)

@@ -47,6 +47,15 @@ class Geofence:
         self._polygons: list[tuple[list[tuple[float, float]], bool]] = []
         self._circles: list[tuple[float, float, float, bool]] = []
 
+    @property
+    def is_empty(self) -> bool:
+        """Whether there is nothing to breach: no distance or altitude limit and no zones."""
+        p = self._params
+        if p["GF_MAX_HOR_DIST"] > 0.0 or p["GF_MAX_VER_DIST"] > 0.0:
+            return False
+        self._project()
+        return not (self._polygons or self._circles)
+
     def breach(self, p_W_m: np.ndarray, home_W_m: np.ndarray) -> Breach:
         """Why the point p_W_m (3,) [m; W] breaks the fence, or Breach.NONE."""
         p = self._params

@@ -369,6 +369,8 @@ class MissionProtocol:
 
     def _progress_messages(self, time_us: int) -> list[Output]:
         plans, p = self._plans, self._progress
+        if plans.current_seq == p.current_seq and plans.last_reached == p.reached_seq and time_us < p.next_current_us:
+            return []                   # the usual poll (100 Hz per link): nothing changed, nothing due
         out: list[Output] = []
         count = plans.count(PlanKind.MISSION)
         changed = False

@@ -148,7 +148,7 @@ class Commander:
         if self.crashed or self.terminated:
             what = "crashed" if self.crashed else "flight terminated"
             return f"{what}: reboot the vehicle (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN) to arm again"
-        if self._s["fd"]["rotor_failed"].any() or self._s["fd"]["servo_failed"].any():
+        if failure_detector.any_failed(self._s["fd"]):
             return "an actuator failed in flight: reboot the vehicle to arm again"
         if not p["MOT_W_MIN"] < p["MOT_W_REST"] < p["MOT_W_MAX"] <= p["ESC_W_MAX_HW"]:
             return "rotor speeds: need MOT_W_MIN < MOT_W_REST < MOT_W_MAX <= ESC_W_MAX_HW"

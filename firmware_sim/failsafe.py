@@ -185,8 +185,10 @@ class Failsafes:
         """Where the fence is checked: the estimate, or with GF_PREDICT where braking now would stop;
         with GF_SOURCE 1 the GPS receiver's last fix (the estimate while it has none)."""
         nav = self._nav
-        if nav.params["GF_SOURCE"] == 1 and nav.state["sensors"]["gps"]["fix_type"] >= GPS_FIX_3D:
-            return nav.state["sensors"]["gps"]["p_W_m"].copy()
+        if nav.params["GF_SOURCE"] == 1:
+            gps = nav.state["sensors"]["gps"]
+            if gps["fix_type"] >= GPS_FIX_3D:
+                return gps["p_W_m"].copy()
         if not nav.params["GF_PREDICT"]:
             return nav.position_W_m
         return nav.commander.reference.stop_point(nav.now_us * 1e-6)

@@ -76,6 +76,15 @@ def configure(params, dt_s: float) -> np.void:
 
 
 @njit(cache=True)
+def any_failed(fd) -> bool:
+    """Whether the detector has found an actuator failed (a reboot clears it)."""
+    for i in range(4):
+        if fd["rotor_failed"][i] or fd["servo_failed"][i]:
+            return True
+    return False
+
+
+@njit(cache=True)
 def follow(fd, esc, servo) -> None:
     """The models start from what the actuators do now (at arming, at a hand-over to the law)."""
     for i in range(4):

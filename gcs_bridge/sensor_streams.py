@@ -15,6 +15,7 @@ import math
 import numpy as np
 from numba import njit
 
+from firmware_sim.failure_detector import any_failed
 from firmware_sim.geodesy import geodetic_from_local
 from firmware_sim.sensors import ACCEL, BARO, GPS, GYRO, MAG
 from gcs_bridge import frames
@@ -199,7 +200,7 @@ def sensor_bits(s) -> tuple[int, int, int]:
     the battery's monitor connected and unhealthy from its low warning on (as PX4's)."""
     sen, st, fd = s["sensors"], s["estimator"]["status"], s["fd"]
     present, health = CONTROLS, 0
-    if not (fd["rotor_failed"].any() or fd["servo_failed"].any()):
+    if not any_failed(fd):
         health |= SENSOR_MOTOR_OUTPUTS
     for code in range(len(SENSOR_BIT)):
         if sen["present"][code]:

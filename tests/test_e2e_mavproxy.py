@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 import time
+from contextlib import contextmanager
 from pathlib import Path
 
 from firmware_sim.params import PARAM_SPECS
@@ -65,11 +66,27 @@ class Console:
         self.proc.stdin.flush()
 
 
+@contextmanager
+def mavproxy_on(sim, cwd):
+    """MAVProxy (a Console) on the GCS link of `sim` (conftest's SimProcess) for the with-block;
+    then end of input, on which MAVProxy quits, and Ctrl-C to the vehicle, which must exit cleanly."""
+    console = Console.start(sim.gcs_remote, cwd)
+    try:
+        yield console
+        console.proc.stdin.close()
+        console.proc.wait(timeout=30)
+    finally:
+        if console.proc.poll() is None:
+            console.proc.kill()
+        console.proc.wait()
+        console.close()
+        code, out = sim.stop()
+    assert code == 0, out
+
+
 def test_mavproxy_connects_downloads_parameters_and_arms(tiltquad_sim, tmp_path):
     sim = tiltquad_sim("--status-interval", "0")
-    console = Console.start(sim.gcs_remote, tmp_path)
-    proc = console.proc
-    try:
+    with mavproxy_on(sim, tmp_path) as console:
         console.expect("Detected vehicle 1:1")
         console.expect("Mode LOITER")                               # PX4's Hold, decoded by MAVProxy
         console.expect(f"Received {len(PARAM_SPECS)} parameters", timeout_s=PARAMETERS_WITHIN_S)
@@ -92,12 +109,3 @@ def test_mavproxy_connects_downloads_parameters_and_arms(tiltquad_sim, tmp_path)
         console.send("arm throttle")
         console.expect("COMPONENT_ARM_DISARM: ACCEPTED")
         console.expect("ARMED")
-        proc.stdin.close()                                          # end of input: MAVProxy quits
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
-        console.close()
-        code, out = sim.stop()
-    assert code == 0, out

@@ -19,7 +19,7 @@ from mavsdk.plugins.mission import MissionItem, MissionPlan
 from pymavlink import mavutil
 
 from firmware_sim.params import PARAM_SPECS
-from test_e2e_mavproxy import Console
+from test_e2e_mavproxy import mavproxy_on
 
 M = mavutil.mavlink
 LAT0, LON0 = 47.397742, 8.545594
@@ -105,9 +105,7 @@ WAYPOINTS = "QGC WPL 110\n" + "".join(
 def test_mavproxy_loads_and_lists_a_waypoint_file(tiltquad_sim, tmp_path):
     (tmp_path / "square.txt").write_text(WAYPOINTS)
     sim = tiltquad_sim("--status-interval", "0")
-    console = Console.start(sim.gcs_remote, tmp_path)
-    proc = console.proc
-    try:
+    with mavproxy_on(sim, tmp_path) as console:
         console.expect("Detected vehicle 1:1")
         console.send("wp load square.txt")
         console.expect("Sent all 4 waypoints")
@@ -120,15 +118,6 @@ def test_mavproxy_loads_and_lists_a_waypoint_file(tiltquad_sim, tmp_path):
             assert abs(float(fields[2]) - lat) < 2e-7 and abs(float(fields[3]) - lon) < 2e-7
             assert fields[4] == "10.000000"
             assert "p1=0.5" in line and "p2=1.0" in line and "p4=nan" in line
-        proc.stdin.close()
-        proc.wait(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
-        console.close()
-        code, out = sim.stop()
-    assert code == 0, out
 
 
 class Qgc:

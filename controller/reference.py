@@ -8,7 +8,8 @@ Time is an argument (seconds); nothing here reads a clock.
 
 Position = base + an optional exponential transient (a stream, or a braking) + a sum of
 rest-to-rest displacement segments. A retarget adds the segment (new target - old target)
-starting then; each segment starts at rest, so the sum stays C^3. Attitude = R_base @ B_1(t) @
+starting then; each segment starts at rest, so the sum stays C^3 (a speed change splits a
+cruising segment in two whose sum is, see change_speed). Attitude = R_base @ B_1(t) @
 ... @ B_n(t), each B_i = exp([u_i]^ phi_i(t)) about a fixed axis; a retarget appends the
 geodesic from I to R_old_target^T R_new_target. Finished segments, decayed transients and
 finished leading factors fold into the bases (`fold`), at `next_fold_s` at the earliest.
@@ -25,8 +26,8 @@ import numpy as np
 
 from controller import reference_eval
 from controller.reference_eval import REFERENCE
-from controller.reference_parts import (E_AXES, EULER_MIDDLE_MAX_RAD, AxisFactor, ExpPoly, MotionLimits,
-                                        ProfileAt, RestToRestProfile, VecExpPoly, brake_limit, brake_rate,
+from controller.reference_parts import (E_AXES, EULER_MIDDLE_MAX_RAD, S_ACC_PEAK, AxisFactor, ExpPoly,
+                                        MotionLimits, ProfileAt, RestToRestProfile, VecExpPoly, brake_limit, brake_rate,
                                         euler_chain, euler_derivatives, euler_xyz, orthonormalize, rates_of,
                                         relative_rates)
 from controller.rotations import rot_z, so3_exp, so3_log
@@ -149,6 +150,40 @@ class Retargetable:
             wdot_max_radps2=old.wdot_max_radps2 if wdot_max_radps2 is None else wdot_max_radps2)
 
     # ------------------------------------------------------------------ commands
+
+    def change_speed(self, t_s: float, v_max_mps: float, a_max_mps2: float) -> bool:
+        """Let the move under way cruise at v_max_mps from t_s on without stopping first, as PX4's
+        flight tasks change speed: its speed goes smoothly from the old v0 to v1 = v_max_mps within
+        a_max_mps2, and it still comes to rest on its target. Only for a lone move cruising at t_s
+        (nothing streams or brakes, no other move overlaps) with room left to reach v1 and stop;
+        returns whether it was changed (if not, nothing was).
+
+        The move becomes two that add up to it until t_s: one cruising at v0 that slows to rest over
+        T = S_ACC_PEAK max(v0, v1) / a_max_mps2 from t_s, and one from rest at t_s that speeds up to
+        v1 over the same T. Their sum goes from v0 to v1 as v0 + (v1 - v0) S((t - t_s) / T), its
+        acceleration at most a_max_mps2, continuous up to the jerk at t_s; the final slowing down
+        takes T too.
+        """
+        self._fold(t_s)
+        if self._p_streaming or self._p_piece is not None or len(self._p_segments) != 1:
+            return False
+        start, profile, _, unit = self._p_segments[0]
+        if not (profile.t_accel_s <= t_s - start <= profile.t_accel_s + profile.t_cruise_s and profile.v_peak > 0.0):
+            return False
+        v0, v1 = profile.v_peak, v_max_mps
+        ramp_s = S_ACC_PEAK * max(v0, v1) / a_max_mps2
+        done_m = profile.sample(t_s - start)[0]
+        slowing_m = 0.5 * v0 * ramp_s             # what the cruise at v0 covers while slowing to rest
+        new_m = profile.distance - done_m - slowing_m
+        if new_m < v1 * ramp_s:
+            return False
+        # The slowing part as a profile that began its ramp up T before t_s, ending it (at v0) then.
+        slowing = RestToRestProfile.with_ramps(2.0 * slowing_m, v0, ramp_s)
+        self._p_base = self._p_base + unit * (done_m - slowing_m)
+        self._p_segments = [(t_s - ramp_s, slowing, unit * slowing.distance, unit),
+                            (t_s, RestToRestProfile.with_ramps(new_m, v1, ramp_s), unit * new_m, unit)]
+        self._rebuild_position()
+        return True
 
     def retarget_position(self, t_s: float, p_W_m: np.ndarray) -> None:
         """Move to p_W_m (3,) [m; W] from time t_s on, rest to rest under the limits.

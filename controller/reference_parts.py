@@ -81,6 +81,19 @@ class RestToRestProfile:
         # reference_eval's profile words: distance, v_peak, T_a, duration, s at the cruise's start, k's.
         self.values = [distance, v_peak, t_accel, self.duration_s, 0.5 * v_peak * t_accel, k_acc, k_jerk]
 
+    @classmethod
+    def with_ramps(cls, distance: float, v_peak: float, t_accel_s: float) -> RestToRestProfile:
+        """The profile over `distance` that ramps up to v_peak in t_accel_s (and down in as long),
+        cruising between; its limits are v_peak and S_ACC_PEAK v_peak / t_accel_s. Needs
+        distance >= v_peak t_accel_s, the two ramps' length."""
+        if not (v_peak > 0.0 and t_accel_s > 0.0 and math.isfinite(distance)
+                and distance >= v_peak * t_accel_s * (1.0 - 1e-12)):
+            raise ValueError(f"no ramps of {t_accel_s!r} s to {v_peak!r} m/s fit in {distance!r} m")
+        new = object.__new__(cls)
+        new._set(distance, v_peak, S_ACC_PEAK * v_peak / t_accel_s, v_peak, t_accel_s,
+                 max(0.0, distance / v_peak - t_accel_s))
+        return new
+
     def stretched(self, duration_s: float) -> RestToRestProfile:
         """The same shape slowed down to last duration_s >= self.duration_s (limits still hold)."""
         if duration_s < self.duration_s * (1.0 - 1e-12) - 1e-12:

@@ -245,13 +245,20 @@ class Navigator:
         """A rest-to-rest move of the reference to target_W_m (3,) under the auto limits (see the
         module docstring), at speed_xy_mps horizontally (default: cruise_mps), climbing at up_mps
         (default: MPC_Z_V_AUTO_UP)."""
-        p, ref = self.params, self.commander.reference
-        d = np.asarray(target_W_m, dtype=float) - ref.target_position
+        ref = self.commander.reference
+        v_max, a_max = self._auto_limits(np.asarray(target_W_m, dtype=float) - ref.target_position, speed_xy_mps,
+                                         up_mps)
+        ref.set_limits(v_max_mps=v_max, a_max_mps2=a_max)
+        retarget_position(ref, t_s, np.asarray(target_W_m, dtype=float))
+
+    def _auto_limits(self, d_W_m: np.ndarray, speed_xy_mps: float | None = None,
+                     up_mps: float | None = None) -> tuple[float, float]:
+        """(speed [m/s], acceleration [m/s^2]) limits along d_W_m (3,) of a move as move_to plans it."""
+        p = self.params
         v_xy = self.cruise_mps if speed_xy_mps is None else min(speed_xy_mps, p["MPC_XY_VEL_MAX"])
         v_up = min(p["MPC_Z_V_AUTO_UP"] if up_mps is None else up_mps, p["MPC_Z_VEL_MAX_UP"])
-        ref.set_limits(v_max_mps=along_line(d, v_xy, v_up, min(p["MPC_Z_V_AUTO_DN"], p["MPC_Z_VEL_MAX_DN"])),
-                       a_max_mps2=along_line(d, p["MPC_ACC_HOR"], p["MPC_ACC_UP_MAX"], p["MPC_ACC_DOWN_MAX"]))
-        retarget_position(ref, t_s, np.asarray(target_W_m, dtype=float))
+        return (along_line(d_W_m, v_xy, v_up, min(p["MPC_Z_V_AUTO_DN"], p["MPC_Z_VEL_MAX_DN"])),
+                along_line(d_W_m, p["MPC_ACC_HOR"], p["MPC_ACC_UP_MAX"], p["MPC_ACC_DOWN_MAX"]))
 
     def turn_to(self, t_s: float, R_WD: np.ndarray) -> None:
         retarget_orientation(self.commander.reference, t_s, R_WD)
@@ -410,8 +417,10 @@ class Navigator:
             self.orbit.reset()
 
     def _replan(self) -> None:
-        """The move under way again, at the present speeds; not once it is slowing down to its end
-        within them (replanned, its last centimetres would be a new move at full acceleration)."""
+        """The move under way at the present speeds: a cruising one changes speed smoothly
+        (Retargetable.change_speed); any other brakes and is planned again from where it stops,
+        but not once it is slowing down to its end within them (replanned, its last centimetres
+        would be a new move at full acceleration)."""
         ref, t = self.commander.reference, self.now_us * 1e-6
         v = self._reference_v_W_mps
         if ref.is_slowing_to_rest(t) and math.hypot(v.item(0), v.item(1)) <= self.cruise_mps:
@@ -419,6 +428,10 @@ class Navigator:
         if (self.commander.mode in (FlightMode.HOLD, FlightMode.MISSION, FlightMode.RTL) and self.flying
                 and not self._descending and not ref.is_streaming_position and not ref.is_settled(t)):
             target = ref.target_position
+            v_max, a_max = self._auto_limits(target - self.state["reference"]["p_W_m"])
+            if ref.change_speed(t, v_max, a_max):
+                ref.set_limits(v_max_mps=v_max, a_max_mps2=a_max)
+                return
             ref.hold_position(t)
             self.move_to(t, target)
 

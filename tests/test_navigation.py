@@ -215,14 +215,18 @@ def test_reposition_flies_at_its_speed_and_a_speed_change_applies_to_the_move_un
     assert v.reposition(80.0, 0.0, math.nan, speed_mps=2.0).accepted
     run_lockstep(v, 8.0)
     assert rec.max_ref_speed() == pytest.approx(2.0, abs=1e-6)
-    # The move under way is re-planned: it brakes while the new one speeds up (their sum passes the
-    # new speed briefly, when it is lower), then flies at the new speed.
-    assert v.change_speed(4.0).accepted                                 # DO_CHANGE_SPEED, ground speed: at once
-    run_lockstep(v, 6.0)
-    assert rec.max_ref_speed(t0=v.time_us * 1e-6 - 2.0) == pytest.approx(4.0, abs=1e-3)
-    assert v.set_parameter("MPC_XY_VEL_MAX", 3.0) == 3.0                # and the limit, under way too
-    run_lockstep(v, 6.0)
-    assert rec.max_ref_speed(t0=v.time_us * 1e-6 - 2.0) == pytest.approx(3.0, abs=0.01)
+    # The cruising move changes speed as it goes, as PX4's flight task does: straight from the old
+    # speed to the new one, no braking first, within MPC_ACC_HOR.
+    for change, speed in ((lambda: v.change_speed(4.0).accepted, 4.0),              # DO_CHANGE_SPEED: at once
+                          (lambda: v.set_parameter("MPC_XY_VEL_MAX", 3.0) == 3.0, 3.0)):   # the limit, under way too
+        t_change, old_speed = v.time_us * 1e-6, math.hypot(*v.state["reference"]["v_W_mps"][:2])
+        assert change()
+        run_lockstep(v, 6.0)
+        speeds = [math.hypot(*r[:2]) for t, _p, _v, r, _q, _m in rec.samples if t >= t_change]
+        steps = np.diff(speeds) * np.sign(speed - old_speed)
+        assert np.all(steps >= -1e-9), speeds
+        assert speeds[-1] == pytest.approx(speed, abs=1e-6)
+        assert max(np.abs(np.diff(speeds))) * 50 <= v.params["MPC_ACC_HOR"]
     assert run_until(v, lambda: v.commander.reference.is_settled(v.time_us * 1e-6), 40.0)
     run_lockstep(v, 1.0)
     np.testing.assert_allclose(v.state["truth"]["p_W_m"], (80.0, 0.0, 3.0), atol=0.01)

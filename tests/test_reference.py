@@ -555,6 +555,52 @@ def test_set_limits_applies_to_new_moves() -> None:
     assert ref.limits.a_max_mps2 == 1.0
 
 
+def cruising_move(v0: float, a_max: float, distance: float) -> tuple[Retargetable, RestToRestProfile]:
+    """A reference starting a move of `distance` along x at t = 0 under (v0, a_max), and its profile."""
+    ref = new_reference(limits=MotionLimits(v0, a_max, 1.0, 1.0))
+    ref.retarget_position(0.0, np.array([distance, 0.0, 1.0]))
+    return ref, RestToRestProfile(distance, v0, a_max)
+
+
+@SETTINGS
+@given(st.floats(0.5, 8.0), st.floats(0.5, 8.0), st.floats(1.0, 6.0), st.floats(0.0, 1.0))
+def test_change_speed_while_cruising_goes_smoothly_to_the_new_speed_and_stops_on_the_target(v0, v1, a_max, when):
+    ref, profile = cruising_move(v0, a_max, 200.0)
+    ramp_s = 1.875 * max(v0, v1) / a_max
+    # The latest change with room left: half a ramp of v0 and two of v1 before the target.
+    latest_s = 1.5 * profile.t_accel_s + profile.t_cruise_s - (0.5 + v1 / v0) * ramp_s - 1e-6
+    t_change = profile.t_accel_s + when * (latest_s - profile.t_accel_s)
+    before = ref.sample(t_change).copy()
+    assert ref.change_speed(t_change, v1, a_max)
+    assert_no_jump(before, ref, t_change)
+    ts = t_change + np.linspace(0.0, ramp_s, 400)
+    samples = [ref.sample(t).copy() for t in ts]
+    speeds = np.array([s["v_W_mps"][0] for s in samples])
+    steps = np.diff(speeds) * np.sign(v1 - v0)
+    assert np.all(steps >= -1e-9), "the speed goes one way only: no dip, no overshoot"
+    assert speeds[-1] == pytest.approx(v1, abs=1e-9)
+    assert max(abs(s["a_W_mps2"][0]) for s in samples) <= a_max * (1.0 + 1e-9)
+    assert_derivatives(ref.sample, [t_change + 0.3 * ramp_s, t_change + 0.7 * ramp_s], tol=1e-5)
+    t_end = t_change + 300.0 / min(v0, v1)
+    assert ref.is_settled(t_end)
+    assert np.array_equal(ref.sample(t_end)["p_W_m"], [200.0, 0.0, 1.0])
+
+
+def test_change_speed_leaves_what_is_not_a_lone_cruising_move_alone() -> None:
+    a_max, v0 = 1.0, 2.0
+    speeding_up = cruising_move(v0, a_max, 50.0)[0]                 # still speeding up at 1 s
+    short = cruising_move(v0, a_max, 12.0)[0]                       # cruising at 6 s, but too close to its end
+    overlapping = cruising_move(v0, a_max, 50.0)[0]
+    overlapping.retarget_position(5.0, np.array([50.0, 10.0, 1.0]))
+    streaming = new_reference()
+    streaming.stream_position(0.0, np.array([1.0, 0.0, 1.0]))
+    for ref, t in ((speeding_up, 1.0), (short, 6.0), (overlapping, 6.0), (streaming, 0.5)):
+        ref.fold(t)
+        revision = ref.revision
+        assert not ref.change_speed(t, 4.0, a_max)
+        assert ref.revision == revision
+
+
 def test_stream_position_is_continuous_and_follows_a_consistent_stream() -> None:
     ref = new_reference()
     ref.retarget_position(0.0, np.array([2.0, 0.0, 1.0]))

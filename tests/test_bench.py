@@ -59,7 +59,9 @@ def test_bench_json_has_every_key_and_the_markdown_page_says_the_same(capsys, tm
         if key in bench.TARGETS:
             shown = f"{value:.3g}" if isinstance(value, float) else str(value)
             assert f"| {key} | {shown} |" in text, key
-    assert "lockstep figures: median of 1 runs" in text
+    steal_pct = results["context"]["lockstep_steal_pct"]
+    assert math.isnan(steal_pct) or 0.0 <= steal_pct <= 100.0
+    assert "lockstep figures: median of 1 runs" in text and f"took {steal_pct:.1f} % of the CPUs' time" in text
     assert "| fleet_realtime.2 | late " in text and f"| fleet_lockstep_vehicle_s_per_s.3 | {rates['3']:.3g} |" in text
 
 
@@ -71,7 +73,7 @@ def test_targets_are_judged_as_targets_says():
     assert met["command_ack_p99_ms"] and met["startup_to_heartbeat_s"]
     results["tick_us"] = {stage: {"median": 1.0, "p99": 2.0} for stage in STAGES}
     results["targets_met"], results["runs"] = met, bench.RUNS
-    results["context"] = {"cpus": 2, "load_1min": 0.5, "repeats": 1, "loop_cpu": 1}
+    results["context"] = {"cpus": 2, "load_1min": 0.5, "repeats": 1, "loop_cpu": 1, "lockstep_steal_pct": 4.0}
     table = bench.format_table(results)
     for key in KEYS - {"tick_us"}:
         assert key in table
@@ -94,5 +96,5 @@ def test_a_loop_cpu_this_process_may_not_use_is_refused_before_anything_runs(cap
 
 
 def test_the_steal_time_of_one_cpu_is_part_of_all_cpus_steal_time():
-    one_ms = bench_realtime._steal_ms(0)
-    assert 0.0 <= one_ms <= bench_realtime._steal_ms(-1)
+    one_ms = bench_realtime.steal_ms(0)
+    assert 0.0 <= one_ms <= bench_realtime.steal_ms(-1)

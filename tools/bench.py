@@ -333,7 +333,8 @@ def _rows(results: dict) -> list[tuple[str, str, str, str]]:
 
 def _context_line(results: dict) -> str:
     c = results["context"]
-    return (f"{c['cpus']} CPUs, load {c['load_1min']:.2f} at start; lockstep figures: median of {c['repeats']} runs; "
+    return (f"{c['cpus']} CPUs, load {c['load_1min']:.2f} at start; lockstep figures: median of {c['repeats']} runs, "
+            f"while the hypervisor took {c['lockstep_steal_pct']:.1f} % of the CPUs' time (steal); "
             f"the loops with links alone on CPU {c['loop_cpu']} (-1: none)")
 
 
@@ -357,10 +358,14 @@ def format_markdown(results: dict) -> str:
 def run_all(args: argparse.Namespace) -> dict:
     results: dict = {}
     load_at_start = os.getloadavg()[0]
+    steal_at_start_ms, wall_at_start_s = bench_realtime.steal_ms(), time.monotonic()
     lockstep = measure_lockstep(args.flight_s, args.repeats)
     tick_us = lockstep.pop("tick_us")
     cpu = bench_loop_cpu(args.loop_cpu)
     links = measure_links(args.flight_s, args.repeats, cpu)
+    # What the hypervisor took of every CPU meanwhile: on a shared VM the lockstep figures swing with it.
+    lockstep_steal_pct = 100.0 * (bench_realtime.steal_ms() - steal_at_start_ms) / (
+        (time.monotonic() - wall_at_start_s) * 1e3 * (os.cpu_count() or 1))
     tick_us.update(links.pop("tick_us"))
     results.update(lockstep_rtf=lockstep["lockstep_rtf"], lockstep_rtf_links=links["lockstep_rtf_links"])
     results.update(bench_realtime.measure_realtime(args.realtime_s, args.rt_priority, cpu, args.idle_poll))
@@ -376,7 +381,7 @@ def run_all(args: argparse.Namespace) -> dict:
     results["targets_met"] = targets_met(results)
     results["runs"] = RUNS
     results["context"] = {"cpus": os.cpu_count(), "load_1min": load_at_start, "repeats": args.repeats,
-                          "loop_cpu": links["loop_cpu"]}
+                          "loop_cpu": links["loop_cpu"], "lockstep_steal_pct": lockstep_steal_pct}
     return results
 
 

@@ -252,7 +252,7 @@ def _stall_probe(result_path: str, duration_s: float, rt_priority: int, cpu: int
     priority = min(rt_priority + 1, RT_PRIORITY_RANGE[1]) if rt_priority else 0
     period_ns = _PROBE_PERIOD_US * 1000
     lateness_us = np.empty(int(duration_s * 1e9 // period_ns))
-    steal_at_start_ms = _steal_ms(cpu)
+    steal_at_start_ms = steal_ms(cpu)
     with realtime_priority(priority) as granted, fine_timer_slack():
         start_ns = time.monotonic_ns()
         for k in range(lateness_us.size):
@@ -267,12 +267,12 @@ def _stall_probe(result_path: str, duration_s: float, rt_priority: int, cpu: int
         "machine_overruns": int(np.count_nonzero(lateness_us > loop_tick_us)),
         "machine_rt_priority": priority if granted else 0,
         "machine_loop_cpu": cpu,
-        "machine_steal_ms": _steal_ms(cpu) - steal_at_start_ms,
+        "machine_steal_ms": steal_ms(cpu) - steal_at_start_ms,
     }))
     return 0
 
 
-def _steal_ms(cpu: int = -1) -> float:
+def steal_ms(cpu: int = -1) -> float:
     """The time the hypervisor has run something else on CPU `cpu` (-1: on all of them,
     summed) since boot [ms; in clock ticks, 10 ms here]: Linux's steal time in /proc/stat. NaN
     where there is none."""

@@ -156,7 +156,7 @@ class Retargetable:
         flight tasks change speed: its speed goes smoothly from the old v0 to v1 = v_max_mps within
         a_max_mps2, and it still comes to rest on its target. Only for a lone move cruising at t_s
         (nothing streams or brakes, no other move overlaps) with room left to reach v1 and stop;
-        returns whether it was changed (if not, nothing was).
+        returns whether the move now cruises at v1 (if not, nothing changed).
 
         The move becomes two that add up to it until t_s: one cruising at v0 that slows to rest over
         T = S_ACC_PEAK max(v0, v1) / a_max_mps2 from t_s, and one from rest at t_s that speeds up to
@@ -171,6 +171,8 @@ class Retargetable:
         if not (profile.t_accel_s <= t_s - start <= profile.t_accel_s + profile.t_cruise_s and profile.v_peak > 0.0):
             return False
         v0, v1 = profile.v_peak, v_max_mps
+        if v1 == v0:
+            return True
         ramp_s = S_ACC_PEAK * max(v0, v1) / a_max_mps2
         done_m = profile.sample(t_s - start)[0]
         slowing_m = 0.5 * v0 * ramp_s             # what the cruise at v0 covers while slowing to rest

@@ -599,6 +599,10 @@ def test_change_speed_leaves_what_is_not_a_lone_cruising_move_alone() -> None:
         revision = ref.revision
         assert not ref.change_speed(t, 4.0, a_max)
         assert ref.revision == revision
+    cruising = cruising_move(v0, a_max, 50.0)[0]
+    cruising.fold(6.0)
+    revision = cruising.revision
+    assert cruising.change_speed(6.0, v0, a_max) and cruising.revision == revision      # at that speed already
 
 
 def test_stream_position_is_continuous_and_follows_a_consistent_stream() -> None:

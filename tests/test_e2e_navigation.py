@@ -204,7 +204,8 @@ def test_mavsdk_flies_a_square_mission_and_returns_to_launch(tiltquad_sim):
 
 def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
     """goto_location at DO_CHANGE_SPEED's speed, then at MPC_XY_CRUISE (PARAM_SET, what MAVSDK 1.x's
-    set_maximum_speed did), then a speed above MPC_XY_VEL_MAX flown at MPC_XY_VEL_MAX."""
+    set_maximum_speed did), then a speed above MPC_XY_VEL_MAX flown at MPC_XY_VEL_MAX; then a lower
+    speed set in the middle of a leg, taken without braking first."""
     legs = {}
 
     async def flight(system, watcher):
@@ -232,6 +233,14 @@ def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
         await param.set_param_float("MPC_XY_VEL_MAX", 2.5)
         await action.set_current_speed(6.0)
         await leg("MPC_XY_VEL_MAX 2.5", 30.0)
+        # Slower in the middle of a leg: straight from 2.5 m/s to 1 m/s, no braking first.
+        await action.goto_location(*lat_lon(0.0, 0.0), amsl, math.nan)
+        await first(telemetry.subscribe_position_velocity_ned(), lambda pv: pv.position.north_m < 20.0, 60, "under way")
+        t_change = watcher.now_s()
+        await action.set_current_speed(1.0)
+        await first(telemetry.subscribe_position_velocity_ned(),
+                    lambda pv: abs(pv.position.north_m) < 0.1 and abs(pv.velocity.north_m_s) < 0.05, 60, "back")
+        legs["slower under way"] = watcher.speeds(t_change, watcher.now_s(), target=True)
         await action.return_to_launch()
         await first(telemetry.subscribe_armed(), lambda armed: not armed, 120, "landed and disarmed")
 
@@ -240,6 +249,9 @@ def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
         planned, flown = (max(speeds) for speeds in legs[name])
         assert limit - 1e-3 <= planned <= limit + 1e-3, (name, planned)      # the reference: the speed, exactly
         assert limit <= flown <= 1.05 * limit, (name, flown)                  # tracked with the actuators' lags
+    slower = legs["slower under way"]
+    assert abs(slower[0] - 2.5) <= 1e-3 and all(b <= a + 1e-4 for a, b in zip(slower, slower[1:]))
+    assert 1.0 - 1e-3 <= slower[len(slower) // 2] <= 1.0 + 1e-3                  # cruising at the new speed
 
 
 def test_mavsdk_geofence_breach_returns_before_going_far(tiltquad_sim):

@@ -145,11 +145,16 @@ def test_record_command_records_until_its_duration(tmp_path):
     """`tiltquad record` as a subprocess, connecting to a vehicle that listens."""
     port = free_port("tcp")
     out = tmp_path / "cli.mcap"
+    # The recording must outlast the 2 simulated seconds stepped below, however long this machine
+    # takes for them (seconds as plain Python, NUMBA_DISABLE_JIT=1): timed on another vehicle first.
+    started = time.monotonic()
+    Vehicle().step(2000)
+    duration_s = 4.0 + 2.0 * (time.monotonic() - started)
     vehicle = Vehicle()
     with ZenohPublisher.open(session_config(listen=[f"tcp/127.0.0.1:{port}"], vehicle=True), vehicle) as publisher:
         publisher.attach()
         proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "record", "--connect", f"tcp/127.0.0.1:{port}",
-                                 "--duration", "4", "--progress", "0", "-o", str(out)],
+                                 "--duration", f"{duration_s:.1f}", "--progress", "0", "-o", str(out)],
                                 stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         deadline = time.monotonic() + WAIT_S
         while not publisher.matching("truth"):
@@ -160,7 +165,7 @@ def test_record_command_records_until_its_duration(tmp_path):
         for _ in range(20):                  # 2 simulated seconds, paced so the recorder sees it live
             vehicle.step(100)
             time.sleep(0.02)
-        output, _ = proc.communicate(timeout=30)
+        output, _ = proc.communicate(timeout=duration_s + 30.0)
     assert proc.returncode == 0, output
     assert "no sequence gap" in output and "tiltquad/1/truth" in output
     channels = read_recording(out)[1].topics

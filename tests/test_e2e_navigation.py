@@ -369,9 +369,11 @@ def test_px4_sitl_battery_drain_triggers_the_low_battery_action(tiltquad_sim):
     watcher = Watcher(sim.gcs_remote)
     try:
         watcher.take_off(3.0)
-        watcher.wait(lambda: watcher.said("Low battery"), 60, "low battery")
-        watcher.wait(lambda: PX4_LAND in watcher.modes, 60, "land")
-        watcher.wait(lambda: not watcher.armed, 60, "landed and disarmed")
+        # Wall-clock guards against a hang only: the drain runs on the vehicle's clock, which as
+        # plain Python (NUMBA_DISABLE_JIT=1) runs at half the wall's speed.
+        watcher.wait(lambda: watcher.said("Low battery"), 300, "low battery")
+        watcher.wait(lambda: PX4_LAND in watcher.modes, 300, "land")
+        watcher.wait(lambda: not watcher.armed, 300, "landed and disarmed")
     finally:
         watcher.close()
         code, out = sim.stop()

@@ -136,7 +136,9 @@ def test_signing_over_udp(tiltquad_sim):
         assert not master.motors_armed()
         master.setup_signing(hashlib.sha256(b"correct horse battery staple").digest(), sign_outgoing=True)
         assert flight.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
-        flight.pump(1.5)
+        deadline = time.monotonic() + 30.0
+        while not master.motors_armed() and time.monotonic() < deadline:
+            flight.pump(0.1)             # the next HEARTBEAT, a simulated second away: however long that is here
         assert master.motors_armed()
         assert master.mav.signing.goodsig_count > 0 and master.mav.signing.badsig_count == 0
     finally:

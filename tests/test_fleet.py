@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import pytest
+from numba.core import config as numba_config
 
 from controller.trajectories import paper_simulation_2
 from firmware_sim.fleet import Fleet
@@ -218,14 +219,20 @@ def test_a_fleet_that_cannot_be_laid_out_is_refused_before_it_starts(args, why):
     assert code == 2 and why in output and "system id" not in output
 
 
+# As plain Python (NUMBA_DISABLE_JIT=1) a tick costs ~2.3 ms: ten vehicles in real time tick at about
+# 1/25 of the wall's speed, and the wall-clock guards of a real-time fleet grow with it.
+FLEET_GUARD_SCALE = 25 if numba_config.DISABLE_JIT else 1
+
+
 def test_a_pymavlink_script_flies_ten_vehicles_of_one_process_each_to_its_own_setpoint(tiltquad_launch):
     """tools/fleet_demo.py against `tiltquad sim --count 10` in real time over loopback UDP:
     every vehicle armed, taken off and at its own OFFBOARD setpoint; each reports its own
     LOCAL_POSITION_NED (in its local frame) and GLOBAL_POSITION_INT (its home moved by that)."""
     fleet = tiltquad_launch(count=10, spacing_m=3.0, record=False)
     result = subprocess.run([sys.executable, "-m", "tools.fleet_demo", "--count", "10", "--api-port",
-                             str(fleet.api_remote_port), "--tolerance", "0.1", "--json"],
-                            capture_output=True, text=True, timeout=300)
+                             str(fleet.api_remote_port), "--tolerance", "0.1", "--json",
+                             "--timeout", str(60 * FLEET_GUARD_SCALE)],
+                            capture_output=True, text=True, timeout=300 * FLEET_GUARD_SCALE)
     assert result.returncode == 0, result.stdout + result.stderr + fleet.log_text()
     reports = json.loads(result.stdout.splitlines()[-1])
     assert [r["system_id"] for r in reports] == list(range(1, 11))

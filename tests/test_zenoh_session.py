@@ -6,6 +6,7 @@ import json
 import time
 
 import pytest
+import zenoh
 
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.zenoh_bus import session as zs
@@ -36,6 +37,17 @@ def test_vehicle_instances_listen_on_loopback_by_default_with_a_non_blocking_que
         assert get(conf, "scouting/multicast/enabled") is False
         assert get(conf, "transport/link/tx/queue/congestion_control/drop/wait_before_drop") == 0
         assert get(conf, "transport/link/tx/queue/size/data") == 16
+
+
+def test_a_router_relays_with_the_vehicle_s_deep_queue_and_a_tool_keeps_zenoh_s():
+    """A router relays a lockstep vehicle's bursts: 16 batches, as the vehicle's (zenoh's default of
+    2 dropped samples on their way to a recorder that lagged a millisecond); it still waits before
+    it drops, as zenoh does."""
+    router = zs.session_config(mode="router", listen=["tcp/127.0.0.1:7447"])
+    assert get(router, "transport/link/tx/queue/size/data") == 16
+    assert get(router, "transport/link/tx/queue/congestion_control/drop/wait_before_drop") > 0
+    tool = zs.client_config(parse(zs.add_client_arguments, []))
+    assert get(tool, "transport/link/tx/queue/size/data") == get(zenoh.Config(), "transport/link/tx/queue/size/data")
 
 
 def test_vehicle_options_replace_listen_and_add_connect():

@@ -41,15 +41,18 @@ ROUTER_PORT = 7447
 VEHICLE_PORT_BASE = 7448
 LOOPBACK = "127.0.0.1"
 
-# The vehicle's transmit queue. Periodic topics are put with CongestionControl.DROP; when a
-# subscriber falls behind and the queue is full, a put drops at once instead of waiting
-# (zenoh's default waits up to 1 ms per put, a whole tick). 16 batches of 64 kB (the most
-# zenoh allows) give a stalled subscriber about 1 MB of slack before anything is lost.
-_VEHICLE_TX = {
-    "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 0,
+# A deep transmit queue: 16 batches of 64 kB (the most zenoh allows) give a stalled subscriber
+# about 1 MB of slack before anything is lost (zenoh's default, 2 batches, drops a lockstep
+# vehicle's burst of a few hundred samples whenever the subscriber lags a millisecond). The
+# vehicle's, and a router's: it relays the same bursts.
+_DEEP_TX_QUEUE = {
     "transport/link/tx/queue/size/data": 16,
     "transport/link/tx/queue/size/interactive_high": 4,
 }
+# The vehicle's transmit queue. Periodic topics are put with CongestionControl.DROP; when a
+# subscriber falls behind and the queue is full, a put drops at once instead of waiting
+# (zenoh's default waits up to 1 ms per put, a whole tick).
+_VEHICLE_TX = {"transport/link/tx/queue/congestion_control/drop/wait_before_drop": 0, **_DEEP_TX_QUEUE}
 #: A client waits this long at start for its router, then fails.
 CLIENT_CONNECT_TIMEOUT_MS = 10_000
 #: Samples a subscriber without a callback keeps (the newest).
@@ -68,7 +71,8 @@ def session_config(*, mode: str = "peer", listen: Sequence[str] = (), connect: S
 
     mode: "peer", "router" or "client" (a client talks through the one peer or router it
     connects to, and does not listen).
-    vehicle: apply the vehicle's non-blocking transmit queue settings.
+    vehicle: apply the vehicle's non-blocking transmit queue settings. A router gets the same deep
+    queue (but waits, as zenoh does, before it drops).
     """
     if mode not in ("peer", "router", "client"):
         raise ValueError(f"zenoh mode {mode!r}: use peer, router or client")
@@ -82,9 +86,8 @@ def session_config(*, mode: str = "peer", listen: Sequence[str] = (), connect: S
     conf.insert_json5("scouting/multicast/enabled", "false")
     if mode == "client":
         conf.insert_json5("connect/timeout_ms", json.dumps(CLIENT_CONNECT_TIMEOUT_MS))
-    if vehicle:
-        for key, value in _VEHICLE_TX.items():
-            conf.insert_json5(key, json.dumps(value))
+    for key, value in (_VEHICLE_TX if vehicle else _DEEP_TX_QUEUE if mode == "router" else {}).items():
+        conf.insert_json5(key, json.dumps(value))
     return conf
 
 

@@ -78,7 +78,7 @@ def configure(params, dt_s: float) -> np.void:
 @njit(cache=True)
 def any_failed(fd) -> bool:
     """Whether the detector has found an actuator failed (a reboot clears it)."""
-    for i in range(4):
+    for i in range(len(fd["rotor_failed"])):
         if fd["rotor_failed"][i] or fd["servo_failed"][i]:
             return True
     return False

@@ -91,6 +91,7 @@ class Navigator:
         self.params = params
         self.state = state
         self._p_W_m, self._home_p_W_m = field_view(state, "estimate.p_W_m"), field_view(state, "navigator.home_p_W_m")
+        self._reference_p_W_m = field_view(state, "reference.p_W_m")
         self._reference_v_W_mps = field_view(state, "reference.v_W_mps")
         self.emit = emit
         self.refuse = refuse
@@ -428,7 +429,7 @@ class Navigator:
         if (self.commander.mode in (FlightMode.HOLD, FlightMode.MISSION, FlightMode.RTL) and self.flying
                 and not self._descending and not ref.is_streaming_position and not ref.is_settled(t)):
             target = ref.target_position
-            v_max, a_max = self._auto_limits(target - self.state["reference"]["p_W_m"])
+            v_max, a_max = self._auto_limits(target - self._reference_p_W_m)
             if ref.change_speed(t, v_max, a_max):
                 ref.set_limits(v_max_mps=v_max, a_max_mps2=a_max)
                 return

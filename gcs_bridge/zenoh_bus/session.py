@@ -86,7 +86,8 @@ def session_config(*, mode: str = "peer", listen: Sequence[str] = (), connect: S
     conf.insert_json5("scouting/multicast/enabled", "false")
     if mode == "client":
         conf.insert_json5("connect/timeout_ms", json.dumps(CLIENT_CONNECT_TIMEOUT_MS))
-    for key, value in (_VEHICLE_TX if vehicle else _DEEP_TX_QUEUE if mode == "router" else {}).items():
+    tx = _VEHICLE_TX if vehicle else _DEEP_TX_QUEUE if mode == "router" else {}
+    for key, value in tx.items():
         conf.insert_json5(key, json.dumps(value))
     return conf
 

@@ -8,8 +8,8 @@ Time is an argument (seconds); nothing here reads a clock.
 
 Position = base + an optional exponential transient (a stream, or a braking) + a sum of
 rest-to-rest displacement segments. A retarget adds the segment (new target - old target)
-starting then; each segment starts at rest, so the sum stays C^3 (a speed change splits a
-cruising segment in two whose sum is, see change_speed). Attitude = R_base @ B_1(t) @
+starting then; each segment starts at rest, so the sum stays C^3 (a speed change replaces a
+move's segments by others whose sum is C^3 too, see change_speed). Attitude = R_base @ B_1(t) @
 ... @ B_n(t), each B_i = exp([u_i]^ phi_i(t)) about a fixed axis; a retarget appends the
 geodesic from I to R_old_target^T R_new_target. Finished segments, decayed transients and
 finished leading factors fold into the bases (`fold`), at `next_fold_s` at the earliest.
@@ -26,10 +26,10 @@ import numpy as np
 
 from controller import reference_eval
 from controller.reference_eval import REFERENCE
-from controller.reference_parts import (E_AXES, EULER_MIDDLE_MAX_RAD, S_ACC_PEAK, AxisFactor, ExpPoly,
-                                        MotionLimits, ProfileAt, RestToRestProfile, VecExpPoly, brake_limit, brake_rate,
-                                        euler_chain, euler_derivatives, euler_xyz, orthonormalize, rates_of,
-                                        relative_rates)
+from controller.reference_parts import (E_AXES, EULER_MIDDLE_MAX_RAD, AxisFactor, ExpPoly, MotionLimits,
+                                        ProfileAt, RestToRestProfile, VecExpPoly, brake_limit, brake_rate,
+                                        changed_speed, euler_chain, euler_derivatives, euler_xyz, orthonormalize,
+                                        rates_of, relative_rates)
 from controller.rotations import rot_z, so3_exp, so3_log
 
 # A change smaller than this (m or rad) is no change: no segment is started for it.
@@ -152,39 +152,28 @@ class Retargetable:
     # ------------------------------------------------------------------ commands
 
     def change_speed(self, t_s: float, v_max_mps: float, a_max_mps2: float) -> bool:
-        """Let the move under way cruise at v_max_mps from t_s on without stopping first, as PX4's
-        flight tasks change speed: its speed goes smoothly from the old v0 to v1 = v_max_mps within
-        a_max_mps2, and it still comes to rest on its target. Only for a lone move cruising at t_s
-        (nothing streams or brakes, no other move overlaps) with room left to reach v1 and stop;
-        returns whether the move now cruises at v1 (if not, nothing changed).
-
-        The move becomes two that add up to it until t_s: one cruising at v0 that slows to rest over
-        T = S_ACC_PEAK max(v0, v1) / a_max_mps2 from t_s, and one from rest at t_s that speeds up to
-        v1 over the same T. Their sum goes from v0 to v1 as v0 + (v1 - v0) S((t - t_s) / T), its
-        acceleration at most a_max_mps2, continuous up to the jerk at t_s; the final slowing down
-        takes T too.
-        """
+        """Let the move under way go at v_max_mps from t_s on without stopping first, as PX4's
+        flight tasks change speed: smoothly from its speed to v1 = v_max_mps within a_max_mps2, and
+        it still comes to rest on its target (reference_parts.changed_speed). Only for a move along
+        one line (nothing streams or brakes; its segments, one or the two a speed change makes,
+        share a direction) that changed_speed can plan; returns whether the move now goes to v1
+        (if not, nothing changed)."""
         self._fold(t_s)
-        if self._p_streaming or self._p_piece is not None or len(self._p_segments) != 1:
+        segments = self._p_segments
+        if self._p_streaming or self._p_piece is not None or not segments:
             return False
-        start, profile, _, unit = self._p_segments[0]
-        if not (profile.t_accel_s <= t_s - start <= profile.t_accel_s + profile.t_cruise_s and profile.v_peak > 0.0):
+        unit = segments[0][3]
+        if any(not np.array_equal(u, unit) for _, _, _, u in segments):
             return False
-        v0, v1 = profile.v_peak, v_max_mps
-        if v1 == v0:
-            return True
-        ramp_s = S_ACC_PEAK * max(v0, v1) / a_max_mps2
-        done_m = profile.sample(t_s - start)[0]
-        slowing_m = 0.5 * v0 * ramp_s             # what the cruise at v0 covers while slowing to rest
-        new_m = profile.distance - done_m - slowing_m
-        if new_m < v1 * ramp_s:
+        moves = [(start, profile) for start, profile, _, _ in segments]
+        planned = changed_speed(t_s, moves, v_max_mps, a_max_mps2)
+        if planned is None:
             return False
-        # The slowing part as a profile that began its ramp up T before t_s, ending it (at v0) then.
-        slowing = RestToRestProfile.with_ramps(2.0 * slowing_m, v0, ramp_s)
-        self._p_base = self._p_base + unit * (done_m - slowing_m)
-        self._p_segments = [(t_s - ramp_s, slowing, unit * slowing.distance, unit),
-                            (t_s, RestToRestProfile.with_ramps(new_m, v1, ramp_s), unit * new_m, unit)]
-        self._rebuild_position()
+        shift_m, new_moves = planned
+        if new_moves is not moves:
+            self._p_base = self._p_base + unit * shift_m
+            self._p_segments = [(start, profile, unit * profile.distance, unit) for start, profile in new_moves]
+            self._rebuild_position()
         return True
 
     def retarget_position(self, t_s: float, p_W_m: np.ndarray) -> None:

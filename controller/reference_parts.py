@@ -1,6 +1,7 @@
 """The building blocks the reference is planned from (controller.reference assembles them).
 
-- `RestToRestProfile`: a scalar C^3 rest-to-rest motion under speed and acceleration limits;
+- `RestToRestProfile`: a scalar C^3 rest-to-rest motion under speed and acceleration limits, and
+  `changed_speed`, which plans moves of such profiles again for a new speed;
 - `ExpPoly` / `VecExpPoly`: the free response of a critically damped filter of order 4, which
   streams and braking use;
 - `AxisFactor` and the Euler-angle helpers: the factors of an attitude chain.
@@ -109,6 +110,57 @@ class RestToRestProfile:
     def sample(self, t_s: float) -> tuple[float, float, float, float]:
         """(s, s', s'', s''') at t_s after the start; at rest before 0 and after the end."""
         return function_sample(np.array([0.0, *self.values]), 0, KIND_PROFILE, t_s)
+
+
+#: A move along one line: (its start [s], its profile).
+Move = tuple[float, RestToRestProfile]
+
+
+def changed_speed(t_s: float, moves: list[Move], v1: float, a_max: float) -> tuple[float, list[Move]] | None:
+    """The moves along one line (the sum of whose profiles is the motion) planned again so that
+    from t_s on their sum goes smoothly to speed v1 > 0 within a_max, as PX4's flight tasks change
+    speed, and still comes to rest where it did. Returns (how far the base moves along the line [m],
+    the new moves), the moves themselves if they go at v1 already, or None: the change needs
+    the moves all cruising at t_s, or one move still speeding up to a lower speed than v1, and
+    room left to reach v1 and stop.
+
+    Cruising at v0 (the sum of the peaks): the moves become two that add up to them until t_s: one
+    at v0 that slows to rest over T = S_ACC_PEAK max(v0, v1) / a_max from t_s, and one from rest at
+    t_s that speeds up to v1 over the same T. Their sum goes from v0 to v1 as v0 + (v1 - v0)
+    S((t - t_s) / T), continuous up to the jerk at t_s; the final slowing down takes T too.
+
+    Speeding up to v0 < v1: the move keeps its ramp to v0 and a second one, from rest when that
+    ramp ends, ramps the rest of the way to v1 (each within a_max); at the end the second slows to
+    rest before the first begins to. Both then cruise, so a later change is the case above.
+    """
+    if any(t_s < start + profile.t_accel_s for start, profile in moves):
+        if len(moves) != 1:
+            return None
+        (start, profile), = moves
+        v0, t0_s = profile.v_peak, profile.t_accel_s
+        if v1 <= v0:
+            return None
+        ramp_s = S_ACC_PEAK * (v1 - v0) / a_max
+        cruise_s = (profile.distance - v0 * t0_s - (v0 + v1) * ramp_s) / v1       # the second move's
+        if cruise_s < 0.0:
+            return None
+        return 0.0, [(start, RestToRestProfile.with_ramps(v0 * (t0_s + 2.0 * ramp_s + cruise_s), v0, t0_s)),
+                     (start + t0_s, RestToRestProfile.with_ramps((v1 - v0) * (ramp_s + cruise_s), v1 - v0, ramp_s))]
+    if not all(t_s <= start + profile.t_accel_s + profile.t_cruise_s and profile.v_peak > 0.0
+               for start, profile in moves):
+        return None
+    v0 = sum(profile.v_peak for _, profile in moves)
+    if v1 == v0:
+        return 0.0, moves
+    ramp_s = S_ACC_PEAK * max(v0, v1) / a_max
+    done_m = sum(profile.sample(t_s - start)[0] for start, profile in moves)
+    slowing_m = 0.5 * v0 * ramp_s             # what the cruise at v0 covers while slowing to rest
+    new_m = sum(profile.distance for _, profile in moves) - done_m - slowing_m
+    if new_m < v1 * ramp_s:
+        return None
+    # The slowing part as a profile that began its ramp up T before t_s, ending it (at v0) then.
+    return done_m - slowing_m, [(t_s - ramp_s, RestToRestProfile.with_ramps(2.0 * slowing_m, v0, ramp_s)),
+                                (t_s, RestToRestProfile.with_ramps(new_m, v1, ramp_s))]
 
 
 class ProfileAt:

@@ -104,6 +104,10 @@ class Navigator:
         self.orbit = Orbit(self)
         self._manual_flight = ManualFlight(params)
         self._cruise_mps: float | None = None
+        # The speeds the move under way was given (move_to's speed_xy_mps, up_mps), which a
+        # replanning keeps: PX4's triplet carries them, so a PARAM_SET of MPC_XY_CRUISE does not
+        # override a reposition's speed, nor MPC_Z_V_AUTO_UP a takeoff's MPC_TKO_SPEED.
+        self._move_speeds: tuple[float | None, float | None] = (None, None)
         self._descending = False                         # a landing's descent is planned
         self._last_step_us = commander.now_us
         self._was_armed = False
@@ -247,6 +251,7 @@ class Navigator:
         module docstring), at speed_xy_mps horizontally (default: cruise_mps), climbing at up_mps
         (default: MPC_Z_V_AUTO_UP)."""
         ref = self.commander.reference
+        self._move_speeds = (speed_xy_mps, up_mps)
         v_max, a_max = self._auto_limits(np.asarray(target_W_m, dtype=float) - ref.target_position, speed_xy_mps,
                                          up_mps)
         ref.set_limits(v_max_mps=v_max, a_max_mps2=a_max)
@@ -382,10 +387,11 @@ class Navigator:
 
     def change_speed(self, speed_mps: float, ground_speed: bool) -> CommandResult:
         """MAV_CMD_DO_CHANGE_SPEED (or the mission item): a cruise speed > 0, else back to
-        MPC_XY_CRUISE; a ground speed applies to the move under way at once (PX4's
-        FlightModeManager), any other from the next move."""
+        MPC_XY_CRUISE; a ground speed applies to the move under way at once, even to one that
+        was given its own speed (PX4's FlightModeManager), any other from the next move."""
         self._cruise_mps = speed_mps if speed_mps > 0.0 else None
         if ground_speed:
+            self._move_speeds = (None, self._move_speeds[1])
             self._replan()
         return ACCEPTED
 
@@ -418,10 +424,11 @@ class Navigator:
             self.orbit.reset()
 
     def _replan(self) -> None:
-        """The move under way at the present speeds: a cruising one changes speed smoothly
-        (Retargetable.change_speed); any other brakes and is planned again from where it stops,
-        but not once it is slowing down to its end within them (replanned, its last centimetres
-        would be a new move at full acceleration)."""
+        """The move under way at the present speeds (its own, if it was given them): one cruising,
+        or speeding up to less than the new speed, changes speed smoothly (Retargetable.change_speed);
+        any other brakes and is planned again from where it stops, but not once it is slowing down
+        to its end within them (replanned, its last centimetres would be a new move at full
+        acceleration)."""
         ref, t = self.commander.reference, self.now_us * 1e-6
         v = self._reference_v_W_mps
         if ref.is_slowing_to_rest(t) and math.hypot(v.item(0), v.item(1)) <= self.cruise_mps:
@@ -429,12 +436,12 @@ class Navigator:
         if (self.commander.mode in (FlightMode.HOLD, FlightMode.MISSION, FlightMode.RTL) and self.flying
                 and not self._descending and not ref.is_streaming_position and not ref.is_settled(t)):
             target = ref.target_position
-            v_max, a_max = self._auto_limits(target - self._reference_p_W_m)
+            v_max, a_max = self._auto_limits(target - self._reference_p_W_m, *self._move_speeds)
             if ref.change_speed(t, v_max, a_max):
                 ref.set_limits(v_max_mps=v_max, a_max_mps2=a_max)
                 return
             ref.hold_position(t)
-            self.move_to(t, target)
+            self.move_to(t, target, *self._move_speeds)
 
     def _on_param_changed(self, name: str, _value: float) -> None:
         if name in _PARAMS_REPLANNING:

@@ -258,6 +258,54 @@ def test_a_speed_change_while_the_move_slows_to_its_end_leaves_it_alone(change):
     run_lockstep(v, 1.0)
     np.testing.assert_allclose(v.state["truth"]["p_W_m"], (10.0, 0.0, 3.0), atol=0.01)
 
+
+def test_a_faster_speed_while_the_move_speeds_up_goes_on_to_it_without_a_dip():
+    """MAVSDK's goto_location then set_current_speed: the second command lands while the move is
+    still speeding up; PX4's flight task goes on accelerating to the new speed."""
+    v = airborne(3.0)
+    rec = Recorder(v)
+    assert v.reposition(150.0, 0.0, math.nan).accepted                          # at MPC_XY_CRUISE, 5 m/s
+    run_lockstep(v, 0.5)
+    t_change = v.time_us * 1e-6
+    assert v.change_speed(8.0).accepted
+    run_lockstep(v, 8.0)
+    speeds = [math.hypot(*r[:2]) for t, _p, _v, r, _q, _m in rec.samples if t >= t_change]
+    assert np.all(np.diff(speeds) >= -1e-9), speeds
+    assert speeds[-1] == pytest.approx(8.0, abs=1e-6)
+    assert max(np.diff(speeds)) * 50 <= v.params["MPC_ACC_HOR"]
+    assert run_until(v, lambda: v.commander.reference.is_settled(v.time_us * 1e-6), 40.0)
+    run_lockstep(v, 1.0)
+    np.testing.assert_allclose(v.state["truth"]["p_W_m"], (150.0, 0.0, 3.0), atol=0.01)
+
+
+def test_a_move_keeps_its_own_speeds_through_a_cruise_parameter_change():
+    """PX4's triplet carries a reposition's speed and a takeoff's MPC_TKO_SPEED: a PARAM_SET of
+    MPC_XY_CRUISE or MPC_Z_V_AUTO_UP under way changes neither; MPC_XY_VEL_MAX still caps them,
+    and a ground-speed DO_CHANGE_SPEED still overrides the reposition's."""
+    v = airborne(3.0)
+    rec = Recorder(v)
+    assert v.reposition(80.0, 0.0, math.nan, speed_mps=2.0).accepted
+    run_lockstep(v, 6.0)
+    assert v.set_parameter("MPC_XY_CRUISE", 8.0) == 8.0
+    run_lockstep(v, 6.0)
+    assert rec.max_ref_speed() == pytest.approx(2.0, abs=1e-6)
+    assert v.set_parameter("MPC_XY_VEL_MAX", 1.5) == 1.5
+    run_lockstep(v, 6.0)
+    assert math.hypot(*v.state["reference"]["v_W_mps"][:2]) == pytest.approx(1.5, abs=1e-6)
+    assert v.set_parameter("MPC_XY_VEL_MAX", 12.0) == 12.0 and v.change_speed(3.0).accepted
+    run_lockstep(v, 6.0)
+    assert math.hypot(*v.state["reference"]["v_W_mps"][:2]) == pytest.approx(3.0, abs=1e-6)
+
+    v = vehicle()
+    v.plans.replace(PlanKind.MISSION, [Takeoff(position=here(0, 0, 12)), Waypoint(position=here(0, 0, 12))])
+    rec = Recorder(v)
+    assert v.set_mode(FlightMode.MISSION).accepted and v.arm().accepted
+    assert run_until(v, lambda: v.state["truth"]["p_W_m"][2] > 2.0, 30.0)
+    assert v.set_parameter("MPC_XY_CRUISE", 8.0) == 8.0
+    assert run_until(v, lambda: v.plans.last_reached == 0, 30.0)
+    assert rec.max_ref_speed(horizontal=False) == pytest.approx(v.params["MPC_TKO_SPEED"], abs=1e-6)
+
+
 def test_reposition_outside_the_geofence_is_ignored_and_said():
     v = airborne(3.0, GF_MAX_HOR_DIST=20.0)
     assert v.reposition(30.0, 0.0, math.nan).accepted                      # PX4 acknowledges it, and says why not

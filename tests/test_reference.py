@@ -586,18 +586,55 @@ def test_change_speed_while_cruising_goes_smoothly_to_the_new_speed_and_stops_on
     assert np.array_equal(ref.sample(t_end)["p_W_m"], [200.0, 0.0, 1.0])
 
 
-def test_change_speed_leaves_what_is_not_a_lone_cruising_move_alone() -> None:
+@SETTINGS
+@given(st.floats(0.5, 6.0), st.floats(1.05, 3.0), st.floats(1.0, 6.0), st.floats(0.0, 1.0), st.floats(0.3, 3.0))
+def test_change_speed_while_speeding_up_goes_on_to_the_faster_speed_and_a_later_change_still_is_smooth(
+        v0, faster, a_max, when, v2):
+    v1 = faster * v0
+    ref, profile = cruising_move(v0, a_max, 400.0)
+    t_change = when * profile.t_accel_s * (1.0 - 1e-9)
+    before = ref.sample(t_change).copy()
+    assert ref.change_speed(t_change, v1, a_max)
+    assert_no_jump(before, ref, t_change)
+    ramp_s = 1.875 * (v1 - v0) / a_max
+    ramps_end_s = profile.t_accel_s + ramp_s
+    ts = np.linspace(t_change, ramps_end_s, 400)
+    samples = [ref.sample(t).copy() for t in ts]
+    speeds = np.array([s["v_W_mps"][0] for s in samples])
+    assert np.all(np.diff(speeds) >= -1e-9), "the speed only rises: no dip on the way to v1"
+    assert speeds[-1] == pytest.approx(v1, abs=1e-9)
+    assert max(abs(s["a_W_mps2"][0]) for s in samples) <= a_max * (1.0 + 1e-9)
+    assert_derivatives(ref.sample, [0.5 * (profile.t_accel_s + ramps_end_s)], tol=1e-5)
+    snap_max = 60.0 * max(v0 / profile.t_accel_s ** 3, (v1 - v0) / ramp_s ** 3)   # where the ramps meet: the snap
+    h = 1e-10
+    assert max_field_gap(ref.sample(profile.t_accel_s - h), ref.sample(profile.t_accel_s + h)) < 2 * h * snap_max + 1e-9
+    # Cruising at v1 on the two moves it made, a second change is smooth too.
+    t_second = ramps_end_s + 1.0
+    before = ref.sample(t_second).copy()
+    assert ref.change_speed(t_second, v2, a_max)
+    assert_no_jump(before, ref, t_second)
+    ts = t_second + np.linspace(0.0, 1.875 * max(v1, v2) / a_max, 400)
+    speeds = np.array([ref.sample(t)["v_W_mps"][0] for t in ts])
+    assert np.all(np.diff(speeds) * np.sign(v2 - v1) >= -1e-9) and speeds[-1] == pytest.approx(v2, abs=1e-9)
+    t_end = t_second + 500.0 / min(v0, v2)
+    assert ref.is_settled(t_end)
+    assert np.array_equal(ref.sample(t_end)["p_W_m"], [400.0, 0.0, 1.0])
+
+
+def test_change_speed_leaves_what_it_cannot_plan_alone() -> None:
     a_max, v0 = 1.0, 2.0
-    speeding_up = cruising_move(v0, a_max, 50.0)[0]                 # still speeding up at 1 s
+    speeding_up = cruising_move(v0, a_max, 50.0)[0]                 # still speeding up at 1 s: not slower
+    no_room = cruising_move(v0, a_max, 10.0)[0]                     # speeding up, no room to go faster
     short = cruising_move(v0, a_max, 12.0)[0]                       # cruising at 6 s, but too close to its end
     overlapping = cruising_move(v0, a_max, 50.0)[0]
     overlapping.retarget_position(5.0, np.array([50.0, 10.0, 1.0]))
     streaming = new_reference()
     streaming.stream_position(0.0, np.array([1.0, 0.0, 1.0]))
-    for ref, t in ((speeding_up, 1.0), (short, 6.0), (overlapping, 6.0), (streaming, 0.5)):
+    for ref, t, v1 in ((speeding_up, 1.0, 1.0), (no_room, 1.0, 4.0), (short, 6.0, 4.0), (overlapping, 6.0, 4.0),
+                       (streaming, 0.5, 4.0)):
         ref.fold(t)
         revision = ref.revision
-        assert not ref.change_speed(t, 4.0, a_max)
+        assert not ref.change_speed(t, v1, a_max)
         assert ref.revision == revision
     cruising = cruising_move(v0, a_max, 50.0)[0]
     cruising.fold(6.0)

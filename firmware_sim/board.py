@@ -165,7 +165,7 @@ def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_tick
         actuators.esc_step(cfg["actuators"], s["esc"], s["outputs"]["rotor_speed_radps"])
         actuators.servo_step(cfg["actuators"], s["servo"], s["outputs"]["tilt_rad"])
         if failure_detector.step(cfg["fd"], cfg["actuators"], cfg["model"], s["fd"], s["esc"], s["servo"],
-                                 s["outputs"], s["control"], s["truth"]["specific_force_B_mps2"],
+                                 s["outputs"], s["control"], s["sensors"]["imu"]["accel_B_mps2"],
                                  s["drive"]["mode"] == DRIVE_LAW):
             s["counters"]["actuator_failures"] += 1
         actuators.propeller_motion(s["esc"], s["servo"], s["propellers"])

@@ -130,8 +130,10 @@ def _swing_into_three_rotor_hover(cfg, model, ctl, failed: int) -> None:
 def step(cfg, actuator_cfg, model, fd, esc, servo, outputs, ctl, specific_force_B_mps2: np.ndarray,
          watching: bool) -> int:
     """One tick after the actuators stepped on `outputs` (mixer.MIXER_OUTPUT): the models step on
-    the same pulses, and while `watching` (the law flies) the actuators are checked against them.
-    Returns how many actuators failed this tick."""
+    the same pulses, and while `watching` (the law flies) the actuators are checked against them;
+    specific_force_B_mps2 (3,) [m/s^2; B] is the accelerometer's last reading (its noise, range
+    and faults included: the board feels an impact only through it). Returns how many actuators
+    failed this tick."""
     f = specific_force_B_mps2
     fd["peak_specific_force_mps2"] = max(fd["peak_specific_force_mps2"], math.sqrt(f[0] ** 2 + f[1] ** 2 + f[2] ** 2))
     actuators.esc_step(actuator_cfg, fd["esc_model"], outputs["rotor_speed_radps"])

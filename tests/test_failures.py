@@ -113,6 +113,16 @@ def test_a_dive_into_the_ground_is_a_crash_not_a_landing():
     assert np.linalg.norm(v.state["estimate"]["p_W_m"] - v.state["truth"]["p_W_m"]) < 1.0
 
 
+def test_the_crash_check_feels_an_impact_only_through_the_accelerometer():
+    """The board has no other sense of the ride: with the accelerometer stuck at its last reading,
+    the same dive into the ground is no impact to it."""
+    v = hovering()
+    assert v.inject_fault("accel_stuck", 0).accepted
+    fly(v, 5.0, setpoint=DIVE)
+    assert v.state["truth"]["on_ground"] and max(abs(v.state["truth"]["p_W_m"][:2])) < 5.0     # it did hit
+    assert not any("impact" in t for t in texts_of(v, EventKind.CRASH))
+
+
 def test_two_adjacent_rotors_out_the_vehicle_says_so_falls_and_crashes():
     v = hovering()
     v.inject_fault("motor_stop", 3)

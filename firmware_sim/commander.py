@@ -73,6 +73,7 @@ _LANDED_TIME_S = 0.2                # ... for this long
 _SPINDOWN_TIME_S = 0.5
 _TAKEOFF_DONE_M = 0.05              # take-off complete within this of the take-off altitude
 _MAX_LEVEL_TILT_RAD = math.radians(10.0)    # pre-arm: attitude within this of level
+_AT_REST_MPS = 0.5                  # pre-arm: the estimate's speed below this (above its noise at rest)
 _FAIL_ACTIONS = {1: "HOLD", 2: "LAND", 3: "RTL", 4: "TERMINATE"}       # COM_ACT_FAIL_ACT
 
 
@@ -93,7 +94,7 @@ class Commander:
                  count: Callable[[str], None]) -> None:
         self.params = params
         self._s = state
-        self._time_us, self._on_ground = field_view(state, "time_us"), field_view(state, "truth.on_ground")
+        self._time_us = field_view(state, "time_us")
         self._p_W_m, self._v_W_mps = field_view(state, "estimate.p_W_m"), field_view(state, "estimate.v_W_mps")
         self._reference_p_W_m = field_view(state, "reference.p_W_m")
         self._model = model
@@ -131,7 +132,9 @@ class Commander:
 
     @property
     def in_air(self) -> bool:
-        return self.phase is Phase.FLYING or (self.armed and not self._on_ground.item())
+        """Whether the commander holds the vehicle in the air: the law flies it (PX4's land
+        detector's not landed; a disarmed vehicle is landed to it)."""
+        return self.phase is Phase.FLYING
 
     @property
     def landed_state(self) -> LandedState:
@@ -155,8 +158,9 @@ class Commander:
         hover = hover_rotor_speed_radps(self._model())
         if not p["MOT_W_MIN"] < hover < p["MOT_W_MAX"]:
             return f"hover speed {hover:.0f} rad/s outside MOT_W_MIN..MOT_W_MAX"
-        if not self._s["truth"]["on_ground"]:
-            return "not on the ground"
+        speed_mps = float(np.linalg.norm(self._v_W_mps))
+        if speed_mps > _AT_REST_MPS:
+            return f"not at rest: moving at {speed_mps:.1f} m/s"
         faults = actuators.fault_lines(self._s["esc"], self._s["servo"])
         if faults:
             return "actuator fault: " + "; ".join(faults)
@@ -333,7 +337,7 @@ class Commander:
                 self._landing_candidate_us = None
 
     def _handle_failures(self, now_us: int) -> None:
-        crash = self.failures.crash(self.armed)
+        crash = self.failures.crash(self.armed and self.phase is not Phase.FLYING)
         if crash and not self.crashed:
             self.crashed = True
             self._failsafe(EventKind.CRASH, f"Crash detected: {crash}")

@@ -4,8 +4,9 @@ can still do without a rotor (controller.equilibrium).
 
 The commander decides what to do (firmware_sim.commander); this module finds and words it:
 - a failed actuator (the tick has locked it in the law where CA_FAILURE_MODE = 1);
-- a crash: an impact the accelerometer felt above FD_CRASH_ACC (at any time), or the vehicle on
-  the ground tilted beyond FD_CRASH_TILT while armed (it tipped over);
+- a crash: an impact the accelerometer felt above FD_CRASH_ACC (at any time), or the vehicle
+  tilted beyond FD_CRASH_TILT while armed on the ground (it tipped over; on the ground: as the
+  commander knows it, armed with the law not flying);
 - the law's output or the plant's state not valid (counted by the tick): unrecoverable;
 - a sensor fitted that has gone silent (pre-arm), and the estimate no longer valid (in flight).
 """
@@ -33,15 +34,15 @@ class ActuatorFailure:
 
 
 class FailureMonitor:
-    """Reads the board's state record `state` (failure detector, counters, truth contact,
-    estimate) for the commander; `model()` is the controller's model."""
+    """Reads the board's state record `state` (failure detector, counters, estimate, estimator
+    and sensor status) for the commander; `model()` is the controller's model."""
 
     def __init__(self, params, state: np.void, model) -> None:
         self.params = params
         self._s = state
         self._model = model
         self._peak_mps2 = field_view(state, "fd.peak_specific_force_mps2")
-        self._q_WB, self._on_ground = field_view(state, "estimate.q_WB"), field_view(state, "truth.on_ground")
+        self._q_WB = field_view(state, "estimate.q_WB")
         self._failures = field_view(state, "counters.actuator_failures")
         self._invalid = field_view(state, "counters.control_invalid"), field_view(state, "counters.plant_invalid")
         self._estimator_phase = field_view(state, "estimator.phase")
@@ -93,13 +94,13 @@ class FailureMonitor:
             return None
         return r_tilt, float(math.acos(min(1.0, r_tilt[2, 2])))
 
-    def crash(self, armed: bool) -> str:
+    def crash(self, armed_on_ground: bool) -> str:
         """'' or why the vehicle has crashed; resets the detector's impact memory."""
         peak = self._peak_mps2.item()
         self._peak_mps2[0] = 0.0
         if peak > self.params["FD_CRASH_ACC"]:
             return f"impact of {peak / 9.81:.0f} g"
-        if not (armed and self._on_ground.item()):
+        if not armed_on_ground:
             return ""
         tilt = tilt_angle(self._q_WB)
         if tilt > math.radians(self.params["FD_CRASH_TILT"]):

@@ -123,6 +123,18 @@ def test_the_crash_check_feels_an_impact_only_through_the_accelerometer():
     assert not any("impact" in t for t in texts_of(v, EventKind.CRASH))
 
 
+def test_a_falling_vehicle_may_not_arm_and_the_commander_knows_it_from_the_estimate():
+    """Disarmed by force in the air it falls; the commander (which reads the estimate, never the
+    simulated vehicle) refuses to arm while the estimate moves, and reports it on the ground."""
+    v = hovering()
+    assert v.disarm(force=True).accepted and not v.in_air
+    v.step(300)
+    speed = float(np.linalg.norm(v.state["estimate"]["v_W_mps"]))
+    assert speed > 1.0 and not v.state["truth"]["on_ground"]
+    refused = v.arm()
+    assert not refused.accepted and "not at rest: moving at" in refused.reason
+
+
 def test_two_adjacent_rotors_out_the_vehicle_says_so_falls_and_crashes():
     v = hovering()
     v.inject_fault("motor_stop", 3)

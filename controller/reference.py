@@ -132,12 +132,19 @@ class Retargetable:
         return all(f.fn.settle_s <= t_s for f in self._factors)
 
     def is_slowing_to_rest(self, t_s: float) -> bool:
-        """True when no position streams and every position move under way has begun its final
-        slowing down by t_s (or is over): from t_s on, its speed only falls."""
+        """True when no position streams and, by t_s, every position move under way has begun its
+        final slowing down (or is over), or the moves share a line (as a speed change makes them),
+        all have ended their ramps up and one has begun slowing down: from t_s on, the speed only
+        falls."""
         self._fold(t_s)
         if self._p_streaming:
             return False
-        return all(t_s >= start + profile.t_accel_s + profile.t_cruise_s for start, profile, _, _ in self._p_segments)
+        segments = self._p_segments
+        if all(t_s >= start + profile.t_accel_s + profile.t_cruise_s for start, profile, _, _ in segments):
+            return True
+        unit = segments[0][3]
+        return (all(np.array_equal(u, unit) and t_s >= start + profile.t_accel_s for start, profile, _, u in segments)
+                and any(t_s >= start + profile.t_accel_s + profile.t_cruise_s for start, profile, _, _ in segments))
 
     def set_limits(self, *, v_max_mps: float | None = None, a_max_mps2: float | None = None,
                    w_max_radps: float | None = None, wdot_max_radps2: float | None = None) -> None:

@@ -24,6 +24,11 @@ from controller.rotations import hat
 # max of S'(x) = 30 x^2 (1 - x)^2 (at x = 1/2): the peak acceleration of a ramp v_peak*S(t/T_a)
 # is this times v_peak / T_a.
 S_ACC_PEAK = 1.875
+#: max of |S''(x)| = |60 x - 180 x^2 + 120 x^3| (at x = (3 - sqrt 3) / 6): a ramp's peak jerk is this
+#: times v_peak / T_a^2.
+JERK_PEAK = 10.0 / math.sqrt(3.0)
+#: changed_speed: a new speed this close (relative) to the present one is the same.
+SAME_SPEED_REL = 1e-9
 # An exponential transient is folded away (replaced by its limit) once it and its first three
 # derivatives are all below this (m, m/s, ... or rad, rad/s, ...): far below any physical effect.
 DECAY_TOL = 1e-12
@@ -130,17 +135,24 @@ def changed_speed(t_s: float, moves: list[Move], v1: float, a_max: float) -> tup
     S((t - t_s) / T), continuous up to the jerk at t_s; the final slowing down takes T too.
 
     Speeding up to v0 < v1: the move keeps its ramp to v0 and a second one, from rest when that
-    ramp ends, ramps the rest of the way to v1 (each within a_max); at the end the second slows to
-    rest before the first begins to. Both then cruise, so a later change is the case above.
+    ramp ends, ramps the rest of the way to v1 within a_max and within the first ramp's jerk (a
+    small step up is not a jolt); at the end the second slows to rest before the first begins to.
+    Both then cruise, so a later change is the case above.
+
+    A speed within SAME_SPEED_REL of the present one is that speed (a replanning that computes it
+    again along the line changes nothing).
     """
     if any(t_s < start + profile.t_accel_s for start, profile in moves):
         if len(moves) != 1:
             return None
         (start, profile), = moves
         v0, t0_s = profile.v_peak, profile.t_accel_s
-        if v1 <= v0:
+        if math.isclose(v1, v0, rel_tol=SAME_SPEED_REL):
+            return 0.0, moves
+        if v1 < v0:
             return None
-        ramp_s = S_ACC_PEAK * (v1 - v0) / a_max
+        jerk_max = JERK_PEAK * v0 / t0_s ** 2                      # the first ramp's peak jerk
+        ramp_s = max(S_ACC_PEAK * (v1 - v0) / a_max, math.sqrt(JERK_PEAK * (v1 - v0) / jerk_max))
         cruise_s = (profile.distance - v0 * t0_s - (v0 + v1) * ramp_s) / v1       # the second move's
         if cruise_s < 0.0:
             return None
@@ -150,7 +162,7 @@ def changed_speed(t_s: float, moves: list[Move], v1: float, a_max: float) -> tup
                for start, profile in moves):
         return None
     v0 = sum(profile.v_peak for _, profile in moves)
-    if v1 == v0:
+    if math.isclose(v1, v0, rel_tol=SAME_SPEED_REL):
         return 0.0, moves
     ramp_s = S_ACC_PEAK * max(v0, v1) / a_max
     done_m = sum(profile.sample(t_s - start)[0] for start, profile in moves)

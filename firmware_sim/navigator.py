@@ -105,8 +105,8 @@ class Navigator:
         self._manual_flight = ManualFlight(params)
         self._cruise_mps: float | None = None
         # The speeds the move under way was given (move_to's speed_xy_mps, up_mps), which a
-        # replanning keeps: PX4's triplet carries them, so a PARAM_SET of MPC_XY_CRUISE does not
-        # override a reposition's speed, nor MPC_Z_V_AUTO_UP a takeoff's MPC_TKO_SPEED.
+        # replanning keeps: PX4's triplet carries them, so a PARAM_SET of MPC_XY_CRUISE changes
+        # neither a reposition's own speed nor a takeoff's climb at MPC_TKO_SPEED.
         self._move_speeds: tuple[float | None, float | None] = (None, None)
         self._descending = False                         # a landing's descent is planned
         self._last_step_us = commander.now_us
@@ -166,6 +166,7 @@ class Navigator:
     def enter(self, previous: FlightMode, mode: FlightMode) -> None:
         """The commander changed the mode (after its own braking for HOLD and POSITION)."""
         self._leave(previous)
+        self._move_speeds = (None, None)
         if mode in _CRUISE_RESET_MODES:
             self._cruise_mps = None
         if mode is not FlightMode.LAND:
@@ -261,10 +262,14 @@ class Navigator:
                      up_mps: float | None = None) -> tuple[float, float]:
         """(speed [m/s], acceleration [m/s^2]) limits along d_W_m (3,) of a move as move_to plans it."""
         p = self.params
-        v_xy = self.cruise_mps if speed_xy_mps is None else min(speed_xy_mps, p["MPC_XY_VEL_MAX"])
+        v_xy = self._horizontal_speed(speed_xy_mps)
         v_up = min(p["MPC_Z_V_AUTO_UP"] if up_mps is None else up_mps, p["MPC_Z_VEL_MAX_UP"])
         return (along_line(d_W_m, v_xy, v_up, min(p["MPC_Z_V_AUTO_DN"], p["MPC_Z_VEL_MAX_DN"])),
                 along_line(d_W_m, p["MPC_ACC_HOR"], p["MPC_ACC_UP_MAX"], p["MPC_ACC_DOWN_MAX"]))
+
+    def _horizontal_speed(self, speed_xy_mps: float | None) -> float:
+        """A move's horizontal speed: its own (None: cruise_mps), at most MPC_XY_VEL_MAX."""
+        return self.cruise_mps if speed_xy_mps is None else min(speed_xy_mps, self.params["MPC_XY_VEL_MAX"])
 
     def turn_to(self, t_s: float, R_WD: np.ndarray) -> None:
         retarget_orientation(self.commander.reference, t_s, R_WD)
@@ -387,10 +392,10 @@ class Navigator:
 
     def change_speed(self, speed_mps: float, ground_speed: bool) -> CommandResult:
         """MAV_CMD_DO_CHANGE_SPEED (or the mission item): a cruise speed > 0, else back to
-        MPC_XY_CRUISE; a ground speed applies to the move under way at once, even to one that
+        MPC_XY_CRUISE; a ground speed > 0 applies to the move under way at once, even to one that
         was given its own speed (PX4's FlightModeManager), any other from the next move."""
         self._cruise_mps = speed_mps if speed_mps > 0.0 else None
-        if ground_speed:
+        if ground_speed and speed_mps > 0.0:
             self._move_speeds = (None, self._move_speeds[1])
             self._replan()
         return ACCEPTED
@@ -430,8 +435,8 @@ class Navigator:
         to its end within them (replanned, its last centimetres would be a new move at full
         acceleration)."""
         ref, t = self.commander.reference, self.now_us * 1e-6
-        v = self._reference_v_W_mps
-        if ref.is_slowing_to_rest(t) and math.hypot(v.item(0), v.item(1)) <= self.cruise_mps:
+        v, speed_xy = self._reference_v_W_mps, self._horizontal_speed(self._move_speeds[0])
+        if ref.is_slowing_to_rest(t) and math.hypot(v.item(0), v.item(1)) <= speed_xy:
             return
         if (self.commander.mode in (FlightMode.HOLD, FlightMode.MISSION, FlightMode.RTL) and self.flying
                 and not self._descending and not ref.is_streaming_position and not ref.is_settled(t)):

@@ -237,7 +237,7 @@ def test_reposition_flies_at_its_speed_and_a_speed_change_applies_to_the_move_un
 
 
 
-@pytest.mark.parametrize("change", ["DO_CHANGE_SPEED", "MPC_XY_VEL_MAX"])
+@pytest.mark.parametrize("change", ["DO_CHANGE_SPEED", "MPC_XY_VEL_MAX", "MPC_XY_CRUISE"])
 def test_a_speed_change_while_the_move_slows_to_its_end_leaves_it_alone(change):
     """What a script does between two gotos (set the next leg's speed while the last one settles):
     the slowing down goes on as planned, not a brake and a new move of the last centimetres."""
@@ -245,13 +245,16 @@ def test_a_speed_change_while_the_move_slows_to_its_end_leaves_it_alone(change):
     rec = Recorder(v)
     assert v.reposition(10.0, 0.0, math.nan, speed_mps=2.0).accepted
     ref = v.commander.reference
+    below_mps = 1.0 if change == "MPC_XY_CRUISE" else 0.3
     assert run_until(v, lambda: ref.is_slowing_to_rest(v.time_us * 1e-6) and not ref.is_settled(v.time_us * 1e-6)
-                     and math.hypot(*v.state["reference"]["v_W_mps"][:2]) < 0.3, 20.0)
+                     and math.hypot(*v.state["reference"]["v_W_mps"][:2]) < below_mps, 20.0)
     t_change = v.time_us * 1e-6
     if change == "DO_CHANGE_SPEED":
         assert v.change_speed(6.0).accepted
-    else:
+    elif change == "MPC_XY_VEL_MAX":
         assert v.set_parameter("MPC_XY_VEL_MAX", 2.5) == 2.5
+    else:                                   # below the speed now, but not the move's own 2 m/s
+        assert v.set_parameter("MPC_XY_CRUISE", 0.5) == 0.5
     assert run_until(v, lambda: ref.is_settled(v.time_us * 1e-6), 20.0)
     speeds = [math.hypot(*r[:2]) for t, _p, _v, r, _q, _m in rec.samples if t >= t_change]
     assert all(later <= earlier + 1e-9 for earlier, later in zip(speeds, speeds[1:])), speeds[:20]
@@ -288,7 +291,10 @@ def test_a_move_keeps_its_own_speeds_through_a_cruise_parameter_change():
     run_lockstep(v, 6.0)
     assert v.set_parameter("MPC_XY_CRUISE", 8.0) == 8.0
     run_lockstep(v, 6.0)
+    assert v.change_speed(-1.0).accepted                   # back to the default: from the next move
+    run_lockstep(v, 3.0)
     assert rec.max_ref_speed() == pytest.approx(2.0, abs=1e-6)
+    assert math.hypot(*v.state["reference"]["v_W_mps"][:2]) == pytest.approx(2.0, abs=1e-6)
     assert v.set_parameter("MPC_XY_VEL_MAX", 1.5) == 1.5
     run_lockstep(v, 6.0)
     assert math.hypot(*v.state["reference"]["v_W_mps"][:2]) == pytest.approx(1.5, abs=1e-6)

@@ -17,7 +17,7 @@ from oracle.strategies import rotations, vectors
 
 from controller.reference import Retargetable
 from controller.reference_eval import H_FACTORS, H_SEGMENTS, REFERENCE, compose, compose_basis
-from controller.reference_parts import (ExpPoly, MotionLimits, RestToRestProfile, brake_limit, euler_chain,
+from controller.reference_parts import (JERK_PEAK, ExpPoly, MotionLimits, RestToRestProfile, brake_limit, euler_chain,
                                         euler_derivatives, euler_xyz, orthonormalize, relative_rates)
 from controller.rotations import euler_rpy_to_rot, rot_x, rot_y, rot_z, so3_exp, so3_log, vee
 from controller.trajectories import (PAPER_SIM1_ANGLE_RAD, PAPER_SIM2_LIMITS, PAPER_SIM2_VERTICES, PoseTrajectory,
@@ -587,7 +587,8 @@ def test_change_speed_while_cruising_goes_smoothly_to_the_new_speed_and_stops_on
 
 
 @SETTINGS
-@given(st.floats(0.5, 6.0), st.floats(1.05, 3.0), st.floats(1.0, 6.0), st.floats(0.0, 1.0), st.floats(0.3, 3.0))
+@given(st.floats(0.5, 6.0), st.one_of(st.floats(1.0001, 1.01), st.floats(1.01, 3.0)), st.floats(1.0, 6.0),
+       st.floats(0.0, 1.0), st.floats(0.3, 3.0))
 def test_change_speed_while_speeding_up_goes_on_to_the_faster_speed_and_a_later_change_still_is_smooth(
         v0, faster, a_max, when, v2):
     v1 = faster * v0
@@ -596,7 +597,8 @@ def test_change_speed_while_speeding_up_goes_on_to_the_faster_speed_and_a_later_
     before = ref.sample(t_change).copy()
     assert ref.change_speed(t_change, v1, a_max)
     assert_no_jump(before, ref, t_change)
-    ramp_s = 1.875 * (v1 - v0) / a_max
+    jerk_max = JERK_PEAK * v0 / profile.t_accel_s ** 2                     # the ramp's own
+    ramp_s = max(1.875 * (v1 - v0) / a_max, math.sqrt(JERK_PEAK * (v1 - v0) / jerk_max))
     ramps_end_s = profile.t_accel_s + ramp_s
     ts = np.linspace(t_change, ramps_end_s, 400)
     samples = [ref.sample(t).copy() for t in ts]
@@ -604,6 +606,7 @@ def test_change_speed_while_speeding_up_goes_on_to_the_faster_speed_and_a_later_
     assert np.all(np.diff(speeds) >= -1e-9), "the speed only rises: no dip on the way to v1"
     assert speeds[-1] == pytest.approx(v1, abs=1e-9)
     assert max(abs(s["a_W_mps2"][0]) for s in samples) <= a_max * (1.0 + 1e-9)
+    assert max(abs(s["j_W_mps3"][0]) for s in samples) <= jerk_max * (1.0 + 1e-6), "a small step is no jolt"
     assert_derivatives(ref.sample, [0.5 * (profile.t_accel_s + ramps_end_s)], tol=1e-5)
     snap_max = 60.0 * max(v0 / profile.t_accel_s ** 3, (v1 - v0) / ramp_s ** 3)   # where the ramps meet: the snap
     h = 1e-10
@@ -621,6 +624,19 @@ def test_change_speed_while_speeding_up_goes_on_to_the_faster_speed_and_a_later_
     assert np.array_equal(ref.sample(t_end)["p_W_m"], [400.0, 0.0, 1.0])
 
 
+def test_a_move_sped_up_is_slowing_to_rest_as_soon_as_its_speed_starts_to_fall() -> None:
+    """After a speed-up the final slowing is two ramps down, one after the other: from the first,
+    the speed only falls, and a speed change then leaves the move alone."""
+    ref, _ = cruising_move(2.0, 1.0, 100.0)
+    assert ref.change_speed(1.0, 4.0, 1.0)
+    falling = False
+    for t in np.arange(8.0, 40.0, 0.01):
+        speed = ref.sample(t)["v_W_mps"][0]
+        falling = falling or speed < 4.0 - 1e-9
+        assert ref.is_slowing_to_rest(t) == falling, t
+    assert falling
+
+
 def test_change_speed_leaves_what_it_cannot_plan_alone() -> None:
     a_max, v0 = 1.0, 2.0
     speeding_up = cruising_move(v0, a_max, 50.0)[0]                 # still speeding up at 1 s: not slower
@@ -636,10 +652,10 @@ def test_change_speed_leaves_what_it_cannot_plan_alone() -> None:
         revision = ref.revision
         assert not ref.change_speed(t, v1, a_max)
         assert ref.revision == revision
-    cruising = cruising_move(v0, a_max, 50.0)[0]
-    cruising.fold(6.0)
-    revision = cruising.revision
-    assert cruising.change_speed(6.0, v0, a_max) and cruising.revision == revision      # at that speed already
+    for ref, t in ((cruising_move(v0, a_max, 50.0)[0], 6.0), (cruising_move(v0, a_max, 50.0)[0], 1.0)):
+        ref.fold(t)
+        revision = ref.revision
+        assert ref.change_speed(t, v0 * (1.0 + 1e-12), a_max) and ref.revision == revision   # at that speed already
 
 
 def test_stream_position_is_continuous_and_follows_a_consistent_stream() -> None:

@@ -73,7 +73,7 @@ _LANDED_TIME_S = 0.2                # ... for this long
 _SPINDOWN_TIME_S = 0.5
 _TAKEOFF_DONE_M = 0.05              # take-off complete within this of the take-off altitude
 _MAX_LEVEL_TILT_RAD = math.radians(10.0)    # pre-arm: attitude within this of level
-_AT_REST_MPS = 0.5                  # pre-arm: the estimate's speed below this (above its noise at rest)
+_NEAR_GROUND_M = 0.5                # the tipped-over check: the estimate within this of the ground
 _FAIL_ACTIONS = {1: "HOLD", 2: "LAND", 3: "RTL", 4: "TERMINATE"}       # COM_ACT_FAIL_ACT
 
 
@@ -158,15 +158,15 @@ class Commander:
         hover = hover_rotor_speed_radps(self._model())
         if not p["MOT_W_MIN"] < hover < p["MOT_W_MAX"]:
             return f"hover speed {hover:.0f} rad/s outside MOT_W_MIN..MOT_W_MAX"
-        speed_mps = float(np.linalg.norm(self._v_W_mps))
-        if speed_mps > _AT_REST_MPS:
-            return f"not at rest: moving at {speed_mps:.1f} m/s"
         faults = actuators.fault_lines(self._s["esc"], self._s["servo"])
         if faults:
             return "actuator fault: " + "; ".join(faults)
         silent = self.failures.silent_sensors()
         if silent:
             return "no data from the " + ", ".join(silent)
+        moving = self.failures.not_at_rest()
+        if moving:
+            return f"not at rest: {moving}"
         if tilt_angle(self._s["estimate"]["q_WB"]) > _MAX_LEVEL_TILT_RAD:
             return "attitude not level"
         return self.navigator.prearm_check()                                          # navigator
@@ -337,7 +337,8 @@ class Commander:
                 self._landing_candidate_us = None
 
     def _handle_failures(self, now_us: int) -> None:
-        crash = self.failures.crash(self.armed and self.phase is not Phase.FLYING)
+        on_ground = self.phase is not Phase.FLYING or self._p_W_m.item(2) < _NEAR_GROUND_M
+        crash = self.failures.crash(self.armed and on_ground)
         if crash and not self.crashed:
             self.crashed = True
             self._failsafe(EventKind.CRASH, f"Crash detected: {crash}")

@@ -5,8 +5,9 @@ can still do without a rotor (controller.equilibrium).
 The commander decides what to do (firmware_sim.commander); this module finds and words it:
 - a failed actuator (the tick has locked it in the law where CA_FAILURE_MODE = 1);
 - a crash: an impact the accelerometer felt above FD_CRASH_ACC (at any time), or the vehicle
-  tilted beyond FD_CRASH_TILT while armed on the ground (it tipped over; on the ground: as the
-  commander knows it, armed with the law not flying);
+  tilted beyond FD_CRASH_TILT while armed on the ground (it tipped over; on the ground as the
+  commander knows it: the law not flying, or the estimate within half a metre of the ground);
+- whether the vehicle is at rest, to arm (the estimate's speed, the accelerometer's reading);
 - the law's output or the plant's state not valid (counted by the tick): unrecoverable;
 - a sensor fitted that has gone silent (pre-arm), and the estimate no longer valid (in flight).
 """
@@ -23,7 +24,12 @@ from controller.rotations import tilt_angle
 from firmware_sim.estimator import PHASE_ALIGNING
 from firmware_sim.failure_detector import OPPOSITE_SPEED_MARGIN
 from firmware_sim.records import field_view
-from firmware_sim.sensors import silent_sensors
+from firmware_sim.sensors import ACCEL, silent_sensors
+
+#: At rest (to arm): the estimate's speed below this [m/s] (well above its noise at rest) ...
+AT_REST_MPS = 0.5
+#: ... and the accelerometer's specific force within this fraction of g.
+AT_REST_ACC_REL = 0.3
 
 
 @dataclass(frozen=True)
@@ -42,7 +48,9 @@ class FailureMonitor:
         self._s = state
         self._model = model
         self._peak_mps2 = field_view(state, "fd.peak_specific_force_mps2")
-        self._q_WB = field_view(state, "estimate.q_WB")
+        self._q_WB, self._v_W_mps = field_view(state, "estimate.q_WB"), field_view(state, "estimate.v_W_mps")
+        self._accel_B_mps2 = field_view(state, "sensors.imu.accel_B_mps2")
+        self._sample_us = field_view(state, "sensors.sample_us")
         self._failures = field_view(state, "counters.actuator_failures")
         self._invalid = field_view(state, "counters.control_invalid"), field_view(state, "counters.plant_invalid")
         self._estimator_phase = field_view(state, "estimator.phase")
@@ -105,6 +113,21 @@ class FailureMonitor:
         tilt = tilt_angle(self._q_WB)
         if tilt > math.radians(self.params["FD_CRASH_TILT"]):
             return f"tipped over, {math.degrees(tilt):.0f} deg on the ground"
+        return ""
+
+    def not_at_rest(self) -> str:
+        """'' or how the vehicle is seen to move: the estimate's speed above AT_REST_MPS, or the
+        accelerometer's specific force off g by more than AT_REST_ACC_REL (in free fall it reads
+        nothing; the estimator holds its speed at 0 while it aligns)."""
+        speed = float(np.linalg.norm(self._v_W_mps))
+        if speed > AT_REST_MPS:
+            return f"moving at {speed:.1f} m/s"
+        if self._sample_us[ACCEL] < 0:          # not sampled yet (powered on this tick)
+            return ""
+        g = self.params["VEH_GRAVITY"]
+        force = float(np.linalg.norm(self._accel_B_mps2))
+        if abs(force - g) > AT_REST_ACC_REL * g:
+            return f"the accelerometer reads {force / g:.2f} g"
         return ""
 
     def silent_sensors(self) -> list[str]:

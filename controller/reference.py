@@ -132,19 +132,25 @@ class Retargetable:
         return all(f.fn.settle_s <= t_s for f in self._factors)
 
     def is_slowing_to_rest(self, t_s: float) -> bool:
-        """True when no position streams and, by t_s, every position move under way has begun its
-        final slowing down (or is over), or the moves share a line (as a speed change makes them),
-        all have ended their ramps up and one has begun slowing down: from t_s on, the speed only
-        falls."""
+        """True when no position streams or brakes and, by t_s, every position move under way has
+        ended its ramp up and one has begun its final slowing down (or none is under way), their
+        directions at most 90 deg apart (a speed change's share a line): from t_s on, the speed
+        only falls."""
         self._fold(t_s)
-        if self._p_streaming:
+        if self._p_streaming or self._p_piece is not None:
             return False
         segments = self._p_segments
-        if all(t_s >= start + profile.t_accel_s + profile.t_cruise_s for start, profile, _, _ in segments):
+        if not segments:
             return True
-        unit = segments[0][3]
-        return (all(np.array_equal(u, unit) and t_s >= start + profile.t_accel_s for start, profile, _, u in segments)
-                and any(t_s >= start + profile.t_accel_s + profile.t_cruise_s for start, profile, _, _ in segments))
+        units = np.array([u for _, _, _, u in segments])
+        return (all(t_s >= start + profile.t_accel_s for start, profile, _, _ in segments)
+                and any(t_s >= start + profile.t_accel_s + profile.t_cruise_s for start, profile, _, _ in segments)
+                and bool(np.all(units @ units.T >= 0.0)))
+
+    def has_position_move(self, t_s: float) -> bool:
+        """True when a planned position move (not a stream, not a braking alone) is under way at t_s."""
+        self._fold(t_s)
+        return bool(self._p_segments)
 
     def set_limits(self, *, v_max_mps: float | None = None, a_max_mps2: float | None = None,
                    w_max_radps: float | None = None, wdot_max_radps2: float | None = None) -> None:

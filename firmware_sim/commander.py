@@ -166,7 +166,7 @@ class Commander:
             return "no data from the " + ", ".join(silent)
         moving = self.failures.not_at_rest()
         if moving:
-            return f"not at rest: {moving}"
+            return moving
         if tilt_angle(self._s["estimate"]["q_WB"]) > _MAX_LEVEL_TILT_RAD:
             return "attitude not level"
         return self.navigator.prearm_check()                                          # navigator

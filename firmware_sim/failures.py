@@ -7,7 +7,7 @@ The commander decides what to do (firmware_sim.commander); this module finds and
 - a crash: an impact the accelerometer felt above FD_CRASH_ACC (at any time), or the vehicle
   tilted beyond FD_CRASH_TILT while armed on the ground (it tipped over; on the ground as the
   commander knows it: the law not flying, or the estimate within half a metre of the ground);
-- whether the vehicle is at rest, to arm (the estimate's speed, the accelerometer's reading);
+- whether the vehicle is at rest, to arm (the estimate's speed, the accelerometer's range check);
 - the law's output or the plant's state not valid (counted by the tick): unrecoverable;
 - a sensor fitted that has gone silent (pre-arm), and the estimate no longer valid (in flight).
 """
@@ -28,8 +28,8 @@ from firmware_sim.sensors import ACCEL, silent_sensors
 
 #: At rest (to arm): the estimate's speed below this [m/s] (well above its noise at rest) ...
 AT_REST_MPS = 0.5
-#: ... and the accelerometer's specific force within this fraction of g.
-AT_REST_ACC_REL = 0.3
+#: ... and the accelerometer's specific force within these [m/s^2] (PX4's accelerometer check).
+AT_REST_ACCEL_MPS2 = (4.0, 15.0)
 
 
 @dataclass(frozen=True)
@@ -116,18 +116,18 @@ class FailureMonitor:
         return ""
 
     def not_at_rest(self) -> str:
-        """'' or how the vehicle is seen to move: the estimate's speed above AT_REST_MPS, or the
-        accelerometer's specific force off g by more than AT_REST_ACC_REL (in free fall it reads
-        nothing; the estimator holds its speed at 0 while it aligns)."""
+        """'' or why the vehicle is not at rest to arm: the estimate's speed above AT_REST_MPS, or
+        PX4's accelerometer range check (in free fall it reads about 0; the estimator holds its
+        speed at 0 while it aligns)."""
         speed = float(np.linalg.norm(self._v_W_mps))
         if speed > AT_REST_MPS:
-            return f"moving at {speed:.1f} m/s"
+            return f"not at rest: moving at {speed:.1f} m/s"
         if self._sample_us[ACCEL] < 0:          # not sampled yet (powered on this tick)
             return ""
-        g = self.params["VEH_GRAVITY"]
+        low, high = AT_REST_ACCEL_MPS2
         force = float(np.linalg.norm(self._accel_B_mps2))
-        if abs(force - g) > AT_REST_ACC_REL * g:
-            return f"the accelerometer reads {force / g:.2f} g"
+        if not low <= force <= high:
+            return f"Accel Range, hold still on arming ({force:.1f} m/s^2)"
         return ""
 
     def silent_sensors(self) -> list[str]:

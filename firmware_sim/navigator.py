@@ -433,13 +433,13 @@ class Navigator:
         or speeding up to less than the new speed, changes speed smoothly (Retargetable.change_speed);
         any other brakes and is planned again from where it stops, but not once it is slowing down
         to its end within them (replanned, its last centimetres would be a new move at full
-        acceleration)."""
+        acceleration); a braking alone (a hold) has nothing to change."""
         ref, t = self.commander.reference, self.now_us * 1e-6
         v, speed_xy = self._reference_v_W_mps, self._horizontal_speed(self._move_speeds[0])
         if ref.is_slowing_to_rest(t) and math.hypot(v.item(0), v.item(1)) <= speed_xy:
             return
         if (self.commander.mode in (FlightMode.HOLD, FlightMode.MISSION, FlightMode.RTL) and self.flying
-                and not self._descending and not ref.is_streaming_position and not ref.is_settled(t)):
+                and not self._descending and not ref.is_streaming_position and ref.has_position_move(t)):
             target = ref.target_position
             v_max, a_max = self._auto_limits(target - self._reference_p_W_m, *self._move_speeds)
             if ref.change_speed(t, v_max, a_max):

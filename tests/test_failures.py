@@ -138,7 +138,7 @@ def test_a_falling_vehicle_may_not_arm_and_the_commander_knows_it_from_the_estim
     v.step(20)
     assert np.linalg.norm(v.state["estimate"]["v_W_mps"]) == 0.0 and not v.state["truth"]["on_ground"]
     refused = v.arm()
-    assert not refused.accepted and "not at rest: the accelerometer reads 0.0" in refused.reason
+    assert not refused.accepted and "Accel Range, hold still on arming" in refused.reason
 
 
 def test_two_adjacent_rotors_out_the_vehicle_says_so_falls_and_crashes():

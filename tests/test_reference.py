@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 from oracle import SETTINGS
 from oracle.strategies import rotations, vectors
@@ -635,6 +635,30 @@ def test_a_move_sped_up_is_slowing_to_rest_as_soon_as_its_speed_starts_to_fall()
         falling = falling or speed < 4.0 - 1e-9
         assert ref.is_slowing_to_rest(t) == falling, t
     assert falling
+
+
+@SETTINGS
+@given(st.lists(st.tuples(st.floats(0.0, 4.0), st.floats(-20.0, 20.0), st.floats(-20.0, 20.0),
+                          st.sampled_from(("retarget", "brake", "speed"))), min_size=1, max_size=5),
+       st.floats(0.0, 20.0))
+@example([(0.0, 10.0, 0.0, "retarget"), (1.5, 0.0, 0.0, "brake")], 0.0)          # braking while speeding up
+def test_slowing_to_rest_means_the_speed_only_falls_from_then_on(commands, after_s):
+    """Whatever retargets, brakes and speed changes came before: once is_slowing_to_rest says so,
+    the speed never rises again."""
+    ref = new_reference(limits=MotionLimits(2.0, 1.0, 1.0, 1.0))
+    t = 0.0
+    for dt, x, y, kind in commands:
+        t += dt
+        if kind == "brake":
+            ref.hold_position(t)
+        elif kind == "speed":
+            ref.change_speed(t, 1.0 + abs(x) / 10.0, 1.0)
+        else:
+            ref.retarget_position(t, np.array([x, y, 1.0]))
+    t += after_s
+    if ref.is_slowing_to_rest(t):
+        speeds = [np.linalg.norm(ref.sample(u)["v_W_mps"]) for u in t + np.arange(0.0, 60.0, 0.02)]
+        assert np.all(np.diff(speeds) <= 1e-9), max(np.diff(speeds))
 
 
 def test_change_speed_leaves_what_it_cannot_plan_alone() -> None:

@@ -37,7 +37,11 @@ def hover(link):
 
 @pytest.mark.parametrize("lockstep", [False, True], ids=["real-time", "lockstep"])
 def test_a_rotor_lost_at_a_5m_hover_over_mavlink_holds_then_lands_on_command(tiltquad_launch, lockstep):
-    vehicle = tiltquad_launch(lockstep=lockstep, params={"SYS_FAILURE_EN": 1})
+    # In lockstep the script's stream lives in wall time beside a vehicle at 5x (the harness's
+    # LOCKSTEP_MAX_SPEED): PX4's 1 s offboard timeout is 200 ms of a loaded machine's wall time.
+    # This test is about the rotor, not the stream: give the stream 3 s.
+    loss = {"COM_OF_LOSS_T": 3.0} if lockstep else {}
+    vehicle = tiltquad_launch(lockstep=lockstep, params={"SYS_FAILURE_EN": 1, **loss})
     link = vehicle.connect()
     with hover(link):
         failed_at_s = link.sim_time_s

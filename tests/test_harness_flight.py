@@ -25,7 +25,9 @@ def altitude_m(link) -> float:
     return -position[2] if position else math.nan
 
 
-@pytest.mark.tiltquad(lockstep=True)
+# The stream lives in wall time beside a lockstep vehicle at 5x: PX4's 1 s offboard timeout would be
+# 200 ms of a loaded machine's wall time. This test is about the recording: give the stream 3 s.
+@pytest.mark.tiltquad(lockstep=True, params={"COM_OF_LOSS_T": 3.0})
 def test_a_whole_flight_through_mavlink_is_recorded(tiltquad_vehicle, tiltquad_link, tmp_path):
     link = tiltquad_link
     with link.stream_position(0.0, 0.0, -2.0, rate_hz=50) as stream:        # NED: 2 m up

@@ -205,7 +205,8 @@ def test_mavsdk_flies_a_square_mission_and_returns_to_launch(tiltquad_sim):
 def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
     """goto_location at DO_CHANGE_SPEED's speed, then at MPC_XY_CRUISE (PARAM_SET, what MAVSDK 1.x's
     set_maximum_speed did), then a speed above MPC_XY_VEL_MAX flown at MPC_XY_VEL_MAX; then a lower
-    speed set in the middle of a leg, taken without braking first."""
+    speed set in the middle of a leg, and a higher one while a leg still speeds up, each taken
+    without braking first."""
     legs = {}
 
     async def flight(system, watcher):
@@ -241,6 +242,18 @@ def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
         await first(telemetry.subscribe_position_velocity_ned(),
                     lambda pv: abs(pv.position.north_m) < 0.1 and abs(pv.velocity.north_m_s) < 0.05, 60, "back")
         legs["slower under way"] = watcher.speeds(t_change, watcher.now_s(), target=True)
+        # Faster while the move still speeds up (goto, then at once a higher speed): no dip on the way.
+        await param.set_param_float("MPC_XY_VEL_MAX", 12.0)
+        await action.set_current_speed(2.5)
+        await action.goto_location(*lat_lon(30.0, 0.0), amsl, math.nan)
+        await first(telemetry.subscribe_position_velocity_ned(), lambda pv: pv.velocity.north_m_s > 1.0, 30,
+                    "speeding up to 2.5 m/s")
+        t_change = watcher.now_s()
+        await action.set_current_speed(4.0)
+        await first(telemetry.subscribe_position_velocity_ned(),
+                    lambda pv: abs(pv.position.north_m - 30.0) < 0.1 and abs(pv.velocity.north_m_s) < 0.05, 60,
+                    "at 30 m north again")
+        legs["faster speeding up"] = watcher.speeds(t_change, watcher.now_s(), target=True)
         await action.return_to_launch()
         await first(telemetry.subscribe_armed(), lambda armed: not armed, 120, "landed and disarmed")
 
@@ -252,6 +265,10 @@ def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
     slower = legs["slower under way"]
     assert abs(slower[0] - 2.5) <= 1e-3 and all(b <= a + 1e-4 for a, b in zip(slower, slower[1:]))
     assert 1.0 - 1e-3 <= slower[len(slower) // 2] <= 1.0 + 1e-3                  # cruising at the new speed
+    faster = legs["faster speeding up"]
+    peak = faster.index(max(faster))
+    assert 0.5 < faster[0] < 2.5 - 1e-3 and 4.0 - 1e-3 <= faster[peak] <= 4.0 + 1e-3    # changed while speeding up
+    assert all(b >= a - 1e-4 for a, b in zip(faster[:peak], faster[1:peak + 1])), faster[:peak + 1]
 
 
 def test_mavsdk_geofence_breach_returns_before_going_far(tiltquad_sim):

@@ -24,7 +24,7 @@ from controller.rotations import tilt_angle
 from firmware_sim.estimator import PHASE_ALIGNING
 from firmware_sim.failure_detector import OPPOSITE_SPEED_MARGIN
 from firmware_sim.records import field_view
-from firmware_sim.sensors import ACCEL, silent_sensors
+from firmware_sim.sensors import ACCEL, STANDARD_GRAVITY_MPS2, silent_sensors
 
 #: At rest (to arm): the estimate's speed below this [m/s] (well above its noise at rest) ...
 AT_REST_MPS = 0.5
@@ -107,7 +107,7 @@ class FailureMonitor:
         peak = self._peak_mps2.item()
         self._peak_mps2[0] = 0.0
         if peak > self.params["FD_CRASH_ACC"]:
-            return f"impact of {peak / 9.81:.0f} g"
+            return f"impact of {peak / STANDARD_GRAVITY_MPS2:.0f} g"
         if not armed_on_ground:
             return ""
         tilt = tilt_angle(self._q_WB)

@@ -40,6 +40,8 @@ FAULT_OK, FAULT_OFF, FAULT_STUCK, FAULT_GARBAGE, FAULT_DRIFT = range(5)
 FAULT_KINDS = ("ok", "off", "stuck", "garbage", "drift")
 #: A fault's drift per second when none is given [rad/s^2, m/s^3, gauss/s, Pa/s, m/s].
 DEFAULT_DRIFT_PER_S = (0.01, 0.05, 0.01, 10.0, 0.5)
+#: Standard gravity [m/s^2]: the unit of "g" in accelerometer ranges, milli-g fields and impacts.
+STANDARD_GRAVITY_MPS2 = 9.80665
 MAG_FULL_SCALE_GAUSS = 4.0
 BARO_FULL_SCALE_PA = 120000.0
 GPS_FULL_SCALE_M = 1000.0

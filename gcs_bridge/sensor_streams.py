@@ -17,7 +17,7 @@ from numba import njit
 
 from firmware_sim.failure_detector import any_failed
 from firmware_sim.geodesy import geodetic_from_local
-from firmware_sim.sensors import ACCEL, BARO, GPS, GYRO, MAG
+from firmware_sim.sensors import ACCEL, BARO, GPS, GYRO, MAG, STANDARD_GRAVITY_MPS2
 from gcs_bridge import frames
 from gcs_bridge.codec import mavlink as M
 
@@ -34,7 +34,6 @@ CONTROLS = (SENSOR_RATE_CONTROL | SENSOR_ATTITUDE | SENSOR_YAW | SENSOR_Z | SENS
 #: HIGHRES_IMU fields_updated: accelerometer, gyro, magnetometer, barometer (pressure, altitude,
 #: temperature).
 UPDATED_ACCEL, UPDATED_GYRO, UPDATED_MAG, UPDATED_BARO = 0x7, 0x38, 0x1C0, 0x200 | 0x800 | 0x1000
-STANDARD_GRAVITY_MPS2 = 9.80665        # SCALED_IMU's milli-g
 NO_GPS_AFTER_US = 1_000_000            # PX4's GPS_RAW_INT: no sample for this long is no GPS
 UINT16_UNKNOWN, UINT8_UNKNOWN = 0xFFFF, 0xFF
 MAV_FRAME_LOCAL_NED = M.MAV_FRAME_LOCAL_NED

@@ -201,22 +201,25 @@ def measure_fleet_realtime_run(count: int, realtime_s: float, rt_priority: int, 
             f"tcp/127.0.0.1:{free_port('tcp')}", "--status-interval", "0", "--duration", f"{takeoff_s + realtime_s:g}",
             "--rt-priority", str(rt_priority), *loop_options(cpu, idle_poll)], measure_after_s=takeoff_s)
         gcs = _FleetGroundStation(count, 1, gcs_remote, api_remote, api_local)
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
         allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
         if cpu is not None and allowed - {cpu}:
             os.sched_setaffinity(0, allowed - {cpu})     # the ground station off the loop's CPU
+        failure, output = "", ""
         try:
             gcs.run(takeoff_s + realtime_s - 0.5, deadline_s=takeoff_s)
-            _, err = proc.communicate(timeout=60.0)
+            output = proc.communicate(timeout=60.0)[0]
+        except RuntimeError as exc:         # not flying in time: what the fleet said tells why
+            failure = f"{exc}; "
         finally:
             if allowed:
                 os.sched_setaffinity(0, allowed)
             gcs.close()
             if proc.poll() is None:
                 proc.kill()
-                proc.communicate()
-        if proc.returncode != 0 or not result_path.exists():
-            raise RuntimeError(f"the real-time fleet failed ({proc.returncode}): {err[-2000:]}")
+                output = proc.communicate()[0]
+        if failure or proc.returncode != 0 or not result_path.exists():
+            raise RuntimeError(f"the real-time fleet failed ({failure}exit {proc.returncode}): {output[-2000:]}")
         child = json.loads(result_path.read_text())
     late_fraction = child["late_ticks"] / max(child["ticks"], 1)
     return {"ticks": child["ticks"], "late_fraction": late_fraction, "lateness_p50_us": child["lateness_p50_us"],

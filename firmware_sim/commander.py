@@ -5,18 +5,20 @@ drives the rotors, and never touches the plant.
 Phases (what drives the rotors) and their transitions; `step` decides them at the commander's
 rate, commands (arm, modes, take-off, land) act when they arrive:
 
-    DISARMED --arm--> IDLE                  prearm checks pass (or forced)
+    DISARMED --arm--> IDLE                  prearm checks pass, the mode can run (or forced)
     IDLE --TAKEOFF, or OFFBOARD wanting air--> SPINUP   ramp idle -> hover over MOT_SPINUP_T
-    IDLE --COM_DISARM_LAND after landing, COM_DISARM_PRFLT after arming--> DISARMED
+    IDLE --COM_DISARM_LAND after landing, MOT_SPINUP_T + COM_DISARM_PRFLT after arming--> DISARMED
     SPINUP --ramp done--> FLYING            the law starts from the ramp's speeds, at rest here
-    FLYING --LAND: touchdown held 0.2 s--> SPINDOWN     ramp the law's speeds -> idle in 0.5 s
+    FLYING --touchdown held 0.2 s--> SPINDOWN    any mode but TAKEOFF; ramp the speeds -> idle in 0.5 s
     SPINDOWN --ramp done--> IDLE            "Landed"
     any armed --disarm (forced in the air)--> DISARMED
     any armed --crash, flight termination--> DISARMED   crashed / terminated until a reboot
 
 Modes: HOLD and POSITION brake and hold; TAKEOFF climbs to its altitude, then HOLD; LAND
 descends; OFFBOARD flies streamed setpoints (offboard.OffboardInput); TRAJECTORY flies a
-PoseTrajectory queued on the reference (the paper's simulations). What the automatic and manual
+PoseTrajectory queued on the reference (the paper's simulations). Disarmed, any mode may be
+selected, and arming needs it to be able to run; armed, one that cannot run is refused (PX4's
+rule). Requesting the mode flown again takes over from a failsafe, as any mode request. What the automatic and manual
 modes fly (takeoff and landing speeds, MISSION, RTL, ORBIT, POSITION and ALTITUDE with sticks,
 reposition), home and the failsafes (offboard, GCS and manual control loss, geofence, battery) are
 the navigator's (firmware_sim.navigator), which the hooks marked "navigator" call.
@@ -169,6 +171,9 @@ class Commander:
             return moving
         if tilt_angle(self._s["estimate"]["q_WB"]) > _MAX_LEVEL_TILT_RAD:
             return "attitude not level"
+        missing = self._mode_requirement(self.mode)
+        if missing:
+            return f"{self.mode.value.capitalize()} mode not available: {missing}"
         return self.navigator.prearm_check()                                          # navigator
 
     # ----------------------------------------------------------------- commands
@@ -195,14 +200,16 @@ class Commander:
         return ACCEPTED
 
     def set_mode(self, mode: FlightMode) -> CommandResult:
+        """Switch to `mode`. Armed, only to a mode that can run now; disarmed, to any (PX4's
+        "always allow mode change while disarmed": arming then needs the mode to be able to run)."""
         if mode is self.mode:
+            self.navigator.mode_reselected()                                          # navigator
             return ACCEPTED
-        refusal = self.navigator.check_mode(mode)                                     # navigator
-        if refusal:
-            return self._refuse(Outcome.TEMPORARILY_REJECTED, refusal)
-        if mode is FlightMode.OFFBOARD and not self.offboard.streaming(self.now_us):
-            return self._refuse(Outcome.TEMPORARILY_REJECTED,
-                                "Offboard denied: no setpoints streaming (send setpoints first)")
+        missing = self._mode_requirement(mode) if self.armed else ""
+        if missing:
+            text = (f"Offboard denied: {missing}" if mode is FlightMode.OFFBOARD
+                    else f"Switching to {mode.value.capitalize()} is currently not available: {missing}")
+            return self._refuse(Outcome.TEMPORARILY_REJECTED, text)
         if mode is FlightMode.TAKEOFF:
             return self.takeoff(None)
         if mode is FlightMode.LAND:
@@ -213,12 +220,19 @@ class Commander:
         return ACCEPTED
 
     def takeoff(self, altitude_m: float | None = None) -> CommandResult:
+        """TAKEOFF to altitude_m [m above home] (None or not finite: MIS_TAKEOFF_ALT above the
+        vehicle), never down to it (PX4's Takeoff::set_takeoff_position). Disarmed, it selects the
+        mode, and arming takes off."""
         p = self.params
-        altitude = p["MIS_TAKEOFF_ALT"] if altitude_m is None or not math.isfinite(altitude_m) else altitude_m
+        z = self._p_W_m.item(2)
+        default = altitude_m is None or not math.isfinite(altitude_m)
+        altitude = z + p["MIS_TAKEOFF_ALT"] if default else max(altitude_m, z)
         if not 0.2 <= altitude <= p["REF_POS_MAX"]:
             return self._refuse(Outcome.DENIED, f"Takeoff denied: altitude {altitude:g} m out of range")
-        if not self.armed:
-            return self._refuse(Outcome.TEMPORARILY_REJECTED, "Takeoff denied: arm first")
+        if default:
+            self._emit(EventKind.INFO, Severity.INFO, f"Using default takeoff altitude: {p['MIS_TAKEOFF_ALT']:.1f} m")
+        elif altitude_m < z:
+            self._emit(EventKind.INFO, Severity.CRITICAL, "Already higher than takeoff altitude")
         self._takeoff_altitude_m = altitude
         self._enter_mode(FlightMode.TAKEOFF)
         if self.phase is Phase.FLYING:
@@ -302,12 +316,14 @@ class Commander:
                 self._set_phase(Phase.SPINUP)
             elif self._landed_at_us is not None:
                 limit = self.params["COM_DISARM_LAND"]
-                if limit >= 0 and now_us - self._landed_at_us >= limit * 1e6:
+                if limit > 0 and now_us - self._landed_at_us >= limit * 1e6:
                     self._disarm("Disarmed after landing")
             elif self._armed_at_us is not None:
+                # PX4 gives the spool-up time (COM_SPOOLUP_TIME; here MOT_SPINUP_T) on top.
                 limit = self.params["COM_DISARM_PRFLT"]
-                if limit >= 0 and now_us - self._armed_at_us >= limit * 1e6:
-                    self._disarm(f"Disarmed: no take-off within {limit:g} s of arming")
+                wait_s = limit + self.params["MOT_SPINUP_T"]
+                if limit > 0 and now_us - self._armed_at_us >= wait_s * 1e6:
+                    self._disarm(f"Disarmed: no take-off within {wait_s:g} s of arming")
         elif phase is Phase.SPINUP:
             if now_us - self._phase_start_us >= self.params["MOT_SPINUP_T"] * 1e6:
                 self._hand_over_to_law()
@@ -325,7 +341,7 @@ class Commander:
             if abs(z - self._takeoff_altitude_m) < _TAKEOFF_DONE_M and self.reference.is_settled(now_us * 1e-6):
                 self._emit(EventKind.TAKEOFF, Severity.INFO, f"Takeoff complete at {z:.2f} m")
                 self._enter_mode(FlightMode.HOLD)
-        elif self.mode is FlightMode.LAND or self.navigator.landing:                  # navigator
+        else:           # PX4's land detector watches in every mode: an offboard descent lands too
             z = self._p_W_m.item(2)
             lag = z - self._reference_p_W_m.item(2)
             if abs(self._v_W_mps.item(2)) < _LANDED_SPEED_MPS and lag > _LANDED_LAG_M and z < 0.2:
@@ -429,6 +445,12 @@ class Commander:
         self._emit(kind, Severity.EMERGENCY, text)
 
     # ----------------------------------------------------------------- transitions
+
+    def _mode_requirement(self, mode: FlightMode) -> str:
+        """'' if `mode` can run now, else what it lacks."""
+        if mode is FlightMode.OFFBOARD and not self.offboard.streaming(self.now_us):
+            return "no setpoints streaming (send setpoints first)"
+        return self.navigator.mode_unavailable(mode)                                  # navigator
 
     def _enter_mode(self, mode: FlightMode) -> None:
         previous = self.mode

@@ -111,6 +111,12 @@ class Failsafes:
         if self.action is not A.TERMINATE:
             self._clear()
 
+    def taken_over(self) -> None:
+        """The user asked for a mode: what the failsafe does, and its delayed action, end (PX4's
+        user takeover); a trigger still on acts again only once it has ended and started again."""
+        if self.active and self.action is not A.TERMINATE:
+            self._clear()
+
     def reboot(self) -> None:
         self._on.clear()
         self._clear()

@@ -193,16 +193,20 @@ class Navigator:
         """Whether a landing descends (the commander's landing detector watches for touchdown)."""
         return self._descending or (self.commander.mode in MANUAL_MODES and self._manual_flight.descending)
 
-    def check_mode(self, mode: FlightMode) -> str:
-        """'' if the vehicle may switch to `mode` now, else why not (PX4's text with the reason)."""
+    def mode_unavailable(self, mode: FlightMode) -> str:
+        """'' if `mode` can run now, else why not (PX4's mode requirements: a mode that cannot run
+        is refused in the air, and prevents arming)."""
         if mode is FlightMode.MISSION and not self.mission.available():
-            return "Switching to Mission is currently not available: no valid mission"
+            return "no valid mission"
         if mode in MANUAL_MODES and self.manual.sticks(self.now_us) is None:
-            name = "Position" if mode is FlightMode.POSITION else "Altitude"
-            return f"Switching to {name} is currently not available: no manual control (MANUAL_CONTROL)"
+            return "no manual control (MANUAL_CONTROL)"
         if mode is FlightMode.ORBIT and not self.orbit.requested:
-            return "Switching to Orbit is currently not available: send MAV_CMD_DO_ORBIT"
+            return "send MAV_CMD_DO_ORBIT"
         return ""
+
+    def mode_reselected(self) -> None:
+        """The mode flown was requested again: as any mode request, a takeover of an acting failsafe."""
+        self.failsafes.taken_over()
 
     def prearm_check(self) -> str:
         """'' if the navigator's checks let the vehicle arm, else why not."""

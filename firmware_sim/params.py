@@ -113,8 +113,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("COM_OF_LOSS_T", 1.0, "s", 0.2, 60.0, "Offboard setpoint loss timeout, then COM_OBL_RC_ACT"),
     _int("COM_OBL_RC_ACT", 0, "", 0, 7, "Offboard loss: 0 Position (no sticks: Hold), 1 Altitude (no sticks: Hold), "
          "2 Stabilized (as 1), 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm"),
-    _float("COM_DISARM_LAND", 2.0, "s", -1.0, 20.0, "Disarm this long after landing (-1: never)"),
-    _float("COM_DISARM_PRFLT", 10.0, "s", -1.0, 60.0, "Disarm this long after arming without take-off (-1: never)"),
+    _float("COM_DISARM_LAND", 2.0, "s", -1.0, 20.0, "Disarm this long after landing (<= 0: never)"),
+    _float("COM_DISARM_PRFLT", 10.0, "s", -1.0, 60.0,
+           "Disarm this long + MOT_SPINUP_T after arming, no take-off (<= 0: never)"),
     # The navigator (PX4 names; multicopter defaults, ROMFS rc.mc_defaults, where PX4 has them)
     _float("NAV_ACC_RAD", 2.0, "m", 0.05, 200.0, "Horizontal acceptance radius of waypoints that give none"),
     _float("NAV_MC_ALT_RAD", 0.8, "m", 0.05, 200.0, "Vertical acceptance radius of waypoints"),

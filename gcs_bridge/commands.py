@@ -212,24 +212,17 @@ class CommandDispatcher:
         return self.set_mode(cmd.param(1), cmd.param(2), cmd.param(3))
 
     def _takeoff(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
-        """PX4's NAV_TAKEOFF: p7 is an AMSL altitude (COMMAND_INT: z in the given frame);
-        unset -> MIS_TAKEOFF_ALT; below home + MIS_TAKEOFF_ALT -> raised to it, as PX4 does."""
-        params = self._vehicle.params
+        """PX4's NAV_TAKEOFF: p7 is an AMSL altitude (COMMAND_INT: z in the given frame); unset:
+        MIS_TAKEOFF_ALT above the vehicle (the commander's takeoff says which it flies)."""
         z = cmd.param(7)
         if _unset(z):
             return Reply.of(self._vehicle.takeoff(None))
         if cmd.frame is None or cmd.frame in _FRAMES_AMSL:
-            relative = z - params["SIM_HOME_ALT"]
+            relative = z - self._vehicle.params["SIM_HOME_ALT"]
         elif cmd.frame in _FRAMES_RELATIVE:
             relative = z
         else:
             return Reply(UNSUPPORTED_MAV_FRAME, f"Takeoff: frame {cmd.frame} unsupported (use a global frame)")
-        minimum = params["MIS_TAKEOFF_ALT"]
-        if relative < minimum:
-            reply = Reply.of(self._vehicle.takeoff(minimum))
-            if reply.result == ACCEPTED:
-                reply.text = f"Using minimum takeoff altitude: {minimum:.2f} m"
-            return reply
         return Reply.of(self._vehicle.takeoff(relative))
 
     def _land(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:

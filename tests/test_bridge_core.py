@@ -176,6 +176,11 @@ def test_every_command_is_acknowledged(h):
 
 def test_modes_and_refusals(h):
     base = modes.MODE_FLAG_CUSTOM
+    # In the air, where PX4 refuses a mode that cannot run (disarmed, it accepts any).
+    assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+    assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 488.0 + 2.0).result == 0
+    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
+    texts(h.gcs)
     ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.OFFBOARD, NAN)
     assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
     refusals = texts(h.gcs)
@@ -215,10 +220,10 @@ def test_a_trajectory_flight_shows_as_px4_auto_mission(h):
 
 
 def test_takeoff_altitude_is_amsl_as_on_px4(h):
-    assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 500.0).result == \
-        M.MAV_RESULT_TEMPORARILY_REJECTED       # not armed
-    h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    # QGroundControl's order: NAV_TAKEOFF while disarmed selects the mode (ACCEPTED), arming takes off.
     assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 488.0 + 3.0).result == 0
+    assert h.vehicle.mode is FlightMode.TAKEOFF and not h.vehicle.armed
+    assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
     assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
     assert h.gcs.take("LOCAL_POSITION_NED")[-1].z == pytest.approx(-3.0, abs=0.06)
     # COMMAND_INT says which altitude it means by its frame.
@@ -227,12 +232,18 @@ def test_takeoff_altitude_is_amsl_as_on_px4(h):
         return h.gcs.take("COMMAND_ACK")[0].result
     assert takeoff_int(M.MAV_FRAME_LOCAL_NED, 3.0) == 9          # MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME
     assert takeoff_int(M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 3.5) == M.MAV_RESULT_ACCEPTED
-    assert not any("minimum" in t for t in texts(h.gcs))
-    # An altitude below home + MIS_TAKEOFF_ALT is raised to it, and the vehicle says so.
-    assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 10.0).result == 0
-    assert any("minimum takeoff altitude: 2.50 m" in t for t in texts(h.gcs))
     assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
-    assert h.gcs.take("LOCAL_POSITION_NED")[-1].z == pytest.approx(-2.5, abs=0.06)
+    assert not any("takeoff altitude" in t for t in texts(h.gcs))
+    # An altitude below the vehicle's: it does not descend, and says so (PX4's Takeoff).
+    assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 10.0).result == 0
+    assert "Already higher than takeoff altitude" in texts(h.gcs)
+    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
+    assert h.gcs.take("LOCAL_POSITION_NED")[-1].z == pytest.approx(-3.5, abs=0.06)
+    # None given: MIS_TAKEOFF_ALT above the vehicle.
+    assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, NAN).result == 0
+    assert "Using default takeoff altitude: 2.5 m" in texts(h.gcs)
+    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
+    assert h.gcs.take("LOCAL_POSITION_NED")[-1].z == pytest.approx(-6.0, abs=0.06)
 
 
 def test_message_intervals(h):

@@ -88,6 +88,15 @@ def test_gcs_loss_holds_then_takes_nav_dll_act_and_a_new_mode_ends_it():
     assert "GCS connection regained" in texts(v)
 
 
+def test_asking_for_the_mode_flown_during_the_hold_delay_takes_over_as_any_mode_request():
+    v = airborne(gcs=True, NAV_DLL_ACT=3, COM_DL_LOSS_T=5)
+    v.gcs_on[0] = False
+    assert run_until(v, lambda: v.failsafe, 15.0) and v.mode is FlightMode.HOLD        # the Hold delay
+    assert v.set_mode(FlightMode.HOLD).accepted                                         # PX4: a user takeover
+    run_lockstep(v, v.params["COM_FAIL_ACT_T"] + 2.0)
+    assert v.mode is FlightMode.HOLD and not v.failsafe and v.in_air
+
+
 def test_gcs_loss_is_ignored_in_excepted_modes_and_blocks_arming_without_a_gcs():
     v = Vehicle(ParameterTable({"NAV_DLL_ACT": 2}))
     result = v.arm()

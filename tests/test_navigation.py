@@ -115,22 +115,33 @@ def test_a_waypoint_is_reached_within_its_radius_and_yaw_then_after_its_hold():
 
 def test_missions_px4_would_not_fly_are_refused_with_its_texts():
     v = vehicle()
-    result = v.set_mode(FlightMode.MISSION)
-    assert result.outcome is Outcome.TEMPORARILY_REJECTED
-    assert result.reason == "Switching to Mission is currently not available: no valid mission"
     assert v.start_mission().reason == "Mission start denied! No valid mission" and not v.armed
+    assert v.set_mode(FlightMode.MISSION).accepted                  # disarmed: any mode, as PX4 ...
+    assert v.arm().reason == "Arming denied: Mission mode not available: no valid mission"   # ... not armed in it
+    assert v.state["status"]["prearm_ok"] == 0
     v.plans.replace(PlanKind.MISSION, [Land(position=here(0, 0, 0))])
-    assert not v.set_mode(FlightMode.MISSION).accepted and "Mission rejected: starts with landing" in texts(v)
+    assert not v.arm().accepted and "Mission rejected: starts with landing" in texts(v)
     v.plans.replace(PlanKind.MISSION, [Waypoint(position=here(1, 0, 2)), Takeoff(position=here(0, 0, 3))])
-    assert not v.set_mode(FlightMode.MISSION).accepted
+    assert not v.arm().accepted
     assert "Mission rejected: takeoff not first waypoint item" in texts(v)
     lat, lon = geodetic_from_local(47.397742, 8.545594, 0.0, 0.0)
     v.plans.replace(PlanKind.FENCE, [FenceCircle(position=GlobalPosition(lat, lon, 0.0, AltitudeReference.AMSL),
                                                  inclusion=True, radius_m=20.0)])
     v.plans.replace(PlanKind.MISSION, [Waypoint(position=here(10, 0, 2)), Waypoint(position=here(30, 0, 2))])
-    assert not v.set_mode(FlightMode.MISSION).accepted and "Geofence violation for waypoint 1" in texts(v)
+    assert not v.arm().accepted and "Geofence violation for waypoint 1" in texts(v)
     v.plans.clear(PlanKind.FENCE)
-    assert v.set_mode(FlightMode.MISSION).accepted                            # the same mission, now feasible
+    assert v.arm().accepted                                         # the same mission, now feasible
+
+
+def test_in_the_air_a_mode_that_cannot_run_is_refused():
+    v = vehicle()
+    assert v.arm().accepted and v.takeoff(2.0).accepted
+    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 15.0)
+    result = v.set_mode(FlightMode.MISSION)
+    assert result.outcome is Outcome.TEMPORARILY_REJECTED
+    assert result.reason == "Switching to Mission is currently not available: no valid mission"
+    assert v.set_mode(FlightMode.POSITION).reason.startswith("Switching to Position is currently not available")
+    assert v.mode is FlightMode.HOLD
 
 
 def test_rtl_climbs_to_the_return_altitude_returns_at_cruise_speed_and_lands_at_home():
@@ -372,9 +383,10 @@ def test_position_mode_flies_the_sticks_and_altitude_mode_tilts_the_body():
     v = vehicle(COM_RC_LOSS_T=1.0)
     sticks = [ManualControl()]
     v.add_task(50, lambda _t: v.manual_control(sticks[0]))
-    assert v.set_mode(FlightMode.POSITION).outcome is Outcome.TEMPORARILY_REJECTED       # no sticks yet
+    assert v.set_mode(FlightMode.POSITION).accepted                      # disarmed: any mode, as PX4 ...
+    assert "Position mode not available: no manual control" in v.arm().reason     # ... but no sticks yet
     run_lockstep(v, 0.1)
-    assert v.set_mode(FlightMode.POSITION).accepted and v.arm().accepted
+    assert v.arm().accepted
     run_lockstep(v, 2.0)
     assert not v.in_air                                                  # throttle centred: no takeoff
     sticks[0] = ManualControl(throttle=0.8)

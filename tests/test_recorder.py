@@ -40,7 +40,7 @@ def fly_and_record(tmp_path, ticks: int = 6000):
             assert time.monotonic() < deadline
             time.sleep(0.01)
         publisher.attach()
-        vehicle.takeoff()                       # refused: not armed (an event with a reason)
+        vehicle.takeoff(1e6)                    # refused: out of range (an event with a reason)
         vehicle.arm()
         vehicle.takeoff(1.0)
         vehicle.step(ticks)
@@ -105,7 +105,7 @@ def test_the_report_is_stored_in_the_file_and_reads_back_as_arrays(flight):
     assert truth.fields["p_W_m"][-1, 2] == pytest.approx(1.0, abs=0.15)       # it took off to 1 m (on its barometer)
     assert np.all(np.isnan(rec.topics["setpoint"].fields["pos_p_m"]))          # NaN survives as null
     assert [e.kind for e in rec.events][:3] == ["refused", "armed", "mode_changed"]
-    assert "arm first" in rec.events[0].text
+    assert "out of range" in rec.events[0].text
 
 
 def test_figures_are_drawn_from_the_recording(flight, tmp_path):

@@ -74,25 +74,72 @@ def test_arming_refused_with_a_reason():
     assert v.arm(force=True).accepted
 
 
-def test_auto_disarm_ten_seconds_after_arming_without_takeoff():
+def test_auto_disarm_com_disarm_prflt_plus_the_spin_up_time_after_arming_without_takeoff():
     v = Vehicle()
+    wait_s = v.params["COM_DISARM_PRFLT"] + v.params["MOT_SPINUP_T"]      # PX4: + COM_SPOOLUP_TIME
     v.arm()
-    run_lockstep(v, 9.9)
+    run_lockstep(v, wait_s - 0.1)
     assert v.armed
     run_lockstep(v, 0.2)
     assert not v.armed
 
 
-def test_offboard_refused_without_a_setpoint_stream():
-    v = Vehicle()
-    result = v.set_mode(FlightMode.OFFBOARD)
+@pytest.mark.parametrize("param", ["COM_DISARM_PRFLT", "COM_DISARM_LAND"])
+def test_auto_disarm_off_at_zero_as_px4(param):
+    if param == "COM_DISARM_LAND":
+        v = airborne(1.0, COM_DISARM_LAND=0.0)
+        v.land()
+        assert run_until(v, lambda: v.phase is Phase.IDLE, 20.0)        # landed
+    else:
+        v = Vehicle(ParameterTable({param: 0.0}))
+        assert v.arm().accepted
+    run_lockstep(v, 15.0)
+    assert v.armed
+
+
+def test_offboard_refused_in_the_air_without_a_setpoint_stream_and_arming_refused_in_it(flying):
+    result = flying.set_mode(FlightMode.OFFBOARD)
     assert result.outcome is Outcome.TEMPORARILY_REJECTED and "setpoints" in result.reason
-    assert v.mode is FlightMode.HOLD
-
-
-def test_takeoff_refused_while_disarmed():
+    assert flying.mode is FlightMode.HOLD
     v = Vehicle()
-    assert v.takeoff(2.0).outcome is Outcome.TEMPORARILY_REJECTED
+    assert v.set_mode(FlightMode.OFFBOARD).accepted                  # disarmed: any mode, as PX4
+    result = v.arm()
+    assert result.outcome is Outcome.DENIED and "Offboard mode not available: no setpoints" in result.reason
+    assert not v.armed and v.state["status"]["prearm_ok"] == 0
+
+
+def test_takeoff_while_disarmed_selects_the_mode_and_arming_takes_off():
+    v = Vehicle()                     # QGroundControl's order: NAV_TAKEOFF, then arm once it is accepted
+    run_lockstep(v, 0.2)
+    assert v.takeoff(None).accepted and v.mode is FlightMode.TAKEOFF and not v.armed
+    assert "Using default takeoff altitude: 2.5 m" in [e.text for e in v.events]
+    run_lockstep(v, 1.0)
+    assert v.phase is Phase.DISARMED
+    assert v.arm().accepted
+    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 20.0)
+    assert v.state["estimate"]["p_W_m"][2] == pytest.approx(2.5, abs=0.1)
+
+
+def test_takeoff_in_the_air_climbs_mis_takeoff_alt_and_never_descends():
+    v = airborne(4.0)
+    assert v.takeoff(None).accepted
+    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 20.0)
+    assert v.state["estimate"]["p_W_m"][2] == pytest.approx(4.0 + v.params["MIS_TAKEOFF_ALT"], abs=0.1)
+    assert v.takeoff(1.0).accepted
+    run_lockstep(v, 3.0)
+    assert v.state["estimate"]["p_W_m"][2] == pytest.approx(6.5, abs=0.1)
+    assert "Already higher than takeoff altitude" in [e.text for e in v.events]
+
+
+def test_a_descent_to_the_ground_in_offboard_lands_and_disarms():
+    v = airborne(1.0)
+    sp = position_sp([0.0, 0.0, -0.5])
+    v.add_task(20, lambda _t: v.set_position_setpoint(sp))
+    run_lockstep(v, 0.2)
+    assert v.set_mode(FlightMode.OFFBOARD).accepted
+    assert run_until(v, lambda: not v.armed, 15.0)
+    texts = [e.text for e in v.events]
+    assert "Landed" in texts and "Disarmed after landing" in texts and not v.commander.crashed
 
 
 @pytest.mark.parametrize("bad", [

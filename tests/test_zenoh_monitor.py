@@ -38,7 +38,7 @@ def test_the_panel_shows_each_vehicle_its_mode_state_and_events():
                 p.attach()
             vehicles[0].arm()
             vehicles[0].takeoff(1.0)
-            vehicles[1].takeoff()                  # refused: not armed
+            vehicles[1].takeoff(1e6)               # refused: out of range
             for v in vehicles:
                 v.step(3000)
             assert wait(lambda: len(state.vehicles) == 2 and all(
@@ -53,7 +53,7 @@ def test_the_panel_shows_each_vehicle_its_mode_state_and_events():
     assert "ARMED TAKEOFF" in first and "(flying)" in first
     assert "disarmed HOLD ON_GROUND (disarmed)" in second
     assert "t      3.00 s" in first
-    assert "Armed" in first and "Takeoff denied: arm first" in second
+    assert "Armed" in first and "Takeoff denied: altitude 1e+06 m out of range" in second
     assert "missing 0" in first and "missing 0" in second
     assert "no MAVLink link" in first
 

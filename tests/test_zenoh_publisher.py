@@ -241,7 +241,7 @@ def test_events_are_published_as_they_happen_with_their_own_sequence(link):
         wait_matched(publisher, sub_session, ["events"])
         publisher.attach()
         vehicle.step(10)
-        vehicle.takeoff()                            # refused: not armed
+        vehicle.takeoff(1e6)                         # refused: out of range
         vehicle.arm()
         vehicle.step(10)
         vehicle.disarm()
@@ -249,7 +249,7 @@ def test_events_are_published_as_they_happen_with_their_own_sequence(link):
         events = collector.samples["tiltquad/1/events"]
         assert [e.seq for e in events] == [0, 1, 2]
         assert [e.kind.value for e in events] == ["refused", "armed", "disarmed"]
-        assert "arm first" in events[0].text and events[0].time_us == 10_000
+        assert "out of range" in events[0].text and events[0].time_us == 10_000
         assert events[2].time_us == 20_000
 
 

@@ -75,7 +75,8 @@ class MissionFlight:
         self._yaw_rad: float | None = None           # the item's own yaw, if it gives one
         self._reached_us: int | None = None
         self._tilt = np.eye(3)                       # R_HB of the last BodyTilt
-        self._jumps: dict[int, int] = {}
+        self._jumps: dict[int, int] = {}             # DO_JUMP seq -> jumps taken, of the mission ...
+        self._jumps_of = 0                           # ... with this id (PX4: new items count from 0)
 
     # ----------------------------------------------------------------- queries
 
@@ -172,6 +173,9 @@ class MissionFlight:
         plans = nav.plans
         items = plans.items(PlanKind.MISSION)
         seq = plans.current_seq
+        if self._jumps_of != plans.plan_id(PlanKind.MISSION):
+            self._jumps.clear()
+            self._jumps_of = plans.plan_id(PlanKind.MISSION)
         for _ in range(MAX_JUMPS_IN_A_ROW + 1):
             item = items[seq] if seq < len(items) else None
             if not isinstance(item, Jump):

@@ -121,7 +121,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("NAV_MC_ALT_RAD", 0.8, "m", 0.05, 200.0, "Vertical acceptance radius of waypoints"),
     _float("MIS_YAW_ERR", 12.0, "deg", 1.0, 90.0, "Heading error within which a waypoint's yaw counts as reached"),
     _float("RTL_RETURN_ALT", 30.0, "m", 0.0, 1000.0, "Return altitude above the destination (RTL)"),
-    _float("RTL_DESCEND_ALT", 10.0, "m", 2.0, 500.0, "Altitude above the destination RTL waits at (RTL_LAND_DELAY)"),
+    _float("RTL_DESCEND_ALT", 10.0, "m", 0.0, 500.0, "Altitude above the destination RTL waits at (RTL_LAND_DELAY)"),
     _float("RTL_LAND_DELAY", 0.0, "s", -1.0, 300.0, "Wait at RTL_DESCEND_ALT before landing (0: land at once, -1: "
            "loiter there)"),
     _float("RTL_MIN_DIST", 10.0, "m", 0.5, 100.0, "Within this of the destination the return altitude follows "

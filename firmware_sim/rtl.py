@@ -4,7 +4,8 @@ DO_CHANGE_SPEED's), facing it, then land there (the navigator's descent, turned 
 heading). With RTL_LAND_DELAY != 0 it first descends to RTL_DESCEND_ALT above the destination and
 waits there that long; < 0: for ever ("RTL: completed, loitering").
 
-The destination is home, or the closest rally point if one is closer (RTL_TYPE 0). The return
+The destination is home, or the closest rally point if one is more than 2 m closer and more than
+10 m from home (RTL_TYPE 0; RTL::findClosestSafePoint). The return
 altitude is RTL::computeReturnAltitude's: with RTL_CONE_ANG > 0, within NAV_ACC_RAD of the
 destination 2 x the distance above it, within RTL_MIN_DIST under the cone (at least 2 x NAV_ACC_RAD
 above it), else RTL_RETURN_ALT above it; never above RTL_RETURN_ALT, never below the present
@@ -27,6 +28,10 @@ from firmware_sim.mission import PlanKind
 
 if TYPE_CHECKING:
     from firmware_sim.navigator import Navigator
+#: PX4's rally point rules (rtl.cpp): one this close to home is not a destination, and one must be
+#: closer than the best so far by this much [m, horizontally].
+RALLY_MIN_FROM_HOME_M = 10.0
+RALLY_CLOSER_BY_M = 2.0
 
 
 class Stage(enum.Enum):
@@ -91,11 +96,16 @@ class ReturnToLaunch:
     # ----------------------------------------------------------------- the destination
 
     def destination(self) -> np.ndarray:
-        """Home, or the closest rally point if closer (horizontally) [m; W]."""
+        """Home, or the closest rally point by PX4's rules (the module docstring) [m; W]."""
         nav = self._nav
-        here = nav.position_W_m
-        candidates = [nav.home_W_m] + [nav.local(point.position) for point in nav.plans.items(PlanKind.RALLY)]
-        return min(candidates, key=lambda c: math.hypot(float(c[0] - here[0]), float(c[1] - here[1])))
+        here, home = nav.position_W_m, nav.home_W_m
+        best, best_m = home, _horizontal_m(home, here)
+        for point in nav.plans.items(PlanKind.RALLY):
+            p = nav.local(point.position)
+            distance_m = _horizontal_m(p, here)
+            if _horizontal_m(p, home) > RALLY_MIN_FROM_HOME_M and distance_m + RALLY_CLOSER_BY_M < best_m:
+                best, best_m = p, distance_m
+        return best
 
     def return_altitude_m(self, destination_W_m: np.ndarray, here_W_m: np.ndarray) -> float:
         """RTL::computeReturnAltitude from here_W_m to the destination (see the module docstring) [m; W z]."""
@@ -141,3 +151,7 @@ class ReturnToLaunch:
     def _distance_m(self) -> float:
         here = self._nav.position_W_m
         return math.hypot(float(self._destination[0] - here[0]), float(self._destination[1] - here[1]))
+
+
+def _horizontal_m(a_W_m: np.ndarray, b_W_m: np.ndarray) -> float:
+    return math.hypot(float(a_W_m[0] - b_W_m[0]), float(a_W_m[1] - b_W_m[1]))

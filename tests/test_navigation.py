@@ -113,6 +113,23 @@ def test_a_waypoint_is_reached_within_its_radius_and_yaw_then_after_its_hold():
     assert v.navigator.heading_rad == pytest.approx(math.radians(90.0), abs=0.01)
 
 
+def test_a_new_mission_counts_its_jumps_from_zero():
+    v = airborne(3.0)
+    rec = Recorder(v)
+    def loop(z, repeat):
+        return [Waypoint(position=here(5, 0, z)), Waypoint(position=here(0, 0, z)),
+                Jump(target_seq=0, repeat_count=repeat), Waypoint(position=here(0, 5, z))]
+    v.plans.replace(PlanKind.MISSION, loop(3.0, 1))
+    assert v.set_mode(FlightMode.MISSION).accepted
+    assert run_until(v, lambda: [seq for _, seq in rec.reached] == [0, 1, 0], 60.0)       # jumped once
+    assert v.set_mode(FlightMode.HOLD).accepted
+    v.plans.replace(PlanKind.MISSION, loop(3.5, 2), current_seq=0)       # its DO_JUMP at the same seq
+    rec.reached.clear()
+    assert v.set_mode(FlightMode.MISSION).accepted
+    assert run_until(v, lambda: v.plans.finished, 120.0)
+    assert [seq for _, seq in rec.reached] == [0, 1, 0, 1, 0, 1, 3]                       # both of its jumps
+
+
 def test_missions_px4_would_not_fly_are_refused_with_its_texts():
     v = vehicle()
     assert v.start_mission().reason == "Mission start denied! No valid mission" and not v.armed
@@ -203,6 +220,26 @@ def test_rtl_goes_to_the_closest_rally_point():
     v.set_mode(FlightMode.RTL)
     assert run_until(v, lambda: not v.armed, 60.0)
     np.testing.assert_allclose(v.state["truth"]["p_W_m"], (20.0, -5.0, 0.0), atol=0.05)
+
+
+def test_rtl_ignores_a_rally_point_near_home_or_hardly_closer_than_home():
+    v = airborne(3.0)
+    rtl = v.navigator.rtl
+    def rally(*points_W_m):
+        v.plans.replace(PlanKind.RALLY, [RallyPoint(position=GlobalPosition(
+            *geodetic_from_local(47.397742, 8.545594, x, y), 488.0, AltitudeReference.AMSL)) for x, y in points_W_m])
+    assert v.reposition(20.0, 0.0, math.nan).accepted
+    assert run_until(v, lambda: v.commander.reference.is_settled(v.time_us * 1e-6), 30.0)
+    rally((8.0, 0.0))                                            # 12 m closer, but within 10 m of home
+    np.testing.assert_allclose(rtl.destination()[:2], (0.0, 0.0), atol=1e-9)
+    rally((20.0, 19.0))                                          # 19 m from here: only 1 m closer than home
+    np.testing.assert_allclose(rtl.destination()[:2], (0.0, 0.0), atol=1e-9)
+    rally((11.0, 15.0), (20.0, 19.0))         # 17.5 m and 19 m from here: the first is 2 m closer than home
+    np.testing.assert_allclose(rtl.destination()[:2], (11.0, 15.0), atol=1e-6)
+
+
+def test_rtl_descend_alt_takes_px4s_range():
+    assert ParameterTable({"RTL_DESCEND_ALT": 0.0})["RTL_DESCEND_ALT"] == 0.0     # rtl_params.c: @min 0
 
 
 def test_home_is_set_at_arming_and_by_do_set_home():

@@ -54,7 +54,7 @@ class Orbit:
 
     def request(self, radius_m: float, speed_mps: float, yaw_behaviour: float, x_W_m: float, y_W_m: float,
                 z_W_m: float) -> CommandResult:
-        """MAV_CMD_DO_ORBIT in the local frame (NaN: unset); switches to ORBIT."""
+        """MAV_CMD_DO_ORBIT in the local frame (NaN: unset; a yaw behaviour not finite too); switches to ORBIT."""
         nav = self._nav
         p = nav.params
         radius = self.radius_m if math.isnan(radius_m) else radius_m
@@ -71,7 +71,8 @@ class Orbit:
         self.radius_m = radius
         if not math.isnan(speed_mps):
             self.speed_mps = abs(speed_mps)
-        behaviour = YAW_UNCHANGED if math.isnan(yaw_behaviour) else int(yaw_behaviour)
+        # Not finite: not given, as PX4 reads it (PX4_ISFINITE); int() of an infinity would raise.
+        behaviour = int(yaw_behaviour) if math.isfinite(yaw_behaviour) else YAW_UNCHANGED
         if behaviour != YAW_UNCHANGED:
             self.yaw_behaviour = YAW_FRONT_TO_CENTRE if behaviour not in range(YAW_RC) else behaviour
         self._centre = centre

@@ -54,6 +54,7 @@ class Decoded:
 
     messages: list = field(default_factory=list)
     errors: list[FrameError] = field(default_factory=list)
+    cut: bool = False           # frames were left unread past decode's max_frames
 
 
 class _Sink:
@@ -101,22 +102,30 @@ class Codec:
         mav.total_packets_sent += n_frames
         mav.total_bytes_sent += n_bytes
 
-    def decode(self, data: bytes) -> Decoded:
-        """One datagram -> the messages in it and the errors met on the way."""
+    def decode(self, data: bytes, max_frames: int | None = None) -> Decoded:
+        """One datagram -> the messages in it and the errors met on the way. max_frames: parse
+        at most this many frames (messages and bad ones); the rest is left unread (`cut`), as
+        parsing is most of what a frame costs."""
         out = Decoded()
+        mav = self.mav
+        frames = 0
         try:
-            parsed = self.mav.parse_buffer(data) or []
+            msg = mav.parse_char(data)
+            while msg is not None:
+                if isinstance(msg, mavlink.MAVLink_bad_data):
+                    out.errors.append(_classify(msg.reason))
+                elif isinstance(msg, mavlink.MAVLink_unknown):
+                    out.errors.append(FrameError.UNKNOWN_MESSAGE)
+                else:
+                    out.messages.append(msg)
+                frames += 1
+                if frames == max_frames and mav.buf_len() > 0:
+                    out.cut = True
+                    break
+                msg = mav.parse_char(b"")
         except (mavlink.MAVError, struct.error, ValueError, IndexError):
-            parsed = []
-            out.errors.append(FrameError.MALFORMED)
-        for msg in parsed:
-            if isinstance(msg, mavlink.MAVLink_bad_data):
-                out.errors.append(_classify(msg.reason))
-            elif isinstance(msg, mavlink.MAVLink_unknown):
-                out.errors.append(FrameError.UNKNOWN_MESSAGE)
-            else:
-                out.messages.append(msg)
-        if self.mav.buf_len() > 0:
+            out = Decoded(errors=[FrameError.MALFORMED])     # nothing of a datagram that breaks the parser
+        if not out.cut and mav.buf_len() > 0:
             out.errors.append(FrameError.TRUNCATED)
         self._reset_parser()
         return out

@@ -71,6 +71,8 @@ _FRAMES_RELATIVE = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE
 _FRAMES_GLOBAL = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_INT,
                   M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 _INT32_MAX = 2**31 - 1
+#: SET_MESSAGE_INTERVAL: PX4 makes the interval a rate, and a rate of 1e-6 Hz or less stops the stream [us].
+_SLOWEST_INTERVAL_US = 1e12
 #: COMMAND_INT x = y = a float NaN's bits, which PX4 refuses (DENIED).
 _NAN_AS_INT = 0x7FF80000
 #: DO_REPOSITION p2: MAV_DO_REPOSITION_FLAGS_CHANGE_MODE, the only flag PX4 takes.
@@ -346,15 +348,23 @@ class CommandDispatcher:
         return msg_id, ""
 
     def _set_interval(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
-        """PX4's rules: a negative interval stops, 0 or NaN restores the default; the
-        heartbeat's rate is fixed; params 3, 4 and 7 (a response target) must be unset or 0."""
+        """PX4's rules: a negative interval stops, 0 or NaN restores the default, one of
+        _SLOWEST_INTERVAL_US or more (an infinity too) stops; the heartbeat's rate is fixed;
+        params 3, 4 and 7 (a response target) must be unset or 0."""
         msg_id, reason = self._message_id(cmd.param(1), self._streamable - {M.MAVLINK_MSG_ID_HEARTBEAT})
         if msg_id is None:
             return Reply(FAILED, f"Set interval: {reason}")
         if any(math.isfinite(cmd.param(n)) and round(cmd.param(n)) != 0 for n in (3, 4, 7)):
             return Reply(FAILED, "Set interval: params 3, 4 and 7 unsupported")
         interval = cmd.param(2)
-        interval_us = 0 if _unset(interval) else -1 if interval < 0 else int(interval)
+        if math.isnan(interval):
+            interval_us = 0
+        elif interval < 0 or interval >= _SLOWEST_INTERVAL_US:
+            interval_us = -1
+        else:
+            # PX4 keeps it in an int, as MESSAGE_INTERVAL does: a longer one is held at INT32_MAX
+            # (a Pixhawk's float-to-int conversion saturates).
+            interval_us = min(int(interval), _INT32_MAX)
         scheduler.set_interval(msg_id, interval_us, self._vehicle.time_us)
         return Reply(ACCEPTED)
 
@@ -362,9 +372,9 @@ class CommandDispatcher:
         msg_id, reason = self._message_id(cmd.param(1), self._streamable)
         if msg_id is None:
             value = cmd.param(1)
-            # MESSAGE_INTERVAL with interval 0 means "not available", and says so to any client.
+            # PX4 answers -1 (not sent) for every message it does not stream, whatever the reason.
             known = math.isfinite(value) and 0 <= value <= 0xFFFF
-            return Reply(ACCEPTED, interval=(int(value) if known else 0, 0))
+            return Reply(ACCEPTED, interval=(int(value) if known else 0, -1))
         return Reply(ACCEPTED, interval=(msg_id, scheduler.interval(msg_id)))
 
     def _request_message(self, cmd: Command, scheduler: StreamScheduler) -> Reply:

@@ -110,6 +110,7 @@ class BridgeCore:
         self._next_liveness_us = 0
         self._signing = False
         self._ignored_seen: set[int] = set()
+        self._unsigned_heartbeats_seen: set[int] = set()       # link indices
         vehicle.add_event_listener(self._on_event)
 
     # ----------------------------------------------------------------- the adapter's interface
@@ -123,9 +124,18 @@ class BridgeCore:
         """Add to a statistic (the adapter counts its own drops and send errors here)."""
         self._stats[key] += n
 
-    def notice(self, text: str, severity: Severity = Severity.WARNING) -> None:
-        """A STATUSTEXT to every ground station (the same text at most once a second)."""
-        self.statustext(text, int(severity))
+    def notice(self, text: str, severity: Severity = Severity.WARNING) -> bool:
+        """A STATUSTEXT to every ground station (the same text at most once a second); whether
+        it was said."""
+        return self.statustext(text, int(severity))
+
+    def flooded(self, link_index: int, dropped: int = 1) -> None:
+        """Input a link dropped unread under a flood (datagrams, or the rest of one past the
+        poll's frames: see gcs_bridge.udp): counted, and said once a second."""
+        self._stats["flood_dropped"] += dropped
+        name = self.links[link_index].name
+        if self.notice(f"{name} link flooded: dropping datagrams"):
+            log.warning("%s link flooded: dropping datagrams", name)
 
     def enable_signing(self, key: bytes, timestamp_10us: int) -> None:
         """MAVLink 2 signing on every link: sign what we send, obey only signed commands."""
@@ -133,16 +143,21 @@ class BridgeCore:
             link.codec.enable_signing(key, timestamp_10us, link_id=link.index)
         self._signing = True
 
-    def receive(self, link_index: int, data: bytes, address: Address, asks_only: bool = False) -> None:
-        """One datagram from `address` on a link. asks_only: handle its messages only up to the
-        first that acts on the vehicle (acts_on_vehicle); that one and every later one, of this
-        datagram and the next ones, wait for handle_deferred, in the order they came."""
+    def receive(self, link_index: int, data: bytes, address: Address, asks_only: bool = False,
+                max_frames: int | None = None) -> int:
+        """One datagram from `address` on a link; returns how many frames of it were read (good
+        or bad). asks_only: handle its messages only up to the first that acts on the vehicle
+        (acts_on_vehicle); that one and every later one, of this datagram and the next ones, wait
+        for handle_deferred, in the order they came. max_frames: read at most this many; the
+        rest of the datagram is dropped as a flood (flooded)."""
         if self._deferred and not asks_only:
             self.handle_deferred()
         link = self.links[link_index]
         self._stats["rx_datagrams"] += 1
         self._stats["rx_bytes"] += len(data)
-        decoded = link.codec.decode(data)
+        decoded = link.codec.decode(data, max_frames)
+        if decoded.cut:
+            self.flooded(link_index)
         for error in decoded.errors:
             self._stats[error.value] += 1
         for msg in decoded.messages:
@@ -150,6 +165,7 @@ class BridgeCore:
                 self._deferred.append((link_index, msg, address))
             else:
                 self.handle_message(link_index, msg, address)
+        return len(decoded.messages) + len(decoded.errors)
 
     @property
     def deferring(self) -> bool:
@@ -171,32 +187,24 @@ class BridgeCore:
         if msg.get_srcSystem() == self.vehicle.system_id and msg.get_srcComponent() == MAV_COMP_ID_AUTOPILOT1:
             self._stats["own_echo"] += 1       # our own frames looped back, or a duplicate system id
             return
+        msg_id = msg.get_msgId()
+        if self._signing:
+            carried, valid = signature_state(msg)
+            if not valid:
+                # Answered if it only asks, but no peer (no telemetry) and no GCS heartbeat:
+                # a sender without the key must not keep NAV_DLL_ACT's failsafe away.
+                if msg_id in SIGNED_ONLY:
+                    self._refuse_unsigned(link, msg, address, carried)
+                elif msg_id == M.MAVLINK_MSG_ID_HEARTBEAT:
+                    self._ignore_unsigned_heartbeat(link, msg, address, carried)
+                else:
+                    self._dispatch(link, msg, address)
+                return
         new, evicted = link.touch(address, msg.get_srcSystem(), msg.get_srcComponent(), self.link_clock_us())
         if new:
             log.info("%s link: new peer %s (system %d)", link.name, address, msg.get_srcSystem())
             self._stats["peers_evicted"] += evicted
-        msg_id = msg.get_msgId()
-        if self._signing and msg_id in SIGNED_ONLY:
-            carried, valid = signature_state(msg)
-            if not valid:
-                self._refuse_unsigned(link, msg, address, carried)
-                return
-        handler = handlers.HANDLERS.get(msg_id)
-        if handler is None:
-            self._stats["ignored"] += 1
-            if msg_id not in self._ignored_seen:
-                self._ignored_seen.add(msg_id)
-                log.info("%s link: ignoring %s messages (from system %d)", link.name, msg.get_type(),
-                         msg.get_srcSystem())
-            return
-        try:
-            handler(self, link, msg, address)
-        except (ValueError, TypeError, OverflowError, IndexError, struct.error) as exc:
-            # A field the handlers did not foresee (the generated codec accepts anything
-            # its struct format does): refuse it rather than let it stop the loop.
-            log.warning("refused %s from %s: %s", msg.get_type(), address, exc)
-            self._stats["malformed"] += 1
-        self._flush_events()
+        self._dispatch(link, msg, address)
 
     def tick(self, time_us: int) -> None:
         """After a vehicle tick: events, paced parameter values, link liveness, telemetry."""
@@ -247,9 +255,10 @@ class BridgeCore:
         """Now on the clock peers' liveness is judged by [us]."""
         return self.vehicle.time_us if self._link_clock_us is None else self._link_clock_us()
 
-    def for_us(self, target_system: int, target_component: int | None = None) -> bool:
-        """Whether a message's target is this vehicle (counted when not)."""
-        ok = target_system in (0, self.vehicle.system_id) and (
+    def for_us(self, target_system: int, target_component: int | None = None, broadcast: bool = True) -> bool:
+        """Whether a message's target is this vehicle (counted when not). broadcast: whether
+        target system 0 is (PX4's parameter protocol wants the vehicle's own id)."""
+        ok = (target_system == self.vehicle.system_id or broadcast and target_system == 0) and (
             target_component is None or target_component in (MAV_COMP_ID_ALL, MAV_COMP_ID_AUTOPILOT1))
         if not ok:
             self._stats["wrong_target"] += 1
@@ -279,8 +288,9 @@ class BridgeCore:
         for link in self.links:
             self.send(link, msg)
 
-    def statustext(self, text: str, severity: int, link: Link | None = None, to: Address | None = None) -> None:
-        """STATUSTEXT to one address on one link, or everywhere; repeats within a second dropped."""
+    def statustext(self, text: str, severity: int, link: Link | None = None, to: Address | None = None) -> bool:
+        """STATUSTEXT to one address on one link, or everywhere; repeats within a second dropped.
+        Whether it was said."""
         messages = self._statustexts.messages(text, severity, self.vehicle.time_us)
         if not messages:
             self._stats["statustext_suppressed"] += 1
@@ -289,6 +299,7 @@ class BridgeCore:
                 self.send_all_links(msg)
             else:
                 self.send(link, msg, to)
+        return bool(messages)
 
     def execute(self, run: Callable[[], T]) -> tuple[T, list[Event]]:
         """Run a command; also return the vehicle events it raised (its own refusal texts)."""
@@ -309,6 +320,25 @@ class BridgeCore:
 
     # ----------------------------------------------------------------- internals
 
+    def _dispatch(self, link: Link, msg, address: Address) -> None:
+        msg_id = msg.get_msgId()
+        handler = handlers.HANDLERS.get(msg_id)
+        if handler is None:
+            self._stats["ignored"] += 1
+            if msg_id not in self._ignored_seen:
+                self._ignored_seen.add(msg_id)
+                log.info("%s link: ignoring %s messages (from system %d)", link.name, msg.get_type(),
+                         msg.get_srcSystem())
+            return
+        try:
+            handler(self, link, msg, address)
+        except (ValueError, TypeError, OverflowError, IndexError, struct.error) as exc:
+            # A field the handlers did not foresee (the generated codec accepts anything
+            # its struct format does): refuse it rather than let it stop the loop.
+            log.warning("refused %s from %s: %s", msg.get_type(), address, exc)
+            self._stats["malformed"] += 1
+        self._flush_events()
+
     def _refuse_unsigned(self, link: Link, msg, address: Address, carried: bool) -> None:
         self._stats["unsigned_refused"] += 1
         if carried:
@@ -322,6 +352,15 @@ class BridgeCore:
             self.ack(link, msg, address, command, Reply(DENIED, f"Refused {what} command: signing is on"), [])
         else:
             self.statustext(f"Refused {what} {msg.get_type()}: signing is on", int(Severity.WARNING), link, address)
+
+    def _ignore_unsigned_heartbeat(self, link: Link, msg, address: Address, carried: bool) -> None:
+        self._stats["unsigned_refused"] += 1
+        if carried:
+            self._stats["bad_signature"] += 1
+        if link.index not in self._unsigned_heartbeats_seen:      # once a link: they come every second
+            self._unsigned_heartbeats_seen.add(link.index)
+            log.warning("%s link: ignoring %s HEARTBEATs (system %d at %s): signing is on", link.name,
+                        "badly signed" if carried else "unsigned", msg.get_srcSystem(), address)
 
     def _drain_params(self, link: Link) -> None:
         for _ in range(min(self._params_per_tick, len(link.param_queue))):

@@ -171,14 +171,16 @@ def on_rc_channels_override(core: BridgeCore, link: Link, msg, address: Address)
 
 
 def on_param_request_list(core: BridgeCore, link: Link, msg, address: Address) -> None:
-    """The whole table, paced by the core (PARAM_VALUES_PER_S); a repeated request restarts it."""
-    if core.for_us(msg.target_system, msg.target_component):
+    """The whole table, paced by the core (PARAM_VALUES_PER_S); a repeated request restarts it.
+    The parameter messages must name this system, as on PX4 (mavlink_parameters.cpp): MAVProxy
+    asks again with the vehicle's id once it has its heartbeat."""
+    if core.for_us(msg.target_system, msg.target_component, broadcast=False):
         link.forget_params_for(address)
         link.param_queue.extend((address, i) for i in range(core.params.count))
 
 
 def on_param_request_read(core: BridgeCore, link: Link, msg, address: Address) -> None:
-    if not core.for_us(msg.target_system, msg.target_component):
+    if not core.for_us(msg.target_system, msg.target_component, broadcast=False):
         return
     try:
         index = core.params.lookup(msg.param_id, msg.param_index)
@@ -190,7 +192,7 @@ def on_param_request_read(core: BridgeCore, link: Link, msg, address: Address) -
 
 
 def on_param_set(core: BridgeCore, link: Link, msg, address: Address) -> None:
-    if not core.for_us(msg.target_system, msg.target_component):
+    if not core.for_us(msg.target_system, msg.target_component, broadcast=False):
         return
     try:
         index = core.params.set(msg.param_id, msg.param_value, msg.param_type)

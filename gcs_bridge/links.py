@@ -1,9 +1,10 @@
 """The links of a bridge: one MAVLink channel each, its peers, and how frames share datagrams.
 
 A link has its own sequence numbers and signing (its Codec), stream schedule and peers. Every
-address that sends a valid message becomes a peer: telemetry goes to the link's default remote
-and all its peers, replies to the sender only. A peer that has sent GCS heartbeats and stops is
-reported lost; one silent for PEER_TIMEOUT_US is dropped; at most MAX_PEERS_PER_LINK are kept.
+address that sends a valid message (with signing on, a signed one) becomes a peer: telemetry goes
+to the link's default remote and all its peers, replies to the sender only. A peer that has sent
+GCS heartbeats and stops is reported lost; one silent for PEER_TIMEOUT_US is dropped; at most
+MAX_PEERS_PER_LINK are kept.
 """
 
 from __future__ import annotations

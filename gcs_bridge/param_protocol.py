@@ -1,15 +1,18 @@
 """The MAVLink parameter protocol over the firmware's one parameter table.
 
 Integer parameters travel as PX4 sends them: MAV_PARAM_TYPE_INT32 with the integer's bytes
-in the float field (PARAM_ENCODE_BYTEWISE, announced in AUTOPILOT_VERSION). Writes that
-carry an integer parameter as a plain float (a C cast, as pymavlink's param_set_send does
-by default) are recognised: the bytes of a small integer are a float too tiny for any
-real value, so the two encodings cannot be confused for this table's ranges.
+in the float field (PARAM_ENCODE_BYTEWISE, announced in AUTOPILOT_VERSION). A write is read
+by its param_type, as PX4 reads it: INT32 as those bytes, REAL32 as a float, any other type
+refused, and so is INT32 for a float parameter (PX4's type mismatch). Writes that carry an
+integer parameter as a plain float (a C cast) are recognised: with REAL32 (pymavlink's
+param_set_send by default), and with INT32 where the bytes' integer is outside the
+parameter's range but the float is an integer. A whole float other than 0 has the bytes of an
+integer beyond +-10^9: only SIM_SEED and the CAL_*_ID take such values, and read them bytewise,
+as PX4 does.
 """
 
 from __future__ import annotations
 
-import math
 import struct
 
 from firmware_sim.params import ParameterError, ParameterTable, ParamSpec
@@ -17,7 +20,6 @@ from gcs_bridge.codec import mavlink
 
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
-_SMALLEST_NORMAL_FLOAT32 = 2.0 ** -126
 _PARAM_ID_BYTES = 16
 
 
@@ -30,12 +32,18 @@ def encode_value(spec: ParamSpec, value: float) -> tuple[float, int]:
 
 
 def decode_value(spec: ParamSpec, param_value: float, param_type: int) -> float:
-    """PARAM_SET.param_value -> the number meant (bytewise ints, C-cast ints and floats)."""
-    if spec.is_int and param_type != MAV_PARAM_TYPE_REAL32:
-        if param_value == 0.0 or not math.isfinite(param_value) or abs(param_value) < _SMALLEST_NORMAL_FLOAT32:
-            (as_int,) = struct.unpack("<i", struct.pack("<f", param_value))
-            return float(as_int)
-    return float(param_value)
+    """PARAM_SET.param_value -> the number meant (bytewise ints, C-cast ints and floats);
+    ParameterError for a type PX4 refuses."""
+    if param_type == MAV_PARAM_TYPE_REAL32:
+        return float(param_value)
+    if param_type != MAV_PARAM_TYPE_INT32:
+        raise ParameterError(f"{spec.name}: param type {param_type} unsupported (INT32 6 or REAL32 9)")
+    if not spec.is_int:
+        raise ParameterError(f"{spec.name}: type mismatch, a float parameter (REAL32 9), not INT32")
+    (as_int,) = struct.unpack("<i", struct.pack("<f", param_value))
+    if spec.min <= as_int <= spec.max or not float(param_value).is_integer():
+        return float(as_int)
+    return float(param_value)       # a C cast
 
 
 class ParamProtocol:

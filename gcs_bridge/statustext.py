@@ -14,7 +14,7 @@ from gcs_bridge.codec import mavlink as M
 STATUSTEXT_REPEAT_US = 1_000_000
 STATUSTEXT_CHUNK = 50
 STATUSTEXT_MAX_CHUNKS = 4
-_REMEMBERED = 256       # texts whose last time is kept before the old ones are forgotten
+_REMEMBERED = 256       # texts whose last time is kept: the oldest is forgotten first
 
 
 class StatusTexts:
@@ -29,9 +29,12 @@ class StatusTexts:
         last = self._last_us.get(text)
         if last is not None and now_us - last < STATUSTEXT_REPEAT_US:
             return []
+        # Re-inserted, so the dict runs oldest first: past _REMEMBERED texts the oldest is forgotten
+        # (one said over a second ago, unless more than _REMEMBERED differ within one second).
+        self._last_us.pop(text, None)
         self._last_us[text] = now_us
         if len(self._last_us) > _REMEMBERED:
-            self._last_us = {k: v for k, v in self._last_us.items() if now_us - v < STATUSTEXT_REPEAT_US}
+            del self._last_us[next(iter(self._last_us))]
         data = text.encode("ascii", errors="replace")[: STATUSTEXT_CHUNK * STATUSTEXT_MAX_CHUNKS]
         if len(data) <= STATUSTEXT_CHUNK:
             return [M.MAVLink_statustext_message(severity, data, 0, 0)]

@@ -5,9 +5,12 @@ Everything received is handed to the core between ticks, so every input takes ef
 tick boundary (and a lockstep run stays deterministic for a given arrival order). A lockstep
 run polls less often than every tick (`UdpHub.attach`'s poll_hz): the ticks between polls then run
 in one call of the compiled kernel, and telemetry still goes out on the tick it is due. Work
-per poll is bounded: after `max_datagrams_per_poll` datagrams on a link, up to
-`max_drain_per_poll` more are read and dropped (counted as flood_dropped); the rest wait
-in the kernel. The loop never blocks on the network.
+per poll is bounded: a link reads at most `max_datagrams_per_poll` datagrams and
+`max_frames_per_poll` frames in them (a frame costs tens of microseconds to parse and handle,
+and one datagram can hold thousands), the rest of a datagram past that is dropped; then up to
+`max_drain_per_poll` more datagrams are read and dropped; the rest wait in the kernel. What is
+dropped is counted as flood_dropped (a datagram, or the rest of one, each once). The loop never
+blocks on the network.
 
 In real time the pacer waits for the next tick with `wait`, which answers the first
 datagrams that arrive meanwhile at once (a COMMAND_ACK need not wait for the next tick, as
@@ -31,6 +34,14 @@ log = logging.getLogger(__name__)
 
 MAX_DATAGRAM_BYTES = 65535
 RECEIVE_BUFFER_BYTES = 1 << 20
+#: A link's reads per poll: datagrams, and frames in them. Ground stations send a message a
+#: datagram, and their bursts stay well below either: MAVSDK's connect, a parameter download
+#: (one request, then the missing ones, MAVProxy ten at a time) or a mission upload (an item
+#: per request).
+MAX_DATAGRAMS_PER_POLL = 16
+MAX_FRAMES_PER_POLL = 64
+#: Datagrams past those read and dropped per poll, to empty the kernel's buffer of a flood.
+MAX_DRAIN_PER_POLL = 256
 #: Datagrams that arrive between ticks are answered in full at once only with this much of the
 #: wait left (the pacer's wait ends 0.2 ms before the next tick's slot) [s]; with less, only
 #: what asks something of the links.
@@ -131,12 +142,14 @@ class UdpBridge:
     They are polled by `hub` (by default one of the bridge's own)."""
 
     def __init__(self, core: BridgeCore, binds: Sequence[tuple[str, int]], *, hub: UdpHub | None = None,
-                 max_datagrams_per_poll: int = 16, max_drain_per_poll: int = 256) -> None:
+                 max_datagrams_per_poll: int = MAX_DATAGRAMS_PER_POLL, max_frames_per_poll: int = MAX_FRAMES_PER_POLL,
+                 max_drain_per_poll: int = MAX_DRAIN_PER_POLL) -> None:
         if len(binds) != len(core.links):
             raise ValueError(f"{len(core.links)} links need {len(core.links)} addresses, got {len(binds)}")
         self.core = core
         self.hub = UdpHub() if hub is None else hub
         self._max_datagrams = max_datagrams_per_poll
+        self._max_frames = max_frames_per_poll
         self._max_drain = max_drain_per_poll
         self.sockets: list[socket.socket] = []
         try:
@@ -211,10 +224,12 @@ class UdpBridge:
         self.close()
 
     def receive(self, index: int, asks_until_s: float | None = None) -> None:
-        """Read link `index`'s socket: hand the core up to max_datagrams, then drain a flood.
-        asks_until_s [s, time.monotonic]: only what asks something of the links is answered, and
-        no datagram is read after that time or once the core keeps one back; no drain (the poll's)."""
+        """Read link `index`'s socket: hand the core up to max_datagrams holding up to max_frames,
+        then drain a flood. asks_until_s [s, time.monotonic]: only what asks something of the links
+        is answered, and no datagram is read after that time or once the core keeps one back; no
+        drain (the poll's)."""
         sock = self.sockets[index]
+        frames_left = self._max_frames
         for _ in range(self._max_datagrams):
             if asks_until_s is not None and (self.core.deferring or time.monotonic() >= asks_until_s):
                 return
@@ -225,10 +240,12 @@ class UdpBridge:
             except OSError:     # e.g. an ICMP error reported on the socket
                 continue
             try:
-                self.core.receive(index, data, address[:2], asks_until_s is not None)
+                frames_left -= self.core.receive(index, data, address[:2], asks_until_s is not None, frames_left)
             except Exception:
                 log.exception("bridge failed on a datagram from %s", address)
                 self.core.count("internal_errors")
+            if frames_left <= 0:
+                break
         if asks_until_s is not None:
             return
         dropped = 0
@@ -241,5 +258,4 @@ class UdpBridge:
                 continue
             dropped += 1
         if dropped:
-            self.core.count("flood_dropped", dropped)
-            self.core.notice(f"{self.core.links[index].name} link flooded: dropping datagrams")
+            self.core.flooded(index, dropped)

@@ -2,6 +2,7 @@
 
 import math
 import random
+import struct
 
 import numpy as np
 import pytest
@@ -12,11 +13,12 @@ from controller.trajectories import paper_simulation_1
 from firmware_sim.api import FlightMode
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
-from gcs_bridge import handlers, modes
+from gcs_bridge import handlers, modes, statustext
 from gcs_bridge.codec import (TX_DATAGRAM_BYTES, Codec, SetAttitudeTarget, Timesync, datagrams_of, mavlink,
                               signature_state, signing_key_from_passphrase)
 from gcs_bridge.core import BridgeCore
 from gcs_bridge.links import GCS_HEARTBEAT_LOSS_US, LinkConfig
+from gcs_bridge.statustext import StatusTexts
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
 
 M = mavlink
@@ -257,7 +259,7 @@ def test_message_intervals(h):
     (interval,) = h.gcs.take("MESSAGE_INTERVAL")
     assert (interval.message_id, interval.interval_us) == (imu, 1000)
     h.gcs.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, 12345)
-    assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == 0                   # not available
+    assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == -1                  # not sent, as PX4 answers
     # What PX4 cannot do FAILED: an unknown message, the heartbeat, a response target.
     assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 12345, 1000).result == M.MAV_RESULT_FAILED
     assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, 1000).result == M.MAV_RESULT_FAILED
@@ -266,6 +268,16 @@ def test_message_intervals(h):
     assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, imu, NAN).result == M.MAV_RESULT_ACCEPTED
     h.gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_MESSAGE_INTERVAL, imu)
     assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == -1                   # not streamed on the GCS link
+
+
+def test_message_intervals_past_an_int32_as_px4(h):
+    attitude = M.MAVLINK_MSG_ID_ATTITUDE
+    # PX4 keeps an interval in an int (held at INT32_MAX), and stops a stream of 1e-6 Hz or less.
+    for interval_us, kept_us in ((2.0**31, 2**31 - 1), (1e11, 2**31 - 1), (1e13, -1), (math.inf, -1), (-math.inf, -1)):
+        assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, interval_us).result == M.MAV_RESULT_ACCEPTED
+        h.gcs.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, attitude)
+        h.gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_MESSAGE_INTERVAL, attitude)
+        assert [m.interval_us for m in h.gcs.take("MESSAGE_INTERVAL")] == [kept_us, kept_us], interval_us
 
 
 def test_requested_messages(h):
@@ -328,6 +340,41 @@ def test_parameter_protocol(h):
     assert h.gcs.take("PARAM_VALUE")[0].param_index == 0
     h.gcs.send(M.MAVLink_param_request_read_message(1, 1, b"", 10_000))
     assert not h.gcs.take("PARAM_VALUE") and h.core.stats["refused_params"] == 4
+
+
+def test_parameter_messages_must_name_this_system_as_on_px4(h):
+    h.gcs.send(M.MAVLink_param_request_list_message(0, 1))
+    h.gcs.send(M.MAVLink_param_request_read_message(0, 1, b"MIS_TAKEOFF_ALT", -1))
+    h.gcs.send(M.MAVLink_param_set_message(0, 1, b"CTL_KP1", 8.0, M.MAV_PARAM_TYPE_REAL32))
+    h.step(0.2)
+    assert not h.gcs.take("PARAM_VALUE") and h.vehicle.params["CTL_KP1"] == 7.5
+    assert h.core.stats["wrong_target"] == 3
+
+
+def test_parameter_writes_are_read_by_their_type_as_px4_reads_them(h):
+    def bytewise(n):
+        return struct.unpack("<f", struct.pack("<i", n))[0]
+    h.gcs.send(M.MAVLink_param_set_message(1, 1, b"SIM_SEED", bytewise(10_000_000), M.MAV_PARAM_TYPE_INT32))
+    (value,) = h.gcs.take("PARAM_VALUE")
+    assert h.vehicle.params["SIM_SEED"] == 10_000_000 and value.param_value == bytewise(10_000_000)
+    # pymavlink's C cast of an integer, sent as INT32 or REAL32, is still understood.
+    for param_type in (M.MAV_PARAM_TYPE_INT32, M.MAV_PARAM_TYPE_REAL32):
+        h.gcs.send(M.MAVLink_param_set_message(1, 1, b"PWM_MAIN_MIN1", 1100.0, param_type))
+        assert h.vehicle.params["PWM_MAIN_MIN1"] == 1100
+    # A float parameter sent as INT32: refused, unchanged, its value repeated, counted.
+    h.gcs.take()
+    h.gcs.send(M.MAVLink_param_set_message(1, 1, b"CTL_KP1", bytewise(8), M.MAV_PARAM_TYPE_INT32))
+    (value,) = h.gcs.take("PARAM_VALUE")
+    assert h.vehicle.params["CTL_KP1"] == 7.5 and value.param_value == pytest.approx(7.5)
+    assert any("type mismatch" in t for t in texts(h.gcs)) and h.core.stats["refused_params"] == 1
+
+
+def test_the_repeat_filter_of_statustexts_stays_bounded():
+    said = StatusTexts()
+    for i in range(20_000):
+        assert said.messages(f"text {i}", 6, 0)
+    assert len(said._last_us) <= statustext._REMEMBERED
+    assert not said.messages("text 19999", 6, 500_000)          # the latest are still remembered
 
 
 def test_timesync_ping_mission_and_no_ftp(h):
@@ -425,6 +472,26 @@ def test_signing_refuses_unsigned_commands(h):
     wrong.codec.enable_signing(signing_key_from_passphrase("guess"), timestamp_10us=100)
     assert wrong.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == M.MAV_RESULT_DENIED
     assert h.core.stats["bad_signature"] == 1 and h.vehicle.armed
+
+
+def test_with_signing_an_unsigned_ground_station_is_no_peer_and_its_heartbeat_not_the_gcs(h):
+    key = signing_key_from_passphrase("secret")
+    h.core.enable_signing(key, timestamp_10us=10)
+    address = ("127.0.0.1", 40003)
+    stranger = h.client(0, address, system_id=250)
+    heartbeat = M.MAVLink_heartbeat_message(M.MAV_TYPE_GCS, 8, 0, 0, 0, 3)
+    for _ in range(3):
+        stranger.send(heartbeat)
+        h.step(1.0)
+    assert h.vehicle.navigator.failsafes.gcs_lost and h.core.stats["unsigned_refused"] == 3
+    assert address not in h.core.links[0].peers and not stranger.take("ATTITUDE")
+    # What only asks is answered, to the sender, who stays no peer.
+    stranger.send(M.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1))
+    assert stranger.take("PARAM_VALUE") and address not in h.core.links[0].peers
+    # Signed, the same heartbeat is a ground station's.
+    stranger.codec.enable_signing(key, timestamp_10us=100)
+    stranger.send(heartbeat)
+    assert address in h.core.links[0].peers and not h.vehicle.navigator.failsafes.gcs_lost
 
 
 def position_target(n, e, d, yaw=0.0):

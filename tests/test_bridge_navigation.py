@@ -81,6 +81,17 @@ def test_return_to_launch_change_speed_home_and_orbit_commands(flying):
     assert h.api.command(M.MAV_CMD_DO_SET_HOME, 0, 0, 0, NAN, NAN, lon, ALT0).result == M.MAV_RESULT_DENIED
 
 
+def test_orbit_yaw_behaviour_not_finite_is_not_given_as_px4_reads_it(flying):
+    h = flying
+    orbit = h.vehicle.navigator.orbit
+    assert h.api.command(M.MAV_CMD_DO_ORBIT, 3.0, 1.0, 3, NAN, NAN, NAN, NAN).result == M.MAV_RESULT_ACCEPTED
+    for yaw_behaviour in (math.inf, -math.inf):
+        assert h.api.command(M.MAV_CMD_DO_ORBIT, 4.0, 2.0, yaw_behaviour, NAN, NAN, NAN, NAN).result == \
+            M.MAV_RESULT_ACCEPTED
+        assert (orbit.radius_m, orbit.speed_mps, orbit.yaw_behaviour) == (4.0, 2.0, 3)     # along the tangent still
+    assert h.vehicle.mode is FlightMode.ORBIT and h.core.stats["malformed"] == 0
+
+
 def test_mission_start_arms_and_flies_the_mission_or_says_why_not():
     h = Harness()
     assert h.gcs.command(M.MAV_CMD_MISSION_START, 0, 0).result == M.MAV_RESULT_DENIED

@@ -6,7 +6,7 @@ import struct
 import pytest
 
 from firmware_sim.api import FlightMode
-from firmware_sim.params import PARAM_SPECS, ParameterTable
+from firmware_sim.params import PARAM_SPECS, ParameterError, ParameterTable
 from gcs_bridge import modes
 from gcs_bridge.param_protocol import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, decode_value, encode_value
 from gcs_bridge.sitl import API_LINK_PHASE_US, GCS_LINK_PHASE_US
@@ -139,6 +139,20 @@ def test_int_params_written_as_plain_floats():
     assert decode_value(spec, 1100.0, MAV_PARAM_TYPE_REAL32) == 1100.0
     bytewise = struct.unpack("<f", struct.pack("<i", 1100))[0]
     assert decode_value(spec, bytewise, MAV_PARAM_TYPE_INT32) == 1100.0
+
+
+def test_param_writes_are_read_by_their_type_as_px4_reads_them():
+    def bytewise(n):
+        return struct.unpack("<f", struct.pack("<i", n))[0]
+    seed = ParameterTable.spec("SIM_SEED")
+    assert decode_value(seed, bytewise(10_000_000), MAV_PARAM_TYPE_INT32) == 10_000_000    # bytes of a normal float
+    assert decode_value(seed, bytewise(2**30), MAV_PARAM_TYPE_INT32) == 2**30              # bytes of 2.0
+    assert decode_value(seed, 10_000_000.0, MAV_PARAM_TYPE_REAL32) == 10_000_000
+    # A float parameter sent as INT32, and types PX4 does not take: refused.
+    with pytest.raises(ParameterError, match="type mismatch"):
+        decode_value(ParameterTable.spec("CTL_KP1"), bytewise(8), MAV_PARAM_TYPE_INT32)
+    with pytest.raises(ParameterError, match="param type 4 unsupported"):
+        decode_value(ParameterTable.spec("PWM_MAIN_MIN1"), 1100.0, 4)           # MAV_PARAM_TYPE_INT16
 
 
 def test_custom_modes_round_trip():

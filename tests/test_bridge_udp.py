@@ -11,7 +11,7 @@ from gcs_bridge.codec import Codec, mavlink
 from gcs_bridge.core import BridgeCore
 from gcs_bridge.links import LinkConfig
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ
-from gcs_bridge.udp import EARLY_ANSWER_MIN_S, UdpBridge
+from gcs_bridge.udp import EARLY_ANSWER_MIN_S, MAX_FRAMES_PER_POLL, UdpBridge
 
 M = mavlink
 LOOPBACK = "127.0.0.1"
@@ -94,6 +94,25 @@ def test_a_flood_is_bounded_per_tick_and_counted(rig):
     assert vehicle.time_us == 11 * vehicle.dt_us       # the loop went on
     texts = [m.text for m in receive_all(listener, codec) if m.get_type() == "STATUSTEXT"]
     assert texts.count("gcs link flooded: dropping datagrams") == 1     # said once, not per drop
+
+
+def test_a_datagram_of_a_thousand_messages_is_read_only_up_to_the_polls_frames(rig):
+    vehicle, bridge, listener = rig
+    codec = Codec(255, 190)
+    read = codec.encode(M.MAVLink_param_request_read_message(1, 1, b"MIS_TAKEOFF_ALT", -1))
+    listener.sendto(read * 1000, bridge.local_addresses[0])
+    vehicle.step(1)
+    stats = bridge.core.stats
+    assert stats["rx_messages"] == MAX_FRAMES_PER_POLL and stats["flood_dropped"] == 1   # the rest of it, once
+    replies = receive_all(listener, codec)
+    assert sum(m.get_type() == "PARAM_VALUE" for m in replies) == MAX_FRAMES_PER_POLL
+    assert [m.text for m in replies if m.get_type() == "STATUSTEXT"] == ["gcs link flooded: dropping datagrams"]
+    # The vehicle flies on, and answers the next message in full.
+    listener.sendto(codec.encode(M.MAVLink_command_long_message(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)),
+                    bridge.local_addresses[0])
+    vehicle.step(1)
+    acks = [m for m in receive_all(listener, codec) if m.get_type() == "COMMAND_ACK"]
+    assert [(a.command, a.result) for a in acks] == [(400, 0)] and vehicle.armed
 
 
 def test_waiting_for_the_next_tick_answers_a_command_at_once_then_sleeps(rig):

@@ -41,9 +41,9 @@ def check_position(sp: PositionSetpoint, params) -> str:
                " m/s"),
               (_used_entries(sp.acceleration_W_mps2, sp.acceleration_valid), "acceleration", "",
                4.0 * params["REF_ACC_MAX"], " m/s^2"))
-    if (True not in sp.position_valid and True not in sp.velocity_valid and True not in sp.acceleration_valid
-            and sp.yaw_rad is None and sp.yaw_rate_radps is None):
-        return "every field ignored"
+    if True not in sp.position_valid and True not in sp.velocity_valid and True not in sp.acceleration_valid:
+        # PX4's "SET_POSITION_TARGET_LOCAL_NED invalid": a yaw alone is no setpoint (nor proof of life).
+        return "invalid, missing position, velocity or acceleration"
     for used, what, *_ in fields:
         if used is None:
             return f"{what} needs 3 values"

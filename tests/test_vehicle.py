@@ -146,6 +146,7 @@ def test_a_descent_to_the_ground_in_offboard_lands_and_disarms():
     position_sp([math.nan, 0, 2]),
     position_sp([0, 0, 1e6]),
     PositionSetpoint(),
+    PositionSetpoint(yaw_rad=0.3),                     # PX4: invalid, missing position, velocity or acceleration
     PositionSetpoint(velocity_W_mps=np.array([100.0, 0, 0]), velocity_valid=ALL),
 ])
 def test_bad_position_setpoints_are_refused_whole(flying, bad):
@@ -153,6 +154,14 @@ def test_bad_position_setpoints_are_refused_whole(flying, bad):
     result = flying.set_position_setpoint(bad)
     assert result.outcome is Outcome.DENIED and result.reason
     np.testing.assert_array_equal(flying.commander.reference.target_position, before)
+
+
+def test_a_yaw_alone_is_no_proof_of_life_for_offboard(flying):
+    for _ in range(10):                                  # PX4 publishes no offboard_control_mode for it
+        assert not flying.set_position_setpoint(PositionSetpoint(yaw_rad=0.3)).accepted
+        run_lockstep(flying, 0.05)
+    assert flying.set_mode(FlightMode.OFFBOARD).outcome is Outcome.TEMPORARILY_REJECTED
+    assert flying.mode is FlightMode.HOLD
 
 
 @pytest.mark.parametrize("q", [np.array([1.0, 0.1, 0, 0]), np.array([math.nan, 0, 0, 1.0]), np.array([1.0, 0, 0])])

@@ -206,7 +206,8 @@ def test_the_setpoint_topic_carries_the_last_accepted_setpoints_as_they_change(l
                                omega_valid=(False, True, False), thrust_B=np.array([0.0, 0.0, 0.5]))
         assert vehicle.set_attitude_setpoint(att).accepted
         vehicle.step(10)
-        assert vehicle.set_position_setpoint(PositionSetpoint(yaw_rate_radps=0.2)).accepted
+        assert vehicle.set_position_setpoint(PositionSetpoint(velocity_W_mps=np.zeros(3), velocity_valid=(True,) * 3,
+                                                              yaw_rate_radps=0.2)).accepted
         vehicle.step(10)
         assert collector.wait_for("tiltquad/1/setpoint", 4)
         none, position, both, replaced = (s.values for s in collector.samples["tiltquad/1/setpoint"][:4])

@@ -71,6 +71,9 @@ _FRAMES_RELATIVE = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE
 _FRAMES_GLOBAL = (M.MAV_FRAME_GLOBAL, M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_INT,
                   M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 _INT32_MAX = 2**31 - 1
+#: COMMAND_LONG p5 and p6 both within a float32 step of INT32_MAX (2^31 - 128 .. 2^31 + 256): PX4
+#: takes them for COMMAND_INT's "not given" sent in the wrong message, and DENIES the command.
+_INT32_MAX_AS_FLOAT32 = (2.0**31 - 128.0, 2.0**31 + 256.0)
 #: SET_MESSAGE_INTERVAL: PX4 makes the interval a rate, and a rate of 1e-6 Hz or less stops the stream [us].
 _SLOWEST_INTERVAL_US = 1e12
 #: COMMAND_INT x = y = a float NaN's bits, which PX4 refuses (DENIED).
@@ -173,6 +176,10 @@ class CommandDispatcher:
 
     def execute(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
         """Run one command; `scheduler` is the stream schedule of the link it came on."""
+        low, high = _INT32_MAX_AS_FLOAT32
+        if cmd.frame is None and low <= cmd.param(5) <= high and low <= cmd.param(6) <= high:
+            return Reply(DENIED, f"Command {_command_name(cmd.command)}: param5/param6 invalid (INT32_MAX "
+                                 "means 'not given' in COMMAND_INT only)")
         handler = self._handlers.get(cmd.command)
         if handler is None:
             return Reply(UNSUPPORTED, f"Command {_command_name(cmd.command)} unsupported")

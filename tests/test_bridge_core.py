@@ -170,6 +170,10 @@ def test_every_command_is_acknowledged(h):
     assert any("Unsupported ARM_DISARM param: 7.000" in t for t in texts(h.gcs))
     assert h.gcs.command(M.MAV_CMD_DO_PARACHUTE).result == M.MAV_RESULT_UNSUPPORTED
     assert any("DO_PARACHUTE unsupported" in t for t in texts(h.gcs))
+    # PX4 DENIES a COMMAND_LONG whose p5 and p6 are INT32_MAX (COMMAND_INT's "not given" in the wrong message).
+    assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0, 0, 0, 2**31 - 1, 2**31 - 1).result == \
+        M.MAV_RESULT_DENIED and not h.vehicle.armed
+    assert any("param5/param6 invalid" in t for t in texts(h.gcs))
     # COMMAND_INT too, and NaN in unused parameters (as MAVSDK sends) means "unset".
     h.gcs.send(M.MAVLink_command_int_message(1, 1, 0, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 1, NAN, NAN, NAN,
                                              0, 0, NAN))

@@ -220,15 +220,17 @@ class Commander:
         return ACCEPTED
 
     def takeoff(self, altitude_m: float | None = None) -> CommandResult:
-        """TAKEOFF to altitude_m [m above home] (None or not finite: MIS_TAKEOFF_ALT above the
+        """TAKEOFF to altitude_m [m, z in W] (None or not finite: MIS_TAKEOFF_ALT above the
         vehicle), never down to it (PX4's Takeoff::set_takeoff_position). Disarmed, it selects the
         mode, and arming takes off."""
         p = self.params
         z = self._p_W_m.item(2)
         default = altitude_m is None or not math.isfinite(altitude_m)
-        altitude = z + p["MIS_TAKEOFF_ALT"] if default else max(altitude_m, z)
+        asked = z + p["MIS_TAKEOFF_ALT"] if default else altitude_m
+        altitude = max(asked, z)
         if not 0.2 <= altitude <= p["REF_POS_MAX"]:
-            return self._refuse(Outcome.DENIED, f"Takeoff denied: altitude {altitude:g} m out of range")
+            where = " (the vehicle is on the ground)" if asked < z else ""
+            return self._refuse(Outcome.DENIED, f"Takeoff denied: altitude {asked:g} m out of range{where}")
         if default:
             self._emit(EventKind.INFO, Severity.INFO, f"Using default takeoff altitude: {p['MIS_TAKEOFF_ALT']:.1f} m")
         elif altitude_m < z:
@@ -241,7 +243,10 @@ class Commander:
         return ACCEPTED
 
     def land(self) -> CommandResult:
-        self._enter_mode(FlightMode.LAND)
+        if self.mode is FlightMode.LAND:
+            self.navigator.mode_reselected()                                          # navigator
+        else:
+            self._enter_mode(FlightMode.LAND)
         return ACCEPTED
 
     def follow(self, trajectory: PoseTrajectory) -> None:

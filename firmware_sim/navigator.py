@@ -190,7 +190,8 @@ class Navigator:
 
     @property
     def landing(self) -> bool:
-        """Whether a landing descends (the commander's landing detector watches for touchdown)."""
+        """Whether a landing descends (LAND, an automatic landing, a manual descent): failsafes
+        that would land only warn. The land detector itself watches in every mode."""
         return self._descending or (self.commander.mode in MANUAL_MODES and self._manual_flight.descending)
 
     def mode_unavailable(self, mode: FlightMode) -> str:

@@ -109,7 +109,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("REF_ANGACC_MAX", 0.5, "rad/s^2", 0.05, 50.0, "Largest angular acceleration of planned motions"),
     _float("REF_POS_MAX", 500.0, "m", 1.0, 1e5, "Setpoints farther than this from home are refused"),
     # Commander (PX4 names)
-    _float("MIS_TAKEOFF_ALT", 2.5, "m", 0.2, 100.0, "Default take-off altitude above home"),
+    _float("MIS_TAKEOFF_ALT", 2.5, "m", 0.2, 100.0, "Climb of a take-off given no altitude, from where the vehicle is"),
     _float("COM_OF_LOSS_T", 1.0, "s", 0.2, 60.0, "Offboard setpoint loss timeout, then COM_OBL_RC_ACT"),
     _int("COM_OBL_RC_ACT", 0, "", 0, 7, "Offboard loss: 0 Position (no sticks: Hold), 1 Altitude (no sticks: Hold), "
          "2 Stabilized (as 1), 3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm"),

@@ -95,6 +95,10 @@ def test_asking_for_the_mode_flown_during_the_hold_delay_takes_over_as_any_mode_
     assert v.set_mode(FlightMode.HOLD).accepted                                         # PX4: a user takeover
     run_lockstep(v, v.params["COM_FAIL_ACT_T"] + 2.0)
     assert v.mode is FlightMode.HOLD and not v.failsafe and v.in_air
+    w = airborne(gcs=True, NAV_DLL_ACT=3, COM_DL_LOSS_T=5, COM_FAIL_ACT_T=0)           # Land at once
+    w.gcs_on[0] = False
+    assert run_until(w, lambda: w.failsafe, 15.0) and w.mode is FlightMode.LAND
+    assert w.land().accepted and not w.failsafe                                          # NAV_LAND: the same
 
 
 def test_gcs_loss_is_ignored_in_excepted_modes_and_blocks_arming_without_a_gcs():

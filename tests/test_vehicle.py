@@ -129,6 +129,10 @@ def test_takeoff_in_the_air_climbs_mis_takeoff_alt_and_never_descends():
     run_lockstep(v, 3.0)
     assert v.state["estimate"]["p_W_m"][2] == pytest.approx(6.5, abs=0.1)
     assert "Already higher than takeoff altitude" in [e.text for e in v.events]
+    w = Vehicle()
+    result = w.takeoff(-1.0)                           # below the vehicle on the ground: no take-off at all
+    assert result.outcome is Outcome.DENIED
+    assert result.reason == "Takeoff denied: altitude -1 m out of range (the vehicle is on the ground)"
 
 
 def test_a_descent_to_the_ground_in_offboard_lands_and_disarms():

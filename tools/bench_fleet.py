@@ -217,6 +217,7 @@ def measure_fleet_realtime_run(count: int, realtime_s: float, rt_priority: int, 
             gcs.close()
             if proc.poll() is None:
                 proc.kill()
+            if not proc.stdout.closed:          # not yet read: it ended early, or was killed
                 output = proc.communicate()[0]
         if failure or proc.returncode != 0 or not result_path.exists():
             raise RuntimeError(f"the real-time fleet failed ({failure}exit {proc.returncode}): {output[-2000:]}")

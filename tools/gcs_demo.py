@@ -234,7 +234,7 @@ def fly(url: str, altitude_m: float, rtt_count: int) -> int:
                  vehicle.latest["SYS_STATUS"].onboard_control_sensors_health & M.MAV_SYS_STATUS_PREARM_CHECK,
                  30, "the vehicle to be armable")
     home_alt_m = vehicle.latest["HOME_POSITION"].altitude / 1000.0
-    # As MAVSDK's set_takeoff_altitude() does: PX4's MIS_TAKEOFF_ALT is also the lowest take-off.
+    # As MAVSDK's set_takeoff_altitude() does (MIS_TAKEOFF_ALT: the climb of a take-off without an altitude).
     takeoff_m = vehicle.set_param("MIS_TAKEOFF_ALT", altitude_m)
     if vehicle.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) != M.MAV_RESULT_ACCEPTED:
         print("arming refused")

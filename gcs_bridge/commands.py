@@ -364,14 +364,14 @@ class CommandDispatcher:
         if any(math.isfinite(cmd.param(n)) and round(cmd.param(n)) != 0 for n in (3, 4, 7)):
             return Reply(FAILED, "Set interval: params 3, 4 and 7 unsupported")
         interval = cmd.param(2)
-        if math.isnan(interval):
+        if math.isnan(interval) or interval == 0.0:
             interval_us = 0
         elif interval < 0 or interval >= _SLOWEST_INTERVAL_US:
             interval_us = -1
         else:
             # PX4 keeps it in an int, as MESSAGE_INTERVAL does: a longer one is held at INT32_MAX
-            # (a Pixhawk's float-to-int conversion saturates).
-            interval_us = min(int(interval), _INT32_MAX)
+            # (a Pixhawk's float-to-int conversion saturates), a shorter one than 1 us is the fastest.
+            interval_us = min(max(int(interval), 1), _INT32_MAX)
         scheduler.set_interval(msg_id, interval_us, self._vehicle.time_us)
         return Reply(ACCEPTED)
 

@@ -277,7 +277,8 @@ def test_message_intervals(h):
 def test_message_intervals_past_an_int32_as_px4(h):
     attitude = M.MAVLINK_MSG_ID_ATTITUDE
     # PX4 keeps an interval in an int (held at INT32_MAX), and stops a stream of 1e-6 Hz or less.
-    for interval_us, kept_us in ((2.0**31, 2**31 - 1), (1e11, 2**31 - 1), (1e13, -1), (math.inf, -1), (-math.inf, -1)):
+    for interval_us, kept_us in ((2.0**31, 2**31 - 1), (1e11, 2**31 - 1), (1e13, -1), (math.inf, -1), (-math.inf, -1),
+                                 (0.5, 1000)):                   # under 1 us: the fastest (a tick), not the default
         assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, interval_us).result == M.MAV_RESULT_ACCEPTED
         h.gcs.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, attitude)
         h.gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_MESSAGE_INTERVAL, attitude)

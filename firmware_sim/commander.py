@@ -14,7 +14,8 @@ rate, commands (arm, modes, take-off, land) act when they arrive:
     any armed --disarm (forced in the air)--> DISARMED
     any armed --crash, flight termination--> DISARMED   crashed / terminated until a reboot
 
-Modes: HOLD and POSITION brake and hold; TAKEOFF climbs to its altitude, then HOLD; LAND
+Modes: HOLD and POSITION brake and hold; TAKEOFF climbs to its altitude, reached within
+NAV_MC_ALT_RAD below it (PX4's), then HOLD holds that altitude; LAND
 descends; OFFBOARD flies streamed setpoints (offboard.OffboardInput); TRAJECTORY flies a
 PoseTrajectory queued on the reference (the paper's simulations). Disarmed, any mode may be
 selected, and arming needs it to be able to run; armed, one that cannot run is refused (PX4's
@@ -73,7 +74,6 @@ _LANDED_SPEED_MPS = 0.05            # touchdown: vertical speed below this ...
 _LANDED_LAG_M = 0.1                 # ... while the reference is this far below the vehicle ...
 _LANDED_TIME_S = 0.2                # ... for this long
 _SPINDOWN_TIME_S = 0.5
-_TAKEOFF_DONE_M = 0.05              # take-off complete within this of the take-off altitude
 _MAX_LEVEL_TILT_RAD = math.radians(10.0)    # pre-arm: attitude within this of level
 _NEAR_GROUND_M = 0.5                # the tipped-over check: the estimate within this of the ground
 _FAIL_ACTIONS = {1: "HOLD", 2: "LAND", 3: "RTL", 4: "TERMINATE"}       # COM_ACT_FAIL_ACT
@@ -343,9 +343,16 @@ class Commander:
     def _flying(self, now_us: int) -> None:
         if self.mode is FlightMode.TAKEOFF:
             z = self._p_W_m.item(2)
-            if abs(z - self._takeoff_altitude_m) < _TAKEOFF_DONE_M and self.reference.is_settled(now_us * 1e-6):
+            # PX4's take-off item is reached within NAV_MC_ALT_RAD below its altitude (half the
+            # climb above home if less); Hold then holds the take-off altitude, not where it is.
+            target = self._takeoff_altitude_m
+            radius = self.params["NAV_MC_ALT_RAD"]
+            height = target - float(self.navigator.home_W_m[2])                        # navigator
+            if 0.0 < height < radius:
+                radius = 0.5 * height
+            if z > target - radius:
                 self._emit(EventKind.TAKEOFF, Severity.INFO, f"Takeoff complete at {z:.2f} m")
-                self._enter_mode(FlightMode.HOLD)
+                self._enter_mode(FlightMode.HOLD, hold_here=False)
         else:           # PX4's land detector watches in every mode: an offboard descent lands too
             z = self._p_W_m.item(2)
             lag = z - self._reference_p_W_m.item(2)
@@ -457,14 +464,16 @@ class Commander:
             return "no setpoints streaming (send setpoints first)"
         return self.navigator.mode_unavailable(mode)                                  # navigator
 
-    def _enter_mode(self, mode: FlightMode) -> None:
+    def _enter_mode(self, mode: FlightMode, hold_here: bool = True) -> None:
+        """Enter `mode`; HOLD and POSITION stop where the vehicle can (hold_here), or keep the
+        reference's target (a take-off's altitude)."""
         previous = self.mode
         self.mode = mode
         if mode is not self._failure_mode:
             self._failure_mode = None
         flying = self.phase is Phase.FLYING
         t = self.now_us * 1e-6
-        if mode in (FlightMode.HOLD, FlightMode.POSITION) and flying:
+        if mode in (FlightMode.HOLD, FlightMode.POSITION) and flying and hold_here:
             self.reference.hold_position(t)
             self.reference.hold_orientation(t)
         if mode is FlightMode.LAND and flying:

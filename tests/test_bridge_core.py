@@ -225,12 +225,19 @@ def test_a_trajectory_flight_shows_as_px4_auto_mission(h):
     assert mavutil.mode_string_v10(hb) == "MISSION"        # as pymavlink (and MAVProxy) name it
 
 
+def hovering(vehicle) -> bool:
+    """In HOLD at rest where the reference holds (a take-off holds from NAV_MC_ALT_RAD below its altitude on)."""
+    reference = vehicle.commander.reference
+    arrived = np.linalg.norm(vehicle.state["estimate"]["p_W_m"] - reference.target_position) < 0.05
+    return vehicle.mode is FlightMode.HOLD and reference.is_settled(vehicle.time_us * 1e-6) and arrived
+
+
 def test_takeoff_altitude_is_amsl_as_on_px4(h):
     # QGroundControl's order: NAV_TAKEOFF while disarmed selects the mode (ACCEPTED), arming takes off.
     assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 488.0 + 3.0).result == 0
     assert h.vehicle.mode is FlightMode.TAKEOFF and not h.vehicle.armed
     assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
-    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
+    assert h.fly_until(lambda: hovering(h.vehicle), timeout_s=15.0)
     assert h.gcs.take("LOCAL_POSITION_NED")[-1].z == pytest.approx(-3.0, abs=0.06)
     # COMMAND_INT says which altitude it means by its frame.
     def takeoff_int(frame, z):
@@ -238,18 +245,19 @@ def test_takeoff_altitude_is_amsl_as_on_px4(h):
         return h.gcs.take("COMMAND_ACK")[0].result
     assert takeoff_int(M.MAV_FRAME_LOCAL_NED, 3.0) == 9          # MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME
     assert takeoff_int(M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 3.5) == M.MAV_RESULT_ACCEPTED
-    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
+    assert h.fly_until(lambda: hovering(h.vehicle), timeout_s=15.0)
     assert not any("takeoff altitude" in t for t in texts(h.gcs))
     # An altitude below the vehicle's: it does not descend, and says so (PX4's Takeoff).
     assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 10.0).result == 0
     assert "Already higher than takeoff altitude" in texts(h.gcs)
-    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
+    assert h.fly_until(lambda: hovering(h.vehicle), timeout_s=15.0)
     assert h.gcs.take("LOCAL_POSITION_NED")[-1].z == pytest.approx(-3.5, abs=0.06)
     # None given: MIS_TAKEOFF_ALT above the vehicle.
+    z_before = h.vehicle.state["estimate"]["p_W_m"][2]
     assert h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, NAN).result == 0
     assert "Using default takeoff altitude: 2.5 m" in texts(h.gcs)
-    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, timeout_s=15.0)
-    assert h.gcs.take("LOCAL_POSITION_NED")[-1].z == pytest.approx(-6.0, abs=0.06)
+    assert h.fly_until(lambda: hovering(h.vehicle), timeout_s=15.0)
+    assert h.gcs.take("LOCAL_POSITION_NED")[-1].z == pytest.approx(-(z_before + 2.5), abs=0.06)
 
 
 def test_message_intervals(h):

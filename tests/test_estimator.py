@@ -82,8 +82,8 @@ def airborne(altitude_m=2.0, **params):
     assert v.arm().accepted and v.takeoff(altitude_m).accepted
     for _ in range(200):
         v.step(100)
-        if v.mode is FlightMode.HOLD:
-            return v
+        if v.mode is FlightMode.HOLD and v.commander.reference.is_settled(v.time_us * 1e-6):
+            return v                  # Hold from NAV_MC_ALT_RAD below, then at the altitude
     raise AssertionError("the take-off never completed")
 
 

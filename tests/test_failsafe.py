@@ -30,7 +30,8 @@ def airborne(altitude_m=3.0, gcs=False, **params):
     v.add_task(10, lambda _t: v.gcs_heartbeat() if v.gcs_on[0] else None)
     run_lockstep(v, 0.2)
     assert v.arm().accepted and v.takeoff(altitude_m).accepted
-    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 20.0)
+    assert run_until(v, lambda: v.mode is FlightMode.HOLD and v.commander.reference.is_settled(v.time_us * 1e-6),
+                     20.0)                # Hold from NAV_MC_ALT_RAD below, then at the altitude
     return v
 
 

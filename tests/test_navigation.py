@@ -58,7 +58,8 @@ def vehicle(**params):
 def airborne(altitude_m=3.0, **params):
     v = vehicle(**params)
     assert v.arm().accepted and v.takeoff(altitude_m).accepted
-    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 20.0)
+    assert run_until(v, lambda: v.mode is FlightMode.HOLD and v.commander.reference.is_settled(v.time_us * 1e-6),
+                     20.0)                # Hold from NAV_MC_ALT_RAD below, then at the altitude
     return v
 
 

@@ -28,8 +28,14 @@ def airborne(altitude_m=2.0, **params) -> Vehicle:
     v = Vehicle(ParameterTable(params))
     assert v.arm().accepted
     assert v.takeoff(altitude_m).accepted
-    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 15.0)
+    assert run_until(v, lambda: hovering(v), 15.0)
     return v
+
+
+def hovering(v) -> bool:
+    """In HOLD at rest where the reference holds (a take-off holds from NAV_MC_ALT_RAD below its altitude on)."""
+    arrived = np.linalg.norm(v.state["estimate"]["p_W_m"] - v.commander.reference.target_position) < 0.05
+    return v.mode is FlightMode.HOLD and v.commander.reference.is_settled(v.time_us * 1e-6) and arrived
 
 
 @pytest.fixture(scope="module")
@@ -117,13 +123,15 @@ def test_takeoff_while_disarmed_selects_the_mode_and_arming_takes_off():
     assert v.phase is Phase.DISARMED
     assert v.arm().accepted
     assert run_until(v, lambda: v.mode is FlightMode.HOLD, 20.0)
-    assert v.state["estimate"]["p_W_m"][2] == pytest.approx(2.5, abs=0.1)
+    assert 2.5 - v.params["NAV_MC_ALT_RAD"] < v.state["estimate"]["p_W_m"][2] < 2.2   # PX4's take-off reached
+    assert run_until(v, lambda: hovering(v), 5.0)
+    assert v.state["estimate"]["p_W_m"][2] == pytest.approx(2.5, abs=0.1)            # Hold at its altitude
 
 
 def test_takeoff_in_the_air_climbs_mis_takeoff_alt_and_never_descends():
     v = airborne(4.0)
     assert v.takeoff(None).accepted
-    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 20.0)
+    assert run_until(v, lambda: hovering(v), 20.0)
     assert v.state["estimate"]["p_W_m"][2] == pytest.approx(4.0 + v.params["MIS_TAKEOFF_ALT"], abs=0.1)
     assert v.takeoff(1.0).accepted
     run_lockstep(v, 3.0)

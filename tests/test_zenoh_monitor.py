@@ -37,7 +37,7 @@ def test_the_panel_shows_each_vehicle_its_mode_state_and_events():
             for p in publishers:
                 p.attach()
             vehicles[0].arm()
-            vehicles[0].takeoff(1.0)
+            vehicles[0].takeoff(5.0)                # still climbing at 3 s
             vehicles[1].takeoff(1e6)               # refused: out of range
             for v in vehicles:
                 v.step(3000)

@@ -247,6 +247,8 @@ def fly(url: str, altitude_m: float, rtt_count: int) -> int:
         return 1
     vehicle.wait(lambda: vehicle.mav.flightmode == "TAKEOFF", 10, "TAKEOFF")
     vehicle.wait(lambda: vehicle.mav.flightmode == "LOITER", 30, "the take-off to complete")
+    # As PX4, Hold begins NAV_MC_ALT_RAD below the take-off altitude and climbs the rest.
+    vehicle.wait(lambda: abs(-vehicle.latest["LOCAL_POSITION_NED"].z - altitude_m) < 0.1, 10, "the take-off altitude")
     print(f"[{vehicle.time_s:6.1f} s] at {-vehicle.latest['LOCAL_POSITION_NED'].z:.2f} m, holding")
 
     results = []

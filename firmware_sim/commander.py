@@ -19,8 +19,8 @@ NAV_MC_ALT_RAD below it (PX4's), then HOLD holds that altitude; LAND
 descends; OFFBOARD flies streamed setpoints (offboard.OffboardInput); TRAJECTORY flies a
 PoseTrajectory queued on the reference (the paper's simulations). Disarmed, any mode may be
 selected, and arming needs it to be able to run; armed, one that cannot run is refused (PX4's
-rule). Requesting the mode flown again takes over from a failsafe, as any mode request. What the automatic and manual
-modes fly (takeoff and landing speeds, MISSION, RTL, ORBIT, POSITION and ALTITUDE with sticks,
+rule). Requesting the mode flown again takes over from a failsafe, as any mode request. What the
+automatic and manual modes fly (takeoff and landing speeds, MISSION, RTL, ORBIT, POSITION and ALTITUDE with sticks,
 reposition), home and the failsafes (offboard, GCS and manual control loss, geofence, battery) are
 the navigator's (firmware_sim.navigator), which the hooks marked "navigator" call.
 An actuator failed (firmware_sim.failures): the allocation goes on without it (CA_FAILURE_MODE 1);
@@ -342,16 +342,9 @@ class Commander:
 
     def _flying(self, now_us: int) -> None:
         if self.mode is FlightMode.TAKEOFF:
-            z = self._p_W_m.item(2)
-            # PX4's take-off item is reached within NAV_MC_ALT_RAD below its altitude (half the
-            # climb above home if less); Hold then holds the take-off altitude, not where it is.
-            target = self._takeoff_altitude_m
-            radius = self.params["NAV_MC_ALT_RAD"]
-            height = target - float(self.navigator.home_W_m[2])                        # navigator
-            if 0.0 < height < radius:
-                radius = 0.5 * height
-            if z > target - radius:
-                self._emit(EventKind.TAKEOFF, Severity.INFO, f"Takeoff complete at {z:.2f} m")
+            # Reached below its altitude, as PX4's; Hold then holds the altitude, not where it is.
+            if self.navigator.takeoff_reached(self._takeoff_altitude_m):                 # navigator
+                self._emit(EventKind.TAKEOFF, Severity.INFO, f"Takeoff complete at {self._p_W_m.item(2):.2f} m")
                 self._enter_mode(FlightMode.HOLD, hold_here=False)
         else:           # PX4's land detector watches in every mode: an offboard descent lands too
             z = self._p_W_m.item(2)

@@ -7,7 +7,7 @@ mark_reached, mark_finished), which MAVLink reports as MISSION_CURRENT and MISSI
   NAV_MC_ALT_RAD, its yaw (if any) within MIS_YAW_ERR, then after its hold time. Without a hold the
   next move starts at once and blends into this one (PX4 flies through).
 - Takeoff: climb where the vehicle is to the item's altitude at MPC_TKO_SPEED; reached within
-  NAV_MC_ALT_RAD (or half the climb, if less) below it.
+  NAV_MC_ALT_RAD below it (half its height above home if that is less; Navigator.takeoff_reached).
 - Land: fly there at the present altitude if farther than NAV_ACC_RAD, then land (the navigator's
   descent); reached on touchdown, then disarmed after COM_DISARM_LAND ("Mission finished, landed").
 - LoiterTime: a waypoint held for its time; Delay: hold where it is for its time.
@@ -150,9 +150,7 @@ class MissionFlight:
         elif self._stage is Stage.GO:
             self._fly_to_item(now_us)
         elif self._stage is Stage.TAKEOFF:
-            climb = self._target[2] - float(nav.home_W_m[2])
-            radius = min(nav.params["NAV_MC_ALT_RAD"], 0.5 * climb) if climb > 0.0 else nav.params["NAV_MC_ALT_RAD"]
-            if float(nav.position_W_m[2]) > self._target[2] - radius:
+            if nav.takeoff_reached(float(self._target[2])):
                 self._complete(now_us)
         elif self._stage is Stage.APPROACH:
             if self._horizontal_distance() <= nav.params["NAV_ACC_RAD"]:

@@ -287,6 +287,16 @@ class Navigator:
             return otherwise_rad
         return math.atan2(float(d[1]), float(d[0]))
 
+    def takeoff_reached(self, target_z_m: float) -> bool:
+        """Whether a take-off to target_z_m [m; W z] is reached (PX4's MissionBlock for a
+        multicopter): the estimate above it less NAV_MC_ALT_RAD, or less half the take-off's height
+        above home if that height is below NAV_MC_ALT_RAD."""
+        radius = self.params["NAV_MC_ALT_RAD"]
+        height = target_z_m - float(self.home_W_m[2])
+        if 0.0 < height < radius:
+            radius = 0.5 * height
+        return float(self.position_W_m[2]) > target_z_m - radius
+
     def start_descent(self, x_W_m: float, y_W_m: float) -> None:
         """Land at (x, y) with PX4's descent profile, planned (see the module docstring)."""
         p, ref, t = self.params, self.commander.reference, self.now_us * 1e-6

@@ -28,6 +28,7 @@ from firmware_sim.mission import PlanKind
 
 if TYPE_CHECKING:
     from firmware_sim.navigator import Navigator
+
 #: PX4's rally point rules (rtl.cpp): one this close to home is not a destination, and one must be
 #: closer than the best so far by this much [m, horizontally].
 RALLY_MIN_FROM_HOME_M = 10.0
@@ -115,7 +116,7 @@ class ReturnToLaunch:
         highest = base + p["RTL_RETURN_ALT"]
         if p["RTL_CONE_ANG"] <= 0:
             return max(z, highest)
-        distance = math.hypot(float(destination_W_m[0] - here[0]), float(destination_W_m[1] - here[1]))
+        distance = _horizontal_m(destination_W_m, here)
         altitude = highest
         if distance <= p["NAV_ACC_RAD"]:
             altitude = base + 2.0 * distance
@@ -149,9 +150,9 @@ class ReturnToLaunch:
         self.stage = Stage.LAND
 
     def _distance_m(self) -> float:
-        here = self._nav.position_W_m
-        return math.hypot(float(self._destination[0] - here[0]), float(self._destination[1] - here[1]))
+        return _horizontal_m(self._destination, self._nav.position_W_m)
 
 
 def _horizontal_m(a_W_m: np.ndarray, b_W_m: np.ndarray) -> float:
+    """The horizontal distance between two points [m; W]."""
     return math.hypot(float(a_W_m[0] - b_W_m[0]), float(a_W_m[1] - b_W_m[1]))

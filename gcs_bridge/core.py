@@ -339,10 +339,13 @@ class BridgeCore:
             self._stats["malformed"] += 1
         self._flush_events()
 
-    def _refuse_unsigned(self, link: Link, msg, address: Address, carried: bool) -> None:
+    def _count_unsigned(self, carried: bool) -> None:
         self._stats["unsigned_refused"] += 1
         if carried:
             self._stats["bad_signature"] += 1
+
+    def _refuse_unsigned(self, link: Link, msg, address: Address, carried: bool) -> None:
+        self._count_unsigned(carried)
         what = "bad signature" if carried else "unsigned"
         msg_id = msg.get_msgId()
         if msg_id in (M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT, M.MAVLINK_MSG_ID_SET_MODE):
@@ -354,9 +357,7 @@ class BridgeCore:
             self.statustext(f"Refused {what} {msg.get_type()}: signing is on", int(Severity.WARNING), link, address)
 
     def _ignore_unsigned_heartbeat(self, link: Link, msg, address: Address, carried: bool) -> None:
-        self._stats["unsigned_refused"] += 1
-        if carried:
-            self._stats["bad_signature"] += 1
+        self._count_unsigned(carried)
         if link.index not in self._unsigned_heartbeats_seen:      # once a link: they come every second
             self._unsigned_heartbeats_seen.add(link.index)
             log.warning("%s link: ignoring %s HEARTBEATs (system %d at %s): signing is on", link.name,

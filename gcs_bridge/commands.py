@@ -221,18 +221,19 @@ class CommandDispatcher:
         return self.set_mode(cmd.param(1), cmd.param(2), cmd.param(3))
 
     def _takeoff(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
-        """PX4's NAV_TAKEOFF: p7 is an AMSL altitude (COMMAND_INT: z in the given frame); unset:
-        MIS_TAKEOFF_ALT above the vehicle (the commander's takeoff says which it flies)."""
+        """PX4's NAV_TAKEOFF: p7 is an AMSL altitude (COMMAND_INT: z in the given frame, above
+        home in a relative one); unset: MIS_TAKEOFF_ALT above the vehicle (the commander's takeoff
+        says which it flies)."""
         z = cmd.param(7)
         if _unset(z):
             return Reply.of(self._vehicle.takeoff(None))
         if cmd.frame is None or cmd.frame in _FRAMES_AMSL:
-            relative = z - self._vehicle.params["SIM_HOME_ALT"]
+            z_W_m = z - self._vehicle.params["SIM_HOME_ALT"]       # the local origin is at SIM_HOME_ALT
         elif cmd.frame in _FRAMES_RELATIVE:
-            relative = z
+            z_W_m = z + float(self._vehicle.navigator.home_W_m[2])
         else:
             return Reply(UNSUPPORTED_MAV_FRAME, f"Takeoff: frame {cmd.frame} unsupported (use a global frame)")
-        return Reply.of(self._vehicle.takeoff(relative))
+        return Reply.of(self._vehicle.takeoff(z_W_m))
 
     def _land(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
         return Reply.of(self._vehicle.land())

@@ -81,6 +81,18 @@ def test_return_to_launch_change_speed_home_and_orbit_commands(flying):
     assert h.api.command(M.MAV_CMD_DO_SET_HOME, 0, 0, 0, NAN, NAN, lon, ALT0).result == M.MAV_RESULT_DENIED
 
 
+def test_takeoff_altitude_in_a_relative_frame_is_above_home_after_home_moved():
+    h = Harness()
+    lat, lon = geodetic_from_local(LAT0, LON0, 0.0, 0.0)
+    assert h.api.command(M.MAV_CMD_DO_SET_HOME, 0, 0, 0, NAN, lat, lon, ALT0 + 1.5).result == M.MAV_RESULT_ACCEPTED
+    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+    assert command_int(h.api, M.MAV_CMD_NAV_TAKEOFF, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, p1=NAN, p4=NAN,
+                       z=2.0) == M.MAV_RESULT_ACCEPTED
+    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, 20.0)
+    # 2 m above a home 1.5 m above the local origin (the AMSL frame's 488 m stays the origin)
+    assert h.vehicle.commander.reference.target_position[2] == pytest.approx(3.5, abs=1e-6)
+
+
 def test_orbit_yaw_behaviour_not_finite_is_not_given_as_px4_reads_it(flying):
     h = flying
     orbit = h.vehicle.navigator.orbit

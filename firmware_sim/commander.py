@@ -77,6 +77,10 @@ _SPINDOWN_TIME_S = 0.5
 _MAX_LEVEL_TILT_RAD = math.radians(10.0)    # pre-arm: attitude within this of level
 _NEAR_GROUND_M = 0.5                # the tipped-over check: the estimate within this of the ground
 _FAIL_ACTIONS = {1: "HOLD", 2: "LAND", 3: "RTL", 4: "TERMINATE"}       # COM_ACT_FAIL_ACT
+#: Modes that may not arm (PX4's mode_req_prevent_arming); disarming leaves them for the last other
+#: mode entered, but not a take-off (PX4's _nav_state_after_disarming).
+_ARMING_PREVENTED = frozenset({FlightMode.RTL, FlightMode.LAND, FlightMode.ORBIT})
+_NOT_KEPT_AFTER_DISARM = _ARMING_PREVENTED | {FlightMode.TAKEOFF, FlightMode.TRAJECTORY}
 
 
 _MODE_CODE = {mode: i for i, mode in enumerate(FlightMode)}
@@ -104,6 +108,7 @@ class Commander:
         self._refuse = refuse
         self._count = count
         self.mode = FlightMode.HOLD
+        self._mode_after_disarm = FlightMode.HOLD
         self.phase = Phase.DISARMED
         self.failsafe = False
         self.offboard = OffboardInput(params)
@@ -171,6 +176,8 @@ class Commander:
             return moving
         if tilt_angle(self._s["estimate"]["q_WB"]) > _MAX_LEVEL_TILT_RAD:
             return "attitude not level"
+        if self.mode in _ARMING_PREVENTED:
+            return "Mode not suitable for arming"
         missing = self._mode_requirement(self.mode)
         if missing:
             return f"{self.mode.value.capitalize()} mode not available: {missing}"
@@ -438,7 +445,7 @@ class Commander:
         failure_detector.follow(s["fd"], s["esc"], s["servo"])
         self.failures.reset()
         self._tilt_constraint = self._failure_mode = None
-        self.mode = FlightMode.HOLD
+        self.mode = self._mode_after_disarm = FlightMode.HOLD
         self.reference = self._reference_here()
         self.navigator.reboot()                                                       # navigator
         self._emit(EventKind.INFO, Severity.NOTICE, "Rebooted")
@@ -462,6 +469,8 @@ class Commander:
         reference's target (a take-off's altitude)."""
         previous = self.mode
         self.mode = mode
+        if mode not in _NOT_KEPT_AFTER_DISARM:
+            self._mode_after_disarm = mode
         if mode is not self._failure_mode:
             self._failure_mode = None
         flying = self.phase is Phase.FLYING
@@ -521,9 +530,9 @@ class Commander:
         self.phase = Phase.DISARMED
         self._s["drive"]["mode"] = DRIVE_DISARMED
         self._armed_at_us = None
-        if self.mode in (FlightMode.LAND, FlightMode.TAKEOFF, FlightMode.OFFBOARD, FlightMode.TRAJECTORY):
-            self.mode = FlightMode.HOLD
         self._emit(EventKind.DISARMED, Severity.INFO, text)
+        if self.mode is not self._mode_after_disarm:
+            self._enter_mode(self._mode_after_disarm)
 
     def _reference_here(self) -> Retargetable:
         """A reference at rest at the estimated pose, with the REF_* limits."""

@@ -103,9 +103,13 @@ def test_mavproxy_connects_downloads_parameters_and_arms(tiltquad_sim, tmp_path)
             raise AssertionError("CTL_KP1 did not change")
         # MAVProxy 1.8's `mode NAME` passes PX4's mode tuple where a number belongs and fails before
         # sending anything; its raw command sender works: DO_SET_MODE, custom, AUTO.RTL (POSCTL would
-        # need manual control, which MAVProxy does not send).
+        # need manual control, which MAVProxy does not send). RTL may not arm, as on PX4; Hold may.
         console.send("long DO_SET_MODE 1 4 5")
         console.expect("Mode RTL")
+        console.send("arm throttle")
+        console.expect("Arming denied: Mode not suitable for arming")
+        console.send("long DO_SET_MODE 1 4 3")
+        console.expect("Mode LOITER")
         console.send("arm throttle")
         console.expect("COMPONENT_ARM_DISARM: ACCEPTED")
         console.expect("ARMED")

@@ -370,7 +370,9 @@ def test_gcs_heartbeats_stopping_triggers_nav_dll_act(tiltquad_sim):
         lost_at = watcher.track[-1][0]
         watcher.wait(lambda: PX4_RTL in watcher.modes, 30, "RTL")
         watcher.heartbeats = True
-        watcher.wait(lambda: not watcher.armed and watcher.modes[-1] == PX4_RTL, 60, "landed and disarmed in RTL")
+        # Disarmed, RTL (which may not arm) gives way to the mode before it, as on PX4.
+        watcher.wait(lambda: not watcher.armed and watcher.modes[-2:] == [PX4_RTL, PX4_HOLD], 60,
+                     "landed and disarmed after RTL, back in Hold")
     finally:
         watcher.close()
         code, out = sim.stop()

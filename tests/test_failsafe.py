@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.api import FailsafeAction, FailsafeCause, FlightMode, ManualControl, PositionSetpoint
+from firmware_sim.api import EventKind, FailsafeAction, FailsafeCause, FlightMode, ManualControl, PositionSetpoint
 from firmware_sim.battery import OCV_CELL_V, open_circuit_voltage_V, terminal
 from firmware_sim.geodesy import geodetic_from_local
 from firmware_sim.mission import AltitudeReference, FenceCircle, FenceVertex, GlobalPosition, PlanKind
@@ -248,9 +248,13 @@ def test_an_actuator_failures_action_comes_before_the_navigators_failsafes(actio
     run_lockstep(v, 1.0)
     assert any("Rotor 4 failed" in t for t in texts(v)) and v.mode is mode
     v.set_parameter("GF_MAX_VER_DIST", 2.0)                           # 5 m up: outside at once
+    breached_at = len(v.events)
     run_lockstep(v, 2.0 * v.params["COM_FAIL_ACT_T"])
     assert "geofence breached: no Hold, the vehicle's failure decides" in texts(v)
-    assert v.mode is mode and not v.commander.crashed and v.failsafe_cause[0] is FailsafeCause.NONE
+    later = list(v.events)[breached_at:]
+    armed = later[:next((i for i, e in enumerate(later) if e.kind is EventKind.DISARMED), len(later))]
+    assert not [e.text for e in armed if e.kind is EventKind.MODE_CHANGED]       # the failure's mode, to the end
+    assert not v.commander.crashed and v.failsafe_cause[0] is FailsafeCause.NONE
 
 
 def test_a_crashed_vehicle_is_not_sent_home_by_a_later_failsafe():

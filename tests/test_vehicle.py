@@ -152,6 +152,26 @@ def test_a_descent_to_the_ground_in_offboard_lands_and_disarms():
     assert run_until(v, lambda: not v.armed, 15.0)
     texts = [e.text for e in v.events]
     assert "Landed" in texts and "Disarmed after landing" in texts and not v.commander.crashed
+    assert v.mode is FlightMode.OFFBOARD              # a mode that may arm stays selected, as on PX4
+
+
+@pytest.mark.parametrize("mode", [FlightMode.RTL, FlightMode.LAND, FlightMode.ORBIT])
+def test_modes_that_may_not_arm_as_px4(mode):
+    v = Vehicle()
+    assert v.set_mode(mode).accepted and v.mode is mode               # disarmed: any mode
+    assert v.prearm_check() == "Mode not suitable for arming"
+    result = v.arm()
+    assert result.outcome is Outcome.DENIED and result.reason == "Arming denied: Mode not suitable for arming"
+    assert v.set_mode(FlightMode.HOLD).accepted and v.arm().accepted
+
+
+def test_disarming_leaves_a_mode_that_may_not_arm_for_the_mode_before_it():
+    v = airborne(2.0)                                                 # TAKEOFF, then HOLD
+    assert v.set_mode(FlightMode.RTL).accepted
+    assert run_until(v, lambda: not v.armed, 30.0)
+    texts = [e.text for e in v.events]
+    assert texts[-2:] == ["Disarmed after landing", "Mode RTL -> HOLD"]
+    assert v.mode is FlightMode.HOLD and v.arm().accepted
 
 
 @pytest.mark.parametrize("bad", [
@@ -236,7 +256,8 @@ def test_takeoff_hold_tilted_hover_square_path_land_and_disarm():
     assert abs(truth["p_W_m"][2]) < 1e-3 and truth["feet_in_contact"] == 4 and v.landed_state is LandedState.ON_GROUND
     assert v.counters["saturations"] == 0 and v.counters["late_ticks"] == 0
     kinds = [e.kind for e in v.events]
-    assert EventKind.LANDED in kinds and kinds[-1] is EventKind.DISARMED
+    assert EventKind.LANDED in kinds and kinds[-2:] == [EventKind.DISARMED, EventKind.MODE_CHANGED]
+    assert v.mode is FlightMode.OFFBOARD              # LAND may not arm: back to the mode before it
 
 
 def test_offboard_loss_holds_position_and_says_so():

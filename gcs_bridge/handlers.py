@@ -19,6 +19,7 @@ from gcs_bridge.codec import Timesync, mavlink, thrust_body_of, timesync_target_
 from gcs_bridge.commands import ANY_COMPONENT_COMMANDS, MAV_CMD_DO_SET_MODE, Command
 from gcs_bridge.links import Address, Link
 from gcs_bridge.mission_protocol import MissionProtocol, Sender
+from gcs_bridge.param_protocol import param_set_value_bytes
 from gcs_bridge.modes import split_custom_mode
 
 if TYPE_CHECKING:
@@ -195,7 +196,7 @@ def on_param_set(core: BridgeCore, link: Link, msg, address: Address) -> None:
     if not core.for_us(msg.target_system, msg.target_component, broadcast=False):
         return
     try:
-        index = core.params.set(msg.param_id, msg.param_value, msg.param_type)
+        index = core.params.set(msg.param_id, param_set_value_bytes(msg), msg.param_type)
     except ParameterError as exc:
         core.count("refused_params")
         core.statustext(f"Param set refused: {exc}", int(Severity.WARNING), link, address)

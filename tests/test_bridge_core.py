@@ -370,6 +370,17 @@ def test_parameter_writes_are_read_by_their_type_as_px4_reads_them(h):
     h.gcs.send(M.MAVLink_param_set_message(1, 1, b"SIM_SEED", bytewise(10_000_000), M.MAV_PARAM_TYPE_INT32))
     (value,) = h.gcs.take("PARAM_VALUE")
     assert h.vehicle.params["SIM_SEED"] == 10_000_000 and value.param_value == bytewise(10_000_000)
+    # Bytes that are a signalling NaN's, both ways exactly (a float64 on the way would quiet them).
+    snan_int = 0x7F800001 + 1_000_000
+    h.gcs.send(M.MAVLink_param_set_message(1, 1, b"SIM_SEED", 0.0, M.MAV_PARAM_TYPE_INT32))
+    h.gcs.take()
+    frame = bytearray(h.gcs.codec.encode(M.MAVLink_param_set_message(1, 1, b"SIM_SEED", 1.0, M.MAV_PARAM_TYPE_INT32)))
+    frame[10:14] = struct.pack("<i", snan_int)                  # param_value, the payload's first field
+    frame[-2:] = struct.pack("<H", M.x25crc(frame[1:-2] + bytes([M.MAVLink_param_set_message.crc_extra])).crc)
+    h.gcs.send_raw(bytes(frame))
+    (value,) = h.gcs.take("PARAM_VALUE")
+    assert h.vehicle.params["SIM_SEED"] == snan_int
+    assert value.get_msgbuf()[10:14] == struct.pack("<i", snan_int)
     # pymavlink's C cast of an integer, sent as INT32 or REAL32, is still understood.
     for param_type in (M.MAV_PARAM_TYPE_INT32, M.MAV_PARAM_TYPE_REAL32):
         h.gcs.send(M.MAVLink_param_set_message(1, 1, b"PWM_MAIN_MIN1", 1100.0, param_type))

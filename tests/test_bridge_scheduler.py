@@ -4,6 +4,8 @@ import math
 import struct
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from firmware_sim.api import FlightMode
 from firmware_sim.params import PARAM_SPECS, ParameterError, ParameterTable
@@ -119,40 +121,51 @@ def test_a_stall_resumes_without_a_burst():
     assert s.next_due_us == 5_100_000
 
 
+def f32(value: float) -> bytes:
+    return struct.pack("<f", value)
+
+
+def bytewise(n: int) -> bytes:
+    return struct.pack("<i", n)
+
+
 def test_param_values_encode_like_px4():
     table = ParameterTable()
     for spec in PARAM_SPECS:
-        value, param_type = encode_value(spec, table[spec.name])
+        value_bytes, param_type = encode_value(spec, table[spec.name])
         if spec.is_int:
-            assert param_type == MAV_PARAM_TYPE_INT32
-            assert struct.unpack("<i", struct.pack("<f", value))[0] == int(table[spec.name])
+            assert param_type == MAV_PARAM_TYPE_INT32 and value_bytes == bytewise(int(table[spec.name]))
         else:
-            assert param_type == MAV_PARAM_TYPE_REAL32 and value == table[spec.name]
+            assert param_type == MAV_PARAM_TYPE_REAL32 and value_bytes == f32(table[spec.name])
         # What goes out comes back as the same number (float32 precision for floats).
-        assert decode_value(spec, struct.unpack("<f", struct.pack("<f", value))[0], param_type) == pytest.approx(
-            table[spec.name], rel=1e-6)
+        assert decode_value(spec, value_bytes, param_type) == pytest.approx(table[spec.name], rel=1e-6)
+
+
+@given(st.integers(-2**31, 2**31 - 1))
+def test_every_int32_round_trips_bytewise(n):
+    spec = ParameterTable.spec("CAL_GYRO0_ID")          # the whole int32 range
+    value_bytes, param_type = encode_value(spec, n)
+    assert decode_value(spec, value_bytes, param_type) == n
 
 
 def test_int_params_written_as_plain_floats():
     spec = ParameterTable.spec("PWM_MAIN_MIN1")
-    assert decode_value(spec, 1100.0, MAV_PARAM_TYPE_INT32) == 1100.0     # pymavlink's default C cast
-    assert decode_value(spec, 1100.0, MAV_PARAM_TYPE_REAL32) == 1100.0
-    bytewise = struct.unpack("<f", struct.pack("<i", 1100))[0]
-    assert decode_value(spec, bytewise, MAV_PARAM_TYPE_INT32) == 1100.0
+    assert decode_value(spec, f32(1100.0), MAV_PARAM_TYPE_INT32) == 1100.0     # pymavlink's default C cast
+    assert decode_value(spec, f32(1100.0), MAV_PARAM_TYPE_REAL32) == 1100.0
+    assert decode_value(spec, bytewise(1100), MAV_PARAM_TYPE_INT32) == 1100.0
 
 
 def test_param_writes_are_read_by_their_type_as_px4_reads_them():
-    def bytewise(n):
-        return struct.unpack("<f", struct.pack("<i", n))[0]
     seed = ParameterTable.spec("SIM_SEED")
     assert decode_value(seed, bytewise(10_000_000), MAV_PARAM_TYPE_INT32) == 10_000_000    # bytes of a normal float
     assert decode_value(seed, bytewise(2**30), MAV_PARAM_TYPE_INT32) == 2**30              # bytes of 2.0
-    assert decode_value(seed, 10_000_000.0, MAV_PARAM_TYPE_REAL32) == 10_000_000
+    assert decode_value(seed, bytewise(2_140_000_000), MAV_PARAM_TYPE_INT32) == 2_140_000_000   # a signalling NaN's
+    assert decode_value(seed, f32(10_000_000.0), MAV_PARAM_TYPE_REAL32) == 10_000_000
     # A float parameter sent as INT32, and types PX4 does not take: refused.
     with pytest.raises(ParameterError, match="type mismatch"):
         decode_value(ParameterTable.spec("CTL_KP1"), bytewise(8), MAV_PARAM_TYPE_INT32)
     with pytest.raises(ParameterError, match="param type 4 unsupported"):
-        decode_value(ParameterTable.spec("PWM_MAIN_MIN1"), 1100.0, 4)           # MAV_PARAM_TYPE_INT16
+        decode_value(ParameterTable.spec("PWM_MAIN_MIN1"), f32(1100.0), 4)           # MAV_PARAM_TYPE_INT16
 
 
 def test_custom_modes_round_trip():

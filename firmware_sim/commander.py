@@ -328,7 +328,9 @@ class Commander:
                 self._set_phase(Phase.SPINUP)
             elif self._landed_at_us is not None:
                 limit = self.params["COM_DISARM_LAND"]
-                if limit > 0 and now_us - self._landed_at_us >= limit * 1e6:
+                if self.navigator.mission_in_progress():                                  # navigator
+                    self._landed_at_us = now_us            # PX4: no auto-disarm while a mission is in progress
+                elif limit > 0 and now_us - self._landed_at_us >= limit * 1e6:
                     self._disarm("Disarmed after landing")
             elif self._armed_at_us is not None:
                 # PX4 gives the spool-up time (COM_SPOOLUP_TIME; here MOT_SPINUP_T) on top.

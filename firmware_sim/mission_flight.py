@@ -18,8 +18,11 @@ mark_reached, mark_finished), which MAVLink reports as MISSION_CURRENT and MISSI
 At most one item is reached per step, so that MAVLink reports each. An item with autocontinue
 False stops the mission there. After the last one, in the air: "Mission finished, loitering",
 AUTO.LOITER. Flown from the ground, or resumed below its item, the mission first climbs where the
-vehicle is ("Climb to 10.0 meters above home"; no item reached for it). Leaving the mode keeps the
-current item; coming back flies to it again, with the cruise speed and tilt of the items before.
+vehicle is ("Climb to 10.0 meters above home"; no item reached for it). A touchdown short of an
+item (one below the ground) leaves the vehicle landed and armed there, as PX4's (no take-off until
+the item changes or the mode is entered again, and no auto-disarm while the mission is in
+progress). Leaving the mode keeps the current item; coming back flies to it again, with the cruise
+speed and tilt of the items before.
 The checks PX4 runs on a mission (MissionFeasibility) that apply here refuse it with PX4's texts.
 """
 
@@ -77,6 +80,7 @@ class MissionFlight:
         self._tilt = np.eye(3)                       # R_HB of the last BodyTilt
         self._jumps: dict[int, int] = {}             # DO_JUMP seq -> jumps taken, of the mission ...
         self._jumps_of = 0                           # ... with this id (PX4: new items count from 0)
+        self._landed_short: tuple | None = None      # (mission id, item) the vehicle touched down short of
 
     # ----------------------------------------------------------------- queries
 
@@ -86,8 +90,17 @@ class MissionFlight:
         plans = self._nav.plans
         return plans.count(PlanKind.MISSION) > 0 and plans.valid
 
-    def wants_air(self) -> bool:
+    def in_progress(self) -> bool:
+        """Whether there is a mission to fly, not finished (PX4's _mission_in_progress in AUTO.MISSION)."""
         return self.available() and not self._nav.plans.finished
+
+    def wants_air(self) -> bool:
+        plans = self._nav.plans
+        return self.in_progress() and self._landed_short != (plans.plan_id(PlanKind.MISSION), plans.current_seq)
+
+    def left(self) -> None:
+        """The mode was left: entered again on the ground, the mission takes off again."""
+        self._landed_short = None
 
     # ----------------------------------------------------------------- the navigator's calls
 
@@ -98,6 +111,7 @@ class MissionFlight:
             plans.set_current(0)
             self._jumps.clear()
         self._stage = Stage.IDLE
+        self._landed_short = None
 
     def activate(self, now_us: int) -> None:
         """AUTO.MISSION in the air: fly (or climb) to the current item from here."""
@@ -134,6 +148,9 @@ class MissionFlight:
         if self._stage is Stage.LANDING and nav.commander.phase in (Phase.IDLE, Phase.DISARMED):
             self._complete(now_us, landed=True)          # touched down and spun down ("Landed")
             return
+        if self._stage not in (Stage.IDLE, Stage.DONE) and nav.commander.phase is Phase.IDLE:
+            self._landed_short = (self._flown_id[0], self._seq)          # the land detector ended the item
+            self._stage = Stage.IDLE
         if not nav.flying:
             return
         if self._stage is Stage.DONE:

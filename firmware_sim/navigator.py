@@ -205,6 +205,10 @@ class Navigator:
             return "send MAV_CMD_DO_ORBIT"
         return ""
 
+    def mission_in_progress(self) -> bool:
+        """AUTO.MISSION with a mission not finished (PX4's _mission_in_progress: no auto-disarm)."""
+        return self.commander.mode is FlightMode.MISSION and self.mission.in_progress()
+
     def mode_reselected(self) -> None:
         """The mode flown was requested again: as any mode request, a takeover of an acting failsafe."""
         self.failsafes.taken_over()
@@ -442,6 +446,8 @@ class Navigator:
             self.rtl.reset()
         elif mode is FlightMode.ORBIT:
             self.orbit.reset()
+        elif mode is FlightMode.MISSION:
+            self.mission.left()
 
     def _replan(self) -> None:
         """The move under way at the present speeds (its own, if it was given them): one cruising,

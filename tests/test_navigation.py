@@ -97,6 +97,21 @@ def test_a_mission_flies_its_items_in_order_and_survives_a_mode_switch():
     assert rec.max_ref_speed(times[5], times[6]) == pytest.approx(1.0, abs=1e-3)
 
 
+def test_a_touchdown_short_of_an_item_stays_landed_and_armed_as_px4():
+    v = vehicle()
+    v.plans.replace(PlanKind.MISSION, [Takeoff(position=here(0, 0, 3)), Waypoint(position=here(0, 0, -1)),
+                                       Waypoint(position=here(0, 0, 3))])
+    assert v.set_mode(FlightMode.MISSION).accepted and v.arm().accepted
+    assert run_until(v, lambda: "Landed" in texts(v), 30.0)          # reaching for a waypoint below the ground
+    run_lockstep(v, 3.0 * v.params["COM_DISARM_LAND"])
+    # No take-off again towards the same item, and no auto-disarm while the mission is in progress.
+    assert v.armed and v.mode is FlightMode.MISSION and v.plans.current_seq == 1
+    assert texts(v).count("Executing Mission") == 1 and not v.commander.crashed
+    v.plans.set_current(2)                                             # another item: off again
+    assert run_until(v, lambda: v.plans.last_reached == 2, 30.0)
+    assert v.state["truth"]["p_W_m"][2] > 2.0
+
+
 def test_a_waypoint_is_reached_within_its_radius_and_yaw_then_after_its_hold():
     lat, lon = geodetic_from_local(47.397742, 8.545594, 12.0, 0.0)
     v = vehicle()

@@ -145,12 +145,16 @@ class Commander:
 
     @property
     def landed_state(self) -> LandedState:
-        if self.phase is Phase.SPINUP or (self.mode is FlightMode.TAKEOFF and self.phase is Phase.FLYING):
+        """As PX4 reports it (EXTENDED_SYS_STATE): ON_GROUND while the land detector has it landed
+        (every phase but FLYING, the spin-up included); in the air TAKEOFF or LANDING while an
+        automatic take-off or landing flies (a manual descent is IN_AIR), else IN_AIR."""
+        if self.phase is not Phase.FLYING:
+            return LandedState.ON_GROUND
+        if self.mode is FlightMode.TAKEOFF or self.navigator.auto_takeoff:            # navigator
             return LandedState.TAKEOFF
-        if self.phase is Phase.FLYING:
-            landing = self.mode is FlightMode.LAND or self.navigator.landing          # navigator
-            return LandedState.LANDING if landing else LandedState.IN_AIR
-        return LandedState.ON_GROUND
+        if self.mode is FlightMode.LAND or self.navigator.auto_landing:               # navigator
+            return LandedState.LANDING
+        return LandedState.IN_AIR
 
     def prearm_check(self) -> str:
         """'' when the vehicle may arm, else the reason it may not."""
@@ -300,7 +304,8 @@ class Commander:
         """The board's status record from the commander's state: after a command, and every step
         where something changed or the pre-arm checks may have (disarmed)."""
         failsafe = self.failsafe or self.navigator.failsafe_active                    # navigator
-        key = (self.mode, self.phase, failsafe, self.crashed, self.terminated)
+        landed_state = self.landed_state
+        key = (self.mode, self.phase, landed_state, failsafe, self.crashed, self.terminated)
         if key == self._synced and self.armed:
             return
         self._synced = key
@@ -308,7 +313,7 @@ class Commander:
         status["armed"], status["failsafe"] = self.armed, failsafe
         status["crashed"], status["terminated"] = self.crashed, self.terminated
         status["mode"], status["phase"] = _MODE_CODE[self.mode], _PHASE_CODE[self.phase]
-        status["landed_state"] = self.landed_state.value
+        status["landed_state"] = landed_state.value
         status["prearm_ok"] = self.armed or not self.prearm_check()
 
     # ----------------------------------------------------------------- the periodic logic

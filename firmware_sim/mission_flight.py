@@ -90,6 +90,14 @@ class MissionFlight:
         plans = self._nav.plans
         return plans.count(PlanKind.MISSION) > 0 and plans.valid
 
+    @property
+    def taking_off(self) -> bool:
+        """Whether the mission's setpoint is a take-off: its take-off item climbs, or begins on the next step."""
+        if self._stage is Stage.TAKEOFF:
+            return True
+        items, seq = self._nav.plans.items(PlanKind.MISSION), self._nav.plans.current_seq
+        return self._stage is Stage.IDLE and seq < len(items) and isinstance(items[seq], Takeoff)
+
     def in_progress(self) -> bool:
         """Whether there is a mission to fly, not finished (PX4's _mission_in_progress in AUTO.MISSION)."""
         return self.available() and not self._nav.plans.finished

@@ -189,6 +189,17 @@ class Navigator:
         return False
 
     @property
+    def auto_landing(self) -> bool:
+        """Whether an automatic landing descends (LAND, RTL's, a mission's): PX4's LAND setpoint."""
+        return self._descending
+
+    @property
+    def auto_takeoff(self) -> bool:
+        """Whether a mission's take-off item climbs: PX4's TAKEOFF setpoint (the TAKEOFF mode is the
+        commander's)."""
+        return self.commander.mode is FlightMode.MISSION and self.mission.taking_off
+
+    @property
     def landing(self) -> bool:
         """Whether a landing descends (LAND, an automatic landing, a manual descent): failsafes
         that would land only warn. The land detector itself watches in every mode."""

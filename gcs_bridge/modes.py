@@ -63,19 +63,22 @@ _PX4_OF_MODE: dict[FlightMode, tuple[int, int]] = {
 }
 _MODE_OF_PX4 = {v: k for k, v in _PX4_OF_MODE.items() if k is not FlightMode.TRAJECTORY}
 
-# As pymavlink's px4_map and PX4's commander set them.
+# As PX4's HEARTBEAT stream sets them from the control mode (ModeUtil/control_mode.cpp): AUTO,
+# GUIDED and STABILIZE in the auto modes; MANUAL_INPUT and STABILIZE in the stick modes; only
+# STABILIZE in OFFBOARD (its attitude is controlled) and an orbit.
 _AUTO_FLAGS = MODE_FLAG_CUSTOM | MODE_FLAG_AUTO | MODE_FLAG_GUIDED | MODE_FLAG_STABILIZE
+_STICK_FLAGS = MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE | MODE_FLAG_MANUAL_INPUT
 _BASE_FLAGS: dict[FlightMode, int] = {
     FlightMode.HOLD: _AUTO_FLAGS,
     FlightMode.TAKEOFF: _AUTO_FLAGS,
     FlightMode.LAND: _AUTO_FLAGS,
-    FlightMode.OFFBOARD: _AUTO_FLAGS,
+    FlightMode.OFFBOARD: MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE,
     FlightMode.TRAJECTORY: _AUTO_FLAGS,
     FlightMode.MISSION: _AUTO_FLAGS,
     FlightMode.RTL: _AUTO_FLAGS,
-    FlightMode.POSITION: MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE | MODE_FLAG_MANUAL_INPUT | MODE_FLAG_GUIDED,
-    FlightMode.ALTITUDE: MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE | MODE_FLAG_MANUAL_INPUT,
-    FlightMode.ORBIT: MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE,     # PX4: no AUTO or GUIDED flag in an orbit
+    FlightMode.POSITION: _STICK_FLAGS,
+    FlightMode.ALTITUDE: _STICK_FLAGS,
+    FlightMode.ORBIT: MODE_FLAG_CUSTOM | MODE_FLAG_STABILIZE,
 }
 
 def custom_mode(mode: FlightMode) -> int:

@@ -24,6 +24,7 @@ from numba import njit
 from controller.rotations import rot_to_quat, rot_z
 from firmware_sim.api import FlightMode
 from firmware_sim.geodesy import geodetic_from_local
+from firmware_sim.sensors import BARO
 from gcs_bridge import frames, modes
 from gcs_bridge.codec import CRC_BYTES, V2_HEADER_BYTES
 from gcs_bridge.codec import mavlink as M
@@ -49,12 +50,15 @@ SCALED_PRESSURE = M.MAVLINK_MSG_ID_SCALED_PRESSURE
 GPS_RAW_INT = M.MAVLINK_MSG_ID_GPS_RAW_INT
 ESTIMATOR_STATUS = M.MAVLINK_MSG_ID_ESTIMATOR_STATUS
 ODOMETRY = M.MAVLINK_MSG_ID_ODOMETRY
+VFR_HUD = M.MAVLINK_MSG_ID_VFR_HUD
+ALTITUDE = M.MAVLINK_MSG_ID_ALTITUDE
 
 #: The messages encoded here: every stream of PX4 SITL's two links, and SCALED_IMU (PX4 streams
 #: it on USB links only; here on request).
 STREAMED = (HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
             ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW, HIGHRES_IMU, TIMESYNC, HOME_POSITION,
-            EXTENDED_SYS_STATE, SCALED_IMU, SCALED_PRESSURE, GPS_RAW_INT, ESTIMATOR_STATUS, ODOMETRY, BATTERY_STATUS)
+            EXTENDED_SYS_STATE, SCALED_IMU, SCALED_PRESSURE, GPS_RAW_INT, ESTIMATOR_STATUS, ODOMETRY, BATTERY_STATUS,
+            VFR_HUD, ALTITUDE)
 N_MODES = 16
 
 _NUMPY_TYPE = {"float": "<f4", "double": "<f8", "char": "S1", "int8_t": "i1", "uint8_t": "u1", "int16_t": "<i2",
@@ -77,6 +81,7 @@ STREAM_CONFIG = np.dtype([
     ("home_lat_deg", "f8"), ("home_lon_deg", "f8"),     # the geodetic origin (SIM_HOME_LAT, SIM_HOME_LON)
     ("home_alt_m", "f8"),                               # its altitude AMSL (SIM_HOME_ALT) [m]
     ("gravity_mps2", "f8"),                             # VEH_GRAVITY [m/s^2]
+    ("rotor_max_radps", "f8"),                          # MOT_W_MAX: VFR_HUD's full throttle [rad/s]
     ("base_mode", "u1", (N_MODES,)),                    # HEARTBEAT's of each mode code (disarmed)
     ("custom_mode", "u4", (N_MODES,)),                  # and its PX4 custom mode (gcs_bridge.modes)
     ("errors_comm", "u2"),                              # SYS_STATUS: bad frames received so far
@@ -85,8 +90,8 @@ STREAM_CONFIG = np.dtype([
 
 MAV_TYPE_QUADROTOR = 2
 MAV_AUTOPILOT_PX4 = 12
-MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 3, 4, 5
-MAV_STATE_EMERGENCY, MAV_STATE_FLIGHT_TERMINATION = 6, 7
+MAV_STATE_UNINIT, MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 0, 3, 4, 5
+MAV_STATE_EMERGENCY, MAV_STATE_FLIGHT_TERMINATION = 6, 8
 MAVLINK_VERSION = 3
 MODE_FLAG_SAFETY_ARMED = 128
 MAV_FRAME_LOCAL_NED = 1
@@ -230,16 +235,22 @@ def timesync(s, cfg, out) -> None:
 
 @njit(cache=True)
 def heartbeat(s, cfg, out) -> None:
-    """A PX4 quadrotor in its mode; system status FLIGHT_TERMINATION after a termination, EMERGENCY
-    after a crash (until a reboot), CRITICAL in a failsafe, ACTIVE armed, else STANDBY."""
+    """A PX4 quadrotor in its mode; system status as PX4's (streams/HEARTBEAT.hpp): armed, CRITICAL
+    in a failsafe, else ACTIVE; disarmed, STANDBY if the pre-arm checks pass, else UNINIT;
+    FLIGHT_TERMINATION after a termination; and, which PX4 has no state for, EMERGENCY after a
+    crash (both until a reboot)."""
     status = s["status"]
     out["type"], out["autopilot"], out["mavlink_version"] = MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, MAVLINK_VERSION
     out["base_mode"] = cfg["base_mode"][status["mode"]] | (MODE_FLAG_SAFETY_ARMED if status["armed"] else 0)
     out["custom_mode"] = cfg["custom_mode"][status["mode"]]
-    out["system_status"] = (MAV_STATE_FLIGHT_TERMINATION if status["terminated"] else
-                            MAV_STATE_EMERGENCY if status["crashed"] else
-                            MAV_STATE_CRITICAL if status["failsafe"] else
-                            MAV_STATE_ACTIVE if status["armed"] else MAV_STATE_STANDBY)
+    if status["terminated"]:
+        out["system_status"] = MAV_STATE_FLIGHT_TERMINATION
+    elif status["crashed"]:
+        out["system_status"] = MAV_STATE_EMERGENCY
+    elif status["armed"]:
+        out["system_status"] = MAV_STATE_CRITICAL if status["failsafe"] else MAV_STATE_ACTIVE
+    else:
+        out["system_status"] = MAV_STATE_STANDBY if status["prearm_ok"] else MAV_STATE_UNINIT
 
 
 @njit(cache=True)
@@ -304,6 +315,37 @@ def home_position(s, cfg, out) -> None:
 
 
 @njit(cache=True)
+def vfr_hud(s, cfg, out) -> None:
+    """As PX4's (streams/VFR_HUD.hpp): no airspeed (NaN, no sensor); ground speed, heading [deg,
+    0..359], altitude AMSL and climb rate of the estimate; throttle [%] the rotors' commanded thrust
+    of their full thrust (w^2 / MOT_W_MAX^2, the mean of the four), 0 disarmed."""
+    est = s["estimate"]
+    v = frames.ned_from_world(est["v_W_mps"])
+    yaw = frames.euler_ned_frd_from_q_wb(est["q_WB"])[2]
+    out["airspeed"] = math.nan
+    out["groundspeed"] = math.hypot(v[0], v[1])
+    out["heading"] = int(math.degrees(yaw % (2.0 * math.pi))) % 360          # PX4 truncates the float
+    w, w_max = s["commands"]["rotor_speed_radps"], cfg["rotor_max_radps"]
+    thrust = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2] + w[3] * w[3]) / (4.0 * w_max * w_max)
+    out["throttle"] = int(100.0 * thrust) if s["status"]["armed"] else 0
+    out["alt"] = cfg["home_alt_m"] + est["p_W_m"][2]
+    out["climb"] = est["v_W_mps"][2]
+
+
+@njit(cache=True)
+def altitude(s, cfg, out) -> None:
+    """As PX4's (streams/ALTITUDE.hpp): the barometer's standard-atmosphere altitude (monotonic),
+    the estimate's altitude AMSL, local and above home; no terrain (no range sensor: NaN)."""
+    z = s["estimate"]["p_W_m"][2]
+    out["time_usec"] = s["time_us"]
+    out["altitude_monotonic"] = s["sensors"]["baro"]["pressure_alt_m"] if s["sensors"]["present"][BARO] else math.nan
+    out["altitude_amsl"] = cfg["home_alt_m"] + z
+    out["altitude_local"] = z
+    out["altitude_relative"] = z - s["navigator"]["home_p_W_m"][2]
+    out["altitude_terrain"] = out["bottom_clearance"] = math.nan
+
+
+@njit(cache=True)
 def write_payload(msg_id: int, s, cfg, payloads) -> None:
     """Fill msg_id's payload in the PAYLOADS record from the state record s."""
     if msg_id == HEARTBEAT:
@@ -344,6 +386,10 @@ def write_payload(msg_id: int, s, cfg, payloads) -> None:
         estimator_status(s, cfg, payloads["ESTIMATOR_STATUS"])
     elif msg_id == ODOMETRY:
         odometry(s, cfg, payloads["ODOMETRY"])
+    elif msg_id == VFR_HUD:
+        vfr_hud(s, cfg, payloads["VFR_HUD"])
+    elif msg_id == ALTITUDE:
+        altitude(s, cfg, payloads["ALTITUDE"])
 
 
 # ----------------------------------------------------------------------------- the framer
@@ -420,6 +466,7 @@ class StreamEncoder:
         cfg = self._encoder[0]["config"]
         cfg["home_lat_deg"], cfg["home_lon_deg"] = params["SIM_HOME_LAT"], params["SIM_HOME_LON"]
         cfg["home_alt_m"], cfg["gravity_mps2"] = params["SIM_HOME_ALT"], params["VEH_GRAVITY"]
+        cfg["rotor_max_radps"] = params["MOT_W_MAX"]
         for code, mode in enumerate(FlightMode):
             cfg["base_mode"][code], cfg["custom_mode"][code] = modes.base_mode(mode, False), modes.custom_mode(mode)
 

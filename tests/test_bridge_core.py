@@ -128,6 +128,16 @@ def test_heartbeat_identifies_a_px4_quadrotor(h):
     assert len(h.api.take("HEARTBEAT")) == 1
 
 
+def test_heartbeat_system_status_is_px4s():
+    h = Harness()
+    h.vehicle.inject_fault("motor_stop", 2)                # the pre-arm checks fail: UNINIT, not STANDBY
+    h.step(1.0)
+    assert h.vehicle.prearm_check() and h.gcs.take("HEARTBEAT")[-1].system_status == M.MAV_STATE_UNINIT
+    h.vehicle.commander.terminate("test")
+    h.step(1.0)
+    assert h.gcs.take("HEARTBEAT")[-1].system_status == M.MAV_STATE_FLIGHT_TERMINATION      # 8, not POWEROFF
+
+
 def test_default_rates_on_the_simulated_clock(h):
     h.step(1.0)
     counts = {}

@@ -90,7 +90,9 @@ def test_two_rotors_lost_crash_is_reported_and_the_sim_keeps_answering(tiltquad_
     assert link.arm() == M.MAV_RESULT_TEMPORARILY_REJECTED                  # until a reboot
     assert link.set_parameter("MIS_TAKEOFF_ALT", 3.0) == 3.0               # it still answers
     assert link.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1) == M.MAV_RESULT_ACCEPTED
-    link.wait_until(lambda gl: gl.latest["HEARTBEAT"].system_status == M.MAV_STATE_STANDBY, 3.0, "rebooted")
+    # Rebooted, the crash is forgotten; the injected faults are not: its rotors 1 and 4 are still off,
+    # so the pre-arm checks fail and it is UNINIT, as PX4 says of a vehicle that may not arm.
+    link.wait_until(lambda gl: gl.latest["HEARTBEAT"].system_status == M.MAV_STATE_UNINIT, 3.0, "rebooted")
     report = vehicle.stop()
     flight = read_recording(report.path)[1]
     crash = [e for e in flight.events if e.kind == "crash"]

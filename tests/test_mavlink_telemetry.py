@@ -26,8 +26,8 @@ D = np.diag([1.0, -1.0, -1.0])          # internal (z up) <-> NED/FRD
 GCS, API = ("127.0.0.1", 14550), ("127.0.0.1", 14540)
 HOMES = {"zurich": {}, "south-west": {"SIM_HOME_LAT": -33.45, "SIM_HOME_LON": -70.66, "SIM_HOME_ALT": 520.0}}
 #: PX4's (main, sub) mode and HEARTBEAT.base_mode flags but SAFETY_ARMED, per vehicle mode.
-PX4_MODES = {FlightMode.HOLD: (4, 3, 29), FlightMode.POSITION: (3, 0, 89), FlightMode.TAKEOFF: (4, 2, 29),
-             FlightMode.LAND: (4, 6, 29), FlightMode.OFFBOARD: (6, 0, 29), FlightMode.TRAJECTORY: (4, 4, 29),
+PX4_MODES = {FlightMode.HOLD: (4, 3, 29), FlightMode.POSITION: (3, 0, 81), FlightMode.TAKEOFF: (4, 2, 29),
+             FlightMode.LAND: (4, 6, 29), FlightMode.OFFBOARD: (6, 0, 17), FlightMode.TRAJECTORY: (4, 4, 29),
              FlightMode.MISSION: (4, 4, 29), FlightMode.RTL: (4, 5, 29), FlightMode.ALTITUDE: (2, 0, 81),
              FlightMode.ORBIT: (3, 1, 17)}
 SENSORS = 0x1020FC2F        # gyro, accel, mag, baro, GPS, rate, attitude, yaw, z, xy, motors, AHRS, pre-arm
@@ -150,10 +150,26 @@ def expected_fields(msg_type, vehicle, state, params, highres_since_us=0):
                 "quality": 0}
     if msg_type == "TIMESYNC":
         return {"tc1": 0, "ts1": t_us * 1000}
+    if msg_type == "VFR_HUD":
+        w = state["commands"]["rotor_speed_radps"]
+        throttle = int(100 * np.mean(w**2) / params["MOT_W_MAX"] ** 2) if vehicle.armed else 0
+        return {"airspeed": math.nan, "groundspeed": math.hypot(v[0], v[1]),
+                "heading": int(math.degrees(euler_rpy(R)[2] % (2 * math.pi))), "throttle": throttle,
+                "alt": home_alt - p[2], "climb": -v[2]}
+    if msg_type == "ALTITUDE":
+        return {"time_usec": t_us, "altitude_monotonic": baro["pressure_alt_m"], "altitude_amsl": home_alt - p[2],
+                "altitude_local": -p[2], "altitude_relative": -p[2] - home[2], "altitude_terrain": math.nan,
+                "bottom_clearance": math.nan}
     if msg_type == "HEARTBEAT":
         main, sub, flags = PX4_MODES[vehicle.mode]
-        status = (M.MAV_STATE_CRITICAL if vehicle.failsafe
-                  else M.MAV_STATE_ACTIVE if vehicle.armed else M.MAV_STATE_STANDBY)
+        if vehicle.commander.terminated:
+            status = M.MAV_STATE_FLIGHT_TERMINATION
+        elif vehicle.commander.crashed:
+            status = M.MAV_STATE_EMERGENCY
+        elif vehicle.armed:
+            status = M.MAV_STATE_CRITICAL if vehicle.failsafe else M.MAV_STATE_ACTIVE
+        else:
+            status = M.MAV_STATE_UNINIT if vehicle.prearm_check() else M.MAV_STATE_STANDBY
         return {"type": M.MAV_TYPE_QUADROTOR, "autopilot": M.MAV_AUTOPILOT_PX4,
                 "base_mode": flags | (128 if vehicle.armed else 0), "custom_mode": main << 16 | sub << 24,
                 "system_status": status, "mavlink_version": 3}
@@ -209,13 +225,16 @@ def check(msg, vehicle, params, highres_since_us=0):
             q_want = np.array(want if name == "q" else [expected[n] for n in names])
             q_want *= np.sign(q_want @ q_got) or 1.0           # q and -q are the same attitude
             np.testing.assert_allclose(q_got, q_want, rtol=0, atol=2e-6, err_msg=what)
-        elif name == "hdg":
-            assert min((got - want) % 36000, (want - got) % 36000) <= 1, what
+        elif name in ("hdg", "heading"):
+            full = 36000 if name == "hdg" else 360
+            assert min((got - want) % full, (want - got) % full) <= 1, what
+        elif isinstance(want, float) and math.isnan(want):
+            assert math.isnan(got), what
         elif isinstance(want, float) or isinstance(want, np.floating):
             assert got == pytest.approx(want, **F32), what
         elif isinstance(want, list):
             np.testing.assert_allclose(got, want, rtol=2e-7, atol=2e-6, err_msg=what, equal_nan=True)
-        elif name in ("alt", "relative_alt", "vx", "vy", "vz", "altitude"):
+        elif name in ("alt", "relative_alt", "vx", "vy", "vz", "altitude", "throttle"):
             assert abs(got - want) <= 1, what                  # rounded from float32-free values
         else:
             assert got == want, what

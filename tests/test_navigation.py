@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from controller.rotations import quat_to_rot
-from firmware_sim.api import EventKind, FlightMode, ManualControl, Outcome
+from firmware_sim.api import EventKind, FlightMode, LandedState, ManualControl, Outcome
+from firmware_sim.commander import Phase
 from firmware_sim.geodesy import geodetic_from_local
 from firmware_sim.manual import deadzone, expo, jerk_limited
 from firmware_sim.mission import (AltitudeReference, BodyTilt, ChangeSpeed, Delay, GlobalPosition, Jump, Land,
@@ -110,6 +111,22 @@ def test_a_touchdown_short_of_an_item_stays_landed_and_armed_as_px4():
     v.plans.set_current(2)                                             # another item: off again
     assert run_until(v, lambda: v.plans.last_reached == 2, 30.0)
     assert v.state["truth"]["p_W_m"][2] > 2.0
+
+
+def test_the_landed_state_telemetry_reports_is_px4s():
+    v = vehicle()
+    v.plans.replace(PlanKind.MISSION, [Takeoff(position=here(0, 0, 3)), Waypoint(position=here(3, 0, 3))])
+    seen = []                     # (what the status record says, the phase), as EXTENDED_SYS_STATE reads it
+    v.add_task(50, lambda _t: seen.append((LandedState(int(v.state["status"]["landed_state"])), v.commander.phase)))
+    assert v.set_mode(FlightMode.MISSION).accepted and v.arm().accepted
+    assert run_until(v, lambda: v.plans.last_reached == 1, 40.0)
+    assert v.set_mode(FlightMode.RTL).accepted
+    assert run_until(v, lambda: not v.armed, 60.0)
+    assert all(state is LandedState.ON_GROUND for state, phase in seen if phase is not Phase.FLYING)  # spin-up too
+    changes = [state for k, (state, _phase) in enumerate(seen) if k == 0 or state is not seen[k - 1][0]]
+    # the mission's take-off item, the leg, RTL's descent (its return at altitude is IN_AIR), the ground
+    assert changes == [LandedState.ON_GROUND, LandedState.TAKEOFF, LandedState.IN_AIR, LandedState.LANDING,
+                       LandedState.ON_GROUND]
 
 
 def test_a_waypoint_is_reached_within_its_radius_and_yaw_then_after_its_hold():

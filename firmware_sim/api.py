@@ -142,7 +142,7 @@ class Event:
 
 class SetpointFrame(FastEnum):
     WORLD = "world"          # LOCAL_NED: absolute, in the local frame
-    BODY = "body"            # BODY_NED: position offsets and velocities in the heading frame
+    BODY = "body"            # BODY_NED: velocities and accelerations in the heading frame (no position)
 
 
 @dataclass(frozen=True)

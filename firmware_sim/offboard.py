@@ -5,6 +5,13 @@ only in OFFBOARD, and a stream older than COM_OF_LOSS_T is lost).
 The fully actuated extension: a position setpoint and an attitude setpoint are tracked
 independently while both are fresh. Validation loops on plain floats: a stream runs it at 20-50
 Hz, and a repeated fixed target is not applied again while the reference is as it left it.
+
+As PX4's position controller, any finite velocity, acceleration and yaw rate is flown, constrained
+to the limits (horizontally on the norm, MPC_XY_VEL_MAX and MPC_ACC_HOR; climbing and descending
+MPC_Z_VEL_MAX_UP/DN and MPC_ACC_UP_MAX/DOWN_MAX; the yaw rate to MPC_MAN_Y_MAX); a burst of
+constrained setpoints is counted. The reference does not limit a stream itself. In a body frame
+the position is not used (PX4 ignores it there: streamed, an offset from where the vehicle is now
+would never be reached).
 """
 
 from __future__ import annotations
@@ -33,18 +40,33 @@ def _within(a: np.ndarray, b: np.ndarray, tolerance: float) -> bool:
     return all(abs(x - y) <= tolerance for x, y in zip(a.ravel().tolist(), b.ravel().tolist()))
 
 
+def _position_used(sp: PositionSetpoint) -> tuple[bool, bool, bool]:
+    """Where sp's position is used: nowhere in the body frame."""
+    return (False, False, False) if sp.frame is SetpointFrame.BODY else sp.position_valid
+
+
+def _constrained(vector_W: np.ndarray, horizontal: float, up: float, down: float) -> tuple[np.ndarray, bool]:
+    """vector (3,) [W, z up] with its horizontal norm at most `horizontal` and z in -down..up, and
+    whether that changed it."""
+    x, y, z = vector_W.tolist()
+    norm = math.hypot(x, y)
+    if norm <= horizontal and -down <= z <= up:
+        return vector_W, False
+    scale = horizontal / norm if norm > horizontal else 1.0
+    return np.array([x * scale, y * scale, min(max(z, -down), up)]), True
+
+
 def check_position(sp: PositionSetpoint, params) -> str:
-    """'' if the vehicle can fly sp, else why not."""
-    fields = ((_used_entries(sp.position_W_m, sp.position_valid), "position", "REF_POS_MAX = ",
-               params["REF_POS_MAX"], " m"),
-              (_used_entries(sp.velocity_W_mps, sp.velocity_valid), "velocity", "", 4.0 * params["REF_VEL_MAX"],
-               " m/s"),
-              (_used_entries(sp.acceleration_W_mps2, sp.acceleration_valid), "acceleration", "",
-               4.0 * params["REF_ACC_MAX"], " m/s^2"))
-    if True not in sp.position_valid and True not in sp.velocity_valid and True not in sp.acceleration_valid:
+    """'' if the vehicle can fly sp, else why not (a velocity, acceleration or yaw rate beyond the
+    limits it flies at them: apply_position)."""
+    position_valid = _position_used(sp)
+    fields = ((_used_entries(sp.position_W_m, position_valid), "position"),
+              (_used_entries(sp.velocity_W_mps, sp.velocity_valid), "velocity"),
+              (_used_entries(sp.acceleration_W_mps2, sp.acceleration_valid), "acceleration"))
+    if True not in position_valid and True not in sp.velocity_valid and True not in sp.acceleration_valid:
         # PX4's "SET_POSITION_TARGET_LOCAL_NED invalid": a yaw alone is no setpoint (nor proof of life).
         return "invalid, missing position, velocity or acceleration"
-    for used, what, *_ in fields:
+    for used, what in fields:
         if used is None:
             return f"{what} needs 3 values"
         if not all(math.isfinite(v) for v in used):
@@ -52,11 +74,9 @@ def check_position(sp: PositionSetpoint, params) -> str:
     for value, what in ((sp.yaw_rad, "yaw"), (sp.yaw_rate_radps, "yaw rate")):
         if value is not None and not math.isfinite(value):
             return f"{what} not finite"
-    for used, what, name, limit, unit in fields:
-        if any(abs(v) > limit for v in used):
-            return f"{what} beyond {name}{limit:g}{unit}"
-    if sp.yaw_rate_radps is not None and abs(sp.yaw_rate_radps) > 4.0 * params["REF_ANGVEL_MAX"]:
-        return "yaw rate beyond limits"
+    limit = params["REF_POS_MAX"]
+    if any(abs(v) > limit for v in fields[0][0]):
+        return f"position beyond REF_POS_MAX = {limit:g} m"
     return ""
 
 
@@ -102,6 +122,10 @@ class OffboardInput:
         self._steady_attitude: tuple = (None, -1)
         self._status: SetpointStatus | None = None
         self._status_of: tuple = (None, -1)
+        #: Bursts of position setpoints flown constrained to the limits: constrained ones in a row,
+        #: none older than COM_OF_LOSS_T when the next comes.
+        self.constrained_bursts = 0
+        self._constrained_us: int | None = None
 
     def fresh(self, stamp_us: int | None, now_us: int) -> bool:
         return stamp_us is not None and now_us - stamp_us <= self._params["COM_OF_LOSS_T"] * 1e6
@@ -119,7 +143,7 @@ class OffboardInput:
         sp = self.position
         if sp is None or not self.fresh(self.position_us, now_us):
             return False
-        return ((sp.position_valid[2] and sp.position_W_m[2] > 0.2)
+        return ((_position_used(sp)[2] and sp.position_W_m[2] > 0.2)
                 or (sp.velocity_valid[2] and sp.velocity_W_mps[2] > 0.05))
 
     def status(self, ref: Retargetable) -> SetpointStatus:
@@ -160,27 +184,42 @@ class OffboardInput:
                 return
         t = now_us * 1e-6
         now = board_state["reference"]
+        params = self._params
+        position_valid = _position_used(sp)
+        position = np.asarray(sp.position_W_m, dtype=float)
+        velocity = np.where(sp.velocity_valid, sp.velocity_W_mps, 0.0)
+        acceleration = np.where(sp.acceleration_valid, sp.acceleration_W_mps2, 0.0)
         if sp.frame is SetpointFrame.BODY:
             target_R = ref.target_orientation
             heading = rot_z(math.atan2(target_R[1, 0], target_R[0, 0]))
-            position = board_state["estimate"]["p_W_m"] + heading @ np.asarray(sp.position_W_m, dtype=float)
-            velocity = heading @ np.asarray(sp.velocity_W_mps, dtype=float)
-            acceleration = heading @ np.asarray(sp.acceleration_W_mps2, dtype=float)
-        else:
-            position = np.asarray(sp.position_W_m, dtype=float)
-            velocity = np.asarray(sp.velocity_W_mps, dtype=float)
-            acceleration = np.asarray(sp.acceleration_W_mps2, dtype=float)
+            velocity, acceleration = heading @ velocity, heading @ acceleration
+        constrained = False
         if any(sp.velocity_valid) or any(sp.acceleration_valid):
-            ref.stream_position(t, np.where(sp.position_valid, position, now["p_W_m"]),
-                                np.where(sp.velocity_valid, velocity, 0.0),
-                                np.where(sp.acceleration_valid, acceleration, 0.0))
-        elif any(sp.position_valid):
-            retarget_position(ref, t, np.where(sp.position_valid, position, ref.target_position))
+            velocity, v_constrained = _constrained(velocity, params["MPC_XY_VEL_MAX"], params["MPC_Z_VEL_MAX_UP"],
+                                                   params["MPC_Z_VEL_MAX_DN"])
+            acceleration, a_constrained = _constrained(acceleration, params["MPC_ACC_HOR"], params["MPC_ACC_UP_MAX"],
+                                                       params["MPC_ACC_DOWN_MAX"])
+            constrained = v_constrained or a_constrained
+            # Where only an acceleration is given the reference keeps its own velocity, so that the
+            # acceleration integrates (PX4's feed-forward where position and velocity are NaN).
+            coasting = [a and not (p or v) for p, v, a in zip(position_valid, sp.velocity_valid,
+                                                               sp.acceleration_valid)]
+            ref.stream_position(t, np.where(position_valid, position, now["p_W_m"]),
+                                np.where(sp.velocity_valid, velocity, np.where(coasting, now["v_W_mps"], 0.0)),
+                                acceleration)
+        elif any(position_valid):
+            retarget_position(ref, t, np.where(position_valid, position, ref.target_position))
         if not self.fresh(self.attitude_us, now_us):
             if sp.yaw_rad is not None:
                 retarget_orientation(ref, t, rot_z(sp.yaw_rad))
             elif sp.yaw_rate_radps is not None:
-                ref.stream_orientation(t, now["R_WD"].copy(), np.array([0.0, 0.0, sp.yaw_rate_radps]))
+                rate_max = math.radians(params["MPC_MAN_Y_MAX"])
+                yaw_rate = min(max(sp.yaw_rate_radps, -rate_max), rate_max)
+                constrained = constrained or yaw_rate != sp.yaw_rate_radps
+                ref.stream_orientation(t, now["R_WD"].copy(), np.array([0.0, 0.0, yaw_rate]))
+        if constrained and not self.fresh(self._constrained_us, now_us):
+            self.constrained_bursts += 1
+        self._constrained_us = now_us if constrained else None
         if steady is not None:
             self._steady_position = (ref, ref.revision, *steady[2:])
 

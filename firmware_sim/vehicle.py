@@ -152,11 +152,13 @@ class Vehicle:
     @property
     def counters(self) -> dict[str, int]:
         """Ticks run, outputs saturated, commands refused, ticks late and overrun (real-time
-        pacing), failsafes, ticks whose allocation had inputs at a limit or was out of reach."""
+        pacing), failsafes, ticks whose allocation had inputs at a limit or was out of reach,
+        bursts of offboard setpoints flown at the vehicle's limits (OffboardInput)."""
         c = self._s["counters"]
         return {"ticks": self.tick_index, "saturations": int(c["saturations"]), **self._counters,
                 "allocation_bounded": int(c["allocation_bounded"]),
-                "allocation_unreachable": int(c["allocation_unreachable"])}
+                "allocation_unreachable": int(c["allocation_unreachable"]),
+                "offboard_constrained": self.commander.offboard.constrained_bursts}
 
     def count(self, name: str, n: int = 1) -> None:
         """Add to a counter of the pacing (late_ticks, overruns)."""

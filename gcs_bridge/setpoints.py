@@ -67,7 +67,9 @@ def _vector(values: tuple[float, float, float], used: tuple[bool, bool, bool], w
 def position_setpoint(coordinate_frame: int, type_mask: int, position_ned: tuple[float, float, float],
                       velocity_ned: tuple[float, float, float], acceleration_ned: tuple[float, float, float],
                       yaw_ned_rad: float, yaw_rate_ned_radps: float) -> PositionSetpoint:
-    """SET_POSITION_TARGET_LOCAL_NED fields -> PositionSetpoint (W, or heading frame for BODY_NED)."""
+    """SET_POSITION_TARGET_LOCAL_NED fields -> PositionSetpoint (W, or heading frame for BODY_NED).
+    A position-only BODY_NED message gives a setpoint with nothing used, which the vehicle refuses
+    as PX4 does ("invalid, missing position, velocity or acceleration")."""
     if coordinate_frame == MAV_FRAME_LOCAL_NED:
         frame = SetpointFrame.WORLD
     elif coordinate_frame == MAV_FRAME_BODY_NED:
@@ -79,6 +81,11 @@ def position_setpoint(coordinate_frame: int, type_mask: int, position_ned: tuple
     pos_used = _axes(type_mask, (POS_IGNORE_X, POS_IGNORE_Y, POS_IGNORE_Z))
     vel_used = _axes(type_mask, (POS_IGNORE_VX, POS_IGNORE_VY, POS_IGNORE_VZ))
     acc_used = _axes(type_mask, (POS_IGNORE_AX, POS_IGNORE_AY, POS_IGNORE_AZ))
+    if frame is SetpointFrame.BODY:
+        # PX4's reading (mavlink_receiver.cpp): no position in a body frame, the velocity and the
+        # acceleration each used only if none of its three ignore bits is set.
+        pos_used = (False, False, False)
+        vel_used, acc_used = ((all(used),) * 3 for used in (vel_used, acc_used))
     if type_mask & POS_FORCE_SET and any(acc_used):
         raise SetpointError("FORCE_SET (type_mask 512) unsupported: send accelerations")
     yaw = None

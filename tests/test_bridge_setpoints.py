@@ -1,4 +1,5 @@
-"""gcs_bridge.setpoints: every type_mask combination, both frames, bad values."""
+"""gcs_bridge.setpoints: every type_mask combination, both frames, bad values; and how the vehicle
+flies what they give (through BridgeCore, tests/test_bridge_core.py's Harness)."""
 
 import itertools
 import math
@@ -6,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from firmware_sim.api import SetpointFrame
+from firmware_sim.api import FlightMode, SetpointFrame
+from gcs_bridge import modes
 from gcs_bridge import setpoints as sp
+from test_bridge_core import Harness, M, position_target, texts
 
 NAN = float("nan")
 POS, VEL, ACC = (1.0, 2.0, -3.0), (0.1, -0.2, 0.3), (0.01, 0.02, -0.03)
@@ -51,10 +54,17 @@ def test_mavsdk_position_mask_and_nan_in_ignored_fields():
     assert np.all(np.isfinite(out.velocity_W_mps))
 
 
-def test_body_frame():
-    out = position(0b110111111000, frame=sp.MAV_FRAME_BODY_NED)
-    assert out.frame is SetpointFrame.BODY
-    np.testing.assert_array_equal(out.position_W_m, [1.0, -2.0, 3.0])
+def test_body_frame_as_px4_reads_it():
+    # PX4's BODY_NED: no position; the velocity and the acceleration each all or none.
+    out = position(0, frame=sp.MAV_FRAME_BODY_NED)
+    assert out.frame is SetpointFrame.BODY and not any(out.position_valid)
+    assert out.velocity_valid == out.acceleration_valid == (True, True, True)
+    np.testing.assert_array_equal(out.velocity_W_mps, [0.1, 0.2, -0.3])
+    np.testing.assert_array_equal(out.acceleration_W_mps2, [0.01, -0.02, 0.03])
+    out = position(sp.POS_IGNORE_VZ | sp.POS_IGNORE_AX, frame=sp.MAV_FRAME_BODY_NED)
+    assert not any(out.velocity_valid) and not any(out.acceleration_valid)
+    out = position(0b110111111000, frame=sp.MAV_FRAME_BODY_NED)         # the position alone: nothing left
+    assert not any(out.position_valid + out.velocity_valid + out.acceleration_valid)
 
 
 @pytest.mark.parametrize("frame", [0, 7, 9, 12, 255])
@@ -144,3 +154,69 @@ def test_bad_thrust_and_rates(kwargs):
 def test_bad_thrust_body(tb):
     with pytest.raises(sp.SetpointError, match="thrust_body"):
         attitude(7 | 32, thrust_body=tb)
+
+
+# ----------------------------------------------------------------- flown, over MAVLink
+
+VELOCITY_AND_YAW_RATE = 0b010111000111          # MAVSDK's set_velocity_ned, with a yaw rate for the yaw
+ACCELERATION_ONLY = 0b110000111111              # MAVSDK's set_acceleration_ned
+POSITION_ONLY = 0b110111111000
+
+
+def in_offboard(h, altitude_m=2.0):
+    """Harness h's vehicle hovering altitude_m up in OFFBOARD, streaming a position over the API link."""
+    hold = position_target(0.0, 0.0, -altitude_m)
+    h.api.send(hold)
+    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+    ack = h.api.command(M.MAV_CMD_DO_SET_MODE, modes.MODE_FLAG_CUSTOM, modes.Px4MainMode.OFFBOARD, 0)
+    assert ack.result == M.MAV_RESULT_ACCEPTED
+    estimate = h.vehicle.state["estimate"]
+    assert h.fly_until(lambda: abs(estimate["p_W_m"][2] - altitude_m) < 0.05
+                       and np.linalg.norm(estimate["v_W_mps"]) < 0.05, 15.0, stream=lambda: h.api.send(hold))
+    h.api.take()
+
+
+def velocity_ned(h):
+    p = h.api.take("LOCAL_POSITION_NED")[-1]
+    return np.array([p.vx, p.vy, p.vz])
+
+
+def test_velocities_and_yaw_rates_beyond_the_limits_are_flown_at_them_and_counted():
+    """PX4 takes any finite velocity and its position controller constrains it (MPC_XY_VEL_MAX,
+    MPC_Z_VEL_MAX_UP); the yaw rate here at MPC_MAN_Y_MAX. One burst, counted once."""
+    h = Harness(MPC_XY_VEL_MAX=3.0)
+    in_offboard(h)
+    fast = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, VELOCITY_AND_YAW_RATE, 0, 0, 0,
+                                                           5.0, 0.0, -5.0, 0, 0, 0, 0, 5.0)
+    h.fly_until(lambda: False, 3.0, stream=lambda: h.api.send(fast))
+    assert h.vehicle.mode is FlightMode.OFFBOARD and not texts(h.api)
+    np.testing.assert_allclose(velocity_ned(h), [3.0, 0.0, -3.0], atol=0.15)
+    assert h.api.take("ATTITUDE")[-1].yawspeed == pytest.approx(math.radians(150.0), abs=0.1)
+    assert h.vehicle.counters["offboard_constrained"] == 1 and h.core.stats["refused_setpoints"] == 0
+
+
+def test_an_acceleration_alone_integrates():
+    """set_acceleration_ned(1, 0, 0) for 3 s: about 3 m/s north, as PX4's feed-forward flies it."""
+    h = Harness()
+    in_offboard(h)
+    push = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, ACCELERATION_ONLY, 0, 0, 0, 0, 0, 0,
+                                                           1.0, 0.0, 0.0, 0, 0)
+    h.fly_until(lambda: False, 3.0, stream=lambda: h.api.send(push))
+    v = velocity_ned(h)
+    assert h.vehicle.mode is FlightMode.OFFBOARD
+    assert 2.5 < v[0] < 3.1 and abs(v[1]) < 0.2 and abs(v[2]) < 0.2, v          # on the sensors
+    assert h.vehicle.counters["offboard_constrained"] == 0
+
+
+def test_a_body_frame_position_is_no_setpoint():
+    """PX4 drops the position of BODY_NED: "1 m forward" streamed is refused, and nothing runs away."""
+    h = Harness()
+    in_offboard(h)
+    start = h.vehicle.state["estimate"]["p_W_m"].copy()
+    forward = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, sp.MAV_FRAME_BODY_NED, POSITION_ONLY,
+                                                              1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    h.fly_until(lambda: False, 3.0, stream=lambda: h.api.send(forward))
+    assert "Setpoint refused: invalid, missing position, velocity or acceleration" in texts(h.api)
+    assert h.core.stats["refused_setpoints"] == 60
+    assert h.vehicle.mode is FlightMode.HOLD                    # no proof of life: offboard lost
+    assert np.linalg.norm(h.vehicle.state["estimate"]["p_W_m"] - start) < 0.2

@@ -100,7 +100,7 @@ def crash_checks(v: Vehicle) -> None:
 
 
 def test_a_dive_into_the_ground_is_a_crash_not_a_landing():
-    v = hovering()
+    v = hovering(MPC_Z_VEL_MAX_DN=4.0)                            # DIVE's speed, not PX4's default 1.5 m/s
     fly(v, 5.0, setpoint=DIVE)
     crash_checks(v)
     assert "impact" in texts_of(v, EventKind.CRASH)[0]
@@ -116,7 +116,7 @@ def test_a_dive_into_the_ground_is_a_crash_not_a_landing():
 def test_the_crash_check_feels_an_impact_only_through_the_accelerometer():
     """The board has no other sense of the ride: with the accelerometer stuck at its last reading,
     the same dive into the ground is no impact to it."""
-    v = hovering()
+    v = hovering(MPC_Z_VEL_MAX_DN=4.0)
     assert v.inject_fault("accel_stuck", 0).accepted
     fly(v, 5.0, setpoint=DIVE)
     assert v.state["truth"]["on_ground"] and max(abs(v.state["truth"]["p_W_m"][:2])) < 5.0     # it did hit

@@ -179,7 +179,6 @@ def test_disarming_leaves_a_mode_that_may_not_arm_for_the_mode_before_it():
     position_sp([0, 0, 1e6]),
     PositionSetpoint(),
     PositionSetpoint(yaw_rad=0.3),                     # PX4: invalid, missing position, velocity or acceleration
-    PositionSetpoint(velocity_W_mps=np.array([100.0, 0, 0]), velocity_valid=ALL),
 ])
 def test_bad_position_setpoints_are_refused_whole(flying, bad):
     before = flying.commander.reference.target_position

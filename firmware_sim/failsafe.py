@@ -148,6 +148,13 @@ class Failsafes:
             self._act(action, now_us)
         if not commander.armed:
             return
+        if (self.cause is FailsafeCause.OFFBOARD_LOSS and self.action in _MODE_OF and commander.mode is self._mode
+                and commander.offboard.streaming(now_us)):
+            # PX4's mode fallback ends with its condition: back in the OFFBOARD the user chose.
+            self._on.discard(FailsafeCause.OFFBOARD_LOSS)
+            self._clear()
+            nav.emit(EventKind.INFO, Severity.INFO, "Offboard setpoints regained: back to Offboard")
+            commander.set_mode(FlightMode.OFFBOARD)
         for cause, holds, action in self._conditions(now_us):
             if holds and cause not in self._on:
                 self._on.add(cause)

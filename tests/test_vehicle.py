@@ -275,6 +275,24 @@ def test_offboard_loss_holds_position_and_says_so():
     p1 = v.state["truth"]["p_W_m"].copy()
     run_lockstep(v, 1.0)
     np.testing.assert_allclose(v.state["truth"]["p_W_m"], p1, atol=1e-3)
+    # The setpoints come back: PX4's fallback ends with its cause, and the vehicle is in OFFBOARD again.
+    v.set_position_setpoint(position_sp(target))
+    run_lockstep(v, 0.1)
+    assert v.mode is FlightMode.OFFBOARD and not v.failsafe
+    assert "Offboard setpoints regained: back to Offboard" in [e.text for e in v.events]
+
+
+def test_offboard_setpoints_back_after_another_mode_was_chosen_change_nothing():
+    v = airborne(1.0)
+    sp = position_sp(v.state["estimate"]["p_W_m"])
+    v.set_position_setpoint(sp)
+    assert v.set_mode(FlightMode.OFFBOARD).accepted
+    assert run_until(v, lambda: v.mode is FlightMode.HOLD, 2.0)       # lost
+    assert v.set_mode(FlightMode.POSITION).outcome is Outcome.TEMPORARILY_REJECTED     # no sticks
+    assert v.land().accepted                                          # the user's choice
+    v.set_position_setpoint(sp)
+    run_lockstep(v, 0.1)
+    assert v.mode is FlightMode.LAND
 
 
 def test_a_repeated_setpoint_moves_the_reference_again_after_a_hold():

@@ -4,8 +4,8 @@ StreamScheduler keeps one integer-microsecond interval and due time per message 
 simulated clock (due on multiples of the interval, shifted by the link's phase), and the
 earliest due time of all, so the 1 kHz loop pays one comparison per tick when nothing is due.
 Telemetry encodes what is due on a link: every stream in compiled code (gcs_bridge.streams), the
-messages sent only on request (ACTUATOR_OUTPUT_STATUS, AUTOPILOT_VERSION, PROTOCOL_VERSION) with
-pymavlink's constructors, each message in one place. (MISSION_CURRENT and MISSION_ITEM_REACHED
+messages sent only on request (ACTUATOR_OUTPUT_STATUS, AUTOPILOT_VERSION, PROTOCOL_VERSION,
+GPS_GLOBAL_ORIGIN) with pymavlink's constructors, each message in one place. (MISSION_CURRENT and MISSION_ITEM_REACHED
 come from the mission protocol, as on PX4: gcs_bridge.mission_protocol.)
 """
 
@@ -20,15 +20,16 @@ import numpy as np
 from gcs_bridge import streams
 from gcs_bridge.codec import (MAVLINK_MSG_ID_PROTOCOL_VERSION, TX_DATAGRAM_BYTES, Codec, ProtocolVersion, mavlink,
                               payload_of)
-from gcs_bridge.streams import (ATTITUDE, ATTITUDE_QUATERNION, ATTITUDE_TARGET, BATTERY_STATUS, ESTIMATOR_STATUS,
-                                EXTENDED_SYS_STATE, GLOBAL_POSITION_INT, GPS_RAW_INT, HEARTBEAT, HIGHRES_IMU,
-                                HOME_POSITION, LOCAL_POSITION_NED, ODOMETRY, POSITION_TARGET_LOCAL_NED,
-                                SCALED_PRESSURE, SERVO_OUTPUT_RAW, SYS_STATUS, TIMESYNC, ALTITUDE, VFR_HUD)
+from gcs_bridge.streams import (ALTITUDE, ATTITUDE, ATTITUDE_QUATERNION, ATTITUDE_TARGET, BATTERY_STATUS,
+                                ESTIMATOR_STATUS, EXTENDED_SYS_STATE, GLOBAL_POSITION_INT, GPS_RAW_INT, HEARTBEAT,
+                                HIGHRES_IMU, HOME_POSITION, LOCAL_POSITION_NED, ODOMETRY, POSITION_TARGET_LOCAL_NED,
+                                SCALED_PRESSURE, SERVO_OUTPUT_RAW, SYS_STATUS, TIMESYNC, VFR_HUD)
 
 M = mavlink
 ACTUATOR_OUTPUT_STATUS = M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
 AUTOPILOT_VERSION = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 PROTOCOL_VERSION = MAVLINK_MSG_ID_PROTOCOL_VERSION
+GPS_GLOBAL_ORIGIN = M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
 
 #: PX4 SITL's GCS link (PX4's "normal" mode, with position, attitude, targets and servo
 #: outputs raised to 50 Hz by px4-rc.mavlink) [Hz].
@@ -169,7 +170,7 @@ class Telemetry:
         self.encoder = streams.StreamEncoder(vehicle.state, vehicle.params)
         self._build: dict[int, Callable[[], M.MAVLink_message]] = {
             ACTUATOR_OUTPUT_STATUS: self.actuator_output_status, AUTOPILOT_VERSION: self.autopilot_version,
-            PROTOCOL_VERSION: self.protocol_version,
+            PROTOCOL_VERSION: self.protocol_version, GPS_GLOBAL_ORIGIN: self.gps_global_origin,
         }
         # A link's schedule repeats a few sets of due messages: their split is kept.
         self._plans: dict[tuple[int, ...], tuple[np.ndarray, tuple[int, ...]]] = {}
@@ -230,6 +231,14 @@ class Telemetry:
         uid = PX4_SITL_UID + self._vehicle.system_id - 1
         return M.MAVLink_autopilot_version_message(CAPABILITIES, sw, sw, 0, 0, custom, [0] * 8, [0] * 8,
                                                    0, 0, uid, [0] * 18)
+
+    def gps_global_origin(self) -> M.MAVLink_gps_global_origin_message:
+        """The local frame's geodetic origin (SIM_HOME_*), set at boot. PX4 sends it once its
+        estimate has the origin and on request (MAVSDK's get_gps_global_origin asks)."""
+        params = self._vehicle.params
+        return M.MAVLink_gps_global_origin_message(round(params["SIM_HOME_LAT"] * 1e7),
+                                                   round(params["SIM_HOME_LON"] * 1e7),
+                                                   round(params["SIM_HOME_ALT"] * 1e3), 0)
 
     @staticmethod
     def protocol_version() -> ProtocolVersion:

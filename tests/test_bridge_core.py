@@ -314,6 +314,11 @@ def test_requested_messages(h):
     assert len(h.api.take("AUTOPILOT_VERSION")) == 1
     assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_HOME_POSITION).result == 0
     assert len(h.api.take("HOME_POSITION")) == 1
+    assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN).result == 0    # MAVSDK asks
+    (origin,) = h.api.take("GPS_GLOBAL_ORIGIN")
+    params = h.vehicle.params
+    assert (origin.latitude, origin.longitude, origin.altitude) == (
+        round(params["SIM_HOME_LAT"] * 1e7), round(params["SIM_HOME_LON"] * 1e7), round(params["SIM_HOME_ALT"] * 1e3))
     # What the vehicle has not is DENIED, PX4's answer for a message without a stream: QGroundControl
     # then goes on without component metadata (397, 395) and with its own PX4 mode table (435).
     for msg_id in (397, 395, 435):

@@ -58,6 +58,13 @@ async def fly(port):
         assert heading is not None
         position = await telemetry.position()
         assert abs(position.relative_altitude_m - 2.0) < 0.15        # the estimate, at an instant (its noise)
+        # PX4's ALTITUDE and VFR_HUD streams, and the origin MAVSDK asks for.
+        altitude = await telemetry.altitude()
+        assert abs(altitude.altitude_relative_m - 2.0) < 0.15 and abs(altitude.altitude_amsl_m - 490.0) < 0.15
+        metrics = await telemetry.fixedwing_metrics()
+        assert 0.2 < metrics.throttle_percentage < 0.8 and abs(metrics.absolute_altitude_m - 490.0) < 0.15   # 0..1
+        origin = await telemetry.get_gps_global_origin()
+        assert abs(origin.latitude_deg - 47.397742) < 1e-6 and abs(origin.altitude_m - 488.0) < 0.01
 
         await offboard.stop()
         await first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 10, "HOLD after stop")

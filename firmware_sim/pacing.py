@@ -3,12 +3,14 @@ possible) or paced to a clock.
 
 The vehicle never reads a clock; pacing is the only place that does, and the clock and the
 sleep are injected so the policy itself can be tested. Also here: how the loop's thread is
-scheduled (SCHED_FIFO, its timer slack, a CPU of its own, kept from idling).
+scheduled (SCHED_FIFO, its timer slack, a CPU of its own, kept from idling), and the heap it
+runs with (frozen_heap).
 """
 
 from __future__ import annotations
 
 import ctypes
+import gc
 import logging
 import os
 import subprocess
@@ -75,6 +77,20 @@ def run_until(vehicle: Stepped, condition: Callable[[], bool], timeout_s: float)
 
 
 _PR_SET_TIMERSLACK, _PR_GET_TIMERSLACK = 29, 30
+
+
+@contextmanager
+def frozen_heap() -> Iterator[None]:
+    """While inside, every object alive at entry is out of the cyclic garbage collector's view
+    (gc.freeze). What start-up made (numba, pymavlink, zenoh: ~120,000 objects) would otherwise be
+    traversed by every full collection, ~35 ms of a 1 ms loop, and the traversals evict the loop's
+    data from the caches: a lockstep run with links loses up to a third of its speed to them.
+    Objects made inside are collected as usual; at exit the frozen ones are collectable again."""
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 @contextmanager

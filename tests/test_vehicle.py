@@ -2,17 +2,20 @@
 commander's state machine, the scheduler's tasks and wakeups, and batching that changes nothing."""
 
 import ctypes
+import gc
 import logging
 import math
 import os
 import sys
+import weakref
 
 import numpy as np
 import pytest
 
 from controller.rotations import quat_to_rot, rot_to_quat, rot_x
 from firmware_sim.api import AttitudeSetpoint, EventKind, FlightMode, LandedState, Outcome, PositionSetpoint
-from firmware_sim.pacing import RealtimePacer, realtime_priority, run_lockstep, run_lockstep_until, run_until
+from firmware_sim.pacing import (RealtimePacer, frozen_heap, realtime_priority, run_lockstep, run_lockstep_until,
+                                 run_until)
 from firmware_sim.params import ParameterError, ParameterTable
 from firmware_sim.commander import Phase
 from firmware_sim.vehicle import Vehicle
@@ -505,6 +508,19 @@ def test_realtime_pacer_counts_late_ticks_with_an_injected_clock():
     pacer.run(stop, max_ticks=20)
     assert v.tick_index == 20
     assert v.counters["late_ticks"] >= 1 and v.counters["overruns"] >= 1
+
+
+def test_a_frozen_heap_keeps_what_was_alive_out_of_the_collector_and_collects_what_the_loop_makes():
+    class Cycle:
+        def __init__(self):
+            self.me = self
+    before = Cycle()
+    with frozen_heap():
+        assert gc.get_freeze_count() > 0 and not any(o is before for o in gc.get_objects())
+        made = weakref.ref(Cycle())             # garbage in a cycle, made inside: collected as usual
+        gc.collect()
+        assert made() is None
+    assert gc.get_freeze_count() == 0 and any(o is before for o in gc.get_objects())
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="timer slack is a Linux thread attribute")

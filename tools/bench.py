@@ -177,15 +177,16 @@ def _flight_s(flight_s: float | None) -> float:
 def measure_lockstep(flight_s: float | None, repeats: int) -> dict:
     """lockstep_rtf, and the board's tick per tick of its runs of ticks."""
     from firmware_sim import board
-    from firmware_sim.pacing import run_lockstep
+    from firmware_sim.pacing import frozen_heap, run_lockstep
 
     flight_s = _flight_s(flight_s)
     rtfs, tick_ns = [], []
     for _ in range(max(1, repeats)):
         vehicle = _flying_vehicle()
-        t0 = time.perf_counter()
-        run_lockstep(vehicle, flight_s)
-        rtfs.append(flight_s / (time.perf_counter() - t0))
+        with frozen_heap():                 # as `tiltquad sim` runs its loop
+            t0 = time.perf_counter()
+            run_lockstep(vehicle, flight_s)
+            rtfs.append(flight_s / (time.perf_counter() - t0))
     vehicle = _flying_vehicle()
     run_ticks = board.run_ticks
 
@@ -197,7 +198,8 @@ def measure_lockstep(flight_s: float | None, repeats: int) -> dict:
         return done
     board.run_ticks = timed
     try:
-        run_lockstep(vehicle, flight_s)
+        with frozen_heap():
+            run_lockstep(vehicle, flight_s)
     finally:
         board.run_ticks = run_ticks
     return {"lockstep_rtf": float(np.median(rtfs)), "tick_us": {"tick": _stats_us(tick_ns), **measure_stages()}}
@@ -264,7 +266,7 @@ def _links_rig(stack: ExitStack, lockstep: bool, bridge_timer: _Timer | None = N
 def measure_links(flight_s: float | None, repeats: int, cpu: int | None = None) -> dict:
     """lockstep_rtf_links, stepped as `tiltquad sim --lockstep --loop-cpu cpu` steps; then the vehicle
     tick's cost with the same links, one tick at a time, polled after every tick as in real time."""
-    from firmware_sim.pacing import loop_cpu, run_lockstep_until
+    from firmware_sim.pacing import frozen_heap, loop_cpu, run_lockstep_until
     from gcs_bridge.zenoh_bus.session import check_received
     from tools.sim import LOCKSTEP_BATCH_TICKS
 
@@ -273,6 +275,7 @@ def measure_links(flight_s: float | None, repeats: int, cpu: int | None = None) 
     for _ in range(max(1, repeats)):
         with ExitStack() as stack:
             vehicle, subscriber = _links_rig(stack, lockstep=True)
+            stack.enter_context(frozen_heap())
             pinned = stack.enter_context(loop_cpu(cpu))
             end_us = vehicle.time_us + int(round(flight_s * 1e6))
             t0 = time.perf_counter()
@@ -282,6 +285,7 @@ def measure_links(flight_s: float | None, repeats: int, cpu: int | None = None) 
     with ExitStack() as stack:
         bridge_timer, publish_timer = _Timer(), _Timer()
         vehicle, subscriber = _links_rig(stack, False, bridge_timer, publish_timer)
+        stack.enter_context(frozen_heap())
         stack.enter_context(loop_cpu(cpu))
         n_ticks = int(round(flight_s * vehicle.tick_hz))
         per_tick, per_bridge, per_publish = (np.empty(n_ticks, dtype=np.int64) for _ in range(3))

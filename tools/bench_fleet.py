@@ -79,7 +79,7 @@ def _lockstep_rig(stack: ExitStack, count: int):
 
 def measure_fleet_lockstep(counts: tuple[int, ...], flight_s: float, cpu: int | None = None) -> dict:
     """fleet_lockstep_vehicle_s_per_s: {str(N): simulated vehicle-seconds per wall second}."""
-    from firmware_sim.pacing import loop_cpu, run_lockstep_until
+    from firmware_sim.pacing import frozen_heap, loop_cpu, run_lockstep_until
     from gcs_bridge.zenoh_bus.session import check_received
     from tools.sim import LOCKSTEP_BATCH_TICKS
 
@@ -87,6 +87,7 @@ def measure_fleet_lockstep(counts: tuple[int, ...], flight_s: float, cpu: int | 
     for count in counts:
         with ExitStack() as stack:
             links, subscriber = _lockstep_rig(stack, count)
+            stack.enter_context(frozen_heap())
             stack.enter_context(loop_cpu(cpu))
             f = links.fleet
             end_us = f.time_us + int(round(flight_s * 1e6))

@@ -11,7 +11,6 @@ connect, then a one-line status; Ctrl-C stops.
 from __future__ import annotations
 
 import argparse
-import gc
 import logging
 import math
 import signal
@@ -19,8 +18,8 @@ import sys
 import time
 from datetime import datetime, timezone
 
-from firmware_sim.pacing import (RealtimePacer, check_loop_cpu, check_rt_priority, idle_poll, loop_cpu,
-                                 run_lockstep_until)
+from firmware_sim.pacing import (RealtimePacer, check_loop_cpu, check_rt_priority, frozen_heap, idle_poll,
+                                 loop_cpu, run_lockstep_until)
 from firmware_sim.params import ParameterError
 from gcs_bridge.codec import SIGNATURE_KEY_BYTES, signing_key_from_passphrase
 from gcs_bridge.sitl import LOOPBACK, SitlPorts
@@ -315,12 +314,9 @@ def run(args: argparse.Namespace) -> int:
             print("\r" + line if interactive else line, end="" if interactive else "\n", flush=True)
 
     f.add_task(STATUS_TASK_HZ, show_status)
-    # What start-up made (numba, pymavlink, zenoh: ~120,000 objects) leaves the cyclic
-    # collector's view: a full collection of it takes ~35 ms, 35 ticks of the loop. (No
-    # collection first: that would cost the same 35 ms before the first HEARTBEAT.)
-    gc.freeze()
     try:
-        with loop_cpu(args.loop_cpu), idle_poll(args.loop_cpu if args.idle_poll else None):
+        # No collection before the freeze: it would cost its 35 ms before the first HEARTBEAT.
+        with frozen_heap(), loop_cpu(args.loop_cpu), idle_poll(args.loop_cpu if args.idle_poll else None):
             if args.lockstep:
                 run_lockstep_until(f, stop, args.max_speed, LOCKSTEP_BATCH_TICKS, sleep_s=links.wait, end_us=end_us)
             else:

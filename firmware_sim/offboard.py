@@ -139,12 +139,14 @@ class OffboardInput:
         return max(stamps) if stamps else None
 
     def wants_air(self, now_us: int) -> bool:
-        """Whether a fresh position setpoint asks for the vehicle to climb off the ground."""
+        """Whether a fresh position setpoint asks for the vehicle to climb off the ground: a height,
+        a climb or an upward acceleration (PX4's want_takeoff in offboard, MulticopterPositionControl)."""
         sp = self.position
         if sp is None or not self.fresh(self.position_us, now_us):
             return False
         return ((_position_used(sp)[2] and sp.position_W_m[2] > 0.2)
-                or (sp.velocity_valid[2] and sp.velocity_W_mps[2] > 0.05))
+                or (sp.velocity_valid[2] and sp.velocity_W_mps[2] > 0.05)
+                or (sp.acceleration_valid[2] and sp.acceleration_W_mps2[2] > 0.05))
 
     def status(self, ref: Retargetable) -> SetpointStatus:
         """The last accepted setpoints and the reference's targets: the same object (its arrays

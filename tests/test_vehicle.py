@@ -158,6 +158,15 @@ def test_a_descent_to_the_ground_in_offboard_lands_and_disarms():
     assert v.mode is FlightMode.OFFBOARD              # a mode that may arm stays selected, as on PX4
 
 
+def test_offboard_takes_off_from_the_ground_on_an_upward_acceleration_as_px4():
+    v = Vehicle()
+    up = PositionSetpoint(acceleration_W_mps2=np.array([0.0, 0.0, 0.5]), acceleration_valid=ALL)
+    v.add_task(20, lambda _t: v.set_position_setpoint(up))
+    run_lockstep(v, 0.2)
+    assert v.set_mode(FlightMode.OFFBOARD).accepted and v.arm().accepted
+    assert run_until(v, lambda: v.state["truth"]["p_W_m"][2] > 0.5, 10.0)
+
+
 @pytest.mark.parametrize("mode", [FlightMode.RTL, FlightMode.LAND, FlightMode.ORBIT])
 def test_modes_that_may_not_arm_as_px4(mode):
     v = Vehicle()

@@ -12,6 +12,11 @@ import math
 
 from numba import njit
 
+def horizontal_distance_m(a_W_m, b_W_m) -> float:
+    """The horizontal distance between two points (3,) [m; W]."""
+    return math.hypot(float(a_W_m[0] - b_W_m[0]), float(a_W_m[1] - b_W_m[1]))
+
+
 #: PX4's CONSTANTS_RADIUS_OF_EARTH [m].
 EARTH_RADIUS_M = 6371000.0
 

@@ -37,6 +37,7 @@ import numpy as np
 from controller.rotations import rot_z
 from firmware_sim.api import EventKind, FlightMode, Severity
 from firmware_sim.commander import Phase
+from firmware_sim.geodesy import horizontal_distance_m
 from firmware_sim.geofence import Breach
 from firmware_sim.mission import (BodyTilt, ChangeSpeed, Delay, Jump, Land, LoiterTime, MissionItem, PlanKind,
                                   ReturnToLaunch, SpeedType, Takeoff, Waypoint)
@@ -178,7 +179,7 @@ class MissionFlight:
             if nav.takeoff_reached(float(self._target[2])):
                 self._complete(now_us)
         elif self._stage is Stage.APPROACH:
-            if self._horizontal_distance() <= nav.params["NAV_ACC_RAD"]:
+            if horizontal_distance_m(self._nav.position_W_m, self._target) <= nav.params["NAV_ACC_RAD"]:
                 nav.start_descent(float(self._target[0]), float(self._target[1]))
                 self._stage = Stage.LANDING
         elif self._stage is Stage.WAIT:
@@ -233,7 +234,7 @@ class MissionFlight:
         elif isinstance(item, Land):
             self._target = nav.local(item.position)
             self._target[2] = float(nav.commander.reference.target_position[2])
-            if self._horizontal_distance() > nav.params["NAV_ACC_RAD"]:
+            if horizontal_distance_m(self._nav.position_W_m, self._target) > nav.params["NAV_ACC_RAD"]:
                 nav.move_to(t, self._target)
                 self._stage = Stage.APPROACH
             else:
@@ -256,7 +257,7 @@ class MissionFlight:
         if self._reached_us is None:
             radius = (item.acceptance_radius_or(nav.params["NAV_ACC_RAD"]) if isinstance(item, Waypoint)
                       else nav.params["NAV_ACC_RAD"])
-            if (self._horizontal_distance() > radius
+            if (horizontal_distance_m(self._nav.position_W_m, self._target) > radius
                     or abs(float(nav.position_W_m[2]) - self._target[2]) > nav.params["NAV_MC_ALT_RAD"]):
                 return
             if self._yaw_rad is not None and abs(_wrap_pi(nav.heading_rad - self._yaw_rad)) > math.radians(
@@ -317,10 +318,6 @@ class MissionFlight:
     def _next_position_item(self, seq: int):
         items = self._nav.plans.items(PlanKind.MISSION)
         return next((item for item in items[seq:] if isinstance(item, _POSITION_ITEMS)), None)
-
-    def _horizontal_distance(self) -> float:
-        p = self._nav.position_W_m
-        return math.hypot(float(p[0] - self._target[0]), float(p[1] - self._target[1]))
 
     def _check(self) -> None:
         """PX4's feasibility checks that apply here, once per mission and fence (MissionFeasibility)."""

@@ -60,8 +60,8 @@ def check_position(sp: PositionSetpoint, params) -> str:
     """'' if the vehicle can fly sp, else why not (a velocity, acceleration or yaw rate beyond the
     limits it flies at them: apply_position)."""
     position_valid = _position_used(sp)
-    fields = ((_used_entries(sp.position_W_m, position_valid), "position"),
-              (_used_entries(sp.velocity_W_mps, sp.velocity_valid), "velocity"),
+    position = _used_entries(sp.position_W_m, position_valid)
+    fields = ((position, "position"), (_used_entries(sp.velocity_W_mps, sp.velocity_valid), "velocity"),
               (_used_entries(sp.acceleration_W_mps2, sp.acceleration_valid), "acceleration"))
     if True not in position_valid and True not in sp.velocity_valid and True not in sp.acceleration_valid:
         # PX4's "SET_POSITION_TARGET_LOCAL_NED invalid": a yaw alone is no setpoint (nor proof of life).
@@ -75,7 +75,7 @@ def check_position(sp: PositionSetpoint, params) -> str:
         if value is not None and not math.isfinite(value):
             return f"{what} not finite"
     limit = params["REF_POS_MAX"]
-    if any(abs(v) > limit for v in fields[0][0]):
+    if any(abs(v) > limit for v in position):
         return f"position beyond REF_POS_MAX = {limit:g} m"
     return ""
 
@@ -215,10 +215,10 @@ class OffboardInput:
             if sp.yaw_rad is not None:
                 retarget_orientation(ref, t, rot_z(sp.yaw_rad))
             elif sp.yaw_rate_radps is not None:
-                rate_max = math.radians(params["MPC_MAN_Y_MAX"])
-                yaw_rate = min(max(sp.yaw_rate_radps, -rate_max), rate_max)
-                constrained = constrained or yaw_rate != sp.yaw_rate_radps
-                ref.stream_orientation(t, now["R_WD"].copy(), np.array([0.0, 0.0, yaw_rate]))
+                rate_max_radps = math.radians(params["MPC_MAN_Y_MAX"])
+                yaw_rate_radps = min(max(sp.yaw_rate_radps, -rate_max_radps), rate_max_radps)
+                constrained = constrained or yaw_rate_radps != sp.yaw_rate_radps
+                ref.stream_orientation(t, now["R_WD"].copy(), np.array([0.0, 0.0, yaw_rate_radps]))
         if constrained and not self.fresh(self._constrained_us, now_us):
             self.constrained_bursts += 1
         self._constrained_us = now_us if constrained else None

@@ -24,6 +24,7 @@ import numpy as np
 
 from controller.rotations import rot_z
 from firmware_sim.api import EventKind, Severity
+from firmware_sim.geodesy import horizontal_distance_m
 from firmware_sim.mission import PlanKind
 
 if TYPE_CHECKING:
@@ -100,11 +101,11 @@ class ReturnToLaunch:
         """Home, or the closest rally point by PX4's rules (the module docstring) [m; W]."""
         nav = self._nav
         here, home = nav.position_W_m, nav.home_W_m
-        best, best_m = home, _horizontal_m(home, here)
+        best, best_m = home, horizontal_distance_m(home, here)
         for point in nav.plans.items(PlanKind.RALLY):
             p = nav.local(point.position)
-            distance_m = _horizontal_m(p, here)
-            if _horizontal_m(p, home) > RALLY_MIN_FROM_HOME_M and distance_m + RALLY_CLOSER_BY_M < best_m:
+            distance_m = horizontal_distance_m(p, here)
+            if horizontal_distance_m(p, home) > RALLY_MIN_FROM_HOME_M and distance_m + RALLY_CLOSER_BY_M < best_m:
                 best, best_m = p, distance_m
         return best
 
@@ -116,7 +117,7 @@ class ReturnToLaunch:
         highest = base + p["RTL_RETURN_ALT"]
         if p["RTL_CONE_ANG"] <= 0:
             return max(z, highest)
-        distance = _horizontal_m(destination_W_m, here)
+        distance = horizontal_distance_m(destination_W_m, here)
         altitude = highest
         if distance <= p["NAV_ACC_RAD"]:
             altitude = base + 2.0 * distance
@@ -150,9 +151,4 @@ class ReturnToLaunch:
         self.stage = Stage.LAND
 
     def _distance_m(self) -> float:
-        return _horizontal_m(self._destination, self._nav.position_W_m)
-
-
-def _horizontal_m(a_W_m: np.ndarray, b_W_m: np.ndarray) -> float:
-    """The horizontal distance between two points [m; W]."""
-    return math.hypot(float(a_W_m[0] - b_W_m[0]), float(a_W_m[1] - b_W_m[1]))
+        return horizontal_distance_m(self._destination, self._nav.position_W_m)

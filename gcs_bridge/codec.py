@@ -25,7 +25,7 @@ from pymavlink.dialects.v20 import common as mavlink   # after gcs_bridge/__init
 MAV_COMP_ID_AUTOPILOT1 = 1
 SIGNATURE_KEY_BYTES = 32
 
-V2_HEADER_BYTES, CRC_BYTES = 10, 2
+V1_HEADER_BYTES, V2_HEADER_BYTES, CRC_BYTES = 6, 10, 2
 #: Frames sent together share datagrams up to this size: an Ethernet frame's UDP payload
 #: (1500 - 20 - 8), so that no datagram is fragmented on the way.
 TX_DATAGRAM_BYTES = 1472
@@ -193,12 +193,15 @@ def signature_state(msg: mavlink.MAVLink_message) -> tuple[bool, bool]:
     return carried, bool(getattr(msg, "_signed", False))
 
 
-def _extension_bytes(msg: mavlink.MAVLink_message, base_bytes: int, size: int) -> bytes:
-    """The `size` payload bytes after the first `base_bytes` (zeros where MAVLink 2 trimmed them)."""
-    buf = msg.get_msgbuf()
-    if not buf or buf[0] != mavlink.PROTOCOL_MARKER_V2:
+def received_payload_bytes(msg: mavlink.MAVLink_message, offset: int, size: int) -> bytes:
+    """`size` bytes of a received message's payload from `offset`, as they came on the wire (a
+    float field's bits exactly; zeros where MAVLink 2 trimmed them, and past a MAVLink 1 payload,
+    which has no extensions)."""
+    buf = bytes(msg.get_msgbuf())
+    if not buf:
         return bytes(size)
-    return payload_of(bytes(buf))[base_bytes:base_bytes + size].ljust(size, b"\0")
+    header = V2_HEADER_BYTES if buf[0] == mavlink.PROTOCOL_MARKER_V2 else V1_HEADER_BYTES
+    return buf[header:header + buf[1]][offset:offset + size].ljust(size, b"\0")
 
 
 def payload_of(frame: bytes) -> bytes:
@@ -210,14 +213,14 @@ def thrust_body_of(msg: mavlink.MAVLink_set_attitude_target_message) -> np.ndarr
     """SET_ATTITUDE_TARGET.thrust_body (3,) [normalised; FRD], zeros when not sent."""
     if _HAS_NATIVE_THRUST_BODY:
         return np.asarray(msg.thrust_body, dtype=float)
-    return np.array(struct.unpack("<3f", _extension_bytes(msg, _SET_ATTITUDE_TARGET_BASE_BYTES, 12)), dtype=float)
+    return np.array(struct.unpack("<3f", received_payload_bytes(msg, _SET_ATTITUDE_TARGET_BASE_BYTES, 12)), dtype=float)
 
 
 def timesync_target_of(msg: mavlink.MAVLink_timesync_message) -> tuple[int, int]:
     """TIMESYNC (target_system, target_component); (0, 0) from senders that predate them."""
     if _HAS_NATIVE_TIMESYNC_TARGET:
         return int(msg.target_system), int(msg.target_component)
-    system, component = struct.unpack("<BB", _extension_bytes(msg, _TIMESYNC_BASE_BYTES, 2))
+    system, component = struct.unpack("<BB", received_payload_bytes(msg, _TIMESYNC_BASE_BYTES, 2))
     return system, component
 
 

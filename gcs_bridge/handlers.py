@@ -15,11 +15,10 @@ from typing import TYPE_CHECKING, Callable
 from firmware_sim.api import ManualControl, Severity
 from firmware_sim.params import ParameterError
 from gcs_bridge import setpoints
-from gcs_bridge.codec import Timesync, mavlink, thrust_body_of, timesync_target_of
+from gcs_bridge.codec import Timesync, mavlink, received_payload_bytes, thrust_body_of, timesync_target_of
 from gcs_bridge.commands import ANY_COMPONENT_COMMANDS, MAV_CMD_DO_SET_MODE, Command
 from gcs_bridge.links import Address, Link
 from gcs_bridge.mission_protocol import MissionProtocol, Sender
-from gcs_bridge.param_protocol import param_set_value_bytes
 from gcs_bridge.modes import split_custom_mode
 
 if TYPE_CHECKING:
@@ -196,7 +195,8 @@ def on_param_set(core: BridgeCore, link: Link, msg, address: Address) -> None:
     if not core.for_us(msg.target_system, msg.target_component, broadcast=False):
         return
     try:
-        index = core.params.set(msg.param_id, param_set_value_bytes(msg), msg.param_type)
+        # param_value is the payload's first field: its bytes, as a float would quiet a signalling NaN's
+        index = core.params.set(msg.param_id, received_payload_bytes(msg, 0, 4), msg.param_type)
     except ParameterError as exc:
         core.count("refused_params")
         core.statustext(f"Param set refused: {exc}", int(Severity.WARNING), link, address)

@@ -25,7 +25,6 @@ from gcs_bridge.codec import mavlink
 MAV_PARAM_TYPE_INT32 = 6
 MAV_PARAM_TYPE_REAL32 = 9
 _PARAM_ID_BYTES = 16
-_V1_HEADER_BYTES, _V2_HEADER_BYTES = 6, 10
 
 
 def encode_value(spec: ParamSpec, value: float) -> tuple[bytes, int]:
@@ -49,13 +48,6 @@ def decode_value(spec: ParamSpec, value_bytes: bytes, param_type: int) -> float:
     if spec.min <= as_int <= spec.max or not as_float.is_integer():
         return float(as_int)
     return as_float       # a C cast
-
-
-def param_set_value_bytes(msg: mavlink.MAVLink_param_set_message) -> bytes:
-    """A received PARAM_SET's param_value as its 4 bytes on the wire (the payload's first field)."""
-    frame = msg.get_msgbuf()
-    start = _V1_HEADER_BYTES if frame[0] == mavlink.PROTOCOL_MARKER_V1 else _V2_HEADER_BYTES
-    return bytes(frame[start:start + 4]).ljust(4, b"\0")     # MAVLink 2 may trim trailing zeros
 
 
 class ParamValueMessage(mavlink.MAVLink_param_value_message):

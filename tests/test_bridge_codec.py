@@ -5,8 +5,8 @@ import struct
 import numpy as np
 import pytest
 
-from gcs_bridge.codec import (Codec, FrameError, SetAttitudeTarget, Timesync, mavlink, signature_state,
-                              signing_key_from_passphrase, thrust_body_of, timesync_target_of)
+from gcs_bridge.codec import (Codec, FrameError, SetAttitudeTarget, Timesync, mavlink, received_payload_bytes,
+                              signature_state, signing_key_from_passphrase, thrust_body_of, timesync_target_of)
 
 
 @pytest.fixture
@@ -89,6 +89,16 @@ def test_thrust_body_layout_is_the_spec_one(pair):
     payload = frame[10:10 + frame[1]]
     assert len(payload) == 51
     assert struct.unpack("<3f", payload[39:51]) == (0.0, 0.0, -0.5)
+
+
+@pytest.mark.parametrize("mavlink1", [False, True])
+def test_received_payload_bytes_are_the_wire_s_in_both_versions(pair, mavlink1):
+    _, vehicle = pair
+    msg = mavlink.MAVLink_param_set_message(1, 1, b"SIM_SEED", struct.unpack("<f", struct.pack("<i", 7))[0], 6)
+    frame = msg.pack(mavlink.MAVLink(None, srcSystem=255, srcComponent=190), force_mavlink1=mavlink1)
+    (decoded,) = vehicle.decode(frame).messages
+    assert received_payload_bytes(decoded, 0, 4) == struct.pack("<i", 7)             # param_value's bits
+    assert received_payload_bytes(decoded, 22, 4) == bytes([6, 0, 0, 0])             # param_type, then past the end
 
 
 def test_timesync_target_extension(pair):

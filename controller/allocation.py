@@ -22,6 +22,10 @@ equation solved by semismooth Newton with a backtracking line search on the (con
 function; each full step is the exact solution for its guess of which inputs are free. The first
 step is the unbounded minimum-norm solution, the answer unchanged whenever it lies inside the
 limits. (Q) by a primal active-set method on the box.
+
+The solver's arrays are the fields of a WORK record the caller hands in (controller.law keeps
+one in its own): a view of a record's field is free, where an allocated array costs an allocation
+and every slice of it a reference count, some 12 ns each on the loop's path.
 """
 
 from __future__ import annotations
@@ -47,6 +51,26 @@ _MULTIPLIER_STEPS = 40
 _STALL = 0.5                # a multiplier step that does not halve the residual: out of reach
 _ACTIVE_SET_STEPS = 40
 _N_IN, _N_OUT = 8, 6
+
+#: The solver's arrays, written before they are read on every call.
+WORK = np.dtype([
+    ("g", "f8", (_N_OUT, _N_OUT)),      # the normal matrix of M v = d over the movable inputs
+    ("lam", "f8", (_N_OUT,)),           # its right-hand side, then its solution (the unbounded path)
+    ("movable", "f8", (_N_IN,)),        # 1 where an input can move
+    ("h", "f8", (_N_IN, _N_IN)),        # the box problem's Hessian ((P)'s penalised, or (Q)'s)
+    ("multiplier", "f8", (_N_OUT,)),    # lambda of (P)'s method of multipliers
+    ("c", "f8", (_N_IN,)),              # the box problem's linear term
+    ("unit_weight", "f8", (_N_OUT,)),   # rows unweighted (P)
+    ("bound", "i8", (_N_IN,)),          # the box problem's active set (see _box_qp)
+    ("sub", "f8", (_N_IN, _N_IN)),      # _box_qp: the free inputs' system,
+    ("x", "f8", (_N_IN,)),              # its solution
+    ("index", "i8", (_N_IN,)),          # and which inputs they are
+])
+
+
+def make_work() -> np.void:
+    """A WORK record for solve (one per caller: solve uses it as scratch)."""
+    return np.zeros(1, WORK)[0]
 
 
 @njit(cache=True)
@@ -123,13 +147,11 @@ def _meets(m, d, v, res, tolerance: float) -> bool:
 
 
 @njit(cache=True)
-def _box_qp(h, c, lo, hi, v, bound) -> None:
+def _box_qp(h, c, lo, hi, v, bound, work) -> None:
     """min 1/2 v^T h v - c^T v on the box lo <= v <= hi, h (8, 8) positive definite, by a primal
     active-set method from v, bound (a feasible start: bound[k] -1 at lo, 1 at hi, 0 free, 2
     locked, lo = hi)."""
-    sub = np.empty((_N_IN, _N_IN))
-    x = np.empty(_N_IN)
-    index = np.empty(_N_IN, np.int64)
+    sub, x, index = work["sub"], work["x"], work["index"]
     for _ in range(_ACTIVE_SET_STEPS):
         n = 0
         for k in range(_N_IN):
@@ -203,12 +225,10 @@ def _normal_matrix(m, row_weight, scale: float, h) -> None:
 
 
 @njit(cache=True)
-def _unbounded(m, d, lo, hi, v) -> bool:
+def _unbounded(m, d, lo, hi, v, work) -> bool:
     """The minimum-norm solution of M v = d over the inputs that can move (the others at their
     value), if it exists and lies inside the box."""
-    work = np.empty(_N_OUT * _N_OUT + _N_OUT + _N_IN)       # one allocation (this is the common path)
-    g, lam = work[:_N_OUT * _N_OUT].reshape((_N_OUT, _N_OUT)), work[_N_OUT * _N_OUT:_N_OUT * (_N_OUT + 1)]
-    movable = work[_N_OUT * (_N_OUT + 1):]                  # 1.0 where the input can move
+    g, lam, movable = work["g"], work["lam"], work["movable"]
     for k in range(_N_IN):
         movable[k] = 1.0 if lo[k] < hi[k] else 0.0
     _gram(m, movable, g)
@@ -234,21 +254,23 @@ def _unbounded(m, d, lo, hi, v) -> bool:
 
 
 @njit(cache=True)
-def _penalized(m, rho: float, h) -> None:
+def _penalized(m, rho: float, h, work) -> None:
     """h = I + rho M^T M."""
-    ones = np.ones(_N_OUT)
+    ones = work["unit_weight"]
+    for r in range(_N_OUT):
+        ones[r] = 1.0
     _normal_matrix(m, ones, rho, h)
     for i in range(_N_IN):
         h[i, i] += 1.0
 
 
 @njit(cache=True)
-def _minimum_norm(m, d, lo, hi, v, res) -> bool:
+def _minimum_norm(m, d, lo, hi, v, res, work) -> bool:
     """(P) by the method of multipliers: v = argmin over the box of |v|^2/2 + lambda^T (d - M v)
     + rho/2 |d - M v|^2, lambda += rho (d - M v), until M v = d. Where a step does not halve the
     residual, rho grows (an ill-conditioned M converges slowly); False where it stops falling at
     the largest rho (out of reach)."""
-    if _unbounded(m, d, lo, hi, v):
+    if _unbounded(m, d, lo, hi, v, work):
         _residual(m, d, v, res)
         return True
     largest = 0.0
@@ -260,11 +282,10 @@ def _minimum_norm(m, d, lo, hi, v, res) -> bool:
     if not largest > 0.0:
         return False
     rho, rho_max = _PENALTY / largest, _PENALTY_MAX / largest
-    h = np.empty((_N_IN, _N_IN))
-    _penalized(m, rho, h)
-    lam = np.zeros(_N_OUT)
-    c = np.empty(_N_IN)
-    bound = np.empty(_N_IN, np.int64)
+    h, lam, c, bound = work["h"], work["multiplier"], work["c"], work["bound"]
+    _penalized(m, rho, h, work)
+    for r in range(_N_OUT):
+        lam[r] = 0.0
     _start(lo, hi, v, bound)
     previous = math.inf
     for _ in range(_MULTIPLIER_STEPS):
@@ -273,7 +294,7 @@ def _minimum_norm(m, d, lo, hi, v, res) -> bool:
             for r in range(_N_OUT):
                 acc += m[r, k] * (lam[r] + rho * d[r])
             c[k] = acc
-        _box_qp(h, c, lo, hi, v, bound)
+        _box_qp(h, c, lo, hi, v, bound, work)
         if _meets(m, d, v, res, _FEASIBLE_TOLERANCE):
             return True
         size = _residual(m, d, v, res)
@@ -283,40 +304,39 @@ def _minimum_norm(m, d, lo, hi, v, res) -> bool:
             if rho >= rho_max:
                 return False
             rho = min(100.0 * rho, rho_max)
-            _penalized(m, rho, h)
+            _penalized(m, rho, h, work)
         previous = size
     return False
 
 
 @njit(cache=True)
-def _priority(m, d, lo, hi, row_weight, v) -> None:
+def _priority(m, d, lo, hi, row_weight, v, work) -> None:
     """(Q): min 1/2 v^T H v - c^T v on the box, H = M^T W^2 M + mu I, c = M^T W^2 d."""
-    h = np.empty((_N_IN, _N_IN))
+    h, c, bound = work["h"], work["c"], work["bound"]
     _normal_matrix(m, row_weight, 1.0, h)
     mu = 0.0
     for i in range(_N_IN):
         mu = max(mu, h[i, i])
     mu = max(mu * _REGULARIZATION, 1e-300)
-    c = np.zeros(_N_IN)
     for i in range(_N_IN):
         h[i, i] += mu
+        c[i] = 0.0
         for r in range(_N_OUT):
             c[i] += m[r, i] * row_weight[r] * row_weight[r] * d[r]
-    bound = np.empty(_N_IN, np.int64)
     _start(lo, hi, v, bound)
-    _box_qp(h, c, lo, hi, v, bound)
+    _box_qp(h, c, lo, hi, v, bound, work)
 
 
 @njit(cache=True)
 def solve(m: np.ndarray, d: np.ndarray, lo: np.ndarray, hi: np.ndarray, row_weight: np.ndarray,
-          v: np.ndarray, at_limit: np.ndarray, unmet: np.ndarray) -> int:
+          v: np.ndarray, at_limit: np.ndarray, unmet: np.ndarray, work) -> int:
     """The bounded allocation (module docstring) of the demand d (6,) through the columns m
-    (6, 8) within lo <= v <= hi (8,); row_weight (6,) is W of (Q). Writes v (8,), at_limit (8,)
-    (1 where an input that could move sits at a limit) and unmet = d - M v (6,); returns EXACT,
-    BOUNDED or UNREACHABLE."""
-    met = _minimum_norm(m, d, lo, hi, v, unmet)
+    (6, 8) within lo <= v <= hi (8,); row_weight (6,) is W of (Q); work a WORK record. Writes v
+    (8,), at_limit (8,) (1 where an input that could move sits at a limit) and unmet = d - M v
+    (6,); returns EXACT, BOUNDED or UNREACHABLE."""
+    met = _minimum_norm(m, d, lo, hi, v, unmet, work)
     if not met:
-        _priority(m, d, lo, hi, row_weight, v)
+        _priority(m, d, lo, hi, row_weight, v, work)
         # A demand reachable only at a degenerate vertex of the box can defeat (P)'s steps; (Q)
         # then meets it to its regularization.
         met = _meets(m, d, v, unmet, _MET_TOLERANCE)

@@ -90,8 +90,27 @@ CONTROL = np.dtype([
     ("unmet_omega_ddot_B_radps3", "f8", (3,)),  # and of omega_ddot_ref
 ])
 
+#: compute's arrays, written before they are read on every evaluation (the caller keeps one per
+#: law: a view of a record's field is free, an allocated array and its slices are not; see
+#: controller.allocation).
+WORK = np.dtype([
+    ("z", "f8", (4,)),                      # eq (19)'s null-space input [rad^2/s^3]
+    ("fw", "f8", (3,)),                     # F w [N; B]
+    ("jz", "f8", (6,)),                     # Jbar z
+    ("d", "f8", (6,)),                      # the demand on the scaled inputs, M v = d
+    ("row_weight", "f8", (6,)),             # W of the allocation's priority problem
+    ("lo", "f8", (8,)), ("hi", "f8", (8,)),     # the box of v
+    ("v", "f8", (8,)),                      # the scaled inputs
+    ("unmet", "f8", (6,)),                  # d - M v
+    ("cols", "f8", (6, 8)),                 # M = N S
+    ("speed_radps", "f8", (4,)),            # the feedforward's rotor speeds,
+    ("rotor_accel_radps2", "f8", (4,)),     # their rates,
+    ("tilt_rate_radps", "f8", (4,)),        # the tilt rates
+    ("tilt_accel_radps2", "f8", (4,)),      # and their rates
+    ("allocation", allocation.WORK),
+])
+
 _JACOBI_SWEEPS = 30
-_COMPUTE_WORK = 4 + 3 + 6 + 6 + 6 + 3 * 8 + 6 + 48    # compute's z, F w, F z, d, weights, lo, hi, v, unmet, N S
 _SPIN = (1.0, -1.0, 1.0, -1.0)              # controller.vehicle_model.SPIN_DIRECTION
 
 
@@ -101,6 +120,11 @@ def make_limits(tilt_min_rad=-math.inf, tilt_max_rad=math.inf, tilt_rate_max_rad
     limits["tilt_min_rad"], limits["tilt_max_rad"] = tilt_min_rad, tilt_max_rad
     limits["tilt_rate_max_radps"] = tilt_rate_max_radps
     return limits
+
+
+def make_work() -> np.void:
+    """A WORK record for compute."""
+    return np.zeros(1, WORK)[0]
 
 
 def make_gains(**values) -> np.void:
@@ -125,9 +149,11 @@ def start(ctl, w: np.ndarray, alpha_rad: np.ndarray) -> None:
 
 
 @njit(cache=True)
-def compute(model, gains, limits, est, ref, ctl, measured_accelerations: bool, compensate: bool, dt_s: float) -> int:
-    """One evaluation of the law (13) into ctl's outputs, the inputs bounded for a step of dt_s;
-    returns the allocation's status (controller.allocation: EXACT, BOUNDED, UNREACHABLE)."""
+def compute(model, gains, limits, est, ref, ctl, work, measured_accelerations: bool, compensate: bool,
+            dt_s: float) -> int:
+    """One evaluation of the law (13) into ctl's outputs, the inputs bounded for a step of dt_s
+    (work: a WORK record); returns the allocation's status (controller.allocation: EXACT,
+    BOUNDED, UNREACHABLE)."""
     w, alpha = ctl["w"], ctl["alpha_rad"]
     R, omega = est["R_WB"], est["omega_B_radps"]
     m, i_b = model["mass_kg"], model["I_B_kgm2"]
@@ -143,7 +169,7 @@ def compute(model, gains, limits, est, ref, ctl, measured_accelerations: bool, c
         a_W, omega_dot = accelerations(model, R, alpha, w)                                  # eq (7)
     ff = ctl["torque_ff_B_Nm"]
     if compensate:
-        _feed_forward(model, ctl, omega, R, dt_s)
+        _feed_forward(model, ctl, work, omega, R, dt_s)
         if not measured_accelerations:
             omega_dot = (omega_dot[0] + ff[0] / i_b[0], omega_dot[1] + ff[1] / i_b[1], omega_dot[2] + ff[2] / i_b[2])
     else:
@@ -166,11 +192,8 @@ def compute(model, gains, limits, est, ref, ctl, measured_accelerations: bool, c
 
     # z = -k_H [grad H; 0] (eq (19)), not for a locked rotor; F w, F z, tau z (eq (8)); M = N S.
     locked = ctl["rotor_locked"]
-    # One allocation for the evaluation's arrays (each costs some 20 ns; the law runs every tick).
-    work = np.empty(_COMPUTE_WORK)
-    z, fw, jz, d, row_weight = work[0:4], work[4:7], work[7:13], work[13:19], work[19:25]
-    lo, hi, v, unmet = work[25:33], work[33:41], work[41:49], work[49:55]
-    cols = work[55:103].reshape((6, 8))
+    z, fw, jz, d, row_weight = work["z"], work["fw"], work["jz"], work["d"], work["row_weight"]
+    lo, hi, v, unmet, cols = work["lo"], work["hi"], work["v"], work["unmet"], work["cols"]
     z[:], fw[:], jz[:] = 0.0, 0.0, 0.0
     H = 0.0
     for i in range(4):
@@ -196,7 +219,7 @@ def compute(model, gains, limits, est, ref, ctl, measured_accelerations: bool, c
         row_weight[r] = allocation.POSITION_WEIGHT / m
         row_weight[3 + r] = 1.0 / i_b[r]
     _input_bounds(model, limits, ctl, z, w_scale, dt_s, lo, hi)
-    status = allocation.solve(cols, d, lo, hi, row_weight, v, ctl["at_limit"], unmet)
+    status = allocation.solve(cols, d, lo, hi, row_weight, v, ctl["at_limit"], unmet, work["allocation"])
 
     # u = z + S v (eq (13)); what was not met, back in the reference's frames.
     for i in range(4):
@@ -248,14 +271,14 @@ def _input_bounds(model, limits, ctl, z, w_scale: float, dt_s: float, lo: np.nda
 
 
 @njit(cache=True)
-def _feed_forward(model, ctl, omega: np.ndarray, R: np.ndarray, dt_s: float) -> None:
+def _feed_forward(model, ctl, work, omega: np.ndarray, R: np.ndarray, dt_s: float) -> None:
     """The neglected torque (controller.model.neglected_torque) into ctl's torque_ff_B_Nm, from the
     law's last outputs. Only the torque is fed forward, not its rate: the rate depends on the tilt
     acceleration the law itself commands next, and differencing it closes a loop that diverged."""
     w, alpha = ctl["w"], ctl["alpha_rad"]
     has = ctl["has_output"] != 0
-    work = np.empty(16)                    # one allocation: speed, rotor_accel, tilt_rate, tilt_accel
-    speed, rotor_accel, tilt_rate, tilt_accel = work[0:4], work[4:8], work[8:12], work[12:16]
+    speed, rotor_accel = work["speed_radps"], work["rotor_accel_radps2"]
+    tilt_rate, tilt_accel = work["tilt_rate_radps"], work["tilt_accel_radps2"]
     for i in range(4):
         speed[i] = math.copysign(math.sqrt(abs(w[i])), w[i])
         rotor_accel[i] = (ctl["w_dot"][i] if has else 0.0) / (2.0 * max(abs(speed[i]), 1.0))  # d sqrt|w| / dt

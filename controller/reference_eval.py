@@ -44,7 +44,7 @@ N_FACTOR = 5 + FN_SIZE
 KIND_PROFILE, KIND_TRANSIENT = 0.0, 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _ramp_up(q, k, t):
     """The profile at q[k:] in its first phase: v_peak*S(t/T_a), S(x) = 10x^3 - 15x^4 + 6x^5,
     and its integral and two derivatives."""
@@ -58,7 +58,7 @@ def _ramp_up(q, k, t):
             k_jerk * 60.0 * x * y * (1.0 - 2.0 * x))
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def profile_sample(q: np.ndarray, k: int, t: float):
     """(s, s', s'', s''') at t after the start of the profile at q[k:]; at rest before and after."""
     distance, v_peak, t_accel, duration, s_cruise0 = q[k], q[k + 1], q[k + 2], q[k + 3], q[k + 4]
@@ -75,7 +75,7 @@ def profile_sample(q: np.ndarray, k: int, t: float):
     return s_cruise0 + v_peak * (t - t_accel), v_peak, 0.0, 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def function_sample(q: np.ndarray, k: int, kind: float, t: float):
     """The scalar function at q[k:] and its first three derivatives at t: a profile started at
     q[k] (kind 0), or x = P(tau) - exp(-lam tau) f(tau), tau = t - t0 (kind 1, see reference)."""
@@ -161,57 +161,60 @@ def compose_basis(r: np.ndarray, o0: np.ndarray, o1: np.ndarray, o2: np.ndarray,
         r[row + j], r[row + k] = c * a + s * b, c * b - s * a
 
 
-@njit(cache=True)
-def _add_row(out, q, m, r, value):
-    """out[:12] += value * row r of the (rows x 12) matrix at q[m:]."""
+@njit(cache=True, inline="always")
+def _add_row(ref, q, m, r, value):
+    """[p, v, a, j] of the REFERENCE record ref += value * row r of the (rows x 12) matrix at q[m:]."""
     base = m + 12 * r
-    for n in range(12):
-        out[n] += value * q[base + n]
+    p, v, a, j = ref["p_W_m"], ref["v_W_mps"], ref["a_W_mps2"], ref["j_W_mps3"]
+    for n in range(3):
+        p[n] += value * q[base + n]
+        v[n] += value * q[base + 3 + n]
+        a[n] += value * q[base + 6 + n]
+        j[n] += value * q[base + 9 + n]
 
 
 @njit(cache=True)
 def sample(q: np.ndarray, t_s: float, ref) -> None:
-    """The reference of program q at t_s (before q's next fold) into the REFERENCE record ref."""
+    """The reference of program q at t_s (before q's next fold) into the REFERENCE record ref.
+    It is built up in ref's own fields: a view of a record's field is free, an allocated array
+    and its slices are not (see controller.allocation)."""
     rows, has_piece, n_seg, n_fac = int(q[H_ROWS]), q[H_PIECE] != 0.0, int(q[H_SEGMENTS]), int(q[H_FACTORS])
-    # One allocation for the sample's arrays (each costs some 20 ns; the loop samples every tick).
-    work = np.zeros(30)
-    pvaj, rot = work[0:12], work[12:21]
-    o0, o1, o2 = work[21:24], work[24:27], work[27:30]
+    rot = ref["R_WD"].reshape(9)                       # row-major
+    o0, o1, o2 = ref["omega_D_radps"], ref["omega_dot_D_radps2"], ref["omega_ddot_D_radps3"]
+    p, v, a, j = ref["p_W_m"], ref["v_W_mps"], ref["a_W_mps2"], ref["j_W_mps3"]
     k = N_HEAD
     if rows == 0:
         for n in range(3):
-            pvaj[n] = q[k + n]
+            p[n] = q[k + n]
+            v[n] = a[n] = j[n] = 0.0
         k += 3
     else:
         m = k + (2 if has_piece else 0) + (1 + N_PROFILE) * n_seg
-        for n in range(12):
-            pvaj[n] = q[m + n]
+        for n in range(3):
+            p[n], v[n], a[n], j[n] = q[m + n], q[m + 3 + n], q[m + 6 + n], q[m + 9 + n]
         r = 1
         if has_piece:
             tau = max(t_s - q[k], 0.0)
             eps = math.exp(-q[k + 1] * tau)
             et = eps * tau
             for n, value in enumerate((1.0, tau, tau * tau, eps, et, et * tau, et * tau * tau)):
-                _add_row(pvaj, q, m, r + n, value)
+                _add_row(ref, q, m, r + n, value)
             r += 7
             k += 2
         for _ in range(n_seg):
             s0, s1, s2, s3 = profile_sample(q, k + 1, t_s - q[k])
-            _add_row(pvaj, q, m, r, s0)
-            _add_row(pvaj, q, m, r + 1, s1)
-            _add_row(pvaj, q, m, r + 2, s2)
-            _add_row(pvaj, q, m, r + 3, s3)
+            _add_row(ref, q, m, r, s0)
+            _add_row(ref, q, m, r + 1, s1)
+            _add_row(ref, q, m, r + 2, s2)
+            _add_row(ref, q, m, r + 3, s3)
             r += 4
             k += 1 + N_PROFILE
         k = m + 12 * rows
-    for n in range(3):
-        ref["p_W_m"][n] = pvaj[n]
-        ref["v_W_mps"][n] = pvaj[3 + n]
-        ref["a_W_mps2"][n] = pvaj[6 + n]
-        ref["j_W_mps3"][n] = pvaj[9 + n]
     if n_fac == 0:
         for n in range(9):
             rot[n] = q[k + n]
+        for n in range(3):
+            o0[n] = o1[n] = o2[n] = 0.0
     elif n_fac == 1:
         f = k + 6 * 18
         phi, d1, d2, d3 = function_sample(q, f + 5, q[f + 4], t_s)
@@ -246,9 +249,3 @@ def sample(q: np.ndarray, t_s: float, ref) -> None:
                 compose_basis(rot, o0, o1, o2, axis, phi, d1, d2, d3)
             else:
                 compose(rot, o0, o1, o2, q[f + 1], q[f + 2], q[f + 3], phi, d1, d2, d3)
-    for n in range(3):
-        for c in range(3):
-            ref["R_WD"][n, c] = rot[3 * n + c]
-        ref["omega_D_radps"][n] = o0[n]
-        ref["omega_dot_D_radps2"][n] = o1[n]
-        ref["omega_ddot_D_radps3"][n] = o2[n]

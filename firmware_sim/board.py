@@ -85,7 +85,7 @@ def _drive(cfg, s) -> None:
     mode = drive["mode"]
     if mode == DRIVE_LAW:
         gains = cfg["gains_degraded"] if ctl["rotor_locked"].any() else cfg["gains"]
-        status = law.compute(cfg["model"], gains, cfg["limits"], s["estimate"], s["reference"], ctl,
+        status = law.compute(cfg["model"], gains, cfg["limits"], s["estimate"], s["reference"], ctl, s["work"]["law"],
                              cfg["measured_accelerations"] != 0, cfg["compensate"] != 0, cfg["dt_s"])
         if status == allocation.BOUNDED:
             s["counters"]["allocation_bounded"] += 1
@@ -154,7 +154,6 @@ def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_tick
     BOARD_STATE; program: the reference's), stopping before a tick at or after the program's next
     fold. Returns the ticks run."""
     cfg, s = config[0], state[0]
-    last_p, last_q = np.empty(3), np.empty(4)
     done = 0
     while done < n_ticks:
         t_s = s["time_us"] * 1e-6
@@ -170,11 +169,9 @@ def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_tick
             s["counters"]["actuator_failures"] += 1
         actuators.propeller_motion(s["esc"], s["servo"], s["propellers"])
         truth = s["truth"]
-        for i in range(3):
-            last_p[i] = truth["p_W_m"][i]
-        for i in range(4):
-            last_q[i] = truth["q_WB"][i]
-        plant.step(cfg["plant"], cfg["ground"], s["propellers"], truth, cfg["dt_s"])
+        p, q = truth["p_W_m"], truth["q_WB"]
+        last_p, last_q = (p[0], p[1], p[2]), (q[0], q[1], q[2], q[3])
+        plant.step(cfg["plant"], cfg["ground"], s["propellers"], truth, s["work"]["plant"], cfg["dt_s"])
         if not _plant_valid(truth):
             s["counters"]["plant_invalid"] += 1
             for i in range(3):
@@ -212,7 +209,7 @@ def run_stage(config: np.ndarray, state: np.ndarray, program: np.ndarray, stage:
             actuators.servo_step(cfg["actuators"], s["servo"], s["outputs"]["tilt_rad"])
             actuators.propeller_motion(s["esc"], s["servo"], s["propellers"])
         elif stage == 3:
-            plant.step(cfg["plant"], cfg["ground"], s["propellers"], s["truth"], cfg["dt_s"])
+            plant.step(cfg["plant"], cfg["ground"], s["propellers"], s["truth"], s["work"]["plant"], cfg["dt_s"])
         else:
             s["time_us"] += cfg["dt_us"]
             s["tick"] += 1

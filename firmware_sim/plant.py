@@ -70,8 +70,25 @@ PROPELLERS = np.dtype([
 
 _SPIN = (1.0, -1.0, 1.0, -1.0)                  # controller.vehicle_model.SPIN_DIRECTION
 _N_STATE = 13                                   # p (3), v (3), q (4), omega (3)
-_STEP_WORK = 36 + 6 + 9 + 9 + 6 * _N_STATE      # step's B_R_Pi, wrench, J^-1, R_WB, x, stage, k (4)
-_NO_CONTACT = np.zeros(6)                       # the contact wrench in the air (read only)
+
+#: step's arrays, written before they are read on every step (the caller keeps one per plant: a
+#: view of a record's field is free, an allocated array and its slices are not; see
+#: controller.allocation).
+WORK = np.dtype([
+    ("B_R_P", "f8", (4, 9)),                    # B_R_Pi of the tilts, row-major
+    ("wrench", "f8", (6,)),                     # eqs (4)-(5) [N, N m; B]
+    ("J_inv", "f8", (9,)),                      # the total inertia's inverse, row-major
+    ("R_WB", "f8", (3, 3)),
+    ("x", "f8", (_N_STATE,)),                   # the state at the start of the step,
+    ("stage", "f8", (_N_STATE,)),               # at an RK4 stage,
+    ("k", "f8", (4, _N_STATE)),                 # and the stages' derivatives
+    ("contact", "f8", (6,)),                    # the feet's wrench [N; W], [N m; B]
+])
+
+
+def make_work() -> np.void:
+    """A WORK record for step."""
+    return np.zeros(1, WORK)[0]
 
 
 def make_plant_state(p_W_m=(0.0, 0.0, 0.0), q_WB=(1.0, 0.0, 0.0, 0.0), gravity_mps2: float = 9.81) -> np.void:
@@ -184,20 +201,21 @@ def _contact(ground, x: np.ndarray, r, contact: np.ndarray) -> int:
 
 
 @njit(cache=True)
-def _derivatives(model, ground, props, rp, wrench, j_inv, x: np.ndarray, x_dot: np.ndarray) -> int:
+def _derivatives(model, ground, props, rp, wrench, j_inv, contact, x: np.ndarray, x_dot: np.ndarray) -> int:
     """x_dot = f(x) of eqs (1), (3), (6) for x = [p, v, q, omega] (13,), inputs held, with the
-    ground's contact; returns how many feet touch."""
+    ground's contact (into contact (6,)); returns how many feet touch."""
     i_b, i_p, km = model["I_B_kgm2"], model["I_P_kgm2"], model["k_m_Nms2"]
     w0, w1, w2 = x[10], x[11], x[12]
     q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
     r = (1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 - q0 * q3), 2.0 * (q1 * q3 + q0 * q2),
          2.0 * (q1 * q2 + q0 * q3), 1.0 - 2.0 * (q1 * q1 + q3 * q3), 2.0 * (q2 * q3 - q0 * q1),
          2.0 * (q1 * q3 - q0 * q2), 2.0 * (q2 * q3 + q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2))
-    contact = _NO_CONTACT
     touching = 0
     if ground["enabled"] and x[2] - ground["z_m"] < ground["reach_m"]:
-        contact = np.empty(6)
         touching = _contact(ground, x, r, contact)
+    else:
+        for k in range(6):
+            contact[k] = 0.0
     t0 = wrench[3] - (w1 * i_b[2] * w2 - w2 * i_b[1] * w1) + contact[3]     # tau_B - omega x I_B omega
     t1 = wrench[4] - (w2 * i_b[0] * w0 - w0 * i_b[2] * w2) + contact[4]
     t2 = wrench[5] - (w0 * i_b[1] * w1 - w1 * i_b[0] * w0) + contact[5]
@@ -245,29 +263,25 @@ def wrench(model, props) -> np.ndarray:
 @njit(cache=True)
 def derivatives(model, ground, props, x: np.ndarray) -> np.ndarray:
     """(13,) time derivative of x = [p (3), v (3), q (4), omega (3)] (eqs (1), (3), (6), contact)."""
-    rp, w, j_inv, x_dot = np.empty((4, 9)), np.empty(6), np.empty(9), np.empty(_N_STATE)
+    rp, w, j_inv, contact, x_dot = np.empty((4, 9)), np.empty(6), np.empty(9), np.empty(6), np.empty(_N_STATE)
     _input_terms(model, props, rp, w, j_inv)
-    _derivatives(model, ground, props, rp, w, j_inv, x, x_dot)
+    _derivatives(model, ground, props, rp, w, j_inv, contact, x, x_dot)
     return x_dot
 
 
 @njit(cache=True)
-def step(model, ground, props, s, dt_s: float) -> None:
-    """Advance the PLANT record s by dt_s with the propellers held (classic RK4)."""
-    # One allocation for the step's arrays (each costs some 20 ns; the tick runs a thousand a second).
-    work = np.empty(_STEP_WORK)
-    rp, w, j_inv = work[0:36].reshape((4, 9)), work[36:42], work[42:51]
-    r = work[51:60].reshape((3, 3))
-    x, stage = work[60:60 + _N_STATE], work[60 + _N_STATE:60 + 2 * _N_STATE]
-    k = work[60 + 2 * _N_STATE:].reshape((4, _N_STATE))
+def step(model, ground, props, s, work, dt_s: float) -> None:
+    """Advance the PLANT record s by dt_s with the propellers held (classic RK4); work: a WORK record."""
+    rp, w, j_inv, r = work["B_R_P"], work["wrench"], work["J_inv"], work["R_WB"]
+    x, stage, k, contact = work["x"], work["stage"], work["k"], work["contact"]
     _input_terms(model, props, rp, w, j_inv)
     x[0:3], x[3:6], x[6:10], x[10:13] = s["p_W_m"], s["v_W_mps"], s["q_WB"], s["omega_B_radps"]
-    _derivatives(model, ground, props, rp, w, j_inv, x, k[0])
+    _derivatives(model, ground, props, rp, w, j_inv, contact, x, k[0])
     for n in range(1, 4):
         h = dt_s if n == 3 else 0.5 * dt_s
         for i in range(_N_STATE):
             stage[i] = x[i] + h * k[n - 1, i]
-        _derivatives(model, ground, props, rp, w, j_inv, stage, k[n])
+        _derivatives(model, ground, props, rp, w, j_inv, contact, stage, k[n])
     for i in range(_N_STATE):
         stage[i] = x[i] + (k[0, i] + 2.0 * k[1, i] + 2.0 * k[2, i] + k[3, i]) * (dt_s / 6.0)
     norm = math.sqrt(stage[6] ** 2 + stage[7] ** 2 + stage[8] ** 2 + stage[9] ** 2)

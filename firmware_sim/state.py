@@ -27,12 +27,15 @@ state["truth"]["p_W_m"] or state["control"]["e_R_rad"]; nothing outside firmware
     status              the commander's mode, phase, arming, landed state, failsafe, pre-arm
     navigator           home and the active failsafe (firmware_sim.navigator, failsafe)
     battery             the pack as its monitor reports it (firmware_sim.battery.BATTERY)
+    work                the scratch arrays of the law and the plant (WORK): no meaning between
+                        ticks, and none allocated in one
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from controller import law
 from controller.law import ACTUATOR_LIMITS, CONTROL, ESTIMATE, GAINS
 from controller.reference_eval import REFERENCE
 from controller.vehicle_model import MODEL
@@ -41,6 +44,7 @@ from firmware_sim.battery import BATTERY
 from firmware_sim.estimator import ESTIMATOR, ESTIMATOR_CONFIG
 from firmware_sim.failure_detector import FD, FD_CONFIG
 from firmware_sim.mixer import MIXER, MIXER_OUTPUT
+from firmware_sim import plant
 from firmware_sim.plant import GROUND, PLANT, PROPELLERS
 from firmware_sim.sensors import SENSOR_CONFIG, SENSORS
 
@@ -101,6 +105,14 @@ NAVIGATOR = np.dtype([
     ("failsafe_action", "u1"),
 ])
 
+#: The tick's scratch: the arrays the law and the plant compute in, fields of the board's record
+#: because a view of a field costs nothing, where an allocated array costs an allocation and each
+#: slice of it a reference count (controller.allocation).
+WORK = np.dtype([
+    ("law", law.WORK),
+    ("plant", plant.WORK),
+])
+
 BOARD_STATE = np.dtype([
     ("time_us", "i8"),
     ("tick", "i8"),
@@ -122,6 +134,7 @@ BOARD_STATE = np.dtype([
     ("status", STATUS),
     ("navigator", NAVIGATOR),
     ("battery", BATTERY),
+    ("work", WORK),
 ])
 
 BOARD_CONFIG = np.dtype([

@@ -62,7 +62,8 @@ def test_reachable_demands_are_met_exactly_and_every_limit_holds(case):
     law.start(ctl, w, alpha)
     ctl["rotor_locked"], ctl["tilt_locked"] = rotor_locked, tilt_locked
     limits = law.make_limits(tilt_min, tilt_max, rate_max)
-    status = law.compute(MODEL, GAINS, limits, estimate_record(est), record(REFERENCE, ref), ctl, True, False, DT_S)
+    status = law.compute(MODEL, GAINS, limits, estimate_record(est), record(REFERENCE, ref), ctl, law.make_work(),
+                         True, False, DT_S)
     u = np.concatenate([ctl["w_dot"], ctl["tilt_rate_radps"]])
     lo, hi = oracle.input_box(MODEL, w, alpha, tilt_min, tilt_max, rate_max, rotor_locked, tilt_locked, DT_S)
     span = np.maximum(hi - lo, 1.0)
@@ -122,7 +123,7 @@ def test_the_unbounded_solution_is_kept_when_it_lies_inside_the_limits():
     ctl = np.zeros(1, law.CONTROL)[0]
     law.start(ctl, w, np.zeros(4))
     assert law.compute(MODEL, GAINS, law.make_limits(-np.pi, np.pi, 8.0), estimate_record(est),
-                       record(REFERENCE, ref), ctl, True, False, DT_S) == allocation.EXACT
+                       record(REFERENCE, ref), ctl, law.make_work(), True, False, DT_S) == allocation.EXACT
     expected = oracle.compute(MODEL, GAINS, w, np.zeros(4), est, ref, measured=True)
     assert_close(ctl["w_dot"], expected["w_dot"], what="w_dot")
     assert_close(ctl["tilt_rate_radps"], expected["tilt_rate_radps"], what="tilt rates")
@@ -141,7 +142,7 @@ def test_solve_meets_a_demand_inside_the_box_with_the_minimum_norm(seed, locked)
     lo[locked] = hi[locked] = inside[locked]
     d = m @ inside
     v, at_limit, unmet = np.empty(8), np.empty(8, np.uint8), np.empty(6)
-    status = allocation.solve(m, d, lo, hi, np.ones(6), v, at_limit, unmet)
+    status = allocation.solve(m, d, lo, hi, np.ones(6), v, at_limit, unmet, allocation.make_work())
     assert status in (allocation.EXACT, allocation.BOUNDED)
     assert np.all(v >= lo) and np.all(v <= hi)
     np.testing.assert_allclose(m @ v, d, rtol=0.0, atol=1e-10 * (1.0 + np.abs(d).max()))
@@ -171,7 +172,7 @@ def test_solve_keeps_the_box_and_puts_attitude_first_when_the_demand_is_out_of_r
     assume(not reachable(m, d, lo, hi, margin=0.0))
     weight = np.array([0.1, 0.1, 0.1, 1.0, 1.0, 1.0])
     v, at_limit, unmet = np.empty(8), np.empty(8, np.uint8), np.empty(6)
-    assert allocation.solve(m, d, lo, hi, weight, v, at_limit, unmet) == allocation.UNREACHABLE
+    assert allocation.solve(m, d, lo, hi, weight, v, at_limit, unmet, allocation.make_work()) == allocation.UNREACHABLE
     assert np.all(v >= lo) and np.all(v <= hi)
     assert at_limit.any()
     objective = np.sum((weight * (m @ v - d)) ** 2)

@@ -62,8 +62,8 @@ def run(model, gains, w, alpha_rad, est, ref, measured=False, compensate=False):
     """A started CONTROL record after one compute (no tilt limits), and the allocation's status."""
     ctl = np.zeros(1, law.CONTROL)[0]
     law.start(ctl, w, alpha_rad)
-    status = law.compute(model, gains, UNLIMITED, estimate_record(est), record(REFERENCE, ref), ctl, measured,
-                         compensate, DT_S)
+    status = law.compute(model, gains, UNLIMITED, estimate_record(est), record(REFERENCE, ref), ctl,
+                         law.make_work(), measured, compensate, DT_S)
     return ctl, status
 
 
@@ -84,8 +84,8 @@ def test_law_matches_the_oracle(inputs, measured, compensate, has_output, last_w
         ctl["prev_tilt_rate_radps"], ctl["has_output"] = prev_tilt_rate_radps, 1
     else:
         last_w_dot, last_tilt_rate_radps, prev_tilt_rate_radps = np.zeros(4), np.zeros(4), np.zeros(4)
-    assert law.compute(model, gains, UNLIMITED, estimate_record(est), record(REFERENCE, ref), ctl, measured,
-                       compensate, DT_S) == allocation.EXACT
+    assert law.compute(model, gains, UNLIMITED, estimate_record(est), record(REFERENCE, ref), ctl,
+                       law.make_work(), measured, compensate, DT_S) == allocation.EXACT
 
     torque = None
     if compensate:
@@ -152,8 +152,8 @@ def solves_eq11(model, gains, w, alpha_rad, est, ref, locked=()) -> bool:
     ctl = np.zeros(1, law.CONTROL)[0]
     law.start(ctl, w, alpha_rad)
     ctl["rotor_locked"][list(locked)] = 1
-    status = law.compute(model, gains, UNLIMITED, estimate_record(est), record(REFERENCE, ref), ctl, False, False,
-                         DT_S)
+    status = law.compute(model, gains, UNLIMITED, estimate_record(est), record(REFERENCE, ref), ctl,
+                         law.make_work(), False, False, DT_S)
     u = np.concatenate([ctl["w_dot"], ctl["tilt_rate_radps"]])
     r = np.concatenate([ctl["jerk_ref_W_mps3"], ctl["omega_ddot_ref_radps3"]])
     A = decoupling_matrix(model, est["R_WB"], alpha_rad, w)

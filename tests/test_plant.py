@@ -94,7 +94,7 @@ def test_step_in_the_air_matches_the_oracle(model, inputs, x):
     expected_x, expected_a_W, expected_specific_force_B = oracle.step(model, values, x, DT_S)
     for ground in (FREE_SPACE, GROUND):         # in the air the ground changes nothing
         s = plant_record(x)
-        plant.step(model, ground, props, s, DT_S)
+        plant.step(model, ground, props, s, plant.make_work(), DT_S)
         assert_close(state_of(s), expected_x, what="x")
         assert_close(s["a_W_mps2"], expected_a_W, what="a_W")
         assert_close(s["specific_force_B_mps2"], expected_specific_force_B, what="specific force")
@@ -142,9 +142,9 @@ def test_the_neglected_torque_is_what_the_plant_adds_to_the_control_model(model,
 
 def test_hover_equilibrium_of_the_plant():
     props, _ = propellers(rotor_speed_radps=SPIN_DIRECTION * hover_rotor_speed_radps(MODEL))
-    s = plant.make_plant_state((0.0, 0.0, 1.0))
+    s, work = plant.make_plant_state((0.0, 0.0, 1.0)), plant.make_work()
     for _ in range(1000):
-        plant.step(MODEL, FREE_SPACE, props, s, DT_S)
+        plant.step(MODEL, FREE_SPACE, props, s, work, DT_S)
     np.testing.assert_allclose(s["p_W_m"], [0.0, 0.0, 1.0], rtol=0.0, atol=1e-9)
     np.testing.assert_allclose(s["omega_B_radps"], 0.0, atol=1e-9)
     np.testing.assert_allclose(s["specific_force_B_mps2"], [0.0, 0.0, MODEL["gravity_mps2"]], rtol=1e-12,
@@ -179,9 +179,9 @@ def test_free_flight_conserves_angular_momentum_and_energy(spinning):
         return (0.5 * omega @ inertia @ omega + 0.5 * model["mass_kg"] * v @ v
                 + model["mass_kg"] * model["gravity_mps2"] * s["p_W_m"][2])
 
-    E0 = energy()
+    E0, work = energy(), plant.make_work()
     for _ in range(2000):
-        plant.step(model, FREE_SPACE, props, s, DT_S)
+        plant.step(model, FREE_SPACE, props, s, work, DT_S)
     assert np.linalg.norm(s["omega_B_radps"] - [1.5, -0.7, 2.0]) > 0.1        # it tumbled
     np.testing.assert_allclose(angular_momentum_W(model, values, s), L0, rtol=1e-8, atol=1e-10)
     if not spinning:
@@ -204,9 +204,9 @@ def run_on_gear(s, seconds, props=None, ground=GROUND):
     """Step the plant on the ground for `seconds` (rotors stopped unless props); the largest |specific
     force| felt [m/s^2] and the largest tilt from level [rad] on the way."""
     props = propellers()[0] if props is None else props
-    peak, tilt = 0.0, 0.0
+    peak, tilt, work = 0.0, 0.0, plant.make_work()
     for _ in range(int(round(seconds / DT_S))):
-        plant.step(MODEL, ground, props, s, DT_S)
+        plant.step(MODEL, ground, props, s, work, DT_S)
         peak = max(peak, float(np.linalg.norm(s["specific_force_B_mps2"])))
         tilt = max(tilt, float(np.arccos(np.clip(oracle.quat_to_rot(s["q_WB"])[2, 2], -1.0, 1.0))))
     return peak, tilt

@@ -242,12 +242,14 @@ def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
         await first(telemetry.subscribe_position_velocity_ned(),
                     lambda pv: abs(pv.position.north_m) < 0.1 and abs(pv.velocity.north_m_s) < 0.05, 60, "back")
         legs["slower under way"] = watcher.speeds(t_change, watcher.now_s(), target=True)
-        # Faster while the move still speeds up (goto, then at once a higher speed): no dip on the way.
+        # Faster while the move still speeds up (goto, then at once a higher speed): no dip on the way. The
+        # change must land while the reference accelerates, 0.6 to 3.5 m/s at REF_ACC_MAX: 2.9 s simulated,
+        # 0.7 s of the wall at --max-speed 4, for MAVSDK's command to get through a loaded machine.
         await param.set_param_float("MPC_XY_VEL_MAX", 12.0)
-        await action.set_current_speed(2.5)
+        await action.set_current_speed(3.5)
         await action.goto_location(*lat_lon(30.0, 0.0), amsl, math.nan)
-        await first(telemetry.subscribe_position_velocity_ned(), lambda pv: pv.velocity.north_m_s > 1.0, 30,
-                    "speeding up to 2.5 m/s")
+        await first(telemetry.subscribe_position_velocity_ned(), lambda pv: pv.velocity.north_m_s > 0.6, 30,
+                    "speeding up to 3.5 m/s")
         t_change = watcher.now_s()
         await action.set_current_speed(4.0)
         await first(telemetry.subscribe_position_velocity_ned(),
@@ -267,7 +269,7 @@ def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
     assert 1.0 - 1e-3 <= slower[len(slower) // 2] <= 1.0 + 1e-3                  # cruising at the new speed
     faster = legs["faster speeding up"]
     peak = faster.index(max(faster))
-    assert 0.5 < faster[0] < 2.5 - 1e-3 and 4.0 - 1e-3 <= faster[peak] <= 4.0 + 1e-3    # changed while speeding up
+    assert 0.5 < faster[0] < 3.5 - 1e-3 and 4.0 - 1e-3 <= faster[peak] <= 4.0 + 1e-3    # changed while speeding up
     assert all(b >= a - 1e-4 for a, b in zip(faster[:peak], faster[1:peak + 1])), faster[:peak + 1]
 
 

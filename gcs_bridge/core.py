@@ -33,7 +33,7 @@ from gcs_bridge.mission_protocol import MissionProtocol, Output, UploadLock
 from gcs_bridge.modes import custom_mode
 from gcs_bridge.param_protocol import ParamProtocol
 from gcs_bridge.statustext import StatusTexts
-from gcs_bridge.telemetry import Telemetry
+from gcs_bridge.telemetry import Telemetry, unix_time_us
 
 log = logging.getLogger(__name__)
 M = mavlink
@@ -82,15 +82,17 @@ STAT_KEYS = (
 class BridgeCore:
     """MAVLink for one vehicle over several links, without I/O."""
 
-    def __init__(self, vehicle, links: Sequence[LinkConfig], *, link_clock_us: Callable[[], int] | None = None) -> None:
+    def __init__(self, vehicle, links: Sequence[LinkConfig], *, link_clock_us: Callable[[], int] | None = None,
+                 wall_clock_us: Callable[[], int] = unix_time_us) -> None:
         """vehicle: a firmware_sim Vehicle. link_clock_us: the clock that peers' liveness is
         judged by (default: simulated time); the UDP adapter passes the wall clock, since
-        ground stations live in wall time."""
+        ground stations live in wall time. wall_clock_us: the clock SYSTEM_TIME's Unix time
+        starts from [us since 1970]."""
         self.vehicle = vehicle
         self._link_clock_us = link_clock_us
         self.links = [Link(i, cfg, vehicle.system_id, vehicle.dt_us) for i, cfg in enumerate(links)]
         self._stats = dict.fromkeys(STAT_KEYS, 0)
-        self.telemetry = Telemetry(vehicle, self._frame_errors)
+        self.telemetry = Telemetry(vehicle, self._frame_errors, wall_clock_us)
         setpoints.load_compiled()
         self.params = ParamProtocol(vehicle.params, vehicle.set_parameter)
         self.dispatcher = CommandDispatcher(vehicle, self.telemetry.streamable, self.telemetry.requestable)

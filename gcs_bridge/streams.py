@@ -52,13 +52,14 @@ ESTIMATOR_STATUS = M.MAVLINK_MSG_ID_ESTIMATOR_STATUS
 ODOMETRY = M.MAVLINK_MSG_ID_ODOMETRY
 VFR_HUD = M.MAVLINK_MSG_ID_VFR_HUD
 ALTITUDE = M.MAVLINK_MSG_ID_ALTITUDE
+SYSTEM_TIME = M.MAVLINK_MSG_ID_SYSTEM_TIME
 
 #: The messages encoded here: every stream of PX4 SITL's two links, and SCALED_IMU (PX4 streams
 #: it on USB links only; here on request).
 STREAMED = (HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
             ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW, HIGHRES_IMU, TIMESYNC, HOME_POSITION,
             EXTENDED_SYS_STATE, SCALED_IMU, SCALED_PRESSURE, GPS_RAW_INT, ESTIMATOR_STATUS, ODOMETRY, BATTERY_STATUS,
-            VFR_HUD, ALTITUDE)
+            VFR_HUD, ALTITUDE, SYSTEM_TIME)
 N_MODES = 16
 
 _NUMPY_TYPE = {"float": "<f4", "double": "<f8", "char": "S1", "int8_t": "i1", "uint8_t": "u1", "int16_t": "<i2",
@@ -86,6 +87,7 @@ STREAM_CONFIG = np.dtype([
     ("custom_mode", "u4", (N_MODES,)),                  # and its PX4 custom mode (gcs_bridge.modes)
     ("errors_comm", "u2"),                              # SYS_STATUS: bad frames received so far
     ("highres_since_us", "i8"),                         # HIGHRES_IMU: when the last was written
+    ("unix_boot_us", "i8"),                             # SYSTEM_TIME: the Unix time at time_us 0 [us]
 ])
 
 MAV_TYPE_QUADROTOR = 2
@@ -346,6 +348,15 @@ def altitude(s, cfg, out) -> None:
 
 
 @njit(cache=True)
+def system_time(s, cfg, out) -> None:
+    """As PX4's (streams/SYSTEM_TIME.hpp): the time since boot, and the Unix time, which here runs
+    on the simulated clock from the wall clock's reading at its start (so in lockstep it keeps
+    the simulation's pace, as every other stamp does)."""
+    out["time_unix_usec"] = cfg["unix_boot_us"] + s["time_us"]
+    out["time_boot_ms"] = time_boot_ms(s)
+
+
+@njit(cache=True)
 def write_payload(msg_id: int, s, cfg, payloads) -> None:
     """Fill msg_id's payload in the PAYLOADS record from the state record s."""
     if msg_id == HEARTBEAT:
@@ -390,6 +401,8 @@ def write_payload(msg_id: int, s, cfg, payloads) -> None:
         vfr_hud(s, cfg, payloads["VFR_HUD"])
     elif msg_id == ALTITUDE:
         altitude(s, cfg, payloads["ALTITUDE"])
+    elif msg_id == SYSTEM_TIME:
+        system_time(s, cfg, payloads["SYSTEM_TIME"])
 
 
 # ----------------------------------------------------------------------------- the framer
@@ -469,6 +482,10 @@ class StreamEncoder:
         cfg["rotor_max_radps"] = params["MOT_W_MAX"]
         for code, mode in enumerate(FlightMode):
             cfg["base_mode"][code], cfg["custom_mode"][code] = modes.base_mode(mode, False), modes.custom_mode(mode)
+
+    def start_unix_clock(self, unix_boot_us: int) -> None:
+        """SYSTEM_TIME's Unix time at the simulated clock's zero [us]."""
+        self._encoder[0]["config"]["unix_boot_us"] = unix_boot_us
 
     def count_errors(self, errors: int) -> None:
         """SYS_STATUS's errors_comm: the bad frames received so far."""

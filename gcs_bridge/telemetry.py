@@ -12,6 +12,7 @@ MISSION_ITEM_REACHED come from the mission protocol, as on PX4: gcs_bridge.missi
 from __future__ import annotations
 
 import math
+import time
 from importlib import metadata
 from typing import Callable, Mapping, Sequence
 
@@ -23,7 +24,7 @@ from gcs_bridge.codec import (MAVLINK_MSG_ID_PROTOCOL_VERSION, TX_DATAGRAM_BYTES
 from gcs_bridge.streams import (ALTITUDE, ATTITUDE, ATTITUDE_QUATERNION, ATTITUDE_TARGET, BATTERY_STATUS,
                                 ESTIMATOR_STATUS, EXTENDED_SYS_STATE, GLOBAL_POSITION_INT, GPS_RAW_INT, HEARTBEAT,
                                 HIGHRES_IMU, HOME_POSITION, LOCAL_POSITION_NED, ODOMETRY, POSITION_TARGET_LOCAL_NED,
-                                SCALED_PRESSURE, SERVO_OUTPUT_RAW, SYS_STATUS, TIMESYNC, VFR_HUD)
+                                SCALED_PRESSURE, SERVO_OUTPUT_RAW, SYS_STATUS, SYSTEM_TIME, TIMESYNC, VFR_HUD)
 
 M = mavlink
 ACTUATOR_OUTPUT_STATUS = M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
@@ -46,7 +47,7 @@ ONBOARD_LINK_RATES_HZ: Mapping[int, float] = {
     ATTITUDE: 100.0, ATTITUDE_QUATERNION: 50.0, GLOBAL_POSITION_INT: 50.0, HIGHRES_IMU: 50.0,
     LOCAL_POSITION_NED: 30.0, ODOMETRY: 30.0, TIMESYNC: 10.0, ATTITUDE_TARGET: 10.0, POSITION_TARGET_LOCAL_NED: 10.0,
     SERVO_OUTPUT_RAW: 10.0, GPS_RAW_INT: 8.0, ESTIMATOR_STATUS: 1.0, SCALED_PRESSURE: 1.0, VFR_HUD: 10.0,
-    ALTITUDE: 10.0,
+    ALTITUDE: 10.0, SYSTEM_TIME: 1.0,
 }
 
 #: Capabilities announced in AUTOPILOT_VERSION: PX4's (0xE8FF) but for what the vehicle lacks.
@@ -67,6 +68,11 @@ PX4_SITL_UID = 0x4954414C44494E4F
 PROTOCOL_VERSION_SPOKEN, PROTOCOL_VERSION_MIN, PROTOCOL_VERSION_MAX = 200, 100, 203
 OUTPUT_COUNT = 8
 ACTUATOR_OUTPUT_STATUS_SLOTS = 32
+
+
+def unix_time_us() -> int:
+    """The system's wall clock [us since 1970]."""
+    return time.time_ns() // 1000
 
 
 def interval_us(rate_hz: float) -> int:
@@ -163,11 +169,14 @@ _PLANS_KEPT = 64        # distinct sets of due messages whose split Telemetry ke
 class Telemetry:
     """The frames of one vehicle's telemetry messages, on any link."""
 
-    def __init__(self, vehicle, comm_errors: Callable[[], int]) -> None:
-        """vehicle: a firmware_sim Vehicle; comm_errors: bad frames received so far (SYS_STATUS)."""
+    def __init__(self, vehicle, comm_errors: Callable[[], int],
+                 wall_clock_us: Callable[[], int] = unix_time_us) -> None:
+        """vehicle: a firmware_sim Vehicle; comm_errors: bad frames received so far (SYS_STATUS);
+        wall_clock_us: the clock SYSTEM_TIME's Unix time starts from [us since 1970]."""
         self._vehicle = vehicle
         self._comm_errors = comm_errors
         self.encoder = streams.StreamEncoder(vehicle.state, vehicle.params)
+        self.encoder.start_unix_clock(wall_clock_us() - vehicle.time_us)
         self._build: dict[int, Callable[[], M.MAVLink_message]] = {
             ACTUATOR_OUTPUT_STATUS: self.actuator_output_status, AUTOPILOT_VERSION: self.autopilot_version,
             PROTOCOL_VERSION: self.protocol_version, GPS_GLOBAL_ORIGIN: self.gps_global_origin,

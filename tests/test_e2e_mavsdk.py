@@ -1,6 +1,7 @@
 """End to end over real UDP with MAVSDK 4.x: connect, telemetry, arm, offboard, stop -> hold, land."""
 
 import asyncio
+import time
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
@@ -65,6 +66,10 @@ async def fly(port):
         assert 0.2 < metrics.throttle_percentage < 0.8 and abs(metrics.absolute_altitude_m - 490.0) < 0.15   # 0..1
         origin = await telemetry.get_gps_global_origin()
         assert abs(origin.latitude_deg - 47.397742) < 1e-6 and abs(origin.altitude_m - 488.0) < 0.01
+        # SYSTEM_TIME (onboard link, 1 Hz): the Unix time, from the wall clock at boot at the simulation's pace
+        # (twice real time here, for the minute at most the vehicle has been up).
+        unix_us = await first(telemetry.subscribe_unix_epoch_time(), lambda _t: True, 5, "SYSTEM_TIME")
+        assert abs(unix_us * 1e-6 - time.time()) < 60.0
 
         await offboard.stop()
         await first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 10, "HOLD after stop")

@@ -38,6 +38,7 @@ HEALTH_OF = {0x1: ("sensor", 0), 0x2: ("sensor", 1), 0x4: ("sensor", 2), 0x8: ("
              0x20: ("gps", 4), 0x400: ("attitude_valid",), 0x800: ("attitude_valid",), 0x1000: ("attitude_valid",),
              0x200000: ("attitude_valid",), 0x2000: ("vertical_valid",), 0x4000: ("horizontal_valid",)}
 F32 = {"rel": 2e-7, "abs": 2e-6}    # float32 on the wire
+UNIX_AT_BOOT_US = 1_766_275_200_000_000     # the wall clock the bridge is given: 2025-12-21 00:00 UTC
 
 
 def health_bits(state, armable):
@@ -200,6 +201,8 @@ def expected_fields(msg_type, vehicle, state, params, highres_since_us=0):
                 "current_consumed": round(bat["discharged_mAh"]), "energy_consumed": -1,
                 "battery_remaining": round(bat["remaining"] * 100), "time_remaining": int(bat["time_remaining_s"]),
                 "charge_state": bat["warning"] + 1, "voltages_ext": [0] * 4, "mode": 0, "fault_bitmask": 0}
+    if msg_type == "SYSTEM_TIME":                  # the Unix time on the simulated clock from the wall clock's
+        return {"time_unix_usec": UNIX_AT_BOOT_US + t_us, "time_boot_ms": t_us // 1000}
     if msg_type == "MISSION_CURRENT":              # no mission in this flight; AUTO.TAKEOFF counts as mission mode
         main, sub, _flags = PX4_MODES[vehicle.mode]
         in_mission = (main, sub) in ((4, 2), (4, 4), (4, 6))
@@ -247,7 +250,8 @@ class Flight:
         self.params = ParameterTable(home)
         self.vehicle = Vehicle(self.params)
         self.core = BridgeCore(self.vehicle, [LinkConfig("gcs", GCS_LINK_RATES_HZ, GCS),
-                                              LinkConfig("api", ONBOARD_LINK_RATES_HZ, API, phase_us=6000)])
+                                              LinkConfig("api", ONBOARD_LINK_RATES_HZ, API, phase_us=6000)],
+                               wall_clock_us=lambda: UNIX_AT_BOOT_US)
         self.vehicle.add_task(self.vehicle.tick_hz, self.core.tick)
         self.client = Codec(255, 190)
         self.readers = [Codec(250, 190), Codec(250, 190)]
@@ -331,3 +335,4 @@ def test_every_streamed_field_is_the_states(home):
     assert 2 * 24 <= f.checked["MISSION_CURRENT"] <= 2 * 25
     assert f.checked["ATTITUDE"] >= 22 * 150 and f.checked["HIGHRES_IMU"] >= 22 * 50
     assert f.checked["GPS_RAW_INT"] >= 22 * (8 + 5) and f.checked["ODOMETRY"] >= 22 * 30
+    assert 24 <= f.checked["SYSTEM_TIME"] <= 26                     # onboard only, 1 Hz

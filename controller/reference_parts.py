@@ -29,6 +29,9 @@ S_ACC_PEAK = 1.875
 JERK_PEAK = 10.0 / math.sqrt(3.0)
 #: changed_speed: a new speed this close (relative) to the present one is the same.
 SAME_SPEED_REL = 1e-9
+#: A move whose slowing down begins within this of now is slowing down [s]: the clock's resolution,
+#: so that a change made on this very tick (the same command on two links) counts as made.
+SAME_TIME_S = 1e-6
 # An exponential transient is folded away (replaced by its limit) once it and its first three
 # derivatives are all below this (m, m/s, ... or rad, rad/s, ...): far below any physical effect.
 DECAY_TOL = 1e-12
@@ -139,16 +142,19 @@ def changed_speed(t_s: float, moves: list[Move], v1: float, a_max: float) -> tup
     small step up is not a jolt); at the end the second slows to rest before the first begins to.
     Both then cruise, so a later change is the case above.
 
-    A speed within SAME_SPEED_REL of the present one is that speed (a replanning that computes it
-    again along the line changes nothing).
+    A speed within SAME_SPEED_REL of the one the moves are headed for (the peaks of those not yet
+    slowing down) is that speed: a replanning that computes it again along the line, or the same
+    command again (a ground station's retry) in the middle of a change, changes nothing.
     """
+    headed_for = sum(profile.v_peak for start, profile in moves
+                     if t_s < start + profile.t_accel_s + profile.t_cruise_s - SAME_TIME_S)
+    if math.isclose(v1, headed_for, rel_tol=SAME_SPEED_REL):
+        return 0.0, moves
     if any(t_s < start + profile.t_accel_s for start, profile in moves):
         if len(moves) != 1:
             return None
         (start, profile), = moves
         v0, t0_s = profile.v_peak, profile.t_accel_s
-        if math.isclose(v1, v0, rel_tol=SAME_SPEED_REL):
-            return 0.0, moves
         if v1 < v0:
             return None
         jerk_max = JERK_PEAK * v0 / t0_s ** 2                      # the first ramp's peak jerk
@@ -162,8 +168,6 @@ def changed_speed(t_s: float, moves: list[Move], v1: float, a_max: float) -> tup
                for start, profile in moves):
         return None
     v0 = sum(profile.v_peak for _, profile in moves)
-    if math.isclose(v1, v0, rel_tol=SAME_SPEED_REL):
-        return 0.0, moves
     ramp_s = S_ACC_PEAK * max(v0, v1) / a_max
     done_m = sum(profile.sample(t_s - start)[0] for start, profile in moves)
     slowing_m = 0.5 * v0 * ramp_s             # what the cruise at v0 covers while slowing to rest

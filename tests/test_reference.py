@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import example, given
+from hypothesis import assume, example, given
 from hypothesis import strategies as st
 from oracle import SETTINGS
 from oracle.strategies import rotations, vectors
@@ -584,6 +584,25 @@ def test_change_speed_while_cruising_goes_smoothly_to_the_new_speed_and_stops_on
     t_end = t_change + 300.0 / min(v0, v1)
     assert ref.is_settled(t_end)
     assert np.array_equal(ref.sample(t_end)["p_W_m"], [200.0, 0.0, 1.0])
+
+
+@SETTINGS
+@given(st.floats(0.5, 8.0), st.floats(0.5, 8.0), st.floats(1.0, 6.0), st.floats(0.0, 1.0))
+def test_the_same_speed_again_in_the_middle_of_a_change_changes_nothing(v0, v1, a_max, when):
+    """A DO_CHANGE_SPEED repeated while the first still takes effect (MAVSDK resends a command whose
+    ACK is late): the move goes on as the first made it. Replanned, it braked and sped up at once,
+    and the sum went back up (2.32 m/s rising while it slowed from 2.5 to 1)."""
+    assume(not math.isclose(v0, v1, rel_tol=1e-3))
+    once, profile = cruising_move(v0, a_max, 400.0)
+    twice, _ = cruising_move(v0, a_max, 400.0)
+    t_change = profile.t_accel_s + 0.01
+    ramp_s = 1.875 * max(v0, v1) / a_max
+    t_again = t_change + when * ramp_s
+    assume(once.change_speed(t_change, v1, a_max))          # room left for it
+    assert twice.change_speed(t_change, v1, a_max)
+    assert twice.change_speed(t_again, v1, a_max)
+    for t in t_again + np.linspace(0.0, ramp_s, 50):
+        assert max_field_gap(twice.sample(t), once.sample(t).copy()) == 0.0
 
 
 @SETTINGS

@@ -3,9 +3,11 @@
 IMU (gyro, accelerometer) every tick; magnetometer, barometer and GPS at their own rates (the
 nearest whole number of ticks), phase-shifted so that they do not fall due on one tick. Models
 and default parameters (docs/sensors.md says where each comes from):
-  gyro, accel   scale * truth + bias + white noise, clipped to the range; the bias a Gauss-Markov
-                process from a turn-on value (PX4's Gazebo IMU plugin, ADIS16448 defaults), stepped
-                every BIAS_STEP_TICKS ticks with its exact discrete transition;
+  gyro, accel   scale * truth + bias + white noise, clipped to the range (each clipped axis sample
+                counted); the bias a Gauss-Markov process from a turn-on value (PX4's Gazebo IMU
+                plugin, ADIS16448 defaults), stepped every BIAS_STEP_TICKS ticks with its exact
+                discrete transition; and PX4's vibration metrics of what they deliver (VehicleIMU:
+                the length of the change from one sample to the next, filtered 0.99 / 0.01);
   magnetometer  Earth's field at home in the body, + offsets + white noise (PX4 sensor_mag_sim);
   barometer     the standard atmosphere at the plant's altitude + white noise + drift + offset
                 (PX4 sensor_baro_sim);
@@ -81,8 +83,14 @@ IMU_READING = np.dtype([
     ("accel_B_mps2", "f8", (3,)),           # the accelerometer's (specific force) [m/s^2; B]
     ("gyro_bias_B_radps", "f8", (3,)),      # the sensors' true biases (the estimator does not read them)
     ("accel_bias_B_mps2", "f8", (3,)),
-    ("clips", "i8"),                        # axis samples clipped to the range
+    ("gyro_clips", "i8", (3,)),             # axis samples clipped to the range, per axis
+    ("accel_clips", "i8", (3,)),
+    ("gyro_vibration_radps", "f8"),         # PX4's vibration metrics (the module docstring)
+    ("accel_vibration_mps2", "f8"),
 ])
+
+#: The vibration metrics' filter, per sample (VehicleIMU::UpdateAccelVibrationMetrics).
+VIBRATION_KEEP = 0.99
 
 BARO_READING = np.dtype([
     ("pressure_Pa", "f8"),
@@ -289,14 +297,21 @@ def _deliver(sen, code: int, out: np.ndarray, x0: float, x1: float, x2: float, n
 
 
 @njit(cache=True)
-def _clip(x: float, limit: float, imu) -> float:
+def _clip(x: float, limit: float, clips: np.ndarray, axis: int) -> float:
     if x > limit:
-        imu["clips"] += 1
+        clips[axis] += 1
         return limit
     if x < -limit:
-        imu["clips"] += 1
+        clips[axis] += 1
         return -limit
     return x
+
+
+@njit(cache=True)
+def _vibration(metric: float, last: tuple, x0: float, x1: float, x2: float) -> float:
+    """The metric after a sample (x0, x1, x2) that followed the reading `last` (3 floats)."""
+    change = math.sqrt((x0 - last[0]) ** 2 + (x1 - last[1]) ** 2 + (x2 - last[2]) ** 2)
+    return VIBRATION_KEEP * metric + (1.0 - VIBRATION_KEEP) * change
 
 
 # ----------------------------------------------------------------------------- the sensors
@@ -311,15 +326,21 @@ def _imu(cfg, sen, truth, tick: int, time_us: int) -> None:
             gb[i] = cfg["gyro_bias_phi"] * gb[i] + cfg["gyro_bias_step_radps"] * normal(rng)
             ab[i] = cfg["accel_bias_phi"] * ab[i] + cfg["accel_bias_step_mps2"] * normal(rng)
     omega, force = truth["omega_B_radps"], truth["specific_force_B_mps2"]
-    g_lim, a_lim = cfg["gyro_range_radps"], cfg["accel_range_mps2"]
-    g0 = _clip(cfg["gyro_scale"] * omega[0] + gb[0] + cfg["gyro_noise_radps"] * normal(rng), g_lim, imu)
-    g1 = _clip(cfg["gyro_scale"] * omega[1] + gb[1] + cfg["gyro_noise_radps"] * normal(rng), g_lim, imu)
-    g2 = _clip(cfg["gyro_scale"] * omega[2] + gb[2] + cfg["gyro_noise_radps"] * normal(rng), g_lim, imu)
-    a0 = _clip(cfg["accel_scale"] * force[0] + ab[0] + cfg["accel_noise_mps2"] * normal(rng), a_lim, imu)
-    a1 = _clip(cfg["accel_scale"] * force[1] + ab[1] + cfg["accel_noise_mps2"] * normal(rng), a_lim, imu)
-    a2 = _clip(cfg["accel_scale"] * force[2] + ab[2] + cfg["accel_noise_mps2"] * normal(rng), a_lim, imu)
-    _deliver(sen, GYRO, imu["gyro_B_radps"], g0, g1, g2, 3, g_lim, time_us)
-    _deliver(sen, ACCEL, imu["accel_B_mps2"], a0, a1, a2, 3, a_lim, time_us)
+    g_lim, a_lim, gc, ac = cfg["gyro_range_radps"], cfg["accel_range_mps2"], imu["gyro_clips"], imu["accel_clips"]
+    g0 = _clip(cfg["gyro_scale"] * omega[0] + gb[0] + cfg["gyro_noise_radps"] * normal(rng), g_lim, gc, 0)
+    g1 = _clip(cfg["gyro_scale"] * omega[1] + gb[1] + cfg["gyro_noise_radps"] * normal(rng), g_lim, gc, 1)
+    g2 = _clip(cfg["gyro_scale"] * omega[2] + gb[2] + cfg["gyro_noise_radps"] * normal(rng), g_lim, gc, 2)
+    a0 = _clip(cfg["accel_scale"] * force[0] + ab[0] + cfg["accel_noise_mps2"] * normal(rng), a_lim, ac, 0)
+    a1 = _clip(cfg["accel_scale"] * force[1] + ab[1] + cfg["accel_noise_mps2"] * normal(rng), a_lim, ac, 1)
+    a2 = _clip(cfg["accel_scale"] * force[2] + ab[2] + cfg["accel_noise_mps2"] * normal(rng), a_lim, ac, 2)
+    gyro, accel = imu["gyro_B_radps"], imu["accel_B_mps2"]
+    g_last, a_last = (gyro[0], gyro[1], gyro[2]), (accel[0], accel[1], accel[2])
+    _deliver(sen, GYRO, gyro, g0, g1, g2, 3, g_lim, time_us)
+    _deliver(sen, ACCEL, accel, a0, a1, a2, 3, a_lim, time_us)
+    if sen["updated"][GYRO]:
+        imu["gyro_vibration_radps"] = _vibration(imu["gyro_vibration_radps"], g_last, gyro[0], gyro[1], gyro[2])
+    if sen["updated"][ACCEL]:
+        imu["accel_vibration_mps2"] = _vibration(imu["accel_vibration_mps2"], a_last, accel[0], accel[1], accel[2])
 
 
 @njit(cache=True)

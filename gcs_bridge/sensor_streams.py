@@ -192,6 +192,20 @@ def odometry(s, cfg, out) -> None:
 
 
 @njit(cache=True)
+def vibration(s, cfg, out) -> None:
+    """As PX4 fills it (streams/VIBRATION.hpp, its own use of the fields): vibration_x the gyro's
+    coning metric, 0 here (the IMU delivers one sample a tick: no coning correction to integrate);
+    vibration_y the gyro's and vibration_z the accelerometer's vibration metric; clipping_0 the
+    accelerometer's clipped axis samples since boot (one IMU: clipping_1 and _2 stay 0)."""
+    imu = s["sensors"]["imu"]
+    out["time_usec"] = s["time_us"]
+    out["vibration_x"] = 0.0
+    out["vibration_y"], out["vibration_z"] = imu["gyro_vibration_radps"], imu["accel_vibration_mps2"]
+    clips = imu["accel_clips"]
+    out["clipping_0"] = min(clips[0] + clips[1] + clips[2], 0xFFFFFFFF)
+
+
+@njit(cache=True)
 def sensor_bits(s) -> tuple[int, int, int]:
     """SYS_STATUS's present, enabled and health bits (but PREARM_CHECK's): the sensors fitted and
     sampling, the GPS healthy while the estimator fuses it, the controls while the estimate their

@@ -201,6 +201,10 @@ def expected_fields(msg_type, vehicle, state, params, highres_since_us=0):
                 "current_consumed": round(bat["discharged_mAh"]), "energy_consumed": -1,
                 "battery_remaining": round(bat["remaining"] * 100), "time_remaining": int(bat["time_remaining_s"]),
                 "charge_state": bat["warning"] + 1, "voltages_ext": [0] * 4, "mode": 0, "fault_bitmask": 0}
+    if msg_type == "VIBRATION":
+        return {"time_usec": t_us, "vibration_x": 0.0, "vibration_y": imu["gyro_vibration_radps"],
+                "vibration_z": imu["accel_vibration_mps2"], "clipping_0": int(imu["accel_clips"].sum()),
+                "clipping_1": 0, "clipping_2": 0}
     if msg_type == "SYSTEM_TIME":                  # the Unix time on the simulated clock from the wall clock's
         return {"time_unix_usec": UNIX_AT_BOOT_US + t_us, "time_boot_ms": t_us // 1000}
     if msg_type == "MISSION_CURRENT":              # no mission in this flight; AUTO.TAKEOFF counts as mission mode
@@ -336,3 +340,4 @@ def test_every_streamed_field_is_the_states(home):
     assert f.checked["ATTITUDE"] >= 22 * 150 and f.checked["HIGHRES_IMU"] >= 22 * 50
     assert f.checked["GPS_RAW_INT"] >= 22 * (8 + 5) and f.checked["ODOMETRY"] >= 22 * 30
     assert 24 <= f.checked["SYSTEM_TIME"] <= 26                     # onboard only, 1 Hz
+    assert 2 + 12 <= f.checked["VIBRATION"] <= 3 + 13                # 0.1 Hz and 0.5 Hz

@@ -88,7 +88,33 @@ def test_sensors_without_errors_read_the_truth(q, omega, force, z):
     assert np.array_equal(rig.sen["gps"]["p_W_m"], rig.truth["p_W_m"])
     assert np.array_equal(rig.sen["gps"]["v_W_mps"], rig.truth["v_W_mps"])
     assert rig.sen["gps"]["fix_type"] == 3 and rig.sen["gps"]["satellites_used"] == 10
-    assert all(rig.sen["healthy"]) and imu["clips"] == 0
+    assert all(rig.sen["healthy"]) and not imu["gyro_clips"].any() and not imu["accel_clips"].any()
+
+
+def test_clipped_axis_samples_are_counted_per_axis():
+    rig = Rig({"SIM_ACC_RANGE": 20.0, "SIM_GYRO_RANGE": 2.0})
+    rig.truth["specific_force_B_mps2"], rig.truth["omega_B_radps"] = (0.0, -25.0, 9.81), (3.0, 0.0, -1.0)
+    for _ in range(500):
+        rig.step()
+    imu = rig.sen["imu"]
+    assert imu["accel_clips"].tolist() == [0, 500, 0] and imu["gyro_clips"].tolist() == [500, 0, 0]
+    assert imu["accel_B_mps2"].tolist() == [0.0, -20.0, 9.81] and imu["gyro_B_radps"].tolist() == [2.0, 0.0, -1.0]
+
+
+def test_the_vibration_metric_of_white_noise_is_its_mean_change():
+    """PX4's metric, the change between samples filtered 0.99 / 0.01: for white noise of sigma per
+    axis and sample its mean is E|x_k - x_k-1| = 4 sigma / sqrt(pi) (the change is normal with
+    variance 2 sigma^2 on each of three axes: a chi distribution of three degrees, times sqrt 2 sigma)."""
+    params = ParameterTable()
+    rig = Rig({"SIM_ACC_NOISE": params["SIM_ACC_NOISE"], "SIM_GYRO_NOISE": params["SIM_GYRO_NOISE"]}, seed=3)
+    imu, metrics = rig.sen["imu"], []
+    for k in range(20000):
+        rig.step()
+        if k >= 2000:                           # the filter's start (from a zero reading) forgotten
+            metrics.append((imu["accel_vibration_mps2"], imu["gyro_vibration_radps"]))
+    accel, gyro = np.mean(metrics, axis=0)
+    for metric, density in ((accel, params["SIM_ACC_NOISE"]), (gyro, params["SIM_GYRO_NOISE"])):
+        assert metric == pytest.approx(4.0 * density / math.sqrt(DT_S) / math.sqrt(math.pi), rel=0.03)
 
 
 @settings(max_examples=30, deadline=None)

@@ -91,8 +91,7 @@ CONTROL = np.dtype([
 ])
 
 #: compute's arrays, written before they are read on every evaluation (the caller keeps one per
-#: law: a view of a record's field is free, an allocated array and its slices are not; see
-#: controller.allocation).
+#: law, for the reason controller.allocation gives).
 WORK = np.dtype([
     ("z", "f8", (4,)),                      # eq (19)'s null-space input [rad^2/s^3]
     ("fw", "f8", (3,)),                     # F w [N; B]

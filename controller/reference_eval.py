@@ -176,8 +176,7 @@ def _add_row(ref, q, m, r, value):
 @njit(cache=True)
 def sample(q: np.ndarray, t_s: float, ref) -> None:
     """The reference of program q at t_s (before q's next fold) into the REFERENCE record ref.
-    It is built up in ref's own fields: a view of a record's field is free, an allocated array
-    and its slices are not (see controller.allocation)."""
+    It is built up in ref's own fields, not in arrays of its own (controller.allocation says why)."""
     rows, has_piece, n_seg, n_fac = int(q[H_ROWS]), q[H_PIECE] != 0.0, int(q[H_SEGMENTS]), int(q[H_FACTORS])
     rot = ref["R_WD"].reshape(9)                       # row-major
     o0, o1, o2 = ref["omega_D_radps"], ref["omega_dot_D_radps2"], ref["omega_ddot_D_radps3"]

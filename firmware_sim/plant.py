@@ -71,9 +71,8 @@ PROPELLERS = np.dtype([
 _SPIN = (1.0, -1.0, 1.0, -1.0)                  # controller.vehicle_model.SPIN_DIRECTION
 _N_STATE = 13                                   # p (3), v (3), q (4), omega (3)
 
-#: step's arrays, written before they are read on every step (the caller keeps one per plant: a
-#: view of a record's field is free, an allocated array and its slices are not; see
-#: controller.allocation).
+#: step's arrays, written before they are read on every step (the caller keeps one per plant, for
+#: the reason controller.allocation gives).
 WORK = np.dtype([
     ("B_R_P", "f8", (4, 9)),                    # B_R_Pi of the tilts, row-major
     ("wrench", "f8", (6,)),                     # eqs (4)-(5) [N, N m; B]

@@ -106,8 +106,7 @@ NAVIGATOR = np.dtype([
 ])
 
 #: The tick's scratch: the arrays the law and the plant compute in, fields of the board's record
-#: because a view of a field costs nothing, where an allocated array costs an allocation and each
-#: slice of it a reference count (controller.allocation).
+#: so that the tick allocates nothing (controller.allocation says why).
 WORK = np.dtype([
     ("law", law.WORK),
     ("plant", plant.WORK),

@@ -106,6 +106,8 @@ WORK = np.dtype([
     ("rotor_accel_radps2", "f8", (4,)),     # their rates,
     ("tilt_rate_radps", "f8", (4,)),        # the tilt rates
     ("tilt_accel_radps2", "f8", (4,)),      # and their rates
+    ("A_S", "f8", (6, 8)),                  # sigma_min_scaled's A S
+    ("gram", "f8", (6, 6)),                 # and (A S) (A S)^T, diagonalised in place
     ("allocation", allocation.WORK),
 ])
 
@@ -313,19 +315,20 @@ def integrate(ctl, dt_s: float) -> None:
 
 
 @njit(cache=True)
-def sigma_min_scaled(model, R_WB: np.ndarray, alpha_rad: np.ndarray, w: np.ndarray) -> float:
+def sigma_min_scaled(model, R_WB: np.ndarray, alpha_rad: np.ndarray, w: np.ndarray, work) -> float:
     """The smallest singular value of A_s = A(alpha, w) S (a diagnostic the law does not use):
-    sqrt of the smallest eigenvalue of A_s A_s^T = J_R N N^T J_R^T, by cyclic Jacobi."""
+    sqrt of the smallest eigenvalue of A_s A_s^T = J_R N N^T J_R^T, by cyclic Jacobi (work: a WORK
+    record)."""
     kf, km, arm = model["k_f_Ns2"], model["k_m_Nms2"], model["arm_length_m"]
     w_scale = model["rotor_speed_rest_radps"] ** 2
-    a = np.zeros((6, 8))
+    a, s = work["A_S"], work["gram"]
     for i in range(4):
         jb, dj = propeller_columns(i, math.sin(alpha_rad[i]), math.cos(alpha_rad[i]), kf, km, arm)
         for col, v, scale in ((i, jb, w_scale), (4 + i, dj, w[i])):
             for r in range(3):
                 a[r, col] = (R_WB[r, 0] * v[0] + R_WB[r, 1] * v[1] + R_WB[r, 2] * v[2]) * scale / model["mass_kg"]
                 a[3 + r, col] = v[3 + r] * scale / model["I_B_kgm2"][r]
-    s = _gram(a)
+    _gram(a, s)
     for _ in range(_JACOBI_SWEEPS):
         off = 0.0
         for p in range(5):
@@ -358,13 +361,11 @@ def sigma_min_scaled(model, R_WB: np.ndarray, alpha_rad: np.ndarray, w: np.ndarr
 
 
 @njit(cache=True)
-def _gram(a: np.ndarray) -> np.ndarray:
-    """a a^T for a (6, 8)."""
-    out = np.zeros((6, 6))
+def _gram(a: np.ndarray, out: np.ndarray) -> None:
+    """out = a a^T for a (6, 8)."""
     for r in range(6):
         for c in range(6):
             acc = 0.0
             for k in range(8):
                 acc += a[r, k] * a[c, k]
             out[r, c] = acc
-    return out

@@ -98,12 +98,22 @@ def so3_log(r: np.ndarray) -> np.ndarray:
 
 
 @njit(cache=True)
+def quat_to_rot_rows(q: np.ndarray) -> tuple:
+    """Unit quaternion [w, x, y, z] (4,) -> its rotation matrix as 9 floats, row-major (no array:
+    what the tick uses, where an array would be allocated)."""
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return (1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+            2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
+            2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))
+
+
+@njit(cache=True)
 def quat_to_rot_into(q: np.ndarray, r: np.ndarray) -> None:
     """Unit quaternion [w, x, y, z] (4,) -> its rotation matrix, written into r (3, 3)."""
-    w, x, y, z = q[0], q[1], q[2], q[3]
-    r[0, 0], r[0, 1], r[0, 2] = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y)
-    r[1, 0], r[1, 1], r[1, 2] = 2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x)
-    r[2, 0], r[2, 1], r[2, 2] = 2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y)
+    m = quat_to_rot_rows(q)
+    r[0, 0], r[0, 1], r[0, 2] = m[0], m[1], m[2]
+    r[1, 0], r[1, 1], r[1, 2] = m[3], m[4], m[5]
+    r[2, 0], r[2, 1], r[2, 2] = m[6], m[7], m[8]
 
 
 @njit(cache=True)

@@ -184,7 +184,8 @@ def run_ticks(config: np.ndarray, state: np.ndarray, program: np.ndarray, n_tick
         sense_and_estimate(cfg, s)
         if s["drive"]["mode"] == DRIVE_LAW and s["tick"] % cfg["diagnostic_ticks"] == 0:
             ctl = s["control"]
-            ctl["sigma_min_A"] = law.sigma_min_scaled(cfg["model"], s["estimate"]["R_WB"], ctl["alpha_rad"], ctl["w"])
+            ctl["sigma_min_A"] = law.sigma_min_scaled(cfg["model"], s["estimate"]["R_WB"], ctl["alpha_rad"], ctl["w"],
+                                                      s["work"]["law"])
         done += 1
     return done
 

@@ -133,7 +133,7 @@ def mix(cal, rotor_speed_cmd_radps: np.ndarray, tilt_cmd_rad: np.ndarray, out) -
 def disarmed(cal, out) -> None:
     """The disarmed outputs into out: ESCs at zero speed, servos at trim (moved into their range
     if the trim lies outside it); nothing flagged."""
-    zero = np.zeros(4)
+    zero = (0.0, 0.0, 0.0, 0.0)
     mix(cal, zero, zero, out)
     for i in range(8):
         out["saturated"][i] = 0

@@ -32,7 +32,7 @@ import numpy as np
 from numba import njit
 
 from controller.model import arm_rotation
-from controller.rotations import quat_to_rot_into
+from controller.rotations import quat_to_rot_into, quat_to_rot_rows
 
 #: The rigid-body state of B and what an accelerometer in it feels.
 PLANT = np.dtype([
@@ -206,9 +206,7 @@ def _derivatives(model, ground, props, rp, wrench, j_inv, contact, x: np.ndarray
     i_b, i_p, km = model["I_B_kgm2"], model["I_P_kgm2"], model["k_m_Nms2"]
     w0, w1, w2 = x[10], x[11], x[12]
     q0, q1, q2, q3 = x[6], x[7], x[8], x[9]
-    r = (1.0 - 2.0 * (q2 * q2 + q3 * q3), 2.0 * (q1 * q2 - q0 * q3), 2.0 * (q1 * q3 + q0 * q2),
-         2.0 * (q1 * q2 + q0 * q3), 1.0 - 2.0 * (q1 * q1 + q3 * q3), 2.0 * (q2 * q3 - q0 * q1),
-         2.0 * (q1 * q3 - q0 * q2), 2.0 * (q2 * q3 + q0 * q1), 1.0 - 2.0 * (q1 * q1 + q2 * q2))
+    r = quat_to_rot_rows(x[6:10])
     touching = 0
     if ground["enabled"] and x[2] - ground["z_m"] < ground["reach_m"]:
         touching = _contact(ground, x, r, contact)

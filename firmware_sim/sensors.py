@@ -31,7 +31,7 @@ import math
 import numpy as np
 from numba import njit
 
-from controller.rotations import quat_to_rot
+from controller.rotations import quat_to_rot_rows
 
 #: Sensor codes: the index into the per-sensor arrays, and MAVLink's FAILURE_UNIT number.
 GYRO, ACCEL, MAG, BARO, GPS = range(5)
@@ -346,14 +346,13 @@ def _imu(cfg, sen, truth, tick: int, time_us: int) -> None:
 @njit(cache=True)
 def _mag(cfg, sen, truth, time_us: int) -> None:
     """Earth's field in the body, R_WB^T field_W, with offsets and noise."""
-    R_WB = quat_to_rot(truth["q_WB"])
+    r = quat_to_rot_rows(truth["q_WB"])
     field, offset, sigma = cfg["earth_field_W_gauss"], cfg["mag_offset_B_gauss"], cfg["mag_noise_gauss"]
     rng = sen["rng"]
-    m = np.empty(3)
-    for i in range(3):
-        m[i] = (R_WB[0, i] * field[0] + R_WB[1, i] * field[1] + R_WB[2, i] * field[2] + offset[i]
-                + sigma * normal(rng))
-    _deliver(sen, MAG, sen["mag_B_gauss"], m[0], m[1], m[2], 3, MAG_FULL_SCALE_GAUSS, time_us)
+    m0 = r[0] * field[0] + r[3] * field[1] + r[6] * field[2] + offset[0] + sigma * normal(rng)
+    m1 = r[1] * field[0] + r[4] * field[1] + r[7] * field[2] + offset[1] + sigma * normal(rng)
+    m2 = r[2] * field[0] + r[5] * field[1] + r[8] * field[2] + offset[2] + sigma * normal(rng)
+    _deliver(sen, MAG, sen["mag_B_gauss"], m0, m1, m2, 3, MAG_FULL_SCALE_GAUSS, time_us)
 
 
 @njit(cache=True)

@@ -234,7 +234,7 @@ def smallest_singular_value_of_A_S(model, R_WB, alpha_rad, w) -> float:
 @given(st.sampled_from((MODEL, ODD_MODEL)), rotations(), tilts(), flight_w())
 def test_sigma_min_scaled_is_the_smallest_singular_value_of_A_S(model, R_WB, alpha_rad, w):
     expected = smallest_singular_value_of_A_S(model, R_WB, alpha_rad, w)
-    assert abs(law.sigma_min_scaled(model, R_WB, alpha_rad, w) - expected) <= 1e-12 * expected
+    assert abs(law.sigma_min_scaled(model, R_WB, alpha_rad, w, law.make_work()) - expected) <= 1e-12 * expected
 
 
 def test_sigma_min_scaled_at_vanishing_tilts():
@@ -244,7 +244,8 @@ def test_sigma_min_scaled_at_vanishing_tilts():
     (NUMBA_DISABLE_JIT=1) numpy warns, which is an error here."""
     alpha_rad = np.full(4, 1e-200)
     expected = smallest_singular_value_of_A_S(MODEL, np.eye(3), alpha_rad, hover_w(MODEL))
-    assert abs(law.sigma_min_scaled(MODEL, np.eye(3), alpha_rad, hover_w(MODEL)) - expected) <= 1e-12 * expected
+    assert abs(law.sigma_min_scaled(MODEL, np.eye(3), alpha_rad, hover_w(MODEL), law.make_work())
+               - expected) <= 1e-12 * expected
 
 
 def test_golden_reference_errors_of_eqs_15_to_17():

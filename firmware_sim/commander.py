@@ -372,6 +372,8 @@ class Commander:
                 self._landing_candidate_us = None
 
     def _handle_failures(self, now_us: int) -> None:
+        for text in self.failures.clipping(now_us):
+            self._emit(EventKind.FAULT, Severity.CRITICAL, text)
         on_ground = self.phase is not Phase.FLYING or self._p_W_m.item(2) < _NEAR_GROUND_M
         crash = self.failures.crash(self.armed and on_ground)
         if crash and not self.crashed:

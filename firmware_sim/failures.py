@@ -9,7 +9,8 @@ The commander decides what to do (firmware_sim.commander); this module finds and
   commander knows it: the law not flying, or the estimate within half a metre of the ground);
 - whether the vehicle is at rest, to arm (the estimate's speed, the accelerometer's range check);
 - the law's output or the plant's state not valid (counted by the tick): unrecoverable;
-- a sensor fitted that has gone silent (pre-arm), and the estimate no longer valid (in flight).
+- a sensor fitted that has gone silent (pre-arm), and the estimate no longer valid (in flight);
+- an IMU that keeps clipping (SENS_IMU_CLPNOTI), as PX4's VehicleIMU says it.
 """
 
 from __future__ import annotations
@@ -30,6 +31,10 @@ from firmware_sim.sensors import ACCEL, STANDARD_GRAVITY_MPS2, silent_sensors
 AT_REST_MPS = 0.5
 #: ... and the accelerometer's specific force within these [m/s^2] (PX4's accelerometer check).
 AT_REST_ACCEL_MPS2 = (4.0, 15.0)
+#: PX4's clipping notice (VehicleIMU): more than this many clipped axis samples since the last ...
+CLIP_NOTICE_SAMPLES = 1000
+#: ... and not within this of it [us].
+CLIP_NOTICE_US = 3_000_000
 
 
 @dataclass(frozen=True)
@@ -54,6 +59,8 @@ class FailureMonitor:
         self._failures = field_view(state, "counters.actuator_failures")
         self._invalid = field_view(state, "counters.control_invalid"), field_view(state, "counters.plant_invalid")
         self._estimator_phase = field_view(state, "estimator.phase")
+        self._clips = (("Gyro", field_view(state, "sensors.imu.gyro_clips")),
+                       ("Accel", field_view(state, "sensors.imu.accel_clips")))
         self._valid = tuple((field_view(state, f"estimator.status.{flag}"), what) for flag, what in (
             ("attitude_valid", "Attitude"), ("vertical_valid", "Height"), ("horizontal_valid", "Position")))
         self.reset()
@@ -64,6 +71,22 @@ class FailureMonitor:
         self._known_servos = [False] * 4
         self._failures_seen = self._failures.item()
         self._invalid_seen = (self._invalid[0].item(), self._invalid[1].item())
+        self._clip_notices = [(int(clips.sum()), -CLIP_NOTICE_US) for _, clips in self._clips]   # (count, when)
+
+    def clipping(self, now_us: int) -> list[str]:
+        """PX4's words for a gyro or accelerometer that keeps clipping (SENS_IMU_CLPNOTI): more
+        than CLIP_NOTICE_SAMPLES clipped axis samples since its last notice, and not within
+        CLIP_NOTICE_US of it."""
+        if not self.params["SENS_IMU_CLPNOTI"]:
+            return []
+        texts = []
+        for k, (name, clips) in enumerate(self._clips):
+            total = int(clips.sum())
+            seen, said_us = self._clip_notices[k]
+            if total > seen + CLIP_NOTICE_SAMPLES and now_us - said_us > CLIP_NOTICE_US:
+                self._clip_notices[k] = (total, now_us)
+                texts.append(f"{name} 0 clipping, not safe to fly!")
+        return texts
 
     def new_actuator_failures(self) -> list[ActuatorFailure]:
         """Actuators the failure detector found failed since the last call."""

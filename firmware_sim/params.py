@@ -224,6 +224,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("SIM_ACC_BIAS0", 0.196, "m/s^2", 0.0, 5.0, "Accelerometer turn-on bias, standard deviation (Gazebo)"),
     _float("SIM_ACC_SCALE", 1.0, "", 0.5, 1.5, "Accelerometer scale factor"),
     _float("SIM_ACC_RANGE", 156.9, "m/s^2", 10.0, 2000.0, "Accelerometer range, +- (16 g)"),
+    _int("SENS_IMU_CLPNOTI", 1, "", 0, 1, "1: say when the gyro or accelerometer keeps clipping (PX4)"),
     _int("SENS_EN_MAGSIM", 1, "", 0, 1, "1: the simulated magnetometer is fitted", live=False),
     _float("SIM_MAG_RATE", 50.0, "Hz", 1.0, 200.0, "Magnetometer sample rate (PX4 SIH)", live=False),
     _float("SIM_MAG_NOISE", 0.02, "gauss", 0.0, 1.0, "Magnetometer noise, standard deviation (PX4 sensor_mag_sim)"),

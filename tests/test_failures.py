@@ -290,3 +290,33 @@ def test_random_fault_sequences_never_stop_the_emulator(faults, setpoint):
     assert s["time_us"] == 16_000_000
     assert v.set_mode(FlightMode.HOLD).accepted
     assert v.disarm(force=True).accepted and not v.armed
+
+
+def test_an_imu_that_keeps_clipping_is_said_as_px4_says_it():
+    """VehicleIMU's notice: more than 1000 clipped axis samples since the last, at most every 3 s;
+    for the gyro and the accelerometer apart; none with SENS_IMU_CLPNOTI = 0."""
+    from firmware_sim.failures import FailureMonitor
+    from firmware_sim.state import BOARD_STATE
+    params = ParameterTable()
+    state = np.zeros(1, BOARD_STATE)[0]
+    monitor = FailureMonitor(params, state, lambda: None)
+    accel, gyro = state["sensors"]["imu"]["accel_clips"], state["sensors"]["imu"]["gyro_clips"]
+    accel[2] = 1000
+    assert monitor.clipping(1_000_000) == []
+    accel[2], gyro[0] = 1001, 700
+    assert monitor.clipping(1_000_000) == ["Accel 0 clipping, not safe to fly!"]
+    accel[0], gyro[1] = 2000, 400
+    assert monitor.clipping(3_999_999) == ["Gyro 0 clipping, not safe to fly!"]     # the accel's: not yet 3 s
+    assert monitor.clipping(4_000_001) == ["Accel 0 clipping, not safe to fly!"]
+    params.set("SENS_IMU_CLPNOTI", 0)
+    accel[1] = 10_000
+    assert monitor.clipping(9_000_000) == []
+
+
+def test_an_accelerometer_clipping_on_the_ground_is_said_critically():
+    """A range just above gravity and noise that crosses it: the vehicle says so, as a critical event."""
+    v = Vehicle(ParameterTable({"SIM_ACC_RANGE": 10.0, "SIM_ACC_NOISE": 0.03}))
+    v.step(8 * v.tick_hz)
+    said = [e for e in v.events if e.text == "Accel 0 clipping, not safe to fly!"]
+    assert said and all(e.severity is Severity.CRITICAL and e.kind is EventKind.FAULT for e in said)
+    assert v.state["sensors"]["imu"]["accel_clips"][2] > 1000

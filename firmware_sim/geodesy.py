@@ -12,13 +12,13 @@ import math
 
 from numba import njit
 
+#: PX4's CONSTANTS_RADIUS_OF_EARTH [m].
+EARTH_RADIUS_M = 6371000.0
+
+
 def horizontal_distance_m(a_W_m, b_W_m) -> float:
     """The horizontal distance between two points (3,) [m; W]."""
     return math.hypot(float(a_W_m[0] - b_W_m[0]), float(a_W_m[1] - b_W_m[1]))
-
-
-#: PX4's CONSTANTS_RADIUS_OF_EARTH [m].
-EARTH_RADIUS_M = 6371000.0
 
 
 @njit(cache=True)

@@ -198,15 +198,13 @@ def received_payload_bytes(msg: mavlink.MAVLink_message, offset: int, size: int)
     float field's bits exactly; zeros where MAVLink 2 trimmed them, and past a MAVLink 1 payload,
     which has no extensions)."""
     buf = bytes(msg.get_msgbuf())
-    if not buf:
-        return bytes(size)
-    header = V2_HEADER_BYTES if buf[0] == mavlink.PROTOCOL_MARKER_V2 else V1_HEADER_BYTES
-    return buf[header:header + buf[1]][offset:offset + size].ljust(size, b"\0")
+    return (payload_of(buf) if buf else b"")[offset:offset + size].ljust(size, b"\0")
 
 
 def payload_of(frame: bytes) -> bytes:
-    """A MAVLink 2 frame's payload, as sent (trailing zeros trimmed)."""
-    return frame[V2_HEADER_BYTES:V2_HEADER_BYTES + frame[1]]
+    """A MAVLink 1 or 2 frame's payload, as sent (in MAVLink 2, trailing zeros trimmed)."""
+    header = V2_HEADER_BYTES if frame[0] == mavlink.PROTOCOL_MARKER_V2 else V1_HEADER_BYTES
+    return frame[header:header + frame[1]]
 
 
 def thrust_body_of(msg: mavlink.MAVLink_set_attitude_target_message) -> np.ndarray:

@@ -86,3 +86,36 @@ def test_a_changed_kernel_file_is_noticed_and_every_kernel_file_s_cache_removed(
     assert run(tree, check, NUMBA_CACHE_DIR=str(cache)).strip() == "False"
     removed = int(run(tree, "from tools import compile as k; print(k.invalidate())", NUMBA_CACHE_DIR=str(cache)))
     assert removed >= len(cached) and not [p for p in cache.rglob("rotations.*.nbi")]   # another file's kernels too
+
+
+FLIGHT_AFTER_PRELOAD = """
+import json, time
+from controller.trajectories import paper_simulation_2
+from firmware_sim.vehicle import Vehicle
+from gcs_bridge.sitl import SitlPorts, sitl_bridge
+from gcs_bridge.zenoh_bus.publisher import ZenohPublisher
+from gcs_bridge.zenoh_bus.session import session_config
+from tools import compile as kernels
+
+preloaded = kernels.preload()
+before = {name: len(signatures) for name, signatures in kernels.loaded_entry_points().items()}
+vehicle = Vehicle()
+with sitl_bridge(vehicle, SitlPorts(0, 9, 0, 9)) as bridge, ZenohPublisher.open(session_config(), vehicle) as publisher:
+    bridge.attach(vehicle)
+    publisher.attach()
+    vehicle.fly_trajectory(paper_simulation_2().lifted(5.0))
+    vehicle.step(int(paper_simulation_2().duration_s * vehicle.tick_hz) + 1000)
+    vehicle.inject_fault("motor_stop", 2)
+    vehicle.step(1000)
+after = {name: len(signatures) for name, signatures in kernels.loaded_entry_points().items()}
+print(json.dumps({"preloaded": preloaded, "loaded_in_flight": sorted(n for n in after if after[n] != before.get(n))}))
+"""
+
+
+def test_a_start_preloads_every_kernel_a_flight_then_calls():
+    """A kernel loads from the cache on its first call, milliseconds in the middle of a real-time
+    flight: `tiltquad sim` preloads them. A flight through the paper's square and a rotor
+    failure, with both links and zenoh, then loads nothing (the suite's cache: conftest built it)."""
+    result = json.loads(run(ROOT, FLIGHT_AFTER_PRELOAD).splitlines()[-1])
+    assert result["preloaded"] > 20
+    assert result["loaded_in_flight"] == []

@@ -39,7 +39,7 @@ from typing import Callable
 import numpy as np
 
 import gcs_bridge  # noqa: F401  (MAVLink 2 before pymavlink is imported)
-from tools import bench_fleet, bench_realtime
+from tools import bench_fleet, bench_realtime, compile as kernels
 from tools.ports import free_port
 
 HELP = "measure the loop: lockstep speed, real-time lateness, command round trip, start-up, memory"
@@ -363,6 +363,7 @@ def run_all(args: argparse.Namespace) -> dict:
     results: dict = {}
     load_at_start = os.getloadavg()[0]
     steal_at_start_ms, wall_at_start_s = bench_realtime.steal_ms(), time.monotonic()
+    kernels.preload()           # as `tiltquad sim` starts: no kernel loads inside a measured run
     lockstep = measure_lockstep(args.flight_s, args.repeats)
     tick_us = lockstep.pop("tick_us")
     cpu = bench_loop_cpu(args.loop_cpu)

@@ -11,6 +11,12 @@ would keep their old code after those changed. So a digest of every file with ke
 numba's version) is kept in the cache beside the board's kernels (KERNELS_STAMP); when it
 differs, the cached kernels of all those files are removed, and everything compiles anew by
 flying the workloads a start flies (`warm`).
+
+A kernel loads from the cache on its first call: milliseconds each, which a real-time loop cannot
+spare mid-flight (a rotor failure's first hover solution, a reference's first fold). So the build
+also records the kernels Python calls, with their signatures, as a start that flies the same
+workloads finds them (ENTRY_POINTS, written by a second process that loads them from the cache),
+and `tiltquad sim` loads them all before its first tick (`preload`).
 """
 
 from __future__ import annotations
@@ -19,7 +25,10 @@ import argparse
 import hashlib
 import importlib
 import json
+import logging
 import os
+import pickle
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -30,6 +39,9 @@ HELP = "compile every kernel into numba's cache (the set-up step; a start then l
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("controller", "firmware_sim", "gcs_bridge")
 KERNELS_STAMP = "tiltquad_kernels.json"
+ENTRY_POINTS = "tiltquad_entry_points.pkl"
+
+log = logging.getLogger(__name__)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -75,6 +87,68 @@ def _cache_dirs(modules: list[str]) -> dict[str, Path]:
 
 def _stamp_path(dirs: dict[str, Path]) -> Path:
     return dirs["firmware_sim.board"] / KERNELS_STAMP
+
+
+def _entry_points_path(dirs: dict[str, Path]) -> Path:
+    return dirs["firmware_sim.board"] / ENTRY_POINTS
+
+
+def loaded_entry_points() -> dict[str, list]:
+    """The kernels this process has called from Python, 'module:qualname' -> their signatures. (In
+    a process that loads the kernels from the cache, a kernel another kernel calls has none: it
+    is compiled into its caller.)"""
+    from numba.core.dispatcher import Dispatcher
+
+    called = {}
+    for name in kernel_modules():
+        for value in vars(importlib.import_module(name)).values():
+            if isinstance(value, Dispatcher) and value.py_func.__module__ == name and value.overloads:
+                called[f"{name}:{value.py_func.__qualname__}"] = list(value.signatures)
+    return called
+
+
+def _record_entry_points(path: Path) -> None:
+    """Fly `warm` with the kernels from the cache and record what it called (ENTRY_POINTS)."""
+    warm()
+    modules = kernel_modules()
+    partial = path.with_name(f"{path.name}.{os.getpid()}")       # a start never reads half of it
+    partial.write_bytes(pickle.dumps({"digest": _digest(modules), "kernels": loaded_entry_points()}))
+    os.replace(partial, path)
+
+
+def record_entry_points(dirs: dict[str, Path]) -> None:
+    """Write ENTRY_POINTS, from a second process: in one that compiled them, every kernel looks called."""
+    recorder = subprocess.run([sys.executable, "-m", "tools.compile", "--record-entry-points",
+                               str(_entry_points_path(dirs))], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True, cwd=ROOT)
+    if recorder.returncode != 0:
+        print(f"tiltquad compile: cannot record the kernels a start loads ({recorder.stderr.strip()[-500:]})",
+              file=sys.stderr)
+
+
+def preload() -> int:
+    """Load from the cache every kernel the build's record lists (none without a record of the
+    present sources); returns how many signatures were loaded."""
+    if jit_disabled():
+        return 0
+    modules = kernel_modules()
+    path = _entry_points_path(_cache_dirs(modules))
+    try:
+        record = pickle.loads(path.read_bytes())
+    except (OSError, pickle.UnpicklingError, AttributeError, ImportError, EOFError) as exc:
+        log.warning("kernels not preloaded: no record of them (%s); each loads on its first call", exc)
+        return 0
+    if record.get("digest") != _digest(modules):
+        log.warning("kernels not preloaded: their record is of other sources; each loads on its first call")
+        return 0
+    loaded = 0
+    for key, signatures in record["kernels"].items():
+        module, qualname = key.split(":")
+        kernel = getattr(importlib.import_module(module), qualname)
+        for signature in signatures:
+            kernel.compile(signature)
+            loaded += 1
+    return loaded
 
 
 def is_current() -> bool:
@@ -159,19 +233,30 @@ def build(note: Callable[[str], None] | None = None) -> float:
     invalidate()
     warm()
     modules = kernel_modules()
-    stamp = _stamp_path(_cache_dirs(modules))
+    dirs = _cache_dirs(modules)
+    stamp = _stamp_path(dirs)
     try:
         stamp.parent.mkdir(parents=True, exist_ok=True)
         stamp.write_text(json.dumps({"digest": _digest(modules)}))
     except OSError as exc:      # a cache numba cannot write either: every start compiles
         print(f"tiltquad compile: cannot record the cache's digest ({exc})", file=sys.stderr)
+        return time.perf_counter() - t0
+    record_entry_points(dirs)
     return time.perf_counter() - t0
 
 
 def ensure(note: Callable[[str], None] | None = None) -> float:
-    """build() unless the cache is current (or numba's JIT is off); returns the seconds spent."""
-    if jit_disabled() or is_current():
+    """build() unless the cache is current (or numba's JIT is off), else the record of what a start
+    loads if it is missing; returns the seconds spent."""
+    if jit_disabled():
         return 0.0
+    if is_current():
+        dirs = _cache_dirs(kernel_modules())
+        if _entry_points_path(dirs).exists():
+            return 0.0
+        t0 = time.perf_counter()
+        record_entry_points(dirs)
+        return time.perf_counter() - t0
     return build(note)
 
 
@@ -180,9 +265,17 @@ def run(args: argparse.Namespace) -> int:
         print("tiltquad compile: NUMBA_DISABLE_JIT is set: the kernels run as plain Python, nothing to compile")
         return 0
     if not args.force and is_current():
+        ensure()            # the record of what a start loads, if it is missing
         where = os.environ.get("NUMBA_CACHE_DIR") or "beside the sources"
         print(f"tiltquad compile: the kernels in numba's cache are current ({where})")
         return 0
     seconds = build(lambda text: print(f"tiltquad compile: {text}", flush=True))
     print(f"tiltquad compile: done in {seconds:.1f} s")
     return 0
+
+
+if __name__ == "__main__":
+    if len(sys.argv) == 3 and sys.argv[1] == "--record-entry-points":
+        _record_entry_points(Path(sys.argv[2]))
+    else:
+        sys.exit("usage: python -m tools.compile --record-entry-points PATH  (tiltquad compile runs it)")

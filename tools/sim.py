@@ -263,6 +263,7 @@ def run(args: argparse.Namespace) -> int:
         overrides = parameter_overrides(args)
         faults = [parse_fault(f) for f in args.fault]
         kernels.ensure(lambda text: print(f"tiltquad sim: {text}", flush=True))
+        kernels.preload()
         vehicles = fleet.make_vehicles(args.instance, overrides, positions, realtime=not args.lockstep)
     except (ParameterError, ValueError) as exc:
         print(f"tiltquad sim: {exc}", file=sys.stderr)

@@ -452,7 +452,7 @@ class Commander:
         s["fd"]["rotor_failed"], s["fd"]["servo_failed"] = 0, 0
         s["control"]["rotor_locked"], s["control"]["tilt_locked"] = 0, 0
         failure_detector.follow(s["fd"], s["esc"], s["servo"])
-        self.failures.reset()
+        self.failures.reset(self.now_us)
         self._tilt_constraint = self._failure_mode = None
         self.mode = self._mode_after_disarm = FlightMode.HOLD
         self.reference = self._reference_here()

@@ -33,7 +33,7 @@ AT_REST_MPS = 0.5
 AT_REST_ACCEL_MPS2 = (4.0, 15.0)
 #: PX4's clipping notice (VehicleIMU): more than this many clipped axis samples since the last ...
 CLIP_NOTICE_SAMPLES = 1000
-#: ... and not within this of it [us].
+#: ... and not within this of it, or of the boot [us].
 CLIP_NOTICE_US = 3_000_000
 
 
@@ -63,20 +63,21 @@ class FailureMonitor:
                        ("Accel", field_view(state, "sensors.imu.accel_clips")))
         self._valid = tuple((field_view(state, f"estimator.status.{flag}"), what) for flag, what in (
             ("attitude_valid", "Attitude"), ("vertical_valid", "Height"), ("horizontal_valid", "Position")))
-        self.reset()
+        self.reset(int(state["time_us"]))
 
-    def reset(self) -> None:
-        """Nothing known (at a reboot)."""
+    def reset(self, boot_us: int) -> None:
+        """Nothing known (at a reboot, at boot_us [us])."""
         self._known_rotors = [False] * 4
         self._known_servos = [False] * 4
         self._failures_seen = self._failures.item()
         self._invalid_seen = (self._invalid[0].item(), self._invalid[1].item())
-        self._clip_notices = [(int(clips.sum()), -CLIP_NOTICE_US) for _, clips in self._clips]   # (count, when)
+        # (count, when): PX4's last notice time starts at its boot, 0 on its clock.
+        self._clip_notices = [(int(clips.sum()), boot_us) for _, clips in self._clips]
 
     def clipping(self, now_us: int) -> list[str]:
         """PX4's words for a gyro or accelerometer that keeps clipping (SENS_IMU_CLPNOTI): more
         than CLIP_NOTICE_SAMPLES clipped axis samples since its last notice, and not within
-        CLIP_NOTICE_US of it."""
+        CLIP_NOTICE_US of it or of the boot."""
         if not self.params["SENS_IMU_CLPNOTI"]:
             return []
         texts = []

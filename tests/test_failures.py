@@ -293,24 +293,30 @@ def test_random_fault_sequences_never_stop_the_emulator(faults, setpoint):
 
 
 def test_an_imu_that_keeps_clipping_is_said_as_px4_says_it():
-    """VehicleIMU's notice: more than 1000 clipped axis samples since the last, at most every 3 s;
-    for the gyro and the accelerometer apart; none with SENS_IMU_CLPNOTI = 0."""
+    """VehicleIMU's notice: more than 1000 clipped axis samples since the last, at most every 3 s
+    and not in the first 3 s after the boot (a reboot too); for the gyro and the accelerometer
+    apart; none with SENS_IMU_CLPNOTI = 0."""
     from firmware_sim.failures import FailureMonitor
     from firmware_sim.state import BOARD_STATE
     params = ParameterTable()
     state = np.zeros(1, BOARD_STATE)[0]
     monitor = FailureMonitor(params, state, lambda: None)
     accel, gyro = state["sensors"]["imu"]["accel_clips"], state["sensors"]["imu"]["gyro_clips"]
+    accel[2] = 5000
+    assert monitor.clipping(3_000_000) == []                                       # the boot's 3 s
     accel[2] = 1000
-    assert monitor.clipping(1_000_000) == []
-    accel[2], gyro[0] = 1001, 700
-    assert monitor.clipping(1_000_000) == ["Accel 0 clipping, not safe to fly!"]
-    accel[0], gyro[1] = 2000, 400
-    assert monitor.clipping(3_999_999) == ["Gyro 0 clipping, not safe to fly!"]     # the accel's: not yet 3 s
-    assert monitor.clipping(4_000_001) == ["Accel 0 clipping, not safe to fly!"]
+    monitor.reset(10_000_000)                                                      # a reboot at 10 s
+    accel[2] = 2000
+    assert monitor.clipping(13_000_000) == []                                      # exactly 1000 more
+    accel[2], gyro[0] = 2001, 700
+    assert monitor.clipping(13_000_000) == []                                      # the reboot's 3 s
+    assert monitor.clipping(13_000_001) == ["Accel 0 clipping, not safe to fly!"]
+    accel[0], gyro[1] = 3000, 400
+    assert monitor.clipping(16_000_000) == ["Gyro 0 clipping, not safe to fly!"]   # the accel's: not yet 3 s
+    assert monitor.clipping(16_000_002) == ["Accel 0 clipping, not safe to fly!"]
     params.set("SENS_IMU_CLPNOTI", 0)
     accel[1] = 10_000
-    assert monitor.clipping(9_000_000) == []
+    assert monitor.clipping(30_000_000) == []
 
 
 def test_an_accelerometer_clipping_on_the_ground_is_said_critically():

@@ -6,6 +6,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 # NUMBA_NRT_STATS counts the compiled code's allocations; it must be set before numba starts.
@@ -35,6 +37,7 @@ print(json.dumps(counts))
 """
 
 
+@pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="counts the compiled code's allocations")
 def test_the_reference_law_mixer_actuators_and_plant_allocate_nothing_per_tick():
     """Their arrays are fields of the board's record (state.WORK): an array allocated in the tick
     costs an allocation and each slice of it two atomic reference counts, which once took a third

@@ -50,6 +50,17 @@ class Flight:
         raise AssertionError(f"timed out waiting for {what}; last: {self.latest.get('LOCAL_POSITION_NED')} "
                              f"{self.latest.get('ATTITUDE')} texts {self.texts[-5:]}")
 
+    def hold(self, sim_s, timeout_s=60.0):
+        """Stream and read until the vehicle's clock (ATTITUDE's time_boot_ms) has gone on by sim_s:
+        the same flight however fast this machine runs the vehicle."""
+        start_ms = self.latest["ATTITUDE"].time_boot_ms
+        deadline = time.monotonic() + timeout_s
+        while self.latest["ATTITUDE"].time_boot_ms - start_ms < sim_s * 1e3:
+            if time.monotonic() >= deadline:
+                raise AssertionError(f"the vehicle's clock did not advance {sim_s} s in {timeout_s} s")
+            self.stream()
+            self.pump(0.05)
+
     def command(self, command, *params):
         p = list(params) + [0.0] * (7 - len(params))
         for _ in range(3):
@@ -109,7 +120,7 @@ def test_pymavlink_flies_the_vehicle(tiltquad_sim):
         flight.stream = position_and_attitude
         flight.until(lambda: flight.at(TARGET_NED, AT_M) and flight.attitude(ROLL_RAD, AT_RAD), 40,
                      "the tilted hover")
-        flight.pump(1.0)
+        flight.hold(2.0)
         assert flight.at(TARGET_NED, AT_M) and flight.attitude(ROLL_RAD, AT_RAD)
 
         flight.stream = lambda: None

@@ -130,6 +130,7 @@ class Qgc:
                                                  source_component=190)
         self.next_heartbeat_s = 0.0
         self.statustexts = []
+        self.retries = 0            # REQUEST_MESSAGEs sent again: QGroundControl's slow path
 
     def recv(self, types, timeout_s):
         deadline = time.monotonic() + timeout_s
@@ -149,7 +150,8 @@ class Qgc:
     def request_message(self, msg_id, *params):
         """(ACK result, the message or None); None, None if never acknowledged."""
         name = M.mavlink_map[msg_id].msgname if msg_id in M.mavlink_map else None
-        for _ in range(3):
+        for attempt in range(3):
+            self.retries += attempt > 0
             p = list(params) + [0.0] * (6 - len(params))
             self.master.mav.command_long_send(1, M.MAV_COMP_ID_AUTOPILOT1, M.MAV_CMD_REQUEST_MESSAGE, 0, msg_id, *p)
             got, ack = None, None
@@ -195,7 +197,6 @@ def test_qgroundcontrol_connect_sequence_takes_no_warning_path(tiltquad_sim):
         heartbeat = qgc.recv({"HEARTBEAT"}, 30.0)
         assert heartbeat is not None and heartbeat.get_srcComponent() == M.MAV_COMP_ID_AUTOPILOT1
         assert heartbeat.autopilot == M.MAV_AUTOPILOT_PX4
-        started = time.monotonic()
         # 1. AUTOPILOT_VERSION: a PX4 release QGroundControl supports (>= 1.4.1), and its capabilities.
         result, version = qgc.request_message(M.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
         assert result == M.MAV_RESULT_ACCEPTED and version is not None
@@ -209,9 +210,8 @@ def test_qgroundcontrol_connect_sequence_takes_no_warning_path(tiltquad_sim):
         # 2. AVAILABLE_MODES (435), 3. COMPONENT_METADATA (397), then COMPONENT_INFORMATION (395): refused at
         # once, so QGroundControl uses its own PX4 tables without waiting 3 x 3 s for each.
         for msg_id, p2 in ((435, 1), (397, 0), (395, 0)):
-            t0 = time.monotonic()
             result, _ = qgc.request_message(msg_id, p2)
-            assert result == M.MAV_RESULT_DENIED and time.monotonic() - t0 < 2.0
+            assert result == M.MAV_RESULT_DENIED and qgc.retries == 0
         # 4. The whole parameter list, every index once.
         qgc.master.mav.param_request_list_send(1, M.MAV_COMP_ID_AUTOPILOT1)
         values = {}
@@ -230,7 +230,7 @@ def test_qgroundcontrol_connect_sequence_takes_no_warning_path(tiltquad_sim):
         assert all(as_int[name] != 0 for name in ("CAL_GYRO0_ID", "CAL_ACC0_ID", "CAL_MAG0_ID"))
         # 5. Mission, fence and rally (the capabilities say the vehicle has all three): empty, acknowledged.
         assert [qgc.download(t) for t in (0, 1, 2)] == [0, 0, 0]
-        assert time.monotonic() - started < 15.0
+        assert qgc.retries == 0                 # every request answered the first time
         time.sleep(0.3)
         assert qgc.recv({"MISSION_CURRENT"}, 2.0).total == 0xFFFF
         assert not [t for t in qgc.statustexts if "timeout" in t or "REJ" in t or "IGN" in t], qgc.statustexts

@@ -71,18 +71,17 @@ def _digest(modules: list[str]) -> str:
     return h.hexdigest()
 
 
-def _cache_dirs(modules: list[str]) -> dict[str, Path]:
-    """module -> the directory numba caches its kernels in, as numba's own locator chose it."""
+def _own_kernels(name: str) -> list:
+    """The compiled kernels module `name` defines (not those it imports)."""
     from numba.core.dispatcher import Dispatcher
 
-    dirs = {}
-    for name in modules:
-        module = importlib.import_module(name)
-        for value in vars(module).values():
-            if isinstance(value, Dispatcher) and value.py_func.__module__ == name:
-                dirs[name] = Path(value.stats.cache_path)
-                break
-    return dirs
+    return [value for value in vars(importlib.import_module(name)).values()
+            if isinstance(value, Dispatcher) and value.py_func.__module__ == name]
+
+
+def _cache_dirs(modules: list[str]) -> dict[str, Path]:
+    """module -> the directory numba caches its kernels in, as numba's own locator chose it."""
+    return {name: Path(kernels[0].stats.cache_path) for name in modules if (kernels := _own_kernels(name))}
 
 
 def _stamp_path(dirs: dict[str, Path]) -> Path:
@@ -97,14 +96,8 @@ def loaded_entry_points() -> dict[str, list]:
     """The kernels this process has called from Python, 'module:qualname' -> their signatures. (In
     a process that loads the kernels from the cache, a kernel another kernel calls has none: it
     is compiled into its caller.)"""
-    from numba.core.dispatcher import Dispatcher
-
-    called = {}
-    for name in kernel_modules():
-        for value in vars(importlib.import_module(name)).values():
-            if isinstance(value, Dispatcher) and value.py_func.__module__ == name and value.overloads:
-                called[f"{name}:{value.py_func.__qualname__}"] = list(value.signatures)
-    return called
+    return {f"{name}:{kernel.py_func.__qualname__}": list(kernel.signatures)
+            for name in kernel_modules() for kernel in _own_kernels(name) if kernel.overloads}
 
 
 def _record_entry_points(path: Path) -> None:
@@ -251,13 +244,18 @@ def ensure(note: Callable[[str], None] | None = None) -> float:
     if jit_disabled():
         return 0.0
     if is_current():
-        dirs = _cache_dirs(kernel_modules())
-        if _entry_points_path(dirs).exists():
-            return 0.0
-        t0 = time.perf_counter()
-        record_entry_points(dirs)
-        return time.perf_counter() - t0
+        return _record_if_missing()
     return build(note)
+
+
+def _record_if_missing() -> float:
+    """The record of what a start loads, if the cache has none; returns the seconds spent."""
+    dirs = _cache_dirs(kernel_modules())
+    if _entry_points_path(dirs).exists():
+        return 0.0
+    t0 = time.perf_counter()
+    record_entry_points(dirs)
+    return time.perf_counter() - t0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -265,7 +263,7 @@ def run(args: argparse.Namespace) -> int:
         print("tiltquad compile: NUMBA_DISABLE_JIT is set: the kernels run as plain Python, nothing to compile")
         return 0
     if not args.force and is_current():
-        ensure()            # the record of what a start loads, if it is missing
+        _record_if_missing()
         where = os.environ.get("NUMBA_CACHE_DIR") or "beside the sources"
         print(f"tiltquad compile: the kernels in numba's cache are current ({where})")
         return 0

@@ -328,7 +328,8 @@ class Commander:
         self.navigator.step(now_us)                                                   # navigator
         phase = self.phase
         if phase is Phase.IDLE:
-            offboard_climb = self.mode is FlightMode.OFFBOARD and self.offboard.wants_air(now_us)
+            offboard_climb = (self.mode is FlightMode.OFFBOARD
+                              and self.offboard.wants_air(now_us, self._s, self._model()))
             if self.mode is FlightMode.TAKEOFF or offboard_climb or self.navigator.wants_air():   # navigator
                 self._set_phase(Phase.SPINUP)
             elif self._landed_at_us is not None:

@@ -138,15 +138,20 @@ class OffboardInput:
         stamps = [t for t in (self.position_us, self.attitude_us) if t is not None]
         return max(stamps) if stamps else None
 
-    def wants_air(self, now_us: int) -> bool:
-        """Whether a fresh position setpoint asks for the vehicle to climb off the ground: a height,
-        a climb or an upward acceleration (PX4's want_takeoff in offboard, MulticopterPositionControl)."""
+    def wants_air(self, now_us: int, board_state, model) -> bool:
+        """Whether a fresh setpoint asks for the vehicle to climb off the ground: a position
+        setpoint's height, climb or upward acceleration (PX4's want_takeoff in offboard,
+        MulticopterPositionControl), or, with no position setpoint fresh, an attitude setpoint's
+        thrust above the weight (PX4 passes that thrust to the motors, no take-off logic between)."""
         sp = self.position
-        if sp is None or not self.fresh(self.position_us, now_us):
+        if sp is not None and self.fresh(self.position_us, now_us):
+            return ((_position_used(sp)[2] and sp.position_W_m[2] > 0.2)
+                    or (sp.velocity_valid[2] and sp.velocity_W_mps[2] > 0.05)
+                    or (sp.acceleration_valid[2] and sp.acceleration_W_mps2[2] > 0.05))
+        att = self.attitude
+        if att is None or att.thrust_B is None or not self.fresh(self.attitude_us, now_us):
             return False
-        return ((_position_used(sp)[2] and sp.position_W_m[2] > 0.2)
-                or (sp.velocity_valid[2] and sp.velocity_W_mps[2] > 0.05)
-                or (sp.acceleration_valid[2] and sp.acceleration_W_mps2[2] > 0.05))
+        return _force_acceleration_W(att.thrust_B, board_state["estimate"]["R_WB"], model)[2] > 0.05
 
     def status(self, ref: Retargetable) -> SetpointStatus:
         """The last accepted setpoints and the reference's targets: the same object (its arrays
@@ -243,13 +248,19 @@ class OffboardInput:
             ref.stream_orientation(t, board_state["reference"]["R_WD"].copy(),
                                    np.where(sp.omega_valid, sp.omega_B_radps, 0.0))
         if sp.thrust_B is not None and not self.fresh(self.position_us, now_us):
-            # Force mode: the body-frame force (normalised to twice the weight) drives the
-            # translational reference directly; the law tracks the resulting motion.
-            m, g = model["mass_kg"], model["gravity_mps2"]
-            force_B = np.asarray(sp.thrust_B, dtype=float) * 2.0 * m * g
-            a = board_state["estimate"]["R_WB"] @ force_B / m - np.array([0.0, 0.0, g])
+            # Force mode: the body-frame force drives the translational reference directly; the
+            # law tracks the resulting motion.
             now = board_state["reference"]
-            ref.stream_position(t, now["p_W_m"].copy(), now["v_W_mps"].copy(), a)
+            ref.stream_position(t, now["p_W_m"].copy(), now["v_W_mps"].copy(),
+                                _force_acceleration_W(sp.thrust_B, board_state["estimate"]["R_WB"], model))
+
+
+def _force_acceleration_W(thrust_B, R_WB: np.ndarray, model) -> np.ndarray:
+    """The acceleration (3,) [m/s^2, W] of an attitude setpoint's body force thrust_B (3,)
+    (normalised to twice the weight) in the attitude R_WB (3, 3), gravity included."""
+    m, g = model["mass_kg"], model["gravity_mps2"]
+    force_B = np.asarray(thrust_B, dtype=float) * 2.0 * m * g
+    return R_WB @ force_B / m - np.array([0.0, 0.0, g])
 
 
 # A streamed setpoint repeats its target: these compare on plain floats before retargeting.

@@ -167,6 +167,18 @@ def test_offboard_takes_off_from_the_ground_on_an_upward_acceleration_as_px4():
     assert run_until(v, lambda: v.state["truth"]["p_W_m"][2] > 0.5, 10.0)
 
 
+@pytest.mark.parametrize("thrust, climbs", [(0.6, True), (0.5, False)])
+def test_offboard_takes_off_on_an_attitude_setpoints_thrust_above_the_weight_alone(thrust, climbs):
+    # PX4 flies an attitude setpoint's thrust straight through: more than the weight lifts off.
+    v = Vehicle()
+    up = AttitudeSetpoint(q_WB=np.array([1.0, 0.0, 0.0, 0.0]), thrust_B=np.array([0.0, 0.0, thrust]))
+    v.add_task(20, lambda _t: v.set_attitude_setpoint(up))
+    run_lockstep(v, 0.2)
+    assert v.set_mode(FlightMode.OFFBOARD).accepted and v.arm().accepted
+    assert run_until(v, lambda: v.state["truth"]["p_W_m"][2] > 0.5, 5.0) == climbs
+    assert v.armed
+
+
 @pytest.mark.parametrize("mode", [FlightMode.RTL, FlightMode.LAND, FlightMode.ORBIT])
 def test_modes_that_may_not_arm_as_px4(mode):
     v = Vehicle()

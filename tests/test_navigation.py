@@ -146,7 +146,10 @@ def test_a_waypoint_is_reached_within_its_radius_and_yaw_then_after_its_hold():
     assert v.navigator.heading_rad == pytest.approx(math.radians(90.0), abs=0.01)
 
 
-def test_a_new_mission_counts_its_jumps_from_zero():
+@pytest.mark.parametrize("z, repeat, reached", [
+    (3.5, 2, [0, 1, 0, 1, 0, 1, 3]),       # new items: both of their jumps, from the flagged item
+    (3.0, 1, [0, 1, 3])])                  # the same: kept, with what was reached (0) and the jump taken
+def test_a_new_mission_counts_its_jumps_from_zero_and_the_same_one_again_keeps_them(z, repeat, reached):
     v = airborne(3.0)
     rec = Recorder(v)
     def loop(z, repeat):
@@ -156,11 +159,11 @@ def test_a_new_mission_counts_its_jumps_from_zero():
     assert v.set_mode(FlightMode.MISSION).accepted
     assert run_until(v, lambda: [seq for _, seq in rec.reached] == [0, 1, 0], 60.0)       # jumped once
     assert v.set_mode(FlightMode.HOLD).accepted
-    v.plans.replace(PlanKind.MISSION, loop(3.5, 2), current_seq=0)       # its DO_JUMP at the same seq
+    v.plans.replace(PlanKind.MISSION, loop(z, repeat), current_seq=0)   # its DO_JUMP at the same seq
     rec.reached.clear()
     assert v.set_mode(FlightMode.MISSION).accepted
     assert run_until(v, lambda: v.plans.finished, 120.0)
-    assert [seq for _, seq in rec.reached] == [0, 1, 0, 1, 0, 1, 3]                       # both of its jumps
+    assert [seq for _, seq in rec.reached] == reached
 
 
 def test_missions_px4_would_not_fly_are_refused_with_its_texts():

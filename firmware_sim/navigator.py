@@ -34,7 +34,7 @@ from firmware_sim.geofence import Breach, Geofence
 from firmware_sim.manual import ManualFlight, ManualInput
 from firmware_sim.mission import AltitudeReference, GlobalPosition, PlanKind, Plans, Position
 from firmware_sim.mission_flight import MissionFlight
-from firmware_sim.offboard import retarget_orientation, retarget_position
+from firmware_sim.offboard import along_line, retarget_orientation, retarget_position
 from firmware_sim.orbit import Orbit
 from firmware_sim.records import field_view
 from firmware_sim.rtl import ReturnToLaunch
@@ -48,22 +48,6 @@ _FACE_MIN_M = 1.0
 _PARAMS_REPLANNING = ("MPC_XY_CRUISE", "MPC_XY_VEL_MAX")
 #: Landings aim this far below the ground (z = 0), so that the vehicle settles on it [m; W].
 LAND_TARGET_Z_W_M = -0.5
-
-
-def along_line(d_W_m, horizontal: float, up: float, down: float) -> float:
-    """The largest value along the line d (3,) whose horizontal part is at most `horizontal` and
-    whose vertical part at most `up` (climbing) or `down` (descending)."""
-    dx, dy, dz = (float(v) for v in d_W_m)
-    h = math.hypot(dx, dy)
-    length = math.hypot(h, dz)
-    if length == 0.0:
-        return horizontal
-    limit = horizontal * length / h if h > 0.0 else math.inf
-    if dz > 0.0:
-        limit = min(limit, up * length / dz)
-    elif dz < 0.0:
-        limit = min(limit, down * length / -dz)
-    return limit
 
 
 def heading_rad(R: np.ndarray) -> float:

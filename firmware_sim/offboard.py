@@ -9,7 +9,8 @@ Hz, and a repeated fixed target is not applied again while the reference is as i
 As PX4's position controller, any finite velocity, acceleration and yaw rate is flown, constrained
 to the limits (horizontally on the norm, MPC_XY_VEL_MAX and MPC_ACC_HOR; climbing and descending
 MPC_Z_VEL_MAX_UP/DN and MPC_ACC_UP_MAX/DOWN_MAX; the yaw rate to MPC_MAN_Y_MAX); a burst of
-constrained setpoints is counted. The reference does not limit a stream itself. In a body frame
+constrained setpoints is counted. The reference does not limit a stream itself. A position alone
+is a rest-to-rest move within the same speed and acceleration limits along its line. In a body frame
 the position is not used (PX4 ignores it there: streamed, an offset from where the vehicle is now
 would never be reached).
 """
@@ -43,6 +44,22 @@ def _within(a: np.ndarray, b: np.ndarray, tolerance: float) -> bool:
 def _position_used(sp: PositionSetpoint) -> tuple[bool, bool, bool]:
     """Where sp's position is used: nowhere in the body frame."""
     return (False, False, False) if sp.frame is SetpointFrame.BODY else sp.position_valid
+
+
+def along_line(d_W_m, horizontal: float, up: float, down: float) -> float:
+    """The largest value along the line d (3,) whose horizontal part is at most `horizontal` and
+    whose vertical part at most `up` (climbing) or `down` (descending)."""
+    dx, dy, dz = (float(v) for v in d_W_m)
+    h = math.hypot(dx, dy)
+    length = math.hypot(h, dz)
+    if length == 0.0:
+        return horizontal
+    limit = horizontal * length / h if h > 0.0 else math.inf
+    if dz > 0.0:
+        limit = min(limit, up * length / dz)
+    elif dz < 0.0:
+        limit = min(limit, down * length / -dz)
+    return limit
 
 
 def _constrained(vector_W: np.ndarray, horizontal: float, up: float, down: float) -> tuple[np.ndarray, bool]:
@@ -215,7 +232,14 @@ class OffboardInput:
                                 np.where(sp.velocity_valid, velocity, np.where(coasting, now["v_W_mps"], 0.0)),
                                 acceleration)
         elif any(position_valid):
-            retarget_position(ref, t, np.where(position_valid, position, ref.target_position))
+            # A move within PX4's offboard bounds (PX4's position error drives a velocity within them).
+            target = np.where(position_valid, position, ref.target_position)
+            d_W_m = target - ref.target_position
+            ref.set_limits(v_max_mps=along_line(d_W_m, params["MPC_XY_VEL_MAX"], params["MPC_Z_VEL_MAX_UP"],
+                                                params["MPC_Z_VEL_MAX_DN"]),
+                           a_max_mps2=along_line(d_W_m, params["MPC_ACC_HOR"], params["MPC_ACC_UP_MAX"],
+                                                 params["MPC_ACC_DOWN_MAX"]))
+            retarget_position(ref, t, target)
         if not self.fresh(self.attitude_us, now_us):
             if sp.yaw_rad is not None:
                 retarget_orientation(ref, t, rot_z(sp.yaw_rad))

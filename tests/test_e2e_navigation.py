@@ -284,7 +284,7 @@ def test_mavsdk_geofence_breach_returns_before_going_far(tiltquad_sim):
         await first(telemetry.subscribe_health(), lambda h: h.is_armable, 30, "armable")
         await geofence.upload_geofence(GeofenceData(polygons=[Polygon(corners, FenceType.INCLUSION)], circles=[]))
         await param.set_param_int("GF_ACTION", 3)
-        await param.set_param_float("REF_VEL_MAX", 2.0)          # offboard position moves at this
+        await param.set_param_float("MPC_XY_VEL_MAX", 2.0)       # offboard position moves at most this
         await action.set_return_to_launch_altitude(5.0)           # RTL_RETURN_ALT
         await action.set_takeoff_altitude(3.0)
         await action.arm()
@@ -299,7 +299,7 @@ def test_mavsdk_geofence_breach_returns_before_going_far(tiltquad_sim):
     assert watcher.said("Geofence: approaching or outside geofence")
     assert watcher.said("Failsafe activated: entering Hold for 5 seconds")
     farthest = max(x for _t, x, *_ in watcher.track)
-    assert 15.0 < farthest < 19.0, farthest                    # 2 m/s, braked in Hold at REF_ACC_MAX
+    assert 15.0 < farthest < 19.0, farthest                    # 2 m/s, braked in Hold at the move's MPC_ACC_HOR
     _t, x, y, z, *_v = watcher.track[-1]
     assert math.hypot(x, y) < 0.3 and abs(z) < 0.3           # the estimate at home: GPS and barometer noise
 

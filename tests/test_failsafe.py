@@ -143,7 +143,7 @@ def global_at(north_m, east_m):
     ("inclusion circle", [FenceCircle(position=global_at(0, 0), inclusion=True, radius_m=6.0)], 6.0),
 ])
 def test_a_fence_breach_takes_gf_action(name, zones, breach_north_m):
-    v = airborne(GF_ACTION=5, REF_VEL_MAX=1.0, SIM_EST_TRUTH=1)        # Land; the breach to centimetres
+    v = airborne(GF_ACTION=5, MPC_XY_VEL_MAX=1.0, SIM_EST_TRUTH=1)        # Land; the breach to centimetres
     v.plans.replace(PlanKind.FENCE, zones)
     offboard(v, (20.0, 0.0, 3.0))
     assert run_until(v, lambda: v.mode is not FlightMode.OFFBOARD, 30.0)
@@ -163,7 +163,7 @@ def test_gf_max_hor_dist_and_gf_predict_and_a_warning_only():
     assert v.mode is FlightMode.OFFBOARD and not v.failsafe
     stops = []
     for predict in (0, 1):
-        v = airborne(GF_ACTION=2, GF_MAX_HOR_DIST=10.0, GF_PREDICT=predict, REF_VEL_MAX=3.0)
+        v = airborne(GF_ACTION=2, GF_MAX_HOR_DIST=10.0, GF_PREDICT=predict, MPC_XY_VEL_MAX=3.0)
         offboard(v, (30.0, 0.0, 3.0))
         assert run_until(v, lambda: v.mode is FlightMode.HOLD, 30.0)
         assert "Geofence: exceeding maximum distance to Home" in texts(v)
@@ -273,7 +273,7 @@ def test_a_crashed_vehicle_is_not_sent_home_by_a_later_failsafe():
 
 
 def test_gf_source_1_checks_the_fence_on_the_gps_fix():
-    v = airborne(GF_ACTION=2, GF_MAX_HOR_DIST=8.0, GF_SOURCE=1, REF_VEL_MAX=1.0)     # Hold
+    v = airborne(GF_ACTION=2, GF_MAX_HOR_DIST=8.0, GF_SOURCE=1, MPC_XY_VEL_MAX=1.0)  # Hold
     offboard(v, (20.0, 0.0, 3.0))
     assert run_until(v, lambda: v.mode is not FlightMode.OFFBOARD, 30.0)
     assert v.failsafe_cause == (FailsafeCause.GEOFENCE, FailsafeAction.HOLD)

@@ -15,7 +15,7 @@ from firmware_sim.manual import deadzone, expo, jerk_limited
 from firmware_sim.mission import (AltitudeReference, BodyTilt, ChangeSpeed, Delay, GlobalPosition, Jump, Land,
                                   LocalPosition, LoiterTime, PlanKind, RallyPoint, SpeedType, Takeoff, Waypoint,
                                   FenceCircle)
-from firmware_sim.navigator import along_line
+from firmware_sim.offboard import along_line
 from firmware_sim.pacing import run_lockstep, run_until
 from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle

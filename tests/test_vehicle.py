@@ -179,6 +179,23 @@ def test_offboard_takes_off_on_an_attitude_setpoints_thrust_above_the_weight_alo
     assert v.armed
 
 
+def test_an_offboard_position_alone_is_flown_within_px4s_offboard_limits():
+    v = airborne(2.0)
+    target = v.state["estimate"]["p_W_m"] + np.array([10.0, 0.0, 1.0])
+    sp = position_sp(target)
+    v.add_task(20, lambda _t: v.set_position_setpoint(sp))
+    run_lockstep(v, 0.2)
+    assert v.set_mode(FlightMode.OFFBOARD).accepted
+    ref = v.state["reference"]
+    speeds, accelerations = [], []
+    v.add_task(100, lambda _t: (speeds.append(float(np.hypot(*ref["v_W_mps"][:2]))),
+                                accelerations.append(float(np.hypot(*ref["a_W_mps2"][:2])))))
+    assert run_until(v, lambda: np.linalg.norm(v.state["truth"]["p_W_m"] - target) < 0.1, 8.0)
+    p = v.params
+    assert 3.0 < max(speeds) <= p["MPC_XY_VEL_MAX"]
+    assert 0.9 * p["MPC_ACC_HOR"] < max(accelerations) <= p["MPC_ACC_HOR"] * 1.001
+
+
 @pytest.mark.parametrize("mode", [FlightMode.RTL, FlightMode.LAND, FlightMode.ORBIT])
 def test_modes_that_may_not_arm_as_px4(mode):
     v = Vehicle()

@@ -72,7 +72,7 @@ class FailureMonitor:
         self._failures_seen = self._failures.item()
         self._invalid_seen = (self._invalid[0].item(), self._invalid[1].item())
         # (count, when): PX4's last notice time starts at its boot, 0 on its clock.
-        self._clip_notices = [(int(clips.sum()), boot_us) for _, clips in self._clips]
+        self._clip_notices = [(sum(clips.tolist()), boot_us) for _, clips in self._clips]
 
     def clipping(self, now_us: int) -> list[str]:
         """PX4's words for a gyro or accelerometer that keeps clipping (SENS_IMU_CLPNOTI): more
@@ -82,7 +82,7 @@ class FailureMonitor:
             return []
         texts = []
         for k, (name, clips) in enumerate(self._clips):
-            total = int(clips.sum())
+            total = sum(clips.tolist())        # of 3 axes: numpy's sum costs ten times as much
             seen, said_us = self._clip_notices[k]
             if total > seen + CLIP_NOTICE_SAMPLES and now_us - said_us > CLIP_NOTICE_US:
                 self._clip_notices[k] = (total, now_us)

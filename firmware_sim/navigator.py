@@ -34,7 +34,7 @@ from firmware_sim.geofence import Breach, Geofence
 from firmware_sim.manual import ManualFlight, ManualInput
 from firmware_sim.mission import AltitudeReference, GlobalPosition, PlanKind, Plans, Position
 from firmware_sim.mission_flight import MissionFlight
-from firmware_sim.offboard import along_line, retarget_orientation, retarget_position
+from firmware_sim.offboard import acceleration_bounds_mps2, along_line, retarget_orientation, retarget_position
 from firmware_sim.orbit import Orbit
 from firmware_sim.records import field_view
 from firmware_sim.rtl import ReturnToLaunch
@@ -269,7 +269,7 @@ class Navigator:
         v_xy = self._horizontal_speed(speed_xy_mps)
         v_up = min(p["MPC_Z_V_AUTO_UP"] if up_mps is None else up_mps, p["MPC_Z_VEL_MAX_UP"])
         return (along_line(d_W_m, v_xy, v_up, min(p["MPC_Z_V_AUTO_DN"], p["MPC_Z_VEL_MAX_DN"])),
-                along_line(d_W_m, p["MPC_ACC_HOR"], p["MPC_ACC_UP_MAX"], p["MPC_ACC_DOWN_MAX"]))
+                along_line(d_W_m, *acceleration_bounds_mps2(p)))
 
     def _horizontal_speed(self, speed_xy_mps: float | None) -> float:
         """A move's horizontal speed: its own (None: cruise_mps), at most MPC_XY_VEL_MAX."""

@@ -46,6 +46,16 @@ def _position_used(sp: PositionSetpoint) -> tuple[bool, bool, bool]:
     return (False, False, False) if sp.frame is SetpointFrame.BODY else sp.position_valid
 
 
+def speed_bounds_mps(params) -> tuple[float, float, float]:
+    """PX4's position-controller speed bounds (horizontal, up, down) [m/s]."""
+    return params["MPC_XY_VEL_MAX"], params["MPC_Z_VEL_MAX_UP"], params["MPC_Z_VEL_MAX_DN"]
+
+
+def acceleration_bounds_mps2(params) -> tuple[float, float, float]:
+    """PX4's acceleration bounds (horizontal, up, down) [m/s^2] of automatic flight and offboard."""
+    return params["MPC_ACC_HOR"], params["MPC_ACC_UP_MAX"], params["MPC_ACC_DOWN_MAX"]
+
+
 def along_line(d_W_m, horizontal: float, up: float, down: float) -> float:
     """The largest value along the line d (3,) whose horizontal part is at most `horizontal` and
     whose vertical part at most `up` (climbing) or `down` (descending)."""
@@ -219,10 +229,8 @@ class OffboardInput:
             velocity, acceleration = heading @ velocity, heading @ acceleration
         constrained = False
         if any(sp.velocity_valid) or any(sp.acceleration_valid):
-            velocity, v_constrained = _constrained(velocity, params["MPC_XY_VEL_MAX"], params["MPC_Z_VEL_MAX_UP"],
-                                                   params["MPC_Z_VEL_MAX_DN"])
-            acceleration, a_constrained = _constrained(acceleration, params["MPC_ACC_HOR"], params["MPC_ACC_UP_MAX"],
-                                                       params["MPC_ACC_DOWN_MAX"])
+            velocity, v_constrained = _constrained(velocity, *speed_bounds_mps(params))
+            acceleration, a_constrained = _constrained(acceleration, *acceleration_bounds_mps2(params))
             constrained = v_constrained or a_constrained
             # Where only an acceleration is given the reference keeps its own velocity, so that the
             # acceleration integrates (PX4's feed-forward where position and velocity are NaN).
@@ -235,10 +243,8 @@ class OffboardInput:
             # A move within PX4's offboard bounds (PX4's position error drives a velocity within them).
             target = np.where(position_valid, position, ref.target_position)
             d_W_m = target - ref.target_position
-            ref.set_limits(v_max_mps=along_line(d_W_m, params["MPC_XY_VEL_MAX"], params["MPC_Z_VEL_MAX_UP"],
-                                                params["MPC_Z_VEL_MAX_DN"]),
-                           a_max_mps2=along_line(d_W_m, params["MPC_ACC_HOR"], params["MPC_ACC_UP_MAX"],
-                                                 params["MPC_ACC_DOWN_MAX"]))
+            ref.set_limits(v_max_mps=along_line(d_W_m, *speed_bounds_mps(params)),
+                           a_max_mps2=along_line(d_W_m, *acceleration_bounds_mps2(params)))
             retarget_position(ref, t, target)
         if not self.fresh(self.attitude_us, now_us):
             if sp.yaw_rad is not None:

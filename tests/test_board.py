@@ -37,7 +37,8 @@ print(json.dumps(counts))
 """
 
 
-@pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1", reason="counts the compiled code's allocations")
+@pytest.mark.skipif(os.environ.get("NUMBA_DISABLE_JIT") == "1",
+                    reason="NUMBA_DISABLE_JIT: nothing is compiled, so there are no compiled allocations to count")
 def test_the_reference_law_mixer_actuators_and_plant_allocate_nothing_per_tick():
     """Their arrays are fields of the board's record (state.WORK): an array allocated in the tick
     costs an allocation and each slice of it two atomic reference counts, which once took a third

@@ -14,10 +14,10 @@ rate, commands (arm, modes, take-off, land) act when they arrive:
     any armed --disarm (forced in the air)--> DISARMED
     any armed --crash, flight termination--> DISARMED   crashed / terminated until a reboot
 
-Modes: HOLD and POSITION brake and hold; TAKEOFF climbs to its altitude, reached within
-NAV_MC_ALT_RAD below it (PX4's), then HOLD holds that altitude; LAND
-descends; OFFBOARD flies streamed setpoints (offboard.OffboardInput); TRAJECTORY flies a
-PoseTrajectory queued on the reference (the paper's simulations). Disarmed, any mode may be
+Modes: HOLD brakes and holds PX4's stop point (Navigator.hold_here), POSITION where it stops;
+TAKEOFF climbs to its altitude, reached within NAV_MC_ALT_RAD below it (PX4's), then HOLD holds
+that altitude; LAND descends; OFFBOARD flies streamed setpoints (offboard.OffboardInput);
+TRAJECTORY flies a PoseTrajectory queued on the reference (the paper's simulations). Disarmed, any mode may be
 selected, and arming needs it to be able to run; armed, one that cannot run is refused (PX4's
 rule). Requesting the mode flown again takes over from a failsafe, as any mode request. What the
 automatic and manual modes fly (takeoff and landing speeds, MISSION, RTL, ORBIT, POSITION and ALTITUDE with sticks,
@@ -486,7 +486,10 @@ class Commander:
         flying = self.phase is Phase.FLYING
         t = self.now_us * 1e-6
         if mode in (FlightMode.HOLD, FlightMode.POSITION) and flying and hold_here:
-            self.reference.hold_position(t)
+            if mode is FlightMode.HOLD:
+                self.navigator.hold_here(t)                                           # navigator
+            else:
+                self.reference.hold_position(t)
             self.reference.hold_orientation(t)
         if mode is FlightMode.LAND and flying:
             self._landing_candidate_us = None

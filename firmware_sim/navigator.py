@@ -48,6 +48,9 @@ _FACE_MIN_M = 1.0
 _PARAMS_REPLANNING = ("MPC_XY_CRUISE", "MPC_XY_VEL_MAX")
 #: Landings aim this far below the ground (z = 0), so that the vehicle settles on it [m; W].
 LAND_TARGET_Z_W_M = -0.5
+#: PX4's pre-projected stop point lies v (v / (2 MPC_ACC_HOR) + this) ahead [s]: its
+#: computeBrakingDistanceFromVelocity with the acceleration delay 0.6 MPC_JERK_AUTO, over the jerk.
+_BRAKING_DELAY_S = 0.6
 
 
 def heading_rad(R: np.ndarray) -> float:
@@ -296,6 +299,23 @@ class Navigator:
             radius = 0.5 * height
         return float(self.position_W_m[2]) > target_z_m - radius
 
+    def hold_here(self, t_s: float) -> None:
+        """Hold in flight as PX4's Loiter does for a multicopter: brake within PX4's accelerations
+        (MPC_ACC_HOR, MPC_ACC_DOWN_MAX or MPC_ACC_UP_MAX against the motion) and hold the
+        pre-projected stop point (Navigator::preproject_stop_point, along the horizontal course) at
+        the altitude the vehicle had, so that a climb or a descent overshoots and comes back."""
+        ref, p = self.commander.reference, self.params
+        ref.set_limits(a_max_mps2=along_line(-self._reference_v_W_mps, *acceleration_bounds_mps2(p)))
+        ref.hold_position(t_s)
+        target, v = self.position_W_m, self.state["estimate"]["v_W_mps"]
+        vx, vy = v.item(0), v.item(1)
+        speed = math.hypot(vx, vy)
+        if speed > 0.0:
+            ahead_m = speed * (speed / (2.0 * p["MPC_ACC_HOR"]) + _BRAKING_DELAY_S)
+            target[0] += ahead_m * vx / speed
+            target[1] += ahead_m * vy / speed
+        self.move_to(t_s, target)
+
     def start_descent(self, x_W_m: float, y_W_m: float) -> None:
         """Land at (x, y) with PX4's descent profile, planned (see the module docstring)."""
         p, ref, t = self.params, self.commander.reference, self.now_us * 1e-6
@@ -386,7 +406,7 @@ class Navigator:
             self.emit(EventKind.INFO, Severity.INFO, "Reposition ignored: not flying")
             return ACCEPTED
         if all(math.isnan(v) for v in (x_W_m, y_W_m, z_W_m, yaw_rad)):
-            ref.hold_position(t)
+            self.hold_here(t)               # PX4's pause: Hold's stop point
             return ACCEPTED
         target = ref.target_position
         if not (math.isnan(x_W_m) or math.isnan(y_W_m)):

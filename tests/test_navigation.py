@@ -396,6 +396,36 @@ def test_a_move_keeps_its_own_speeds_through_a_cruise_parameter_change():
     assert rec.max_ref_speed(horizontal=False) == pytest.approx(v.params["MPC_TKO_SPEED"], abs=1e-6)
 
 
+def test_hold_in_a_climb_brakes_within_px4s_bound_and_comes_back_to_the_altitude_it_had():
+    """PX4's Loiter holds the altitude of the moment Hold came: the climb brakes within
+    MPC_ACC_DOWN_MAX (the reference's smooth braking takes 0.81 v^2 / a) and comes back."""
+    v = vehicle()
+    assert v.arm().accepted and v.takeoff(10.0).accepted
+    assert run_until(v, lambda: v.state["estimate"]["p_W_m"][2] > 2.0, 20.0)
+    z_hold, climb = v.state["estimate"]["p_W_m"][2], v.state["estimate"]["v_W_mps"][2]
+    assert climb > 1.0
+    assert v.set_mode(FlightMode.HOLD).accepted
+    rec = Recorder(v)
+    run_lockstep(v, 10.0)
+    highest = max(p[2] for _t, p, *_ in rec.samples)
+    assert 0.0 < highest - z_hold < 0.9 * climb ** 2 / v.params["MPC_ACC_DOWN_MAX"]
+    assert v.state["truth"]["p_W_m"][2] == pytest.approx(z_hold, abs=0.02)
+
+
+def test_a_pause_at_speed_stops_at_px4s_pre_projected_stop_point():
+    """A reposition without a position, altitude or yaw pauses at Hold's stop point, PX4's
+    Navigator::preproject_stop_point: v (v / (2 MPC_ACC_HOR) + 0.6 s) along the course, at the
+    altitude the vehicle had."""
+    v = airborne(3.0)
+    assert v.reposition(80.0, 0.0, math.nan, speed_mps=5.0).accepted
+    assert run_until(v, lambda: v.state["estimate"]["v_W_mps"][0] > 4.99, 20.0)
+    p, speed = v.state["estimate"]["p_W_m"].copy(), float(v.state["estimate"]["v_W_mps"][0])
+    assert v.reposition(math.nan, math.nan, math.nan).accepted
+    run_lockstep(v, 15.0)
+    ahead = speed * (speed / (2.0 * v.params["MPC_ACC_HOR"]) + 0.6)
+    np.testing.assert_allclose(v.state["truth"]["p_W_m"], p + (ahead, 0.0, 0.0), atol=0.05)
+
+
 def test_reposition_outside_the_geofence_is_ignored_and_said():
     v = airborne(3.0, GF_MAX_HOR_DIST=20.0)
     assert v.reposition(30.0, 0.0, math.nan).accepted                      # PX4 acknowledges it, and says why not

@@ -62,6 +62,10 @@ def test_bench_json_has_every_key_and_the_markdown_page_says_the_same(capsys, tm
     steal_pct = results["context"]["lockstep_steal_pct"]
     assert math.isnan(steal_pct) or 0.0 <= steal_pct <= 100.0
     assert "lockstep figures: median of 1 runs" in text and f"took {steal_pct:.1f} % of the CPUs' time" in text
+    context = results["context"]
+    runs = context["lockstep_rtf_links_runs"]
+    assert runs == [results["lockstep_rtf_links"]] and context["lockstep_rtf_runs"] == [results["lockstep_rtf"]]
+    assert f"links {runs[0]:.3g} to {runs[0]:.3g})" in text
     assert "| fleet_realtime.2 | late " in text and f"| fleet_lockstep_vehicle_s_per_s.3 | {rates['3']:.3g} |" in text
 
 
@@ -73,13 +77,15 @@ def test_targets_are_judged_as_targets_says():
     assert met["command_ack_p99_ms"] and met["startup_to_heartbeat_s"]
     results["tick_us"] = {stage: {"median": 1.0, "p99": 2.0} for stage in STAGES}
     results["targets_met"], results["runs"] = met, bench.RUNS
-    results["context"] = {"cpus": 2, "load_1min": 0.5, "repeats": 1, "loop_cpu": 1, "lockstep_steal_pct": 4.0}
+    results["context"] = {"cpus": 2, "load_1min": 0.5, "repeats": 3, "loop_cpu": 1, "lockstep_steal_pct": 4.0,
+                          "lockstep_rtf_runs": [240.0, 250.0, 260.0], "lockstep_rtf_links_runs": [0.5, 1.0, 130.0]}
     table = bench.format_table(results)
     for key in KEYS - {"tick_us"}:
         assert key in table
     assert "tick_us.vehicle_tick" in table and ">= 200" in table
     rows = {line.split()[0]: line.split()[-1] for line in table.splitlines()[2:-1]}
     assert rows["lockstep_rtf"] == "yes" and rows["lockstep_rtf_links"] == "NO"
+    assert "median of 3 runs (no links 240 to 260, links 0.5 to 130)" in table
 
 
 def test_the_fleet_figures_can_be_left_out(capsys):

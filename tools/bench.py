@@ -202,7 +202,8 @@ def measure_lockstep(flight_s: float | None, repeats: int) -> dict:
             run_lockstep(vehicle, flight_s)
     finally:
         board.run_ticks = run_ticks
-    return {"lockstep_rtf": float(np.median(rtfs)), "tick_us": {"tick": _stats_us(tick_ns), **measure_stages()}}
+    return {"lockstep_rtf": float(np.median(rtfs)), "runs": rtfs,
+            "tick_us": {"tick": _stats_us(tick_ns), **measure_stages()}}
 
 
 STAGE_REPEATS, STAGE_CALLS = 30, 1000
@@ -296,7 +297,7 @@ def measure_links(flight_s: float | None, repeats: int, cpu: int | None = None) 
             per_tick[k] = clock() - t0
             per_bridge[k] = bridge_timer.take()
             per_publish[k] = publish_timer.take()
-    return {"lockstep_rtf_links": float(np.median(rtfs)), "loop_cpu": cpu if pinned else -1,
+    return {"lockstep_rtf_links": float(np.median(rtfs)), "runs": rtfs, "loop_cpu": cpu if pinned else -1,
             "tick_us": {"vehicle_tick": _stats_us(per_tick), "bridge": _stats_us(per_bridge),
                         "publishing": _stats_us(per_publish)}}
 
@@ -337,8 +338,10 @@ def _rows(results: dict) -> list[tuple[str, str, str, str]]:
 
 def _context_line(results: dict) -> str:
     c = results["context"]
-    return (f"{c['cpus']} CPUs, load {c['load_1min']:.2f} at start; lockstep figures: median of {c['repeats']} runs, "
-            f"while the hypervisor took {c['lockstep_steal_pct']:.1f} % of the CPUs' time (steal); "
+    spread = ", ".join(f"{name} {min(c[key]):.3g} to {max(c[key]):.3g}"
+                       for name, key in (("no links", "lockstep_rtf_runs"), ("links", "lockstep_rtf_links_runs")))
+    return (f"{c['cpus']} CPUs, load {c['load_1min']:.2f} at start; lockstep figures: median of {c['repeats']} runs "
+            f"({spread}), while the hypervisor took {c['lockstep_steal_pct']:.1f} % of the CPUs' time (steal); "
             f"the loops with links alone on CPU {c['loop_cpu']} (-1: none)")
 
 
@@ -385,7 +388,9 @@ def run_all(args: argparse.Namespace) -> dict:
     results["tick_us"] = tick_us
     results["targets_met"] = targets_met(results)
     results["runs"] = RUNS
+    # Each run's figure: on a shared VM the host's speed swings between runs, the median hides it.
     results["context"] = {"cpus": os.cpu_count(), "load_1min": load_at_start, "repeats": args.repeats,
+                          "lockstep_rtf_runs": lockstep["runs"], "lockstep_rtf_links_runs": links["runs"],
                           "loop_cpu": links["loop_cpu"], "lockstep_steal_pct": lockstep_steal_pct}
     return results
 

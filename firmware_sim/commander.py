@@ -192,7 +192,7 @@ class Commander:
     def arm(self, force: bool = False) -> CommandResult:
         if self.armed:
             return ACCEPTED
-        reason = self.prearm_check()
+        reason = self.navigator.sticks_refuse_arming() or self.prearm_check()        # navigator
         if reason and not force:
             return self._refuse(Outcome.DENIED, f"Arming denied: {reason}")
         self._set_phase(Phase.IDLE)

@@ -46,6 +46,9 @@ MANUAL_MODES = (FlightMode.POSITION, FlightMode.ALTITUDE)
 #: A horizontal distance below this has no direction to face [m].
 _FACE_MIN_M = 1.0
 _PARAMS_REPLANNING = ("MPC_XY_CRUISE", "MPC_XY_VEL_MAX")
+#: PX4 arms in a mode with climb-rate control only with the throttle stick at most this far above
+#: its centre (Commander::manualControlCheck's _is_throttle_above_center), while sticks are there.
+_ARM_THROTTLE_MAX = 0.2
 #: Landings aim this far below the ground (z = 0), so that the vehicle settles on it [m; W].
 LAND_TARGET_Z_W_M = -0.5
 #: PX4's pre-projected stop point lies v (v / (2 MPC_ACC_HOR) + this) ahead [s]: its
@@ -214,6 +217,14 @@ class Navigator:
     def prearm_check(self) -> str:
         """'' if the navigator's checks let the vehicle arm, else why not."""
         return self.failsafes.prearm_check()
+
+    def sticks_refuse_arming(self) -> str:
+        """'' unless PX4's arm() refuses on the sticks (before its health checks, and not when
+        forced): in POSITION and ALTITUDE, with manual control there, the throttle above centre."""
+        sticks = self.manual.sticks(self.now_us)
+        if self.commander.mode in MANUAL_MODES and sticks is not None and sticks.throttle > _ARM_THROTTLE_MAX:
+            return "throttle above center"
+        return ""
 
     @property
     def failsafe_active(self) -> bool:

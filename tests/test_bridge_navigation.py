@@ -132,6 +132,17 @@ def test_manual_control_as_px4_reads_it():
     assert h.core.stats["refused_setpoints"] == 1
 
 
+def test_arming_in_position_mode_with_the_throttle_up_is_refused_as_px4():
+    h = Harness()
+    h.api.send(M.MAVLink_manual_control_message(1, 0, 0, 900, 0, 0))               # throttle 0.8
+    assert h.api.command(M.MAV_CMD_DO_SET_MODE, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+                         modes.Px4MainMode.POSCTL).result == M.MAV_RESULT_ACCEPTED
+    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_TEMPORARILY_REJECTED
+    assert "Arming denied: throttle above center" in texts(h.api) and not h.vehicle.armed
+    h.api.send(M.MAVLink_manual_control_message(1, 0, 0, 500, 0, 0))               # centred
+    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+
+
 def test_rc_channels_override_is_an_rc_input_mapped_by_rc_map():
     h = Harness(COM_RC_IN_MODE=0)
     channels = [1500] * 18

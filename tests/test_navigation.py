@@ -488,6 +488,11 @@ def test_position_mode_flies_the_sticks_and_altitude_mode_tilts_the_body():
     v.add_task(50, lambda _t: v.manual_control(sticks[0]))
     assert v.set_mode(FlightMode.POSITION).accepted                      # disarmed: any mode, as PX4 ...
     assert "Position mode not available: no manual control" in v.arm().reason     # ... but no sticks yet
+    sticks[0] = ManualControl(throttle=0.21)
+    run_lockstep(v, 0.1)
+    assert v.arm().reason == "Arming denied: throttle above center"     # PX4's arm(): above 0.2
+    assert v.arm(force=True).accepted and v.disarm().accepted           # forced: no checks
+    sticks[0] = ManualControl()
     run_lockstep(v, 0.1)
     assert v.arm().accepted
     run_lockstep(v, 2.0)

@@ -116,6 +116,7 @@ class Commander:
         self.reference = self._reference_here()
         self._phase_start_us = 0
         self._armed_at_us: int | None = None
+        self.takeoff_time_us: int | None = None        # PX4's vehicle_status.takeoff_time, since arming
         self._landed_at_us: int | None = 0
         self._landing_candidate_us: int | None = None
         self._takeoff_altitude_m = 0.0
@@ -142,6 +143,11 @@ class Commander:
         """Whether the commander holds the vehicle in the air: the law flies it (PX4's land
         detector's not landed; a disarmed vehicle is landed to it)."""
         return self.phase is Phase.FLYING
+
+    @property
+    def armed_time_us(self) -> int | None:
+        """When the vehicle armed [us, the board's clock]; None while disarmed."""
+        return self._armed_at_us
 
     @property
     def landed_state(self) -> LandedState:
@@ -276,7 +282,7 @@ class Commander:
         failure_detector.follow(s["fd"], s["esc"], s["servo"])
         s["drive"]["mode"] = DRIVE_LAW
         self.phase = Phase.FLYING
-        self._armed_at_us = self.now_us
+        self._armed_at_us = self.takeoff_time_us = self.now_us
         self._landed_at_us = None
         self.reference = self._reference_here()
 
@@ -526,6 +532,7 @@ class Commander:
         """Spin-up done: the law starts from the speeds the ramp reached, at rest where we are."""
         s = self._s
         self.phase = Phase.FLYING
+        self.takeoff_time_us = self.now_us                   # PX4's land detector: not landed
         speeds = s["commands"]["rotor_speed_radps"]
         law.start(s["control"], speeds * np.abs(speeds), s["commands"]["tilt_rad"].copy())
         failure_detector.follow(s["fd"], s["esc"], s["servo"])
@@ -542,7 +549,8 @@ class Commander:
     def _disarm(self, text: str) -> None:
         self.phase = Phase.DISARMED
         self._s["drive"]["mode"] = DRIVE_DISARMED
-        self._armed_at_us = None
+        self._armed_at_us = self.takeoff_time_us = None
+        self.params.set("COM_FLIGHT_UUID", self.params["COM_FLIGHT_UUID"] + 1)     # PX4's, at every disarm
         self._emit(EventKind.DISARMED, Severity.INFO, text)
         if self.mode is not self._mode_after_disarm:
             self._enter_mode(self._mode_after_disarm)

@@ -150,6 +150,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("MPC_MAN_Y_MAX", 150.0, "deg/s", 0.0, 400.0, "Yaw rate at full stick"),
     _float("MAN_DEADZONE", 0.1, "", 0.0, 1.0, "Stick deadzone (then PX4's expo 0.6)"),
     _float("MC_ORBIT_RAD_MAX", 1000.0, "m", 1.0, 10000.0, "Largest orbit radius"),
+    _int("COM_FLIGHT_UUID", 0, "", 0, 2**31 - 1,
+         "Next flight's number (FLIGHT_INFORMATION); every disarm counts it up"),
     _int("COM_HOME_EN", 1, "", 0, 1, "1: home set automatically (at arming) and settable by DO_SET_HOME"),
     # Failsafes (PX4 names and defaults: commander_params.c, geofence_params.c)
     _int("NAV_DLL_ACT", 0, "", 0, 6, "GCS connection loss: 0 disabled, 1 Hold, 2 Return, 3 Land, 5 Terminate, "

@@ -133,6 +133,16 @@ class Vehicle:
         return self.commander.in_air
 
     @property
+    def armed_time_us(self) -> int | None:
+        """When the vehicle armed [us, simulated]; None while disarmed."""
+        return self.commander.armed_time_us
+
+    @property
+    def takeoff_time_us(self) -> int | None:
+        """When it last took off since arming [us, simulated]; None before that, and disarmed."""
+        return self.commander.takeoff_time_us
+
+    @property
     def failsafe(self) -> bool:
         return self.commander.failsafe or self.navigator.failsafe_active
 

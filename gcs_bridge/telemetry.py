@@ -5,7 +5,7 @@ simulated clock (due on multiples of the interval, shifted by the link's phase),
 earliest due time of all, so the 1 kHz loop pays one comparison per tick when nothing is due.
 Telemetry encodes what is due on a link: every stream in compiled code (gcs_bridge.streams), the
 messages sent only on request (ACTUATOR_OUTPUT_STATUS, AUTOPILOT_VERSION, PROTOCOL_VERSION,
-GPS_GLOBAL_ORIGIN) with pymavlink's constructors, each message in one place. (MISSION_CURRENT and
+GPS_GLOBAL_ORIGIN, FLIGHT_INFORMATION) with pymavlink's constructors, each message in one place. (MISSION_CURRENT and
 MISSION_ITEM_REACHED come from the mission protocol, as on PX4: gcs_bridge.mission_protocol.)
 """
 
@@ -32,6 +32,7 @@ ACTUATOR_OUTPUT_STATUS = M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS
 AUTOPILOT_VERSION = M.MAVLINK_MSG_ID_AUTOPILOT_VERSION
 PROTOCOL_VERSION = MAVLINK_MSG_ID_PROTOCOL_VERSION
 GPS_GLOBAL_ORIGIN = M.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN
+FLIGHT_INFORMATION = M.MAVLINK_MSG_ID_FLIGHT_INFORMATION
 
 #: PX4 SITL's GCS link (PX4's "normal" mode, with position, attitude, targets and servo
 #: outputs raised to 50 Hz by px4-rc.mavlink) [Hz].
@@ -181,6 +182,7 @@ class Telemetry:
         self._build: dict[int, Callable[[], M.MAVLink_message]] = {
             ACTUATOR_OUTPUT_STATUS: self.actuator_output_status, AUTOPILOT_VERSION: self.autopilot_version,
             PROTOCOL_VERSION: self.protocol_version, GPS_GLOBAL_ORIGIN: self.gps_global_origin,
+            FLIGHT_INFORMATION: self.flight_information,
         }
         # A link's schedule repeats a few sets of due messages: their split is kept.
         self._plans: dict[tuple[int, ...], tuple[np.ndarray, tuple[int, ...]]] = {}
@@ -249,6 +251,15 @@ class Telemetry:
         return M.MAVLink_gps_global_origin_message(round(params["SIM_HOME_LAT"] * 1e7),
                                                    round(params["SIM_HOME_LON"] * 1e7),
                                                    round(params["SIM_HOME_ALT"] * 1e3), 0)
+
+    def flight_information(self) -> M.MAVLink_flight_information_message:
+        """As PX4's stream fills it: arming and take-off times on the boot clock [us] as
+        vehicle_status has them (0: disarmed, or not taken off since arming), whatever the fields'
+        names say (MAVSDK's durations are time_boot_ms less them); flight_uuid COM_FLIGHT_UUID;
+        no landing time."""
+        v = self._vehicle
+        return M.MAVLink_flight_information_message(v.time_us // 1000, v.armed_time_us or 0, v.takeoff_time_us or 0,
+                                                    int(v.params["COM_FLIGHT_UUID"]), 0)
 
     @staticmethod
     def protocol_version() -> ProtocolVersion:

@@ -143,6 +143,23 @@ def test_arming_in_position_mode_with_the_throttle_up_is_refused_as_px4():
     assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
 
 
+def test_flight_information_has_px4s_times_and_flight_number(flying):
+    h = flying
+    info = M.MAVLINK_MSG_ID_FLIGHT_INFORMATION
+    assert h.api.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, info, 1e6).result == M.MAV_RESULT_ACCEPTED   # MAVSDK's Info
+    h.step(1.0)
+    (flight,) = h.api.take("FLIGHT_INFORMATION")[-1:]
+    # PX4 fills the *_utc fields with its boot clock [us]: MAVSDK subtracts them from time_boot_ms.
+    armed_us, takeoff_us = h.vehicle.armed_time_us, h.vehicle.takeoff_time_us
+    assert (flight.arming_time_utc, flight.takeoff_time_utc, flight.flight_uuid) == (armed_us, takeoff_us, 0)
+    assert 0 <= armed_us < takeoff_us < flight.time_boot_ms * 1000 <= h.vehicle.time_us
+    h.api.command(M.MAV_CMD_NAV_LAND, 0, 0, 0, NAN, NAN, NAN, NAN)
+    assert h.fly_until(lambda: not h.vehicle.armed, 30.0)
+    assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, info).result == M.MAV_RESULT_ACCEPTED
+    (flight,) = h.api.take("FLIGHT_INFORMATION")[-1:]
+    assert (flight.arming_time_utc, flight.takeoff_time_utc, flight.flight_uuid) == (0, 0, 1)   # the next flight
+
+
 def test_rc_channels_override_is_an_rc_input_mapped_by_rc_map():
     h = Harness(COM_RC_IN_MODE=0)
     channels = [1500] * 18

@@ -5,6 +5,7 @@ import time
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.info import InfoAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
@@ -70,6 +71,10 @@ async def fly(port):
         # (twice real time here, for the minute at most the vehicle has been up).
         unix_us = await first(telemetry.subscribe_unix_epoch_time(), lambda _t: True, 5, "SYSTEM_TIME")
         assert abs(unix_us * 1e-6 - time.time()) < 60.0
+        # FLIGHT_INFORMATION, which MAVSDK's Info asks for: its durations from PX4's boot-clock times.
+        flight = await first(InfoAsync(system).subscribe_flight_information(),
+                             lambda f: f.duration_since_takeoff_ms > 0, 5, "FLIGHT_INFORMATION")
+        assert flight.flight_uid == 0 and flight.duration_since_arming_ms > flight.duration_since_takeoff_ms
 
         await offboard.stop()
         await first(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.HOLD, 10, "HOLD after stop")

@@ -183,7 +183,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("BAT1_R_INTERNAL", 0.02, "Ohm", 0.0, 0.2, "Battery internal resistance (the pack's; PX4: -1, estimated)"),
     _int("BAT1_SOURCE", 0, "", -1, 2, "Battery monitor: -1 none, 0 power module, 1 external, 2 ESCs"),
     # Failures (PX4 names where PX4 has them; detection from ESC and servo feedback is this board's)
-    _int("SYS_FAILURE_EN", 0, "", 0, 1, "1: MAV_CMD_INJECT_FAILURE is accepted (failure injection)"),
+    _int("SYS_FAILURE_EN", 1, "", 0, 1, "1: MAV_CMD_INJECT_FAILURE is accepted (PX4 SITL's rcS sets 1)"),
     _int("FD_ACT_EN", 1, "", 0, 1, "1: check the actuators' feedback for failures"),
     _int("CA_FAILURE_MODE", 1, "", 0, 1, "1: a failed actuator leaves the allocation (three-rotor flight); 0: kept"),
     _int("COM_ACT_FAIL_ACT", 0, "", 0, 4, "After an actuator failure: 0 carry on, 1 hold, 2 land, 3 return (RTL), "

@@ -178,7 +178,8 @@ def test_a_stuck_rotor_and_a_stuck_servo_are_flown_around():
 
 
 def test_inject_failure_is_gated_by_sys_failure_en_and_takes_px4s_instances():
-    h = Harness()
+    assert Harness().vehicle.params["SYS_FAILURE_EN"] == 1        # PX4 SITL's: MAVSDK's Failure works at once
+    h = Harness(SYS_FAILURE_EN=0)                                  # PX4's firmware default
     inject = (M.MAV_CMD_INJECT_FAILURE, M.FAILURE_UNIT_SYSTEM_MOTOR, M.FAILURE_TYPE_OFF)
     assert h.gcs.command(*inject, 4).result == M.MAV_RESULT_DENIED
     assert any("SYS_FAILURE_EN" in t for t in texts(h.gcs)) and h.vehicle.faults == ()

@@ -448,6 +448,14 @@ class Commander:
         if self.armed:
             self._disarm("Disarmed: flight terminated")
 
+    def terminate_flight(self) -> CommandResult:
+        """MAV_CMD_DO_FLIGHTTERMINATION as PX4's commander takes it: armed, terminate (the vehicle
+        falls, and stays terminated until a reboot); disarmed, DENIED."""
+        if not self.armed:
+            return self._refuse(Outcome.DENIED, "Flight termination denied: not armed")
+        self.terminate("commanded")
+        return ACCEPTED
+
     def reboot(self) -> CommandResult:
         """The firmware restarts (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN): what it knew of crashes,
         terminations and failed actuators is gone; the simulated vehicle stays as it is (injected

@@ -330,6 +330,10 @@ class Vehicle:
             self._emit(EventKind.FAULT, Severity.CRITICAL, "fault injected: " + "; ".join(self.faults))
         return self._command(ACCEPTED)
 
+    def terminate_flight(self) -> CommandResult:
+        """MAV_CMD_DO_FLIGHTTERMINATION: armed, the outputs off where the vehicle is (it falls)."""
+        return self._command(self.commander.terminate_flight())
+
     def reboot(self) -> CommandResult:
         """Restart the firmware (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN): crashed, terminated and the
         failed actuators it knew of are forgotten, the estimator aligns again as at power-on; the

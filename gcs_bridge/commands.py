@@ -36,6 +36,7 @@ MAV_CMD_DO_ORBIT = 34
 MAV_CMD_DO_SET_MODE = 176
 MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_CMD_DO_SET_HOME = 179
+MAV_CMD_DO_FLIGHTTERMINATION = 185
 MAV_CMD_DO_REPOSITION = 192
 MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
 MAV_CMD_MISSION_START = 300
@@ -172,6 +173,7 @@ class CommandDispatcher:
             MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._request_capabilities,
             MAV_CMD_INJECT_FAILURE: self._inject_failure,
             MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._reboot,
+            MAV_CMD_DO_FLIGHTTERMINATION: self._flight_termination,
         }
 
     def execute(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
@@ -345,6 +347,12 @@ class CommandDispatcher:
         if not (math.isfinite(what) and round(what) == 1):
             return Reply(UNSUPPORTED, "Reboot: only p1 = 1 (reboot the autopilot) is emulated")
         return Reply.of(self._vehicle.reboot())
+
+    def _flight_termination(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        """PX4's: p1 > 0.5 terminates an armed vehicle; anything else is DENIED."""
+        if not cmd.param(1) > 0.5:
+            return Reply(DENIED, "Flight termination: p1 > 0.5 terminates")
+        return Reply.of(self._vehicle.terminate_flight())
 
     def _message_id(self, value: float, allowed: frozenset[int]) -> tuple[int | None, str]:
         """A message id parameter, rounded as PX4 does, if it is one of `allowed`."""

@@ -54,12 +54,13 @@ ONBOARD_LINK_RATES_HZ: Mapping[int, float] = {
 
 #: Capabilities announced in AUTOPILOT_VERSION: PX4's (0xE8FF) but for what the vehicle lacks.
 #: Not FTP: it has no files and, as a PX4 built without FTP does, ignores FILE_TRANSFER_PROTOCOL
-#: (QGroundControl then reads the parameters by PARAM_REQUEST_LIST). Not FLIGHT_TERMINATION: no
-#: MAV_CMD_DO_FLIGHTTERMINATION. FENCE and RALLY tell QGroundControl to download those plans at connect.
+#: (QGroundControl then reads the parameters by PARAM_REQUEST_LIST). FENCE and RALLY tell
+#: QGroundControl to download those plans at connect.
 CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | M.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION
                 | M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY)
 #: The PX4 release the vehicle answers as (the current stable one): clients check the version
 #: (QGroundControl warns below 1.4.1) and enable features by it.

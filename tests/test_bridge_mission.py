@@ -99,8 +99,9 @@ def test_autopilot_version_as_px4_sitl_sends_it():
                     M.MAV_PROTOCOL_CAPABILITY_MISSION_INT, M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT,
                     M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE, M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET,
                     M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED, M.MAV_PROTOCOL_CAPABILITY_MAVLINK2,
-                    M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE, M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY}
-    assert version.capabilities == sum(capabilities) == 0xE8FF & ~(32 | 2048)       # PX4's, less FTP and termination
+                    M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE, M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY,
+                    M.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION}
+    assert version.capabilities == sum(capabilities) == 0xE8FF & ~32                # PX4's, less FTP
     assert version.uid == 0x4954414C44494E4F                                        # PX4 SITL's, system 1
     major, minor, patch = _version_triplet()
     assert list(version.flight_custom_version[:3]) == [patch, minor, major]         # tiltquad's own, as vendor version

@@ -160,6 +160,23 @@ def test_flight_information_has_px4s_times_and_flight_number(flying):
     assert (flight.arming_time_utc, flight.takeoff_time_utc, flight.flight_uuid) == (0, 0, 1)   # the next flight
 
 
+def test_flight_termination_as_px4_takes_it():
+    h = Harness()
+    assert h.api.command(M.MAV_CMD_DO_FLIGHTTERMINATION, 1).result == M.MAV_RESULT_DENIED        # not armed
+    h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    h.api.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, ALT0 + 3.0)
+    assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, 20.0)
+    assert h.api.command(M.MAV_CMD_DO_FLIGHTTERMINATION, 0.4).result == M.MAV_RESULT_DENIED      # p1 <= 0.5
+    assert h.vehicle.armed
+    assert h.api.command(M.MAV_CMD_DO_FLIGHTTERMINATION, 1).result == M.MAV_RESULT_ACCEPTED
+    assert not h.vehicle.armed and h.vehicle.commander.terminated
+    assert "Flight termination: commanded" in texts(h.api)
+    assert h.fly_until(lambda: h.vehicle.state["truth"]["p_W_m"][2] < 0.3, 5.0)               # it falls
+    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_TEMPORARILY_REJECTED
+    h.step(1.0)
+    assert h.api.take("HEARTBEAT")[-1].system_status == M.MAV_STATE_FLIGHT_TERMINATION
+
+
 def test_rc_channels_override_is_an_rc_input_mapped_by_rc_map():
     h = Harness(COM_RC_IN_MODE=0)
     channels = [1500] * 18

@@ -86,7 +86,8 @@ class Navigator:
         self.emit = emit
         self.refuse = refuse
         self.count = count
-        self.geofence = Geofence(plans, params)
+        self.geofence = Geofence(plans, params, self._fence_context,
+                                 lambda text: self.emit(EventKind.REFUSED, Severity.CRITICAL, text))
         self.manual = ManualInput(params)
         self.failsafes = Failsafes(self)
         self.mission = MissionFlight(self)
@@ -147,6 +148,12 @@ class Navigator:
         else:
             z = float(self.state["navigator"]["home_p_W_m"][2]) + position.alt_m
         return np.array([x, y, z])
+
+    def _fence_context(self) -> tuple[np.ndarray, np.ndarray | None]:
+        """What a new fence's zones must hold (Geofence): home, and where the vehicle is while in
+        the air with a GF_ACTION."""
+        checked = self.flying and self.params["GF_ACTION"] != 0
+        return self.home_W_m, self.position_W_m if checked else None
 
     def breach(self, p_W_m: np.ndarray) -> Breach:
         return self.geofence.breach(p_W_m, self.home_W_m)

@@ -10,6 +10,7 @@ import pytest
 from firmware_sim.api import EventKind, FailsafeAction, FailsafeCause, FlightMode, ManualControl, PositionSetpoint
 from firmware_sim.battery import OCV_CELL_V, open_circuit_voltage_V, terminal
 from firmware_sim.geodesy import geodetic_from_local
+from firmware_sim.geofence import Breach
 from firmware_sim.mission import AltitudeReference, FenceCircle, FenceVertex, GlobalPosition, PlanKind
 from firmware_sim.pacing import run_lockstep, run_until
 from firmware_sim.params import ParameterTable
@@ -153,6 +154,30 @@ def test_a_fence_breach_takes_gf_action(name, zones, breach_north_m):
     assert run_until(v, lambda: v.mode is FlightMode.LAND, 5.1)          # after the Hold delay
     assert run_until(v, lambda: not v.armed, 20.0)
     assert v.state["truth"]["p_W_m"][0] < breach_north_m + 1.0            # braked within a metre at 1 m/s
+
+
+def test_a_new_fence_drops_the_zones_home_or_the_flying_vehicle_breaks_as_px4():
+    v = Vehicle(ParameterTable({"SIM_EST_TRUTH": 1}))
+    keep, around_home = (FenceCircle(position=global_at(0, 0), inclusion=True, radius_m=60.0),
+                         FenceCircle(position=global_at(0, 0), inclusion=False, radius_m=5.0))
+    v.plans.replace(PlanKind.FENCE, [keep, around_home])
+    run_lockstep(v, 0.2)
+    assert "Geofence invalid, doesn't contain Home position" in texts(v)
+    assert v.arm().accepted                           # the exclusion around home is gone: home is inside the fence
+    assert v.takeoff(3.0).accepted and run_until(v, lambda: v.mode is FlightMode.HOLD, 20.0)
+    offboard(v, (20.0, 0.0, 3.0))
+    assert run_until(v, lambda: abs(v.state["truth"]["p_W_m"][0] - 20.0) < 0.1, 30.0)
+    around_vehicle = FenceCircle(position=global_at(20, 0), inclusion=False, radius_m=5.0)
+    v.plans.replace(PlanKind.FENCE, [keep, around_vehicle])
+    run_lockstep(v, 1.0)
+    assert "Geofence invalid, doesn't contain current vehicle position" in texts(v)
+    assert v.mode is FlightMode.OFFBOARD and not v.failsafe          # kept out of a zone it was in: no breach
+    assert v.plans.fence_zones()[1] == (keep, around_vehicle)         # the plan keeps every item, as PX4's
+    v.set_parameter("GF_ACTION", 0)                                  # no action: PX4 checks only home
+    v.plans.replace(PlanKind.FENCE, [around_vehicle])
+    run_lockstep(v, 0.2)
+    assert texts(v).count("Geofence invalid, doesn't contain current vehicle position") == 1
+    assert v.navigator.breach(v.state["estimate"]["p_W_m"]) is not Breach.NONE
 
 
 def test_gf_max_hor_dist_and_gf_predict_and_a_warning_only():

@@ -311,12 +311,13 @@ class Commander:
         where something changed or the pre-arm checks may have (disarmed)."""
         failsafe = self.failsafe or self.navigator.failsafe_active                    # navigator
         landed_state = self.landed_state
-        key = (self.mode, self.phase, landed_state, failsafe, self.crashed, self.terminated)
+        manual = self.navigator.manual.sticks(self.now_us) is not None                # navigator
+        key = (self.mode, self.phase, landed_state, failsafe, self.crashed, self.terminated, manual)
         if key == self._synced and self.armed:
             return
         self._synced = key
         status = self._s["status"]
-        status["armed"], status["failsafe"] = self.armed, failsafe
+        status["armed"], status["failsafe"], status["manual_control"] = self.armed, failsafe, manual
         status["crashed"], status["terminated"] = self.crashed, self.terminated
         status["mode"], status["phase"] = _MODE_CODE[self.mode], _PHASE_CODE[self.phase]
         status["landed_state"] = landed_state.value

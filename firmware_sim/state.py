@@ -93,6 +93,7 @@ STATUS = np.dtype([
     ("prearm_ok", "u1"),                    # 1 if the pre-arm checks pass (or the vehicle is armed)
     ("crashed", "u1"),                      # 1 from a detected crash until a reboot
     ("terminated", "u1"),                   # 1 after a flight termination until a reboot
+    ("manual_control", "u1"),               # 1 while manual control (sticks) is there
 ])
 
 #: The navigator's state that telemetry reports: home and which failsafe acts (api.FailsafeCause,

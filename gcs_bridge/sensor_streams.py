@@ -24,7 +24,8 @@ from gcs_bridge.codec import mavlink as M
 # MAV_SYS_STATUS_SENSOR bits.
 SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_ABS_PRESSURE, SENSOR_GPS = 0x1, 0x2, 0x4, 0x8, 0x20
 SENSOR_RATE_CONTROL, SENSOR_ATTITUDE, SENSOR_YAW, SENSOR_Z, SENSOR_XY = 0x400, 0x800, 0x1000, 0x2000, 0x4000
-SENSOR_MOTOR_OUTPUTS, SENSOR_AHRS, SENSOR_BATTERY, SENSOR_PREARM_CHECK = 0x8000, 0x200000, 0x2000000, 0x10000000
+SENSOR_MOTOR_OUTPUTS, SENSOR_RC_RECEIVER, SENSOR_AHRS = 0x8000, 0x10000, 0x200000
+SENSOR_BATTERY, SENSOR_PREARM_CHECK = 0x2000000, 0x10000000
 #: The bit of each sensor (firmware_sim.sensors' codes).
 SENSOR_BIT = (SENSOR_GYRO, SENSOR_ACCEL, SENSOR_MAG, SENSOR_ABS_PRESSURE, SENSOR_GPS)
 #: The controls the firmware always has; the estimate's say whether they are healthy.
@@ -210,9 +211,13 @@ def sensor_bits(s) -> tuple[int, int, int]:
     """SYS_STATUS's present, enabled and health bits (but PREARM_CHECK's): the sensors fitted and
     sampling, the GPS healthy while the estimator fuses it, the controls while the estimate their
     loops need is valid, the motor outputs until the failure detector finds an actuator failed,
-    the battery's monitor connected and unhealthy from its low warning on (as PX4's)."""
+    the battery's monitor connected and unhealthy from its low warning on, the RC receiver present
+    while manual control is there and, as nothing reports it unhealthy, always healthy (as
+    PX4's: MAVSDK's rc_status.is_available reads that health bit)."""
     sen, st, fd = s["sensors"], s["estimator"]["status"], s["fd"]
-    present, health = CONTROLS, 0
+    present, health = CONTROLS, SENSOR_RC_RECEIVER
+    if s["status"]["manual_control"]:
+        present |= SENSOR_RC_RECEIVER
     if not any_failed(fd):
         health |= SENSOR_MOTOR_OUTPUTS
     for code in range(len(SENSOR_BIT)):

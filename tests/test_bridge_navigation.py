@@ -177,6 +177,22 @@ def test_flight_termination_as_px4_takes_it():
     assert h.api.take("HEARTBEAT")[-1].system_status == M.MAV_STATE_FLIGHT_TERMINATION
 
 
+def test_sys_status_has_the_rc_receiver_while_sticks_are_there_and_healthy_always_as_px4():
+    h = Harness()
+    rc = M.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
+    h.step(1.1)
+    status = h.api.take("SYS_STATUS")[-1]
+    assert not status.onboard_control_sensors_present & rc and status.onboard_control_sensors_health & rc
+    for _ in range(30):                                      # a virtual joystick at 20 Hz
+        h.api.send(M.MAVLink_manual_control_message(1, 0, 0, 500, 0, 0))
+        h.step(0.05)
+    status = h.api.take("SYS_STATUS")[-1]
+    assert status.onboard_control_sensors_present & status.onboard_control_sensors_enabled & rc
+    assert status.onboard_control_sensors_health & rc        # MAVSDK's rc_status.is_available
+    h.step(h.vehicle.params["COM_RC_LOSS_T"] + 1.0)            # the sticks stop
+    assert not h.api.take("SYS_STATUS")[-1].onboard_control_sensors_present & rc
+
+
 def test_rc_channels_override_is_an_rc_input_mapped_by_rc_map():
     h = Harness(COM_RC_IN_MODE=0)
     channels = [1500] * 18

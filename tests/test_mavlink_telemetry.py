@@ -32,6 +32,7 @@ PX4_MODES = {FlightMode.HOLD: (4, 3, 29), FlightMode.POSITION: (3, 0, 81), Fligh
              FlightMode.ORBIT: (3, 1, 17)}
 SENSORS = 0x1020FC2F        # gyro, accel, mag, baro, GPS, rate, attitude, yaw, z, xy, motors, AHRS, pre-arm
 BATTERY = 0x2000000
+RC_RECEIVER = 0x10000        # present while sticks are there, healthy always (PX4: nothing reports it not)
 #: SYS_STATUS health bits and what says each is healthy: the sensor (gyro, accel, mag, baro;
 #: GPS while fused), the controls the estimate's validity.
 HEALTH_OF = {0x1: ("sensor", 0), 0x2: ("sensor", 1), 0x4: ("sensor", 2), 0x8: ("sensor", 3),
@@ -43,7 +44,7 @@ UNIX_AT_BOOT_US = 1_766_275_200_000_000     # the wall clock the bridge is given
 
 def health_bits(state, armable):
     sensors, status = state["sensors"], state["estimator"]["status"]
-    health = 0x8000 | (M.MAV_SYS_STATUS_PREARM_CHECK if armable else 0)      # motors always
+    health = 0x8000 | RC_RECEIVER | (M.MAV_SYS_STATUS_PREARM_CHECK if armable else 0)      # motors always
     for bit, (what, *index) in HEALTH_OF.items():
         ok = (sensors["healthy"][index[0]] and (what != "gps" or status["gps_fusing"]) if index else status[what])
         health |= bit if ok else 0
@@ -176,7 +177,7 @@ def expected_fields(msg_type, vehicle, state, params, highres_since_us=0):
                 "system_status": status, "mavlink_version": 3}
     if msg_type == "SYS_STATUS":
         armable = vehicle.armed or not vehicle.prearm_check()         # armed: the checks passed
-        sensors = SENSORS | BATTERY
+        sensors = SENSORS | BATTERY | (RC_RECEIVER if vehicle.navigator.manual.sticks(t_us) else 0)
         health = health_bits(state, armable) | (0 if bat["warning"] else BATTERY)
         return {"onboard_control_sensors_present": sensors, "onboard_control_sensors_enabled": sensors,
                 "onboard_control_sensors_health": health, "load": 0,

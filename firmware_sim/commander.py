@@ -17,12 +17,13 @@ rate, commands (arm, modes, take-off, land) act when they arrive:
 Modes: HOLD brakes and holds PX4's stop point (Navigator.hold_here), POSITION where it stops;
 TAKEOFF climbs to its altitude, reached within NAV_MC_ALT_RAD below it (PX4's), then HOLD holds
 that altitude; LAND descends; OFFBOARD flies streamed setpoints (offboard.OffboardInput);
-TRAJECTORY flies a PoseTrajectory queued on the reference (the paper's simulations). Disarmed, any mode may be
-selected, and arming needs it to be able to run; armed, one that cannot run is refused (PX4's
-rule). Requesting the mode flown again takes over from a failsafe, as any mode request. What the
-automatic and manual modes fly (takeoff and landing speeds, MISSION, RTL, ORBIT, POSITION and ALTITUDE with sticks,
-reposition), home and the failsafes (offboard, GCS and manual control loss, geofence, battery) are
-the navigator's (firmware_sim.navigator), which the hooks marked "navigator" call.
+TRAJECTORY flies a PoseTrajectory queued on the reference (the paper's simulations). Disarmed, any
+mode may be selected, and arming needs it to be able to run; armed, one that cannot run is refused
+(PX4's rule). Requesting the mode flown again takes over from a failsafe, as any mode request. What
+the automatic and manual modes fly (takeoff and landing speeds, MISSION, RTL, ORBIT, POSITION and
+ALTITUDE with sticks, reposition), home and the failsafes (offboard, GCS and manual control loss,
+geofence, battery) are the navigator's (firmware_sim.navigator), which the hooks marked "navigator"
+call.
 An actuator failed (firmware_sim.failures): the allocation goes on without it (CA_FAILURE_MODE 1);
 without a rotor only the heading stays free, tilted as the three-rotor hover needs (reference
 constrain_tilt), and COM_ACT_FAIL_ACT acts (PX4's: 0 nothing, 1 hold, 2 land, 3 return, 4

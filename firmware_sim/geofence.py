@@ -48,8 +48,8 @@ class Geofence:
 
     def __init__(self, plans: Plans, params, context: Callable[[], tuple[np.ndarray, np.ndarray | None]],
                  say: Callable[[str], None]) -> None:
-        """context(): home (3,) [m; W] and the position a new zone must hold (None: in the air
-        with a GF_ACTION only); say: a dropped zone's text."""
+        """context(): home (3,) [m; W], and the position a new zone must hold too (None unless in
+        the air with a GF_ACTION); say: tells why a zone was dropped."""
         self._plans = plans
         self._params = params
         self._context = context

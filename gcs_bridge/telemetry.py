@@ -5,8 +5,9 @@ simulated clock (due on multiples of the interval, shifted by the link's phase),
 earliest due time of all, so the 1 kHz loop pays one comparison per tick when nothing is due.
 Telemetry encodes what is due on a link: every stream in compiled code (gcs_bridge.streams), the
 messages sent only on request (ACTUATOR_OUTPUT_STATUS, AUTOPILOT_VERSION, PROTOCOL_VERSION,
-GPS_GLOBAL_ORIGIN, FLIGHT_INFORMATION) with pymavlink's constructors, each message in one place. (MISSION_CURRENT and
-MISSION_ITEM_REACHED come from the mission protocol, as on PX4: gcs_bridge.mission_protocol.)
+GPS_GLOBAL_ORIGIN, FLIGHT_INFORMATION) with pymavlink's constructors, each message in one place.
+(MISSION_CURRENT and MISSION_ITEM_REACHED come from the mission protocol, as on PX4:
+gcs_bridge.mission_protocol.)
 """
 
 from __future__ import annotations

@@ -463,7 +463,7 @@ class Commander:
         terminations and failed actuators is gone; the simulated vehicle stays as it is (injected
         faults and all)."""
         if self.armed:
-            return self._refuse(Outcome.TEMPORARILY_REJECTED, "Reboot denied: disarm first")
+            return self._refuse(Outcome.DENIED, "Reboot denied: disarm first")      # PX4's answer
         s = self._s
         self.crashed = self.terminated = self.failsafe = False
         s["fd"]["rotor_failed"], s["fd"]["servo_failed"] = 0, 0

@@ -341,11 +341,15 @@ class CommandDispatcher:
         return Reply(ACCEPTED)
 
     def _reboot(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
-        """p1 = 1 restarts the firmware (the simulated vehicle stays where it is); shut-down and the
-        bootloader are not emulated."""
+        """p1 = 1 restarts the firmware (the simulated vehicle stays where it is; PX4 SITL, built
+        without reset, denies it); p1 = 0 does nothing, ACCEPTED as on PX4; the rest, shut-down and
+        the bootloader, is DENIED, PX4's answer for what the board cannot do."""
         what = cmd.param(1)
-        if not (math.isfinite(what) and round(what) == 1):
-            return Reply(UNSUPPORTED, "Reboot: only p1 = 1 (reboot the autopilot) is emulated")
+        action = int(what) if math.isfinite(what) else None        # PX4 truncates (const int param1)
+        if action == 0:
+            return Reply(ACCEPTED)
+        if action != 1:
+            return Reply(DENIED, "Reboot: only p1 = 1 (reboot the autopilot) is emulated")
         return Reply.of(self._vehicle.reboot())
 
     def _flight_termination(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:

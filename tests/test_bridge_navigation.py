@@ -167,6 +167,7 @@ def test_flight_termination_as_px4_takes_it():
     h.api.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, ALT0 + 3.0)
     assert h.fly_until(lambda: h.vehicle.mode is FlightMode.HOLD, 20.0)
     assert h.api.command(M.MAV_CMD_DO_FLIGHTTERMINATION, 0.4).result == M.MAV_RESULT_DENIED      # p1 <= 0.5
+    assert h.api.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == M.MAV_RESULT_DENIED   # armed
     assert h.vehicle.armed
     assert h.api.command(M.MAV_CMD_DO_FLIGHTTERMINATION, 1).result == M.MAV_RESULT_ACCEPTED
     assert not h.vehicle.armed and h.vehicle.commander.terminated

@@ -229,7 +229,9 @@ def test_a_crash_shows_in_the_heartbeat_and_a_reboot_over_mavlink_clears_it():
     assert status == {M.MAV_STATE_EMERGENCY}
     assert any(t.startswith("Crash detected") for t in texts(h.gcs))
     assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_TEMPORARILY_REJECTED
-    assert h.gcs.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 2).result == M.MAV_RESULT_UNSUPPORTED
+    assert h.gcs.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 2).result == M.MAV_RESULT_DENIED     # no shut-down
+    assert h.gcs.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 0).result == M.MAV_RESULT_ACCEPTED   # PX4: nothing
+    assert v.commander.crashed
     assert h.gcs.command(M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN, 1).result == M.MAV_RESULT_ACCEPTED
     h.step(1.5)
     assert h.gcs.take("HEARTBEAT")[-1].system_status == M.MAV_STATE_STANDBY

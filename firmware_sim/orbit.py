@@ -61,6 +61,8 @@ class Orbit:
         if not 1.0 <= abs(radius) <= p["MC_ORBIT_RAD_MAX"]:
             return nav.refuse(Outcome.DENIED, f"Orbit radius limit exceeded: {radius:g} m (1 to "
                                               f"MC_ORBIT_RAD_MAX = {p['MC_ORBIT_RAD_MAX']:g} m)")
+        if not nav.commander.armed:          # PX4: any mode may be chosen disarmed (arming is then refused)
+            return nav.commander.set_mode(FlightMode.ORBIT)
         if not nav.flying:
             return nav.refuse(Outcome.TEMPORARILY_REJECTED, "Orbit command rejected: not flying")
         here = nav.position_W_m

@@ -81,6 +81,14 @@ def test_return_to_launch_change_speed_home_and_orbit_commands(flying):
     assert h.api.command(M.MAV_CMD_DO_SET_HOME, 0, 0, 0, NAN, NAN, lon, ALT0).result == M.MAV_RESULT_DENIED
 
 
+def test_orbit_while_disarmed_is_only_a_mode_change_as_px4():
+    h = Harness()
+    assert h.api.command(M.MAV_CMD_DO_ORBIT, 5.0, 2.0, 0, NAN, NAN, NAN, NAN).result == M.MAV_RESULT_ACCEPTED
+    assert h.vehicle.mode is FlightMode.ORBIT and not h.vehicle.armed
+    assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_TEMPORARILY_REJECTED
+    assert "Arming denied: Mode not suitable for arming" in texts(h.api)
+
+
 def test_takeoff_altitude_in_a_relative_frame_is_above_home_after_home_moved():
     h = Harness()
     lat, lon = geodetic_from_local(LAT0, LON0, 0.0, 0.0)

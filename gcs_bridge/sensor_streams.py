@@ -193,6 +193,29 @@ def odometry(s, cfg, out) -> None:
 
 
 @njit(cache=True)
+def hil_state_quaternion(s, cfg, out) -> None:
+    """The simulation's truth, as PX4's ground-truth stream gives SIH's (MAVSDK's ground_truth):
+    attitude NED/FRD, body rates FRD, position geodetic with its altitude AMSL, velocity NED
+    [cm/s], the acceleration NED [mG, the message's unit; PX4 puts m/s^2 there]; no airspeed."""
+    truth = s["truth"]
+    p, v = frames.ned_from_world(truth["p_W_m"]), frames.ned_from_world(truth["v_W_mps"])
+    a, omega = frames.ned_from_world(truth["a_W_mps2"]), frames.frd_from_body(truth["omega_B_radps"])
+    lat_deg, lon_deg = geodetic_from_local(cfg["home_lat_deg"], cfg["home_lon_deg"], truth["p_W_m"][0],
+                                           truth["p_W_m"][1])
+    out["time_usec"] = s["time_us"]
+    out["attitude_quaternion"][:] = frames.q_ned_frd_from_q_wb(truth["q_WB"])
+    out["rollspeed"], out["pitchspeed"], out["yawspeed"] = omega[0], omega[1], omega[2]
+    out["lat"], out["lon"] = int(np.rint(lat_deg * 1e7)), int(np.rint(lon_deg * 1e7))
+    out["alt"] = int(np.rint((cfg["home_alt_m"] - p[2]) * 1000.0))       # AMSL [mm]
+    out["vx"], out["vy"], out["vz"] = (rounded(v[0] * 100.0, -32768, 32767), rounded(v[1] * 100.0, -32768, 32767),
+                                       rounded(v[2] * 100.0, -32768, 32767))
+    mg = 1000.0 / STANDARD_GRAVITY_MPS2
+    out["xacc"], out["yacc"], out["zacc"] = (rounded(a[0] * mg, -32768, 32767), rounded(a[1] * mg, -32768, 32767),
+                                             rounded(a[2] * mg, -32768, 32767))
+    out["ind_airspeed"] = out["true_airspeed"] = 0
+
+
+@njit(cache=True)
 def vibration(s, cfg, out) -> None:
     """As PX4 fills it (streams/VIBRATION.hpp, its own use of the fields): vibration_x the gyro's
     coning metric, 0 here (the IMU delivers one sample a tick: no coning correction to integrate);

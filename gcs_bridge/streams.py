@@ -28,8 +28,9 @@ from firmware_sim.sensors import BARO
 from gcs_bridge import frames, modes
 from gcs_bridge.codec import CRC_BYTES, V2_HEADER_BYTES
 from gcs_bridge.codec import mavlink as M
-from gcs_bridge.sensor_streams import (SENSOR_PREARM_CHECK, estimator_status, gps_raw_int, highres_imu, odometry,
-                                       rounded, scaled_imu, scaled_pressure, sensor_bits, time_boot_ms, vibration)
+from gcs_bridge.sensor_streams import (SENSOR_PREARM_CHECK, estimator_status, gps_raw_int, highres_imu,
+                                       hil_state_quaternion, odometry, rounded, scaled_imu, scaled_pressure,
+                                       sensor_bits, time_boot_ms, vibration)
 
 ATTITUDE = M.MAVLINK_MSG_ID_ATTITUDE
 ATTITUDE_QUATERNION = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
@@ -54,13 +55,14 @@ VFR_HUD = M.MAVLINK_MSG_ID_VFR_HUD
 ALTITUDE = M.MAVLINK_MSG_ID_ALTITUDE
 SYSTEM_TIME = M.MAVLINK_MSG_ID_SYSTEM_TIME
 VIBRATION = M.MAVLINK_MSG_ID_VIBRATION
+HIL_STATE_QUATERNION = M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION
 
-#: The messages encoded here: every stream of PX4 SITL's two links, and SCALED_IMU (PX4 streams
-#: it on USB links only; here on request).
+#: The messages encoded here: every stream of PX4 SITL's two links, and on request SCALED_IMU (PX4
+#: streams it on USB links only) and HIL_STATE_QUATERNION (the ground truth).
 STREAMED = (HEARTBEAT, SYS_STATUS, ATTITUDE, ATTITUDE_QUATERNION, LOCAL_POSITION_NED, GLOBAL_POSITION_INT,
             ATTITUDE_TARGET, POSITION_TARGET_LOCAL_NED, SERVO_OUTPUT_RAW, HIGHRES_IMU, TIMESYNC, HOME_POSITION,
             EXTENDED_SYS_STATE, SCALED_IMU, SCALED_PRESSURE, GPS_RAW_INT, ESTIMATOR_STATUS, ODOMETRY, BATTERY_STATUS,
-            VFR_HUD, ALTITUDE, SYSTEM_TIME, VIBRATION)
+            VFR_HUD, ALTITUDE, SYSTEM_TIME, VIBRATION, HIL_STATE_QUATERNION)
 N_MODES = 16
 
 _NUMPY_TYPE = {"float": "<f4", "double": "<f8", "char": "S1", "int8_t": "i1", "uint8_t": "u1", "int16_t": "<i2",
@@ -406,6 +408,8 @@ def write_payload(msg_id: int, s, cfg, payloads) -> None:
         system_time(s, cfg, payloads["SYSTEM_TIME"])
     elif msg_id == VIBRATION:
         vibration(s, cfg, payloads["VIBRATION"])
+    elif msg_id == HIL_STATE_QUATERNION:
+        hil_state_quaternion(s, cfg, payloads["HIL_STATE_QUATERNION"])
 
 
 # ----------------------------------------------------------------------------- the framer

@@ -71,6 +71,11 @@ async def fly(port):
         # (twice real time here, for the minute at most the vehicle has been up).
         unix_us = await first(telemetry.subscribe_unix_epoch_time(), lambda _t: True, 5, "SYSTEM_TIME")
         assert abs(unix_us * 1e-6 - time.time()) < 60.0
+        # The ground truth (HIL_STATE_QUATERNION), streamed on request as PX4 SITL's.
+        await telemetry.set_rate_ground_truth(10.0)
+        truth = await first(telemetry.subscribe_ground_truth(), lambda g: g.absolute_altitude_m > 0.0, 5,
+                            "ground truth")
+        assert abs(truth.absolute_altitude_m - 490.0) < 0.3 and abs(truth.latitude_deg - 47.397742) < 1e-4
         # FLIGHT_INFORMATION, which MAVSDK's Info asks for: its durations from PX4's boot-clock times.
         flight = await first(InfoAsync(system).subscribe_flight_information(),
                              lambda f: f.duration_since_takeoff_ms > 0, 5, "FLIGHT_INFORMATION")

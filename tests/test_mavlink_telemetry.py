@@ -206,6 +206,17 @@ def expected_fields(msg_type, vehicle, state, params, highres_since_us=0):
         return {"time_usec": t_us, "vibration_x": 0.0, "vibration_y": imu["gyro_vibration_radps"],
                 "vibration_z": imu["accel_vibration_mps2"], "clipping_0": int(imu["accel_clips"].sum()),
                 "clipping_1": 0, "clipping_2": 0}
+    if msg_type == "HIL_STATE_QUATERNION":          # the truth (MAVSDK's ground_truth), on request
+        truth = state["truth"]
+        p_true, v_true, a_true = D @ truth["p_W_m"], D @ truth["v_W_mps"], D @ truth["a_W_mps2"]
+        R_true = D @ Rotation.from_quat(truth["q_WB"], scalar_first=True).as_matrix() @ D
+        return {"time_usec": t_us, "attitude_quaternion": list(quaternion(R_true)),
+                **dict(zip(("rollspeed", "pitchspeed", "yawspeed"), D @ truth["omega_B_radps"])),
+                "lat": ("north_m", p_true[0]), "lon": ("east_m", p_true[1]),
+                "alt": round((home_alt - p_true[2]) * 1000),
+                **{k: round(x * 100) for k, x in zip(("vx", "vy", "vz"), v_true)},
+                **{k: round(x * 1000 / 9.80665) for k, x in zip(("xacc", "yacc", "zacc"), a_true)},
+                "ind_airspeed": 0, "true_airspeed": 0}
     if msg_type == "SYSTEM_TIME":                  # the Unix time on the simulated clock from the wall clock's
         return {"time_unix_usec": UNIX_AT_BOOT_US + t_us, "time_boot_ms": t_us // 1000}
     if msg_type == "MISSION_CURRENT":              # no mission in this flight; AUTO.TAKEOFF counts as mission mode
@@ -227,10 +238,10 @@ def check(msg, vehicle, params, highres_since_us=0):
             lat, lon = (msg.lat, msg.lon) if name in ("lat", "lon") else (msg.latitude, msg.longitude)
             north, east = local_from_geodetic(params["SIM_HOME_LAT"], params["SIM_HOME_LON"], lat * 1e-7, lon * 1e-7)
             assert (north if name in ("lat", "latitude") else east) == pytest.approx(want[1], abs=0.012), what
-        elif name in ("q", "q1", "q2", "q3", "q4"):
+        elif name in ("q", "attitude_quaternion", "q1", "q2", "q3", "q4"):
             names = ("q1", "q2", "q3", "q4")
-            q_got = np.array(got if name == "q" else [getattr(msg, n) for n in names])
-            q_want = np.array(want if name == "q" else [expected[n] for n in names])
+            q_got = np.array(got if name in ("q", "attitude_quaternion") else [getattr(msg, n) for n in names])
+            q_want = np.array(want if name in ("q", "attitude_quaternion") else [expected[n] for n in names])
             q_want *= np.sign(q_want @ q_got) or 1.0           # q and -q are the same attitude
             np.testing.assert_allclose(q_got, q_want, rtol=0, atol=2e-6, err_msg=what)
         elif name in ("hdg", "heading"):
@@ -242,7 +253,7 @@ def check(msg, vehicle, params, highres_since_us=0):
             assert got == pytest.approx(want, **F32), what
         elif isinstance(want, list):
             np.testing.assert_allclose(got, want, rtol=2e-7, atol=2e-6, err_msg=what, equal_nan=True)
-        elif name in ("alt", "relative_alt", "vx", "vy", "vz", "altitude", "throttle"):
+        elif name in ("alt", "relative_alt", "vx", "vy", "vz", "altitude", "throttle", "xacc", "yacc", "zacc"):
             assert abs(got - want) <= 1, what                  # rounded from float32-free values
         else:
             assert got == want, what
@@ -312,6 +323,7 @@ def test_every_streamed_field_is_the_states(home):
         f.send(M.MAVLink_set_attitude_target_message(0, 1, 1, 0b01000111, list(q), 0, 0, 0, 0))
 
     tilted_hover()
+    f.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HIL_STATE_QUATERNION, 20_000)   # the truth, 50 Hz
     f.send(M.MAVLink_set_mode_message(1, 1, 6 << 16))
     f.fly(8.0, tilted_hover)
     assert f.vehicle.mode is FlightMode.OFFBOARD
@@ -336,7 +348,9 @@ def test_every_streamed_field_is_the_states(home):
     f.fly(2.0, tilted_hover)
     # Every message both links stream, at their rates, over the 25 s.
     streamed = {M.mavlink_map[msg_id].msgname for msg_id in set(GCS_LINK_RATES_HZ) | set(ONBOARD_LINK_RATES_HZ)}
-    assert set(f.checked) == streamed | {"MISSION_CURRENT"}         # that one from the mission protocol, 1 Hz
+    # MISSION_CURRENT from the mission protocol; the truth as asked for.
+    assert set(f.checked) == streamed | {"MISSION_CURRENT", "HIL_STATE_QUATERNION"}
+    assert f.checked["HIL_STATE_QUATERNION"] >= 18 * 50
     assert 2 * 24 <= f.checked["MISSION_CURRENT"] <= 2 * 25
     assert f.checked["ATTITUDE"] >= 22 * 150 and f.checked["HIGHRES_IMU"] >= 22 * 50
     assert f.checked["GPS_RAW_INT"] >= 22 * (8 + 5) and f.checked["ODOMETRY"] >= 22 * 30

@@ -325,8 +325,8 @@ class Navigator:
         ref, p = self.commander.reference, self.params
         ref.set_limits(a_max_mps2=along_line(-self._reference_v_W_mps, *acceleration_bounds_mps2(p)))
         ref.hold_position(t_s)
-        target, v = self.position_W_m, self.state["estimate"]["v_W_mps"]
-        vx, vy = v.item(0), v.item(1)
+        target, v_W_mps = self.position_W_m, self.state["estimate"]["v_W_mps"]
+        vx, vy = v_W_mps.item(0), v_W_mps.item(1)
         speed = math.hypot(vx, vy)
         if speed > 0.0:
             ahead_m = speed * (speed / (2.0 * p["MPC_ACC_HOR"]) + _BRAKING_DELAY_S)
@@ -415,8 +415,9 @@ class Navigator:
         present altitude); without x, y, a new altitude and/or heading where the vehicle is going;
         nothing given: stop. At speed_mps (not > 0: cruise) and heading yaw_rad (NaN: facing the
         target). Switches to AUTO.LOITER; flown only in the air."""
-        if self.commander.mode is not FlightMode.HOLD:
-            result = self.commander.set_mode(FlightMode.HOLD)
+        entering_hold = self.commander.mode is not FlightMode.HOLD
+        if entering_hold:
+            result = self.commander.set_mode(FlightMode.HOLD)         # in the air: Hold's stop point
             if not result.accepted:
                 return result
         ref, t = self.commander.reference, self.now_us * 1e-6
@@ -424,7 +425,8 @@ class Navigator:
             self.emit(EventKind.INFO, Severity.INFO, "Reposition ignored: not flying")
             return ACCEPTED
         if all(math.isnan(v) for v in (x_W_m, y_W_m, z_W_m, yaw_rad)):
-            self.hold_here(t)               # PX4's pause: Hold's stop point
+            if not entering_hold:
+                self.hold_here(t)           # PX4's pause: Hold's stop point, as entering Hold has
             return ACCEPTED
         target = ref.target_position
         if not (math.isnan(x_W_m) or math.isnan(y_W_m)):

@@ -287,10 +287,10 @@ class OffboardInput:
 
 def _force_acceleration_W(thrust_B, R_WB: np.ndarray, model) -> np.ndarray:
     """The acceleration (3,) [m/s^2, W] of an attitude setpoint's body force thrust_B (3,)
-    (normalised to twice the weight) in the attitude R_WB (3, 3), gravity included."""
-    m, g = model["mass_kg"], model["gravity_mps2"]
-    force_B = np.asarray(thrust_B, dtype=float) * 2.0 * m * g
-    return R_WB @ force_B / m - np.array([0.0, 0.0, g])
+    (normalised to twice the weight: 2 g per unit, whatever the mass) in the attitude R_WB (3, 3),
+    gravity included."""
+    g = model["gravity_mps2"]
+    return R_WB @ (np.asarray(thrust_B, dtype=float) * 2.0 * g) - np.array([0.0, 0.0, g])
 
 
 # A streamed setpoint repeats its target: these compare on plain floats before retargeting.

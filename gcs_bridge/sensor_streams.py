@@ -58,9 +58,15 @@ def rounded(value: float, low: int, high: int) -> int:
 
 
 @njit(cache=True)
+def int16(value: float) -> int:
+    """value rounded to an int16 field's range."""
+    return rounded(value, -32768, 32767)
+
+
+@njit(cache=True)
 def _centi(value: float) -> int:
     """A temperature [degC] in cdegC (int16)."""
-    return rounded(value * 100.0, -32768, 32767)
+    return int16(value * 100.0)
 
 
 @njit(cache=True)
@@ -93,15 +99,9 @@ def scaled_imu(s, cfg, out) -> None:
     mag = frames.frd_from_body(sen["mag_B_gauss"])
     g_milli = 1000.0 / STANDARD_GRAVITY_MPS2
     out["time_boot_ms"] = time_boot_ms(s)
-    out["xacc"], out["yacc"], out["zacc"] = (rounded(acc[0] * g_milli, -32768, 32767),
-                                             rounded(acc[1] * g_milli, -32768, 32767),
-                                             rounded(acc[2] * g_milli, -32768, 32767))
-    out["xgyro"], out["ygyro"], out["zgyro"] = (rounded(gyro[0] * 1000.0, -32768, 32767),
-                                                rounded(gyro[1] * 1000.0, -32768, 32767),
-                                                rounded(gyro[2] * 1000.0, -32768, 32767))
-    out["xmag"], out["ymag"], out["zmag"] = (rounded(mag[0] * 1000.0, -32768, 32767),
-                                             rounded(mag[1] * 1000.0, -32768, 32767),
-                                             rounded(mag[2] * 1000.0, -32768, 32767))
+    out["xacc"], out["yacc"], out["zacc"] = int16(acc[0] * g_milli), int16(acc[1] * g_milli), int16(acc[2] * g_milli)
+    out["xgyro"], out["ygyro"], out["zgyro"] = int16(gyro[0] * 1000.0), int16(gyro[1] * 1000.0), int16(gyro[2] * 1000.0)
+    out["xmag"], out["ymag"], out["zmag"] = int16(mag[0] * 1000.0), int16(mag[1] * 1000.0), int16(mag[2] * 1000.0)
     out["temperature"] = _centi(sen["baro"]["temperature_degC"])
 
 
@@ -207,11 +207,9 @@ def hil_state_quaternion(s, cfg, out) -> None:
     out["rollspeed"], out["pitchspeed"], out["yawspeed"] = omega[0], omega[1], omega[2]
     out["lat"], out["lon"] = int(np.rint(lat_deg * 1e7)), int(np.rint(lon_deg * 1e7))
     out["alt"] = int(np.rint((cfg["home_alt_m"] - p[2]) * 1000.0))       # AMSL [mm]
-    out["vx"], out["vy"], out["vz"] = (rounded(v[0] * 100.0, -32768, 32767), rounded(v[1] * 100.0, -32768, 32767),
-                                       rounded(v[2] * 100.0, -32768, 32767))
+    out["vx"], out["vy"], out["vz"] = int16(v[0] * 100.0), int16(v[1] * 100.0), int16(v[2] * 100.0)     # [cm/s]
     mg = 1000.0 / STANDARD_GRAVITY_MPS2
-    out["xacc"], out["yacc"], out["zacc"] = (rounded(a[0] * mg, -32768, 32767), rounded(a[1] * mg, -32768, 32767),
-                                             rounded(a[2] * mg, -32768, 32767))
+    out["xacc"], out["yacc"], out["zacc"] = int16(a[0] * mg), int16(a[1] * mg), int16(a[2] * mg)           # [mG]
     out["ind_airspeed"] = out["true_airspeed"] = 0
 
 

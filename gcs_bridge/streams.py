@@ -29,8 +29,8 @@ from gcs_bridge import frames, modes
 from gcs_bridge.codec import CRC_BYTES, V2_HEADER_BYTES
 from gcs_bridge.codec import mavlink as M
 from gcs_bridge.sensor_streams import (SENSOR_PREARM_CHECK, estimator_status, gps_raw_int, highres_imu,
-                                       hil_state_quaternion, odometry, rounded, scaled_imu, scaled_pressure,
-                                       sensor_bits, time_boot_ms, vibration)
+                                       hil_state_quaternion, int16, odometry, rounded, scaled_imu,
+                                       scaled_pressure, sensor_bits, time_boot_ms, vibration)
 
 ATTITUDE = M.MAVLINK_MSG_ID_ATTITUDE
 ATTITUDE_QUATERNION = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
@@ -135,11 +135,6 @@ def _layout() -> np.ndarray:
 # ----------------------------------------------------------------------------- the writers
 
 @njit(cache=True)
-def _int16(value: float) -> int:
-    return rounded(value, -32768, 32767)
-
-
-@njit(cache=True)
 def _pulse_us(value: float) -> int:
     return rounded(value, 0, 0xFFFF)
 
@@ -183,7 +178,7 @@ def global_position_int(s, cfg, out) -> None:
     out["lat"], out["lon"] = int(np.rint(lat_deg * 1e7)), int(np.rint(lon_deg * 1e7))
     out["alt"] = int(np.rint((cfg["home_alt_m"] - p[2]) * 1000.0))       # AMSL [mm]
     out["relative_alt"] = int(np.rint((est["p_W_m"][2] - s["navigator"]["home_p_W_m"][2]) * 1000.0))   # above home
-    out["vx"], out["vy"], out["vz"] = _int16(v[0] * 100.0), _int16(v[1] * 100.0), _int16(v[2] * 100.0)
+    out["vx"], out["vy"], out["vz"] = int16(v[0] * 100.0), int16(v[1] * 100.0), int16(v[2] * 100.0)
     out["hdg"] = int(np.rint(math.degrees(yaw) * 100.0)) % 36000      # [cdeg], 0..35999
 
 
@@ -270,7 +265,7 @@ def sys_status(s, cfg, out) -> None:
     bat = s["battery"]
     if bat["connected"]:
         out["voltage_battery"] = min(int(np.rint(bat["voltage_V"] * 1000.0)), UINT16_MAX - 1)
-        out["current_battery"] = _int16(bat["current_A"] * 100.0)
+        out["current_battery"] = int16(bat["current_A"] * 100.0)
         out["battery_remaining"] = int(math.ceil(bat["remaining"] * 100.0))
     else:
         out["voltage_battery"], out["current_battery"], out["battery_remaining"] = UINT16_MAX, -1, -1
@@ -288,7 +283,7 @@ def battery_status(s, cfg, out) -> None:
     out["energy_consumed"] = -1
     if bat["connected"]:
         out["voltages"][0] = min(int(np.rint(bat["voltage_V"] * 1000.0)), UINT16_MAX - 1)
-        out["current_battery"] = _int16(bat["current_A"] * 100.0)
+        out["current_battery"] = int16(bat["current_A"] * 100.0)
         out["current_consumed"] = int(np.rint(bat["discharged_mAh"]))
         out["battery_remaining"] = int(np.rint(bat["remaining"] * 100.0))
         remaining_s = bat["time_remaining_s"]

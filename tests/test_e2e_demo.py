@@ -10,9 +10,10 @@ from controller.rotations import euler_rpy_to_rot, quat_to_rot
 from tools import gcs_demo
 from tools.record import read_recording
 
-#: The truth at rest on a pose: the demo's "arrived" (0.1 m, 2 deg of the estimate) and the estimate's
-#: own error (docs/sensors.md).
-AT_REST_M, AT_REST_RAD = 0.25, math.radians(3.0)
+#: The truth at rest on a pose: the demo's "arrived" (of the estimate) and the estimate's own error
+#: in a hover on the sensors (docs/sensors.md: up to 0.18 m and 1.3 deg), rounded up.
+AT_REST_M = gcs_demo.ARRIVED_M + 0.2
+AT_REST_RAD = gcs_demo.ARRIVED_RAD + math.radians(1.5)
 HELD_S = 1.5                                         # it holds each pose 2 s once arrived
 ALTITUDE_M = 2.0                                     # the demo's default
 

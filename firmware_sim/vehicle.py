@@ -35,8 +35,29 @@ from firmware_sim.scheduler import Scheduler
 _FAULT_KINDS = ("motor_stop", "motor_stuck", "thrust_scale", "servo_stuck", "servo_slow")
 #: "<sensor>_<kind>": gyro_off, baro_drift, gps_stuck, ... ("<sensor>_ok" clears one).
 SENSOR_FAULT_KINDS = tuple(f"{name}_{kind}" for name in sensors.SENSOR_NAMES for kind in sensors.FAULT_KINDS)
+#: Every fault kind Vehicle.inject_fault takes.
+FAULT_KINDS = (*_FAULT_KINDS, "clear", *SENSOR_FAULT_KINDS)
 #: Parameters of the physics that may not change in flight (the geodetic home may).
 _LIVE_IN_FLIGHT = ("SIM_HOME_LAT", "SIM_HOME_LON", "SIM_HOME_ALT")
+
+
+def fault_refusal(kind: str, index: int, value: float | None = None) -> str | None:
+    """Why Vehicle.inject_fault would refuse this fault whatever the vehicle's state (None: it
+    would not), so that a fault scheduled for later is refused when it is given."""
+    if kind not in FAULT_KINDS:
+        return f"unknown fault kind {kind!r} (one of {', '.join(_FAULT_KINDS)}, clear, <sensor>_<kind>)"
+    if value is not None and not math.isfinite(value):
+        return f"{kind}: value must be finite, got {value}"
+    if kind in SENSOR_FAULT_KINDS:
+        sensor, _, what = kind.partition("_")
+        return None if index == 0 else f"{sensor} index {index}: the vehicle has one (index 0)"
+    if kind != "clear" and index not in range(4):
+        return f"actuator index {index} outside 0..3"
+    if kind == "thrust_scale" and (value is None or value < 0.0):
+        return f"thrust_scale must be given and >= 0, got {value}"
+    if kind == "servo_slow" and value is not None and not 0.0 < value <= 1.0:
+        return f"servo_slow: the rate factor must be in (0, 1], got {value}"
+    return None
 
 
 class Vehicle:
@@ -282,52 +303,35 @@ class Vehicle:
         factor on the servo's rate limit, default 0.2); "clear" (every actuator healthy). Or of a
         sensor (SENSOR_FAULT_KINDS, index 0: each has one): off, stuck, garbage (value: amplitude),
         drift (value: rate per second), in the reading's unit (firmware_sim.sensors); ok clears."""
+        refusal = fault_refusal(kind, index, value)
+        if refusal is not None:
+            return CommandResult(Outcome.UNSUPPORTED if kind not in FAULT_KINDS else Outcome.DENIED, refusal)
         esc, servo = self._s["esc"], self._s["servo"]
         if kind == "clear":
             actuators.healthy(esc, servo)
             self._emit(EventKind.FAULT, Severity.NOTICE, "actuator faults cleared")
             return self._command(ACCEPTED)
         if kind in SENSOR_FAULT_KINDS:
-            return self._inject_sensor_fault(kind, index, value)
-        if kind not in _FAULT_KINDS:
-            return CommandResult(Outcome.UNSUPPORTED, f"unknown fault kind {kind!r} (one of "
-                                                      f"{', '.join(_FAULT_KINDS)}, clear, <sensor>_<kind>)")
-        if index not in range(4):
-            return CommandResult(Outcome.DENIED, f"actuator index {index} outside 0..3")
-        if value is not None and not np.isfinite(value):
-            return CommandResult(Outcome.DENIED, f"{kind}: value must be finite, got {value}")
+            sensor, _, what = kind.partition("_")
+            sensors.set_sensor_fault(self._s, sensor, 1, what, value)
+            if what == "ok":
+                self._emit(EventKind.FAULT, Severity.NOTICE, f"{sensor} fault cleared")
+            else:
+                self._emit(EventKind.FAULT, Severity.CRITICAL, "fault injected: " + "; ".join(self.faults))
+            return self._command(ACCEPTED)
         if kind == "motor_stop":
             esc["stopped"][index] = 1
         elif kind == "motor_stuck":
             speed = abs(float(esc["speed_radps"][index])) if value is None else abs(float(value))
             esc["stuck"][index], esc["stuck_radps"][index] = 1, SPIN_DIRECTION[index] * speed
         elif kind == "thrust_scale":
-            if value is None or value < 0.0:
-                return CommandResult(Outcome.DENIED, f"thrust_scale must be given and >= 0, got {value}")
             esc["thrust_scale"][index] = value
         elif kind == "servo_stuck":
             angle = float(servo["tilt_rad"][index]) if value is None else float(value)
             servo["stuck"][index], servo["stuck_rad"][index] = 1, angle
         else:
-            scale = 0.2 if value is None else float(value)
-            if not 0.0 < scale <= 1.0:
-                return CommandResult(Outcome.DENIED, f"servo_slow: the rate factor must be in (0, 1], got {scale}")
-            servo["rate_scale"][index] = scale
+            servo["rate_scale"][index] = 0.2 if value is None else float(value)
         self._emit(EventKind.FAULT, Severity.CRITICAL, "fault injected: " + "; ".join(self.faults))
-        return self._command(ACCEPTED)
-
-    def _inject_sensor_fault(self, kind: str, index: int, value: float | None) -> CommandResult:
-        sensor, _, what = kind.partition("_")
-        if index != 0:
-            return CommandResult(Outcome.DENIED, f"{sensor} index {index}: the vehicle has one (index 0)")
-        try:
-            sensors.set_sensor_fault(self._s, sensor, 1, what, value)
-        except ValueError as error:
-            return CommandResult(Outcome.DENIED, str(error))
-        if what == "ok":
-            self._emit(EventKind.FAULT, Severity.NOTICE, f"{sensor} fault cleared")
-        else:
-            self._emit(EventKind.FAULT, Severity.CRITICAL, "fault injected: " + "; ".join(self.faults))
         return self._command(ACCEPTED)
 
     def terminate_flight(self) -> CommandResult:

@@ -46,8 +46,8 @@ class SitlPorts:
 
     def for_vehicle(self, index: int) -> "SitlPorts":
         """The ports of vehicle `index` of a fleet whose vehicle 0 has these, as PX4 SITL numbers
-        instances: the listen ports and the API link's send-to port one up per vehicle (0, any
-        port, stays 0), the GCS link's send-to port shared (for_instance(i).for_vehicle(k) is
+        instances: the listen ports and the API link's send-to port one up per vehicle (0 stays 0:
+        any listen port, no send-to port), the GCS link's send-to port shared (for_instance(i).for_vehicle(k) is
         for_instance(i + k))."""
         def up(port: int) -> int:
             return port + index if port else 0
@@ -73,7 +73,10 @@ def sitl_bridge(vehicle, ports: SitlPorts, host: str = LOOPBACK, remote_host: st
     """
     gcs_phase_us, api_phase_us = ((GCS_LINK_PHASE_US + stagger_us, API_LINK_PHASE_US + stagger_us)
                                   if spread_bursts else (0, 0))
-    links = [LinkConfig("gcs", GCS_LINK_RATES_HZ, (remote_host, ports.gcs_remote), gcs_phase_us),
-             LinkConfig("api", ONBOARD_LINK_RATES_HZ, (remote_host, ports.api_remote), api_phase_us)]
+    # Send-to port 0: no default remote; the link streams to the ground stations that talk to it.
+    links = [LinkConfig("gcs", GCS_LINK_RATES_HZ, (remote_host, ports.gcs_remote) if ports.gcs_remote else None,
+                        gcs_phase_us),
+             LinkConfig("api", ONBOARD_LINK_RATES_HZ, (remote_host, ports.api_remote) if ports.api_remote else None,
+                        api_phase_us)]
     core = BridgeCore(vehicle, links, link_clock_us=link_clock_us)
     return UdpBridge(core, [(host, ports.gcs_local), (host, ports.api_local)], hub=hub)

@@ -5,9 +5,11 @@ exception in a scenario reported as that scenario's failure."""
 
 import json
 import math
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -197,6 +199,24 @@ def test_the_command_refuses_a_bad_file_and_an_unknown_id(tmp_path):
     assert "no scenario 'fault=none/seed=7' (nearest: fault=none/seed=" in proc.stderr
     assert campaign(good, "--list", check_rc=0).stdout.split() == [
         f"fault={f}/seed={s}" for f in ("none", "motor1_off", "bad_thrust") for s in (0, 1)]
+    assert "--workers 0: at least 1" in campaign(good, "--workers", 0, check_rc=2).stderr
+
+
+def test_a_campaign_stopped_by_ctrl_c_writes_what_it_flew_and_says_how_much_it_did_not(tmp_path):
+    long = tmp_path / "long.toml"          # a hundred minute-long hovers: far from done when stopped
+    long.write_text(SMALL.replace("duration_s = 3.5", "duration_s = 60.0").replace(
+        'fault = ["none", "motor1_off", "bad_thrust"]\nseed = [0, 1]', "seed = " + str(list(range(100)))))
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "campaign", str(long), "--out", str(tmp_path / "out"),
+                             "--json", "--workers", "1", "--no-progress"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(15.0)                        # the cluster up, a few scenarios flown
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    summary = json.loads(out)
+    assert summary["not_flown"] > 0 and summary["scenarios"] + summary["not_flown"] == 100
+    assert "interrupted" in err and "Traceback" not in err
+    assert pq.read_table(tmp_path / "out" / "results.parquet").num_rows == summary["scenarios"]
 
 
 def _doc(**change) -> dict:

@@ -12,6 +12,7 @@ import pytest
 import gcs_bridge  # noqa: F401  (MAVLink 2 before pymavlink is imported)
 from gcs_bridge.zenoh_bus import schema
 from tools.plot import FIGURES, plot_recording
+from tools.ground_link import VehicleGone
 from tools.pytest_plugin import Fault, GroundLink
 from tools.record import read_recording, read_report
 
@@ -60,13 +61,50 @@ def test_a_whole_flight_through_mavlink_is_recorded(tiltquad_vehicle, tiltquad_l
     assert sorted(p.stem for p in paths) == sorted(FIGURES)
 
 
-@pytest.mark.tiltquad(lockstep=True, params={"COM_DISARM_PRFLT": -1}, faults=[Fault("servo_stuck", 2, 0.3, 0.5)])
+@pytest.mark.tiltquad(lockstep=True, params={"COM_DISARM_PRFLT": -1}, faults=[Fault("servo_stuck", 3, 0.3, 0.5)])
 def test_parameters_and_faults_reach_the_vehicle(tiltquad_vehicle, tiltquad_link):
     link = tiltquad_link
     link.wait_until(lambda gl: gl.sim_time_s > 1.0, 5.0, "past the fault time")
-    assert any("servo" in text for text in link.statustexts)          # the fault's event, as STATUSTEXT
+    assert any("tilt servo 3" in text for text in link.statustexts)   # the fault's event, numbered as given
     assert link.arm() != MAV_RESULT_ACCEPTED                          # pre-arm: actuator fault
     assert link.set_parameter("COM_DISARM_PRFLT", 5.0) == 5.0
+
+
+@pytest.mark.tiltquad(lockstep=True)
+def test_a_take_off_climbs_to_its_height_above_home_and_the_modes_read_back_by_their_px4_names(tiltquad_link):
+    link = tiltquad_link
+    assert link.arm() == MAV_RESULT_ACCEPTED
+    assert link.takeoff(3.0) == MAV_RESULT_ACCEPTED          # above home: the command's AMSL, worked out
+    link.wait_until(lambda gl: gl.mode == "HOLD" and abs(altitude_m(gl) - 3.0) < 0.1, 30.0, "at 3 m, holding")
+    assert link.set_mode("RTL") == MAV_RESULT_ACCEPTED
+    link.wait_until(lambda gl: gl.mode == "RTL", 5.0, "returning")
+    with pytest.raises(ValueError, match="PX4's are MANUAL, ALTCTL, POSCTL"):
+        link.set_mode("POSITION")
+
+
+@pytest.mark.tiltquad(lockstep=True, faults=[Fault("motor_stop", 4, at_s=12.0)])
+def test_statustexts_longer_than_one_message_read_back_whole(tiltquad_link):
+    link = tiltquad_link
+    assert link.arm() == MAV_RESULT_ACCEPTED and link.takeoff(2.0) == MAV_RESULT_ACCEPTED
+    link.wait_until(lambda gl: any(t.startswith("Rotor 4 failed") for t in gl.statustexts), 20.0, "rotor 4 failed")
+    texts = [t for t in link.statustexts if t.startswith("Rotor 4 failed")]
+    assert all(len(t) > 50 and "on three rotors" in t for t in texts)     # chunks of 50, read as one
+
+
+def test_a_fault_the_vehicle_would_refuse_is_refused_when_it_is_made():
+    with pytest.raises(ValueError, match="unknown fault kind 'motor_explode'"):
+        Fault("motor_explode", 1)
+    with pytest.raises(ValueError, match="N numbers the rotor or tilt servo, 1-4"):
+        Fault("motor_stop", 0)
+
+
+def test_a_wait_on_a_vehicle_whose_process_died_ends_at_once_saying_so(tiltquad_launch):
+    vehicle = tiltquad_launch(lockstep=True, record=False)
+    link = vehicle.connect()
+    vehicle.process.kill()
+    vehicle.process.wait()
+    with pytest.raises(VehicleGone, match="tiltquad sim exited with -9"):
+        link.wait_until(lambda gl: False, 1e6, "never")
 
 
 def test_a_lost_command_ack_is_recovered_by_sending_again_with_the_confirmation_counting_up():
@@ -95,28 +133,30 @@ def test_a_lost_command_ack_is_recovered_by_sending_again_with_the_confirmation_
 
 
 def test_a_failed_test_keeps_its_recording_and_prints_the_path(pytester):
-    pytester.makepyfile(
-        """
+    failing = """
         import pytest
 
         @pytest.mark.tiltquad(lockstep=True)
         def test_fails(tiltquad_link):
             tiltquad_link.wait_until(lambda gl: gl.sim_time_s > 0.5, 5.0)
             assert tiltquad_link.armed, "the script expected an armed vehicle"
-
+        """
+    pytester.makepyfile(test_one=failing + """
         def test_passes(tiltquad_launch):
             vehicle = tiltquad_launch(lockstep=True)
             vehicle.connect().wait_until(lambda gl: gl.sim_time_s > 0.2, 5.0)
-        """)
-    result = pytester.runpytest_subprocess("-p", "tiltquad", "--basetemp", str(pytester.path / "base"))
-    result.assert_outcomes(passed=1, failed=1)
+        """, test_two=failing)
+    recordings = pytester.path / "recordings"          # one folder for all: the names must not collide
+    result = pytester.runpytest_subprocess("-p", "tiltquad", "--basetemp", str(pytester.path / "base"),
+                                           "--tiltquad-recordings", str(recordings))
+    result.assert_outcomes(passed=1, failed=2)
     lines = [line.strip() for line in result.outlines]
     assert "the script expected an armed vehicle" in result.stdout.str()
     kept = [line.split()[1] for line in lines if line.startswith("recording ") and line.endswith(".mcap)")]
-    assert len(kept) == 1 and "test_fails" in kept[0]
-    recording = read_recording(kept[0])
-    assert set(recording[1].topics) >= {"truth", "controller", "status"}
-    assert not list((pytester.path / "base").rglob("test_passes*.mcap"))
+    assert len(set(kept)) == 2 and all("test_fails" in path for path in kept)
+    for path in kept:
+        assert set(read_recording(path)[1].topics) >= {"truth", "controller", "status"}
+    assert not list(recordings.rglob("*test_passes*"))
 
 
 @pytest.mark.serial

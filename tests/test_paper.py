@@ -76,13 +76,17 @@ def test_tiltquad_paper_flies_the_vehicles_own_tick_bit_for_bit():
     assert np.linalg.norm(log.control["e_p_W_m"], axis=1).max() < 0.01       # and it flew the square
 
 
+FIGURES = ["fig5_theta_ideal.png", "fig5_theta_lag.png", "fig6_sim1_ideal.png", "fig6_sim1_lag.png",
+           "fig9_sim2_ideal.png", "fig9_sim2_lag.png"]
+
+
 def test_paper_command_writes_figures_and_json(tmp_path, capsys):
-    assert cli.main(["paper", "--no-comp", "--out", str(tmp_path)]) == 0
-    names = sorted(p.name for p in tmp_path.glob("*.png"))
-    assert names == ["fig5_theta_ideal.png", "fig5_theta_lag.png", "fig6_sim1_ideal.png", "fig6_sim1_lag.png",
-                     "fig9_sim2_ideal.png", "fig9_sim2_lag.png"]
-    assert "sim2_lag" in capsys.readouterr().out
-    assert cli.main(["paper", "--no-comp", "--json"]) == 0
+    assert cli.main(["paper", "--no-comp", "--out", str(tmp_path / "table")]) == 0
+    assert sorted(p.name for p in (tmp_path / "table").glob("*.png")) == FIGURES
+    out = capsys.readouterr().out
+    assert "sim2_lag" in out and "_comp" not in out          # no feedforward runs, no line about them
+    assert cli.main(["paper", "--no-comp", "--json", "--out", str(tmp_path / "json")]) == 0
+    assert sorted(p.name for p in (tmp_path / "json").glob("*.png")) == FIGURES     # --json draws them too
     first = capsys.readouterr().out
     runs = json.loads(first)["runs"]
     assert set(runs) == {f"{s}_{a}" for s in ("sim1_null_on", "sim1_null_off", "sim2") for a in ("ideal", "lag")}
@@ -91,5 +95,6 @@ def test_paper_command_writes_figures_and_json(tmp_path, capsys):
         r = runs[name]
         assert r["final_e_p_m"] <= 1e-3 and r["final_e_R_rad"] <= np.radians(0.1), name
         assert r["min_rotor_speed_radps"] >= MIN_SPEED_RADPS, name
-    assert cli.main(["paper", "--no-comp", "--json"]) == 0
+    assert cli.main(["paper", "--no-comp", "--json", "--no-figures", "--out", str(tmp_path / "none")]) == 0
     assert capsys.readouterr().out == first                 # deterministic across runs
+    assert not (tmp_path / "none").exists()

@@ -2,6 +2,7 @@
 the report, `tiltquad record` and `tiltquad plot` on the command line."""
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -13,12 +14,12 @@ from mcap.reader import make_reader
 from firmware_sim.api import EventKind, Severity
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.zenoh_bus import encoding, schema
-from gcs_bridge.zenoh_bus.publisher import ZenohPublisher
+from gcs_bridge.zenoh_bus.publisher import StatePublisher, ZenohPublisher
 from gcs_bridge.zenoh_bus.session import open_session, session_config, wait_connected
 from tools.cli import main as cli_main
 from tools.plot import FIGURES, plot_recording
 from tools.ports import free_port
-from tools.record import Recorder, read_recording, read_report
+from tools.record import McapFile, Recorder, UnfinishedRecording, read_recording, read_report
 
 from test_zenoh_encoding import check_against_schema
 
@@ -124,6 +125,46 @@ def test_plot_command_line(flight, tmp_path, capsys):
     assert cli_main(["plot", str(path), "--system-id", "9"]) == 1
 
 
+class ListSink:
+    """A StatePublisher's sink that keeps the payloads, in order."""
+
+    errors = ()
+
+    def __init__(self) -> None:
+        self.payloads = []
+
+    def declare(self, key, *, event):
+        return lambda payload: self.payloads.append((key, bytes(payload)))
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_recording_its_recorder_did_not_finish_reads_up_to_its_last_whole_record(tmp_path):
+    vehicle, sink = Vehicle(), ListSink()
+    publisher = StatePublisher(sink, vehicle)
+    publisher.attach()
+    vehicle.arm()
+    vehicle.takeoff(1.0)
+    vehicle.step(10_000)
+    path = tmp_path / "killed.mcap"
+    file = McapFile(path)                   # written as the recorder writes, then never finished
+    for key, payload in sink.payloads:
+        file.write(key, payload)
+    file.flush()
+    file._file.close()                      # as the process's end closes it
+    os.truncate(path, path.stat().st_size - 10)          # and cut in the middle of its last record
+    with pytest.warns(UnfinishedRecording, match="was not finished by its recorder"):
+        truth = read_recording(path)[1].topics["truth"]
+    published = sum(key.endswith("/truth") for key, _ in sink.payloads)
+    assert 0 < len(truth.time_s) < published and np.all(np.diff(truth.time_s) > 0)
+    assert np.array_equal(truth.seq, np.arange(len(truth.seq)))          # whole from the start
+    (tmp_path / "not.mcap").write_bytes(b"PK\x03\x04 a zip file")
+    with pytest.raises(ValueError, match="not an MCAP file"):
+        read_recording(tmp_path / "not.mcap")
+    assert cli_main(["plot", str(tmp_path / "not.mcap")]) == 1
+
+
 def test_foreign_payloads_are_counted_not_recorded(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port('tcp')}"
     with open_session(session_config(listen=[endpoint])) as a, open_session(session_config(connect=[endpoint])) as b:
@@ -171,6 +212,18 @@ def test_record_command_records_until_its_duration(tmp_path):
     channels = read_recording(out)[1].topics
     assert len(channels["truth"].time_s) == 200 and channels["truth"].seq[0] == 0
     assert json.loads(read_report(out)["tiltquad/1/events"])["samples"] == 1
+
+
+def test_record_says_when_nothing_arrived_or_zenoh_cannot_open_its_session(tmp_path):
+    def record(*args):
+        return subprocess.run([sys.executable, "-m", "tools.cli", "record", "--progress", "0", *args],
+                              capture_output=True, text=True, timeout=60)
+    nothing = record("--connect", f"tcp/127.0.0.1:{free_port('tcp')}", "--duration", "0.5",
+                     "-o", str(tmp_path / "empty.mcap"))
+    assert nothing.returncode == 1 and "nothing on tiltquad/** arrived" in nothing.stderr
+    garbage = record("--connect", "garbage", "--duration", "0.5", "-o", str(tmp_path / "g.mcap"))
+    assert garbage.returncode == 1 and "tiltquad record: zenoh cannot take the endpoints ['garbage']" in garbage.stderr
+    assert "Traceback" not in garbage.stderr
 
 
 def test_one_vehicle_out_of_two(tmp_path):

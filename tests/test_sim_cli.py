@@ -41,6 +41,25 @@ def test_bad_pacing_options_are_refused_before_the_vehicle_starts(args, why):
     assert code == 2 and why in output and "system id" not in output
 
 
+@pytest.mark.parametrize("args, why", [
+    (("--fault", "motor_explode:1@1"), "unknown fault kind 'motor_explode'"),
+    (("--fault", "motor_stop:0@1"), "N numbers the rotor or tilt servo, 1-4"),
+    (("--fault", "motor_stop:5@1"), "N numbers the rotor or tilt servo, 1-4"),
+    (("--fault", "thrust_scale:1=-1@0.5"), "thrust_scale must be given and >= 0"),
+    (("--fault", "servo_slow:2=3@0.5"), "the rate factor must be in (0, 1]"),
+    (("--fault", "gyro_off:2@0.5"), "a sensor's N is 1"),
+    (("--fault", "motor_stop:1@-1"), "the time must be finite and >= 0"),
+    (("--fault", "motor_stop@1"), "expected KIND:N[=VALUE]@TIME_S"),
+    (("--instance", "-1"), "which must be 1-255"),
+    (("--instance", "250", "--count", "10"), "which must be 1-255"),
+    (("--spacing", "3"), "--spacing places the vehicles of a fleet: give --count N"),
+    (("--param", "CTL_KP3=abc"), "--param 'CTL_KP3=abc': 'abc' is not a number"),
+])
+def test_a_fault_or_a_place_the_vehicle_would_refuse_stops_the_start(args, why):
+    code, output = run_sim(*args, "--duration", "0.1")
+    assert code == 2 and why in output and "system id" not in output
+
+
 def start_sim(*args, zenoh: bool = False) -> subprocess.Popen:
     gcs, gcs_remote, api, api_remote, zenoh_port = free_ports(5)
     bus = ("--zenoh-listen", f"tcp/127.0.0.1:{zenoh_port}") if zenoh else ("--no-zenoh",)
@@ -171,6 +190,31 @@ def test_the_spinner_ends_when_the_process_it_kept_awake_is_killed_outright():
     while _alive(spinner) and time.monotonic() < deadline:
         time.sleep(0.05)
     assert not _alive(spinner)
+
+
+@linux_only
+def test_a_vehicle_told_to_stop_with_its_parent_ends_when_the_parent_is_killed_outright():
+    gcs, gcs_remote, api, api_remote = free_ports(4)
+    code = ("import subprocess, sys\n"
+            f"sim = subprocess.Popen([sys.executable, '-m', 'tools.cli', 'sim', '--gcs-port', '{gcs}', "
+            f"'--gcs-remote-port', '{gcs_remote}', '--api-port', '{api}', '--api-remote-port', '{api_remote}', "
+            "'--no-zenoh', '--status-interval', '0', '--stop-with-parent'], stdout=subprocess.PIPE, text=True)\n"
+            "sim.stdout.readline()\nprint(sim.pid, flush=True)\nsim.wait()\n")
+    parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+    try:
+        sim = int(parent.stdout.readline())          # its banner printed: it flies
+        assert _alive(sim)
+    finally:
+        parent.send_signal(signal.SIGKILL)          # as a CI's timeout kills a pytest run
+        parent.wait()
+        parent.stdout.close()
+    deadline = time.monotonic() + 30.0
+    while _alive(sim) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    ended = not _alive(sim)
+    if not ended:
+        os.kill(sim, signal.SIGKILL)
+    assert ended
 
 
 @pytest.mark.serial

@@ -67,15 +67,24 @@ def run(args: argparse.Namespace) -> int:
     if args.list:
         print("\n".join(s.id for s in scenarios))
         return 0
+    if args.workers is not None and args.workers < 1:
+        print(f"tiltquad campaign: --workers {args.workers}: at least 1", file=sys.stderr)
+        return 2
     started = time.perf_counter()
     results, workers, flying_s = fly_all(scenarios, args.scheduler, args.workers, progress=not args.no_progress)
-    rows = write_results(args.out, scenarios, results, str(args.file))
-    draw_summary(rows, scenarios, args.out / SUMMARY_NAME)
+    # Stopped by Ctrl-C: what was flown is written all the same, and the summary says how much was not.
+    flown = [(scenario, result) for scenario, result in zip(scenarios, results) if result is not None]
+    rows = write_results(args.out, [s for s, _ in flown], [r for _, r in flown], str(args.file))
+    if flown:
+        draw_summary(rows, [s for s, _ in flown], args.out / SUMMARY_NAME)
     summary = _summary(rows, time.perf_counter() - started, flying_s, workers, args.out)
+    summary["not_flown"] = len(scenarios) - len(flown)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:
         _print_summary(summary, rows, args.file)
+    if summary["not_flown"]:
+        return 130
     return 0 if summary["failed"] == 0 else 1
 
 
@@ -111,7 +120,8 @@ def _client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
 def fly_all(scenarios: Sequence[Scenario], scheduler: str | None = None, workers: int | None = None,
             progress: bool = True) -> tuple[list[ScenarioResult], int, float]:
     """Every scenario flown as a Dask task: (results in the scenarios' order, the workers, the
-    wall time from the first submission to the last result [s])."""
+    wall time from the first submission to the last result [s]). After Ctrl-C, the scenarios not
+    flown have None."""
     from dask.distributed import as_completed
     from tqdm import tqdm
     workers = min(workers or os.cpu_count() or 1, len(scenarios))
@@ -124,16 +134,20 @@ def fly_all(scenarios: Sequence[Scenario], scheduler: str | None = None, workers
         failed = 0
         # On a terminal only (disable=None), unless turned off.
         with tqdm(total=len(scenarios), unit="scenario", disable=None if progress else True, file=sys.stderr) as bar:
-            for future in as_completed(futures):
-                i = index[future.key]
-                if future.status == "error":       # the task, not the scenario, failed (a lost worker)
-                    results[i] = _lost(scenarios[i], future.exception())
-                else:
-                    results[i] = future.result()
-                future.release()
-                failed += results[i].verdict != PASSED
-                bar.set_postfix(failed=failed, refresh=False)
-                bar.update()
+            try:
+                for future in as_completed(futures):
+                    i = index[future.key]
+                    if future.status == "error":       # the task, not the scenario, failed (a lost worker)
+                        results[i] = _lost(scenarios[i], future.exception())
+                    else:
+                        results[i] = future.result()
+                    future.release()
+                    failed += results[i].verdict != PASSED
+                    bar.set_postfix(failed=failed, refresh=False)
+                    bar.update()
+            except KeyboardInterrupt:
+                client.cancel([f for f, r in zip(futures, results) if r is None])
+                print(f"\ntiltquad campaign: interrupted; {results.count(None)} scenarios not flown", file=sys.stderr)
         flying_s = time.perf_counter() - started
     return results, n_workers, flying_s
 

@@ -20,16 +20,25 @@ MAV_RESULT_ACCEPTED = 0
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 FORCE_ARM_MAGIC = 21196
-#: PX4 custom modes (main, sub) as the vehicle announces them.
+#: PX4's custom modes (main, sub; px4_custom_mode.h), by the names PX4 and QGroundControl give
+#: them (AUTO.LOITER is "HOLD").
 PX4_MODES: dict[str, tuple[int, int]] = {
-    "POSCTL": (3, 0), "OFFBOARD": (6, 0), "HOLD": (4, 3), "TAKEOFF": (4, 2), "LAND": (4, 6),
+    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "ORBIT": (3, 1), "ACRO": (5, 0), "OFFBOARD": (6, 0),
+    "STABILIZED": (7, 0), "TAKEOFF": (4, 2), "HOLD": (4, 3), "MISSION": (4, 4), "RTL": (4, 5), "LAND": (4, 6),
+    "FOLLOW_TARGET": (4, 8), "PRECLAND": (4, 9),
 }
 _MODE_NAMES = {v: k for k, v in PX4_MODES.items()}
+#: A vehicle that has sent nothing for this long [s, wall clock] is not answering: waits end.
+SILENT_VEHICLE_S = 5.0
 # type_mask of SET_POSITION_TARGET_LOCAL_NED: use position (and yaw if given), ignore the rest.
 _POSITION_ONLY = 0x1F8 | 0x800          # ignore velocity, acceleration and yaw rate
 _IGNORE_YAW = 0x400
 _READ_BATCH = 64                        # messages the reader takes in before it wakes the waiters
 _STREAM_CHECK_S = 0.001                 # how often a setpoint stream looks at the clocks [s]
+
+
+class VehicleGone(RuntimeError):
+    """The vehicle a wait was for stopped answering: its process ended, or it went silent."""
 
 
 class GroundLink:
@@ -41,7 +50,9 @@ class GroundLink:
     """
 
     def __init__(self, url: str, system_id: int = 1, *, source_system: int = 255, source_component: int = 190,
-                 heartbeat_hz: float = 1.0) -> None:
+                 heartbeat_hz: float = 1.0, vehicle_gone: Callable[[], str | None] | None = None) -> None:
+        """vehicle_gone: says why the vehicle cannot answer any more (its process ended), None
+        while it can; the waits end with that reason (the harness's vehicles have one)."""
         # Imported here, not at the top: the plugin loads in every pytest run. gcs_bridge first
         # (it selects MAVLink 2 before pymavlink is imported).
         from gcs_bridge.udp import RECEIVE_BUFFER_BYTES
@@ -57,7 +68,10 @@ class GroundLink:
         self.system_id = system_id
         self.latest: dict[str, object] = {}
         self.statustexts: deque[str] = deque(maxlen=200)
+        self._text_chunks: dict[int, dict[int, str]] = {}
         self.sim_time_s = 0.0
+        self._heard_s: float | None = None            # when the vehicle last sent anything [s, wall]
+        self._vehicle_gone = vehicle_gone
         self._acks: deque = deque(maxlen=100)
         self._changed = threading.Condition()
         self._send_lock = threading.Lock()
@@ -93,6 +107,7 @@ class GroundLink:
                 for msg in batch:
                     if msg.get_srcSystem() == self.system_id:
                         self._take(msg)
+                        self._heard_s = time.monotonic()
                 self._changed.notify_all()
 
     def _take(self, msg) -> None:
@@ -105,18 +120,41 @@ class GroundLink:
         if name == "COMMAND_ACK":
             self._acks.append(msg)
         elif name == "STATUSTEXT":
+            self._take_text(msg)
+
+    def _take_text(self, msg) -> None:
+        """A STATUSTEXT, or a chunk of a longer text: chunks share an id and the last one is
+        shorter than a message's 50 characters (MAVLink 2); statustexts gets the whole text."""
+        if not msg.id:
             self.statustexts.append(msg.text)
+            return
+        chunks = self._text_chunks.setdefault(msg.id, {})
+        chunks[msg.chunk_seq] = msg.text
+        if len(msg.text) < 50:
+            self.statustexts.append("".join(chunks[k] for k in sorted(chunks)))
+            del self._text_chunks[msg.id]
+        elif len(self._text_chunks) > 16:         # ends lost: forget the oldest
+            del self._text_chunks[next(iter(self._text_chunks))]
 
     def wait_for(self, predicate: Callable[[], bool], wall_timeout_s: float) -> bool:
-        """Wait (wall clock) until predicate() holds; re-checked on every batch of messages."""
+        """Wait (wall clock) until predicate() holds; re-checked on every batch of messages.
+        VehicleGone if the vehicle stops answering first (SILENT_VEHICLE_S, or vehicle_gone)."""
         deadline = time.monotonic() + wall_timeout_s
         with self._changed:
             while not predicate():
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
+                now = time.monotonic()
+                if now >= deadline:
                     return False
-                self._changed.wait(min(remaining, 0.1))
+                self._check_vehicle(now)
+                self._changed.wait(min(deadline - now, 0.1))
             return True
+
+    def _check_vehicle(self, now: float) -> None:
+        gone = self._vehicle_gone() if self._vehicle_gone is not None else None
+        if gone is None and self._heard_s is not None and now - self._heard_s > SILENT_VEHICLE_S:
+            gone = f"nothing from system {self.system_id} for {now - self._heard_s:.1f} s (is the vehicle running?)"
+        if gone is not None:
+            raise VehicleGone(f"{gone}; last messages: {list(self.statustexts)[-3:]}")
 
     def wait_heartbeat(self, timeout_s: float = 10.0):
         if not self.wait_for(lambda: "HEARTBEAT" in self.latest, timeout_s):
@@ -128,7 +166,8 @@ class GroundLink:
         """Wait until condition(link) holds, at most timeout_s of *simulated* time.
 
         Returns the simulated time [s] it held at. TimeoutError after timeout_s simulated seconds,
-        or after wall_timeout_s (default 10 + 10 x timeout_s) if the vehicle stops answering.
+        or after wall_timeout_s (default 10 + 10 x timeout_s) of wall time; VehicleGone at once
+        if the vehicle stops answering.
         """
         start = self.sim_time_s
         wall = 10.0 + 10.0 * timeout_s if wall_timeout_s is None else wall_timeout_s
@@ -153,7 +192,7 @@ class GroundLink:
         if hb is None:
             return ""
         main, sub = (hb.custom_mode >> 16) & 0xFF, (hb.custom_mode >> 24) & 0xFF
-        return _MODE_NAMES.get((main, sub), _MODE_NAMES.get((main, 0), f"{main}.{sub}"))
+        return _MODE_NAMES.get((main, sub), f"{main}.{sub}")
 
     def position_ned(self) -> tuple[float, float, float] | None:
         """(north, east, down) [m] from the latest LOCAL_POSITION_NED."""
@@ -196,14 +235,25 @@ class GroundLink:
         return self.command(400, 0, FORCE_ARM_MAGIC if force else 0)
 
     def set_mode(self, name: str) -> int:
-        """MAV_CMD_DO_SET_MODE with PX4's custom mode for name (a key of PX4_MODES)."""
+        """MAV_CMD_DO_SET_MODE with PX4's custom mode for name (a key of PX4_MODES: "POSCTL",
+        "HOLD", "MISSION", "RTL", ...)."""
+        if name not in PX4_MODES:
+            raise ValueError(f"mode {name!r}: PX4's are {', '.join(PX4_MODES)}")
         main, sub = PX4_MODES[name]
         return self.command(176, MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub)
 
     def set_mode_offboard(self) -> int:
         return self.set_mode("OFFBOARD")
 
-    def takeoff(self, altitude_m: float = math.nan) -> int:
+    def takeoff(self, height_m: float | None = None) -> int:
+        """MAV_CMD_NAV_TAKEOFF to height_m above home (None: PX4's MIS_TAKEOFF_ALT, as MAVSDK's
+        takeoff). The command's altitude is above mean sea level: home's, from HOME_POSITION,
+        plus height_m."""
+        altitude_m = math.nan
+        if height_m is not None:
+            if not self.wait_for(lambda: "HOME_POSITION" in self.latest, 5.0):
+                raise TimeoutError(f"no HOME_POSITION from system {self.system_id} within 5 s: no home to climb from")
+            altitude_m = self.latest["HOME_POSITION"].altitude * 1e-3 + height_m
         return self.command(22, 0, 0, 0, math.nan, math.nan, math.nan, altitude_m)
 
     def land(self) -> int:

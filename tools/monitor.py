@@ -173,7 +173,10 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     state = LiveState()
     interactive = sys.stdout.isatty() and not args.once
-    with zs.open_session(zs.client_config(args)) as session:
+    session = zs.open_tool_session("tiltquad monitor", lambda: zs.client_config(args))
+    if session is None:
+        return 1
+    with session:
         subscriber = state.subscribe(session, key)
         try:
             if args.once:

@@ -54,7 +54,8 @@ HOVER_S = 30.0
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("out/paper"), help="folder for the PNG figures")
-    parser.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    parser.add_argument("--json", action="store_true",
+                        help="print the metrics as JSON, alone on stdout (the figures still go to --out)")
     parser.add_argument("--no-figures", action="store_true", help="skip drawing the figures")
     parser.add_argument("--no-comp", action="store_true", help="skip the _model and _comp runs")
     parser.add_argument("--sensors", action="store_true",
@@ -310,18 +311,21 @@ def run(args: argparse.Namespace) -> int:
     table = {name: metrics(log) for name, log in logs.items()}
     sensors = sensor_runs() if args.sensors else {}
     sensor_table = {name: {state: true_metrics(log) for state, log in pair.items()} for name, pair in sensors.items()}
-    if args.json:
+    figures = [] if args.no_figures else (draw_figures(logs, args.out)
+                                          + (draw_sensor_figures(sensors, args.out) if sensors else []))
+    if args.json:               # stdout is the JSON alone; the figures are in --out all the same
         print(json.dumps({"runs": table, "comp_cuts": comp_summary(table),
                           **({"sensors": sensor_table} if sensors else {})}, indent=2))
         return 0
     print(format_table(table))
-    print("the feedforward (_comp) against the sensorless law (_model):")
-    for key, cut in comp_summary(table).items():
-        print(f"  cuts {key} by {100 * cut:.0f} %")
+    cuts = comp_summary(table)
+    if cuts:
+        print("the feedforward (_comp) against the sensorless law (_model):")
+        for key, cut in cuts.items():
+            print(f"  cuts {key} by {100 * cut:.0f} %")
     if sensors:
         print("on the true state and on the sensors (errors of the truth; est_: of the estimate):")
         print(format_sensor_table(sensor_table))
-    if not args.no_figures:
-        for path in draw_figures(logs, args.out) + (draw_sensor_figures(sensors, args.out) if sensors else []):
-            print(f"wrote {path}")
+    for path in figures:
+        print(f"wrote {path}")
     return 0

@@ -11,6 +11,7 @@ output folder; several: into <out>/system<id>/.
 from __future__ import annotations
 
 import argparse
+import warnings
 from pathlib import Path
 from typing import Callable
 
@@ -245,17 +246,21 @@ def plot_recording(path: str | Path, out_dir: str | Path | None = None, system_i
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", help="an MCAP file written by tiltquad record")
-    parser.add_argument("-o", "--out", default=None, help="output folder (default <file>-plots)")
+    parser.add_argument("-o", "--out", default=None,
+                        help="output folder (default: beside the file, its name less .mcap plus -plots)")
     parser.add_argument("--system-id", type=int, default=None, help="only this vehicle")
     parser.add_argument("--dpi", type=int, default=_DPI)
 
 
 def run(args: argparse.Namespace) -> int:
     try:
-        paths = plot_recording(args.file, args.out, args.system_id, args.dpi)
+        with warnings.catch_warnings(record=True, action="always") as caught:
+            paths = plot_recording(args.file, args.out, args.system_id, args.dpi)
     except (OSError, ValueError) as exc:
         print(f"tiltquad plot: {exc}")
         return 1
+    for warning in caught:
+        print(f"tiltquad plot: {warning.message}")
     for p in paths:
         print(p)
     return 0

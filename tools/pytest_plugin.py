@@ -53,19 +53,25 @@ _KEPT = pytest.StashKey[list]()
 
 @dataclass(frozen=True)
 class Fault:
-    """An actuator fault the vehicle injects at a simulated time: kind "motor_stop",
-    "thrust_scale" (value: k_f factor) or "servo_stuck" (value: angle [rad], None: where it is);
-    index 0-3 is the propeller group."""
+    """A fault the vehicle injects at a simulated time, as `tiltquad sim --fault` takes it: kind
+    "motor_stop", "motor_stuck", "thrust_scale" (value: k_f factor), "servo_stuck" (value: angle
+    [rad], None: where it is), "servo_slow" of rotor or servo `number` 1-4, or a sensor's
+    (e.g. "gps_off", number 1). ValueError at once for a fault the vehicle would refuse."""
 
     kind: str
-    index: int
+    number: int
     value: float | None = None
     at_s: float = 0.0
 
+    def __post_init__(self) -> None:
+        from tools.sim import parse_fault       # the firmware's modules, loaded only by a test with faults
+
+        parse_fault(self.argument())
+
     def argument(self) -> str:
-        """The `tiltquad sim --fault` form: KIND:INDEX[=VALUE]@TIME_S."""
+        """The `tiltquad sim --fault` form: KIND:N[=VALUE]@TIME_S."""
         value = "" if self.value is None else f"={self.value!r}"
-        return f"{self.kind}:{self.index}{value}@{self.at_s!r}"
+        return f"{self.kind}:{self.number}{value}@{self.at_s!r}"
 
 
 class SimFleet:
@@ -97,7 +103,7 @@ class SimFleet:
         args = [sys.executable, "-m", "tools.cli", "sim", "--instance", str(system_id - 1), "--count", str(count),
                 "--gcs-port", str(self.gcs_port), "--gcs-remote-port", str(self.gcs_remote_port),
                 "--api-port", str(self.api_port), "--api-remote-port", str(self.api_remote_port),
-                "--status-interval", "0", "--zenoh-listen", self.zenoh_endpoint]
+                "--status-interval", "0", "--zenoh-listen", self.zenoh_endpoint, "--stop-with-parent"]
         if lockstep:
             args += ["--lockstep", "--max-speed", repr(float(max_speed))]
         else:
@@ -150,6 +156,13 @@ class SimFleet:
                 self.stop()
                 raise TimeoutError(f"tiltquad sim did not connect to the recorder in {START_TIMEOUT_S:g} s")
             time.sleep(0.02)
+
+    def gone(self) -> str | None:
+        """Why the vehicles cannot answer (the process ended, and how its log ends); None while it runs."""
+        if self.process.poll() is None:
+            return None
+        tail = " | ".join(self.log_text().strip().splitlines()[-5:])
+        return f"tiltquad sim exited with {self.process.returncode} (log {self.log_path}: ...{tail})"
 
     def log_text(self) -> str:
         """What the process printed so far."""
@@ -211,7 +224,8 @@ class SimVehicle:
         """A GroundLink on the "api" or "gcs" link, once the vehicle's heartbeat arrived.
         Each link's URL binds a port: use the other link for your own script (and in a fleet,
         one GroundLink at a time on the shared GCS link)."""
-        ground = GroundLink({"api": self.api_url, "gcs": self.gcs_url}[link], self.system_id)
+        ground = GroundLink({"api": self.api_url, "gcs": self.gcs_url}[link], self.system_id,
+                            vehicle_gone=self.fleet.gone)
         self._links.append(ground)
         ground.wait_heartbeat(timeout_s)
         return ground
@@ -309,7 +323,8 @@ def tiltquad_launch(request: pytest.FixtureRequest, tmp_path_factory: pytest.Tem
     base = config.getoption("--tiltquad-recordings")
     workdir = Path(base) if base else tmp_path_factory.mktemp("tiltquad")
     started: list[SimFleet] = []
-    test_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in request.node.name)
+    # The node id, not the name: two modules' tests of one name would share a file otherwise.
+    test_name = "".join(c if c.isalnum() or c in "-_." else "_" for c in request.node.nodeid)
 
     def start(*, params: Mapping[str, float] | None = None, faults: Sequence[Fault] = (),
               lockstep: bool | None = None, speed: float | None = None, system_id: int = 1,

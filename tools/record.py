@@ -18,8 +18,11 @@ from __future__ import annotations
 import argparse
 import json
 import signal
+import struct
+import sys
 import threading
 import time
+import warnings
 from collections import deque
 from dataclasses import dataclass
 from datetime import datetime
@@ -27,7 +30,8 @@ from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
-from mcap.reader import make_reader
+from mcap.exceptions import McapError
+from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import CompressionType, Writer
 
 from gcs_bridge.zenoh_bus import encoding, schema, session as zs
@@ -39,6 +43,12 @@ MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 METADATA_NAME = "tiltquad.recording"
 _IDLE_SLEEP_S = 0.002
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+#: The chunks the recorder compresses: about a second of one vehicle's samples, so that a
+#: recorder killed outright loses about that much (the mcap writer's default is 1 MiB).
+CHUNK_BYTES = 256 * 1024
+#: How often the recorder hands what it wrote to the operating system when it waits for samples [s].
+FLUSH_S = 0.5
 
 
 @dataclass
@@ -89,8 +99,9 @@ class McapFile:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD, chunk_size=CHUNK_BYTES)
         self._writer.start(profile="", library="tiltquad recorder")
+        self._file.flush()
         self._schema_ids: dict[str, int] = {}
         self._channel_ids: dict[str, int] = {}
         self.channels: dict[str, ChannelStats] = {}
@@ -111,6 +122,11 @@ class McapFile:
         t_ns = sample.time_us * 1000
         data = json.dumps(encoding.to_json_dict(sample), separators=(",", ":")).encode()
         self._writer.add_message(channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=sample.seq)
+
+    def flush(self) -> None:
+        """What is written so far, to the operating system: a recorder killed now loses only the
+        chunk being filled."""
+        self._file.flush()
 
     def add_metadata(self, name: str, metadata: dict[str, str]) -> None:
         self._writer.add_metadata(name, metadata)
@@ -242,6 +258,7 @@ class Recorder:
 
     def _write_loop(self) -> None:
         queue, write = self._queue, self._file.write
+        next_flush = time.monotonic() + FLUSH_S
         try:
             while True:
                 try:
@@ -249,6 +266,9 @@ class Recorder:
                 except IndexError:
                     if self._stopping.is_set():
                         return
+                    if time.monotonic() >= next_flush:
+                        next_flush = time.monotonic() + FLUSH_S
+                        self._file.flush()
                     time.sleep(_IDLE_SLEEP_S)
                     continue
                 write(key, payload)
@@ -285,11 +305,44 @@ class VehicleRecording:
     events: list[EventRecord]
 
 
+class UnfinishedRecording(UserWarning):
+    """A recording its recorder did not finish (killed, or the machine stopped): read up to the
+    last record written whole."""
+
+
 def iter_messages(path: str | Path) -> Iterator[tuple[str, dict]]:
-    """(channel topic, decoded JSON message) in log-time order, with any MCAP reader."""
+    """(channel topic, decoded JSON message) in log-time order, with any MCAP reader.
+
+    A file without its summary (the recorder did not finish it) is read from the start up to the
+    first record cut off, with an UnfinishedRecording warning; ValueError for a file that is not
+    MCAP at all."""
     with open(path, "rb") as f:
-        for _schema, channel, message in make_reader(f).iter_messages(log_time_order=True):
-            yield channel.topic, json.loads(message.data)
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            raise ValueError(f"{path}: not an MCAP file")
+        f.seek(0)
+        try:
+            messages = list(make_reader(f).iter_messages(log_time_order=True))
+        except (McapError, struct.error, EOFError):
+            f.seek(0)
+            messages = _whole_records(f, path)
+    for _schema, channel, message in messages:
+        yield channel.topic, json.loads(message.data)
+
+
+def _whole_records(f, path: str | Path) -> list:
+    """The messages of an unfinished file, read in order until a record is cut off, sorted by
+    log time (the recorder writes them in arrival order)."""
+    messages = []
+    try:
+        for item in NonSeekingReader(f).iter_messages(log_time_order=False):
+            messages.append(item)
+    except (McapError, struct.error, EOFError):
+        pass
+    end_s = max((m.log_time for _, _, m in messages), default=0) * 1e-9
+    warnings.warn(UnfinishedRecording(f"{path} was not finished by its recorder: {len(messages)} samples "
+                                      f"read, up to t = {end_s:.2f} s"), stacklevel=3)
+    messages.sort(key=lambda item: item[2].log_time)
+    return messages
 
 
 def read_recording(path: str | Path) -> dict[int, VehicleRecording]:
@@ -339,7 +392,10 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     print(f"tiltquad record: {key} from {', '.join(zs.client_endpoints(args) + args.listen)} -> {path}", flush=True)
-    with zs.open_session(zs.client_config(args)) as session:
+    session = zs.open_tool_session("tiltquad record", lambda: zs.client_config(args))
+    if session is None:
+        return 1
+    with session:
         recorder = Recorder(session, path, key=key).start()
         deadline = None if args.duration is None else time.monotonic() + args.duration
         next_progress = time.monotonic() + args.progress
@@ -350,4 +406,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"  {recorder.samples} samples on {len(recorder.channels)} channels", flush=True)
         report = recorder.stop()
     print(report.text(), flush=True)
+    if not report.samples:
+        print(f"tiltquad record: nothing on {key} arrived (is a vehicle publishing there?)", file=sys.stderr)
+        return 1
     return 0

@@ -30,7 +30,11 @@ def run(args: argparse.Namespace) -> int:
     stop = threading.Event()
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    with zs.open_session(zs.session_config(mode="router", listen=listen, connect=args.connect)) as session:
+    session = zs.open_tool_session("tiltquad router",
+                                   lambda: zs.session_config(mode="router", listen=listen, connect=args.connect))
+    if session is None:
+        return 1
+    with session:
         print(f"tiltquad router: zid {session.info.zid()}, listening on {', '.join(listen)}"
               + (f", connecting to {', '.join(args.connect)}" if args.connect else ""), flush=True)
         while not stop.is_set():

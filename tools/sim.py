@@ -11,8 +11,10 @@ connect, then a one-line status; Ctrl-C stops.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import logging
 import math
+import os
 import signal
 import sys
 import time
@@ -21,6 +23,7 @@ from datetime import datetime, timezone
 from firmware_sim.pacing import (RealtimePacer, check_loop_cpu, check_rt_priority, frozen_heap, idle_poll,
                                  loop_cpu, run_lockstep_until)
 from firmware_sim.params import ParameterError
+from firmware_sim.vehicle import SENSOR_FAULT_KINDS, fault_refusal
 from gcs_bridge.codec import SIGNATURE_KEY_BYTES, signing_key_from_passphrase
 from gcs_bridge.sitl import LOOPBACK, SitlPorts
 from gcs_bridge.zenoh_bus import session as zenoh_config
@@ -37,6 +40,11 @@ LOCKSTEP_POLL_HZ = 100
 _SIGNING_EPOCH = datetime(2015, 1, 1, tzinfo=timezone.utc).timestamp()
 
 
+_PR_SET_PDEATHSIG = 1
+#: MAVLink's system ids are 1-255; vehicle k of a run is instance + k + 1.
+MAX_SYSTEM_ID = 255
+
+
 def lockstep_poll_hz(tick_hz: int) -> int:
     """The rate a lockstep run reads its sockets at: the largest divisor of tick_hz up to LOCKSTEP_POLL_HZ."""
     return max(rate for rate in range(1, LOCKSTEP_POLL_HZ + 1) if tick_hz % rate == 0)
@@ -48,7 +56,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="run N vehicles in this process: instances i..i+N-1, each with its own system id, "
                              "ports and zenoh key prefix (default 1)")
     place = parser.add_mutually_exclusive_group()
-    place.add_argument("--spacing", type=float, default=fleet.DEFAULT_SPACING_M, metavar="M",
+    place.add_argument("--spacing", type=float, default=None, metavar="M",
                        help="with --count: start the vehicles on a square grid M metres apart "
                             f"(default {fleet.DEFAULT_SPACING_M:g})")
     place.add_argument("--positions", default=None, metavar="N,E;N,E;...",
@@ -72,35 +80,53 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=int, default=None, help="loop rate SYS_LOOP_HZ [Hz] (default 1000)")
     parser.add_argument("--address", default=LOOPBACK, help="address to listen on (default 127.0.0.1)")
     parser.add_argument("--remote", default=LOOPBACK, help="host the links send telemetry to (default 127.0.0.1)")
-    for name, what, each in (("gcs-port", "GCS link listen", "; vehicle k: +k"),
-                             ("gcs-remote-port", "GCS link send-to", "; every vehicle's"),
-                             ("api-port", "API link listen", "; vehicle k: +k"),
-                             ("api-remote-port", "API link send-to", "; vehicle k: +k")):
+    for name, what, zero, each in (
+            ("gcs-port", "GCS link listen", "any", "; vehicle k: +k"),
+            ("gcs-remote-port", "GCS link send-to", "none, only to who sends to it", "; every vehicle's"),
+            ("api-port", "API link listen", "any", "; vehicle k: +k"),
+            ("api-remote-port", "API link send-to", "none, only to who sends to it", "; vehicle k: +k")):
         parser.add_argument(f"--{name}", type=int, default=None,
-                            help=f"{what} port (default: PX4 SITL's; 0 = any{each})")
+                            help=f"{what} port (default: PX4 SITL's; 0 = {zero}{each})")
     parser.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                         help="set a parameter (every vehicle's)")
     parser.add_argument("--signing-key", default=None,
                         help="turn MAVLink 2 signing on: 64 hex digits, or a passphrase (SHA-256, as MAVProxy)")
-    parser.add_argument("--fault", action="append", default=[], metavar="KIND:INDEX[=VALUE]@TIME_S",
+    parser.add_argument("--fault", action="append", default=[], metavar="KIND:N[=VALUE]@TIME_S",
                         help="inject a fault at a simulated time: motor_stop, motor_stuck, thrust_scale (VALUE: "
-                             "k_f factor), servo_stuck (VALUE: angle [rad]), servo_slow, INDEX 0-3; or a sensor's, "
-                             "INDEX 0: {gyro,accel,mag,baro,gps}_{off,stuck,garbage,drift} (repeatable; every vehicle)")
+                             "k_f factor), servo_stuck (VALUE: angle [rad]), servo_slow of rotor or servo N 1-4; or "
+                             "{gyro,accel,mag,baro,gps}_{off,stuck,garbage,drift} with N 1 (repeatable; every "
+                             "vehicle; a fault the vehicle would refuse stops the start)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this much simulated time [s]")
+    parser.add_argument("--stop-with-parent", action="store_true",
+                        help="stop when the process that started this one ends, however it ends (Linux; the "
+                             "pytest harness's vehicles)")
     parser.add_argument("--status-interval", type=float, default=1.0, help="status line period [s] (0: none)")
     parser.add_argument("-v", "--verbose", action="store_true", help="log link events (new peers, losses)")
     zenoh_config.add_vehicle_arguments(parser)
 
 
 def parse_fault(text: str) -> tuple[int, str, int, float | None]:
-    """KIND:INDEX[=VALUE]@TIME_S -> (time [us], kind, index, value)."""
+    """KIND:N[=VALUE]@TIME_S -> (time [us], kind, index 0-3 as Vehicle.inject_fault takes it,
+    value). N numbers the rotor or tilt servo 1-4, as MAV_CMD_INJECT_FAILURE's instance and the
+    vehicle's messages do; a sensor's N is 1 (each has one). ValueError for a fault the vehicle
+    would refuse: said at the start, not when its time comes."""
     try:
         what, at = text.rsplit("@", 1)
         kind, rest = what.split(":", 1)
-        index, _, value = rest.partition("=")
-        return int(round(float(at) * 1e6)), kind, int(index), (float(value) if value else None)
+        number, _, value = rest.partition("=")
+        time_s, n, amount = float(at), int(number), (float(value) if value else None)
     except ValueError:
-        raise ValueError(f"--fault {text!r}: expected KIND:INDEX[=VALUE]@TIME_S") from None
+        raise ValueError(f"--fault {text!r}: expected KIND:N[=VALUE]@TIME_S") from None
+    if not (math.isfinite(time_s) and time_s >= 0.0):
+        raise ValueError(f"--fault {text!r}: the time must be finite and >= 0 [s]")
+    sensor = kind in SENSOR_FAULT_KINDS
+    if n not in ((1,) if sensor else range(1, 5)):
+        raise ValueError(f"--fault {text!r}: " + ("a sensor's N is 1 (the vehicle has one)" if sensor
+                                                   else "N numbers the rotor or tilt servo, 1-4"))
+    refusal = fault_refusal(kind, 0 if sensor else n - 1, amount)
+    if refusal is not None:
+        raise ValueError(f"--fault {text!r}: {refusal}")
+    return int(round(time_s * 1e6)), kind, 0 if sensor else n - 1, amount
 
 
 def schedule_faults(vehicle, faults: list[tuple[int, str, int, float | None]]) -> None:
@@ -117,9 +143,20 @@ def schedule_faults(vehicle, faults: list[tuple[int, str, int, float | None]]) -
             _, kind, index, value = pending.pop(0)
             result = vehicle.inject_fault(kind, index, value)
             if not result.accepted:
-                print(f"tiltquad sim: fault {kind}:{index} refused: {result.reason}", file=sys.stderr)
+                print(f"tiltquad sim: fault {kind}:{index + 1} refused: {result.reason}", file=sys.stderr)
 
     vehicle.add_wakeup(next_fault_us, inject)
+
+
+def stop_with_parent() -> None:
+    """SIGTERM, which stops the run as Ctrl-C does, when the parent process ends (Linux's
+    PR_SET_PDEATHSIG; elsewhere nothing): a harness killed outright leaves no vehicle behind."""
+    if not sys.platform.startswith("linux"):
+        return
+    parent = os.getppid()
+    ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+    if os.getppid() != parent:          # it ended before the request: nobody will send the signal
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 def signing_key(text: str) -> bytes:
@@ -145,7 +182,10 @@ def parameter_overrides(args: argparse.Namespace) -> dict[str, float]:
         name, sep, value = item.partition("=")
         if not sep:
             raise ParameterError(f"--param {item!r}: expected NAME=VALUE")
-        overrides[name.strip()] = float(value)
+        try:
+            overrides[name.strip()] = float(value)
+        except ValueError:
+            raise ParameterError(f"--param {item!r}: {value.strip()!r} is not a number") from None
     if args.rate is not None:
         overrides["SYS_LOOP_HZ"] = args.rate
     return overrides
@@ -196,9 +236,15 @@ def _check_pacing(args: argparse.Namespace) -> None:
 
 
 def _positions(args: argparse.Namespace) -> list[tuple[float, float]]:
+    """Where each vehicle starts; ValueError for instances without MAVLink system ids (1-255)."""
+    if args.instance < 0 or args.instance + max(args.count, 1) > MAX_SYSTEM_ID:
+        raise ValueError(f"--instance {args.instance} --count {args.count}: vehicle k's MAVLink id is instance "
+                         f"+ k + 1, which must be 1-{MAX_SYSTEM_ID}")
     if args.positions is not None:
         return fleet.parse_positions(args.positions, args.count)
-    return fleet.grid_positions(args.count, args.spacing)
+    if args.spacing is not None and args.count == 1:
+        raise ValueError("--spacing places the vehicles of a fleet: give --count N")
+    return fleet.grid_positions(args.count, fleet.DEFAULT_SPACING_M if args.spacing is None else args.spacing)
 
 
 def _ports(args: argparse.Namespace) -> SitlPorts:
@@ -228,10 +274,12 @@ def _print_banner(args: argparse.Namespace, links: fleet.FleetLinks, ports: Sitl
         (gcs_host, gcs_port), (api_host, api_port) = links.bridges[0].local_addresses
         print(f"tiltquad sim: instance {args.instance}, system id {f.vehicles[0].system_id}, {f.tick_hz} Hz loop, "
               f"{pacing}{signing}")
-        print(f"  GCS link: vehicle at udp {gcs_host}:{gcs_port}, sends to {args.remote}:{ports.gcs_remote}  "
-              f"(QGroundControl; mavproxy.py --master=udpin:{args.remote}:{ports.gcs_remote})")
-        print(f"  API link: vehicle at udp {api_host}:{api_port}, sends to {args.remote}:{ports.api_remote}  "
-              f"(MAVSDK udpin://{args.remote}:{ports.api_remote}; pymavlink udpin:{args.remote}:{ports.api_remote})")
+        for name, host, port, remote, clients in (
+                ("GCS", gcs_host, gcs_port, ports.gcs_remote, "QGroundControl; mavproxy.py --master=udpin:{}"),
+                ("API", api_host, api_port, ports.api_remote, "MAVSDK udpin://{0}; pymavlink udpin:{0}")):
+            to = (f"sends to {args.remote}:{remote}  ({clients.format(f'{args.remote}:{remote}')})" if remote
+                  else f"sends to those that send to it (pymavlink udpout:{host}:{port})")
+            print(f"  {name} link: vehicle at udp {host}:{port}, {to}")
     else:
         last = args.instance + len(f) - 1
         print(f"tiltquad sim: {len(f)} vehicles, instances {args.instance}-{last}, system ids "
@@ -272,8 +320,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         links = fleet.FleetLinks(vehicles, ports, lockstep=args.lockstep, host=args.address, remote_host=args.remote)
     except OSError as exc:
-        print(f"tiltquad sim: cannot open the UDP ports ({exc}); is another instance running? "
-              f"try --instance {args.instance + len(vehicles)}", file=sys.stderr)
+        given = [f"--{n}" for n in ("gcs-port", "api-port") if getattr(args, n.replace("-", "_")) is not None]
+        hint = (f"is a port of {' or '.join(given)} taken?" if given else
+                f"is another instance running? try --instance {args.instance + len(vehicles)}")
+        print(f"tiltquad sim: cannot open the UDP ports ({exc}); {hint}", file=sys.stderr)
         return 1
     if args.signing_key:
         links.enable_signing(signing_key(args.signing_key), signing_timestamp_10us())
@@ -297,6 +347,8 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
+    if args.stop_with_parent:
+        stop_with_parent()
 
     end_us = None if args.duration is None else int(args.duration * 1e6)
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from typing import Callable, Sequence
 
@@ -65,6 +66,10 @@ def vehicle_endpoint(instance: int = 0, host: str = LOOPBACK) -> str:
     return f"tcp/{host}:{VEHICLE_PORT_BASE + instance}"
 
 
+class SessionError(RuntimeError):
+    """zenoh could not open the session: an endpoint it cannot parse or bind, no router to reach."""
+
+
 def session_config(*, mode: str = "peer", listen: Sequence[str] = (), connect: Sequence[str] = (),
                    vehicle: bool = False) -> zenoh.Config:
     """A zenoh config with exactly these endpoints, multicast scouting off.
@@ -80,8 +85,11 @@ def session_config(*, mode: str = "peer", listen: Sequence[str] = (), connect: S
         raise ValueError("a zenoh client does not listen, and needs an endpoint to connect to")
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    try:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    except zenoh.ZError as exc:
+        raise SessionError(f"zenoh cannot take the endpoints {[*listen, *connect]}: {exc}") from None
     conf.insert_json5("connect/retry", json.dumps(_CONNECT_RETRY))
     conf.insert_json5("scouting/multicast/enabled", "false")
     if mode == "client":
@@ -133,7 +141,21 @@ def client_config(args: argparse.Namespace) -> zenoh.Config:
 
 
 def open_session(config: zenoh.Config) -> Session:
-    return zenoh.open(config)
+    """A session of this config; SessionError (zenoh's reason) if zenoh cannot open it."""
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise SessionError(f"zenoh cannot open the session: {exc}") from None
+
+
+def open_tool_session(tool: str, config: Callable[[], zenoh.Config]) -> Session | None:
+    """A command-line tool's session of config(), or None once its SessionError is printed to
+    stderr as `<tool>: <why>` (the tool then exits 1)."""
+    try:
+        return open_session(config())
+    except SessionError as exc:
+        print(f"{tool}: {exc}", file=sys.stderr)
+        return None
 
 
 def subscribe(session: Session, key: str, on_payload: Callable[[str, bytes], None] | None = None) -> Subscriber:

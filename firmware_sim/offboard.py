@@ -254,6 +254,10 @@ class OffboardInput:
                 yaw_rate_radps = min(max(sp.yaw_rate_radps, -rate_max_radps), rate_max_radps)
                 constrained = constrained or yaw_rate_radps != sp.yaw_rate_radps
                 ref.stream_orientation(t, now["R_WD"].copy(), np.array([0.0, 0.0, yaw_rate_radps]))
+            elif ref.is_streaming_orientation:
+                # Neither a yaw nor a yaw rate: PX4 holds the heading it has, turning at 0 (its
+                # position controller), so a turn an earlier setpoint streamed stops.
+                ref.hold_orientation(t)
         if constrained and not self.fresh(self._constrained_us, now_us):
             self.constrained_bursts += 1
         self._constrained_us = now_us if constrained else None

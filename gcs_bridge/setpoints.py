@@ -3,7 +3,8 @@ firmware's setpoints.
 
 Pure functions: a message's fields in, a PositionSetpoint/AttitudeSetpoint in the internal
 frames out, or SetpointError with a reason a person can act on. The bridge checks form
-(frames, masks, finite numbers, unit quaternions, normalised ranges); the vehicle checks
+(frames, masks, numbers, quaternions, normalised ranges) as PX4 reads it: a NaN in a field the
+mask uses is "not set" there, an infinity is refused; the vehicle checks
 what it can fly (distances, speeds) and refuses the rest itself.
 """
 
@@ -40,21 +41,25 @@ ATT_THRUST_BODY_SET = 32
 ATT_IGNORE_THROTTLE = 64
 ATT_IGNORE_ATTITUDE = 128
 
-#: A quaternion whose norm is farther from 1 than this is refused, not normalised:
-#: float32 round-off is about 1e-7, anything larger is a bug in the sender.
-QUATERNION_NORM_TOLERANCE = 1e-3
+#: A quaternion shorter than this has no attitude to normalise to (PX4 normalises any other).
+QUATERNION_NORM_MIN = 1e-6
 
 
 class SetpointError(ValueError):
     """A setpoint message the bridge refuses; str(error) says why."""
 
 
-def _axes(type_mask: int, bits: tuple[int, int, int]) -> tuple[bool, bool, bool]:
-    return tuple(not (type_mask & bit) for bit in bits)  # type: ignore[return-value]
+def _axes(type_mask: int, bits: tuple[int, int, int], values: tuple[float, float, float] | None = None
+          ) -> tuple[bool, bool, bool]:
+    """Which components a message sets: its ignore bit clear and, as PX4 reads it, not NaN
+    (PX4 copies the fields into its setpoint, where NaN means "not set")."""
+    if values is None:
+        return tuple(not (type_mask & bit) for bit in bits)  # type: ignore[return-value]
+    return tuple(not (type_mask & bit) and not math.isnan(v) for bit, v in zip(bits, values))  # type: ignore
 
 
 def _vector(values: tuple[float, float, float], used: tuple[bool, bool, bool], what: str) -> np.ndarray:
-    """The used components of a NED/FRD vector; unused ones are 0."""
+    """The used components of a NED/FRD vector; unused ones are 0. An infinite one is refused."""
     out = np.zeros(3)
     for i, (value, on) in enumerate(zip(values, used)):
         if on:
@@ -62,6 +67,15 @@ def _vector(values: tuple[float, float, float], used: tuple[bool, bool, bool], w
                 raise SetpointError(f"{what}[{i}] is {value}")
             out[i] = value
     return out
+
+
+def _angle(type_mask: int, bit: int, value: float, what: str) -> float | None:
+    """A yaw or yaw rate: None where ignored or NaN (PX4: not set, so held), refused if infinite."""
+    if type_mask & bit or math.isnan(value):
+        return None
+    if not math.isfinite(value):
+        raise SetpointError(f"{what} is {value}")
+    return value
 
 
 def position_setpoint(coordinate_frame: int, type_mask: int, position_ned: tuple[float, float, float],
@@ -78,26 +92,23 @@ def position_setpoint(coordinate_frame: int, type_mask: int, position_ned: tuple
         raise SetpointError(f"coordinate frame {coordinate_frame} unsupported: use LOCAL_NED (1) or BODY_NED (8)")
     if (type_mask & POS_IGNORE_ALL) == POS_IGNORE_ALL:
         raise SetpointError("type_mask ignores every field")
-    pos_used = _axes(type_mask, (POS_IGNORE_X, POS_IGNORE_Y, POS_IGNORE_Z))
-    vel_used = _axes(type_mask, (POS_IGNORE_VX, POS_IGNORE_VY, POS_IGNORE_VZ))
-    acc_used = _axes(type_mask, (POS_IGNORE_AX, POS_IGNORE_AY, POS_IGNORE_AZ))
+    pos_used = _axes(type_mask, (POS_IGNORE_X, POS_IGNORE_Y, POS_IGNORE_Z), position_ned)
+    vel_used = _axes(type_mask, (POS_IGNORE_VX, POS_IGNORE_VY, POS_IGNORE_VZ), velocity_ned)
+    acc_used = _axes(type_mask, (POS_IGNORE_AX, POS_IGNORE_AY, POS_IGNORE_AZ), acceleration_ned)
     if frame is SetpointFrame.BODY:
         # PX4's reading (mavlink_receiver.cpp): no position in a body frame, the velocity and the
-        # acceleration each used only if none of its three ignore bits is set.
+        # acceleration each used only if none of its three ignore bits is set (and none is NaN:
+        # rotated into the heading frame, one NaN spoils two axes).
         pos_used = (False, False, False)
         vel_used, acc_used = ((all(used),) * 3 for used in (vel_used, acc_used))
     if type_mask & POS_FORCE_SET and any(acc_used):
         raise SetpointError("FORCE_SET (type_mask 512) unsupported: send accelerations")
-    yaw = None
-    if not type_mask & POS_IGNORE_YAW:
-        if not math.isfinite(yaw_ned_rad):
-            raise SetpointError(f"yaw is {yaw_ned_rad}")
-        yaw = frames.wrap_pi(frames.yaw_w_from_yaw_ned(yaw_ned_rad))
-    yaw_rate = None
-    if not type_mask & POS_IGNORE_YAW_RATE:
-        if not math.isfinite(yaw_rate_ned_radps):
-            raise SetpointError(f"yaw_rate is {yaw_rate_ned_radps}")
-        yaw_rate = frames.yaw_w_from_yaw_ned(yaw_rate_ned_radps)
+    yaw = _angle(type_mask, POS_IGNORE_YAW, yaw_ned_rad, "yaw")
+    if yaw is not None:
+        yaw = frames.wrap_pi(frames.yaw_w_from_yaw_ned(yaw))
+    yaw_rate = _angle(type_mask, POS_IGNORE_YAW_RATE, yaw_rate_ned_radps, "yaw_rate")
+    if yaw_rate is not None:
+        yaw_rate = frames.yaw_w_from_yaw_ned(yaw_rate)
     return PositionSetpoint(
         position_W_m=frames.world_from_ned(_vector(position_ned, pos_used, "position")), position_valid=pos_used,
         velocity_W_mps=frames.world_from_ned(_vector(velocity_ned, vel_used, "velocity")), velocity_valid=vel_used,
@@ -114,18 +125,19 @@ def global_position_setpoint(coordinate_frame: int, type_mask: int, position: tu
     """SET_POSITION_TARGET_GLOBAL_INT fields -> PositionSetpoint (W), as PX4 reads them: lat, lon
     [deg x 1e7] projected around the local origin (lat0, lon0 [deg], alt0 [m AMSL]); the altitude
     above sea level (GLOBAL_INT) or above home (GLOBAL_RELATIVE_ALT_INT, home_W_m (3,) [m; W]); the
-    position used only if none of its three ignore bits is set; the rest as the local message."""
-    if coordinate_frame == MAV_FRAME_GLOBAL_TERRAIN_ALT_INT:
-        raise SetpointError("GLOBAL_TERRAIN_ALT_INT (11) needs a terrain estimate, which this vehicle has not")
-    if coordinate_frame not in (MAV_FRAME_GLOBAL_INT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
-        raise SetpointError(f"invalid coordinate frame {coordinate_frame}: use GLOBAL_INT (5) or "
-                            "GLOBAL_RELATIVE_ALT_INT (6)")
+    position used only if none of its three ignore bits is set (the frame checked only then; a NaN
+    altitude leaves the height unset); the rest as the local message."""
     position_ned = (0.0, 0.0, 0.0)
     if type_mask & (POS_IGNORE_X | POS_IGNORE_Y | POS_IGNORE_Z):
         type_mask |= POS_IGNORE_X | POS_IGNORE_Y | POS_IGNORE_Z
-    else:
+    else:               # the frame matters only to a position, as in PX4's reading
+        if coordinate_frame == MAV_FRAME_GLOBAL_TERRAIN_ALT_INT:
+            raise SetpointError("GLOBAL_TERRAIN_ALT_INT (11) needs a terrain estimate, which this vehicle has not")
+        if coordinate_frame not in (MAV_FRAME_GLOBAL_INT, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT):
+            raise SetpointError(f"invalid coordinate frame {coordinate_frame}: use GLOBAL_INT (5) or "
+                                "GLOBAL_RELATIVE_ALT_INT (6)")
         lat, lon, alt = position[0] / DEG_E7, position[1] / DEG_E7, float(position[2])
-        if not (abs(lat) <= 90.0 and abs(lon) <= 180.0 and math.isfinite(alt)):
+        if not (abs(lat) <= 90.0 and abs(lon) <= 180.0 and not math.isinf(alt)):
             raise SetpointError(f"position {lat:g} deg, {lon:g} deg, {alt:g} m invalid")
         x, y = local_from_geodetic(origin[0], origin[1], lat, lon)
         z = alt - origin[2] if coordinate_frame == MAV_FRAME_GLOBAL_INT else float(home_W_m[2]) + alt
@@ -149,10 +161,15 @@ def attitude_setpoint(type_mask: int, q_ned_frd: tuple[float, float, float, floa
         if not np.all(np.isfinite(q)):
             raise SetpointError(f"quaternion has non-finite entries {q.tolist()}")
         norm = float(np.linalg.norm(q))
-        if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-            raise SetpointError(f"quaternion norm {norm:.4g} is not 1")
-        q_WB = frames.q_wb_from_q_ned_frd(q / norm)
+        if norm < QUATERNION_NORM_MIN:
+            raise SetpointError(f"quaternion {q.tolist()} has no direction")
+        q_WB = frames.q_wb_from_q_ned_frd(q / norm)          # PX4's attitude control normalises it
     rates_used = _axes(type_mask, (ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE))
+    if q_WB is None and not (rates_used[0] and rates_used[1]):
+        # PX4 takes body rates only with roll and pitch rates both: anything else without an
+        # attitude is no setpoint, and no proof of life.
+        raise SetpointError("no attitude and no roll and pitch rates: PX4 takes neither a thrust nor a yaw "
+                            "rate alone")
     omega_B = frames.body_from_frd(_vector(body_rates_frd_radps, rates_used, "body rate"))
     thrust_B = None
     if type_mask & ATT_THRUST_BODY_SET:
@@ -164,8 +181,6 @@ def attitude_setpoint(type_mask: int, q_ned_frd: tuple[float, float, float, floa
         if not (math.isfinite(thrust) and -1.0 <= thrust <= 1.0):
             raise SetpointError(f"thrust {thrust} outside -1..1")
         thrust_B = np.array([0.0, 0.0, float(thrust)])
-    if q_WB is None and not any(rates_used) and thrust_B is None:
-        raise SetpointError("type_mask ignores every field")
     return AttitudeSetpoint(q_WB=q_WB, omega_B_radps=omega_B, omega_valid=rates_used, thrust_B=thrust_B)
 
 

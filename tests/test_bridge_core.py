@@ -25,6 +25,7 @@ M = mavlink
 GCS_REMOTE = ("127.0.0.1", 14550)
 API_REMOTE = ("127.0.0.1", 14540)
 NAN = float("nan")
+INF = float("inf")
 
 
 class Client:
@@ -446,13 +447,13 @@ def test_bad_input_is_counted_and_refused(h):
     h.gcs.send(M.MAVLink_command_long_message(2, 1, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))
     h.gcs.send(M.MAVLink_set_position_target_local_ned_message(0, 7, 1, 1, 0, 0, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
     assert not h.gcs.take("COMMAND_ACK") and not h.vehicle.armed
-    # Setpoints with NaN, bad quaternions, bad frames: refused with a reason.
-    h.gcs.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0, NAN, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
-    h.gcs.send(M.MAVLink_set_attitude_target_message(0, 1, 1, 7, [2.0, 0, 0, 0], 0, 0, 0, 0.5))
+    # Setpoints with infinities, a quaternion of no direction, bad frames: refused with a reason.
+    h.gcs.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0, INF, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
+    h.gcs.send(M.MAVLink_set_attitude_target_message(0, 1, 1, 7, [0.0, 0, 0, 0], 0, 0, 0, 0.5))
     h.gcs.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 5, 0, 0, 0, -2, 0, 0, 0, 0, 0, 0, 0, 0))
     h.gcs.send(M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0, 0, 0, -1e6, 0, 0, 0, 0, 0, 0, 0, 0))
     reasons = " | ".join(texts(h.gcs))
-    for words in ("position[0] is nan", "quaternion norm", "coordinate frame 5", "REF_POS_MAX"):
+    for words in ("position[0] is inf", "has no direction", "coordinate frame 5", "REF_POS_MAX"):
         assert words in reasons
     s = h.core.stats
     assert (s["bad_crc"], s["truncated"], s["bad_prefix"], s["unknown_message"]) == (1, 1, 1, 1)

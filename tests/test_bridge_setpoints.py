@@ -80,8 +80,8 @@ def test_force_set_with_acceleration_refused_and_without_ignored():
     assert not any(out.acceleration_valid)
 
 
-@pytest.mark.parametrize("bad", [NAN, math.inf, -math.inf])
-def test_non_finite_used_fields(bad):
+@pytest.mark.parametrize("bad", [math.inf, -math.inf])
+def test_infinite_used_fields_are_refused(bad):
     with pytest.raises(sp.SetpointError):
         position(0, pos=(0.0, bad, 0.0))
     with pytest.raises(sp.SetpointError):
@@ -90,6 +90,16 @@ def test_non_finite_used_fields(bad):
         position(0, yaw_rate=bad)
     velocities_only = 1 | 2 | 4 | 64 | 128 | 256 | 1024 | 2048
     position(velocities_only, pos=(bad, bad, bad), acc=(bad, bad, bad), yaw=bad, yaw_rate=bad)
+
+
+def test_nan_in_a_used_field_leaves_it_unset_as_px4_reads_it():
+    # PX4 copies the fields into its trajectory setpoint, where NaN means "not set" (mask 0, NaN style).
+    out = position(0, pos=(NAN, NAN, NAN), vel=(1.0, NAN, 0.5), acc=(NAN, NAN, NAN), yaw=NAN, yaw_rate=NAN)
+    assert out.position_valid == (False, False, False) and out.velocity_valid == (True, False, True)
+    assert not any(out.acceleration_valid) and out.yaw_rad is None and out.yaw_rate_radps is None
+    np.testing.assert_array_equal(out.velocity_W_mps, [1.0, 0.0, -0.5])
+    out = position(0, frame=sp.MAV_FRAME_BODY_NED, vel=(1.0, NAN, 0.0))        # rotated, one NaN spoils it
+    assert not any(out.velocity_valid) and all(out.acceleration_valid)
 
 
 def attitude(mask, q=(1.0, 0.0, 0.0, 0.0), rates=(0.1, 0.2, 0.3), thrust=0.5, thrust_body=(0.0, 0.0, -0.5)):
@@ -106,8 +116,9 @@ def check_attitude_type_mask(mask):
     rates = tuple(not mask & bit for bit in (1, 2, 4))
     thrust_body = bool(mask & 32)
     thrust = not mask & 64
-    if not uses_q and not any(rates) and not thrust_body and not thrust:
-        with pytest.raises(sp.SetpointError, match="ignores every field"):
+    if not uses_q and not (rates[0] and rates[1]):
+        # PX4: no attitude and not both roll and pitch rates is nothing, whatever the thrust or yaw rate.
+        with pytest.raises(sp.SetpointError, match="no attitude and no roll and pitch rates"):
             attitude(mask)
         return
     out = attitude(mask)
@@ -133,10 +144,16 @@ def test_thrust_body_is_a_full_force():
     np.testing.assert_allclose(out.thrust_B, [0.1, -0.2, 0.3])
 
 
-@pytest.mark.parametrize("q", [(0.0, 0.0, 0.0, 0.0), (2.0, 0.0, 0.0, 0.0), (0.9, 0.0, 0.0, 0.0), (NAN, 0, 0, 1)])
-def test_non_unit_quaternions_refused(q):
+@pytest.mark.parametrize("q", [(0.0, 0.0, 0.0, 0.0), (NAN, 0, 0, 1), (0.0, math.inf, 0.0, 0.0)])
+def test_quaternions_without_a_direction_refused(q):
     with pytest.raises(sp.SetpointError, match="quaternion"):
         attitude(7, q=q)
+
+
+@pytest.mark.parametrize("q", [(2.0, 0.0, 0.0, 0.0), (0.9, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0, -3.0)])
+def test_other_quaternions_are_normalised_as_px4_does(q):
+    unit = tuple(np.asarray(q) / np.linalg.norm(q))
+    np.testing.assert_allclose(attitude(7, q=q).q_WB, attitude(7, q=unit).q_WB, atol=1e-15)
 
 
 def test_nearly_unit_quaternion_normalised():
@@ -206,6 +223,34 @@ def test_an_acceleration_alone_integrates():
     assert h.vehicle.mode is FlightMode.OFFBOARD
     assert 2.5 < v[0] < 3.1 and abs(v[1]) < 0.2 and abs(v[2]) < 0.2, v          # on the sensors
     assert h.vehicle.counters["offboard_constrained"] == 0
+
+
+def test_nan_in_the_fields_a_mask_keeps_is_flown_as_not_set():
+    """mask 0 with NaN position, a velocity and NaN yaw (a PX4/ROS habit): PX4 flies the velocity
+    and holds the heading; before, the message was refused and offboard lost."""
+    h = Harness()
+    in_offboard(h)
+    north = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0, NAN, NAN, NAN, 1.0, 0.0, 0.0,
+                                                            NAN, NAN, NAN, NAN, NAN)
+    h.fly_until(lambda: False, 3.0, stream=lambda: h.api.send(north))
+    assert h.vehicle.mode is FlightMode.OFFBOARD and h.core.stats["refused_setpoints"] == 0
+    np.testing.assert_allclose(velocity_ned(h), [1.0, 0.0, 0.0], atol=0.1)
+
+
+def test_a_turn_a_yaw_rate_streamed_stops_when_setpoints_set_neither_yaw_nor_rate():
+    """PX4 reads a setpoint with yaw and yaw rate ignored as "hold the heading, turning at 0"."""
+    h = Harness()
+    in_offboard(h)
+    turn = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, POSITION_ONLY & ~2048 | 1024,
+                                                           0, 0, -2.0, 0, 0, 0, 0, 0, 0, 0, 0.5)
+    h.fly_until(lambda: False, 2.0, stream=lambda: h.api.send(turn))
+    assert h.api.take("ATTITUDE")[-1].yawspeed == pytest.approx(0.5, abs=0.05)
+    hold = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, POSITION_ONLY, 0, 0, -2.0,
+                                                           0, 0, 0, 0, 0, 0, 0, 0)     # yaw, yaw rate ignored
+    h.fly_until(lambda: False, 3.0, stream=lambda: h.api.send(hold))
+    attitudes = h.api.take("ATTITUDE")
+    assert abs(attitudes[-1].yawspeed) < 0.02
+    assert abs(attitudes[-1].yaw - attitudes[-10].yaw) < 0.01          # held, not turning on
 
 
 def test_a_body_frame_position_is_no_setpoint():

@@ -29,7 +29,7 @@ from controller.reference_eval import REFERENCE
 from controller.reference_parts import (E_AXES, EULER_MIDDLE_MAX_RAD, AxisFactor, ExpPoly, MotionLimits,
                                         ProfileAt, RestToRestProfile, VecExpPoly, brake_limit, brake_rate,
                                         changed_speed, euler_chain, euler_derivatives, euler_xyz, orthonormalize,
-                                        rates_of, relative_rates)
+                                        rates_of, relative_rates, stream_rate)
 from controller.rotations import rot_z, so3_exp, so3_log
 
 # A change smaller than this (m or rad) is no change: no segment is started for it.
@@ -304,7 +304,7 @@ class Retargetable:
         return self._r_target.copy()
 
     def stream_position(self, t_s: float, p_W_m: np.ndarray, v_W_mps: np.ndarray | None = None,
-                        a_W_mps2: np.ndarray | None = None) -> None:
+                        a_W_mps2: np.ndarray | None = None, acc_max_mps2: float | None = None) -> None:
         """Pass a streamed setpoint through: at t_s the desired position is p (3,) [m; W], moving at
         v [m/s; W] with acceleration a [m/s^2; W] (None or NaN entries: 0; NaN position entries:
         keep the reference's own value on that axis, i.e. follow v there).
@@ -313,8 +313,10 @@ class Retargetable:
         critically damped order-4 filter, (d/dt + lam)^4 error = 0, started from the reference's
         current p, v, a, j: the reference stays C^3 at every new sample, and follows a consistent
         stream (each sample on the previous one's extrapolation) exactly once the start-up error
-        has decayed (about 3.5/lam). lam = stream_bandwidth_radps. Not limited: use
-        retarget_position for a limited move. Ends planned moves.
+        has decayed (about 3.5/lam). lam = stream_bandwidth_radps, or with acc_max_mps2 slower
+        where the sample is far from the reference (stream_rate), so that the start-up stays
+        within about acc_max. Not limited otherwise: use retarget_position for a limited move.
+        Ends planned moves.
         """
         self._fold(t_s)
         now = self._state_at(t_s)
@@ -323,10 +325,13 @@ class Retargetable:
         p = np.where(np.isnan(p), x[0], p)
         v = np.zeros(3) if v_W_mps is None else np.nan_to_num(np.array(v_W_mps, dtype=float).reshape(3), nan=0.0)
         a = np.zeros(3) if a_W_mps2 is None else np.nan_to_num(np.array(a_W_mps2, dtype=float).reshape(3), nan=0.0)
+        lam = self.stream_bandwidth_radps
+        if acc_max_mps2 is not None:
+            lam = stream_rate(float(np.linalg.norm(x[1] - v)), float(np.linalg.norm(x[0] - p)), acc_max_mps2, lam)
         self._p_streaming = True
         self._p_segments = []
         self._p_base = np.zeros(3)
-        self._p_piece = VecExpPoly(t_s, self.stream_bandwidth_radps, x, (p, v, 0.5 * a))
+        self._p_piece = VecExpPoly(t_s, lam, x, (p, v, 0.5 * a))
         self._p_target = p.copy()
         self._rebuild_position()
 

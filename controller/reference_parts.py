@@ -247,6 +247,25 @@ def brake_rate(speed: float, acc_max: float, bandwidth: float) -> float:
     return min(bandwidth, acc_max / (BRAKE_ACC_PEAK * speed)) if speed > 0.0 else bandwidth
 
 
+#: The stream filter's largest acceleration, (d/dt + lam)^4 e = 0 started from a velocity error
+#: e' = dv alone, is this times lam dv; from a position error e = dp alone, this times lam^2 dp
+#: (the free responses' peaks, found numerically).
+STREAM_ACC_PEAK_V = 0.629
+STREAM_ACC_PEAK_P = 0.131
+
+
+def stream_rate(speed_error: float, position_error: float, acc_max: float, bandwidth: float) -> float:
+    """The stream filter's lam: the bandwidth, or slower so that the response to a velocity error
+    of speed_error [m/s] and a position error of position_error [m] keeps within about acc_max
+    [m/s^2] (each within it; together they may add a little)."""
+    lam = bandwidth
+    if speed_error > 0.0:
+        lam = min(lam, acc_max / (STREAM_ACC_PEAK_V * speed_error))
+    if position_error > 0.0:
+        lam = min(lam, math.sqrt(acc_max / (STREAM_ACC_PEAK_P * position_error)))
+    return lam
+
+
 def brake_limit(x0, x1, x2, x3, lam: float):
     """Where the filter comes to rest when the tracked target is frozen at that point.
 

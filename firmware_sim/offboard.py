@@ -9,8 +9,9 @@ Hz, and a repeated fixed target is not applied again while the reference is as i
 As PX4's position controller, any finite velocity, acceleration and yaw rate is flown, constrained
 to the limits (horizontally on the norm, MPC_XY_VEL_MAX and MPC_ACC_HOR; climbing and descending
 MPC_Z_VEL_MAX_UP/DN and MPC_ACC_UP_MAX/DOWN_MAX; the yaw rate to MPC_MAN_Y_MAX); a burst of
-constrained setpoints is counted. The reference does not limit a stream itself. A position alone
-is a rest-to-rest move within the same speed and acceleration limits along its line. In a body frame
+constrained setpoints is counted. The reference takes up a stream, and stops the motion of one
+for a position, within PX4's tilt bound (tilt_acceleration_mps2). A position alone is a
+rest-to-rest move within the same speed and acceleration limits along its line. In a body frame
 the position is not used (PX4 ignores it there: streamed, an offset from where the vehicle is now
 would never be reached).
 """
@@ -54,6 +55,12 @@ def speed_bounds_mps(params) -> tuple[float, float, float]:
 def acceleration_bounds_mps2(params) -> tuple[float, float, float]:
     """PX4's acceleration bounds (horizontal, up, down) [m/s^2] of automatic flight and offboard."""
     return params["MPC_ACC_HOR"], params["MPC_ACC_UP_MAX"], params["MPC_ACC_DOWN_MAX"]
+
+
+def tilt_acceleration_mps2(params) -> float:
+    """The largest acceleration [m/s^2] PX4's position controller flies offboard with: its thrust
+    tilted at MPC_TILTMAX_AIR, g tan(tilt) (a stream's start and a stop from one are bounded so)."""
+    return params["VEH_GRAVITY"] * math.tan(math.radians(params["MPC_TILTMAX_AIR"]))
 
 
 def along_line(d_W_m, horizontal: float, up: float, down: float) -> float:
@@ -238,8 +245,13 @@ class OffboardInput:
                                                                sp.acceleration_valid)]
             ref.stream_position(t, np.where(position_valid, position, now["p_W_m"]),
                                 np.where(sp.velocity_valid, velocity, np.where(coasting, now["v_W_mps"], 0.0)),
-                                acceleration)
+                                acceleration, acc_max_mps2=tilt_acceleration_mps2(params))
         elif any(position_valid):
+            if ref.is_streaming_position:
+                # The stream's motion stops as PX4's position error stops it, bounded by the tilt,
+                # not by MPC_ACC_HOR (from 12 m/s: some 12 m, not 40).
+                ref.set_limits(a_max_mps2=tilt_acceleration_mps2(params))
+                ref.hold_position(t)
             # A move within PX4's offboard bounds (PX4's position error drives a velocity within them).
             target = np.where(position_valid, position, ref.target_position)
             d_W_m = target - ref.target_position

@@ -146,6 +146,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
            "sticks: twice this)"),
     _float("MPC_HOLD_MAX_XY", 0.8, "m/s", 0.0, 3.0, "Sticks centred below this speed: hold the position"),
     _float("MPC_HOLD_MAX_Z", 0.6, "m/s", 0.0, 3.0, "Throttle centred below this climb rate: hold the altitude"),
+    _float("MPC_TILTMAX_AIR", 45.0, "deg", 20.0, 89.0, "Tilt limit in flight: bounds offboard's accelerations "
+           "(g tan of it)"),
     _float("MPC_MAN_TILT_MAX", 35.0, "deg", 1.0, 85.0, "Tilt at full stick (altitude mode)"),
     _float("MPC_MAN_Y_MAX", 150.0, "deg/s", 0.0, 400.0, "Yaw rate at full stick"),
     _float("MAN_DEADZONE", 0.1, "", 0.0, 1.0, "Stick deadzone (then PX4's expo 0.6)"),

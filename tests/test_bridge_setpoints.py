@@ -253,6 +253,29 @@ def test_a_turn_a_yaw_rate_streamed_stops_when_setpoints_set_neither_yaw_nor_rat
     assert abs(attitudes[-1].yaw - attitudes[-10].yaw) < 0.01          # held, not turning on
 
 
+def test_a_fast_stream_and_its_stop_stay_within_the_tilt_limit_s_acceleration():
+    """vx = 50 streamed for 2 s, then a position where the vehicle is: PX4 flies 12 m/s
+    (MPC_XY_VEL_MAX) and stops within its tilt (g tan 45 deg: some 10 m from 12 m/s). Before, the
+    reference leapt to 12 m/s at ~75 m/s^2, the vehicle overshot to 15 m/s, and the stop, at
+    MPC_ACC_HOR, ran on 25 m."""
+    h = Harness()
+    in_offboard(h)
+    fast = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0b110111000111, 0, 0, 0, 50.0, 0.0, 0.0,
+                                                           0, 0, 0, 0, 0)
+    truth = h.vehicle.state["truth"]
+    speeds = []
+    h.fly_until(lambda: speeds.append(np.linalg.norm(truth["v_W_mps"][:2])) and False, 2.0,
+                stream=lambda: h.api.send(fast))
+    north_m = float(h.vehicle.state["estimate"]["p_W_m"][0])
+    here = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, POSITION_ONLY, north_m, 0, -2.0,
+                                                           0, 0, 0, 0, 0, 0, 0, 0)
+    farthest = []
+    h.fly_until(lambda: farthest.append(float(truth["p_W_m"][0])) and False, 10.0, stream=lambda: h.api.send(here))
+    assert max(speeds) < 12.0 * 1.05
+    assert max(farthest) - north_m < 0.81 * max(speeds) ** 2 / 9.81 + 1.0        # braked at the tilt's bound
+    assert abs(farthest[-1] - north_m) < 0.1 and h.vehicle.mode is FlightMode.OFFBOARD
+
+
 def test_a_body_frame_position_is_no_setpoint():
     """PX4 drops the position of BODY_NED: "1 m forward" streamed is refused, and nothing runs away."""
     h = Harness()

@@ -731,6 +731,22 @@ def test_stream_position_nan_axis_follows_velocity() -> None:
     assert ref.target_position[1:].tolist() == [2.0, 3.0]
 
 
+@SETTINGS
+@given(speed=st.floats(0.0, 30.0), distance=st.floats(0.0, 50.0), acc_max=st.floats(1.0, 15.0),
+       which=st.sampled_from(["speed", "distance"]))
+@example(speed=12.0, distance=0.0, acc_max=9.81, which="speed")        # a 12 m/s velocity step at PX4's tilt
+def test_a_stream_given_a_bound_starts_within_it_from_a_velocity_or_a_position_step(speed, distance, acc_max, which):
+    """stream_rate: the filter's response to a step of one kind keeps within acc_max, and within
+    the bandwidth when the step is small."""
+    ref = new_reference(p=(0.0, 0.0, 1.0))
+    if which == "speed":
+        ref.stream_position(0.0, np.array([np.nan, 0.0, 1.0]), np.array([speed, 0.0, 0.0]), acc_max_mps2=acc_max)
+    else:
+        ref.stream_position(0.0, np.array([distance, 0.0, 1.0]), acc_max_mps2=acc_max)
+    peak = max(np.linalg.norm(ref.sample(t)["a_W_mps2"]) for t in np.arange(0.0, 12.0, 2e-3))
+    assert peak <= acc_max * (1.0 + 1e-3)
+
+
 def test_hold_brakes_within_a_max_without_coming_back() -> None:
     ref = new_reference()
     v = np.array([2.0, 0.0, 0.0])

@@ -50,7 +50,7 @@ from firmware_sim import actuators, failure_detector
 from firmware_sim.failures import ActuatorFailure, FailureMonitor
 from firmware_sim.api import (ACCEPTED, CommandResult, EventKind, FastEnum, FlightMode, LandedState, Outcome,
                               PositionSetpoint, AttitudeSetpoint, Severity)
-from firmware_sim.offboard import OffboardInput, check_attitude, check_position, retarget_position
+from firmware_sim.offboard import OffboardInput, check_attitude, check_position, incomplete_axes, retarget_position
 from firmware_sim.records import field_view
 from firmware_sim.state import DRIVE_DISARMED, DRIVE_IDLE, DRIVE_LAW, DRIVE_RAMP
 
@@ -113,6 +113,7 @@ class Commander:
         self.phase = Phase.DISARMED
         self.failsafe = False
         self.offboard = OffboardInput(params)
+        self._incomplete_said = ""           # the last incomplete offboard setpoint's reason, said once
         self._tilt_constraint: np.ndarray | None = None
         self.reference = self._reference_here()
         self._phase_start_us = 0
@@ -292,6 +293,10 @@ class Commander:
         reason = check_position(sp, self.params)
         if reason:
             return self._refuse(Outcome.DENIED, f"Setpoint refused: {reason}")
+        incomplete = incomplete_axes(sp)
+        if incomplete and incomplete != self._incomplete_said:        # said once, not 20 times a second
+            self._emit(EventKind.REFUSED, Severity.WARNING, f"Offboard setpoint: {incomplete}: stop and wait")
+        self._incomplete_said = incomplete
         self.offboard.position, self.offboard.position_us = sp, self.now_us
         if self.mode is FlightMode.OFFBOARD and self.phase is Phase.FLYING:
             self.offboard.apply_position(self.reference, self.now_us, self._s)

@@ -114,6 +114,20 @@ def check_position(sp: PositionSetpoint, params) -> str:
     return ""
 
 
+def incomplete_axes(sp: PositionSetpoint) -> str:
+    """Why PX4's position controller would not fly sp, '' if it would (PositionControl::_inputValid):
+    every axis needs a position, a velocity or an acceleration, and x and y have each of them
+    together or not at all. PX4 then flies its failsafe setpoint instead: stop and wait."""
+    kinds = (_position_used(sp), sp.velocity_valid, sp.acceleration_valid)
+    bare = [axis for i, axis in enumerate("xyz") if not any(valid[i] for valid in kinds)]
+    if bare:
+        return f"nothing set on {' and '.join(bare)}"
+    for valid, what in zip(kinds, ("position", "velocity", "acceleration")):
+        if valid[0] != valid[1]:
+            return f"a {what} on {'x' if valid[0] else 'y'} without {'y' if valid[0] else 'x'}"
+    return ""
+
+
 def check_attitude(sp: AttitudeSetpoint, params) -> str:
     """'' if the vehicle can fly sp, else why not."""
     if sp.q_WB is None and True not in sp.omega_valid and sp.thrust_B is None:
@@ -214,6 +228,14 @@ class OffboardInput:
 
     def apply_position(self, ref: Retargetable, now_us: int, board_state) -> None:
         sp = self.position
+        if incomplete_axes(sp):
+            # PX4's failsafe setpoint: stop (velocity 0) and wait, the heading held.
+            if self._steady_position != (ref, ref.revision, "stopped"):
+                ref.hold_position(now_us * 1e-6)
+                if not self.fresh(self.attitude_us, now_us):
+                    ref.hold_orientation(now_us * 1e-6)
+                self._steady_position = (ref, ref.revision, "stopped")
+            return
         steady = None
         if (sp.frame is SetpointFrame.WORLD and True not in sp.velocity_valid and True not in sp.acceleration_valid
                 and sp.yaw_rate_radps is None):

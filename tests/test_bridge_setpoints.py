@@ -276,6 +276,27 @@ def test_a_fast_stream_and_its_stop_stay_within_the_tilt_limit_s_acceleration():
     assert abs(farthest[-1] - north_m) < 0.1 and h.vehicle.mode is FlightMode.OFFBOARD
 
 
+@pytest.mark.parametrize("mask, fields, why", [
+    (0b110111100111, (0, 0, 0, 1.0, 0, 0), "nothing set on z"),          # vx, vy: no z at all
+    (0b110111111110, (5.0, 0, -2.0, 0, 0, 0), "nothing set on y and z"),  # x alone
+    (0b110111101010, (5.0, 0, -2.0, 0, 0.0, 0), "a position on x without y"),    # x, z positions, vy
+])
+def test_a_setpoint_px4_s_position_controller_cannot_fly_stops_the_vehicle_and_waits(mask, fields, why):
+    """PX4 (PositionControl::_inputValid) flies its failsafe setpoint instead: stop and wait, in
+    OFFBOARD, the stream still the proof of life."""
+    h = Harness()
+    in_offboard(h)
+    start = h.vehicle.state["reference"]["p_W_m"].copy()
+    partial = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, mask, *fields[:3], *fields[3:],
+                                                              0, 0, 0, 0, 0)
+    h.fly_until(lambda: False, 3.0, stream=lambda: h.api.send(partial))
+    assert h.vehicle.mode is FlightMode.OFFBOARD and h.core.stats["refused_setpoints"] == 0
+    assert np.linalg.norm(h.vehicle.state["reference"]["p_W_m"] - start) < 0.01        # held where it was
+    assert np.linalg.norm(h.vehicle.state["truth"]["v_W_mps"]) < 0.1
+    said = [t for t in texts(h.api) if t.startswith("Offboard setpoint:")]
+    assert said == [f"Offboard setpoint: {why}: stop and wait"]
+
+
 def test_a_body_frame_position_is_no_setpoint():
     """PX4 drops the position of BODY_NED: "1 m forward" streamed is refused, and nothing runs away."""
     h = Harness()

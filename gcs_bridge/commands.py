@@ -57,6 +57,12 @@ LINK_COMMANDS = frozenset({MAV_CMD_GET_MESSAGE_INTERVAL, MAV_CMD_SET_MESSAGE_INT
 ANY_COMPONENT_COMMANDS = frozenset({MAV_CMD_REQUEST_PROTOCOL_VERSION, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES})
 
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED, FAILED = 0, 1, 2, 3, 4
+#: PX4's main modes without sub modes in DO_SET_MODE (the sub mode is not read).
+_PX4_PLAIN_MAIN_MODES = frozenset({modes.Px4MainMode.MANUAL, modes.Px4MainMode.ALTCTL, modes.Px4MainMode.ACRO,
+                                   modes.Px4MainMode.STABILIZED, modes.Px4MainMode.OFFBOARD})
+#: The AUTO sub modes DO_SET_MODE takes: take-off, loiter, mission, RTL, land, follow target,
+#: precision landing and the external modes 11-18 (not READY, RTGS or VTOL take-off).
+_PX4_AUTO_SUB_MODES = frozenset({2, 3, 4, 5, 6, 8, 9, *range(11, 19)})
 #: MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME (pymavlink 2.4.50 stops at 8): PX4 main's answer to a
 #: COMMAND_INT in a frame the command cannot take.
 UNSUPPORTED_MAV_FRAME = 9
@@ -189,20 +195,33 @@ class CommandDispatcher:
 
     def set_mode(self, base_mode: float, main: float, sub: float) -> Reply:
         """DO_SET_MODE's (or SET_MODE's) base mode and PX4 main/sub mode, read as PX4's commander
-        reads them: with the CUSTOM flag the PX4 mode (AUTO without a sub mode: AUTO.MISSION),
-        without it the base mode's flags (AUTO: AUTO.MISSION; MANUAL_INPUT and GUIDED: POSCTL)."""
+        reads them (Commander.cpp, VEHICLE_CMD_DO_SET_MODE): with the CUSTOM flag the PX4 mode,
+        its sub mode read only for AUTO (0: AUTO.MISSION) and POSCTL (2: Position Slow, any other:
+        POSCTL); without it the base mode's flags (AUTO: AUTO.MISSION; MANUAL_INPUT with GUIDED:
+        POSCTL, with STABILIZE: STABILIZED, else MANUAL). A main mode PX4 does not know, or no mode
+        at all, changes nothing and is ACCEPTED, as there."""
         base_i = _uint8(base_mode)
         if base_i & modes.MODE_FLAG_CUSTOM:
             main_i, sub_i = _uint8(main), _uint8(sub)
-            if main_i == modes.Px4MainMode.AUTO and sub_i == 0:
-                sub_i = modes.Px4AutoSubMode.MISSION
+            if main_i == modes.Px4MainMode.AUTO:
+                if sub_i == 0:
+                    sub_i = modes.Px4AutoSubMode.MISSION
+                elif sub_i not in _PX4_AUTO_SUB_MODES:
+                    return Reply(TEMPORARILY_REJECTED, "Unsupported auto mode")
+            elif main_i == modes.Px4MainMode.POSCTL:
+                sub_i = sub_i if sub_i == modes.Px4PosctlSubMode.SLOW else 0
+            elif main_i in _PX4_PLAIN_MAIN_MODES:
+                sub_i = 0
+            else:
+                return Reply(ACCEPTED)
         elif base_i & modes.MODE_FLAG_AUTO:
             main_i, sub_i = modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.MISSION
-        elif base_i & modes.MODE_FLAG_MANUAL_INPUT and base_i & modes.MODE_FLAG_GUIDED:
-            main_i, sub_i = modes.Px4MainMode.POSCTL, 0
+        elif base_i & modes.MODE_FLAG_MANUAL_INPUT:
+            main_i, sub_i = (modes.Px4MainMode.POSCTL if base_i & modes.MODE_FLAG_GUIDED else
+                             modes.Px4MainMode.STABILIZED if base_i & modes.MODE_FLAG_STABILIZE else
+                             modes.Px4MainMode.MANUAL), 0
         else:
-            return Reply(TEMPORARILY_REJECTED, f"Set mode: base mode {base_i} unsupported (set the CUSTOM flag, 1, "
-                                               "and a PX4 main/sub mode)")
+            return Reply(ACCEPTED)
         mode = modes.mode_from_px4(main_i, sub_i)
         if mode is None:
             return Reply(TEMPORARILY_REJECTED, f"Mode {modes.px4_mode_name(main_i, sub_i)} not available: "

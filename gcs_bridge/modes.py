@@ -26,7 +26,8 @@ class Px4MainMode(enum.IntEnum):
 
 class Px4PosctlSubMode(enum.IntEnum):
     POSCTL = 0
-    ORBIT = 1
+    ORBIT = 1           # shown while orbiting; a DO_SET_MODE to it is one to POSCTL (PX4)
+    SLOW = 2
 
 
 class Px4AutoSubMode(enum.IntEnum):

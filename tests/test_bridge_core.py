@@ -210,8 +210,12 @@ def test_modes_and_refusals(h):
     ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.FOLLOW_TARGET)
     assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED
     assert any("AUTO.FOLLOW_TARGET not available: this vehicle flies AUTO.LOITER, POSCTL" in t for t in texts(h.gcs))
-    assert h.gcs.command(M.MAV_CMD_DO_SET_MODE, 0, 3, 0).result == M.MAV_RESULT_TEMPORARILY_REJECTED
-    assert any("base mode 0 unsupported" in t for t in texts(h.gcs))
+    # What PX4's commander does not read as a mode changes nothing, ACCEPTED: no flag, an unknown main mode.
+    assert h.gcs.command(M.MAV_CMD_DO_SET_MODE, 0, 3, 0).result == M.MAV_RESULT_ACCEPTED
+    assert h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, 8, 0).result == M.MAV_RESULT_ACCEPTED
+    assert h.vehicle.mode is FlightMode.HOLD
+    ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.AUTO, modes.Px4AutoSubMode.RTGS)
+    assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED and "Unsupported auto mode" in texts(h.gcs)
     ack = h.gcs.command(M.MAV_CMD_DO_SET_MODE, base, modes.Px4MainMode.POSCTL, 0)
     assert ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED and h.vehicle.mode is FlightMode.HOLD
     assert any("Switching to Position is currently not available: no manual control" in t for t in texts(h.gcs))
@@ -551,7 +555,7 @@ def test_offboard_position_and_attitude_tracked_independently():
 
     stream()
     assert h.api.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
-    ack = h.api.command(M.MAV_CMD_DO_SET_MODE, modes.MODE_FLAG_CUSTOM, modes.Px4MainMode.OFFBOARD, 0)
+    ack = h.api.command(M.MAV_CMD_DO_SET_MODE, modes.MODE_FLAG_CUSTOM, modes.Px4MainMode.OFFBOARD, 1)  # sub: unread
     assert ack.result == M.MAV_RESULT_ACCEPTED
 
     def settled():

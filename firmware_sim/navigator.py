@@ -26,7 +26,8 @@ import numpy as np
 
 from controller.reference_parts import S_ACC_PEAK, RestToRestProfile
 from controller.rotations import rot_z
-from firmware_sim.api import ACCEPTED, CommandResult, EventKind, FlightMode, ManualControl, Outcome, Severity
+from firmware_sim.api import (ACCEPTED, CommandResult, EventKind, FlightMode, LandedState, ManualControl, Outcome,
+                              Severity)
 from firmware_sim.commander import Commander, Phase
 from firmware_sim.failsafe import Failsafes
 from firmware_sim.geodesy import local_from_geodetic
@@ -517,7 +518,21 @@ class Navigator:
             self.failsafes.on_arming()
         elif self._was_armed and not armed:
             self.failsafes.on_disarm()
+        elif not armed and self.params["COM_HOME_EN"] and not self._manual_home:
+            self._follow_the_landed_vehicle()
         self._was_armed = armed
+
+    def _follow_the_landed_vehicle(self) -> None:
+        """PX4's HomePosition::update: disarmed on the ground, home moves to the vehicle once it is
+        farther than max(2 eph, 1 m) horizontally or max(2 epv, 1.5 m) vertically (it landed
+        elsewhere, or was carried)."""
+        status = self.state["estimator"]["status"]
+        if self.commander.landed_state is not LandedState.ON_GROUND or not status["horizontal_valid"]:
+            return
+        d = self.position_W_m - self.home_W_m
+        if (math.hypot(float(d[0]), float(d[1])) > max(2.0 * float(status["pos_horiz_accuracy_m"]), 1.0)
+                or abs(float(d[2])) > max(2.0 * float(status["pos_vert_accuracy_m"]), 1.5)):
+            self._set_home(self.position_W_m, self.heading_rad)
 
     def _set_home(self, p_W_m: np.ndarray, yaw_rad: float) -> None:
         record = self.state["navigator"]

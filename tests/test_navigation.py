@@ -293,6 +293,21 @@ def test_home_is_set_at_arming_and_by_do_set_home():
     assert v.set_home().outcome is Outcome.DENIED
 
 
+def test_home_follows_the_vehicle_landed_elsewhere_once_disarmed_as_px4s():
+    v = airborne(3.0)
+    nav = v.state["navigator"]
+    at_arming = nav["home_p_W_m"].copy()
+    assert v.reposition(6.0, 0.0, math.nan).accepted
+    assert run_until(v, lambda: abs(v.state["truth"]["p_W_m"][0] - 6.0) < 0.05, 20.0)
+    assert np.array_equal(nav["home_p_W_m"], at_arming)                          # armed: home stays
+    assert v.land().accepted and run_until(v, lambda: not v.armed, 40.0)
+    run_lockstep(v, 0.1)
+    assert nav["home_p_W_m"][0] == pytest.approx(6.0, abs=0.1)                    # moved more than 1 m
+    home = nav["home_p_W_m"].copy()
+    run_lockstep(v, 2.0)
+    assert np.array_equal(nav["home_p_W_m"], home)                               # and then stays
+
+
 def test_reposition_flies_at_its_speed_and_a_speed_change_applies_to_the_move_under_way():
     v = airborne(3.0)
     rec = Recorder(v)

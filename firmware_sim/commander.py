@@ -318,7 +318,9 @@ class Commander:
         failsafe = self.failsafe or self.navigator.failsafe_active                    # navigator
         landed_state = self.landed_state
         manual = self.navigator.manual.sticks(self.now_us) is not None                # navigator
-        key = (self.mode, self.phase, landed_state, failsafe, self.crashed, self.terminated, manual)
+        unset = self.offboard.position_unset(self.now_us) if (
+            self.mode is FlightMode.OFFBOARD and self.phase is Phase.FLYING) else (False, False, False)
+        key = (self.mode, self.phase, landed_state, failsafe, self.crashed, self.terminated, manual, unset)
         if key == self._synced and self.armed:
             return
         self._synced = key
@@ -326,7 +328,7 @@ class Commander:
         status["armed"], status["failsafe"], status["manual_control"] = self.armed, failsafe, manual
         status["crashed"], status["terminated"] = self.crashed, self.terminated
         status["mode"], status["phase"] = _MODE_CODE[self.mode], _PHASE_CODE[self.phase]
-        status["landed_state"] = landed_state.value
+        status["landed_state"], status["position_unset"] = landed_state.value, unset
         status["prearm_ok"] = self.armed or not self.prearm_check()
 
     # ----------------------------------------------------------------- the periodic logic

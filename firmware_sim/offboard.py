@@ -182,6 +182,14 @@ class OffboardInput:
         """Whether any setpoint is fresh: the proof of life OFFBOARD needs."""
         return self.fresh(self.position_us, now_us) or self.fresh(self.attitude_us, now_us)
 
+    def position_unset(self, now_us: int) -> tuple[bool, bool, bool]:
+        """The axes a fresh position setpoint leaves to a velocity or an acceleration (PX4's
+        position setpoint is NaN there); none if it is stale or stops the vehicle (incomplete)."""
+        sp = self.position
+        if sp is None or not self.fresh(self.position_us, now_us) or incomplete_axes(sp):
+            return (False, False, False)
+        return tuple(not used for used in _position_used(sp))  # type: ignore[return-value]
+
     def newest_us(self) -> int | None:
         stamps = [t for t in (self.position_us, self.attitude_us) if t is not None]
         return max(stamps) if stamps else None

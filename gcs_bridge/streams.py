@@ -198,7 +198,9 @@ def attitude_target(s, cfg, out) -> None:
 
 @njit(cache=True)
 def position_target_local_ned(s, cfg, out) -> None:
-    """The reference's position, velocity and acceleration, its heading and heading rate."""
+    """The reference's position, velocity and acceleration, its heading and heading rate. As
+    PX4's stream of its position setpoint: where an offboard setpoint leaves the position to a
+    velocity or an acceleration, that position is NaN and its ignore bit set."""
     ref = s["reference"]
     p, v, a = (frames.ned_from_world(ref["p_W_m"]), frames.ned_from_world(ref["v_W_mps"]),
                frames.ned_from_world(ref["a_W_mps2"]))
@@ -210,7 +212,14 @@ def position_target_local_ned(s, cfg, out) -> None:
     out["afx"], out["afy"], out["afz"] = a[0], a[1], a[2]
     out["yaw"] = frames.euler_ned_frd_from_q_wb(rot_to_quat(R))[2]
     out["yaw_rate"] = frames.yaw_ned_from_yaw_w(yaw_rate_W)
-    out["type_mask"] = 0
+    unset = s["status"]["position_unset"]
+    if unset[0]:
+        out["x"] = np.nan
+    if unset[1]:
+        out["y"] = np.nan
+    if unset[2]:
+        out["z"] = np.nan
+    out["type_mask"] = unset[0] | unset[1] << 1 | unset[2] << 2     # POSITION_TARGET_TYPEMASK_X/Y/Z_IGNORE
     out["coordinate_frame"] = MAV_FRAME_LOCAL_NED
 
 

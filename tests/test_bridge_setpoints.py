@@ -212,6 +212,22 @@ def test_velocities_and_yaw_rates_beyond_the_limits_are_flown_at_them_and_counte
     assert h.vehicle.counters["offboard_constrained"] == 1 and h.core.stats["refused_setpoints"] == 0
 
 
+def test_the_position_target_echo_leaves_the_position_a_velocity_flies_unset_as_px4s():
+    """PX4 streams its position setpoint: NaN, and the ignore bit, where a velocity flies the axis."""
+    h = Harness()
+    in_offboard(h)
+    h.api.take()
+    climb = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0b110111011100, 1.0, 2.0, 0, 0, 0, -0.5,
+                                                            0, 0, 0, 0, 0)          # x, y positions; vz
+    h.fly_until(lambda: False, 1.0, stream=lambda: h.api.send(climb))
+    echo = h.api.take("POSITION_TARGET_LOCAL_NED")[-1]
+    assert echo.type_mask == 4 and math.isnan(echo.z) and echo.vz == pytest.approx(-0.5, abs=0.05)
+    assert math.isfinite(echo.x) and math.isfinite(echo.y)
+    h.fly_until(lambda: False, 1.0, stream=lambda: h.api.send(position_target(1.0, 2.0, -3.0)))
+    echo = h.api.take("POSITION_TARGET_LOCAL_NED")[-1]
+    assert echo.type_mask == 0 and all(math.isfinite(v) for v in (echo.x, echo.y, echo.z))
+
+
 def test_an_acceleration_alone_integrates():
     """set_acceleration_ned(1, 0, 0) for 3 s: about 3 m/s north, as PX4's feed-forward flies it."""
     h = Harness()

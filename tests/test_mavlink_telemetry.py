@@ -101,8 +101,11 @@ def expected_fields(msg_type, vehicle, state, params, highres_since_us=0):
                 **dict(zip(("body_roll_rate", "body_pitch_rate", "body_yaw_rate"), D @ omega_D)),
                 "thrust": thrust_D[2]}
     if msg_type == "POSITION_TARGET_LOCAL_NED":
-        return {"time_boot_ms": t_us // 1000, "coordinate_frame": M.MAV_FRAME_LOCAL_NED, "type_mask": 0,
-                **dict(zip("xyz", D @ ref["p_W_m"])), **dict(zip(("vx", "vy", "vz"), D @ ref["v_W_mps"])),
+        unset = state["status"]["position_unset"]
+        position = np.where(unset, np.nan, D @ ref["p_W_m"])          # PX4: NaN where a velocity flies it
+        return {"time_boot_ms": t_us // 1000, "coordinate_frame": M.MAV_FRAME_LOCAL_NED,
+                "type_mask": int(unset[0]) | int(unset[1]) << 1 | int(unset[2]) << 2,
+                **dict(zip("xyz", position)), **dict(zip(("vx", "vy", "vz"), D @ ref["v_W_mps"])),
                 **dict(zip(("afx", "afy", "afz"), D @ ref["a_W_mps2"])), "yaw": euler_rpy(D @ R_WD @ D)[2],
                 "yaw_rate": -(R_WD @ omega_D)[2]}
     if msg_type == "SERVO_OUTPUT_RAW":

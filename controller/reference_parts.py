@@ -257,12 +257,14 @@ STREAM_ACC_PEAK_P = 0.131
 def stream_rate(speed_error: float, position_error: float, acc_max: float, bandwidth: float) -> float:
     """The stream filter's lam: the bandwidth, or slower so that the response to a velocity error
     of speed_error [m/s] and a position error of position_error [m] keeps within about acc_max
-    [m/s^2] (each within it; together they may add a little)."""
+    [m/s^2]: each alone within it; together, or restarted by every sample of a stream still far
+    from the reference, a few per cent above (10.1 m/s^2 for a 12 m/s step at 9.8, measured)."""
     lam = bandwidth
-    if speed_error > 0.0:
-        lam = min(lam, acc_max / (STREAM_ACC_PEAK_V * speed_error))
-    if position_error > 0.0:
-        lam = min(lam, math.sqrt(acc_max / (STREAM_ACC_PEAK_P * position_error)))
+    # Compared as products: an error too small to slow the filter is never divided by.
+    if STREAM_ACC_PEAK_V * speed_error * lam > acc_max:
+        lam = acc_max / (STREAM_ACC_PEAK_V * speed_error)
+    if STREAM_ACC_PEAK_P * position_error * lam * lam > acc_max:
+        lam = math.sqrt(acc_max / (STREAM_ACC_PEAK_P * position_error))
     return lam
 
 

@@ -293,7 +293,7 @@ class Commander:
         reason = check_position(sp, self.params)
         if reason:
             return self._refuse(Outcome.DENIED, f"Setpoint refused: {reason}")
-        incomplete = incomplete_axes(sp)
+        incomplete = incomplete_axes(sp) if self.mode is FlightMode.OFFBOARD else ""
         if incomplete and incomplete != self._incomplete_said:        # said once, not 20 times a second
             self._emit(EventKind.REFUSED, Severity.WARNING, f"Offboard setpoint: {incomplete}: stop and wait")
         self._incomplete_said = incomplete

@@ -130,8 +130,10 @@ def incomplete_axes(sp: PositionSetpoint) -> str:
 
 def check_attitude(sp: AttitudeSetpoint, params) -> str:
     """'' if the vehicle can fly sp, else why not."""
-    if sp.q_WB is None and True not in sp.omega_valid and sp.thrust_B is None:
-        return "every field ignored"
+    if sp.q_WB is None and not (sp.omega_valid[0] and sp.omega_valid[1]):
+        # PX4 takes body rates only with roll and pitch rates both: anything else without an
+        # attitude is no setpoint, and no proof of life.
+        return "no attitude and no roll and pitch rates: PX4 takes neither a thrust nor a yaw rate alone"
     if sp.q_WB is not None:
         q = np.asarray(sp.q_WB, dtype=float)
         if q.shape != (4,):
@@ -239,7 +241,7 @@ class OffboardInput:
         if incomplete_axes(sp):
             # PX4's failsafe setpoint: stop (velocity 0) and wait, the heading held.
             if self._steady_position != (ref, ref.revision, "stopped"):
-                ref.hold_position(now_us * 1e-6)
+                self._stop(ref, now_us * 1e-6)
                 if not self.fresh(self.attitude_us, now_us):
                     ref.hold_orientation(now_us * 1e-6)
                 self._steady_position = (ref, ref.revision, "stopped")
@@ -278,10 +280,7 @@ class OffboardInput:
                                 acceleration, acc_max_mps2=tilt_acceleration_mps2(params))
         elif any(position_valid):
             if ref.is_streaming_position:
-                # The stream's motion stops as PX4's position error stops it, bounded by the tilt,
-                # not by MPC_ACC_HOR (from 12 m/s: some 12 m, not 40).
-                ref.set_limits(a_max_mps2=tilt_acceleration_mps2(params))
-                ref.hold_position(t)
+                self._stop(ref, t)
             # A move within PX4's offboard bounds (PX4's position error drives a velocity within them).
             target = np.where(position_valid, position, ref.target_position)
             d_W_m = target - ref.target_position
@@ -296,15 +295,21 @@ class OffboardInput:
                 yaw_rate_radps = min(max(sp.yaw_rate_radps, -rate_max_radps), rate_max_radps)
                 constrained = constrained or yaw_rate_radps != sp.yaw_rate_radps
                 ref.stream_orientation(t, now["R_WD"].copy(), np.array([0.0, 0.0, yaw_rate_radps]))
-            elif ref.is_streaming_orientation:
+            elif ref.is_streaming_orientation or any(now["omega_D_radps"].tolist()):
                 # Neither a yaw nor a yaw rate: PX4 holds the heading it has, turning at 0 (its
-                # position controller), so a turn an earlier setpoint streamed stops.
+                # position controller), so a turn an earlier setpoint streamed or asked for stops.
                 ref.hold_orientation(t)
         if constrained and not self.fresh(self._constrained_us, now_us):
             self.constrained_bursts += 1
         self._constrained_us = now_us if constrained else None
         if steady is not None:
             self._steady_position = (ref, ref.revision, *steady[2:])
+
+    def _stop(self, ref: Retargetable, t_s: float) -> None:
+        """Stop the motion as PX4's position controller stops it, within its tilt bound, not
+        MPC_ACC_HOR (from 12 m/s: some 12 m, not 40)."""
+        ref.set_limits(a_max_mps2=tilt_acceleration_mps2(self._params))
+        ref.hold_position(t_s)
 
     def apply_attitude(self, ref: Retargetable, now_us: int, board_state, model) -> None:
         sp = self.attitude

@@ -49,7 +49,7 @@ def fault_refusal(kind: str, index: int, value: float | None = None) -> str | No
     if value is not None and not math.isfinite(value):
         return f"{kind}: value must be finite, got {value}"
     if kind in SENSOR_FAULT_KINDS:
-        sensor, _, what = kind.partition("_")
+        sensor = kind.partition("_")[0]
         return None if index == 0 else f"{sensor} index {index}: the vehicle has one (index 0)"
     if kind != "clear" and index not in range(4):
         return f"actuator index {index} outside 0..3"

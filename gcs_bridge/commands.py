@@ -62,7 +62,9 @@ _PX4_PLAIN_MAIN_MODES = frozenset({modes.Px4MainMode.MANUAL, modes.Px4MainMode.A
                                    modes.Px4MainMode.STABILIZED, modes.Px4MainMode.OFFBOARD})
 #: The AUTO sub modes DO_SET_MODE takes: take-off, loiter, mission, RTL, land, follow target,
 #: precision landing and the external modes 11-18 (not READY, RTGS or VTOL take-off).
-_PX4_AUTO_SUB_MODES = frozenset({2, 3, 4, 5, 6, 8, 9, *range(11, 19)})
+_PX4_AUTO_SUB_MODES = frozenset({
+    *(int(m) for m in modes.Px4AutoSubMode if m not in (modes.Px4AutoSubMode.READY, modes.Px4AutoSubMode.RTGS)),
+    *range(11, 19)})
 #: MAV_RESULT_COMMAND_UNSUPPORTED_MAV_FRAME (pymavlink 2.4.50 stops at 8): PX4 main's answer to a
 #: COMMAND_INT in a frame the command cannot take.
 UNSUPPORTED_MAV_FRAME = 9

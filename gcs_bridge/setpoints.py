@@ -165,11 +165,6 @@ def attitude_setpoint(type_mask: int, q_ned_frd: tuple[float, float, float, floa
             raise SetpointError(f"quaternion {q.tolist()} has no direction")
         q_WB = frames.q_wb_from_q_ned_frd(q / norm)          # PX4's attitude control normalises it
     rates_used = _axes(type_mask, (ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE))
-    if q_WB is None and not (rates_used[0] and rates_used[1]):
-        # PX4 takes body rates only with roll and pitch rates both: anything else without an
-        # attitude is no setpoint, and no proof of life.
-        raise SetpointError("no attitude and no roll and pitch rates: PX4 takes neither a thrust nor a yaw "
-                            "rate alone")
     omega_B = frames.body_from_frd(_vector(body_rates_frd_radps, rates_used, "body rate"))
     thrust_B = None
     if type_mask & ATT_THRUST_BODY_SET:

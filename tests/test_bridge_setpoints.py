@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 
 from firmware_sim.api import FlightMode, SetpointFrame
+from firmware_sim.offboard import check_attitude
+from firmware_sim.params import ParameterTable
 from gcs_bridge import modes
 from gcs_bridge import setpoints as sp
 from test_bridge_core import Harness, M, position_target, texts
@@ -15,6 +17,7 @@ from test_bridge_core import Harness, M, position_target, texts
 NAN = float("nan")
 POS, VEL, ACC = (1.0, 2.0, -3.0), (0.1, -0.2, 0.3), (0.01, 0.02, -0.03)
 FIELD_BITS = (1, 2, 4, 8, 16, 32, 64, 128, 256, 1024, 2048)
+PARAMS = ParameterTable()
 
 
 def position(mask, frame=sp.MAV_FRAME_LOCAL_NED, pos=POS, vel=VEL, acc=ACC, yaw=0.5, yaw_rate=-0.25):
@@ -116,12 +119,11 @@ def check_attitude_type_mask(mask):
     rates = tuple(not mask & bit for bit in (1, 2, 4))
     thrust_body = bool(mask & 32)
     thrust = not mask & 64
-    if not uses_q and not (rates[0] and rates[1]):
-        # PX4: no attitude and not both roll and pitch rates is nothing, whatever the thrust or yaw rate.
-        with pytest.raises(sp.SetpointError, match="no attitude and no roll and pitch rates"):
-            attitude(mask)
-        return
     out = attitude(mask)
+    # PX4: no attitude and not both roll and pitch rates is nothing, whatever the thrust or yaw rate.
+    refusal = check_attitude(out, PARAMS)
+    assert refusal.startswith("no attitude and no roll and pitch rates") == (not uses_q and not (rates[0] and rates[1]))
+    assert refusal in ("", "no attitude and no roll and pitch rates: PX4 takes neither a thrust nor a yaw rate alone")
     assert (out.q_WB is not None) == uses_q
     assert out.omega_valid == rates
     np.testing.assert_array_equal(out.omega_B_radps, np.where(rates, [0.1, -0.2, -0.3], 0.0))
@@ -269,11 +271,12 @@ def test_a_turn_a_yaw_rate_streamed_stops_when_setpoints_set_neither_yaw_nor_rat
     assert abs(attitudes[-1].yaw - attitudes[-10].yaw) < 0.01          # held, not turning on
 
 
-def test_a_fast_stream_and_its_stop_stay_within_the_tilt_limit_s_acceleration():
-    """vx = 50 streamed for 2 s, then a position where the vehicle is: PX4 flies 12 m/s
-    (MPC_XY_VEL_MAX) and stops within its tilt (g tan 45 deg: some 10 m from 12 m/s). Before, the
-    reference leapt to 12 m/s at ~75 m/s^2, the vehicle overshot to 15 m/s, and the stop, at
-    MPC_ACC_HOR, ran on 25 m."""
+@pytest.mark.parametrize("stop", ["position", "incomplete"])
+def test_a_fast_stream_and_its_stop_stay_within_the_tilt_limit_s_acceleration(stop):
+    """vx = 50 streamed for 2 s, then a position where the vehicle is (or a setpoint PX4 answers
+    with stop and wait): PX4 flies 12 m/s (MPC_XY_VEL_MAX) and stops within its tilt (g tan 45 deg:
+    some 10 m from 12 m/s). Before, the reference leapt to 12 m/s at ~75 m/s^2, the vehicle
+    overshot to 15 m/s, and the stop, at MPC_ACC_HOR, ran on 25 m (the stop and wait: 41 m)."""
     h = Harness()
     in_offboard(h)
     fast = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0b110111000111, 0, 0, 0, 50.0, 0.0, 0.0,
@@ -285,11 +288,16 @@ def test_a_fast_stream_and_its_stop_stay_within_the_tilt_limit_s_acceleration():
     north_m = float(h.vehicle.state["estimate"]["p_W_m"][0])
     here = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, POSITION_ONLY, north_m, 0, -2.0,
                                                            0, 0, 0, 0, 0, 0, 0, 0)
+    no_z = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, 0b110111100111, 0, 0, 0, 0.0, 0.0, 0,
+                                                           0, 0, 0, 0, 0)
     farthest = []
-    h.fly_until(lambda: farthest.append(float(truth["p_W_m"][0])) and False, 10.0, stream=lambda: h.api.send(here))
+    h.fly_until(lambda: farthest.append(float(truth["p_W_m"][0])) and False, 10.0,
+                stream=lambda: h.api.send(here if stop == "position" else no_z))
     assert max(speeds) < 12.0 * 1.05
     assert max(farthest) - north_m < 0.81 * max(speeds) ** 2 / 9.81 + 1.0        # braked at the tilt's bound
-    assert abs(farthest[-1] - north_m) < 0.1 and h.vehicle.mode is FlightMode.OFFBOARD
+    assert h.vehicle.mode is FlightMode.OFFBOARD and np.linalg.norm(truth["v_W_mps"]) < 0.1
+    if stop == "position":
+        assert abs(farthest[-1] - north_m) < 0.1
 
 
 @pytest.mark.parametrize("mask, fields, why", [
@@ -311,6 +319,22 @@ def test_a_setpoint_px4_s_position_controller_cannot_fly_stops_the_vehicle_and_w
     assert np.linalg.norm(h.vehicle.state["truth"]["v_W_mps"]) < 0.1
     said = [t for t in texts(h.api) if t.startswith("Offboard setpoint:")]
     assert said == [f"Offboard setpoint: {why}: stop and wait"]
+
+
+def test_a_turn_to_an_earlier_yaw_stops_when_setpoints_set_neither_yaw_nor_rate():
+    """PX4 holds the yaw the vehicle has (not the one an earlier setpoint asked for)."""
+    h = Harness()
+    in_offboard(h)
+    h.fly_until(lambda: False, 1.0, stream=lambda: h.api.send(position_target(0.0, 0.0, -2.0, yaw=1.5)))
+    turning = h.api.take("ATTITUDE")[-1].yaw
+    assert 0.05 < turning < 1.0                                                   # on its way to 1.5 rad
+    no_yaw = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, POSITION_ONLY, 0, 0, -2.0,
+                                                             0, 0, 0, 0, 0, 0, 0, 0)
+    h.fly_until(lambda: False, 3.0, stream=lambda: h.api.send(no_yaw))
+    stopped = h.api.take("ATTITUDE")[-1].yaw
+    assert stopped < turning + 0.5 < 1.5                                          # braked, not gone on
+    h.fly_until(lambda: False, 2.0, stream=lambda: h.api.send(no_yaw))
+    assert h.api.take("ATTITUDE")[-1].yaw == pytest.approx(stopped, abs=0.02)     # and held there
 
 
 def test_a_body_frame_position_is_no_setpoint():

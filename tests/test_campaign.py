@@ -5,6 +5,7 @@ exception in a scenario reported as that scenario's failure."""
 
 import json
 import math
+import os
 import signal
 import subprocess
 import sys
@@ -208,14 +209,17 @@ def test_a_campaign_stopped_by_ctrl_c_writes_what_it_flew_and_says_how_much_it_d
         'fault = ["none", "motor1_off", "bad_thrust"]\nseed = [0, 1]', "seed = " + str(list(range(100)))))
     proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "campaign", str(long), "--out", str(tmp_path / "out"),
                              "--json", "--workers", "1", "--no-progress"], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-    time.sleep(15.0)                        # the cluster up, a few scenarios flown
-    proc.send_signal(signal.SIGINT)
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
+    time.sleep(15.0)                        # the cluster up, likely a few scenarios flown
+    os.killpg(proc.pid, signal.SIGINT)      # as a terminal's Ctrl-C: to the workers too
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    if not out:                             # stopped before the first result: nothing written
+        assert "nothing flown" in err and not (tmp_path / "out").exists()
+        return
     summary = json.loads(out)
     assert summary["not_flown"] > 0 and summary["scenarios"] + summary["not_flown"] == 100
-    assert "interrupted" in err and "Traceback" not in err
     assert pq.read_table(tmp_path / "out" / "results.parquet").num_rows == summary["scenarios"]
 
 

@@ -17,8 +17,9 @@ from oracle.strategies import rotations, vectors
 
 from controller.reference import Retargetable
 from controller.reference_eval import H_FACTORS, H_SEGMENTS, REFERENCE, compose, compose_basis
-from controller.reference_parts import (JERK_PEAK, ExpPoly, MotionLimits, RestToRestProfile, brake_limit, euler_chain,
-                                        euler_derivatives, euler_xyz, orthonormalize, relative_rates)
+from controller.reference_parts import (JERK_PEAK, STREAM_ACC_PEAK_P, STREAM_ACC_PEAK_V, ExpPoly, MotionLimits,
+                                        RestToRestProfile, brake_limit, euler_chain, euler_derivatives, euler_xyz,
+                                        orthonormalize, relative_rates, stream_rate)
 from controller.rotations import euler_rpy_to_rot, rot_x, rot_y, rot_z, so3_exp, so3_log, vee
 from controller.trajectories import (PAPER_SIM1_ANGLE_RAD, PAPER_SIM2_LIMITS, PAPER_SIM2_VERTICES, PoseTrajectory,
                                      paper_simulation_1, paper_simulation_2)
@@ -739,11 +740,15 @@ def test_a_stream_given_a_bound_starts_within_it_from_a_velocity_or_a_position_s
     """stream_rate: the filter's response to a step of one kind keeps within acc_max, and within
     the bandwidth when the step is small."""
     ref = new_reference(p=(0.0, 0.0, 1.0))
-    if which == "speed":
-        ref.stream_position(0.0, np.array([np.nan, 0.0, 1.0]), np.array([speed, 0.0, 0.0]), acc_max_mps2=acc_max)
-    else:
-        ref.stream_position(0.0, np.array([distance, 0.0, 1.0]), acc_max_mps2=acc_max)
-    peak = max(np.linalg.norm(ref.sample(t)["a_W_mps2"]) for t in np.arange(0.0, 12.0, 2e-3))
+    bandwidth = ref.stream_bandwidth_radps
+    speed, distance = (speed, 0.0) if which == "speed" else (0.0, distance)
+    lam = stream_rate(speed, distance, acc_max, bandwidth)
+    if STREAM_ACC_PEAK_V * bandwidth * speed <= acc_max and STREAM_ACC_PEAK_P * bandwidth**2 * distance <= acc_max:
+        assert lam == bandwidth                                     # a small step: the filter's own pace
+    ref.stream_position(0.0, np.array([distance if distance else np.nan, 0.0, 1.0]), np.array([speed, 0.0, 0.0]),
+                        acc_max_mps2=acc_max)
+    times = np.linspace(0.0, 12.0 / lam, 6001)                       # past the peak, at 1.4/lam (velocity step)
+    peak = max(np.linalg.norm(ref.sample(t)["a_W_mps2"]) for t in times)
     assert peak <= acc_max * (1.0 + 1e-3)
 
 

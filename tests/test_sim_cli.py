@@ -195,10 +195,11 @@ def test_the_spinner_ends_when_the_process_it_kept_awake_is_killed_outright():
 @linux_only
 def test_a_vehicle_told_to_stop_with_its_parent_ends_when_the_parent_is_killed_outright():
     gcs, gcs_remote, api, api_remote = free_ports(4)
-    code = ("import subprocess, sys\n"
+    code = ("import os, subprocess, sys\n"
             f"sim = subprocess.Popen([sys.executable, '-m', 'tools.cli', 'sim', '--gcs-port', '{gcs}', "
             f"'--gcs-remote-port', '{gcs_remote}', '--api-port', '{api}', '--api-remote-port', '{api_remote}', "
-            "'--no-zenoh', '--status-interval', '0', '--stop-with-parent'], stdout=subprocess.PIPE, text=True)\n"
+            "'--no-zenoh', '--status-interval', '0', '--stop-with-parent', str(os.getpid())], "
+            "stdout=subprocess.PIPE, text=True)\n"
             "sim.stdout.readline()\nprint(sim.pid, flush=True)\nsim.wait()\n")
     parent = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     try:

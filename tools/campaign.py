@@ -28,6 +28,7 @@ import json
 import logging
 import math
 import os
+import signal
 import re
 import sys
 import time
@@ -74,9 +75,11 @@ def run(args: argparse.Namespace) -> int:
     results, workers, flying_s = fly_all(scenarios, args.scheduler, args.workers, progress=not args.no_progress)
     # Stopped by Ctrl-C: what was flown is written all the same, and the summary says how much was not.
     flown = [(scenario, result) for scenario, result in zip(scenarios, results) if result is not None]
+    if not flown:                           # stopped before any result: the last run's output stays
+        print(f"tiltquad campaign: nothing flown; {args.out} left as it was", file=sys.stderr)
+        return 130
     rows = write_results(args.out, [s for s, _ in flown], [r for _, r in flown], str(args.file))
-    if flown:
-        draw_summary(rows, [s for s, _ in flown], args.out / SUMMARY_NAME)
+    draw_summary(rows, [s for s, _ in flown], args.out / SUMMARY_NAME)
     summary = _summary(rows, time.perf_counter() - started, flying_s, workers, args.out)
     summary["not_flown"] = len(scenarios) - len(flown)
     if args.json:
@@ -112,8 +115,15 @@ def _client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
         with Client(scheduler) as client:
             yield client
         return
-    with LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                      silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+    # The workers ignore Ctrl-C (SIGINT, which a terminal sends the whole process group): this
+    # process stops them, keeping what they flew, rather than each dying with a traceback.
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
+                               silence_logs=logging.ERROR)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    with cluster, Client(cluster) as client:
         yield client
 
 
@@ -221,6 +231,8 @@ def _print_summary(summary: dict[str, Any], rows: list[dict], source: Path) -> N
           f"({summary['errors']} errors) in {summary['wall_s']:.1f} s on {summary['workers']} workers: "
           f"{summary['scenarios_per_s']:g} scenarios/s, {summary['vehicle_s_per_wall_s']:g} vehicle-s per wall-s")
     print(f"results: {summary['results']}, plot: {summary['summary']}")
+    if summary["not_flown"]:
+        print(f"interrupted: {summary['not_flown']} scenarios not flown")
     if shown:
         print(f"rerun one: tiltquad campaign {source} --only '{shown[0]['id']}' --out DIR")
 

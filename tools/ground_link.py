@@ -23,11 +23,20 @@ FORCE_ARM_MAGIC = 21196
 #: PX4's custom modes (main, sub; px4_custom_mode.h), by the names PX4 and QGroundControl give
 #: them (AUTO.LOITER is "HOLD").
 PX4_MODES: dict[str, tuple[int, int]] = {
-    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "ORBIT": (3, 1), "ACRO": (5, 0), "OFFBOARD": (6, 0),
+    "MANUAL": (1, 0), "ALTCTL": (2, 0), "POSCTL": (3, 0), "ACRO": (5, 0), "OFFBOARD": (6, 0),
     "STABILIZED": (7, 0), "TAKEOFF": (4, 2), "HOLD": (4, 3), "MISSION": (4, 4), "RTL": (4, 5), "LAND": (4, 6),
     "FOLLOW_TARGET": (4, 8), "PRECLAND": (4, 9),
 }
-_MODE_NAMES = {v: k for k, v in PX4_MODES.items()}
+#: The names `mode` reads: these, and ORBIT (POSCTL.ORBIT), which MAV_CMD_DO_ORBIT starts, not DO_SET_MODE.
+_MODE_NAMES = {**{v: k for k, v in PX4_MODES.items()}, (3, 1): "ORBIT"}
+#: A STATUSTEXT's text field [characters]: a longer text comes in chunks of it (MAVLink 2).
+STATUSTEXT_CHUNK = 50
+#: Texts of which some chunks are still awaited; past this the oldest is given up.
+_PENDING_TEXTS = 16
+#: How long takeoff() waits for the HOME_POSITION it asks for [s, wall clock].
+HOME_TIMEOUT_S = 10.0
+#: A vehicle whose process has ended is read this much longer [s]: the last datagrams it sent.
+_LAST_WORDS_S = 0.2
 #: A vehicle that has sent nothing for this long [s, wall clock] is not answering: waits end.
 SILENT_VEHICLE_S = 5.0
 # type_mask of SET_POSITION_TARGET_LOCAL_NED: use position (and yaw if given), ignore the rest.
@@ -72,6 +81,7 @@ class GroundLink:
         self.sim_time_s = 0.0
         self._heard_s: float | None = None            # when the vehicle last sent anything [s, wall]
         self._vehicle_gone = vehicle_gone
+        self._gone_at: float | None = None            # when vehicle_gone first said so [s, wall]
         self._acks: deque = deque(maxlen=100)
         self._changed = threading.Condition()
         self._send_lock = threading.Lock()
@@ -130,10 +140,10 @@ class GroundLink:
             return
         chunks = self._text_chunks.setdefault(msg.id, {})
         chunks[msg.chunk_seq] = msg.text
-        if len(msg.text) < 50:
+        if len(msg.text) < STATUSTEXT_CHUNK:
             self.statustexts.append("".join(chunks[k] for k in sorted(chunks)))
             del self._text_chunks[msg.id]
-        elif len(self._text_chunks) > 16:         # ends lost: forget the oldest
+        elif len(self._text_chunks) > _PENDING_TEXTS:         # ends lost: forget the oldest
             del self._text_chunks[next(iter(self._text_chunks))]
 
     def wait_for(self, predicate: Callable[[], bool], wall_timeout_s: float) -> bool:
@@ -151,7 +161,11 @@ class GroundLink:
 
     def _check_vehicle(self, now: float) -> None:
         gone = self._vehicle_gone() if self._vehicle_gone is not None else None
-        if gone is None and self._heard_s is not None and now - self._heard_s > SILENT_VEHICLE_S:
+        if gone is not None:            # what it sent last may still be on its way to the reader
+            self._gone_at = self._gone_at or now
+            if now - self._gone_at < _LAST_WORDS_S:
+                return
+        elif self._heard_s is not None and now - self._heard_s > SILENT_VEHICLE_S:
             gone = f"nothing from system {self.system_id} for {now - self._heard_s:.1f} s (is the vehicle running?)"
         if gone is not None:
             raise VehicleGone(f"{gone}; last messages: {list(self.statustexts)[-3:]}")
@@ -166,8 +180,8 @@ class GroundLink:
         """Wait until condition(link) holds, at most timeout_s of *simulated* time.
 
         Returns the simulated time [s] it held at. TimeoutError after timeout_s simulated seconds,
-        or after wall_timeout_s (default 10 + 10 x timeout_s) of wall time; VehicleGone at once
-        if the vehicle stops answering.
+        or after wall_timeout_s (default 10 + 10 x timeout_s) of wall time; VehicleGone when the
+        vehicle stops answering: its process ended (vehicle_gone), or SILENT_VEHICLE_S of silence.
         """
         start = self.sim_time_s
         wall = 10.0 + 10.0 * timeout_s if wall_timeout_s is None else wall_timeout_s
@@ -251,8 +265,11 @@ class GroundLink:
         plus height_m."""
         altitude_m = math.nan
         if height_m is not None:
-            if not self.wait_for(lambda: "HOME_POSITION" in self.latest, 5.0):
-                raise TimeoutError(f"no HOME_POSITION from system {self.system_id} within 5 s: no home to climb from")
+            with self._changed:
+                self.latest.pop("HOME_POSITION", None)          # the home now, not the one streamed last
+            if self.command(512, 242) != MAV_RESULT_ACCEPTED or not self.wait_for(
+                    lambda: "HOME_POSITION" in self.latest, HOME_TIMEOUT_S):
+                raise TimeoutError(f"no HOME_POSITION from system {self.system_id}: no home to climb from")
             altitude_m = self.latest["HOME_POSITION"].altitude * 1e-3 + height_m
         return self.command(22, 0, 0, 0, math.nan, math.nan, math.nan, altitude_m)
 

@@ -23,6 +23,7 @@ their paths are printed at the end of the run; a passed test's are deleted unles
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -103,7 +104,7 @@ class SimFleet:
         args = [sys.executable, "-m", "tools.cli", "sim", "--instance", str(system_id - 1), "--count", str(count),
                 "--gcs-port", str(self.gcs_port), "--gcs-remote-port", str(self.gcs_remote_port),
                 "--api-port", str(self.api_port), "--api-remote-port", str(self.api_remote_port),
-                "--status-interval", "0", "--zenoh-listen", self.zenoh_endpoint, "--stop-with-parent"]
+                "--status-interval", "0", "--zenoh-listen", self.zenoh_endpoint, "--stop-with-parent", str(os.getpid())]
         if lockstep:
             args += ["--lockstep", "--max-speed", repr(float(max_speed))]
         else:

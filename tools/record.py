@@ -315,14 +315,14 @@ def iter_messages(path: str | Path) -> Iterator[tuple[str, dict]]:
 
     A file without its summary (the recorder did not finish it) is read from the start up to the
     first record cut off, with an UnfinishedRecording warning; ValueError for a file that is not
-    MCAP at all."""
+    MCAP at all. The messages are read into memory first (sorted by time)."""
     with open(path, "rb") as f:
         if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
             raise ValueError(f"{path}: not an MCAP file")
         f.seek(0)
         try:
             messages = list(make_reader(f).iter_messages(log_time_order=True))
-        except (McapError, struct.error, EOFError):
+        except (McapError, struct.error, EOFError, OSError):       # OSError: shorter than a footer
             f.seek(0)
             messages = _whole_records(f, path)
     for _schema, channel, message in messages:

@@ -97,8 +97,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "{gyro,accel,mag,baro,gps}_{off,stuck,garbage,drift} with N 1 (repeatable; every "
                              "vehicle; a fault the vehicle would refuse stops the start)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this much simulated time [s]")
-    parser.add_argument("--stop-with-parent", action="store_true",
-                        help="stop when the process that started this one ends, however it ends (Linux; the "
+    parser.add_argument("--stop-with-parent", type=int, default=None, metavar="PID",
+                        help="stop when process PID, which started this one, ends, however it ends (Linux; the "
                              "pytest harness's vehicles)")
     parser.add_argument("--status-interval", type=float, default=1.0, help="status line period [s] (0: none)")
     parser.add_argument("-v", "--verbose", action="store_true", help="log link events (new peers, losses)")
@@ -148,14 +148,14 @@ def schedule_faults(vehicle, faults: list[tuple[int, str, int, float | None]]) -
     vehicle.add_wakeup(next_fault_us, inject)
 
 
-def stop_with_parent() -> None:
-    """SIGTERM, which stops the run as Ctrl-C does, when the parent process ends (Linux's
-    PR_SET_PDEATHSIG; elsewhere nothing): a harness killed outright leaves no vehicle behind."""
+def stop_with_parent(parent_pid: int) -> None:
+    """SIGTERM, which stops the run as Ctrl-C does, when the parent process parent_pid ends
+    (Linux's PR_SET_PDEATHSIG; elsewhere nothing): a harness killed outright leaves no vehicle
+    behind. The signal comes when the parent's thread that started this process ends."""
     if not sys.platform.startswith("linux"):
         return
-    parent = os.getppid()
     ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
-    if os.getppid() != parent:          # it ended before the request: nobody will send the signal
+    if os.getppid() != parent_pid:      # it ended before the request: nobody will send the signal
         os.kill(os.getpid(), signal.SIGTERM)
 
 
@@ -303,6 +303,8 @@ def _print_banner(args: argparse.Namespace, links: fleet.FleetLinks, ports: Sitl
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.stop_with_parent is not None:           # first: the compilation below can take a minute
+        stop_with_parent(args.stop_with_parent)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s %(levelname)s: %(message)s", stream=sys.stderr)
     try:
@@ -347,8 +349,6 @@ def run(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGINT, request_stop)
     signal.signal(signal.SIGTERM, request_stop)
-    if args.stop_with_parent:
-        stop_with_parent()
 
     end_us = None if args.duration is None else int(args.duration * 1e6)
 

@@ -336,7 +336,8 @@ class Retargetable:
         self._rebuild_position()
 
     def stream_orientation(self, t_s: float, R_WD: np.ndarray | None = None,
-                           omega_D_radps: np.ndarray | None = None) -> None:
+                           omega_D_radps: np.ndarray | None = None, rate_max_radps: float | None = None,
+                           acc_max_radps2: float = math.inf) -> None:
         """Pass a streamed attitude through: at t_s the desired attitude is R_WD (3, 3) (None: the
         reference's own), turning at the body rate omega_D (3,) [rad/s; D] (None/NaN entries: 0).
 
@@ -345,8 +346,10 @@ class Retargetable:
         derivatives that keep omega, omega', omega'' continuous, each angle then decaying to 0
         under the same order-4 filter as stream_position (lam = stream_bandwidth_radps). If the
         attitude error is too large for those angles (|z2| > 1 rad), a geodesic factor decaying to
-        I takes it and F starts at I. Not limited: use retarget_orientation for a limited turn.
-        Ends planned turns.
+        I takes it and F starts at I. With rate_max_radps lam is slower where the sample is far
+        from the reference, so that the turn keeps within about that rate and acc_max_radps2
+        (stream_rate on the angle and rate errors); otherwise not limited: use
+        retarget_orientation for a limited turn. Ends planned turns.
         """
         self._fold(t_s)
         now = self._state_at(t_s)
@@ -358,6 +361,9 @@ class Retargetable:
             up_D = target[2]
             omega = (omega @ up_D) * up_D
         lam = self.stream_bandwidth_radps
+        if rate_max_radps is not None:
+            angle = float(np.linalg.norm(so3_log(target.T @ r)))
+            lam = stream_rate(float(np.linalg.norm(w[:, 0] - omega)), angle, acc_max_radps2, lam, rate_max_radps)
         factors: list[AxisFactor] = []
         rate = float(np.linalg.norm(omega))
         if rate > 0.0:

@@ -252,14 +252,21 @@ def brake_rate(speed: float, acc_max: float, bandwidth: float) -> float:
 #: (the free responses' peaks, found numerically).
 STREAM_ACC_PEAK_V = 0.629
 STREAM_ACC_PEAK_P = 0.131
+#: ... and its largest velocity from the position error alone, this times lam dp.
+STREAM_VEL_PEAK_P = 0.224
 
 
-def stream_rate(speed_error: float, position_error: float, acc_max: float, bandwidth: float) -> float:
+def stream_rate(speed_error: float, position_error: float, acc_max: float, bandwidth: float,
+                speed_max: float = math.inf) -> float:
     """The stream filter's lam: the bandwidth, or slower so that the response to a velocity error
     of speed_error [m/s] and a position error of position_error [m] keeps within about acc_max
     [m/s^2]: each alone within it; together, or restarted by every sample of a stream still far
-    from the reference, a few per cent above (10.1 m/s^2 for a 12 m/s step at 9.8, measured)."""
+    from the reference, a few per cent above (10.1 m/s^2 for a 12 m/s step at 9.8, measured); and
+    the speed the position error alone makes within speed_max. The same for an attitude's angle
+    and rate errors [rad, rad/s] and bounds."""
     lam = bandwidth
+    if STREAM_VEL_PEAK_P * position_error * lam > speed_max:
+        lam = speed_max / (STREAM_VEL_PEAK_P * position_error)
     # Compared as products: an error too small to slow the filter is never divided by.
     if STREAM_ACC_PEAK_V * speed_error * lam > acc_max:
         lam = acc_max / (STREAM_ACC_PEAK_V * speed_error)

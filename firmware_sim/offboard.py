@@ -27,6 +27,8 @@ from controller.rotations import quat_to_rot, rot_z
 from firmware_sim.api import AttitudeSetpoint, PositionSetpoint, SetpointFrame, SetpointStatus
 
 _UNIT_QUAT_TOLERANCE = 1e-3
+#: A limit no braking reaches (MotionLimits are finite): the brake then goes at the filter's pace.
+_UNBOUNDED = 1e9
 
 
 def _used_entries(values, valid: tuple[bool, bool, bool]) -> list[float] | None:
@@ -61,6 +63,13 @@ def tilt_acceleration_mps2(params) -> float:
     """The largest acceleration [m/s^2] PX4's position controller flies offboard with: its thrust
     tilted at MPC_TILTMAX_AIR, g tan(tilt) (a stream's start and a stop from one are bounded so)."""
     return params["VEH_GRAVITY"] * math.tan(math.radians(params["MPC_TILTMAX_AIR"]))
+
+
+def attitude_rate_max_radps(params) -> float:
+    """The rate [rad/s] an offboard attitude or heading is turned at, at most: the smallest of
+    PX4's rate limits, MC_ROLLRATE_MAX, MC_PITCHRATE_MAX, MC_YAWRATE_MAX (its attitude loop, a P
+    on the error, turns as fast as they let it)."""
+    return math.radians(min(params["MC_ROLLRATE_MAX"], params["MC_PITCHRATE_MAX"], params["MC_YAWRATE_MAX"]))
 
 
 def along_line(d_W_m, horizontal: float, up: float, down: float) -> float:
@@ -243,7 +252,7 @@ class OffboardInput:
             if self._steady_position != (ref, ref.revision, "stopped"):
                 self._stop(ref, now_us * 1e-6)
                 if not self.fresh(self.attitude_us, now_us):
-                    ref.hold_orientation(now_us * 1e-6)
+                    hold_heading(ref, now_us * 1e-6)
                 self._steady_position = (ref, ref.revision, "stopped")
             return
         steady = None
@@ -289,7 +298,7 @@ class OffboardInput:
             retarget_position(ref, t, target)
         if not self.fresh(self.attitude_us, now_us):
             if sp.yaw_rad is not None:
-                retarget_orientation(ref, t, rot_z(sp.yaw_rad))
+                stream_attitude(ref, t, rot_z(sp.yaw_rad), None, params)
             elif sp.yaw_rate_radps is not None:
                 rate_max_radps = math.radians(params["MPC_MAN_Y_MAX"])
                 yaw_rate_radps = min(max(sp.yaw_rate_radps, -rate_max_radps), rate_max_radps)
@@ -298,7 +307,7 @@ class OffboardInput:
             elif ref.is_streaming_orientation or any(now["omega_D_radps"].tolist()):
                 # Neither a yaw nor a yaw rate: PX4 holds the heading it has, turning at 0 (its
                 # position controller), so a turn an earlier setpoint streamed or asked for stops.
-                ref.hold_orientation(t)
+                hold_heading(ref, t)
         if constrained and not self.fresh(self._constrained_us, now_us):
             self.constrained_bursts += 1
         self._constrained_us = now_us if constrained else None
@@ -307,9 +316,11 @@ class OffboardInput:
 
     def _stop(self, ref: Retargetable, t_s: float) -> None:
         """Stop the motion as PX4's position controller stops it, within its tilt bound, not
-        MPC_ACC_HOR (from 12 m/s: some 12 m, not 40)."""
+        MPC_ACC_HOR (from 12 m/s: some 12 m, not 40); the planned moves' limits stay."""
+        limits = ref.limits
         ref.set_limits(a_max_mps2=tilt_acceleration_mps2(self._params))
         ref.hold_position(t_s)
+        ref.set_limits(a_max_mps2=limits.a_max_mps2)
 
     def apply_attitude(self, ref: Retargetable, now_us: int, board_state, model) -> None:
         sp = self.attitude
@@ -318,16 +329,16 @@ class OffboardInput:
             q = np.asarray(sp.q_WB, dtype=float)
             R = quat_to_rot(q / np.linalg.norm(q))
             if True in sp.omega_valid:
-                ref.stream_orientation(t, R, np.where(sp.omega_valid, sp.omega_B_radps, 0.0))
+                stream_attitude(ref, t, R, np.where(sp.omega_valid, sp.omega_B_radps, 0.0), self._params)
             else:
                 # As for a fixed position target (apply_position).
                 steady = (ref, ref.revision, q.tolist())
                 if steady != self._steady_attitude:
-                    retarget_orientation(ref, t, R)
+                    stream_attitude(ref, t, R, None, self._params)
                     self._steady_attitude = (ref, ref.revision, steady[2])
         elif any(sp.omega_valid):
-            ref.stream_orientation(t, board_state["reference"]["R_WD"].copy(),
-                                   np.where(sp.omega_valid, sp.omega_B_radps, 0.0))
+            stream_attitude(ref, t, board_state["reference"]["R_WD"].copy(),
+                            np.where(sp.omega_valid, sp.omega_B_radps, 0.0), self._params)
         if sp.thrust_B is not None and not self.fresh(self.position_us, now_us):
             # Force mode: the body-frame force drives the translational reference directly; the
             # law tracks the resulting motion.
@@ -349,6 +360,25 @@ def _force_acceleration_W(thrust_B, R_WB: np.ndarray, model) -> np.ndarray:
 def retarget_position(ref: Retargetable, t_s: float, target_W_m: np.ndarray) -> None:
     if not _within(target_W_m, ref.target_position, 1e-6):
         ref.retarget_position(t_s, target_W_m)
+
+
+
+def hold_heading(ref: Retargetable, t_s: float) -> None:
+    """Stop a turn as PX4's attitude loop stops it (its setpoint the attitude it has): at the
+    stream filter's pace, not a planned turn's REF_ANGACC_MAX (from 3 rad/s: 0.9 rad, not 14);
+    the planned turns' limits stay."""
+    limits = ref.limits
+    ref.set_limits(wdot_max_radps2=_UNBOUNDED)
+    ref.hold_orientation(t_s)
+    ref.set_limits(wdot_max_radps2=limits.wdot_max_radps2)
+
+
+def stream_attitude(ref: Retargetable, t_s: float, R_target: np.ndarray, omega_D_radps: np.ndarray | None,
+                    params) -> None:
+    """An offboard attitude (3, 3) with its rate feed-forward (3,) [rad/s; D] (None: 0), taken up
+    as PX4's attitude loop takes it: at once, at most at the rate limits (a planned turn at
+    REF_ANGVEL_MAX would take 1 s for 10 deg, PX4 some 0.3 s)."""
+    ref.stream_orientation(t_s, R_target, omega_D_radps, rate_max_radps=attitude_rate_max_radps(params))
 
 
 def retarget_orientation(ref: Retargetable, t_s: float, R_target: np.ndarray) -> None:

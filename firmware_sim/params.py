@@ -149,6 +149,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("MPC_TILTMAX_AIR", 45.0, "deg", 20.0, 89.0, "Tilt limit in flight: bounds offboard's accelerations "
            "(g tan of it)"),
     _float("MPC_MAN_TILT_MAX", 35.0, "deg", 1.0, 85.0, "Tilt at full stick (altitude mode)"),
+    _float("MC_ROLLRATE_MAX", 220.0, "deg/s", 0.0, 1800.0, "Largest roll rate: bounds offboard's attitude turns"),
+    _float("MC_PITCHRATE_MAX", 220.0, "deg/s", 0.0, 1800.0, "Largest pitch rate: bounds offboard's attitude turns"),
+    _float("MC_YAWRATE_MAX", 200.0, "deg/s", 0.0, 1800.0, "Largest yaw rate: bounds offboard's attitude turns"),
     _float("MPC_MAN_Y_MAX", 150.0, "deg/s", 0.0, 400.0, "Yaw rate at full stick"),
     _float("MAN_DEADZONE", 0.1, "", 0.0, 1.0, "Stick deadzone (then PX4's expo 0.6)"),
     _float("MC_ORBIT_RAD_MAX", 1000.0, "m", 1.0, 10000.0, "Largest orbit radius"),

@@ -325,16 +325,51 @@ def test_a_turn_to_an_earlier_yaw_stops_when_setpoints_set_neither_yaw_nor_rate(
     """PX4 holds the yaw the vehicle has (not the one an earlier setpoint asked for)."""
     h = Harness()
     in_offboard(h)
-    h.fly_until(lambda: False, 1.0, stream=lambda: h.api.send(position_target(0.0, 0.0, -2.0, yaw=1.5)))
+    h.fly_until(lambda: False, 0.3, stream=lambda: h.api.send(position_target(0.0, 0.0, -2.0, yaw=3.0)))
     turning = h.api.take("ATTITUDE")[-1].yaw
-    assert 0.05 < turning < 1.0                                                   # on its way to 1.5 rad
+    assert 0.02 < turning < 1.5                                                   # on its way to 3 rad
     no_yaw = M.MAVLink_set_position_target_local_ned_message(0, 1, 1, 1, POSITION_ONLY, 0, 0, -2.0,
                                                              0, 0, 0, 0, 0, 0, 0, 0)
     h.fly_until(lambda: False, 3.0, stream=lambda: h.api.send(no_yaw))
     stopped = h.api.take("ATTITUDE")[-1].yaw
-    assert stopped < turning + 0.5 < 1.5                                          # braked, not gone on
+    assert turning < stopped < 2.5                                                # braked, not gone on
     h.fly_until(lambda: False, 2.0, stream=lambda: h.api.send(no_yaw))
     assert h.api.take("ATTITUDE")[-1].yaw == pytest.approx(stopped, abs=0.02)     # and held there
+
+
+def test_an_attitude_target_is_taken_up_at_once_within_px4_s_rate_limits():
+    """PX4's attitude loop takes a 10 deg roll in about 0.3 s and turns no faster than
+    MC_*RATE_MAX; a planned turn at REF_ANGVEL_MAX took 1.15 s for the roll."""
+    h = Harness()
+    in_offboard(h)
+    hold = position_target(0.0, 0.0, -2.0)
+
+    def roll_to(deg):
+        half = math.radians(deg) / 2
+        return M.MAVLink_set_attitude_target_message(0, 1, 1, 0b01000111, [math.cos(half), math.sin(half), 0, 0],
+                                                     0, 0, 0, 0)
+    ref = h.vehicle.state["reference"]
+    rates = []
+
+    def both():
+        h.api.send(hold)
+        h.api.send(roll_to(10.0))
+        rates.append(float(np.linalg.norm(ref["omega_D_radps"])))
+    roll_deg = [0.0]
+
+    def rolled() -> bool:
+        attitudes = h.api.take("ATTITUDE")
+        if attitudes:
+            roll_deg[0] = math.degrees(attitudes[-1].roll)
+        return abs(roll_deg[0] - 10.0) < 1.0
+    start = h.vehicle.time_us
+    assert h.fly_until(rolled, 3.0, stream=both)
+    assert (h.vehicle.time_us - start) * 1e-6 < 0.8                              # simulated seconds
+    flip = M.MAVLink_set_attitude_target_message(0, 1, 1, 0b01000111, [0, 0, 0, 1], 0, 0, 0, 0)   # yaw 180 deg
+    h.fly_until(lambda: False, 3.0, stream=lambda: (h.api.send(hold), h.api.send(flip),
+                                                    rates.append(float(np.linalg.norm(ref["omega_D_radps"])))))
+    assert max(rates) < math.radians(200.0) * 1.05                             # MC_YAWRATE_MAX, a few % over
+    assert abs(abs(h.api.take("ATTITUDE")[-1].yaw) - math.pi) < 0.05
 
 
 def test_a_body_frame_position_is_no_setpoint():

@@ -64,7 +64,8 @@ async def fly(port):
         altitude = await telemetry.altitude()
         assert abs(altitude.altitude_relative_m - 2.0) < 0.15 and abs(altitude.altitude_amsl_m - 490.0) < 0.15
         metrics = await telemetry.fixedwing_metrics()
-        assert 0.2 < metrics.throttle_percentage < 0.8 and abs(metrics.absolute_altitude_m - 490.0) < 0.15   # 0..1
+        # 0..1 (a level hover takes 0.29 of the rotors' full thrust; a turn's end moves it)
+        assert 0.1 < metrics.throttle_percentage < 0.8 and abs(metrics.absolute_altitude_m - 490.0) < 0.15
         origin = await telemetry.get_gps_global_origin()
         assert abs(origin.latitude_deg - 47.397742) < 1e-6 and abs(origin.altitude_m - 488.0) < 0.01
         # SYSTEM_TIME (onboard link, 1 Hz): the Unix time, from the wall clock at boot at the simulation's pace

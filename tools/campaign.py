@@ -116,11 +116,13 @@ def _client(scheduler: str | None, workers: int | None) -> Iterator[Any]:
             yield client
         return
     # The workers ignore Ctrl-C (SIGINT, which a terminal sends the whole process group): this
-    # process stops them, keeping what they flew, rather than each dying with a traceback.
+    # process stops them, keeping what they flew, rather than each dying with a traceback. Their
+    # logs below CRITICAL stay quiet: a worker stopped mid-scenario logs its closed connections,
+    # and a scenario's own failure comes back as its task's exception.
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, dashboard_address=None,
-                               silence_logs=logging.ERROR)
+                               silence_logs=logging.CRITICAL)
     finally:
         signal.signal(signal.SIGINT, previous)
     with cluster, Client(cluster) as client:

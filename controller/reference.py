@@ -263,12 +263,12 @@ class Retargetable:
             self._add_orientation_factor(factor, R_WD)
         return start_s + duration
 
-    def hold_position(self, t_s: float) -> np.ndarray:
+    def hold_position(self, t_s: float, a_max_mps2: float | None = None) -> np.ndarray:
         """Stop smoothly from the current motion and hold where the reference stops; returns that.
 
         Ends a stream and drops the moves under way. The braking is the (d/dt + lam)^3 decay of the
         velocity (brake_limit) with lam = min(stream bandwidth, a_max / (0.27 |v|)): within a_max
-        when braking from a steady velocity.
+        (limits.a_max_mps2 unless given; inf: at the bandwidth) when braking from a steady velocity.
         """
         self._fold(t_s)
         now = self._state_at(t_s)
@@ -279,7 +279,7 @@ class Retargetable:
         self._p_base = p
         self._p_target = p.copy()
         if np.any(v) or np.any(a) or np.any(j):
-            self._brake_position(t_s, p, v, a, j)
+            self._brake_position(t_s, p, v, a, j, a_max_mps2)
         else:
             self._rebuild_position()
         return self._p_target.copy()
@@ -292,15 +292,17 @@ class Retargetable:
             return p
         return brake_limit(p, v, a, j, self._brake_rate(v))
 
-    def hold_orientation(self, t_s: float) -> np.ndarray:
+    def hold_orientation(self, t_s: float, wdot_max_radps2: float | None = None) -> np.ndarray:
         """Stop turning smoothly and hold the attitude where the reference stops; returns that.
 
-        As hold_position, with lam = min(stream bandwidth, wdot_max / (0.27 |omega|)).
+        As hold_position, with lam = min(stream bandwidth, wdot_max / (0.27 |omega|)) (wdot_max
+        limits.wdot_max_radps2 unless given).
         """
         self._fold(t_s)
         now = self._state_at(t_s)
         self._r_streaming = False
-        self._brake_orientation(t_s, now["R_WD"].copy(), rates_of(now))
+        self._brake_orientation(t_s, now["R_WD"].copy(), rates_of(now),
+                                self.limits.wdot_max_radps2 if wdot_max_radps2 is None else wdot_max_radps2)
         return self._r_target.copy()
 
     def stream_position(self, t_s: float, p_W_m: np.ndarray, v_W_mps: np.ndarray | None = None,
@@ -421,24 +423,26 @@ class Retargetable:
         self._r_target = orthonormalize(R_WD)
         self._rebuild_orientation()
 
-    def _brake_rate(self, v: np.ndarray) -> float:
-        return brake_rate(float(np.linalg.norm(v)), self.limits.a_max_mps2, self.stream_bandwidth_radps)
+    def _brake_rate(self, v: np.ndarray, a_max_mps2: float | None = None) -> float:
+        a_max = self.limits.a_max_mps2 if a_max_mps2 is None else a_max_mps2
+        return brake_rate(float(np.linalg.norm(v)), a_max, self.stream_bandwidth_radps)
 
-    def _brake_position(self, t_s: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray) -> None:
-        lam = self._brake_rate(v)
+    def _brake_position(self, t_s: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, j: np.ndarray,
+                        a_max_mps2: float | None) -> None:
+        lam = self._brake_rate(v, a_max_mps2)
         stop = brake_limit(p, v, a, j, lam)
         self._p_base = np.zeros(3)
         self._p_piece = VecExpPoly(t_s, lam, (p, v, a, j), (stop, np.zeros(3), np.zeros(3)))
         self._p_target = stop.copy()
         self._rebuild_position()
 
-    def _brake_orientation(self, t_s: float, r: np.ndarray, w: np.ndarray) -> None:
+    def _brake_orientation(self, t_s: float, r: np.ndarray, w: np.ndarray, wdot_max_radps2: float) -> None:
         """Replace the attitude chain by r @ R_X(z1) R_Y(z2) R_Z(z3), the angles braking from 0."""
         self._r_base = r
         self._factors = []
         self._r_target = r.copy()
         if np.any(w):
-            lam = brake_rate(float(np.linalg.norm(w[:, 0])), self.limits.wdot_max_radps2, self.stream_bandwidth_radps)
+            lam = brake_rate(float(np.linalg.norm(w[:, 0])), wdot_max_radps2, self.stream_bandwidth_radps)
             hold = r
             for i, d in enumerate(zip(*euler_derivatives((0.0, 0.0, 0.0), w))):
                 if any(d):

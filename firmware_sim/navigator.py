@@ -324,8 +324,7 @@ class Navigator:
         pre-projected stop point (Navigator::preproject_stop_point, along the horizontal course) at
         the altitude the vehicle had, so that a climb or a descent overshoots and comes back."""
         ref, p = self.commander.reference, self.params
-        ref.set_limits(a_max_mps2=along_line(-self._reference_v_W_mps, *acceleration_bounds_mps2(p)))
-        ref.hold_position(t_s)
+        ref.hold_position(t_s, a_max_mps2=along_line(-self._reference_v_W_mps, *acceleration_bounds_mps2(p)))
         target, v_W_mps = self.position_W_m, self.state["estimate"]["v_W_mps"]
         vx, vy = v_W_mps.item(0), v_W_mps.item(1)
         speed = math.hypot(vx, vy)

@@ -27,8 +27,6 @@ from controller.rotations import quat_to_rot, rot_z
 from firmware_sim.api import AttitudeSetpoint, PositionSetpoint, SetpointFrame, SetpointStatus
 
 _UNIT_QUAT_TOLERANCE = 1e-3
-#: A limit no braking reaches (MotionLimits are finite): the brake then goes at the filter's pace.
-_UNBOUNDED = 1e9
 
 
 def _used_entries(values, valid: tuple[bool, bool, bool]) -> list[float] | None:
@@ -316,11 +314,8 @@ class OffboardInput:
 
     def _stop(self, ref: Retargetable, t_s: float) -> None:
         """Stop the motion as PX4's position controller stops it, within its tilt bound, not
-        MPC_ACC_HOR (from 12 m/s: some 12 m, not 40); the planned moves' limits stay."""
-        limits = ref.limits
-        ref.set_limits(a_max_mps2=tilt_acceleration_mps2(self._params))
-        ref.hold_position(t_s)
-        ref.set_limits(a_max_mps2=limits.a_max_mps2)
+        MPC_ACC_HOR (from 12 m/s: some 12 m, not 40)."""
+        ref.hold_position(t_s, a_max_mps2=tilt_acceleration_mps2(self._params))
 
     def apply_attitude(self, ref: Retargetable, now_us: int, board_state, model) -> None:
         sp = self.attitude
@@ -365,12 +360,8 @@ def retarget_position(ref: Retargetable, t_s: float, target_W_m: np.ndarray) -> 
 
 def hold_heading(ref: Retargetable, t_s: float) -> None:
     """Stop a turn as PX4's attitude loop stops it (its setpoint the attitude it has): at the
-    stream filter's pace, not a planned turn's REF_ANGACC_MAX (from 3 rad/s: 0.9 rad, not 14);
-    the planned turns' limits stay."""
-    limits = ref.limits
-    ref.set_limits(wdot_max_radps2=_UNBOUNDED)
-    ref.hold_orientation(t_s)
-    ref.set_limits(wdot_max_radps2=limits.wdot_max_radps2)
+    stream filter's pace, not a planned turn's REF_ANGACC_MAX (from 3 rad/s: 0.9 rad, not 14)."""
+    ref.hold_orientation(t_s, wdot_max_radps2=math.inf)
 
 
 def stream_attitude(ref: Retargetable, t_s: float, R_target: np.ndarray, omega_D_radps: np.ndarray | None,

@@ -14,6 +14,10 @@ Two packs, as SIM_BAT_DRAIN says:
   current -1 A ("no current sensor").
 The motors do not feel the pack: its voltage does not limit their speed.
 
+A battery fault (`forced_empty`, MAV_CMD_INJECT_FAILURE battery OFF) makes the monitor read the
+pack empty, BAT1_V_EMPTY a cell and nothing remaining, as PX4 SITL's simulator forces it; the
+pack itself drains on.
+
 The monitor's warning is PX4's (battery.cpp determineWarning): remaining below BAT_LOW_THR,
 BAT_CRIT_THR, BAT_EMERGEN_THR, once the battery has been connected for 2 s. SIM_BAT_ENABLE = 0 or
 BAT1_SOURCE = -1: no battery (telemetry says so: voltage unknown, remaining -1).
@@ -97,6 +101,7 @@ class Battery:
         self._plant = plant
         self._last_us: int | None = None
         self._sitl_charge = 1.0
+        self.forced_empty = False
         self.step(int(state["time_us"]))
 
     def step(self, time_us: int) -> None:
@@ -114,6 +119,8 @@ class Battery:
             self._sitl(dt_s, cells)
         else:
             self._pack(dt_s, cells)
+        if self.forced_empty:
+            b["voltage_V"][0], b["remaining"][0], b["time_remaining_s"][0] = cells * p["BAT1_V_EMPTY"], 0.0, 0.0
         warming_up = time_us - b["connected_us"].item() < WARNING_DELAY_US
         b["warning"][0] = WARNING_NONE if warming_up else warning_of(b["remaining"].item(), p)
 

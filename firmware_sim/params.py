@@ -290,6 +290,9 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     # the clients; the vehicle does not act on them.
     _int("SYS_AUTOSTART", 10040, "", 0, 9999999, "Airframe id (PX4 SITL's SIH quadcopter; nonzero: set up)"),
     _int("SYS_AUTOCONFIG", 0, "", 0, 1, "1: reset the parameters to the airframe's at the next start"),
+    _int("MAV_SYS_ID", 1, "", 1, 255, "MAVLink system id: the vehicle's, set at each start (instance + 1, as "
+         "PX4 SITL's rcS sets it)", live=False),
+    _int("MAV_COMP_ID", 1, "", 1, 250, "MAVLink component id (the autopilot's, 1)", live=False),
     _int("SYS_HITL", 0, "", -1, 2, "Hardware in the loop: -1 external, 0 off, 1 HITL, 2 SIH"),
     _int("SYS_HAS_MAG", 1, "", 0, 4, "Magnetometers the pre-flight checks expect"),
     _int("CAL_GYRO0_ID", 1310988, "", -2147483648, 2147483647, "Device id of the calibrated gyro (simulated)"),

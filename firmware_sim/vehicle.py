@@ -35,8 +35,12 @@ from firmware_sim.scheduler import Scheduler
 _FAULT_KINDS = ("motor_stop", "motor_stuck", "thrust_scale", "servo_stuck", "servo_slow")
 #: "<sensor>_<kind>": gyro_off, baro_drift, gps_stuck, ... ("<sensor>_ok" clears one).
 SENSOR_FAULT_KINDS = tuple(f"{name}_{kind}" for name in sensors.SENSOR_NAMES for kind in sensors.FAULT_KINDS)
+#: The battery's: its monitor reads it empty (PX4 SITL's battery simulator), or no longer.
+BATTERY_FAULT_KINDS = ("battery_empty", "battery_ok")
+#: The faults of a unit the vehicle has one of (index 0): a sensor's, the battery's.
+SINGLE_UNIT_FAULT_KINDS = (*SENSOR_FAULT_KINDS, *BATTERY_FAULT_KINDS)
 #: Every fault kind Vehicle.inject_fault takes.
-FAULT_KINDS = (*_FAULT_KINDS, "clear", *SENSOR_FAULT_KINDS)
+FAULT_KINDS = (*_FAULT_KINDS, "clear", *SINGLE_UNIT_FAULT_KINDS)
 #: Parameters of the physics that may not change in flight (the geodetic home may).
 _LIVE_IN_FLIGHT = ("SIM_HOME_LAT", "SIM_HOME_LON", "SIM_HOME_ALT")
 
@@ -48,9 +52,11 @@ def fault_refusal(kind: str, index: int, value: float | None = None) -> str | No
         return f"unknown fault kind {kind!r} (one of {', '.join(_FAULT_KINDS)}, clear, <sensor>_<kind>)"
     if value is not None and not math.isfinite(value):
         return f"{kind}: value must be finite, got {value}"
-    if kind in SENSOR_FAULT_KINDS:
-        sensor = kind.partition("_")[0]
-        return None if index == 0 else f"{sensor} index {index}: the vehicle has one (index 0)"
+    if kind in BATTERY_FAULT_KINDS and value is not None:
+        return f"{kind} takes no value, got {value:g}"
+    if kind in SINGLE_UNIT_FAULT_KINDS:
+        unit = kind.partition("_")[0]
+        return None if index == 0 else f"{unit} index {index}: the vehicle has one (index 0)"
     if kind != "clear" and index not in range(4):
         return f"actuator index {index} outside 0..3"
     if kind == "thrust_scale" and (value is None or value < 0.0):
@@ -69,6 +75,7 @@ class Vehicle:
         period (a real-time fleet staggers its vehicles' commanders over the ticks)."""
         self.params = params or ParameterTable()
         self.system_id = system_id
+        self.params.set("MAV_SYS_ID", system_id)
         self._board = Board(self.params, ground=ground, system_id=system_id)
         self.tick_hz = self._board.tick_hz
         self.dt_us = self._board.dt_us
@@ -205,7 +212,8 @@ class Vehicle:
         """One line per faulty actuator and sensor."""
         return actuators.fault_lines(self._s["esc"], self._s["servo"]) + tuple(
             f"{name}: {kind}" + ("" if np.isnan(value) else f" {value:g}")
-            for name, (kind, value) in sensors.sensor_faults(self._s).items())
+            for name, (kind, value) in sensors.sensor_faults(self._s).items()) + (
+            ("battery: read empty",) if self.battery.forced_empty else ())
 
     # ----------------------------------------------------------------- commands
 
@@ -302,7 +310,8 @@ class Vehicle:
         on k_f), "servo_stuck" (value: angle [rad], None: where it is), "servo_slow" (value: the
         factor on the servo's rate limit, default 0.2); "clear" (every actuator healthy). Or of a
         sensor (SENSOR_FAULT_KINDS, index 0: each has one): off, stuck, garbage (value: amplitude),
-        drift (value: rate per second), in the reading's unit (firmware_sim.sensors); ok clears."""
+        drift (value: rate per second), in the reading's unit (firmware_sim.sensors); ok clears.
+        Or the battery's (index 0): "battery_empty" (its monitor reads it empty), "battery_ok"."""
         refusal = fault_refusal(kind, index, value)
         if refusal is not None:
             return CommandResult(Outcome.UNSUPPORTED if kind not in FAULT_KINDS else Outcome.DENIED, refusal)
@@ -310,6 +319,13 @@ class Vehicle:
         if kind == "clear":
             actuators.healthy(esc, servo)
             self._emit(EventKind.FAULT, Severity.NOTICE, "actuator faults cleared")
+            return self._command(ACCEPTED)
+        if kind in BATTERY_FAULT_KINDS:
+            self.battery.forced_empty = kind == "battery_empty"
+            if self.battery.forced_empty:
+                self._emit(EventKind.FAULT, Severity.CRITICAL, "fault injected: battery read empty")
+            else:
+                self._emit(EventKind.FAULT, Severity.NOTICE, "battery fault cleared")
             return self._command(ACCEPTED)
         if kind in SENSOR_FAULT_KINDS:
             sensor, _, what = kind.partition("_")

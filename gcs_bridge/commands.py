@@ -26,7 +26,7 @@ from firmware_sim.api import CommandResult, FlightMode
 from firmware_sim.geodesy import local_from_geodetic
 from gcs_bridge import frames, modes
 from gcs_bridge.codec import MAVLINK_MSG_ID_PROTOCOL_VERSION, mavlink
-from gcs_bridge.telemetry import StreamScheduler
+from gcs_bridge.telemetry import PX4_STREAMS, StreamScheduler
 
 M = mavlink
 MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
@@ -133,6 +133,9 @@ class Reply:
     send: list[int] = field(default_factory=list)    # message ids to send once, after the ACK
     broadcast: bool = False             # send them to the whole link, not just the requester
     interval: tuple[int, int] | None = None          # a MESSAGE_INTERVAL (id, us) to send
+    #: The ACK's result says it all (an unknown command, a message the vehicle has not): the text
+    #: goes to the log, not to a STATUSTEXT, as PX4 answers these (and pollers repeat them).
+    quiet: bool = False
 
     @staticmethod
     def of(result: CommandResult) -> "Reply":
@@ -184,6 +187,11 @@ class CommandDispatcher:
             MAV_CMD_DO_FLIGHTTERMINATION: self._flight_termination,
         }
 
+    @property
+    def commands(self) -> frozenset[int]:
+        """The MAV_CMDs it executes (any other is UNSUPPORTED)."""
+        return frozenset(self._handlers)
+
     def execute(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
         """Run one command; `scheduler` is the stream schedule of the link it came on."""
         low, high = _INT32_MAX_AS_FLOAT32
@@ -192,7 +200,7 @@ class CommandDispatcher:
                                  "means 'not given' in COMMAND_INT only)")
         handler = self._handlers.get(cmd.command)
         if handler is None:
-            return Reply(UNSUPPORTED, f"Command {_command_name(cmd.command)} unsupported")
+            return Reply(UNSUPPORTED, f"Command {_command_name(cmd.command)} unsupported", quiet=True)
         return handler(cmd, scheduler).as_px4(cmd.command)
 
     def set_mode(self, base_mode: float, main: float, sub: float) -> Reply:
@@ -339,7 +347,8 @@ class CommandDispatcher:
         """PX4's failure injection, gated by SYS_FAILURE_EN: p1 FAILURE_UNIT, p2 FAILURE_TYPE, p3 the
         1-based instance (0: all). Motors: ok, off, stuck (the rotor holds its speed; on PX4 the
         ESC telemetry goes missing); servos: ok, stuck, off (stuck where it is), slow; gyro,
-        accelerometer, magnetometer, barometer, GPS: ok, off, stuck, garbage, wrong (a drift)."""
+        accelerometer, magnetometer, barometer, GPS: ok, off, stuck, garbage, wrong (a drift);
+        the battery, instance 0 as PX4 SITL's simulator takes it: ok, off (read empty)."""
         if not self._vehicle.params["SYS_FAILURE_EN"]:
             return Reply(DENIED, "Failure injection disabled (SYS_FAILURE_EN 0)")
         unit, kind, instance = (round(cmd.param(n)) if math.isfinite(cmd.param(n)) else -1 for n in (1, 2, 3))
@@ -350,6 +359,11 @@ class CommandDispatcher:
             return Reply(DENIED, f"Failure injection: instance {instance} outside 0 (all) .. 4")
         if faults == "clear":
             return Reply.of(self._vehicle.inject_fault("clear", 0))
+        if unit == M.FAILURE_UNIT_SYSTEM_BATTERY:           # PX4 SITL's battery simulator: instance 0 only
+            if instance != 0:
+                return Reply(UNSUPPORTED, f"Failure injection: battery instance {instance} unsupported (0: the "
+                                          "battery)")
+            return Reply.of(self._vehicle.inject_fault(faults, 0))
         if unit in _SENSOR_UNITS:                           # one of each sensor: instance 0 (all) or 1
             if instance > 1:
                 return Reply(DENIED, f"Failure injection: {faults.partition('_')[0]} instance {instance}: "
@@ -389,12 +403,13 @@ class CommandDispatcher:
         return msg_id, ""
 
     def _set_interval(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
-        """PX4's rules: a negative interval stops, 0 or NaN restores the default, one of
-        _SLOWEST_INTERVAL_US or more (an infinity too) stops; the heartbeat's rate is fixed;
+        """PX4's rules: any message PX4 has a stream for (PX4_STREAMS; those the vehicle has no
+        data for send nothing) but the heartbeat, whose rate is fixed; a negative interval stops,
+        0 or NaN restores the default, one of _SLOWEST_INTERVAL_US or more (an infinity too) stops;
         params 3, 4 and 7 (a response target) must be unset or 0."""
-        msg_id, reason = self._message_id(cmd.param(1), self._streamable - {M.MAVLINK_MSG_ID_HEARTBEAT})
+        msg_id, reason = self._message_id(cmd.param(1), (PX4_STREAMS | self._streamable) - {M.MAVLINK_MSG_ID_HEARTBEAT})
         if msg_id is None:
-            return Reply(FAILED, f"Set interval: {reason}")
+            return Reply(FAILED, f"Set interval: {reason}", quiet=True)
         if any(math.isfinite(cmd.param(n)) and round(cmd.param(n)) != 0 for n in (3, 4, 7)):
             return Reply(FAILED, "Set interval: params 3, 4 and 7 unsupported")
         interval = cmd.param(2)
@@ -406,17 +421,18 @@ class CommandDispatcher:
             # PX4 keeps it in an int, as MESSAGE_INTERVAL does: a longer one is held at INT32_MAX
             # (a Pixhawk's float-to-int conversion saturates), a shorter one than 1 us is the fastest.
             interval_us = min(max(int(interval), 1), _INT32_MAX)
-        scheduler.set_interval(msg_id, interval_us, self._vehicle.time_us)
+        if msg_id in self._streamable:
+            scheduler.set_interval(msg_id, interval_us, self._vehicle.time_us)
+        else:
+            scheduler.set_interval_without_data(msg_id, interval_us)
         return Reply(ACCEPTED)
 
     def _get_interval(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
-        msg_id, reason = self._message_id(cmd.param(1), self._streamable)
-        if msg_id is None:
-            value = cmd.param(1)
-            # PX4 answers -1 (not sent) for every message it does not stream, whatever the reason.
-            known = math.isfinite(value) and 0 <= value <= 0xFFFF
-            return Reply(ACCEPTED, interval=(int(value) if known else 0, -1))
-        return Reply(ACCEPTED, interval=(msg_id, scheduler.interval(msg_id)))
+        """The stream's interval; 0 (MESSAGE_INTERVAL's "not available") for a message not
+        streamed on the link, whatever the reason, as PX4 answers (get_message_interval)."""
+        value = cmd.param(1)
+        msg_id = round(value) if math.isfinite(value) and 0 <= value <= 0xFFFF else 0
+        return Reply(ACCEPTED, interval=(msg_id, max(scheduler.interval(msg_id), 0)))
 
     def _request_message(self, cmd: Command, scheduler: StreamScheduler) -> Reply:
         """A message once; MESSAGE_INTERVAL is answered as GET_MESSAGE_INTERVAL of p2, as by PX4.
@@ -428,7 +444,7 @@ class CommandDispatcher:
                                       scheduler)
         msg_id, reason = self._message_id(cmd.param(1), self._requestable)
         if msg_id is None:
-            return Reply(DENIED, f"Request message: {reason}")
+            return Reply(DENIED, f"Request message: {reason}", quiet=True)
         return Reply(ACCEPTED, send=[msg_id], broadcast=cmd.param(7) == RESPONSE_BROADCAST)
 
     def _request_protocol_version(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
@@ -457,6 +473,8 @@ _FAILURES = {
     (M.FAILURE_UNIT_SYSTEM_SERVO, M.FAILURE_TYPE_OFF): "servo_stuck",
     (M.FAILURE_UNIT_SYSTEM_SERVO, M.FAILURE_TYPE_STUCK): "servo_stuck",
     (M.FAILURE_UNIT_SYSTEM_SERVO, M.FAILURE_TYPE_SLOW): "servo_slow",
+    (M.FAILURE_UNIT_SYSTEM_BATTERY, M.FAILURE_TYPE_OK): "battery_ok",
+    (M.FAILURE_UNIT_SYSTEM_BATTERY, M.FAILURE_TYPE_OFF): "battery_empty",
 }
 
 

@@ -311,12 +311,14 @@ class BridgeCore:
 
     def ack(self, link: Link, msg, address: Address, command: int, reply: Reply, new_events: list[Event]) -> None:
         """COMMAND_ACK to the sender; a STATUSTEXT with the reply's text unless the vehicle's
-        own event said it."""
+        own event said it, or the reply is quiet (then the log has it)."""
         ack = M.MAVLink_command_ack_message(command, reply.result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent())
         self.send(link, ack, address)
         if reply.result != 0:
             self._stats["refused_commands"] += 1
-        if reply.text and not any(e.text == reply.text for e in new_events):
+        if reply.quiet:
+            log.info("vehicle %d: %s (from %s)", self.vehicle.system_id, reply.text, address)
+        elif reply.text and not any(e.text == reply.text for e in new_events):
             severity = Severity.INFO if reply.result == 0 else Severity.WARNING
             self.statustext(reply.text, int(severity), link, address)
 

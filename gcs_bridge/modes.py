@@ -22,6 +22,7 @@ class Px4MainMode(enum.IntEnum):
     OFFBOARD = 6
     STABILIZED = 7
     RATTITUDE = 8
+    TERMINATION = 10    # shown after a flight termination, until a reboot; not a mode to switch to
 
 
 class Px4PosctlSubMode(enum.IntEnum):
@@ -86,6 +87,10 @@ def custom_mode(mode: FlightMode) -> int:
     """The vehicle's mode -> HEARTBEAT.custom_mode."""
     main, sub = _PX4_OF_MODE[mode]
     return int(main) << 16 | int(sub) << 24
+
+
+#: HEARTBEAT.custom_mode after a flight termination (PX4's nav state TERMINATION).
+TERMINATION_CUSTOM_MODE = int(Px4MainMode.TERMINATION) << 16
 
 
 def base_mode(mode: FlightMode, armed: bool) -> int:

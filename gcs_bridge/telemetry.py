@@ -52,6 +52,28 @@ ONBOARD_LINK_RATES_HZ: Mapping[int, float] = {
     SERVO_OUTPUT_RAW: 10.0, GPS_RAW_INT: 8.0, ESTIMATOR_STATUS: 1.0, SCALED_PRESSURE: 1.0, VFR_HUD: 10.0,
     ALTITUDE: 10.0, SYSTEM_TIME: 1.0, VIBRATION: 0.5,
 }
+#: The messages PX4 has a stream for (mavlink_messages.cpp, streams_list): SET_MESSAGE_INTERVAL
+#: configures any of them, and a stream sends only when its data comes. Those this vehicle never
+#: has data for (no RC receiver, distance sensor, ADS-B, camera or gimbal) are kept as configured
+#: and send nothing. By number where pymavlink's dialect lacks them: LINK_NODE_STATUS, ESC_INFO,
+#: ESC_STATUS, PROTOCOL_VERSION, COMPONENT_INFORMATION, COMPONENT_METADATA, AVAILABLE_MODES,
+#: CURRENT_MODE, UAVIONIX_ADSB_OUT_CFG and _DYNAMIC.
+PX4_STREAMS: frozenset[int] = frozenset(getattr(M, f"MAVLINK_MSG_ID_{name}") for name in (
+    "ACTUATOR_OUTPUT_STATUS", "ADSB_VEHICLE", "ALTITUDE", "ATTITUDE", "ATTITUDE_QUATERNION", "ATTITUDE_TARGET",
+    "AUTOPILOT_STATE_FOR_GIMBAL_DEVICE", "AUTOPILOT_VERSION", "BATTERY_STATUS", "CAMERA_IMAGE_CAPTURED",
+    "CAMERA_TRIGGER", "COLLISION", "COMMAND_LONG", "DEBUG", "DEBUG_FLOAT_ARRAY", "DEBUG_VECT", "DISTANCE_SENSOR",
+    "EFI_STATUS", "ESTIMATOR_STATUS", "EXTENDED_SYS_STATE", "FLIGHT_INFORMATION", "GIMBAL_DEVICE_ATTITUDE_STATUS",
+    "GIMBAL_DEVICE_INFORMATION", "GIMBAL_DEVICE_SET_ATTITUDE", "GIMBAL_MANAGER_INFORMATION",
+    "GIMBAL_MANAGER_STATUS", "GLOBAL_POSITION_INT", "GPS2_RAW", "GPS_GLOBAL_ORIGIN", "GPS_RAW_INT",
+    "GPS_RTCM_DATA", "GPS_STATUS", "HEARTBEAT", "HIGHRES_IMU", "HIGH_LATENCY2", "HIL_ACTUATOR_CONTROLS",
+    "HIL_STATE_QUATERNION", "HOME_POSITION", "HYGROMETER_SENSOR", "LANDING_TARGET", "LOCAL_POSITION_NED",
+    "MAG_CAL_REPORT", "MANUAL_CONTROL", "MOUNT_ORIENTATION", "NAMED_VALUE_FLOAT", "NAV_CONTROLLER_OUTPUT",
+    "OBSTACLE_DISTANCE", "ODOMETRY", "OPEN_DRONE_ID_ARM_STATUS", "OPEN_DRONE_ID_BASIC_ID",
+    "OPEN_DRONE_ID_LOCATION", "OPEN_DRONE_ID_SYSTEM", "OPTICAL_FLOW_RAD", "ORBIT_EXECUTION_STATUS", "PING",
+    "POSITION_TARGET_GLOBAL_INT", "POSITION_TARGET_LOCAL_NED", "RAW_RPM", "RC_CHANNELS", "SCALED_IMU",
+    "SCALED_IMU2", "SCALED_IMU3", "SCALED_PRESSURE", "SCALED_PRESSURE2", "SCALED_PRESSURE3", "SERVO_OUTPUT_RAW",
+    "STATUSTEXT", "STORAGE_INFORMATION", "SYSTEM_TIME", "SYS_STATUS", "TIMESYNC", "VFR_HUD", "VIBRATION",
+    "WIND_COV")) | {8, 290, 291, 300, 395, 397, 435, 436, 10001, 10002}
 
 #: Capabilities announced in AUTOPILOT_VERSION: PX4's (0xE8FF) but for what the vehicle lacks.
 #: Not FTP: it has no files and, as a PX4 built without FTP does, ignores FILE_TRANSFER_PROTOCOL
@@ -97,6 +119,7 @@ class StreamScheduler:
         self._min_interval_us = int(min_interval_us)
         self._phase_us = int(phase_us)
         self._interval: dict[int, int] = {}
+        self._without_data: dict[int, int] = {}     # the intervals of streams that never send
         self._groups: dict[int, list] = {}          # interval -> [due [us], message ids in order]
         self.next_due_us = 0
         for msg_id, interval in self._defaults.items():
@@ -116,9 +139,19 @@ class StreamScheduler:
         self._set(msg_id, max(int(interval), self._min_interval_us), now_us)
         return self._interval[msg_id]
 
+    def set_interval_without_data(self, msg_id: int, interval: int) -> int:
+        """SET_MESSAGE_INTERVAL of a stream the vehicle has no data for: kept, for MESSAGE_INTERVAL,
+        and never due. -1 stops it, and so does 0 (it has no default rate); returns the interval
+        now in force (-1: off)."""
+        if interval <= 0:
+            self._without_data.pop(msg_id, None)
+            return -1
+        self._without_data[msg_id] = max(int(interval), self._min_interval_us)
+        return self._without_data[msg_id]
+
     def interval(self, msg_id: int) -> int:
         """The interval [us] of a stream, -1 if it is not streaming."""
-        return self._interval.get(msg_id, -1)
+        return self._interval.get(msg_id, self._without_data.get(msg_id, -1))
 
     def pop_due(self, now_us: int) -> list[int]:
         """The messages due at now_us, in message-id order; schedules their next sending."""

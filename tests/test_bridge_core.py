@@ -136,7 +136,9 @@ def test_heartbeat_system_status_is_px4s():
     assert h.vehicle.prearm_check() and h.gcs.take("HEARTBEAT")[-1].system_status == M.MAV_STATE_UNINIT
     h.vehicle.commander.terminate("test")
     h.step(1.0)
-    assert h.gcs.take("HEARTBEAT")[-1].system_status == M.MAV_STATE_FLIGHT_TERMINATION      # 8, not POWEROFF
+    heartbeat = h.gcs.take("HEARTBEAT")[-1]
+    assert heartbeat.system_status == M.MAV_STATE_FLIGHT_TERMINATION                        # 8, not POWEROFF
+    assert heartbeat.custom_mode == 10 << 16                   # PX4's TERMINATION mode, until a reboot
 
 
 def test_default_rates_on_the_simulated_clock(h):
@@ -179,8 +181,10 @@ def test_every_command_is_acknowledged(h):
     # PX4's answers: a param1 that rounds to neither 0 nor 1 is UNSUPPORTED; 0.6 rounds to "arm".
     assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 7).result == M.MAV_RESULT_UNSUPPORTED
     assert any("Unsupported ARM_DISARM param: 7.000" in t for t in texts(h.gcs))
+    # An unknown command: the ACK says it, and no STATUSTEXT (PX4's commander says nothing either,
+    # and clients that poll, as MAVSDK's camera plugin does, would flood the ground station).
     assert h.gcs.command(M.MAV_CMD_DO_PARACHUTE).result == M.MAV_RESULT_UNSUPPORTED
-    assert any("DO_PARACHUTE unsupported" in t for t in texts(h.gcs))
+    assert texts(h.gcs) == []
     # PX4 DENIES a COMMAND_LONG whose p5 and p6 are INT32_MAX (COMMAND_INT's "not given" in the wrong message).
     assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 0, 0, 0, 2**31 - 1, 2**31 - 1).result == \
         M.MAV_RESULT_DENIED and not h.vehicle.armed
@@ -286,21 +290,41 @@ def test_message_intervals(h):
     (interval,) = h.gcs.take("MESSAGE_INTERVAL")
     assert (interval.message_id, interval.interval_us) == (imu, 1000)
     h.gcs.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, 12345)
-    assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == -1                  # not sent, as PX4 answers
-    # What PX4 cannot do FAILED: an unknown message, the heartbeat, a response target.
+    assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == 0                   # "not available", as PX4 answers
+    # What PX4 cannot do FAILED, said by the ACK alone: an unknown message, the heartbeat, a response target.
     assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, 12345, 1000).result == M.MAV_RESULT_FAILED
+    assert texts(h.gcs) == []
     assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_HEARTBEAT, 1000).result == M.MAV_RESULT_FAILED
     assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, imu, 1000, 0, 0, 0, 0, 1).result == M.MAV_RESULT_FAILED
     # An interval of NaN (or 0) is the default, as on PX4; REQUEST_MESSAGE(MESSAGE_INTERVAL) asks for it.
     assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, imu, NAN).result == M.MAV_RESULT_ACCEPTED
     h.gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_MESSAGE_INTERVAL, imu)
-    assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == -1                   # not streamed on the GCS link
+    assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == 0                    # not streamed on the GCS link
+
+
+def test_streams_px4_has_and_the_vehicle_has_no_data_for(h):
+    """SET_MESSAGE_INTERVAL of RC_CHANNELS, DISTANCE_SENSOR, ADSB_VEHICLE: PX4 configures the
+    stream and sends when data comes (MAVSDK's set_rate_rc_status raised on a FAILED)."""
+    for msg_id in (M.MAVLINK_MSG_ID_RC_CHANNELS, M.MAVLINK_MSG_ID_DISTANCE_SENSOR, M.MAVLINK_MSG_ID_ADSB_VEHICLE):
+        assert h.api.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 200_000).result == M.MAV_RESULT_ACCEPTED
+        h.api.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, msg_id)
+        assert [(m.message_id, m.interval_us) for m in h.api.take("MESSAGE_INTERVAL")] == [(msg_id, 200_000)]
+        # Nothing to send on request either: DENIED, PX4's answer for a stream that could not send.
+        assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, msg_id).result == M.MAV_RESULT_DENIED
+    h.step(1.0)
+    assert not h.api.take("RC_CHANNELS") and not h.api.take("DISTANCE_SENSOR") and not h.api.take("ADSB_VEHICLE")
+    assert texts(h.api) == []
+    assert h.api.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_RC_CHANNELS, -1).result == 0
+    h.api.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_RC_CHANNELS)
+    assert h.api.take("MESSAGE_INTERVAL")[0].interval_us == 0
+    # A message PX4 has no stream for (RAW_IMU) still FAILS.
+    assert h.api.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_RAW_IMU, 1000).result == M.MAV_RESULT_FAILED
 
 
 def test_message_intervals_past_an_int32_as_px4(h):
     attitude = M.MAVLINK_MSG_ID_ATTITUDE
     # PX4 keeps an interval in an int (held at INT32_MAX), and stops a stream of 1e-6 Hz or less.
-    for interval_us, kept_us in ((2.0**31, 2**31 - 1), (1e11, 2**31 - 1), (1e13, -1), (math.inf, -1), (-math.inf, -1),
+    for interval_us, kept_us in ((2.0**31, 2**31 - 1), (1e11, 2**31 - 1), (1e13, 0), (math.inf, 0), (-math.inf, 0),
                                  (0.5, 1000)):                   # under 1 us: the fastest (a tick), not the default
         assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, attitude, interval_us).result == M.MAV_RESULT_ACCEPTED
         h.gcs.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, attitude)
@@ -638,6 +662,36 @@ def test_fuzzed_messages_never_raise():
     assert h.core.stats["internal_errors"] == 0
     h.step(0.1)
     assert h.gcs.take("HEARTBEAT")
+
+
+def test_fuzzed_commands_in_flight_are_each_answered_once():
+    """Every command the vehicle knows, and unknown ones, as COMMAND_LONG and COMMAND_INT with
+    extreme and plausible parameters, at a vehicle flying (each in the mode the last one left):
+    one COMMAND_ACK each, no handler raises, the plant stays finite (a termination may crash it)."""
+    h = Harness()
+    h.gcs.command(M.MAV_CMD_NAV_TAKEOFF, NAN, 0, 0, NAN, NAN, NAN, 488.0 + 3.0)
+    h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert h.fly_until(lambda: hovering(h.vehicle), timeout_s=15.0)
+    rng = random.Random(7)
+    known = sorted(h.core.dispatcher.commands)
+    floats = [NAN, INF, -INF, 0.0, -1.0, 1.0, 2.0, 3.0, 4.0, 6.0, 0.5, 1e30, -1e30, 47.397742, 8.545594, 488.0, 500.0]
+    ints = [0, 1, -1, 2 ** 31 - 1, -2 ** 31, 473977420, 85455940]
+    frames = [0, 1, 3, 5, 6, 11, 2, 4, 7, 8, 12, 13, 21, 255]
+    truth = h.vehicle.state["truth"]
+    for _ in range(300):
+        command = rng.choice(known) if rng.random() < 0.95 else rng.randrange(65536)
+        if command == M.MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN and rng.random() < 0.8:
+            continue
+        p = [rng.choice(floats) if rng.random() < 0.7 else rng.uniform(-100, 100) for _ in range(7)]
+        if rng.random() < 0.5:
+            h.gcs.send(M.MAVLink_command_long_message(1, rng.choice([1, 1, 0]), command, rng.choice([0, 1]), *p))
+        else:
+            h.gcs.send(M.MAVLink_command_int_message(1, 1, rng.choice(frames), command, 0, 0, *p[:4],
+                                                     rng.choice(ints), rng.choice(ints), p[6]))
+        assert [a.command for a in h.gcs.take("COMMAND_ACK")] == [command]
+        h.step(rng.choice([0.001, 0.01, 0.05, 0.3]))
+        assert h.core.stats["internal_errors"] == 0
+        assert all(np.isfinite(truth[name]).all() for name in truth.dtype.names if truth[name].dtype.kind == "f")
 
 
 def test_frames_share_datagrams_up_to_an_ethernet_payload():

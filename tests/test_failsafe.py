@@ -207,6 +207,18 @@ def test_a_battery_warning_worse_than_at_arming_takes_com_low_bat_act():
     assert run_until(v, lambda: not v.armed, 20.0)
 
 
+def test_a_battery_read_empty_takes_com_low_bat_act_at_its_emergency():
+    v = airborne(COM_LOW_BAT_ACT=3)                                      # Return at critical, Land at emergency
+    assert v.inject_fault("battery_empty", 0).accepted
+    assert run_until(v, lambda: "Emergency battery level" in texts(v), 2.0)
+    b = v.state["battery"]
+    assert b["remaining"] == 0.0 and b["voltage_V"] == pytest.approx(4 * v.params["BAT1_V_EMPTY"])
+    assert run_until(v, lambda: v.mode is FlightMode.LAND, 10.0)
+    assert v.inject_fault("battery_ok", 0).accepted
+    run_lockstep(v, 0.5)
+    assert v.state["battery"]["remaining"] > 0.9 and v.faults == ()
+
+
 def test_a_critical_battery_refuses_arming():
     v = airborne(BAT1_CAPACITY=20.0, COM_LOW_BAT_ACT=0)                  # a small pack, warnings only
     assert run_until(v, lambda: "Critical battery" in texts(v), 30.0)

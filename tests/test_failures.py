@@ -197,6 +197,22 @@ def test_inject_failure_is_gated_by_sys_failure_en_and_takes_px4s_instances():
                          1).result == M.MAV_RESULT_UNSUPPORTED
 
 
+def test_inject_failure_empties_the_battery_as_px4_sitls_simulator():
+    h = Harness()
+    battery = (M.MAV_CMD_INJECT_FAILURE, M.FAILURE_UNIT_SYSTEM_BATTERY)
+    assert h.gcs.command(*battery, M.FAILURE_TYPE_OFF, 1).result == M.MAV_RESULT_UNSUPPORTED    # instance 0 only
+    assert h.gcs.command(*battery, M.FAILURE_TYPE_STUCK, 0).result == M.MAV_RESULT_UNSUPPORTED
+    assert h.gcs.command(*battery, M.FAILURE_TYPE_OFF, 0).result == M.MAV_RESULT_ACCEPTED
+    assert h.vehicle.faults == ("battery: read empty",)
+    h.step(1.5)
+    status = h.gcs.take("SYS_STATUS")[-1]
+    empty_mV = round(4 * h.vehicle.params["BAT1_V_EMPTY"] * 1000)
+    assert status.battery_remaining == 0 and status.voltage_battery == empty_mV
+    assert h.gcs.command(*battery, M.FAILURE_TYPE_OK, 0).result == M.MAV_RESULT_ACCEPTED
+    h.step(1.5)
+    assert h.vehicle.faults == () and h.gcs.take("SYS_STATUS")[-1].battery_remaining == 100
+
+
 def test_a_failed_rotor_clears_the_motor_outputs_health_bit():
     h = Harness(SYS_FAILURE_EN=1)
     v = h.vehicle

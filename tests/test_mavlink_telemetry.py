@@ -175,6 +175,8 @@ def expected_fields(msg_type, vehicle, state, params, highres_since_us=0):
             status = M.MAV_STATE_CRITICAL if vehicle.failsafe else M.MAV_STATE_ACTIVE
         else:
             status = M.MAV_STATE_UNINIT if vehicle.prearm_check() else M.MAV_STATE_STANDBY
+        if vehicle.commander.terminated:
+            main, sub = 10, 0                                         # PX4_CUSTOM_MAIN_MODE_TERMINATION
         return {"type": M.MAV_TYPE_QUADROTOR, "autopilot": M.MAV_AUTOPILOT_PX4,
                 "base_mode": flags | (128 if vehicle.armed else 0), "custom_mode": main << 16 | sub << 24,
                 "system_status": status, "mavlink_version": 3}

@@ -47,13 +47,16 @@ def test_bad_pacing_options_are_refused_before_the_vehicle_starts(args, why):
     (("--fault", "motor_stop:5@1"), "N numbers the rotor or tilt servo, 1-4"),
     (("--fault", "thrust_scale:1=-1@0.5"), "thrust_scale must be given and >= 0"),
     (("--fault", "servo_slow:2=3@0.5"), "the rate factor must be in (0, 1]"),
-    (("--fault", "gyro_off:2@0.5"), "a sensor's N is 1"),
+    (("--fault", "gyro_off:2@0.5"), "a gyro's N is 1"),
+    (("--fault", "battery_empty:2@0.5"), "a battery's N is 1"),
+    (("--fault", "battery_empty:1=0.5@0.5"), "battery_empty takes no value"),
     (("--fault", "motor_stop:1@-1"), "the time must be finite and >= 0"),
     (("--fault", "motor_stop@1"), "expected KIND:N[=VALUE]@TIME_S"),
     (("--instance", "-1"), "which must be 1-255"),
     (("--instance", "250", "--count", "10"), "which must be 1-255"),
     (("--spacing", "3"), "--spacing places the vehicles of a fleet: give --count N"),
     (("--param", "CTL_KP3=abc"), "--param 'CTL_KP3=abc': 'abc' is not a number"),
+    (("--param", "MAV_SYS_ID=7"), "--instance sets it (MAV_SYS_ID = instance + 1)"),
 ])
 def test_a_fault_or_a_place_the_vehicle_would_refuse_stops_the_start(args, why):
     code, output = run_sim(*args, "--duration", "0.1")

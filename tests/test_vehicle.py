@@ -599,3 +599,10 @@ def test_real_time_priorities_outside_sched_fifo_are_refused(priority):
     with pytest.raises(ValueError, match="must be 0"):
         with realtime_priority(priority):
             pass
+
+
+def test_mav_sys_id_reads_the_vehicles_system_id():
+    # PX4 SITL's rcS sets MAV_SYS_ID to instance + 1 at each start; clients read it (MAVSDK's
+    # get_param_int("MAV_SYS_ID") timed out when it was missing).
+    vehicle = Vehicle(ParameterTable({"MAV_SYS_ID": 3}), system_id=7)
+    assert (vehicle.params["MAV_SYS_ID"], vehicle.params["MAV_COMP_ID"]) == (7, 1)

@@ -27,8 +27,9 @@ PX4_MODES: dict[str, tuple[int, int]] = {
     "STABILIZED": (7, 0), "TAKEOFF": (4, 2), "HOLD": (4, 3), "MISSION": (4, 4), "RTL": (4, 5), "LAND": (4, 6),
     "FOLLOW_TARGET": (4, 8), "PRECLAND": (4, 9),
 }
-#: The names `mode` reads: these, and ORBIT (POSCTL.ORBIT), which MAV_CMD_DO_ORBIT starts, not DO_SET_MODE.
-_MODE_NAMES = {**{v: k for k, v in PX4_MODES.items()}, (3, 1): "ORBIT"}
+#: The names `mode` reads: these, ORBIT (POSCTL.ORBIT), which MAV_CMD_DO_ORBIT starts, not DO_SET_MODE,
+#: and TERMINATION, shown after a flight termination.
+_MODE_NAMES = {**{v: k for k, v in PX4_MODES.items()}, (3, 1): "ORBIT", (10, 0): "TERMINATION"}
 #: A STATUSTEXT's text field [characters]: a longer text comes in chunks of it (MAVLink 2).
 STATUSTEXT_CHUNK = 50
 #: Texts of which some chunks are still awaited; past this the oldest is given up.

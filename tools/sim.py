@@ -23,7 +23,7 @@ from datetime import datetime, timezone
 from firmware_sim.pacing import (RealtimePacer, check_loop_cpu, check_rt_priority, frozen_heap, idle_poll,
                                  loop_cpu, run_lockstep_until)
 from firmware_sim.params import ParameterError
-from firmware_sim.vehicle import SENSOR_FAULT_KINDS, fault_refusal
+from firmware_sim.vehicle import SINGLE_UNIT_FAULT_KINDS, fault_refusal
 from gcs_bridge.codec import SIGNATURE_KEY_BYTES, signing_key_from_passphrase
 from gcs_bridge.sitl import LOOPBACK, SitlPorts
 from gcs_bridge.zenoh_bus import session as zenoh_config
@@ -108,8 +108,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def parse_fault(text: str) -> tuple[int, str, int, float | None]:
     """KIND:N[=VALUE]@TIME_S -> (time [us], kind, index 0-3 as Vehicle.inject_fault takes it,
     value). N numbers the rotor or tilt servo 1-4, as MAV_CMD_INJECT_FAILURE's instance and the
-    vehicle's messages do; a sensor's N is 1 (each has one). ValueError for a fault the vehicle
-    would refuse: said at the start, not when its time comes."""
+    vehicle's messages do; a sensor's or the battery's N is 1 (each is one). ValueError for a fault
+    the vehicle would refuse: said at the start, not when its time comes."""
     try:
         what, at = text.rsplit("@", 1)
         kind, rest = what.split(":", 1)
@@ -119,14 +119,14 @@ def parse_fault(text: str) -> tuple[int, str, int, float | None]:
         raise ValueError(f"--fault {text!r}: expected KIND:N[=VALUE]@TIME_S") from None
     if not (math.isfinite(time_s) and time_s >= 0.0):
         raise ValueError(f"--fault {text!r}: the time must be finite and >= 0 [s]")
-    sensor = kind in SENSOR_FAULT_KINDS
-    if n not in ((1,) if sensor else range(1, 5)):
-        raise ValueError(f"--fault {text!r}: " + ("a sensor's N is 1 (the vehicle has one)" if sensor
-                                                   else "N numbers the rotor or tilt servo, 1-4"))
-    refusal = fault_refusal(kind, 0 if sensor else n - 1, amount)
+    single = kind in SINGLE_UNIT_FAULT_KINDS
+    if n not in ((1,) if single else range(1, 5)):
+        raise ValueError(f"--fault {text!r}: " + (f"a {kind.partition('_')[0]}'s N is 1 (the vehicle has one)"
+                                                   if single else "N numbers the rotor or tilt servo, 1-4"))
+    refusal = fault_refusal(kind, 0 if single else n - 1, amount)
     if refusal is not None:
         raise ValueError(f"--fault {text!r}: {refusal}")
-    return int(round(time_s * 1e6)), kind, 0 if sensor else n - 1, amount
+    return int(round(time_s * 1e6)), kind, 0 if single else n - 1, amount
 
 
 def schedule_faults(vehicle, faults: list[tuple[int, str, int, float | None]]) -> None:
@@ -186,6 +186,8 @@ def parameter_overrides(args: argparse.Namespace) -> dict[str, float]:
             overrides[name.strip()] = float(value)
         except ValueError:
             raise ParameterError(f"--param {item!r}: {value.strip()!r} is not a number") from None
+        if name.strip() == "MAV_SYS_ID":
+            raise ParameterError(f"--param {item!r}: --instance sets it (MAV_SYS_ID = instance + 1)")
     if args.rate is not None:
         overrides["SYS_LOOP_HZ"] = args.rate
     return overrides

@@ -24,6 +24,8 @@ from pymavlink.dialects.v20 import common as mavlink   # after gcs_bridge/__init
 
 MAV_COMP_ID_AUTOPILOT1 = 1
 SIGNATURE_KEY_BYTES = 32
+#: A MAVLink 2 signature block: link id, 48-bit timestamp, 48-bit signature.
+SIGNATURE_BYTES = 13
 
 V1_HEADER_BYTES, V2_HEADER_BYTES, CRC_BYTES = 6, 10, 2
 #: Frames sent together share datagrams up to this size: an Ethernet frame's UDP payload
@@ -145,6 +147,14 @@ class Codec:
         signing.sign_outgoing = True
         # The bridge decides per message type what an unsigned frame may do.
         signing.allow_unsigned_callback = lambda _mav, _msg_id: True
+
+    def signed_with_key(self, msg: mavlink.MAVLink_message) -> bool:
+        """Whether a received frame carries this channel's key's signature, whatever its timestamp:
+        one refused for its timestamp (a minute behind the link's, or a replay) is told from one
+        of another key."""
+        buf, key = bytes(msg.get_msgbuf()), self.mav.signing.secret_key
+        return key is not None and len(buf) > SIGNATURE_BYTES and \
+            hashlib.sha256(key + buf[:-6]).digest()[:6] == buf[-6:]
 
     @property
     def signing_enabled(self) -> bool:

@@ -215,7 +215,7 @@ class BridgeCore:
             self._flush_events()
         links = self.links
         for link in links:
-            if link.param_queue:
+            if link.param_queues:
                 self._drain_params(link)
         now_link = time_us if self._link_clock_us is None else self._link_clock_us()
         if now_link >= self._next_liveness_us:
@@ -238,7 +238,7 @@ class BridgeCore:
             return 0
         due_us = self._next_mission_poll_us
         for link in self.links:
-            if link.param_queue:
+            if link.param_queues:
                 return 0
             due_us = min(due_us, link.scheduler.next_due_us)
         return due_us
@@ -350,15 +350,20 @@ class BridgeCore:
 
     def _refuse_unsigned(self, link: Link, msg, address: Address, carried: bool) -> None:
         self._count_unsigned(carried)
-        what = "bad signature" if carried else "unsigned"
         msg_id = msg.get_msgId()
+        if not carried:
+            why = "unsigned {}: signing is on"
+        elif link.codec.signed_with_key(msg):        # the key's, but older than the link's clock allows
+            why = "{} signed with a stale timestamp (a clock behind the link's by over a minute, or a replay)"
+        else:
+            why = "bad signature {}: signing is on"
         if msg_id in (M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT, M.MAVLINK_MSG_ID_SET_MODE):
             if not self.for_us(msg.target_system, getattr(msg, "target_component", None)):
                 return
             command = MAV_CMD_DO_SET_MODE if msg_id == M.MAVLINK_MSG_ID_SET_MODE else msg.command
-            self.ack(link, msg, address, command, Reply(DENIED, f"Refused {what} command: signing is on"), [])
+            self.ack(link, msg, address, command, Reply(DENIED, "Refused " + why.format("command")), [])
         else:
-            self.statustext(f"Refused {what} {msg.get_type()}: signing is on", int(Severity.WARNING), link, address)
+            self.statustext("Refused " + why.format(msg.get_type()), int(Severity.WARNING), link, address)
 
     def _ignore_unsigned_heartbeat(self, link: Link, msg, address: Address, carried: bool) -> None:
         self._count_unsigned(carried)
@@ -368,8 +373,7 @@ class BridgeCore:
                         "badly signed" if carried else "unsigned", msg.get_srcSystem(), address)
 
     def _drain_params(self, link: Link) -> None:
-        for _ in range(min(self._params_per_tick, len(link.param_queue))):
-            address, index = link.param_queue.popleft()
+        for address, index in link.take_params(self._params_per_tick):
             self.send(link, self.params.value_message(index), address)
 
     def _on_event(self, event: Event) -> None:

@@ -43,9 +43,7 @@ def on_heartbeat(core: BridgeCore, link: Link, msg, address: Address) -> None:
         return
     core.vehicle.gcs_heartbeat()
     peer = link.peers[address]
-    peer.heartbeat_us = core.link_clock_us()
-    if peer.lost:
-        peer.lost = False
+    if link.heard_gcs(peer, core.link_clock_us()):
         log.warning("%s link: ground station %s (system %d) is back", link.name, address, peer.system_id)
 
 
@@ -175,8 +173,7 @@ def on_param_request_list(core: BridgeCore, link: Link, msg, address: Address) -
     The parameter messages must name this system, as on PX4 (mavlink_parameters.cpp): MAVProxy
     asks again with the vehicle's id once it has its heartbeat."""
     if core.for_us(msg.target_system, msg.target_component, broadcast=False):
-        link.forget_params_for(address)
-        link.param_queue.extend((address, i) for i in range(core.params.count))
+        link.queue_params(address, core.params.count)
 
 
 def on_param_request_read(core: BridgeCore, link: Link, msg, address: Address) -> None:

@@ -2,9 +2,11 @@
 
 A link has its own sequence numbers and signing (its Codec), stream schedule and peers. Every
 address that sends a valid message (with signing on, a signed one) becomes a peer: telemetry goes
-to the link's default remote and all its peers, replies to the sender only. A peer that has sent
-GCS heartbeats and stops is reported lost; one silent for PEER_TIMEOUT_US is dropped; at most
-MAX_PEERS_PER_LINK are kept.
+to the link's default remote and all its peers, replies to the sender only. A ground station
+(a system id) that has sent GCS heartbeats and stops, from every address it used, is reported
+lost; a peer silent for PEER_TIMEOUT_US is dropped; at most MAX_PEERS_PER_LINK are kept, and
+what was still queued for a peer goes with it. Parameter lists are sent one requester after
+another, a value each, so that no list waits behind the others.
 """
 
 from __future__ import annotations
@@ -57,7 +59,7 @@ class Link:
         self.scheduler = StreamScheduler(config.rates_hz, tick_us, config.phase_us)
         self.default_remote = config.default_remote
         self.peers: dict[Address, Peer] = {}
-        self.param_queue: deque[tuple[Address, int]] = deque()      # (to, parameter index)
+        self.param_queues: dict[Address, deque[int]] = {}   # to -> the parameter indices still to send
 
     def destinations(self) -> list[Address]:
         out = [] if self.default_remote is None else [self.default_remote]
@@ -72,27 +74,60 @@ class Link:
             if len(self.peers) >= MAX_PEERS_PER_LINK:
                 oldest = min(self.peers.values(), key=lambda p: p.last_rx_us)
                 del self.peers[oldest.address]
+                self.forget_params_for(oldest.address)
                 evicted = True
             peer = self.peers[address] = Peer(address, now_us)
         peer.last_rx_us = now_us
         peer.system_id, peer.component_id = system_id, component_id
         return new, evicted
 
+    def heard_gcs(self, peer: Peer, now_us: int) -> bool:
+        """A GCS heartbeat from `peer`; whether its ground station had been reported lost."""
+        peer.heartbeat_us = now_us
+        was_lost = False
+        for other in self.peers.values():
+            if other.system_id == peer.system_id and other.heartbeat_us is not None:
+                was_lost, other.lost = was_lost or other.lost, False
+        return was_lost
+
     def check_liveness(self, now_us: int) -> tuple[list[Peer], list[Peer]]:
-        """(peers whose GCS heartbeats stopped, peers silent too long, now dropped)."""
+        """(a peer of each ground station whose GCS heartbeats stopped, from every address it used;
+        peers silent too long, now dropped)."""
+        newest_us: dict[int, int] = {}          # system id -> its newest GCS heartbeat, from any address
+        for peer in self.peers.values():
+            if peer.heartbeat_us is not None:
+                newest_us[peer.system_id] = max(peer.heartbeat_us, newest_us.get(peer.system_id, peer.heartbeat_us))
         lost, dropped = [], []
         for peer in list(self.peers.values()):
-            silent_us = None if peer.heartbeat_us is None else now_us - peer.heartbeat_us
+            silent_us = None if peer.heartbeat_us is None else now_us - newest_us[peer.system_id]
             if silent_us is not None and not peer.lost and silent_us > GCS_HEARTBEAT_LOSS_US:
+                if not any(p.lost for p in self.peers.values() if p.system_id == peer.system_id):
+                    lost.append(peer)           # once a ground station, whichever addresses it used
                 peer.lost = True
-                lost.append(peer)
             if now_us - peer.last_rx_us > PEER_TIMEOUT_US:
                 del self.peers[peer.address]
                 self.forget_params_for(peer.address)
                 dropped.append(peer)
         return lost, dropped
 
+    def queue_params(self, address: Address, count: int) -> None:
+        """The whole table (indices 0..count-1) to `address`, from the start."""
+        self.param_queues.pop(address, None)
+        self.param_queues[address] = deque(range(count))
+
+    def take_params(self, n: int) -> list[tuple[Address, int]]:
+        """Up to n (to, parameter index), one requester after another."""
+        out: list[tuple[Address, int]] = []
+        queues = self.param_queues
+        while len(out) < n and queues:
+            address = next(iter(queues))
+            queue = queues.pop(address)
+            out.append((address, queue.popleft()))
+            if queue:
+                queues[address] = queue             # to the back of the line
+        return out
+
     def forget_params_for(self, address: Address) -> None:
         """Drop the parameter values still queued for `address`."""
-        self.param_queue = deque(item for item in self.param_queue if item[0] != address)
+        self.param_queues.pop(address, None)
 

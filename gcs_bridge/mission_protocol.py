@@ -88,8 +88,10 @@ class Sender:
     address: Address = None
 
     def is_partner(self, partner: Sender | None) -> bool:
-        return partner is not None and (self.system_id, self.component_id) == (partner.system_id,
-                                                                                partner.component_id)
+        """The transfer's partner: its ids, as PX4 checks them, and its address too, so that a second
+        program with the same ids (another source port) cannot slip items into an upload."""
+        return partner is not None and (self.system_id, self.component_id, self.address) == (
+            partner.system_id, partner.component_id, partner.address)
 
 
 @dataclass(frozen=True)

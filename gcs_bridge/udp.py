@@ -5,10 +5,13 @@ Everything received is handed to the core between ticks, so every input takes ef
 tick boundary (and a lockstep run stays deterministic for a given arrival order). A lockstep
 run polls less often than every tick (`UdpHub.attach`'s poll_hz): the ticks between polls then run
 in one call of the compiled kernel, and telemetry still goes out on the tick it is due. Work
-per poll is bounded: a link reads at most `max_datagrams_per_poll` datagrams and
+per poll is bounded: a link handles at most `max_datagrams_per_poll` datagrams and
 `max_frames_per_poll` frames in them (a frame costs tens of microseconds to parse and handle,
-and one datagram can hold thousands), the rest of a datagram past that is dropped; then up to
-`max_drain_per_poll` more datagrams are read and dropped; the rest wait in the kernel. What is
+and one datagram can hold thousands), the rest of a datagram past that is dropped. What arrived
+beyond that waits in the link's backlog, in order, for the next polls: a burst (a ground
+station's connect, a script's salvo of commands) loses nothing. A flood does not fill memory:
+a poll reads at most max_datagrams_per_poll + `max_backlog` datagrams, and what finds the backlog
+full (`max_backlog` datagrams, or BACKLOG_BYTES) is dropped; the rest wait in the kernel. What is
 dropped is counted as flood_dropped (a datagram, or the rest of one, each once). The loop never
 blocks on the network.
 
@@ -26,6 +29,7 @@ import logging
 import select
 import socket
 import time
+from collections import deque
 from typing import Sequence
 
 from gcs_bridge.core import BridgeCore
@@ -40,8 +44,9 @@ RECEIVE_BUFFER_BYTES = 1 << 20
 #: per request).
 MAX_DATAGRAMS_PER_POLL = 16
 MAX_FRAMES_PER_POLL = 64
-#: Datagrams past those read and dropped per poll, to empty the kernel's buffer of a flood.
-MAX_DRAIN_PER_POLL = 256
+#: Datagrams a link keeps for the next polls, and their bytes at most: past them, a flood is dropped.
+MAX_BACKLOG = 256
+BACKLOG_BYTES = RECEIVE_BUFFER_BYTES
 #: Datagrams that arrive between ticks are answered in full at once only with this much of the
 #: wait left (the pacer's wait ends 0.2 ms before the next tick's slot) [s]; with less, only
 #: what asks something of the links.
@@ -65,6 +70,7 @@ class UdpHub:
         self._sockets: list[socket.socket] = []
         self._answered_early = False
         self._deferring: set[UdpBridge] = set()
+        self._backlogged: set[tuple[UdpBridge, int]] = set()        # links with datagrams waiting
 
     def add(self, bridge: UdpBridge) -> None:
         """Poll a bridge's sockets from now on (UdpBridge does it when made)."""
@@ -80,6 +86,7 @@ class UdpHub:
             return
         self.bridges.remove(bridge)
         self._deferring.discard(bridge)
+        self._backlogged = {(b, i) for b, i in self._backlogged if b is not bridge}
         for sock in bridge.sockets:
             self._poller.unregister(sock)
             del self._owner_of_fd[sock.fileno()]
@@ -101,9 +108,13 @@ class UdpHub:
         for bridge in touched:
             bridge.handle_deferred()
         self._deferring.clear()
-        for fd, _events in self._poller.poll(0):
-            bridge, index = self._owner_of_fd[fd]
-            bridge.receive(index)
+        ready = dict.fromkeys(self._backlogged)
+        ready.update((self._owner_of_fd[fd], None) for fd, _events in self._poller.poll(0))
+        for bridge, index in ready:
+            if bridge.receive(index):
+                self._backlogged.add((bridge, index))
+            else:
+                self._backlogged.discard((bridge, index))
             touched.append(bridge)
         for bridge in dict.fromkeys(touched):
             bridge.service(time_us)
@@ -129,7 +140,10 @@ class UdpHub:
         answered = []
         for sock in readable:
             bridge, index = self._owner_of_fd[sock.fileno()]
-            bridge.receive(index, None if left_s >= EARLY_ANSWER_MIN_S else deadline_s)
+            if bridge.receive(index, None if left_s >= EARLY_ANSWER_MIN_S else deadline_s):
+                self._backlogged.add((bridge, index))
+            else:
+                self._backlogged.discard((bridge, index))
             if bridge.core.deferring:
                 self._deferring.add(bridge)
             answered.append(bridge)
@@ -143,14 +157,14 @@ class UdpBridge:
 
     def __init__(self, core: BridgeCore, binds: Sequence[tuple[str, int]], *, hub: UdpHub | None = None,
                  max_datagrams_per_poll: int = MAX_DATAGRAMS_PER_POLL, max_frames_per_poll: int = MAX_FRAMES_PER_POLL,
-                 max_drain_per_poll: int = MAX_DRAIN_PER_POLL) -> None:
+                 max_backlog: int = MAX_BACKLOG) -> None:
         if len(binds) != len(core.links):
             raise ValueError(f"{len(core.links)} links need {len(core.links)} addresses, got {len(binds)}")
         self.core = core
         self.hub = UdpHub() if hub is None else hub
         self._max_datagrams = max_datagrams_per_poll
         self._max_frames = max_frames_per_poll
-        self._max_drain = max_drain_per_poll
+        self._max_backlog = max_backlog
         self.sockets: list[socket.socket] = []
         try:
             for host, port in binds:
@@ -162,6 +176,8 @@ class UdpBridge:
         except OSError:
             self.close()
             raise
+        self._backlogs: list[deque[tuple[bytes, tuple[str, int]]]] = [deque() for _ in self.sockets]
+        self._backlog_bytes = [0] * len(self.sockets)
         self.hub.add(self)
 
     @property
@@ -223,39 +239,67 @@ class UdpBridge:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def receive(self, index: int, asks_until_s: float | None = None) -> None:
-        """Read link `index`'s socket: hand the core up to max_datagrams holding up to max_frames,
-        then drain a flood. asks_until_s [s, time.monotonic]: only what asks something of the links
-        is answered, and no datagram is read after that time or once the core keeps one back; no
-        drain (the poll's)."""
+    def receive(self, index: int, asks_until_s: float | None = None) -> bool:
+        """Read link `index`'s socket into its backlog, then hand the core up to max_datagrams of
+        it holding up to max_frames; whether some still wait. asks_until_s [s, time.monotonic]: only
+        what asks something of the links is answered, and no datagram is read after that time or
+        once the core keeps one back; nothing while a backlog waits (it goes first, at the poll)."""
+        backlog = self._backlogs[index]
+        if asks_until_s is not None:
+            if not backlog:
+                self._answer_asks(index, asks_until_s)
+            return bool(backlog)
+        self._read_backlog(index)
+        frames_left = self._max_frames
+        for _ in range(min(self._max_datagrams, len(backlog))):
+            data, address = backlog.popleft()
+            self._backlog_bytes[index] -= len(data)
+            frames_left -= self._hand_over(index, data, address, False, frames_left)
+            if frames_left <= 0:
+                break
+        return bool(backlog)
+
+    def _read_backlog(self, index: int) -> None:
+        """What the socket holds, up to max_datagrams + max_backlog datagrams, onto the backlog;
+        what finds it full is dropped (counted once a poll)."""
+        sock, backlog = self.sockets[index], self._backlogs[index]
+        dropped = 0
+        for _ in range(self._max_datagrams + self._max_backlog):
+            try:
+                data, address = sock.recvfrom(MAX_DATAGRAM_BYTES)
+            except BlockingIOError:
+                break
+            except OSError:     # e.g. an ICMP error reported on the socket
+                continue
+            if len(backlog) >= self._max_backlog or self._backlog_bytes[index] + len(data) > BACKLOG_BYTES:
+                dropped += 1
+                continue
+            backlog.append((data, address[:2]))
+            self._backlog_bytes[index] += len(data)
+        if dropped:
+            self.core.flooded(index, dropped)
+
+    def _answer_asks(self, index: int, asks_until_s: float) -> None:
         sock = self.sockets[index]
         frames_left = self._max_frames
         for _ in range(self._max_datagrams):
-            if asks_until_s is not None and (self.core.deferring or time.monotonic() >= asks_until_s):
+            if self.core.deferring or time.monotonic() >= asks_until_s:
                 return
             try:
                 data, address = sock.recvfrom(MAX_DATAGRAM_BYTES)
             except BlockingIOError:
                 return
-            except OSError:     # e.g. an ICMP error reported on the socket
-                continue
-            try:
-                frames_left -= self.core.receive(index, data, address[:2], asks_until_s is not None, frames_left)
-            except Exception:
-                log.exception("bridge failed on a datagram from %s", address)
-                self.core.count("internal_errors")
-            if frames_left <= 0:
-                break
-        if asks_until_s is not None:
-            return
-        dropped = 0
-        for _ in range(self._max_drain):
-            try:
-                sock.recvfrom(MAX_DATAGRAM_BYTES)
-            except BlockingIOError:
-                break
             except OSError:
                 continue
-            dropped += 1
-        if dropped:
-            self.core.flooded(index, dropped)
+            frames_left -= self._hand_over(index, data, address[:2], True, frames_left)
+            if frames_left <= 0:
+                return
+
+    def _hand_over(self, index: int, data: bytes, address: tuple[str, int], asks_only: bool, frames_left: int) -> int:
+        """One datagram to the core (a bug must not stop the vehicle); the frames it took."""
+        try:
+            return self.core.receive(index, data, address, asks_only, frames_left)
+        except Exception:
+            log.exception("bridge failed on a datagram from %s", address)
+            self.core.count("internal_errors")
+            return 0

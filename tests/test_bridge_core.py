@@ -11,13 +11,13 @@ from pymavlink import mavutil
 
 from controller.trajectories import paper_simulation_1
 from firmware_sim.api import FlightMode
-from firmware_sim.params import ParameterTable
+from firmware_sim.params import PARAM_SPECS, ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge import handlers, modes, statustext
 from gcs_bridge.codec import (TX_DATAGRAM_BYTES, Codec, SetAttitudeTarget, Timesync, datagrams_of, mavlink,
                               signature_state, signing_key_from_passphrase)
-from gcs_bridge.core import BridgeCore
-from gcs_bridge.links import GCS_HEARTBEAT_LOSS_US, LinkConfig
+from gcs_bridge.core import PARAM_VALUES_PER_S, BridgeCore
+from gcs_bridge.links import GCS_HEARTBEAT_LOSS_US, MAX_PEERS_PER_LINK, LinkConfig
 from gcs_bridge.statustext import StatusTexts
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
 
@@ -522,6 +522,31 @@ def test_ground_station_heartbeat_loss_is_noticed(h):
     assert any("GCS lost" in t for t in texts(h.api))
 
 
+def test_a_ground_station_that_moves_to_another_port_is_not_lost(h):
+    heartbeat = M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3)
+    h.gcs.send(heartbeat)
+    moved = h.client(0, ("127.0.0.1", 40004))                # the same system 255, a new source port
+    for _ in range(7):
+        h.step(1.0)
+        moved.send(heartbeat)
+    assert h.core.stats["gcs_lost"] == 0 and not any("GCS lost" in t for t in texts(h.api))
+    h.step(GCS_HEARTBEAT_LOSS_US / 1e6 + 0.5)                   # then gone from both: lost once
+    assert h.core.stats["gcs_lost"] == 1 and sum("GCS lost" in t for t in texts(h.api)) == 1
+
+
+def test_parameter_lists_are_sent_one_requester_after_another(h):
+    """Requesters from many source ports cannot hold a ground station's list back: a list each
+    for at most MAX_PEERS_PER_LINK peers (an evicted peer's goes with it), taken in turn."""
+    for port in range(41000, 41030):
+        h.client(0, ("127.0.0.1", port)).send(M.MAVLink_param_request_list_message(1, 1))
+    assert sum(len(q) for q in h.core.links[0].param_queues.values()) <= MAX_PEERS_PER_LINK * len(PARAM_SPECS)
+    h.gcs.send(M.MAVLink_param_request_list_message(1, 1))
+    h.gcs.take()
+    # Its list among at most 8: the whole table within 8 lists' time, not behind 30.
+    h.step(MAX_PEERS_PER_LINK * len(PARAM_SPECS) / PARAM_VALUES_PER_S + 0.05)
+    assert {v.param_index for v in h.gcs.take("PARAM_VALUE")} == set(range(len(PARAM_SPECS)))
+
+
 def test_signing_refuses_unsigned_commands(h):
     key = signing_key_from_passphrase("secret")
     h.core.enable_signing(key, timestamp_10us=10)
@@ -540,6 +565,26 @@ def test_signing_refuses_unsigned_commands(h):
     wrong.codec.enable_signing(signing_key_from_passphrase("guess"), timestamp_10us=100)
     assert wrong.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == M.MAV_RESULT_DENIED
     assert h.core.stats["bad_signature"] == 1 and h.vehicle.armed
+
+
+def test_a_signature_refused_for_its_timestamp_says_so(h):
+    """MAVLink's signing rule: the link's clock is the newest timestamp it has seen, and a new
+    sender more than a minute behind it is refused. A sender with the key and a clock a year
+    ahead moves it on; a sender with the key and the right clock is then told why it is refused
+    (a stale timestamp), not that its signature is bad."""
+    key = signing_key_from_passphrase("secret")
+    h.core.enable_signing(key, timestamp_10us=1000)
+    ahead = h.client(0, ("127.0.0.1", 40005), system_id=202)
+    ahead.codec.enable_signing(key, timestamp_10us=1000 + 365 * 86400 * 100_000)
+    assert ahead.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
+    on_time = h.client(0, ("127.0.0.1", 40006), system_id=203)
+    on_time.codec.enable_signing(key, timestamp_10us=2000)
+    assert on_time.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == M.MAV_RESULT_DENIED and h.vehicle.armed
+    assert any("signed with a stale timestamp" in t for t in texts(on_time))
+    wrong = h.client(0, ("127.0.0.1", 40007), system_id=204)
+    wrong.codec.enable_signing(signing_key_from_passphrase("guess"), timestamp_10us=2000)
+    assert wrong.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0).result == M.MAV_RESULT_DENIED
+    assert any("bad signature" in t for t in texts(wrong))
 
 
 def test_with_signing_an_unsigned_ground_station_is_no_peer_and_its_heartbeat_not_the_gcs(h):

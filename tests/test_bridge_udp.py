@@ -43,7 +43,7 @@ def rig():
     listener = client_socket()                      # the ground station at the default remote
     vehicle = Vehicle()
     core = BridgeCore(vehicle, [LinkConfig("gcs", GCS_LINK_RATES_HZ, listener.getsockname())])
-    bridge = UdpBridge(core, [(LOOPBACK, 0)], max_datagrams_per_poll=16, max_drain_per_poll=256)
+    bridge = UdpBridge(core, [(LOOPBACK, 0)], max_datagrams_per_poll=16, max_backlog=256)
     bridge.attach(vehicle)
     yield vehicle, bridge, listener
     bridge.close()
@@ -86,12 +86,13 @@ def test_a_flood_is_bounded_per_tick_and_counted(rig):
         listener.sendto(hb if i % 2 else b"\xfd\x09junk" * 3, bridge.local_addresses[0])
     vehicle.step(1)
     stats = bridge.core.stats
-    assert stats["rx_datagrams"] == 16 and stats["flood_dropped"] == 256
-    vehicle.step(10)
+    # A poll reads 16 + 256: 256 onto the backlog, 16 dropped; then handles 16 of the backlog.
+    assert stats["rx_datagrams"] == 16 and stats["flood_dropped"] == 16
+    vehicle.step(30)
     stats = bridge.core.stats
-    assert stats["rx_datagrams"] + stats["flood_dropped"] == 1000
+    assert stats["rx_datagrams"] + stats["flood_dropped"] == 1000 and stats["rx_datagrams"] == 16 * 19
     assert stats["malformed"] + stats["truncated"] + stats["bad_prefix"] > 0
-    assert vehicle.time_us == 11 * vehicle.dt_us       # the loop went on
+    assert vehicle.time_us == 31 * vehicle.dt_us       # the loop went on
     texts = [m.text for m in receive_all(listener, codec) if m.get_type() == "STATUSTEXT"]
     assert texts.count("gcs link flooded: dropping datagrams") == 1     # said once, not per drop
 
@@ -192,7 +193,7 @@ def test_a_flood_close_to_the_next_tick_is_left_to_the_poll(rig):
     stats = bridge.core.stats
     assert 1 <= stats["rx_datagrams"] <= 16 and stats["flood_dropped"] == 0
     vehicle.step(1)
-    assert bridge.core.stats["flood_dropped"] == 256
+    assert bridge.core.stats["flood_dropped"] == 16
 
 
 def test_a_flood_while_waiting_is_bounded_too(rig):
@@ -203,7 +204,23 @@ def test_a_flood_while_waiting_is_bounded_too(rig):
     bridge.wait(1.0)
     bridge.wait(1e-3)
     stats = bridge.core.stats
-    assert stats["rx_datagrams"] == 16 and stats["flood_dropped"] == 256
+    assert stats["rx_datagrams"] == 16 and stats["flood_dropped"] == 16
+
+
+def test_a_burst_waits_in_the_backlog_and_loses_nothing(rig):
+    """200 commands sent back to back (a script's salvo): 16 a poll, in order, every one answered."""
+    vehicle, bridge, listener = rig
+    codec = Codec(255, 190)
+    for n in range(200):
+        listener.sendto(codec.encode(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_GET_MESSAGE_INTERVAL, 0, n,
+                                                                    0, 0, 0, 0, 0, 0)), bridge.local_addresses[0])
+    vehicle.step(1)
+    assert bridge.core.stats["rx_datagrams"] == 16
+    answers = []
+    for _ in range(13):             # read as they come: 400 replies would overflow this socket's buffer
+        answers += [m.message_id for m in receive_all(listener, codec) if m.get_type() == "MESSAGE_INTERVAL"]
+        vehicle.step(1)
+    assert answers == list(range(200)) and bridge.core.stats["flood_dropped"] == 0
 
 
 def test_polled_less_often_it_sends_the_same_datagrams_on_the_same_ticks(kernel_calls):

@@ -374,6 +374,11 @@ def test_items_of_another_type_or_partner(link):
     other = Station(link.proto, system_id=254, address=("127.0.0.1", 40000))
     other.send(item(0))
     assert not other.take() and other.texts == ["REJ. MIS ITEM: partner id mismatch"]
+    # The partner's ids from another source port (a second program): refused as well, so that an
+    # item of its cannot take the place of the partner's (PX4 compares the ids alone).
+    twin = Station(link.proto, address=("127.0.0.1", 40001))
+    twin.send(item(0, x=1))
+    assert not twin.take() and twin.texts == ["REJ. MIS ITEM: partner id mismatch"]
     other.send(M.MAVLink_mission_request_list_message(1, 1, 0))
     assert other.texts[-1] == "WPM: REJ. CMD: Busy" or "already active" in other.texts[-1]
     for it in square(2):

@@ -22,12 +22,14 @@ from __future__ import annotations
 
 import logging
 import struct
+from pathlib import Path
 from typing import Callable, Sequence, TypeVar
 
 from firmware_sim.api import Event, EventKind, Severity
 from gcs_bridge import handlers, setpoints
 from gcs_bridge.codec import MAV_COMP_ID_AUTOPILOT1, FrameError, datagrams_of, mavlink, signature_state
 from gcs_bridge.commands import DENIED, LINK_COMMANDS, MAV_CMD_DO_SET_MODE, CommandDispatcher, Reply
+from gcs_bridge.ftp import FtpServer
 from gcs_bridge.links import GCS_HEARTBEAT_LOSS_US, Address, Link, LinkConfig
 from gcs_bridge.mission_protocol import MissionProtocol, Output, UploadLock
 from gcs_bridge.modes import custom_mode
@@ -55,7 +57,7 @@ SIGNED_ONLY = frozenset({
     M.MAVLINK_MSG_ID_SET_POSITION_TARGET_GLOBAL_INT, M.MAVLINK_MSG_ID_MANUAL_CONTROL,
     M.MAVLINK_MSG_ID_RC_CHANNELS_OVERRIDE, M.MAVLINK_MSG_ID_PARAM_SET, M.MAVLINK_MSG_ID_MISSION_COUNT,
     M.MAVLINK_MSG_ID_MISSION_ITEM, M.MAVLINK_MSG_ID_MISSION_ITEM_INT, M.MAVLINK_MSG_ID_MISSION_CLEAR_ALL,
-    M.MAVLINK_MSG_ID_MISSION_SET_CURRENT,
+    M.MAVLINK_MSG_ID_MISSION_SET_CURRENT, M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL,
 })
 _COMMANDS = frozenset({M.MAVLINK_MSG_ID_COMMAND_LONG, M.MAVLINK_MSG_ID_COMMAND_INT})
 
@@ -83,16 +85,19 @@ class BridgeCore:
     """MAVLink for one vehicle over several links, without I/O."""
 
     def __init__(self, vehicle, links: Sequence[LinkConfig], *, link_clock_us: Callable[[], int] | None = None,
-                 wall_clock_us: Callable[[], int] = unix_time_us) -> None:
-        """vehicle: a firmware_sim Vehicle. link_clock_us: the clock that peers' liveness is
-        judged by (default: simulated time); the UDP adapter passes the wall clock, since
-        ground stations live in wall time. wall_clock_us: the clock SYSTEM_TIME's Unix time
-        starts from [us since 1970]."""
+                 wall_clock_us: Callable[[], int] = unix_time_us, ftp_root: Path | None = None) -> None:
+        """vehicle: a firmware_sim Vehicle. link_clock_us: the clock that peers' liveness (and an
+        FTP session's) is judged by (default: simulated time); the UDP adapter passes the wall
+        clock, since ground stations live in wall time. wall_clock_us: the clock SYSTEM_TIME's
+        Unix time starts from [us since 1970]. ftp_root: the vehicle's files, served by MAVLink
+        FTP on every link (None: no FTP, as a PX4 built without it)."""
         self.vehicle = vehicle
         self._link_clock_us = link_clock_us
         self.links = [Link(i, cfg, vehicle.system_id, vehicle.dt_us) for i, cfg in enumerate(links)]
         self._stats = dict.fromkeys(STAT_KEYS, 0)
-        self.telemetry = Telemetry(vehicle, self._frame_errors, wall_clock_us)
+        self.telemetry = Telemetry(vehicle, self._frame_errors, wall_clock_us, ftp=ftp_root is not None)
+        self.ftp = None if ftp_root is None else [FtpServer(ftp_root) for _ in self.links]
+        """Each link's FTP server (gcs_bridge.ftp), by link index; None without FTP."""
         setpoints.load_compiled()
         self.params = ParamProtocol(vehicle.params, vehicle.set_parameter)
         self.dispatcher = CommandDispatcher(vehicle, self.telemetry.streamable, self.telemetry.requestable)
@@ -121,6 +126,11 @@ class BridgeCore:
     def stats(self) -> dict[str, int]:
         """Link statistics: datagrams and bytes, each kind of bad input, refusals, drops."""
         return dict(self._stats)
+
+    def close(self) -> None:
+        """Release what the links hold open (an FTP session's file)."""
+        for server in self.ftp or ():
+            server.close()
 
     def count(self, key: str, n: int = 1) -> None:
         """Add to a statistic (the adapter counts its own drops and send errors here)."""

@@ -3,8 +3,9 @@
 Each handler gets the core (its interface for the handlers: for_us, send, statustext, ack,
 execute, count), the link and the sender's address. Messages for another system are ignored
 (counted by for_us, or by the mission protocol); refusals are answered with a COMMAND_ACK, a
-MISSION_ACK and/or a STATUSTEXT saying why. Messages without a handler (FILE_TRANSFER_PROTOCOL
-among them: no files, as on a PX4 built without FTP) are ignored and counted by the core.
+MISSION_ACK and/or a STATUSTEXT saying why. Messages without a handler are ignored and
+counted by the core (FILE_TRANSFER_PROTOCOL too when the bridge serves no files, as on a PX4
+built without FTP).
 """
 
 from __future__ import annotations
@@ -225,6 +226,19 @@ def on_ping(core: BridgeCore, link: Link, msg, address: Address) -> None:
                   address)
 
 
+def on_file_transfer_protocol(core: BridgeCore, link: Link, msg, address: Address) -> None:
+    """MAVLink FTP, addressed to this system (or 0) and its autopilot (or 0), as PX4 takes it;
+    the replies to the sender."""
+    if core.ftp is None:
+        core.count("ignored")
+        return
+    if not core.for_us(msg.target_system, msg.target_component):
+        return
+    for payload in core.ftp[link.index].handle(bytes(msg.payload), core.link_clock_us()):
+        core.send(link, M.MAVLink_file_transfer_protocol_message(0, msg.get_srcSystem(), msg.get_srcComponent(),
+                                                                 list(payload)), address)
+
+
 def on_mission(core: BridgeCore, link: Link, msg, address: Address) -> None:
     """The mission microservice: the link's MissionProtocol answers (gcs_bridge.mission_protocol)."""
     sender = Sender(msg.get_srcSystem(), msg.get_srcComponent(), address)
@@ -247,5 +261,6 @@ HANDLERS: dict[int, Handler] = {
     M.MAVLINK_MSG_ID_PARAM_SET: on_param_set,
     M.MAVLINK_MSG_ID_TIMESYNC: on_timesync,
     M.MAVLINK_MSG_ID_PING: on_ping,
+    M.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: on_file_transfer_protocol,
     **dict.fromkeys(MissionProtocol.MESSAGE_IDS, on_mission),
 }

@@ -11,6 +11,7 @@ link to a port of its own.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 from gcs_bridge.core import BridgeCore
 from gcs_bridge.links import LinkConfig
@@ -60,9 +61,10 @@ def system_id_for_instance(instance: int) -> int:
 
 def sitl_bridge(vehicle, ports: SitlPorts, host: str = LOOPBACK, remote_host: str = LOOPBACK,
                 link_clock_us=None, spread_bursts: bool = True, stagger_us: int = 0,
-                hub: UdpHub | None = None) -> UdpBridge:
+                hub: UdpHub | None = None, ftp_root: Path | None = None) -> UdpBridge:
     """A BridgeCore for `vehicle` with PX4 SITL's two links, on UDP sockets bound to `host`,
-    polled by `hub` (None: one of its own).
+    polled by `hub` (None: one of its own), serving the files under ftp_root by MAVLink FTP
+    (None: none).
 
     spread_bursts: the links stream at GCS_LINK_PHASE_US and API_LINK_PHASE_US, later by
     stagger_us (a fleet gives each vehicle its own, so that their bursts fall on different
@@ -78,5 +80,5 @@ def sitl_bridge(vehicle, ports: SitlPorts, host: str = LOOPBACK, remote_host: st
                         gcs_phase_us),
              LinkConfig("api", ONBOARD_LINK_RATES_HZ, (remote_host, ports.api_remote) if ports.api_remote else None,
                         api_phase_us)]
-    core = BridgeCore(vehicle, links, link_clock_us=link_clock_us)
+    core = BridgeCore(vehicle, links, link_clock_us=link_clock_us, ftp_root=ftp_root)
     return UdpBridge(core, [(host, ports.gcs_local), (host, ports.api_local)], hub=hub)

@@ -75,10 +75,9 @@ PX4_STREAMS: frozenset[int] = frozenset(getattr(M, f"MAVLINK_MSG_ID_{name}") for
     "STATUSTEXT", "STORAGE_INFORMATION", "SYSTEM_TIME", "SYS_STATUS", "TIMESYNC", "VFR_HUD", "VIBRATION",
     "WIND_COV")) | {8, 290, 291, 300, 395, 397, 435, 436, 10001, 10002}
 
-#: Capabilities announced in AUTOPILOT_VERSION: PX4's (0xE8FF) but for what the vehicle lacks.
-#: Not FTP: it has no files and, as a PX4 built without FTP does, ignores FILE_TRANSFER_PROTOCOL
-#: (QGroundControl then reads the parameters by PARAM_REQUEST_LIST). FENCE and RALLY tell
-#: QGroundControl to download those plans at connect.
+#: Capabilities announced in AUTOPILOT_VERSION: PX4's (0xE8FF) but for what the vehicle lacks;
+#: FTP too when it serves files (gcs_bridge.ftp), as PX4 SITL's links do (`mavlink start -x`).
+#: FENCE and RALLY tell QGroundControl to download those plans at connect.
 CAPABILITIES = (M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                 | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
@@ -207,10 +206,12 @@ class Telemetry:
     """The frames of one vehicle's telemetry messages, on any link."""
 
     def __init__(self, vehicle, comm_errors: Callable[[], int],
-                 wall_clock_us: Callable[[], int] = unix_time_us) -> None:
+                 wall_clock_us: Callable[[], int] = unix_time_us, ftp: bool = False) -> None:
         """vehicle: a firmware_sim Vehicle; comm_errors: bad frames received so far (SYS_STATUS);
-        wall_clock_us: the clock SYSTEM_TIME's Unix time starts from [us since 1970]."""
+        wall_clock_us: the clock SYSTEM_TIME's Unix time starts from [us since 1970]; ftp: the
+        links serve MAVLink FTP (AUTOPILOT_VERSION says so)."""
         self._vehicle = vehicle
+        self._capabilities = CAPABILITIES | (M.MAV_PROTOCOL_CAPABILITY_FTP if ftp else 0)
         self._comm_errors = comm_errors
         self.encoder = streams.StreamEncoder(vehicle.state, vehicle.params)
         self.encoder.start_unix_clock(wall_clock_us() - vehicle.time_us)
@@ -276,7 +277,7 @@ class Telemetry:
         own_major, own_minor, own_patch = _version_triplet()
         custom = [own_patch, own_minor, own_major, 0, 0, 0, 0, 0]
         uid = PX4_SITL_UID + self._vehicle.system_id - 1
-        return M.MAVLink_autopilot_version_message(CAPABILITIES, sw, sw, 0, 0, custom, [0] * 8, [0] * 8,
+        return M.MAVLink_autopilot_version_message(self._capabilities, sw, sw, 0, 0, custom, [0] * 8, [0] * 8,
                                                    0, 0, uid, [0] * 18)
 
     def gps_global_origin(self) -> M.MAVLink_gps_global_origin_message:

@@ -232,6 +232,7 @@ class UdpBridge:
         for sock in self.sockets:
             sock.close()
         self.sockets = []
+        self.core.close()
 
     def __enter__(self) -> "UdpBridge":
         return self

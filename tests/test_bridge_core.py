@@ -13,10 +13,11 @@ from controller.trajectories import paper_simulation_1
 from firmware_sim.api import FlightMode
 from firmware_sim.params import PARAM_SPECS, ParameterTable
 from firmware_sim.vehicle import Vehicle
-from gcs_bridge import handlers, modes, statustext
+from gcs_bridge import ftp, handlers, modes, statustext
 from gcs_bridge.codec import (TX_DATAGRAM_BYTES, Codec, SetAttitudeTarget, Timesync, datagrams_of, mavlink,
                               signature_state, signing_key_from_passphrase)
 from gcs_bridge.core import PARAM_VALUES_PER_S, BridgeCore
+from gcs_bridge.ftp import HEADER
 from gcs_bridge.links import GCS_HEARTBEAT_LOSS_US, MAX_PEERS_PER_LINK, LinkConfig
 from gcs_bridge.statustext import StatusTexts
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ, ONBOARD_LINK_RATES_HZ
@@ -60,10 +61,10 @@ class Client:
 class Harness:
     """A vehicle with a BridgeCore on PX4 SITL's two links; routes frames to client inboxes."""
 
-    def __init__(self, **params):
+    def __init__(self, ftp_root=None, **params):
         self.vehicle = Vehicle(ParameterTable(params))
         self.core = BridgeCore(self.vehicle, [LinkConfig("gcs", GCS_LINK_RATES_HZ, GCS_REMOTE),
-                                              LinkConfig("api", ONBOARD_LINK_RATES_HZ, API_REMOTE)])
+                                              LinkConfig("api", ONBOARD_LINK_RATES_HZ, API_REMOTE)], ftp_root=ftp_root)
         self.vehicle.add_task(self.vehicle.tick_hz, self.core.tick)
         self.clients = {}
         self.gcs = self.client(0, GCS_REMOTE)
@@ -300,6 +301,27 @@ def test_message_intervals(h):
     assert h.gcs.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, imu, NAN).result == M.MAV_RESULT_ACCEPTED
     h.gcs.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_MESSAGE_INTERVAL, imu)
     assert h.gcs.take("MESSAGE_INTERVAL")[0].interval_us == 0                    # not streamed on the GCS link
+
+
+def test_ftp_is_served_on_every_link_when_the_vehicle_has_files(tmp_path):
+    (tmp_path / "notes.txt").write_bytes(b"hello")
+    list_root = bytes(HEADER.pack(0, 0, ftp.LIST_DIRECTORY, 2, 0, 0, 0, 0)) + b"/\0"
+    request = M.MAVLink_file_transfer_protocol_message(0, 1, 1, list(list_root.ljust(251, b"\0")))
+    without = Harness()
+    without.api.send(request)
+    assert not without.api.take("FILE_TRANSFER_PROTOCOL") and without.core.stats["ignored"] == 1
+    h = Harness(ftp_root=tmp_path)
+    assert h.api.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION).result == 0
+    assert h.api.take("AUTOPILOT_VERSION")[0].capabilities & M.MAV_PROTOCOL_CAPABILITY_FTP
+    for client in (h.gcs, h.api):
+        client.send(request)
+        (reply,) = client.take("FILE_TRANSFER_PROTOCOL")
+        assert (reply.target_system, reply.target_component) == (255, 190)
+        assert bytes(reply.payload[HEADER.size:HEADER.size + 14]) == b"S\0S\0Fnotes.txt\t5"[:14]
+    # It writes files: with signing on, only a signed request is served.
+    h.core.enable_signing(signing_key_from_passphrase("secret"), timestamp_10us=10)
+    h.api.send(request)
+    assert not h.api.take("FILE_TRANSFER_PROTOCOL") and h.core.stats["unsigned_refused"] == 1
 
 
 def test_streams_px4_has_and_the_vehicle_has_no_data_for(h):

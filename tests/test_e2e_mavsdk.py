@@ -1,14 +1,16 @@
-"""End to end over real UDP with MAVSDK 4.x: connect, telemetry, arm, offboard, stop -> hold, land."""
+"""End to end over real UDP with MAVSDK 4.x: connect, telemetry, arm, offboard, stop -> hold, land; files by FTP."""
 
 import asyncio
 import time
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.ftp import FtpAsync
 from mavsdk.asyncio.plugins.info import InfoAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
+from mavsdk.plugins.ftp.ftp import FtpError, FtpResult
 
 TARGET = PositionNedYaw(1.0, 0.5, -2.0, 90.0)       # north, east, down [m], yaw [deg]
 
@@ -97,3 +99,50 @@ def test_mavsdk_flies_the_vehicle(tiltquad_sim):
     finally:
         code, out = sim.stop()
     assert code == 0, out
+
+
+async def transfer_files(port, local_dir):
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await mavsdk.first_autopilot(timeout_s=30.0)
+        ftp = FtpAsync(system)
+        listing = await ftp.list_directory("/")
+        assert {(e.name, e.entry_type.name, e.size_bytes) for e in listing.entries} == {
+            ("log", "DIRECTORY", 0), ("notes.txt", "FILE", 5)}
+        await ftp.create_directory("/missions")
+        plan = local_dir / "square.plan"
+        plan.write_bytes(bytes(range(256)) * 40)                    # 10 kB: many writes, many burst packets
+        async for _progress in ftp.upload(str(plan), "/missions"):
+            pass
+        assert await ftp.are_files_identical(str(plan), "/missions/square.plan")
+        back = local_dir / "back"
+        back.mkdir()
+        for use_burst in (True, False):
+            async for _progress in ftp.download("/missions/square.plan", str(back), use_burst):
+                pass
+            assert (back / "square.plan").read_bytes() == plan.read_bytes()
+            (back / "square.plan").unlink()
+        await ftp.rename("/missions/square.plan", "/missions/old.plan")
+        await ftp.remove_file("/missions/old.plan")
+        await ftp.remove_directory("/missions")
+        try:
+            await ftp.remove_file("/notes.txt/../../outside")
+        except FtpError as exc:
+            assert exc.result == FtpResult.FILE_PROTECTED
+        else:
+            raise AssertionError("a path out of the root was taken")
+
+
+def test_mavsdk_ftp_reads_and_writes_the_vehicles_files(tiltquad_sim, tmp_path):
+    """MAVSDK's Ftp plugin against the vehicle's files (PX4 SITL serves its rootfs: `mavlink -x`)."""
+    root = tmp_path / "rootfs"
+    (root / "log").mkdir(parents=True)
+    (root / "notes.txt").write_bytes(b"hello")
+    sim = tiltquad_sim("--lockstep", "--max-speed", "4", "--status-interval", "0", "--ftp-root", str(root))
+    try:
+        asyncio.run(transfer_files(sim.api_remote, tmp_path))
+    finally:
+        code, out = sim.stop()
+    assert code == 0, out
+    assert sorted(p.name for p in root.iterdir()) == ["log", "notes.txt"]       # made and removed over MAVLink

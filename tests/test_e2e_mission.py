@@ -206,7 +206,9 @@ def test_qgroundcontrol_connect_sequence_takes_no_warning_path(tiltquad_sim):
                     M.MAV_PROTOCOL_CAPABILITY_MAVLINK2, M.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE,
                     M.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY, M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE):
             assert version.capabilities & bit
-        assert not version.capabilities & M.MAV_PROTOCOL_CAPABILITY_FTP        # parameters by PARAM_REQUEST_LIST
+        # FTP, as PX4 SITL's links have it (`mavlink start -x`); QGroundControl reads a PX4's
+        # parameters by PARAM_REQUEST_LIST all the same.
+        assert version.capabilities & M.MAV_PROTOCOL_CAPABILITY_FTP
         # 2. AVAILABLE_MODES (435), 3. COMPONENT_METADATA (397), then COMPONENT_INFORMATION (395): refused at
         # once, so QGroundControl uses its own PX4 tables without waiting 3 x 3 s for each.
         for msg_id, p2 in ((435, 1), (397, 0), (395, 0)):

@@ -57,6 +57,7 @@ def test_bad_pacing_options_are_refused_before_the_vehicle_starts(args, why):
     (("--spacing", "3"), "--spacing places the vehicles of a fleet: give --count N"),
     (("--param", "CTL_KP3=abc"), "--param 'CTL_KP3=abc': 'abc' is not a number"),
     (("--param", "MAV_SYS_ID=7"), "--instance sets it (MAV_SYS_ID = instance + 1)"),
+    (("--ftp-root", "/dev/null/files"), "--ftp-root '/dev/null/files': Not a directory"),
 ])
 def test_a_fault_or_a_place_the_vehicle_would_refuse_stops_the_start(args, why):
     code, output = run_sim(*args, "--duration", "0.1")

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import math
 import time
+from pathlib import Path
 from typing import TYPE_CHECKING, Sequence
 
 from firmware_sim.fleet import Fleet
@@ -78,8 +79,10 @@ class FleetLinks:
     on one session: what `tiltquad sim` runs. Close it (or use `with`) to release the sockets."""
 
     def __init__(self, vehicles: Sequence[Vehicle], ports: SitlPorts, *, lockstep: bool, host: str = LOOPBACK,
-                 remote_host: str = LOOPBACK) -> None:
-        """ports: vehicle 0's (SitlPorts.for_vehicle gives the others'). OSError if a port is taken."""
+                 remote_host: str = LOOPBACK, ftp_root: Path | None = None) -> None:
+        """ports: vehicle 0's (SitlPorts.for_vehicle gives the others'). ftp_root: the files MAVLink
+        FTP serves (a fleet's vehicle under ftp_root/<system id>; None: no FTP). OSError if a port
+        is taken."""
         self.fleet = Fleet(vehicles)
         self.lockstep = lockstep
         self.hub = UdpHub()
@@ -89,11 +92,16 @@ class FleetLinks:
 
         def clock() -> int:            # peers' liveness, judged in wall time as ground stations live
             return time.monotonic_ns() // 1000
+        def files(vehicle: Vehicle) -> Path | None:
+            if ftp_root is None:
+                return None
+            return Path(ftp_root) if len(vehicles) == 1 else Path(ftp_root) / str(vehicle.system_id)
         try:
             for k, vehicle in enumerate(vehicles):
                 self.bridges.append(sitl_bridge(vehicle, ports.for_vehicle(k), host=host, remote_host=remote_host,
                                                 link_clock_us=clock, spread_bursts=not lockstep,
-                                                stagger_us=self.stagger_ticks(k) * vehicle.dt_us, hub=self.hub))
+                                                stagger_us=self.stagger_ticks(k) * vehicle.dt_us, hub=self.hub,
+                                                ftp_root=files(vehicle)))
         except OSError:
             self.close()
             raise

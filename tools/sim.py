@@ -17,6 +17,7 @@ import math
 import os
 import signal
 import sys
+import tempfile
 import time
 from datetime import datetime, timezone
 
@@ -94,8 +95,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fault", action="append", default=[], metavar="KIND:N[=VALUE]@TIME_S",
                         help="inject a fault at a simulated time: motor_stop, motor_stuck, thrust_scale (VALUE: "
                              "k_f factor), servo_stuck (VALUE: angle [rad]), servo_slow of rotor or servo N 1-4; or "
-                             "{gyro,accel,mag,baro,gps}_{off,stuck,garbage,drift} with N 1 (repeatable; every "
-                             "vehicle; a fault the vehicle would refuse stops the start)")
+                             "{gyro,accel,mag,baro,gps}_{off,stuck,garbage,drift} or battery_{empty,ok} with N 1 "
+                             "(repeatable; every vehicle; a fault the vehicle would refuse stops the start)")
+    parser.add_argument("--ftp-root", default=None, metavar="DIR",
+                        help="the vehicle's files for MAVLink FTP, as PX4 SITL's rootfs (a fleet's vehicle: "
+                             "DIR/<system id>; default: an empty temporary directory, removed at the stop)")
     parser.add_argument("--duration", type=float, default=None, help="stop after this much simulated time [s]")
     parser.add_argument("--stop-with-parent", type=int, default=None, metavar="PID",
                         help="stop when process PID, which started this one, ends, however it ends (Linux; the "
@@ -295,6 +299,10 @@ def _print_banner(args: argparse.Namespace, links: fleet.FleetLinks, ports: Sitl
         print(f"  ground stations on {args.remote}:{ports.gcs_remote} see every vehicle (by system id); each "
               f"API link sends to its own port (MAVSDK udpin://{args.remote}:PORT; pymavlink udpin:{args.remote}:PORT)")
     print("  or send to the vehicle's address from anywhere (pymavlink udpout:HOST:PORT): it answers the sender")
+    ftp = links.bridges[0].core.ftp
+    if ftp:
+        where = ftp[0].root if len(f) == 1 else ftp[0].root.parent / "<system id>"
+        print(f"  files (MAVLink FTP): {where}{'' if args.ftp_root else ', removed at the stop'}")
     if links.publishers:
         listen = args.zenoh_listen or [zenoh_config.vehicle_endpoint(args.instance)]
         ids = (f"{f.vehicles[0].system_id}" if len(f) == 1
@@ -314,6 +322,11 @@ def run(args: argparse.Namespace) -> int:
         positions = _positions(args)
         overrides = parameter_overrides(args)
         faults = [parse_fault(f) for f in args.fault]
+        if args.ftp_root is not None:
+            try:
+                os.makedirs(args.ftp_root, exist_ok=True)
+            except OSError as exc:
+                raise ValueError(f"--ftp-root {args.ftp_root!r}: {exc.strerror}") from None
         kernels.ensure(lambda text: print(f"tiltquad sim: {text}", flush=True))
         kernels.preload()
         vehicles = fleet.make_vehicles(args.instance, overrides, positions, realtime=not args.lockstep)
@@ -321,8 +334,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"tiltquad sim: {exc}", file=sys.stderr)
         return 2
     ports = _ports(args)
+    if args.ftp_root is not None:
+        return _run(args, vehicles, ports, positions, faults, args.ftp_root)
+    with tempfile.TemporaryDirectory(prefix="tiltquad-files-") as scratch:
+        return _run(args, vehicles, ports, positions, faults, scratch)
+
+
+def _run(args: argparse.Namespace, vehicles, ports: SitlPorts, positions, faults, ftp_root: str) -> int:
     try:
-        links = fleet.FleetLinks(vehicles, ports, lockstep=args.lockstep, host=args.address, remote_host=args.remote)
+        links = fleet.FleetLinks(vehicles, ports, lockstep=args.lockstep, host=args.address, remote_host=args.remote,
+                                 ftp_root=ftp_root)
     except OSError as exc:
         given = [f"--{n}" for n in ("gcs-port", "api-port") if getattr(args, n.replace("-", "_")) is not None]
         hint = (f"is a port of {' or '.join(given)} taken?" if given else

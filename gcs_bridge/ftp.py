@@ -1,0 +1,296 @@
+"""MAVLink FTP (FILE_TRANSFER_PROTOCOL) on one link, as PX4's mavlink_ftp.cpp serves it: the
+vehicle's files are a directory on the host (PX4 SITL's rootfs: `tiltquad sim --ftp-root`).
+
+Sans I/O: `handle` takes a request's 251-byte payload and returns the replies' payloads. The
+payload starts with PX4's 12-byte header (seq, session, opcode, size, req_opcode,
+burst_complete, padding, offset) and carries up to MAX_DATA bytes. As on PX4: one session (an
+open file) at a time, closed after SESSION_IDLE_US without a request; a repeated request (its
+seq the last reply's less one) gets the last reply again when that was a short one (no data
+but a size or an error), which PX4 keeps because resending it has no side effect; a burst read
+streams the file from the offset, BURST_BYTES a burst (the last packet says burst_complete),
+then a NAK EOF at the end of the file; CRC32 is MAVLink's (crc32part from 0, no final xor).
+Unlike PX4 on Linux, a path cannot leave the root ("../..", a symlink out): FailFileProtected.
+"""
+
+from __future__ import annotations
+
+import errno
+import os
+import struct
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+#: The payload's header (PX4's PayloadHeader, packed) and its data [bytes].
+HEADER = struct.Struct("<HBBBBBBI")
+PAYLOAD_BYTES = 251
+MAX_DATA = PAYLOAD_BYTES - HEADER.size
+#: A session without a request for this long is closed (PX4: 10 s) [us].
+SESSION_IDLE_US = 10_000_000
+#: A burst read sends at most this much before it says burst_complete (PX4's 35 kB chunks) [bytes].
+BURST_BYTES = 35_000
+
+# Opcodes (PX4's MavlinkFTP::Opcode)
+NONE, TERMINATE_SESSION, RESET_SESSIONS, LIST_DIRECTORY, OPEN_FILE_RO, READ_FILE, CREATE_FILE = range(7)
+WRITE_FILE, REMOVE_FILE, CREATE_DIRECTORY, REMOVE_DIRECTORY, OPEN_FILE_WO, TRUNCATE_FILE, RENAME = range(7, 14)
+CALC_FILE_CRC32, BURST_READ_FILE = 14, 15
+ACK, NAK = 128, 129
+# Error codes (MavlinkFTP::ErrorCode), in a NAK's data[0]; FAIL_ERRNO carries errno in data[1].
+(ERR_NONE, ERR_FAIL, ERR_FAIL_ERRNO, ERR_INVALID_DATA_SIZE, ERR_INVALID_SESSION, ERR_NO_SESSIONS_AVAILABLE,
+ ERR_EOF, ERR_UNKNOWN_COMMAND, ERR_FAIL_FILE_EXISTS, ERR_FAIL_FILE_PROTECTED, ERR_FILE_NOT_FOUND) = range(11)
+
+
+class FtpError(Exception):
+    """A request that fails: its error code, and errno for ERR_FAIL_ERRNO."""
+
+    def __init__(self, code: int, errno_value: int = 0) -> None:
+        super().__init__(code, errno_value)
+        self.code, self.errno_value = code, errno_value
+
+    @staticmethod
+    def of(exc: OSError) -> FtpError:
+        """PX4's reading of an errno: EEXIST and ENOENT have codes of their own."""
+        if exc.errno == errno.EEXIST:
+            return FtpError(ERR_FAIL_FILE_EXISTS)
+        if exc.errno == errno.ENOENT:
+            return FtpError(ERR_FILE_NOT_FOUND)
+        return FtpError(ERR_FAIL_ERRNO, (exc.errno or 0) & 0xFF)
+
+
+@dataclass
+class Request:
+    seq: int
+    session: int
+    opcode: int
+    size: int
+    req_opcode: int
+    burst_complete: int
+    offset: int
+    data: bytes
+
+    @staticmethod
+    def parse(payload: bytes) -> Request:
+        payload = bytes(payload).ljust(PAYLOAD_BYTES, b"\0")
+        seq, session, opcode, size, req_opcode, burst, _pad, offset = HEADER.unpack_from(payload)
+        return Request(seq, session, opcode, size, req_opcode, burst, offset, payload[HEADER.size:])
+
+    def text(self, start: int = 0) -> str:
+        """A NUL-terminated string of the data from `start` (within size, as PX4 terminates it)."""
+        raw = self.data[start:min(self.size, MAX_DATA - 1)]
+        return raw.split(b"\0", 1)[0].decode("utf-8", errors="replace")
+
+
+def reply(seq: int, session: int, opcode: int, req_opcode: int, offset: int, data: bytes = b"",
+          burst_complete: int = 0) -> bytes:
+    return HEADER.pack(seq & 0xFFFF, session, opcode, len(data), req_opcode, burst_complete, 0, offset) + \
+        data.ljust(MAX_DATA, b"\0")
+
+
+def crc32(data: bytes, crc: int = 0) -> int:
+    """MAVLink's CRC32 (PX4's crc32part, MAVSDK's Crc32): zlib's polynomial, from `crc` without
+    zlib's inversions."""
+    return zlib.crc32(data, crc ^ 0xFFFFFFFF) ^ 0xFFFFFFFF
+
+
+@dataclass
+class _Session:
+    fd: int
+    file_size: int
+    writable: bool
+
+
+class FtpServer:
+    """The FTP server of one link over the files under `root` (made if missing)."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self._real_root = os.path.realpath(self.root)
+        self._session: _Session | None = None
+        self._last_request_us = 0
+        self._last_reply: bytes | None = None
+
+    def close(self) -> None:
+        self._close_session()
+
+    def handle(self, payload: bytes, now_us: int) -> list[bytes]:
+        """The replies to one request's payload [now_us: the link clock, for the idle session]."""
+        req = Request.parse(payload)
+        if self._session is not None and now_us - self._last_request_us > SESSION_IDLE_US:
+            self._close_session()
+            self._last_reply = None
+        self._last_request_us = now_us
+        last = self._last_reply
+        if last is not None and (req.seq + 1) & 0xFFFF == HEADER.unpack_from(last)[0]:
+            return [last]                          # our reply was lost: the same again
+        if req.opcode == BURST_READ_FILE:
+            self._last_reply = None
+            try:
+                return self._burst(req)
+            except FtpError as exc:
+                return [self._nak(req, exc)]
+        try:
+            session, data, offset = self._work(req)
+            out = reply(req.seq + 1, session, ACK, req.opcode, offset, data)
+        except FtpError as exc:
+            out = self._nak(req, exc)
+        _, _, opcode, size = HEADER.unpack_from(out)[:4]
+        error = out[HEADER.size] if opcode == NAK else ERR_NONE
+        self._last_reply = out if size <= 4 and error != ERR_NO_SESSIONS_AVAILABLE else None
+        return [out]
+
+    # ----------------------------------------------------------------- the requests
+
+    def _work(self, req: Request) -> tuple[int, bytes, int]:
+        """(session, data, offset) of an ACK to `req`; FtpError for a NAK."""
+        if req.size > MAX_DATA:
+            raise FtpError(ERR_INVALID_DATA_SIZE)
+        op = req.opcode
+        if op == NONE:
+            return req.session, b"", req.offset
+        if op in (TERMINATE_SESSION, RESET_SESSIONS):
+            if op == TERMINATE_SESSION and (req.session != 0 or self._session is None):
+                raise FtpError(ERR_INVALID_SESSION)
+            self._close_session()
+            return req.session, b"", req.offset
+        if op == LIST_DIRECTORY:
+            return req.session, self._list(req), req.offset
+        if op in (OPEN_FILE_RO, CREATE_FILE, OPEN_FILE_WO):
+            return 0, self._open(req), req.offset
+        if op == READ_FILE:
+            return req.session, self._read(req, req.offset, req.size), req.offset
+        if op == WRITE_FILE:
+            return req.session, self._write(req), req.offset
+        if op == CALC_FILE_CRC32:
+            return req.session, struct.pack("<I", self._crc32(self._path(req.text()))), req.offset
+        self._modify(req)
+        return req.session, b"", req.offset
+
+    def _list(self, req: Request) -> bytes:
+        """Entries from the offset-th, as readdir gives them to PX4 ("." and ".." first, sent as
+        skips): F<name>\\t<size>, D<name>, each NUL-terminated, while they fit."""
+        path = self._path(req.text())
+        try:
+            names = [".", ".."] + sorted(os.listdir(path))
+        except OSError as exc:
+            raise FtpError(ERR_FILE_NOT_FOUND) from exc
+        out = b""
+        for name in names[req.offset:]:
+            full = os.path.join(path, name)
+            if name in (".", "..") or not (os.path.isfile(full) or os.path.isdir(full)):
+                entry = b"S"
+            elif os.path.isdir(full):
+                entry = b"D" + os.fsencode(name)
+            else:
+                entry = b"F" + os.fsencode(name) + b"\t" + str(os.path.getsize(full)).encode()
+            if len(out) + len(entry) + 1 > MAX_DATA:
+                break
+            out += entry + b"\0"
+        if not out:
+            raise FtpError(ERR_EOF)
+        return out
+
+    def _open(self, req: Request) -> bytes:
+        if self._session is not None:
+            raise FtpError(ERR_NO_SESSIONS_AVAILABLE)
+        path = self._path(req.text())
+        flags = {OPEN_FILE_RO: os.O_RDONLY, CREATE_FILE: os.O_CREAT | os.O_TRUNC | os.O_WRONLY,
+                 OPEN_FILE_WO: os.O_CREAT | os.O_WRONLY}[req.opcode]
+        try:
+            size = os.stat(path).st_size if os.path.exists(path) else 0     # as PX4: before a truncation
+            fd = os.open(path, flags, 0o666)
+        except OSError as exc:
+            raise FtpError.of(exc) from exc
+        self._session = _Session(fd, size, req.opcode != OPEN_FILE_RO)
+        return struct.pack("<I", size)
+
+    def _open_session(self, req: Request) -> _Session:
+        if req.session != 0 or self._session is None:
+            raise FtpError(ERR_INVALID_SESSION)
+        return self._session
+
+    def _read(self, req: Request, offset: int, size: int) -> bytes:
+        session = self._open_session(req)
+        if offset >= session.file_size:
+            raise FtpError(ERR_EOF)
+        try:
+            return os.pread(session.fd, min(size, MAX_DATA), offset)
+        except OSError as exc:
+            raise FtpError.of(exc) from exc
+
+    def _burst(self, req: Request) -> list[bytes]:
+        """Data packets from the offset, BURST_BYTES at most (the last with burst_complete), or
+        to the end of the file and then a NAK EOF."""
+        session = self._open_session(req)
+        out, offset, seq = [], req.offset, req.seq + 1
+        while offset < session.file_size:
+            data = self._read(req, offset, MAX_DATA)
+            sent = offset + len(data) - req.offset
+            done = sent >= BURST_BYTES and offset + len(data) < session.file_size
+            out.append(reply(seq, 0, ACK, BURST_READ_FILE, offset, data, burst_complete=int(done)))
+            seq, offset = seq + 1, offset + len(data)
+            if done:
+                return out
+        out.append(reply(seq, 0, NAK, BURST_READ_FILE, offset, bytes((ERR_EOF,))))
+        return out
+
+    def _write(self, req: Request) -> bytes:
+        session = self._open_session(req)
+        if not session.writable:
+            raise FtpError(ERR_FAIL_ERRNO, errno.EBADF)
+        try:
+            written = os.pwrite(session.fd, req.data[:req.size], req.offset)
+        except OSError as exc:
+            raise FtpError.of(exc) from exc
+        return struct.pack("<I", written)
+
+    def _modify(self, req: Request) -> None:
+        """Remove, make or remove a directory, truncate, rename; FtpError if the opcode is none of them."""
+        op = req.opcode
+        if op not in (REMOVE_FILE, CREATE_DIRECTORY, REMOVE_DIRECTORY, TRUNCATE_FILE, RENAME):
+            raise FtpError(ERR_UNKNOWN_COMMAND)
+        path = self._path(req.text())
+        try:
+            if op == REMOVE_FILE:
+                os.unlink(path)
+            elif op == CREATE_DIRECTORY:
+                os.mkdir(path)
+            elif op == REMOVE_DIRECTORY:
+                os.rmdir(path)
+            elif op == TRUNCATE_FILE:
+                os.truncate(path, req.offset)
+            else:
+                first = req.text()
+                if len(first.encode()) + 2 >= req.size:
+                    raise FtpError(ERR_FAIL_ERRNO, errno.EINVAL)
+                os.rename(path, self._path(req.text(len(first.encode()) + 1)))
+        except OSError as exc:
+            raise FtpError.of(exc) from exc
+
+    def _crc32(self, path: str) -> int:
+        try:
+            with open(path, "rb") as f:
+                crc = 0
+                while chunk := f.read(1 << 16):
+                    crc = crc32(chunk, crc)
+                return crc
+        except OSError as exc:
+            raise FtpError.of(exc) from exc
+
+    # ----------------------------------------------------------------- internals
+
+    def _path(self, path: str) -> str:
+        """The host path of a request's path, which may not leave the root."""
+        full = os.path.realpath(os.path.join(self._real_root, path.lstrip("/")))
+        if full != self._real_root and not full.startswith(self._real_root + os.sep):
+            raise FtpError(ERR_FAIL_FILE_PROTECTED)
+        return full
+
+    def _nak(self, req: Request, exc: FtpError) -> bytes:
+        data = bytes((exc.code, exc.errno_value)) if exc.code == ERR_FAIL_ERRNO else bytes((exc.code,))
+        return reply(req.seq + 1, req.session, NAK, req.opcode, req.offset, data)
+
+    def _close_session(self) -> None:
+        if self._session is not None:
+            os.close(self._session.fd)
+            self._session = None

@@ -10,6 +10,9 @@ but a size or an error), which PX4 keeps because resending it has no side effect
 streams the file from the offset, BURST_BYTES a burst (the last packet says burst_complete),
 then a NAK EOF at the end of the file; CRC32 is MAVLink's (crc32part from 0, no final xor).
 Unlike PX4 on Linux, a path cannot leave the root ("../..", a symlink out): FailFileProtected.
+And a session is known by the id its open request carried (PX4 answers 0 whatever it was, and
+takes only 0): PX4's clients send 0 and read the reply's, the same; MAVProxy 1.8, which keeps
+several sessions and routes the replies by their id, works too.
 """
 
 from __future__ import annotations
@@ -94,6 +97,7 @@ def crc32(data: bytes, crc: int = 0) -> int:
 
 @dataclass
 class _Session:
+    id: int
     fd: int
     file_size: int
     writable: bool
@@ -149,14 +153,14 @@ class FtpServer:
         if op == NONE:
             return req.session, b"", req.offset
         if op in (TERMINATE_SESSION, RESET_SESSIONS):
-            if op == TERMINATE_SESSION and (req.session != 0 or self._session is None):
-                raise FtpError(ERR_INVALID_SESSION)
+            if op == TERMINATE_SESSION:
+                self._open_session(req)
             self._close_session()
             return req.session, b"", req.offset
         if op == LIST_DIRECTORY:
             return req.session, self._list(req), req.offset
         if op in (OPEN_FILE_RO, CREATE_FILE, OPEN_FILE_WO):
-            return 0, self._open(req), req.offset
+            return req.session, self._open(req), req.offset
         if op == READ_FILE:
             return req.session, self._read(req, req.offset, req.size), req.offset
         if op == WRITE_FILE:
@@ -201,11 +205,11 @@ class FtpServer:
             fd = os.open(path, flags, 0o666)
         except OSError as exc:
             raise FtpError.of(exc) from exc
-        self._session = _Session(fd, size, req.opcode != OPEN_FILE_RO)
+        self._session = _Session(req.session, fd, size, req.opcode != OPEN_FILE_RO)
         return struct.pack("<I", size)
 
     def _open_session(self, req: Request) -> _Session:
-        if req.session != 0 or self._session is None:
+        if self._session is None or req.session != self._session.id:
             raise FtpError(ERR_INVALID_SESSION)
         return self._session
 
@@ -227,11 +231,11 @@ class FtpServer:
             data = self._read(req, offset, MAX_DATA)
             sent = offset + len(data) - req.offset
             done = sent >= BURST_BYTES and offset + len(data) < session.file_size
-            out.append(reply(seq, 0, ACK, BURST_READ_FILE, offset, data, burst_complete=int(done)))
+            out.append(reply(seq, session.id, ACK, BURST_READ_FILE, offset, data, burst_complete=int(done)))
             seq, offset = seq + 1, offset + len(data)
             if done:
                 return out
-        out.append(reply(seq, 0, NAK, BURST_READ_FILE, offset, bytes((ERR_EOF,))))
+        out.append(reply(seq, session.id, NAK, BURST_READ_FILE, offset, bytes((ERR_EOF,))))
         return out
 
     def _write(self, req: Request) -> bytes:

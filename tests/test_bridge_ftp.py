@@ -70,6 +70,19 @@ def test_a_file_is_read_in_one_session(client):
     assert (r.opcode, r.data[0]) == (ftp.NAK, ftp.ERR_FILE_NOT_FOUND)
 
 
+def test_a_session_is_known_by_the_id_its_open_carried(client):
+    """PX4's clients open with 0 and read the reply's (0); MAVProxy 1.8 keeps several sessions
+    and routes replies by their id: the reply and the later requests carry the open's."""
+    r = client.one(ftp.OPEN_FILE_RO, path("params.txt"), session=48)
+    assert (r.opcode, r.session) == (ftp.ACK, 48)
+    assert client.one(ftp.READ_FILE, session=0, size=4).data[0] == ftp.ERR_INVALID_SESSION
+    r = client.one(ftp.READ_FILE, session=48, size=4)
+    assert (r.session, payload_of(r)) == (48, b"MPC_")
+    assert {r.session for r in client.ask(ftp.BURST_READ_FILE, session=48)} == {48}
+    assert client.one(ftp.TERMINATE_SESSION, session=0).data[0] == ftp.ERR_INVALID_SESSION
+    assert client.one(ftp.TERMINATE_SESSION, session=48).opcode == ftp.ACK
+
+
 def test_a_burst_streams_the_file_in_bursts_then_eof(client, tmp_path):
     content = os.urandom(100_000)
     (tmp_path / "logs" / "flight.ulg").write_bytes(content)

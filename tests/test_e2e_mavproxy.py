@@ -1,10 +1,8 @@
 """End to end over real UDP with MAVProxy, headless: connects, shows the PX4 mode, downloads the
-parameters, switches mode and arms.
+parameters, switches mode and arms; lists, puts and gets files by MAVLink FTP.
 
-The vehicle has no files and, as a PX4 built without MAVLink FTP, does not answer
-FILE_TRANSFER_PROTOCOL. MAVProxy's param module tries FTP first whatever AUTOPILOT_VERSION says,
-and falls back to PARAM_REQUEST_LIST only after its FTP request timed out (ten retries, a second
-each): with `set param_ftp false` it asks for the list at once, as it would of such a PX4."""
+MAVProxy's param module first asks for ArduPilot's @PARAM/param.pck by FTP: the vehicle, as PX4,
+has no such file (FileNotFound), and MAVProxy falls back to PARAM_REQUEST_LIST at once."""
 
 import queue
 import subprocess
@@ -34,7 +32,7 @@ class Console:
     def start(cls, port: int, cwd) -> "Console":
         """Headless MAVProxy listening for the vehicle's GCS link on `port`, run in `cwd`."""
         return cls(subprocess.Popen([sys.executable, str(MAVPROXY), f"--master=udpin:127.0.0.1:{port}",
-                                     "--no-state", "--cmd", "set param_ftp false"],
+                                     "--no-state"],
                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                     text=True, cwd=cwd))
 
@@ -113,3 +111,21 @@ def test_mavproxy_connects_downloads_parameters_and_arms(tiltquad_sim, tmp_path)
         console.send("arm throttle")
         console.expect("COMPONENT_ARM_DISARM: ACCEPTED")
         console.expect("ARMED")
+
+
+def test_mavproxy_lists_puts_and_gets_the_vehicles_files(tiltquad_sim, tmp_path):
+    root = tmp_path / "rootfs"
+    root.mkdir()
+    (root / "hello.txt").write_text("hello vehicle\n")
+    plan = tmp_path / "plan.txt"
+    plan.write_bytes(bytes(range(256)) * 20)
+    sim = tiltquad_sim("--status-interval", "0", "--ftp-root", str(root))
+    with mavproxy_on(sim, tmp_path) as console:
+        console.expect(f"Received {len(PARAM_SPECS)} parameters", timeout_s=PARAMETERS_WITHIN_S)
+        console.send("ftp list /")
+        console.expect("hello.txt\t14")
+        console.send(f"ftp put {plan} /plan.txt")
+        console.expect("Sent file of length 5120")
+        console.send("ftp get /plan.txt back.txt")
+        console.expect("Wrote 5120 bytes to back.txt")
+    assert (root / "plan.txt").read_bytes() == plan.read_bytes() == (tmp_path / "back.txt").read_bytes()

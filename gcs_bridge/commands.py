@@ -407,7 +407,9 @@ class CommandDispatcher:
         data for send nothing) but the heartbeat, whose rate is fixed; a negative interval stops,
         0 or NaN restores the default, one of _SLOWEST_INTERVAL_US or more (an infinity too) stops;
         params 3, 4 and 7 (a response target) must be unset or 0."""
-        msg_id, reason = self._message_id(cmd.param(1), (PX4_STREAMS | self._streamable) - {M.MAVLINK_MSG_ID_HEARTBEAT})
+        # The versions, which it sends on request only, FAIL as before: it has them, but streams them not.
+        settable = (PX4_STREAMS - self._requestable) | self._streamable
+        msg_id, reason = self._message_id(cmd.param(1), settable - {M.MAVLINK_MSG_ID_HEARTBEAT})
         if msg_id is None:
             return Reply(FAILED, f"Set interval: {reason}", quiet=True)
         if any(math.isfinite(cmd.param(n)) and round(cmd.param(n)) != 0 for n in (3, 4, 7)):

@@ -4,12 +4,17 @@ vehicle's files are a directory on the host (PX4 SITL's rootfs: `tiltquad sim --
 Sans I/O: `handle` takes a request's 251-byte payload and returns the replies' payloads. The
 payload starts with PX4's 12-byte header (seq, session, opcode, size, req_opcode,
 burst_complete, padding, offset) and carries up to MAX_DATA bytes. As on PX4: one session (an
-open file) at a time, closed after SESSION_IDLE_US without a request; a repeated request (its
-seq the last reply's less one) gets the last reply again when that was a short one (no data
-but a size or an error), which PX4 keeps because resending it has no side effect; a burst read
-streams the file from the offset, BURST_BYTES a burst (the last packet says burst_complete),
-then a NAK EOF at the end of the file; CRC32 is MAVLink's (crc32part from 0, no final xor).
-Unlike PX4 on Linux, a path cannot leave the root ("../..", a symlink out): FailFileProtected.
+open file) at a time, closed by the first request after SESSION_IDLE_US without one; a repeated
+request (its seq the last reply's less one) gets the last reply again when that was a short one
+(no data but a size or an error), which PX4 keeps because resending it has no side effect; a
+burst read streams the file from the offset, BURST_BYTES a burst (the last packet says
+burst_complete), then a NAK EOF at the end of the file; a listing is in readdir's order, a
+symlink a skip; CRC32 is MAVLink's (crc32part from 0, no final xor). Paths are bytes (a name
+that is not UTF-8 is read and written as listed).
+Unlike PX4 on Linux, a path cannot leave the root ("../..", a symlink out): FailFileProtected;
+the root itself is not removed or renamed (EBUSY). And, since the server runs in the 1 kHz
+loop where PX4's runs in its MAVLink receiver thread, a request's work is bounded: a burst is
+BURST_BYTES, a file at most MAX_FILE_BYTES (larger: EFBIG), a CRC32 over at most MAX_CRC_BYTES.
 And a session is known by the id its open request carried (PX4 answers 0 whatever it was, and
 takes only 0): PX4's clients send 0 and read the reply's, the same; MAVProxy 1.8, which keeps
 several sessions and routes the replies by their id, works too.
@@ -18,6 +23,7 @@ several sessions and routes the replies by their id, works too.
 from __future__ import annotations
 
 import errno
+import itertools
 import os
 import struct
 import zlib
@@ -30,8 +36,13 @@ PAYLOAD_BYTES = 251
 MAX_DATA = PAYLOAD_BYTES - HEADER.size
 #: A session without a request for this long is closed (PX4: 10 s) [us].
 SESSION_IDLE_US = 10_000_000
-#: A burst read sends at most this much before it says burst_complete (PX4's 35 kB chunks) [bytes].
-BURST_BYTES = 35_000
+#: A burst read sends at most this much before it says burst_complete (PX4's chunks are 35 kB: in the
+#: loop, a request's reads and frames cost about 25 us a packet) [bytes].
+BURST_BYTES = 8192
+#: The largest file served (MAVLink FTP's offsets and sizes are 32 bits) [bytes].
+MAX_FILE_BYTES = 0xFFFFFFFF
+#: The largest file CalcFileCRC32 reads (about 3 ms of the loop's time) [bytes].
+MAX_CRC_BYTES = 1 << 20
 
 # Opcodes (PX4's MavlinkFTP::Opcode)
 NONE, TERMINATE_SESSION, RESET_SESSIONS, LIST_DIRECTORY, OPEN_FILE_RO, READ_FILE, CREATE_FILE = range(7)
@@ -77,10 +88,9 @@ class Request:
         seq, session, opcode, size, req_opcode, burst, _pad, offset = HEADER.unpack_from(payload)
         return Request(seq, session, opcode, size, req_opcode, burst, offset, payload[HEADER.size:])
 
-    def text(self, start: int = 0) -> str:
+    def path(self, start: int = 0) -> bytes:
         """A NUL-terminated string of the data from `start` (within size, as PX4 terminates it)."""
-        raw = self.data[start:min(self.size, MAX_DATA - 1)]
-        return raw.split(b"\0", 1)[0].decode("utf-8", errors="replace")
+        return self.data[start:min(self.size, MAX_DATA - 1)].split(b"\0", 1)[0]
 
 
 def reply(seq: int, session: int, opcode: int, req_opcode: int, offset: int, data: bytes = b"",
@@ -109,7 +119,7 @@ class FtpServer:
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self.root.mkdir(parents=True, exist_ok=True)
-        self._real_root = os.path.realpath(self.root)
+        self._real_root = os.fsencode(os.path.realpath(self.root))
         self._session: _Session | None = None
         self._last_request_us = 0
         self._last_reply: bytes | None = None
@@ -166,30 +176,30 @@ class FtpServer:
         if op == WRITE_FILE:
             return req.session, self._write(req), req.offset
         if op == CALC_FILE_CRC32:
-            return req.session, struct.pack("<I", self._crc32(self._path(req.text()))), req.offset
+            return req.session, struct.pack("<I", self._crc32(self._path(req.path()))), req.offset
         self._modify(req)
         return req.session, b"", req.offset
 
     def _list(self, req: Request) -> bytes:
-        """Entries from the offset-th, as readdir gives them to PX4 ("." and ".." first, sent as
-        skips): F<name>\\t<size>, D<name>, each NUL-terminated, while they fit."""
-        path = self._path(req.text())
+        """Entries from the offset-th, in readdir's order as PX4 lists them ("." and ".." first,
+        sent as skips, and so is anything but a file or a directory, a symlink too):
+        F<name>\\t<size>, D<name>, each NUL-terminated, while they fit."""
+        path = self._path(req.path())
         try:
-            names = [".", ".."] + sorted(os.listdir(path))
+            with os.scandir(path) as entries:
+                out = b"S\0S\0"[2 * min(req.offset, 2):]
+                for entry in itertools.islice(entries, max(req.offset - 2, 0), None):
+                    if entry.is_dir(follow_symlinks=False):
+                        text = b"D" + os.fsencode(entry.name)
+                    elif entry.is_file(follow_symlinks=False):
+                        text = b"F" + os.fsencode(entry.name) + b"\t" + str(entry.stat().st_size).encode()
+                    else:
+                        text = b"S"
+                    if len(out) + len(text) + 1 > MAX_DATA:
+                        break
+                    out += text + b"\0"
         except OSError as exc:
             raise FtpError(ERR_FILE_NOT_FOUND) from exc
-        out = b""
-        for name in names[req.offset:]:
-            full = os.path.join(path, name)
-            if name in (".", "..") or not (os.path.isfile(full) or os.path.isdir(full)):
-                entry = b"S"
-            elif os.path.isdir(full):
-                entry = b"D" + os.fsencode(name)
-            else:
-                entry = b"F" + os.fsencode(name) + b"\t" + str(os.path.getsize(full)).encode()
-            if len(out) + len(entry) + 1 > MAX_DATA:
-                break
-            out += entry + b"\0"
         if not out:
             raise FtpError(ERR_EOF)
         return out
@@ -197,11 +207,13 @@ class FtpServer:
     def _open(self, req: Request) -> bytes:
         if self._session is not None:
             raise FtpError(ERR_NO_SESSIONS_AVAILABLE)
-        path = self._path(req.text())
+        path = self._path(req.path())
         flags = {OPEN_FILE_RO: os.O_RDONLY, CREATE_FILE: os.O_CREAT | os.O_TRUNC | os.O_WRONLY,
                  OPEN_FILE_WO: os.O_CREAT | os.O_WRONLY}[req.opcode]
         try:
             size = os.stat(path).st_size if os.path.exists(path) else 0     # as PX4: before a truncation
+            if size > MAX_FILE_BYTES:
+                raise FtpError(ERR_FAIL_ERRNO, errno.EFBIG)
             fd = os.open(path, flags, 0o666)
         except OSError as exc:
             raise FtpError.of(exc) from exc
@@ -229,6 +241,8 @@ class FtpServer:
         out, offset, seq = [], req.offset, req.seq + 1
         while offset < session.file_size:
             data = self._read(req, offset, MAX_DATA)
+            if not data:                                # the file shrank since it was opened
+                break
             sent = offset + len(data) - req.offset
             done = sent >= BURST_BYTES and offset + len(data) < session.file_size
             out.append(reply(seq, session.id, ACK, BURST_READ_FILE, offset, data, burst_complete=int(done)))
@@ -242,6 +256,8 @@ class FtpServer:
         session = self._open_session(req)
         if not session.writable:
             raise FtpError(ERR_FAIL_ERRNO, errno.EBADF)
+        if req.offset + req.size > MAX_FILE_BYTES:
+            raise FtpError(ERR_FAIL_ERRNO, errno.EFBIG)
         try:
             written = os.pwrite(session.fd, req.data[:req.size], req.offset)
         except OSError as exc:
@@ -253,7 +269,9 @@ class FtpServer:
         op = req.opcode
         if op not in (REMOVE_FILE, CREATE_DIRECTORY, REMOVE_DIRECTORY, TRUNCATE_FILE, RENAME):
             raise FtpError(ERR_UNKNOWN_COMMAND)
-        path = self._path(req.text())
+        path = self._path(req.path())
+        if path == self._real_root and op in (REMOVE_DIRECTORY, RENAME):
+            raise FtpError(ERR_FAIL_ERRNO, errno.EBUSY)
         try:
             if op == REMOVE_FILE:
                 os.unlink(path)
@@ -262,17 +280,19 @@ class FtpServer:
             elif op == REMOVE_DIRECTORY:
                 os.rmdir(path)
             elif op == TRUNCATE_FILE:
-                os.truncate(path, req.offset)
+                os.truncate(path, req.offset)       # at most 2**32 - 1: the offset is 32 bits
             else:
-                first = req.text()
-                if len(first.encode()) + 2 >= req.size:
+                first = req.path()
+                if len(first) + 2 >= req.size:
                     raise FtpError(ERR_FAIL_ERRNO, errno.EINVAL)
-                os.rename(path, self._path(req.text(len(first.encode()) + 1)))
+                os.rename(path, self._path(req.path(len(first) + 1)))
         except OSError as exc:
             raise FtpError.of(exc) from exc
 
-    def _crc32(self, path: str) -> int:
+    def _crc32(self, path: bytes) -> int:
         try:
+            if os.stat(path).st_size > MAX_CRC_BYTES:
+                raise FtpError(ERR_FAIL_ERRNO, errno.EFBIG)
             with open(path, "rb") as f:
                 crc = 0
                 while chunk := f.read(1 << 16):
@@ -283,10 +303,10 @@ class FtpServer:
 
     # ----------------------------------------------------------------- internals
 
-    def _path(self, path: str) -> str:
+    def _path(self, path: bytes) -> bytes:
         """The host path of a request's path, which may not leave the root."""
-        full = os.path.realpath(os.path.join(self._real_root, path.lstrip("/")))
-        if full != self._real_root and not full.startswith(self._real_root + os.sep):
+        full = os.path.realpath(os.path.join(self._real_root, path.lstrip(b"/")))
+        if full != self._real_root and not full.startswith(self._real_root.rstrip(b"/") + b"/"):
             raise FtpError(ERR_FAIL_FILE_PROTECTED)
         return full
 

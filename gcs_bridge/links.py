@@ -111,9 +111,14 @@ class Link:
         return lost, dropped
 
     def queue_params(self, address: Address, count: int) -> None:
-        """The whole table (indices 0..count-1) to `address`, from the start."""
-        self.param_queues.pop(address, None)
-        self.param_queues[address] = deque(range(count))
+        """The whole table (indices 0..count-1) to `address`, from the start. At most
+        MAX_PEERS_PER_LINK lists wait: past that, one to an address that is no peer goes first (an
+        unsigned request, answered with signing on), else the next to be served."""
+        queues = self.param_queues
+        queues.pop(address, None)
+        if len(queues) >= MAX_PEERS_PER_LINK:
+            del queues[next((a for a in queues if a not in self.peers), next(iter(queues)))]
+        queues[address] = deque(range(count))
 
     def take_params(self, n: int) -> list[tuple[Address, int]]:
         """Up to n (to, parameter index), one requester after another."""

@@ -138,15 +138,13 @@ class StreamScheduler:
         self._set(msg_id, max(int(interval), self._min_interval_us), now_us)
         return self._interval[msg_id]
 
-    def set_interval_without_data(self, msg_id: int, interval: int) -> int:
+    def set_interval_without_data(self, msg_id: int, interval: int) -> None:
         """SET_MESSAGE_INTERVAL of a stream the vehicle has no data for: kept, for MESSAGE_INTERVAL,
-        and never due. -1 stops it, and so does 0 (it has no default rate); returns the interval
-        now in force (-1: off)."""
+        and never due. -1 stops it, and so does 0 (it has no default rate)."""
         if interval <= 0:
             self._without_data.pop(msg_id, None)
-            return -1
-        self._without_data[msg_id] = max(int(interval), self._min_interval_us)
-        return self._without_data[msg_id]
+        else:
+            self._without_data[msg_id] = max(int(interval), self._min_interval_us)
 
     def interval(self, msg_id: int) -> int:
         """The interval [us] of a stream, -1 if it is not streaming."""

@@ -8,12 +8,13 @@ in one call of the compiled kernel, and telemetry still goes out on the tick it 
 per poll is bounded: a link handles at most `max_datagrams_per_poll` datagrams and
 `max_frames_per_poll` frames in them (a frame costs tens of microseconds to parse and handle,
 and one datagram can hold thousands), the rest of a datagram past that is dropped. What arrived
-beyond that waits in the link's backlog, in order, for the next polls: a burst (a ground
-station's connect, a script's salvo of commands) loses nothing. A flood does not fill memory:
-a poll reads at most max_datagrams_per_poll + `max_backlog` datagrams, and what finds the backlog
-full (`max_backlog` datagrams, or BACKLOG_BYTES) is dropped; the rest wait in the kernel. What is
-dropped is counted as flood_dropped (a datagram, or the rest of one, each once). The loop never
-blocks on the network.
+beyond that waits in the link's backlog, in order, for the next polls: a burst of up to
+`max_backlog` datagrams (a ground station's connect, a script's salvo of commands) loses
+nothing. A flood does not fill memory: a poll reads at most max_datagrams_per_poll +
+max_backlog datagrams, and what finds the backlog full (max_backlog datagrams, or
+BACKLOG_BYTES) is dropped; the rest wait in the kernel. Links are served in the order their
+sockets were added, whichever has a backlog. What is dropped is counted as flood_dropped (a
+datagram, or the rest of one, each once). The loop never blocks on the network.
 
 In real time the pacer waits for the next tick with `wait`, which answers the first
 datagrams that arrive meanwhile at once (a COMMAND_ACK need not wait for the next tick, as
@@ -71,11 +72,13 @@ class UdpHub:
         self._answered_early = False
         self._deferring: set[UdpBridge] = set()
         self._backlogged: set[tuple[UdpBridge, int]] = set()        # links with datagrams waiting
+        self._rank: dict[tuple[UdpBridge, int], int] = {}           # a link's place in every poll's order
 
     def add(self, bridge: UdpBridge) -> None:
         """Poll a bridge's sockets from now on (UdpBridge does it when made)."""
         self.bridges.append(bridge)
         for index, sock in enumerate(bridge.sockets):
+            self._rank[(bridge, index)] = len(self._rank)
             self._poller.register(sock, select.POLLIN)
             self._owner_of_fd[sock.fileno()] = (bridge, index)
             self._sockets.append(sock)
@@ -87,6 +90,7 @@ class UdpHub:
         self.bridges.remove(bridge)
         self._deferring.discard(bridge)
         self._backlogged = {(b, i) for b, i in self._backlogged if b is not bridge}
+        self._rank = {link: rank for link, rank in self._rank.items() if link[0] is not bridge}
         for sock in bridge.sockets:
             self._poller.unregister(sock)
             del self._owner_of_fd[sock.fileno()]
@@ -108,9 +112,9 @@ class UdpHub:
         for bridge in touched:
             bridge.handle_deferred()
         self._deferring.clear()
-        ready = dict.fromkeys(self._backlogged)
-        ready.update((self._owner_of_fd[fd], None) for fd, _events in self._poller.poll(0))
-        for bridge, index in ready:
+        ready = set(self._backlogged)
+        ready.update(self._owner_of_fd[fd] for fd, _events in self._poller.poll(0))
+        for bridge, index in sorted(ready, key=self._rank.__getitem__):
             if bridge.receive(index):
                 self._backlogged.add((bridge, index))
             else:
@@ -140,7 +144,7 @@ class UdpHub:
         answered = []
         for sock in readable:
             bridge, index = self._owner_of_fd[sock.fileno()]
-            if bridge.receive(index, None if left_s >= EARLY_ANSWER_MIN_S else deadline_s):
+            if bridge.receive(index, None if left_s >= EARLY_ANSWER_MIN_S else deadline_s, early=True):
                 self._backlogged.add((bridge, index))
             else:
                 self._backlogged.discard((bridge, index))
@@ -160,6 +164,8 @@ class UdpBridge:
                  max_backlog: int = MAX_BACKLOG) -> None:
         if len(binds) != len(core.links):
             raise ValueError(f"{len(core.links)} links need {len(core.links)} addresses, got {len(binds)}")
+        if max_backlog < max_datagrams_per_poll:
+            raise ValueError(f"a backlog of {max_backlog} datagrams cannot hold a poll's {max_datagrams_per_poll}")
         self.core = core
         self.hub = UdpHub() if hub is None else hub
         self._max_datagrams = max_datagrams_per_poll
@@ -240,17 +246,19 @@ class UdpBridge:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def receive(self, index: int, asks_until_s: float | None = None) -> bool:
+    def receive(self, index: int, asks_until_s: float | None = None, early: bool = False) -> bool:
         """Read link `index`'s socket into its backlog, then hand the core up to max_datagrams of
-        it holding up to max_frames; whether some still wait. asks_until_s [s, time.monotonic]: only
-        what asks something of the links is answered, and no datagram is read after that time or
-        once the core keeps one back; nothing while a backlog waits (it goes first, at the poll)."""
+        it holding up to max_frames; whether some still wait. early (the wait's answer between
+        ticks): read no more than it hands over, the rest waits in the kernel. asks_until_s [s,
+        time.monotonic]: only what asks something of the links is answered, and no datagram is
+        read after that time or once the core keeps one back; nothing while a backlog waits (it
+        goes first, at the poll)."""
         backlog = self._backlogs[index]
         if asks_until_s is not None:
             if not backlog:
                 self._answer_asks(index, asks_until_s)
             return bool(backlog)
-        self._read_backlog(index)
+        self._read_backlog(index, self._max_datagrams if early else self._max_datagrams + self._max_backlog)
         frames_left = self._max_frames
         for _ in range(min(self._max_datagrams, len(backlog))):
             data, address = backlog.popleft()
@@ -260,12 +268,12 @@ class UdpBridge:
                 break
         return bool(backlog)
 
-    def _read_backlog(self, index: int) -> None:
-        """What the socket holds, up to max_datagrams + max_backlog datagrams, onto the backlog;
-        what finds it full is dropped (counted once a poll)."""
+    def _read_backlog(self, index: int, most: int) -> None:
+        """What the socket holds, up to `most` datagrams, onto the backlog; what finds it full is
+        dropped (counted once a poll)."""
         sock, backlog = self.sockets[index], self._backlogs[index]
         dropped = 0
-        for _ in range(self._max_datagrams + self._max_backlog):
+        for _ in range(most):
             try:
                 data, address = sock.recvfrom(MAX_DATAGRAM_BYTES)
             except BlockingIOError:
@@ -281,6 +289,8 @@ class UdpBridge:
             self.core.flooded(index, dropped)
 
     def _answer_asks(self, index: int, asks_until_s: float) -> None:
+        """Up to max_datagrams straight from the socket, answered while they only ask something
+        of the links and there is time (receive's asks_until_s)."""
         sock = self.sockets[index]
         frames_left = self._max_frames
         for _ in range(self._max_datagrams):

@@ -339,8 +339,11 @@ def test_streams_px4_has_and_the_vehicle_has_no_data_for(h):
     assert h.api.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_RC_CHANNELS, -1).result == 0
     h.api.command(M.MAV_CMD_GET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_RC_CHANNELS)
     assert h.api.take("MESSAGE_INTERVAL")[0].interval_us == 0
-    # A message PX4 has no stream for (RAW_IMU) still FAILS.
+    # A message PX4 has no stream for (RAW_IMU) still FAILS, and so does AUTOPILOT_VERSION, which the
+    # vehicle has but sends on request only (not a silent stream).
     assert h.api.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_RAW_IMU, 1000).result == M.MAV_RESULT_FAILED
+    assert h.api.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                         1e6).result == M.MAV_RESULT_FAILED
 
 
 def test_message_intervals_past_an_int32_as_px4(h):
@@ -565,6 +568,23 @@ def test_parameter_lists_are_sent_one_requester_after_another(h):
     h.gcs.send(M.MAVLink_param_request_list_message(1, 1))
     h.gcs.take()
     # Its list among at most 8: the whole table within 8 lists' time, not behind 30.
+    h.step(MAX_PEERS_PER_LINK * len(PARAM_SPECS) / PARAM_VALUES_PER_S + 0.05)
+    assert {v.param_index for v in h.gcs.take("PARAM_VALUE")} == set(range(len(PARAM_SPECS)))
+
+
+def test_with_signing_unsigned_parameter_lists_cannot_crowd_out_a_signed_ground_station(h):
+    """Unsigned PARAM_REQUEST_LISTs are answered (they only ask), from addresses that are no
+    peers: at most MAX_PEERS_PER_LINK lists wait, theirs dropped before a peer's."""
+    key = signing_key_from_passphrase("secret")
+    h.core.enable_signing(key, timestamp_10us=10)
+    h.gcs.codec.enable_signing(key, timestamp_10us=100)
+    h.gcs.send(M.MAVLink_heartbeat_message(6, 8, 0, 0, 0, 3))           # a peer
+    h.gcs.send(M.MAVLink_param_request_list_message(1, 1))
+    for port in range(42000, 42300):
+        h.client(0, ("127.0.0.1", port)).send(M.MAVLink_param_request_list_message(1, 1))
+    assert len(h.core.links[0].param_queues) <= MAX_PEERS_PER_LINK
+    assert GCS_REMOTE in h.core.links[0].param_queues
+    h.gcs.take()
     h.step(MAX_PEERS_PER_LINK * len(PARAM_SPECS) / PARAM_VALUES_PER_S + 0.05)
     assert {v.param_index for v in h.gcs.take("PARAM_VALUE")} == set(range(len(PARAM_SPECS)))
 

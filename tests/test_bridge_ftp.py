@@ -1,5 +1,6 @@
 """gcs_bridge.ftp: MAVLink FTP requests and replies as PX4's mavlink_ftp.cpp makes them, on real files."""
 
+import errno
 import os
 import struct
 
@@ -48,8 +49,10 @@ def client(tmp_path):
 def test_a_directory_lists_as_px4_lists_it(client):
     r = client.one(ftp.LIST_DIRECTORY, path("/"))
     assert (r.opcode, r.req_opcode, r.seq) == (ftp.ACK, ftp.LIST_DIRECTORY, 1)
-    # readdir's "." and ".." come as skips, then the entries: D<name>, F<name>\t<size>.
-    assert payload_of(r) == b"S\0S\0Dlogs\0Fparams.txt\t16\0"
+    # readdir's "." and ".." come as skips, then the entries in readdir's order: D<name>, F<name>\t<size>.
+    entries = payload_of(r).split(b"\0")[:-1]
+    assert entries[:2] == [b"S", b"S"] and sorted(entries[2:]) == [b"Dlogs", b"Fparams.txt\t16"]
+    assert client.one(ftp.LIST_DIRECTORY, path("/"), offset=3).data[:entries[3].__len__()] == entries[3]
     r = client.one(ftp.LIST_DIRECTORY, path("/"), offset=4)                  # past the last: EOF
     assert (r.opcode, payload_of(r)) == (ftp.NAK, bytes((ftp.ERR_EOF,)))
     r = client.one(ftp.LIST_DIRECTORY, path("/nowhere"))
@@ -99,7 +102,8 @@ def test_a_burst_streams_the_file_in_bursts_then_eof(client, tmp_path):
             assert replies[-1].data[0] == ftp.ERR_EOF and not any(r.burst_complete for r in data)
             break
         assert replies[-1].burst_complete and ftp.BURST_BYTES <= sum(r.size for r in data) < ftp.BURST_BYTES + MAX_DATA
-    assert got == content and bursts == 3
+    per_burst = -(-ftp.BURST_BYTES // MAX_DATA) * MAX_DATA              # whole packets past BURST_BYTES
+    assert got == content and bursts == -(-len(content) // per_burst)
 
 
 def test_files_and_directories_are_made_written_and_removed(client, tmp_path):
@@ -128,12 +132,47 @@ def test_a_path_cannot_leave_the_root(client, tmp_path):
     outside = tmp_path.parent / "outside.txt"
     outside.write_bytes(b"secret")
     (tmp_path / "link").symlink_to(outside)
+    listed = payload_of(client.one(ftp.LIST_DIRECTORY, path("/"))).split(b"\0")
+    assert not any(b"link" in e for e in listed) and listed.count(b"S") == 3      # a symlink: a skip, as PX4
     for request in ((ftp.OPEN_FILE_RO, path("../outside.txt")), (ftp.OPEN_FILE_RO, path("/link")),
                     (ftp.REMOVE_FILE, path("../../etc/passwd")), (ftp.LIST_DIRECTORY, path("/..")),
                     (ftp.RENAME, path("params.txt") + path("../stolen.txt"))):
         r = client.one(*request)
         assert (r.opcode, r.data[0]) == (ftp.NAK, ftp.ERR_FAIL_FILE_PROTECTED), request
     assert outside.read_bytes() == b"secret" and (tmp_path / "params.txt").exists()
+    for request in ((ftp.REMOVE_DIRECTORY, path("/")), (ftp.RENAME, path(".") + path("elsewhere"))):
+        r = client.one(*request)                                 # the root itself stays
+        assert (r.opcode, payload_of(r)) == (ftp.NAK, bytes((ftp.ERR_FAIL_ERRNO, errno.EBUSY))), request
+    assert tmp_path.is_dir()
+
+
+def test_a_request_is_bounded_work_for_the_loop(client, tmp_path):
+    """The server runs in the 1 kHz loop: a file that shrank under a burst ends it, a CRC32 reads
+    at most MAX_CRC_BYTES, no file grows past MAVLink FTP's 32 bits."""
+    (tmp_path / "log.bin").write_bytes(os.urandom(5000))
+    assert client.one(ftp.OPEN_FILE_RO, path("log.bin")).opcode == ftp.ACK
+    os.truncate(tmp_path / "log.bin", 1000)                       # shrunk since it was opened
+    replies = client.ask(ftp.BURST_READ_FILE)
+    assert sum(r.size for r in replies if r.opcode == ftp.ACK) == 1000 and replies[-1].data[0] == ftp.ERR_EOF
+    client.one(ftp.TERMINATE_SESSION)
+    os.truncate(tmp_path / "log.bin", ftp.MAX_CRC_BYTES + 1)
+    r = client.one(ftp.CALC_FILE_CRC32, path("log.bin"))
+    assert (r.opcode, payload_of(r)) == (ftp.NAK, bytes((ftp.ERR_FAIL_ERRNO, errno.EFBIG)))
+    assert client.one(ftp.OPEN_FILE_WO, path("log.bin")).opcode == ftp.ACK
+    r = client.one(ftp.WRITE_FILE, b"xy", offset=ftp.MAX_FILE_BYTES - 1)
+    assert (r.opcode, payload_of(r)) == (ftp.NAK, bytes((ftp.ERR_FAIL_ERRNO, errno.EFBIG)))
+
+
+def test_a_name_that_is_not_utf8_is_served_as_listed(client, tmp_path):
+    name = b"caf\xe9.txt"                                        # Latin-1, not UTF-8
+    with open(os.path.join(os.fsencode(tmp_path), name), "wb") as f:
+        f.write(b"12345")
+    assert b"F" + name + b"\t5" in payload_of(client.one(ftp.LIST_DIRECTORY, path("/"))).split(b"\0")
+    r = client.one(ftp.OPEN_FILE_RO, b"/" + name + b"\0")
+    assert r.opcode == ftp.ACK and struct.unpack("<I", payload_of(r)) == (5,)
+    client.one(ftp.TERMINATE_SESSION)
+    assert client.one(ftp.RENAME, b"/" + name + b"\0" + b"/" + name + b".old\0").opcode == ftp.ACK
+    assert os.path.exists(os.path.join(os.fsencode(tmp_path), name + b".old"))
 
 
 def test_a_repeated_request_gets_the_same_reply_and_an_idle_session_closes(client):

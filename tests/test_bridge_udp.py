@@ -204,7 +204,38 @@ def test_a_flood_while_waiting_is_bounded_too(rig):
     bridge.wait(1.0)
     bridge.wait(1e-3)
     stats = bridge.core.stats
-    assert stats["rx_datagrams"] == 16 and stats["flood_dropped"] == 16
+    # Between ticks a poll's share is read and answered, no more: the rest waits for the poll.
+    assert stats["rx_datagrams"] == 16 and stats["flood_dropped"] == 0
+    vehicle.step(1)
+    assert bridge.core.stats["rx_datagrams"] == 32 and bridge.core.stats["flood_dropped"] == 16
+
+
+def test_backlogged_links_are_served_in_the_order_they_were_added():
+    """Lockstep is deterministic for a given arrival order: with both links backlogged, the GCS
+    link's commands reach the vehicle before the API link's, whatever the objects' addresses."""
+    vehicle = Vehicle()
+    listeners = [client_socket(), client_socket()]
+    core = BridgeCore(vehicle, [LinkConfig("gcs", GCS_LINK_RATES_HZ, listeners[0].getsockname()),
+                                LinkConfig("api", GCS_LINK_RATES_HZ, listeners[1].getsockname())])
+    bridge = UdpBridge(core, [(LOOPBACK, 0), (LOOPBACK, 0)], max_datagrams_per_poll=16, max_backlog=256)
+    bridge.attach(vehicle)
+    order = []
+    dispatch = core._dispatch
+    core._dispatch = lambda link, msg, address: (order.append(link.index), dispatch(link, msg, address))
+    try:
+        codec = Codec(255, 190)
+        ping = codec.encode(M.MAVLink_command_long_message(1, 1, M.MAV_CMD_GET_MESSAGE_INTERVAL, 0, 30,
+                                                           0, 0, 0, 0, 0, 0))
+        for link in (1, 0):                                      # the API link's arrive first
+            for _ in range(40):
+                listeners[link].sendto(ping, bridge.local_addresses[link])
+        for _ in range(4):
+            vehicle.step(1)
+        assert order == [0] * 16 + [1] * 16 + [0] * 16 + [1] * 16 + [0] * 8 + [1] * 8
+    finally:
+        bridge.close()
+        for listener in listeners:
+            listener.close()
 
 
 def test_a_burst_waits_in_the_backlog_and_loses_nothing(rig):

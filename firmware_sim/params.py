@@ -238,6 +238,11 @@ PARAM_SPECS: tuple[ParamSpec, ...] = tuple([
     _float("SIM_MAG_OFFSET_X", 0.0, "gauss", -2.0, 2.0, "Magnetometer offset, body x"),
     _float("SIM_MAG_OFFSET_Y", 0.0, "gauss", -2.0, 2.0, "Magnetometer offset, body y"),
     _float("SIM_MAG_OFFSET_Z", 0.0, "gauss", -2.0, 2.0, "Magnetometer offset, body z"),
+    # The firmware's calibration of its IMU (PX4's names and frame, FRD; firmware_sim.calibration)
+    *(_float(f"CAL_GYRO0_{a}OFF", 0.0, "rad/s", -10.0, 10.0, f"Gyro offset the IMU subtracts, {a.lower()} (FRD)")
+      for a in "XYZ"),
+    *(_float(f"SENS_BOARD_{a}_OFF", 0.0, "deg", -180.0, 180.0, f"Board rotation offset, {what} (FRD)")
+      for a, what in (("X", "roll"), ("Y", "pitch"), ("Z", "yaw"))),
     _int("SENS_EN_BAROSIM", 1, "", 0, 1, "1: the simulated barometer is fitted", live=False),
     _float("SENS_BARO_RATE", 20.0, "Hz", 1.0, 200.0, "Barometer sample rate (PX4 default)", live=False),
     _float("SIM_BARO_NOISE", 1.0, "Pa", 0.0, 100.0, "Barometer noise, standard deviation (PX4 sensor_baro_sim)"),

@@ -7,7 +7,9 @@ and default parameters (docs/sensors.md says where each comes from):
                 counted); the bias a Gauss-Markov process from a turn-on value (PX4's Gazebo IMU
                 plugin, ADIS16448 defaults), stepped every BIAS_STEP_TICKS ticks with its exact
                 discrete transition; and PX4's vibration metrics of what they deliver (VehicleIMU:
-                the length of the change from one sample to the next, filtered 0.99 / 0.01);
+                the length of the change from one sample to the next, filtered 0.99 / 0.01); then
+                the firmware's calibration, as PX4's sensors module applies it: the gyro less
+                CAL_GYRO0_*OFF, both turned by the board's rotation SENS_BOARD_*_OFF;
   magnetometer  Earth's field at home in the body, + offsets + white noise (PX4 sensor_mag_sim);
   barometer     the standard atmosphere at the plant's altitude + white noise + drift + offset
                 (PX4 sensor_baro_sim);
@@ -31,7 +33,7 @@ import math
 import numpy as np
 from numba import njit
 
-from controller.rotations import quat_to_rot_rows
+from controller.rotations import euler_rpy_to_rot, quat_to_rot_rows
 
 #: Sensor codes: the index into the per-sensor arrays, and MAVLink's FAILURE_UNIT number.
 GYRO, ACCEL, MAG, BARO, GPS = range(5)
@@ -140,6 +142,8 @@ SENSOR_CONFIG = np.dtype([
     ("gyro_bias_step_radps", "f8"),         # and its standard deviation
     ("gyro_bias0_radps", "f8"),             # turn-on bias standard deviation
     ("gyro_scale", "f8"), ("gyro_range_radps", "f8"),
+    ("gyro_offset_B_radps", "f8", (3,)),    # the firmware's calibration: subtracted (CAL_GYRO0_*OFF)
+    ("board_R", "f8", (3, 3)),              # and the board's rotation, IMU -> body (SENS_BOARD_*_OFF)
     ("accel_noise_mps2", "f8"), ("accel_bias_phi", "f8"), ("accel_bias_step_mps2", "f8"),
     ("accel_bias0_mps2", "f8"), ("accel_scale", "f8"), ("accel_range_mps2", "f8"),
     ("mag_noise_gauss", "f8"), ("mag_offset_B_gauss", "f8", (3,)), ("earth_field_W_gauss", "f8", (3,)),
@@ -173,6 +177,10 @@ def configure(params, dt_s: float) -> np.void:
                                                                    step_s)
     c["gyro_bias0_radps"], c["gyro_scale"] = params["SIM_GYRO_BIAS0"], params["SIM_GYRO_SCALE"]
     c["gyro_range_radps"] = params["SIM_GYRO_RANGE"]
+    flip = np.array([1.0, -1.0, -1.0])                      # FRD <-> FLU
+    c["gyro_offset_B_radps"] = flip * [params["CAL_GYRO0_XOFF"], params["CAL_GYRO0_YOFF"], params["CAL_GYRO0_ZOFF"]]
+    r_frd = euler_rpy_to_rot(*(math.radians(params[f"SENS_BOARD_{a}_OFF"]) for a in "XYZ"))
+    c["board_R"] = flip[:, None] * r_frd * flip[None, :]
     c["accel_noise_mps2"] = params["SIM_ACC_NOISE"] / math.sqrt(dt_s)
     c["accel_bias_phi"], c["accel_bias_step_mps2"] = _gauss_markov(params["SIM_ACC_RW"], params["SIM_ACC_TAU"],
                                                                     step_s)
@@ -333,6 +341,14 @@ def _imu(cfg, sen, truth, tick: int, time_us: int) -> None:
     a0 = _clip(cfg["accel_scale"] * force[0] + ab[0] + cfg["accel_noise_mps2"] * normal(rng), a_lim, ac, 0)
     a1 = _clip(cfg["accel_scale"] * force[1] + ab[1] + cfg["accel_noise_mps2"] * normal(rng), a_lim, ac, 1)
     a2 = _clip(cfg["accel_scale"] * force[2] + ab[2] + cfg["accel_noise_mps2"] * normal(rng), a_lim, ac, 2)
+    # The firmware's calibration (as PX4's sensors module applies it): less the gyro's offset,
+    # turned by the board's rotation.
+    off, r = cfg["gyro_offset_B_radps"], cfg["board_R"]
+    g0, g1, g2 = g0 - off[0], g1 - off[1], g2 - off[2]
+    g0, g1, g2 = (r[0, 0] * g0 + r[0, 1] * g1 + r[0, 2] * g2, r[1, 0] * g0 + r[1, 1] * g1 + r[1, 2] * g2,
+                  r[2, 0] * g0 + r[2, 1] * g1 + r[2, 2] * g2)
+    a0, a1, a2 = (r[0, 0] * a0 + r[0, 1] * a1 + r[0, 2] * a2, r[1, 0] * a0 + r[1, 1] * a1 + r[1, 2] * a2,
+                  r[2, 0] * a0 + r[2, 1] * a1 + r[2, 2] * a2)
     gyro, accel = imu["gyro_B_radps"], imu["accel_B_mps2"]
     g_last, a_last = (gyro[0], gyro[1], gyro[2]), (accel[0], accel[1], accel[2])
     _deliver(sen, GYRO, gyro, g0, g1, g2, 3, g_lim, time_us)

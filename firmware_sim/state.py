@@ -94,6 +94,7 @@ STATUS = np.dtype([
     ("crashed", "u1"),                      # 1 from a detected crash until a reboot
     ("terminated", "u1"),                   # 1 after a flight termination until a reboot
     ("manual_control", "u1"),               # 1 while manual control (sticks) is there
+    ("calibrating", "u1"),                  # 1 while a pre-flight calibration runs
     # 1 on the axes (W; NED's the same) whose position the offboard setpoint in force leaves to
     # a velocity or an acceleration, where PX4's position setpoint is NaN
     ("position_unset", "u1", (3,)),

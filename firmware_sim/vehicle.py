@@ -25,6 +25,7 @@ from firmware_sim.api import (ACCEPTED, AttitudeSetpoint, CommandResult, Event, 
                               SetpointStatus, Severity)
 from firmware_sim import board
 from firmware_sim.battery import BATTERY_MAX_HZ, Battery
+from firmware_sim.calibration import Calibration
 from firmware_sim.board import Board
 from firmware_sim.commander import Commander, Phase, commander_hz
 from firmware_sim.mission import Plans
@@ -103,6 +104,8 @@ class Vehicle:
         # On the commander's ticks (a divisor of its rate): no extra break in a lockstep run of ticks.
         battery_hz = max(r for r in range(1, BATTERY_MAX_HZ + 1) if commander_hz(self.tick_hz) % r == 0)
         self._scheduler.add_task(battery_hz, self.battery.step, 0, commander_phase_ticks)
+        self.calibration = Calibration(self._s, self.set_parameter, self.params, self._emit)
+        self._scheduler.add_task(commander_hz(self.tick_hz), self.calibration.step, 0, commander_phase_ticks)
         self.params.subscribe(self._on_param_changed)
         self.commander.sync_status()
         self._board.run(self.commander.reference.program, 0)   # loads (or compiles) the tick now
@@ -218,7 +221,15 @@ class Vehicle:
     # ----------------------------------------------------------------- commands
 
     def arm(self, force: bool = False) -> CommandResult:
+        if self.calibration.running:
+            return self._refuse(Outcome.DENIED, f"Arming denied: {self.calibration.kind} calibration in progress")
         return self._command(self.commander.arm(force))
+
+    def calibrate(self, kind: str) -> CommandResult:
+        """A pre-flight calibration, on the ground: "gyro" or "level" (firmware_sim.calibration);
+        it runs on, saying how it goes, after the call."""
+        result = self.calibration.start(kind, self.time_us)
+        return result if result.accepted else self._refuse(result.outcome, result.reason)
 
     def disarm(self, force: bool = False) -> CommandResult:
         return self._command(self.commander.disarm(force))

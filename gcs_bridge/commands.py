@@ -38,6 +38,7 @@ MAV_CMD_DO_CHANGE_SPEED = 178
 MAV_CMD_DO_SET_HOME = 179
 MAV_CMD_DO_FLIGHTTERMINATION = 185
 MAV_CMD_DO_REPOSITION = 192
+MAV_CMD_PREFLIGHT_CALIBRATION = 241
 MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN = 246
 MAV_CMD_MISSION_START = 300
 MAV_CMD_COMPONENT_ARM_DISARM = 400
@@ -185,6 +186,7 @@ class CommandDispatcher:
             MAV_CMD_INJECT_FAILURE: self._inject_failure,
             MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN: self._reboot,
             MAV_CMD_DO_FLIGHTTERMINATION: self._flight_termination,
+            MAV_CMD_PREFLIGHT_CALIBRATION: self._preflight_calibration,
         }
 
     @property
@@ -374,6 +376,24 @@ class CommandDispatcher:
             if not result.accepted:
                 return Reply.of(result)
         return Reply(ACCEPTED)
+
+    def _preflight_calibration(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
+        """As PX4's commander reads it (parameters truncated): p1 = 1 the gyro, p5 = 2 the level
+        (board offsets): ACCEPTED, then it runs on, in PX4's "[cal]" texts; armed or busy,
+        TEMPORARILY_REJECTED; all 0 ends an RC calibration: ACCEPTED. The accelerometer (p5 = 1, 4)
+        and the magnetometer (p2 = 1) need the vehicle turned by hand, and the barometer, RC trims,
+        airspeed and ESCs have nothing to calibrate here: UNSUPPORTED."""
+        p = [int(v) if math.isfinite(v) else 0 for v in cmd.params]
+        if p[0] == 1:
+            return Reply.of(self._vehicle.calibrate("gyro"))
+        if p[4] == 2:
+            return Reply.of(self._vehicle.calibrate("level"))
+        if not any(p):
+            return Reply(ACCEPTED)
+        if p[1] == 1 or p[4] in (1, 4):
+            return Reply(UNSUPPORTED, "Calibration: the accelerometer and the magnetometer need the vehicle turned by "
+                                      "hand (not emulated); gyro and level are")
+        return Reply(UNSUPPORTED, "Calibration: only gyro (p1 = 1) and level (p5 = 2) are emulated")
 
     def _reboot(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
         """p1 = 1 restarts the firmware (the simulated vehicle stays where it is; PX4 SITL, built

@@ -95,7 +95,7 @@ STREAM_CONFIG = np.dtype([
 
 MAV_TYPE_QUADROTOR = 2
 MAV_AUTOPILOT_PX4 = 12
-MAV_STATE_UNINIT, MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 0, 3, 4, 5
+MAV_STATE_UNINIT, MAV_STATE_CALIBRATING, MAV_STATE_STANDBY, MAV_STATE_ACTIVE, MAV_STATE_CRITICAL = 0, 2, 3, 4, 5
 MAV_STATE_EMERGENCY, MAV_STATE_FLIGHT_TERMINATION = 6, 8
 TERMINATION_CUSTOM_MODE = modes.TERMINATION_CUSTOM_MODE
 MAVLINK_VERSION = 3
@@ -247,8 +247,9 @@ def timesync(s, cfg, out) -> None:
 def heartbeat(s, cfg, out) -> None:
     """A PX4 quadrotor in its mode; system status as PX4's (streams/HEARTBEAT.hpp): armed, CRITICAL
     in a failsafe, else ACTIVE; disarmed, STANDBY if the pre-arm checks pass, else UNINIT;
-    FLIGHT_TERMINATION, and PX4's TERMINATION mode, after a termination; and, which PX4 has no
-    state for, EMERGENCY after a crash (both until a reboot)."""
+    CALIBRATING during a pre-flight calibration; FLIGHT_TERMINATION, and PX4's TERMINATION mode,
+    after a termination; and, which PX4 has no state for, EMERGENCY after a crash (both until a
+    reboot)."""
     status = s["status"]
     out["type"], out["autopilot"], out["mavlink_version"] = MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, MAVLINK_VERSION
     out["base_mode"] = cfg["base_mode"][status["mode"]] | (MODE_FLAG_SAFETY_ARMED if status["armed"] else 0)
@@ -259,6 +260,8 @@ def heartbeat(s, cfg, out) -> None:
         out["system_status"] = MAV_STATE_EMERGENCY
     elif status["armed"]:
         out["system_status"] = MAV_STATE_CRITICAL if status["failsafe"] else MAV_STATE_ACTIVE
+    elif status["calibrating"]:
+        out["system_status"] = MAV_STATE_CALIBRATING
     else:
         out["system_status"] = MAV_STATE_STANDBY if status["prearm_ok"] else MAV_STATE_UNINIT
 

@@ -173,6 +173,25 @@ def test_telemetry_content_at_rest(h):
     assert imu.zacc == pytest.approx(-h.vehicle.state["sensors"]["imu"]["accel_B_mps2"][2], rel=1e-6)
 
 
+def test_preflight_calibration_as_px4s_commander_reads_it(h):
+    cal = M.MAV_CMD_PREFLIGHT_CALIBRATION
+    h.step(2.0)
+    assert h.gcs.command(cal, 1).result == M.MAV_RESULT_ACCEPTED                   # the gyro
+    assert h.gcs.command(cal, 0, 0, 0, 0, 2).result == M.MAV_RESULT_TEMPORARILY_REJECTED   # busy
+    h.step(1.0)
+    assert h.gcs.take("HEARTBEAT")[-1].system_status == M.MAV_STATE_CALIBRATING
+    h.step(1.5)
+    assert "[cal] calibration done: gyro" in texts(h.gcs)
+    assert h.gcs.command(cal, 0, 0, 0, 0, 2).result == M.MAV_RESULT_ACCEPTED       # the level
+    h.step(1.0)
+    assert "[cal] calibration done: level" in texts(h.gcs)
+    assert h.gcs.command(cal, 0, 0, 0, 0, 1).result == M.MAV_RESULT_UNSUPPORTED    # the accelerometer
+    assert any("turned by hand" in t for t in texts(h.gcs))
+    assert h.gcs.command(cal).result == M.MAV_RESULT_ACCEPTED                      # all 0: an RC calibration's end
+    h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+    assert h.gcs.command(cal, 1).result == M.MAV_RESULT_TEMPORARILY_REJECTED       # armed
+
+
 def test_every_command_is_acknowledged(h):
     assert h.gcs.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == M.MAV_RESULT_ACCEPTED
     assert h.vehicle.armed

@@ -5,11 +5,13 @@ import time
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.calibration import CalibrationAsync
 from mavsdk.asyncio.plugins.ftp import FtpAsync
 from mavsdk.asyncio.plugins.info import InfoAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
+from mavsdk.plugins.calibration.calibration import CalibrationResult
 from mavsdk.plugins.ftp.ftp import FtpError, FtpResult
 
 TARGET = PositionNedYaw(1.0, 0.5, -2.0, 90.0)       # north, east, down [m], yaw [deg]
@@ -146,3 +148,26 @@ def test_mavsdk_ftp_reads_and_writes_the_vehicles_files(tiltquad_sim, tmp_path):
         code, out = sim.stop()
     assert code == 0, out
     assert sorted(p.name for p in root.iterdir()) == ["log", "notes.txt"]       # made and removed over MAVLink
+
+
+async def calibrate(port):
+    config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+    async with Mavsdk(config) as mavsdk:
+        await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+        system = await mavsdk.first_autopilot(timeout_s=30.0)
+        calibration, param = CalibrationAsync(system), ParamAsync(system)
+        for run in (calibration.calibrate_gyro, calibration.calibrate_level_horizon):
+            steps = [(result, data) async for result, data in run()]       # MAVSDK reads PX4's "[cal]" texts
+            progress = [data.progress for _, data in steps if data.has_progress]
+            assert steps[-1][0] == CalibrationResult.SUCCESS and progress and progress == sorted(progress), steps
+        assert abs(await param.get_param_float("CAL_GYRO0_XOFF")) > 1e-4
+        assert abs(await param.get_param_float("SENS_BOARD_X_OFF")) > 1e-3
+
+
+def test_mavsdk_calibrates_the_gyro_and_the_level_horizon(tiltquad_sim):
+    sim = tiltquad_sim("--lockstep", "--max-speed", "4", "--status-interval", "0")
+    try:
+        asyncio.run(calibrate(sim.api_remote))
+    finally:
+        code, out = sim.stop()
+    assert code == 0, out

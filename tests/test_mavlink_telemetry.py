@@ -173,6 +173,8 @@ def expected_fields(msg_type, vehicle, state, params, highres_since_us=0):
             status = M.MAV_STATE_EMERGENCY
         elif vehicle.armed:
             status = M.MAV_STATE_CRITICAL if vehicle.failsafe else M.MAV_STATE_ACTIVE
+        elif vehicle.calibration.running:
+            status = M.MAV_STATE_CALIBRATING
         else:
             status = M.MAV_STATE_UNINIT if vehicle.prearm_check() else M.MAV_STATE_STANDBY
         if vehicle.commander.terminated:

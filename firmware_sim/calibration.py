@@ -11,8 +11,11 @@ After either, the estimator's estimate of what it changed restarts from 0 (the g
 the accelerometer's), as EKF2 resets them when the IMU's calibration changes, and its attitude
 converges to the readings' (ATT_W_ACC: seconds).
 A run that sees motion (a rate range over GYRO_MOTION_RADPS, an angle range over
-LEVEL_MOTION_RAD) starts again, MAX_RETRIES times at most, then fails. Parameters are PX4's,
-in its frames (FRD): x forward, y right, z down.
+LEVEL_MOTION_RAD) starts again (PX4's retries: 20 for the gyro, 50 for the level), then fails;
+so does one without fresh samples (a silent gyro, an estimator not navigating), or whose
+result is outside the parameters' ranges. A PREFLIGHT_CALIBRATION of all zeros cancels one
+("[cal] calibration cancelled"), a reboot ends it; neither writes anything. Parameters are
+PX4's, in its frames (FRD): x forward, y right, z down.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import numpy as np
 
 from controller.rotations import rot_to_euler_rpy, quat_to_rot
 from firmware_sim.api import ACCEPTED, CommandResult, EventKind, Outcome, Severity
+from firmware_sim.sensors import GYRO
 
 #: How long each calibration averages [s, simulated].
 GYRO_S, LEVEL_S = 2.0, 0.5
@@ -32,21 +36,25 @@ GYRO_MOTION_RADPS = 0.1
 LEVEL_MOTION_RAD = math.radians(0.5)
 #: PX4's level calibration refuses a mean roll or pitch beyond this [rad] ("excess roll angle").
 LEVEL_MAX_RAD = 0.8
-MAX_RETRIES = 50
+RETRIES = {"gyro": 20, "level": 50}
 _FLU_TO_FRD = np.array([1.0, -1.0, -1.0])
 
 
 class Calibration:
     """The calibration running, if any: `start` one, `step` it at the commander's rate."""
 
-    def __init__(self, state: np.void, set_parameter: Callable[[str, float], float],
-                 params, emit: Callable[[EventKind, Severity, str], None]) -> None:
+    def __init__(self, state: np.void, set_parameter: Callable[[str, float], float], params,
+                 sensor_config: Callable[[], np.void], emit: Callable[[EventKind, Severity, str], None]) -> None:
+        """sensor_config: the board's sensors.SENSOR_CONFIG (the IMU's calibration in force)."""
         self._s, self._set, self._params, self._emit = state, set_parameter, params, emit
+        self._sensor_config = sensor_config
+        self._board_offsets_deg = (0.0, 0.0)      # SENS_BOARD_X/Y_OFF as the level run began
         self.kind: str | None = None          # "gyro" or "level" while one runs
         self._samples: list[np.ndarray] = []
         self._started_us = 0
         self._retries = 0
         self._reported = -1
+        self._last_sample_us = -1
 
     @property
     def running(self) -> bool:
@@ -59,16 +67,29 @@ class Calibration:
         if self.running:
             return CommandResult(Outcome.TEMPORARILY_REJECTED, f"Calibration denied: {self.kind} calibration running")
         self.kind, self._retries = kind, 0
+        self._board_offsets_deg = (self._params["SENS_BOARD_X_OFF"], self._params["SENS_BOARD_Y_OFF"])
         self._s["status"]["calibrating"] = 1
         self._restart(time_us)
         self._say(Severity.INFO, f"[cal] calibration started: 2 {kind}")
         return ACCEPTED
 
+    def cancel(self, say: bool = True) -> None:
+        """Stop the calibration running, writing nothing (say: "[cal] calibration cancelled")."""
+        if self.running:
+            self.kind = None
+            self._s["status"]["calibrating"] = 0
+            if say:
+                self._say(Severity.INFO, "[cal] calibration cancelled")
+
     def step(self, time_us: int) -> None:
         if not self.running:
             return
         duration_s = GYRO_S if self.kind == "gyro" else LEVEL_S
-        self._samples.append(self._sample())
+        sample = self._sample()
+        if sample is None:
+            self._finish(False, "calibration failed: reading sensor")
+            return
+        self._samples.append(sample)
         progress = min(100, int(100 * (time_us - self._started_us) * 1e-6 / duration_s))
         step = 10 if self.kind == "gyro" else 20
         if progress >= self._reported + step:
@@ -80,18 +101,29 @@ class Calibration:
         limit = GYRO_MOTION_RADPS if self.kind == "gyro" else LEVEL_MOTION_RAD
         if np.any(samples.max(axis=0) - samples.min(axis=0) > limit):
             self._retries += 1
-            if self._retries >= MAX_RETRIES:
+            if self._retries >= RETRIES[self.kind]:
                 self._finish(False, "motion during calibration")
             else:
+                if self.kind == "gyro":
+                    self._say(Severity.CRITICAL, "[cal] motion, retrying..")
                 self._restart(time_us)
             return
         self._finish(*self._apply(samples.mean(axis=0)))
 
     # ----------------------------------------------------------------- internals
 
-    def _sample(self) -> np.ndarray:
+    def _sample(self) -> np.ndarray | None:
+        """The gyro's newest reading, or the estimate's roll and pitch; None if there is none
+        fresh (the gyro silent since the last sample, the attitude not valid)."""
+        sen = self._s["sensors"]
         if self.kind == "gyro":
-            return self._s["sensors"]["imu"]["gyro_B_radps"].copy()
+            sample_us = int(sen["sample_us"][GYRO])
+            if self._samples and sample_us == self._last_sample_us:
+                return None
+            self._last_sample_us = sample_us
+            return sen["imu"]["gyro_B_radps"].copy()
+        if not self._s["estimator"]["status"]["attitude_valid"]:
+            return None
         roll, pitch, _ = rot_to_euler_rpy(quat_to_rot(self._s["estimate"]["q_WB"].copy()))
         return np.array([roll, pitch])
 
@@ -100,18 +132,24 @@ class Calibration:
         in the body frame); (success, why not)."""
         p = self._params
         if self.kind == "gyro":
-            # The readings are already less the present offsets: add what is left of the bias.
-            offset = np.array([p["CAL_GYRO0_XOFF"], p["CAL_GYRO0_YOFF"], p["CAL_GYRO0_ZOFF"]]) + mean * _FLU_TO_FRD
-            for axis, value in zip("XYZ", offset):
-                self._set(f"CAL_GYRO0_{axis}OFF", float(value))
-            return True, ""
-        roll_frd, pitch_frd = mean[0], -mean[1]                # FLU -> FRD: pitch about y, which is flipped
-        if abs(roll_frd) > LEVEL_MAX_RAD:
-            return False, "excess roll angle"
-        if abs(pitch_frd) > LEVEL_MAX_RAD:
-            return False, "excess pitch angle"
-        self._set("SENS_BOARD_X_OFF", p["SENS_BOARD_X_OFF"] + math.degrees(roll_frd))
-        self._set("SENS_BOARD_Y_OFF", p["SENS_BOARD_Y_OFF"] + math.degrees(pitch_frd))
+            # The readings are less the present offsets and turned by the board's rotation: what is
+            # left of the bias, turned back into the sensor's frame, adds to the offsets.
+            left_B = self._sensor_config()["board_R"].T @ mean
+            values = {f"CAL_GYRO0_{axis}OFF": p[f"CAL_GYRO0_{axis}OFF"] + float(v)
+                      for axis, v in zip("XYZ", left_B * _FLU_TO_FRD)}
+        else:
+            roll_frd, pitch_frd = mean[0], -mean[1]            # FLU -> FRD: pitch about y, which is flipped
+            if abs(roll_frd) > LEVEL_MAX_RAD:
+                return False, "excess roll angle"
+            if abs(pitch_frd) > LEVEL_MAX_RAD:
+                return False, "excess pitch angle"
+            x_deg, y_deg = self._board_offsets_deg
+            values = {"SENS_BOARD_X_OFF": x_deg + math.degrees(roll_frd),
+                      "SENS_BOARD_Y_OFF": y_deg + math.degrees(pitch_frd)}
+        if any(not p.spec(name).min <= value <= p.spec(name).max for name, value in values.items()):
+            return False, "calibration failed: to set parameters"
+        for name, value in values.items():
+            self._set(name, value)
         return True, ""
 
     def _finish(self, success: bool, why: str) -> None:
@@ -122,7 +160,8 @@ class Calibration:
             self._say(Severity.INFO, f"[cal] calibration done: {kind}")
         else:
             self._say(Severity.CRITICAL, f"[cal] {why}")
-            self._say(Severity.CRITICAL, f"[cal] calibration failed: {kind}")
+            if not why.startswith("calibration failed"):
+                self._say(Severity.CRITICAL, f"[cal] calibration failed: {kind}")
 
     def _restart(self, time_us: int) -> None:
         self._samples, self._started_us, self._reported = [], time_us, -1

@@ -167,6 +167,8 @@ class Commander:
     def prearm_check(self) -> str:
         """'' when the vehicle may arm, else the reason it may not."""
         p = self.params
+        if self._s["status"]["calibrating"]:
+            return "calibrating"                        # every arming path: a mission start's too
         if self.crashed or self.terminated:
             what = "crashed" if self.crashed else "flight terminated"
             return f"{what}: reboot the vehicle (MAV_CMD_PREFLIGHT_REBOOT_SHUTDOWN) to arm again"

@@ -9,7 +9,8 @@ and default parameters (docs/sensors.md says where each comes from):
                 discrete transition; and PX4's vibration metrics of what they deliver (VehicleIMU:
                 the length of the change from one sample to the next, filtered 0.99 / 0.01); then
                 the firmware's calibration, as PX4's sensors module applies it: the gyro less
-                CAL_GYRO0_*OFF, both turned by the board's rotation SENS_BOARD_*_OFF;
+                CAL_GYRO0_*OFF, both turned by the board's rotation SENS_BOARD_*_OFF (and the
+                magnetometer too);
   magnetometer  Earth's field at home in the body, + offsets + white noise (PX4 sensor_mag_sim);
   barometer     the standard atmosphere at the plant's altitude + white noise + drift + offset
                 (PX4 sensor_baro_sim);
@@ -368,6 +369,9 @@ def _mag(cfg, sen, truth, time_us: int) -> None:
     m0 = r[0] * field[0] + r[3] * field[1] + r[6] * field[2] + offset[0] + sigma * normal(rng)
     m1 = r[1] * field[0] + r[4] * field[1] + r[7] * field[2] + offset[1] + sigma * normal(rng)
     m2 = r[2] * field[0] + r[5] * field[1] + r[8] * field[2] + offset[2] + sigma * normal(rng)
+    b = cfg["board_R"]                          # the board's rotation, as PX4 turns its magnetometers too
+    m0, m1, m2 = (b[0, 0] * m0 + b[0, 1] * m1 + b[0, 2] * m2, b[1, 0] * m0 + b[1, 1] * m1 + b[1, 2] * m2,
+                  b[2, 0] * m0 + b[2, 1] * m1 + b[2, 2] * m2)
     _deliver(sen, MAG, sen["mag_B_gauss"], m0, m1, m2, 3, MAG_FULL_SCALE_GAUSS, time_us)
 
 

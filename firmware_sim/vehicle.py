@@ -104,7 +104,8 @@ class Vehicle:
         # On the commander's ticks (a divisor of its rate): no extra break in a lockstep run of ticks.
         battery_hz = max(r for r in range(1, BATTERY_MAX_HZ + 1) if commander_hz(self.tick_hz) % r == 0)
         self._scheduler.add_task(battery_hz, self.battery.step, 0, commander_phase_ticks)
-        self.calibration = Calibration(self._s, self.set_parameter, self.params, self._emit)
+        self.calibration = Calibration(self._s, self.set_parameter, self.params,
+                                       lambda: self._board.config[0]["sensors"], self._emit)
         self._scheduler.add_task(commander_hz(self.tick_hz), self.calibration.step, 0, commander_phase_ticks)
         self.params.subscribe(self._on_param_changed)
         self.commander.sync_status()
@@ -221,8 +222,6 @@ class Vehicle:
     # ----------------------------------------------------------------- commands
 
     def arm(self, force: bool = False) -> CommandResult:
-        if self.calibration.running:
-            return self._refuse(Outcome.DENIED, f"Arming denied: {self.calibration.kind} calibration in progress")
         return self._command(self.commander.arm(force))
 
     def calibrate(self, kind: str) -> CommandResult:
@@ -230,6 +229,10 @@ class Vehicle:
         it runs on, saying how it goes, after the call."""
         result = self.calibration.start(kind, self.time_us)
         return result if result.accepted else self._refuse(result.outcome, result.reason)
+
+    def cancel_calibration(self) -> None:
+        """Stop the calibration running, if any, writing nothing (QGroundControl's Cancel)."""
+        self.calibration.cancel()
 
     def disarm(self, force: bool = False) -> CommandResult:
         return self._command(self.commander.disarm(force))
@@ -371,6 +374,7 @@ class Vehicle:
         simulated vehicle stays as it is."""
         result = self.commander.reboot()
         if result.accepted:
+            self.calibration.cancel(say=False)          # the firmware that ran it is gone
             self._board.power_on_estimator()
         return self._command(result)
 

@@ -378,21 +378,25 @@ class CommandDispatcher:
         return Reply(ACCEPTED)
 
     def _preflight_calibration(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:
-        """As PX4's commander reads it (parameters truncated): p1 = 1 the gyro, p5 = 2 the level
-        (board offsets): ACCEPTED, then it runs on, in PX4's "[cal]" texts; armed or busy,
-        TEMPORARILY_REJECTED; all 0 ends an RC calibration: ACCEPTED. The accelerometer (p5 = 1, 4)
+        """As PX4's commander reads it (parameters truncated, in its order): p1 = 1 the gyro,
+        p5 = 2 the level (board offsets): ACCEPTED, then it runs on, in PX4's "[cal]" texts; armed
+        or busy, TEMPORARILY_REJECTED; all 0 cancels a calibration running: ACCEPTED. The accelerometer (p5 = 1, 4)
         and the magnetometer (p2 = 1) need the vehicle turned by hand, and the barometer, RC trims,
         airspeed and ESCs have nothing to calibrate here: UNSUPPORTED."""
         p = [int(v) if math.isfinite(v) else 0 for v in cmd.params]
+        if self._vehicle.armed:
+            return Reply(TEMPORARILY_REJECTED, "Calibration denied: armed")
         if p[0] == 1:
             return Reply.of(self._vehicle.calibrate("gyro"))
+        if p[1] == 1:
+            return Reply(UNSUPPORTED, "Calibration: the magnetometer needs the vehicle turned by hand (not emulated)")
         if p[4] == 2:
             return Reply.of(self._vehicle.calibrate("level"))
-        if not any(p):
+        if not any(p):                                  # cancels one running, as PX4's workers read it
+            self._vehicle.cancel_calibration()
             return Reply(ACCEPTED)
-        if p[1] == 1 or p[4] in (1, 4):
-            return Reply(UNSUPPORTED, "Calibration: the accelerometer and the magnetometer need the vehicle turned by "
-                                      "hand (not emulated); gyro and level are")
+        if p[4] in (1, 4):
+            return Reply(UNSUPPORTED, "Calibration: the accelerometer needs the vehicle turned by hand (not emulated)")
         return Reply(UNSUPPORTED, "Calibration: only gyro (p1 = 1) and level (p5 = 2) are emulated")
 
     def _reboot(self, cmd: Command, _scheduler: StreamScheduler) -> Reply:

@@ -25,6 +25,7 @@ from __future__ import annotations
 import errno
 import itertools
 import os
+import stat
 import struct
 import zlib
 from dataclasses import dataclass
@@ -111,6 +112,17 @@ class _Session:
     fd: int
     file_size: int
     writable: bool
+
+
+def _regular_or_absent(path: bytes) -> None:
+    """FailErrno EINVAL for a path that is neither a regular file nor missing: a device or a FIFO
+    would block the loop, or read without end."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return
+    if not stat.S_ISREG(mode):
+        raise FtpError(ERR_FAIL_ERRNO, errno.EINVAL)
 
 
 class FtpServer:
@@ -214,7 +226,8 @@ class FtpServer:
             size = os.stat(path).st_size if os.path.exists(path) else 0     # as PX4: before a truncation
             if size > MAX_FILE_BYTES:
                 raise FtpError(ERR_FAIL_ERRNO, errno.EFBIG)
-            fd = os.open(path, flags, 0o666)
+            _regular_or_absent(path)
+            fd = os.open(path, flags | os.O_NONBLOCK, 0o666)
         except OSError as exc:
             raise FtpError.of(exc) from exc
         self._session = _Session(req.session, fd, size, req.opcode != OPEN_FILE_RO)
@@ -293,11 +306,12 @@ class FtpServer:
         try:
             if os.stat(path).st_size > MAX_CRC_BYTES:
                 raise FtpError(ERR_FAIL_ERRNO, errno.EFBIG)
+            _regular_or_absent(path)
             with open(path, "rb") as f:
-                crc = 0
-                while chunk := f.read(1 << 16):
-                    crc = crc32(chunk, crc)
-                return crc
+                data = f.read(MAX_CRC_BYTES + 1)
+            if len(data) > MAX_CRC_BYTES:
+                raise FtpError(ERR_FAIL_ERRNO, errno.EFBIG)
+            return crc32(data)
         except OSError as exc:
             raise FtpError.of(exc) from exc
 

@@ -113,11 +113,15 @@ class Link:
     def queue_params(self, address: Address, count: int) -> None:
         """The whole table (indices 0..count-1) to `address`, from the start. At most
         MAX_PEERS_PER_LINK lists wait: past that, one to an address that is no peer goes first (an
-        unsigned request, answered with signing on), else the next to be served."""
+        unsigned request, answered with signing on), else the next to be served; a request of no
+        peer's, when every list waiting is a peer's, is not taken."""
         queues = self.param_queues
         queues.pop(address, None)
         if len(queues) >= MAX_PEERS_PER_LINK:
-            del queues[next((a for a in queues if a not in self.peers), next(iter(queues)))]
+            stranger = next((a for a in queues if a not in self.peers), None)
+            if stranger is None and address not in self.peers:
+                return                                  # the lists waiting are all peers': not one of theirs
+            del queues[stranger if stranger is not None else next(iter(queues))]
         queues[address] = deque(range(count))
 
     def take_params(self, n: int) -> list[tuple[Address, int]]:

@@ -73,12 +73,14 @@ class UdpHub:
         self._deferring: set[UdpBridge] = set()
         self._backlogged: set[tuple[UdpBridge, int]] = set()        # links with datagrams waiting
         self._rank: dict[tuple[UdpBridge, int], int] = {}           # a link's place in every poll's order
+        self._next_rank = 0
 
     def add(self, bridge: UdpBridge) -> None:
         """Poll a bridge's sockets from now on (UdpBridge does it when made)."""
         self.bridges.append(bridge)
         for index, sock in enumerate(bridge.sockets):
-            self._rank[(bridge, index)] = len(self._rank)
+            self._rank[(bridge, index)] = self._next_rank
+            self._next_rank += 1
             self._poller.register(sock, select.POLLIN)
             self._owner_of_fd[sock.fileno()] = (bridge, index)
             self._sockets.append(sock)

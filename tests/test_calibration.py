@@ -66,9 +66,43 @@ def test_a_calibration_is_refused_armed_and_holds_off_arming():
     assert v.calibrate("level").accepted
     assert v.calibrate("gyro").outcome is Outcome.TEMPORARILY_REJECTED               # one at a time
     result = v.arm()
-    assert not result.accepted and result.reason == "Arming denied: level calibration in progress"
+    assert not result.accepted and result.reason == "Arming denied: calibrating"        # PX4's
+    assert v.commander.prearm_check() == "calibrating"          # the commander's check: every arming path
     assert run_until(v, lambda: not v.calibration.running, 2.0)
     assert v.arm().accepted
     result = v.calibrate("gyro")
     assert result.outcome is Outcome.TEMPORARILY_REJECTED and result.reason == "Calibration denied: armed"
     assert not math.isnan(v.params["SENS_BOARD_X_OFF"])
+
+
+def test_a_calibration_cancelled_or_rebooted_writes_nothing_and_a_silent_gyro_fails():
+    v = Vehicle()
+    run_lockstep(v, 3.0)
+    assert v.calibrate("gyro").accepted
+    run_lockstep(v, 1.0)
+    v.cancel_calibration()                                   # QGroundControl's Cancel: all-zero PREFLIGHT_CALIBRATION
+    run_lockstep(v, 2.0)
+    assert cal_texts(v)[-1] == "[cal] calibration cancelled" and v.params["CAL_GYRO0_XOFF"] == 0.0
+    assert v.calibrate("gyro").accepted
+    run_lockstep(v, 1.0)
+    assert v.reboot().accepted
+    run_lockstep(v, 2.0)
+    assert not v.calibration.running and v.params["CAL_GYRO0_XOFF"] == 0.0 and not v.state["status"]["calibrating"]
+    v.inject_fault("gyro_off", 0)
+    assert v.calibrate("gyro").accepted
+    run_lockstep(v, 2.5)
+    assert cal_texts(v)[-1] == "[cal] calibration failed: reading sensor" and v.params["CAL_GYRO0_XOFF"] == 0.0
+
+
+def test_the_gyro_calibration_holds_under_a_board_rotation():
+    """The offsets are the sensor's (before the board's rotation): calibrating again leaves them."""
+    v = Vehicle(ParameterTable({"SENS_BOARD_Z_OFF": 90.0}), system_id=5)
+    run_lockstep(v, 3.0)
+    for _ in range(3):
+        assert v.calibrate("gyro").accepted
+        assert run_until(v, lambda: not v.calibration.running, 5.0)
+    readings = []
+    for _ in range(200):
+        run_lockstep(v, 0.005)
+        readings.append(v.state["sensors"]["imu"]["gyro_B_radps"].copy())
+    assert np.abs(np.mean(readings, axis=0)).max() < 3e-3

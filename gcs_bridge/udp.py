@@ -114,9 +114,10 @@ class UdpHub:
         for bridge in touched:
             bridge.handle_deferred()
         self._deferring.clear()
-        ready = set(self._backlogged)
-        ready.update(self._owner_of_fd[fd] for fd, _events in self._poller.poll(0))
-        for bridge, index in sorted(ready, key=self._rank.__getitem__):
+        ready = [self._owner_of_fd[fd] for fd, _events in self._poller.poll(0)]     # in the order added
+        if self._backlogged:
+            ready = sorted(self._backlogged.union(ready), key=self._rank.__getitem__)
+        for bridge, index in ready:
             if bridge.receive(index):
                 self._backlogged.add((bridge, index))
             else:

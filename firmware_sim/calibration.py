@@ -27,7 +27,7 @@ import numpy as np
 
 from controller.rotations import rot_to_euler_rpy, quat_to_rot
 from firmware_sim.api import ACCEPTED, CommandResult, EventKind, Outcome, Severity
-from firmware_sim.sensors import GYRO
+from firmware_sim.sensors import FRD_FLIP, GYRO
 
 #: How long each calibration averages [s, simulated].
 GYRO_S, LEVEL_S = 2.0, 0.5
@@ -37,7 +37,6 @@ LEVEL_MOTION_RAD = math.radians(0.5)
 #: PX4's level calibration refuses a mean roll or pitch beyond this [rad] ("excess roll angle").
 LEVEL_MAX_RAD = 0.8
 RETRIES = {"gyro": 20, "level": 50}
-_FLU_TO_FRD = np.array([1.0, -1.0, -1.0])
 
 
 class Calibration:
@@ -134,11 +133,11 @@ class Calibration:
         if self.kind == "gyro":
             # The readings are less the present offsets and turned by the board's rotation: what is
             # left of the bias, turned back into the sensor's frame, adds to the offsets.
-            left_B = self._sensor_config()["board_R"].T @ mean
+            left_imu = self._sensor_config()["R_B_imu"].T @ mean
             values = {f"CAL_GYRO0_{axis}OFF": p[f"CAL_GYRO0_{axis}OFF"] + float(v)
-                      for axis, v in zip("XYZ", left_B * _FLU_TO_FRD)}
+                      for axis, v in zip("XYZ", left_imu * FRD_FLIP)}
         else:
-            roll_frd, pitch_frd = mean[0], -mean[1]            # FLU -> FRD: pitch about y, which is flipped
+            roll_frd, pitch_frd = mean[0], -mean[1]            # under D, roll is kept and pitch flips
             if abs(roll_frd) > LEVEL_MAX_RAD:
                 return False, "excess roll angle"
             if abs(pitch_frd) > LEVEL_MAX_RAD:

@@ -36,6 +36,10 @@ from numba import njit
 
 from controller.rotations import euler_rpy_to_rot, quat_to_rot_rows
 
+#: D = diag(1, -1, -1): a body-frame vector (x forward, y left, z up) <-> PX4's FRD, in which the
+#: calibration parameters are given (gcs_bridge.frames' flip, which the firmware cannot import).
+FRD_FLIP = np.array([1.0, -1.0, -1.0])
+
 #: Sensor codes: the index into the per-sensor arrays, and MAVLink's FAILURE_UNIT number.
 GYRO, ACCEL, MAG, BARO, GPS = range(5)
 SENSOR_NAMES = ("gyro", "accel", "mag", "baro", "gps")
@@ -143,8 +147,8 @@ SENSOR_CONFIG = np.dtype([
     ("gyro_bias_step_radps", "f8"),         # and its standard deviation
     ("gyro_bias0_radps", "f8"),             # turn-on bias standard deviation
     ("gyro_scale", "f8"), ("gyro_range_radps", "f8"),
-    ("gyro_offset_B_radps", "f8", (3,)),    # the firmware's calibration: subtracted (CAL_GYRO0_*OFF)
-    ("board_R", "f8", (3, 3)),              # and the board's rotation, IMU -> body (SENS_BOARD_*_OFF)
+    ("gyro_offset_imu_radps", "f8", (3,)),  # the firmware's calibration: subtracted (CAL_GYRO0_*OFF)
+    ("R_B_imu", "f8", (3, 3)),              # then the board's rotation, IMU frame -> body (SENS_BOARD_*_OFF)
     ("accel_noise_mps2", "f8"), ("accel_bias_phi", "f8"), ("accel_bias_step_mps2", "f8"),
     ("accel_bias0_mps2", "f8"), ("accel_scale", "f8"), ("accel_range_mps2", "f8"),
     ("mag_noise_gauss", "f8"), ("mag_offset_B_gauss", "f8", (3,)), ("earth_field_W_gauss", "f8", (3,)),
@@ -178,10 +182,9 @@ def configure(params, dt_s: float) -> np.void:
                                                                    step_s)
     c["gyro_bias0_radps"], c["gyro_scale"] = params["SIM_GYRO_BIAS0"], params["SIM_GYRO_SCALE"]
     c["gyro_range_radps"] = params["SIM_GYRO_RANGE"]
-    flip = np.array([1.0, -1.0, -1.0])                      # FRD <-> FLU
-    c["gyro_offset_B_radps"] = flip * [params["CAL_GYRO0_XOFF"], params["CAL_GYRO0_YOFF"], params["CAL_GYRO0_ZOFF"]]
-    r_frd = euler_rpy_to_rot(*(math.radians(params[f"SENS_BOARD_{a}_OFF"]) for a in "XYZ"))
-    c["board_R"] = flip[:, None] * r_frd * flip[None, :]
+    c["gyro_offset_imu_radps"] = FRD_FLIP * [params[f"CAL_GYRO0_{a}OFF"] for a in "XYZ"]
+    R_frd = euler_rpy_to_rot(*(math.radians(params[f"SENS_BOARD_{a}_OFF"]) for a in "XYZ"))
+    c["R_B_imu"] = FRD_FLIP[:, None] * R_frd * FRD_FLIP[None, :]          # D R D
     c["accel_noise_mps2"] = params["SIM_ACC_NOISE"] / math.sqrt(dt_s)
     c["accel_bias_phi"], c["accel_bias_step_mps2"] = _gauss_markov(params["SIM_ACC_RW"], params["SIM_ACC_TAU"],
                                                                     step_s)
@@ -323,6 +326,13 @@ def _vibration(metric: float, last: tuple, x0: float, x1: float, x2: float) -> f
     return VIBRATION_KEEP * metric + (1.0 - VIBRATION_KEEP) * change
 
 
+@njit(cache=True)
+def _turned(r: np.ndarray, x0: float, x1: float, x2: float) -> tuple[float, float, float]:
+    """r (3, 3) times the vector (x0, x1, x2), as scalars (no array made in the tick)."""
+    return (r[0, 0] * x0 + r[0, 1] * x1 + r[0, 2] * x2, r[1, 0] * x0 + r[1, 1] * x1 + r[1, 2] * x2,
+            r[2, 0] * x0 + r[2, 1] * x1 + r[2, 2] * x2)
+
+
 # ----------------------------------------------------------------------------- the sensors
 
 @njit(cache=True)
@@ -344,12 +354,9 @@ def _imu(cfg, sen, truth, tick: int, time_us: int) -> None:
     a2 = _clip(cfg["accel_scale"] * force[2] + ab[2] + cfg["accel_noise_mps2"] * normal(rng), a_lim, ac, 2)
     # The firmware's calibration (as PX4's sensors module applies it): less the gyro's offset,
     # turned by the board's rotation.
-    off, r = cfg["gyro_offset_B_radps"], cfg["board_R"]
-    g0, g1, g2 = g0 - off[0], g1 - off[1], g2 - off[2]
-    g0, g1, g2 = (r[0, 0] * g0 + r[0, 1] * g1 + r[0, 2] * g2, r[1, 0] * g0 + r[1, 1] * g1 + r[1, 2] * g2,
-                  r[2, 0] * g0 + r[2, 1] * g1 + r[2, 2] * g2)
-    a0, a1, a2 = (r[0, 0] * a0 + r[0, 1] * a1 + r[0, 2] * a2, r[1, 0] * a0 + r[1, 1] * a1 + r[1, 2] * a2,
-                  r[2, 0] * a0 + r[2, 1] * a1 + r[2, 2] * a2)
+    off, r = cfg["gyro_offset_imu_radps"], cfg["R_B_imu"]
+    g0, g1, g2 = _turned(r, g0 - off[0], g1 - off[1], g2 - off[2])
+    a0, a1, a2 = _turned(r, a0, a1, a2)
     gyro, accel = imu["gyro_B_radps"], imu["accel_B_mps2"]
     g_last, a_last = (gyro[0], gyro[1], gyro[2]), (accel[0], accel[1], accel[2])
     _deliver(sen, GYRO, gyro, g0, g1, g2, 3, g_lim, time_us)
@@ -369,9 +376,7 @@ def _mag(cfg, sen, truth, time_us: int) -> None:
     m0 = r[0] * field[0] + r[3] * field[1] + r[6] * field[2] + offset[0] + sigma * normal(rng)
     m1 = r[1] * field[0] + r[4] * field[1] + r[7] * field[2] + offset[1] + sigma * normal(rng)
     m2 = r[2] * field[0] + r[5] * field[1] + r[8] * field[2] + offset[2] + sigma * normal(rng)
-    b = cfg["board_R"]                          # the board's rotation, as PX4 turns its magnetometers too
-    m0, m1, m2 = (b[0, 0] * m0 + b[0, 1] * m1 + b[0, 2] * m2, b[1, 0] * m0 + b[1, 1] * m1 + b[1, 2] * m2,
-                  b[2, 0] * m0 + b[2, 1] * m1 + b[2, 2] * m2)
+    m0, m1, m2 = _turned(cfg["R_B_imu"], m0, m1, m2)    # the board's rotation: PX4 turns its magnetometers too
     _deliver(sen, MAG, sen["mag_B_gauss"], m0, m1, m2, 3, MAG_FULL_SCALE_GAUSS, time_us)
 
 

@@ -118,10 +118,7 @@ class UdpHub:
         if self._backlogged:
             ready = sorted(self._backlogged.union(ready), key=self._rank.__getitem__)
         for bridge, index in ready:
-            if bridge.receive(index):
-                self._backlogged.add((bridge, index))
-            else:
-                self._backlogged.discard((bridge, index))
+            self._receive(bridge, index)
             touched.append(bridge)
         for bridge in dict.fromkeys(touched):
             bridge.service(time_us)
@@ -147,15 +144,20 @@ class UdpHub:
         answered = []
         for sock in readable:
             bridge, index = self._owner_of_fd[sock.fileno()]
-            if bridge.receive(index, None if left_s >= EARLY_ANSWER_MIN_S else deadline_s, early=True):
-                self._backlogged.add((bridge, index))
-            else:
-                self._backlogged.discard((bridge, index))
+            self._receive(bridge, index, None if left_s >= EARLY_ANSWER_MIN_S else deadline_s, early=True)
             if bridge.core.deferring:
                 self._deferring.add(bridge)
             answered.append(bridge)
         for bridge in dict.fromkeys(answered):
             bridge.flush()
+
+
+    def _receive(self, bridge: UdpBridge, index: int, asks_until_s: float | None = None, early: bool = False) -> None:
+        """bridge.receive(...), keeping the set of links with a backlog."""
+        if bridge.receive(index, asks_until_s, early):
+            self._backlogged.add((bridge, index))
+        else:
+            self._backlogged.discard((bridge, index))
 
 
 class UdpBridge:

@@ -17,6 +17,7 @@ from mavsdk.asyncio.plugins.mission import MissionAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, PositionNedYaw
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
+from mavsdk.plugins.action.action import ActionError, ActionResult
 from mavsdk.plugins.geofence import FenceType, GeofenceData, Point, Polygon
 from mavsdk.plugins.mission import MissionItem, MissionPlan
 from pymavlink import mavutil
@@ -144,6 +145,17 @@ async def connect(port):
     return mavsdk, system
 
 
+async def set_speed(action, speed_mps):
+    """DO_CHANGE_SPEED, sent again after a TIMEOUT as a ground station does: MAVSDK waits 0.5 s of
+    wall time for the ACK, which a loaded machine's lockstep vehicle (4 x real time) can miss."""
+    for attempt in range(3):
+        try:
+            return await action.set_current_speed(speed_mps)
+        except ActionError as exc:
+            if exc.result is not ActionResult.TIMEOUT or attempt == 2:
+                raise
+
+
 def run(sim, flight):
     """flight(system, watcher) in MAVSDK on the API link, a Watcher on the GCS link."""
     watcher = Watcher(sim.gcs_remote)
@@ -226,19 +238,19 @@ def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
                         60, f"at {north} m north")
             legs[name] = (watcher.speeds(t0, watcher.now_s(), target=True), watcher.speeds(t0, watcher.now_s()))
 
-        await action.set_current_speed(2.0)
+        await set_speed(action, 2.0)
         await leg("set_current_speed 2", 30.0)
-        await action.set_current_speed(-1.0)               # back to the default, MPC_XY_CRUISE
+        await set_speed(action, -1.0)               # back to the default, MPC_XY_CRUISE
         await param.set_param_float("MPC_XY_CRUISE", 3.0)
         await leg("MPC_XY_CRUISE 3", 0.0)
         await param.set_param_float("MPC_XY_VEL_MAX", 2.5)
-        await action.set_current_speed(6.0)
+        await set_speed(action, 6.0)
         await leg("MPC_XY_VEL_MAX 2.5", 30.0)
         # Slower in the middle of a leg: straight from 2.5 m/s to 1 m/s, no braking first.
         await action.goto_location(*lat_lon(0.0, 0.0), amsl, math.nan)
         await first(telemetry.subscribe_position_velocity_ned(), lambda pv: pv.position.north_m < 20.0, 60, "under way")
         t_change = watcher.now_s()
-        await action.set_current_speed(1.0)
+        await set_speed(action, 1.0)
         await first(telemetry.subscribe_position_velocity_ned(),
                     lambda pv: abs(pv.position.north_m) < 0.1 and abs(pv.velocity.north_m_s) < 0.05, 60, "back")
         legs["slower under way"] = watcher.speeds(t_change, watcher.now_s(), target=True)
@@ -246,12 +258,12 @@ def test_mavsdk_goto_location_flies_at_the_speed_set(tiltquad_sim):
         # change must land while the reference accelerates, 0.6 to 3.5 m/s at REF_ACC_MAX: 2.9 s simulated,
         # 0.7 s of the wall at --max-speed 4, for MAVSDK's command to get through a loaded machine.
         await param.set_param_float("MPC_XY_VEL_MAX", 12.0)
-        await action.set_current_speed(3.5)
+        await set_speed(action, 3.5)
         await action.goto_location(*lat_lon(30.0, 0.0), amsl, math.nan)
         await first(telemetry.subscribe_position_velocity_ned(), lambda pv: pv.velocity.north_m_s > 0.6, 30,
                     "speeding up to 3.5 m/s")
         t_change = watcher.now_s()
-        await action.set_current_speed(4.0)
+        await set_speed(action, 4.0)
         await first(telemetry.subscribe_position_velocity_ned(),
                     lambda pv: abs(pv.position.north_m - 30.0) < 0.1 and abs(pv.velocity.north_m_s) < 0.05, 60,
                     "at 30 m north again")

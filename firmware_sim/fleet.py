@@ -60,11 +60,16 @@ class Fleet:
             self._tick += n
             self._time_us += n * dt_us
             scheduler.run_due(self._tick, self._time_us)
+        scheduler.end_step()
 
     def add_task(self, rate_hz: float, fn: Callable[[int], None], phase_ticks: int = 0) -> None:
         """Run fn(time_us) after every tick (of all the vehicles) whose index is phase_ticks
         modulo tick_hz / rate_hz."""
         self._scheduler.add_task(rate_hz, fn, self._tick, phase_ticks)
+
+    def add_step_end(self, fn: Callable[[], None]) -> None:
+        """Run fn() at the end of every step(), after the vehicles' own step ends."""
+        self._scheduler.add_step_end(fn)
 
     @property
     def counters(self) -> dict[str, int]:

@@ -8,6 +8,10 @@ Between those, the board runs its ticks in one call: `ticks_until_due` says how 
 time may change only with what Python does between runs (a task, a wakeup, a message handled),
 never with the ticks: so until something runs after a run, the times asked before it hold (a
 real-time fleet steps each vehicle one tick at a time, and asks once per tick instead of twice).
+A step end runs once at the end of every step() of the loop, however many ticks it ran: where
+the edges send what their tasks queued (after every tick in real time, once per run of ticks in
+lockstep, where putting each burst on the wire as it is made costs a system call and a wake of
+the receiving side's thread for each).
 
 Phases: the commander and zenoh's topics run on tick 0 of their periods (the commander costs a
 few microseconds; in lockstep, every tick a task falls due on ends a run of ticks), the MAVLink
@@ -33,6 +37,7 @@ class Scheduler:
         self._next_tick = _NEVER              # the earliest of the tasks' next ticks
         self._wakeups: list[tuple[Callable[[], float], Callable[[int], None]]] = []
         self._due_us: list[float] = []            # the wakeups' due times, as last asked
+        self._step_ends: list[Callable[[], None]] = []
 
     def add_task(self, rate_hz: float, fn: Callable[[int], None], tick: int, phase_ticks: int = 0) -> None:
         """Run fn(time_us) after every tick whose index is phase_ticks modulo tick_hz / rate_hz,
@@ -49,6 +54,15 @@ class Scheduler:
     def add_wakeup(self, due_us: Callable[[], float], fn: Callable[[int], None]) -> None:
         """Run fn(time_us) after every tick that ends at or after due_us() [us, simulated]."""
         self._wakeups.append((due_us, fn))
+
+    def add_step_end(self, fn: Callable[[], None]) -> None:
+        """Run fn() at the end of every step() of the loop (end_step)."""
+        self._step_ends.append(fn)
+
+    def end_step(self) -> None:
+        """The step ends, in the order they were added."""
+        for fn in self._step_ends:
+            fn()
 
     def ticks_until_due(self, tick: int, time_us: int, limit: int) -> int:
         """How many ticks (1..limit) may run from `tick` before a task or a wakeup is due."""

@@ -122,7 +122,8 @@ class Vehicle:
         return self._tick.item()
 
     def step(self, ticks: int = 1) -> None:
-        """Run `ticks` ticks; the tasks due between them run after the tick they are due after."""
+        """Run `ticks` ticks; the tasks due between them run after the tick they are due after,
+        the step ends (add_step_end) after the last."""
         run, config, state = board.run_ticks, self._board.config, self._board.state
         scheduler, commander, dt_us = self._scheduler, self.commander, self.dt_us
         tick, time_us = self.tick_index, self.time_us
@@ -136,6 +137,7 @@ class Vehicle:
             time_us += done * dt_us
             if done:
                 scheduler.run_due(tick, time_us)
+        scheduler.end_step()
 
     def add_task(self, rate_hz: float, fn: Callable[[int], None], phase_ticks: int = 0) -> None:
         """Run fn(time_us) after every tick whose index is phase_ticks modulo tick_hz / rate_hz."""
@@ -145,6 +147,10 @@ class Vehicle:
         """Run fn(time_us) after every tick that ends at or after due_us() [us, simulated;
         math.inf: not due]."""
         self._scheduler.add_wakeup(due_us, fn)
+
+    def add_step_end(self, fn: Callable[[], None]) -> None:
+        """Run fn() at the end of every step() (Scheduler.end_step): an edge sends what it queued."""
+        self._scheduler.add_step_end(fn)
 
     # ----------------------------------------------------------------- status
 

@@ -4,7 +4,9 @@ that a fleet's bridges share (one poll syscall for all their sockets; a lone bri
 Everything received is handed to the core between ticks, so every input takes effect at a
 tick boundary (and a lockstep run stays deterministic for a given arrival order). A lockstep
 run polls less often than every tick (`UdpHub.attach`'s poll_hz): the ticks between polls then run
-in one call of the compiled kernel, and telemetry still goes out on the tick it is due. Work
+in one call of the compiled kernel, and telemetry is still made on the tick it is due. What the
+bridges make goes out at the end of the loop's step (`UdpHub.flush`): after every tick in real
+time, once per run of ticks in lockstep, a link's frames in as few datagrams as hold them. Work
 per poll is bounded: a link handles at most `max_datagrams_per_poll` datagrams and
 `max_frames_per_poll` frames in them (a frame costs tens of microseconds to parse and handle,
 and one datagram can hold thousands), the rest of a datagram past that is dropped. What arrived
@@ -33,6 +35,7 @@ import time
 from collections import deque
 from typing import Sequence
 
+from gcs_bridge.codec import datagrams_of
 from gcs_bridge.core import BridgeCore
 
 log = logging.getLogger(__name__)
@@ -105,6 +108,12 @@ class UdpHub:
         loop.add_task(poll_hz or loop.tick_hz, self.poll)
         for bridge in self.bridges:
             bridge.core.vehicle.add_wakeup(bridge.core.next_due_us, bridge.service)
+        loop.add_step_end(self.flush)
+
+    def flush(self) -> None:
+        """Send what every bridge queued (at the end of each step of the loop)."""
+        for bridge in self.bridges:
+            bridge.flush()
 
     def poll(self, time_us: int) -> None:
         """What waited since the last poll, then what has arrived; then the tick of each bridge
@@ -220,23 +229,34 @@ class UdpBridge:
             self.core.count("internal_errors")
 
     def service(self, time_us: int) -> None:
-        """Let the core run its tick, send what it produced."""
+        """Let the core run its tick; what it produced goes out at the step's end (flush)."""
         try:
             self.core.tick(time_us)
         except Exception:
             log.exception("bridge tick failed")
             self.core.count("internal_errors")
-        self.flush()
 
     def flush(self) -> None:
+        """Send what the core queued, each link's in its order. A link's consecutive batches to
+        the same destinations share datagrams (whole frames, up to TX_DATAGRAM_BYTES each): in
+        lockstep, a run of ticks' telemetry then takes a few system calls instead of one per tick."""
+        runs: dict[int, list[tuple[list, list[bytes]]]] = {}      # link -> (destinations, datagrams)
         for index, destinations, datagrams in self.core.take_outgoing():
+            link_runs = runs.setdefault(index, [])
+            if link_runs and link_runs[-1][0] == destinations:
+                link_runs[-1][1].extend(datagrams)
+            else:
+                link_runs.append((destinations, list(datagrams)))
+        for index, link_runs in runs.items():
             sock = self.sockets[index]
-            for address in destinations:
-                for datagram in datagrams:
-                    try:
-                        sock.sendto(datagram, address)
-                    except OSError:     # full buffer, unreachable host, refused port: drop, count
-                        self.core.count("tx_errors")
+            for destinations, datagrams in link_runs:
+                datagrams = datagrams_of(datagrams)
+                for address in destinations:
+                    for datagram in datagrams:
+                        try:
+                            sock.sendto(datagram, address)
+                        except OSError:     # full buffer, unreachable host, refused port: drop, count
+                            self.core.count("tx_errors")
 
     def close(self) -> None:
         self.hub.remove(self)

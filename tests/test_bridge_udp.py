@@ -7,7 +7,7 @@ import pytest
 from firmware_sim.api import FlightMode
 from firmware_sim.pacing import run_until
 from firmware_sim.vehicle import Vehicle
-from gcs_bridge.codec import Codec, mavlink
+from gcs_bridge.codec import TX_DATAGRAM_BYTES, Codec, mavlink
 from gcs_bridge.core import BridgeCore
 from gcs_bridge.links import LinkConfig
 from gcs_bridge.telemetry import GCS_LINK_RATES_HZ
@@ -254,10 +254,12 @@ def test_a_burst_waits_in_the_backlog_and_loses_nothing(rig):
     assert answers == list(range(200)) and bridge.core.stats["flood_dropped"] == 0
 
 
-def test_polled_less_often_it_sends_the_same_datagrams_on_the_same_ticks(kernel_calls):
-    """A lockstep poll rate (attach's poll_hz) changes when datagrams are read, not what goes
-    out or when: a second of hovering's telemetry, byte for byte (time stamps included), while
-    the ticks between polls and streams run in far fewer calls of the board's kernel."""
+def test_stepped_in_runs_it_sends_the_same_frames_in_fewer_datagrams(kernel_calls):
+    """A lockstep poll rate (attach's poll_hz) and runs of ticks change when datagrams are read
+    and how the frames share datagrams, not which frames go out, made on which ticks: a second of
+    hovering's telemetry, byte for byte (time stamps included), while the ticks between polls
+    and streams run in far fewer calls of the board's kernel, and the frames of a run in fewer
+    datagrams."""
     sent, calls = {}, {}
     for poll_hz, steps in ((None, (1,) * 100), (100, (100,))):
         listener = client_socket()
@@ -281,7 +283,9 @@ def test_polled_less_often_it_sends_the_same_datagrams_on_the_same_ticks(kernel_
             calls[poll_hz] = kernel_calls[0]
         listener.close()
         sent[poll_hz] = datagrams
-    assert sum(len(Codec(255).decode(d).messages) for d in sent[None]) > 300 and sent[100] == sent[None]
+    assert sum(len(Codec(255).decode(d).messages) for d in sent[None]) > 300
+    assert b"".join(sent[100]) == b"".join(sent[None]) and len(sent[100]) < len(sent[None]) / 2
+    assert all(len(d) <= TX_DATAGRAM_BYTES for d in sent[100])
     assert calls[None] == 1000 and calls[100] < 300
 
 

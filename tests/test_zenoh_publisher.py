@@ -19,7 +19,7 @@ from firmware_sim.params import ParameterTable
 from firmware_sim.vehicle import Vehicle
 from gcs_bridge.zenoh_bus import encoding, schema
 from gcs_bridge.zenoh_bus.encoding import ChannelStats
-from gcs_bridge.zenoh_bus.publisher import RATE_GROUPS, ZenohPublisher
+from gcs_bridge.zenoh_bus.publisher import MAX_QUEUED_SAMPLES, RATE_GROUPS, StatePublisher, ZenohPublisher
 from gcs_bridge.zenoh_bus.session import Session, drain, open_session, session_config, subscribe, wait_connected
 from tools.ports import free_port
 
@@ -341,6 +341,53 @@ def test_rate_zero_turns_a_topic_off_and_a_rate_must_divide_the_tick():
         bad.arm()
         assert publisher.samples == 0          # refused whole: no topic, no event
         publisher.close()
+
+
+class TickSink:
+    """A sink (publisher.Sink) that notes, for every put, the vehicle's tick then and the sample's."""
+
+    errors = ()
+
+    def __init__(self, vehicle: Vehicle) -> None:
+        self.vehicle = vehicle
+        self.puts: list[tuple[str, int, int]] = []       # (topic, tick at the put, sample's time_us)
+
+    def declare(self, key: str, *, event: bool):
+        topic = key.rsplit("/", 1)[1]
+        return lambda payload: self.puts.append((topic, self.vehicle.tick_index,
+                                                 encoding.decode_header(bytes(payload))[2]))
+
+    def close(self) -> None:
+        pass
+
+
+def test_a_step_puts_its_samples_at_its_end_and_a_long_one_in_bounded_bursts():
+    """Real time steps a tick at a time: each sample is put on the tick it was made. A lockstep
+    run of ticks puts them at its end, in the order made; a long one at high rates in bursts of
+    at most MAX_QUEUED_SAMPLES, none lost. Events do not wait."""
+    vehicle = Vehicle(ParameterTable({"ZN_RATE_STATE": 1000}))
+    sink = TickSink(vehicle)
+    publisher = StatePublisher(sink, vehicle)
+    publisher.attach()
+    for _ in range(10):
+        vehicle.step(1)
+    assert sink.puts and all(tick * 1000 == time_us for _topic, tick, time_us in sink.puts)
+    sink.puts.clear()
+    vehicle.step(50)
+    assert {tick for _topic, tick, _t in sink.puts} == {60}
+    assert [t for topic, _tick, t in sink.puts if topic == "truth"] == list(range(11_000, 61_000, 1000))
+    assert [time_us for _topic, _tick, time_us in sink.puts] == sorted(time_us for _topic, _tick, time_us in sink.puts)
+    sink.puts.clear()
+    vehicle.step(2000)
+    bursts = {}
+    for _topic, tick, _time_us in sink.puts:
+        bursts[tick] = bursts.get(tick, 0) + 1
+    assert len(bursts) > 10 and max(bursts.values()) <= MAX_QUEUED_SAMPLES
+    assert [t for topic, _tick, t in sink.puts if topic == "truth"] == list(range(61_000, 2_061_000, 1000))
+    assert all(time_us <= tick * 1000 for _topic, tick, time_us in sink.puts)
+    sink.puts.clear()
+    vehicle.arm()
+    assert [topic for topic, _tick, _t in sink.puts] == ["events"]
 
 
 def test_with_no_subscriber_the_loop_runs_and_every_put_succeeds():

@@ -132,12 +132,12 @@ class _Timer:
     def __init__(self) -> None:
         self.current_ns = 0
 
-    def wrap(self, fn: Callable[[int], None]) -> Callable[[int], None]:
+    def wrap(self, fn: Callable[..., None]) -> Callable[..., None]:
         clock = time.perf_counter_ns
 
-        def timed(time_us: int) -> None:
+        def timed(*args) -> None:
             t0 = clock()
-            fn(time_us)
+            fn(*args)
             self.current_ns += clock() - t0
         return timed
 
@@ -147,16 +147,17 @@ class _Timer:
 
 
 def _timed_tasks(vehicle, timer: _Timer | None, attach: Callable[[], object]):
-    """Run attach() with every task and wakeup it registers on `vehicle` wrapped by `timer`."""
+    """Run attach() with every task, wakeup and step end it registers on `vehicle` wrapped by `timer`."""
     if timer is None:
         return attach()
-    add_task, add_wakeup = vehicle.add_task, vehicle.add_wakeup
+    add_task, add_wakeup, add_step_end = vehicle.add_task, vehicle.add_wakeup, vehicle.add_step_end
     vehicle.add_task = lambda rate_hz, fn, phase_ticks=0: add_task(rate_hz, timer.wrap(fn), phase_ticks)
     vehicle.add_wakeup = lambda due_us, fn: add_wakeup(due_us, timer.wrap(fn))
+    vehicle.add_step_end = lambda fn: add_step_end(timer.wrap(fn))
     try:
         return attach()
     finally:
-        del vehicle.add_task, vehicle.add_wakeup
+        del vehicle.add_task, vehicle.add_wakeup, vehicle.add_step_end
 
 
 def _flying_vehicle():

@@ -3,9 +3,12 @@
 The firmware knows nothing of this. After a publishing tick, one compiled call per rate gathers
 the topics of that rate from the vehicle's typed state (Vehicle.state, by the field names the
 schema gives) into one preallocated block and stamps their headers; the topics not in the state
-(setpoint, status, link) are written into the block from the vehicle's properties first. Then one
-put per topic. Rates come from the ZN_RATE_* parameters (each a divisor of SYS_LOOP_HZ, 0 = off,
-read at attach). Events are published as they happen.
+(setpoint, status, link) are written into the block from the vehicle's properties first. Each
+topic's sample is queued, and the queue is put (one put per sample, in order) at the end of the
+vehicle's step: after every tick in real time, once per run of ticks in lockstep (zenoh wakes its
+transmit thread on the first put after a pause: one wake per run costs less than one per rate's
+tick); sooner when more than MAX_QUEUED_SAMPLES would wait. Events are put as they happen. Rates
+come from the ZN_RATE_* parameters (each a divisor of SYS_LOOP_HZ, 0 = off, read at attach).
 
 StatePublisher makes the samples; a Sink takes them, one put function per key expression.
 ZenohSink puts them on a zenoh session (ZenohPublisher is the two together); any other sink gets
@@ -40,6 +43,9 @@ from gcs_bridge.zenoh_bus import encoding
 from gcs_bridge.zenoh_bus.schema import (LINK_MAVLINK_STATS, STATUS_COUNTERS, TOPICS, TOPICS_BY_NAME, key_expr,
                                          landed_state_code, mode_code, phase_code)
 
+#: Periodic samples queued at most before they are put: a long step at high rates puts them in
+#: bursts of about one zenoh batch (64 kB), which the transmit queue (session.py) holds.
+MAX_QUEUED_SAMPLES = 256
 #: Rate parameter -> the topics published together at that rate.
 RATE_GROUPS: dict[str, tuple[str, ...]] = {
     "ZN_RATE_STATE": ("truth", "estimate"), "ZN_RATE_REF": ("setpoint", "reference"), "ZN_RATE_CTRL": ("controller",),
@@ -100,6 +106,7 @@ class StatePublisher:
         self._puts = {t.name: sink.declare(key_expr(sid, t.name), event=t.is_event) for t in TOPICS}
         self._sink_errors = sink.errors
         self._event_seq = 0
+        self._queued: list[tuple[Callable[[bytes | bytearray], object], bytes | bytearray]] = []
         self.samples = 0          # puts, all topics
         self.errors = 0           # puts that raised
         self._setpoints_written = (_UNSET, _UNSET, _UNSET, b"")     # status, its setpoints, target R_WD
@@ -127,12 +134,27 @@ class StatePublisher:
         for rate in dict.fromkeys(rates.values()):        # one task per rate, topics in RATE_GROUPS order
             self.vehicle.add_task(rate, self._task(tuple(t for t, r in rates.items() if r == rate)), phase_ticks)
         self.vehicle.add_event_listener(self._on_event)
+        self.vehicle.add_step_end(self.send)
         return rates
 
+    def send(self) -> None:
+        """Put the periodic samples made since the last call, in the order they were made (at
+        the end of each step of the vehicle)."""
+        queued, self._queued = self._queued, []
+        failed = 0
+        for put, payload in queued:
+            try:
+                put(payload)
+            except self._sink_errors:
+                failed += 1
+        self.samples += len(queued) - failed
+        self.errors += failed
+
     def close(self) -> None:
-        """Stop publishing (the vehicle's tasks become no-ops) and close the sink."""
+        """Put what is queued, stop publishing (the vehicle's tasks become no-ops) and close the sink."""
         if self._closed:
             return
+        self.send()
         self._closed = True
         self.sink.close()
 
@@ -148,7 +170,7 @@ class StatePublisher:
         block = encoding.SampleBlock([TOPICS_BY_NAME[name] for name in topics])
         fills = [(self._fills[name], block.values(name)) for name in topics if name in self._fills]
         puts = [(self._puts[name], name) for name in topics]
-        state, sink_errors = self._state, self._sink_errors
+        state = self._state
 
         def publish(time_us: int) -> None:
             if self._closed:
@@ -156,14 +178,9 @@ class StatePublisher:
             for fill, values in fills:
                 fill(values, time_us)
             block.stamp(state, time_us)
-            failed = 0
-            for put, name in puts:
-                try:
-                    put(block.payload(name))
-                except sink_errors:
-                    failed += 1
-            self.samples += len(puts) - failed
-            self.errors += failed
+            if len(self._queued) + len(puts) > MAX_QUEUED_SAMPLES:
+                self.send()
+            self._queued.extend([(put, block.payload(name)) for put, name in puts])
         return publish
 
     def _on_event(self, event: Event) -> None:

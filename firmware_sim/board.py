@@ -297,7 +297,10 @@ class Board:
             estimate(cfg, s)
             estimator.mark_truth(s["estimator"])
         else:
-            estimator.reset(cfg["estimator"], s["estimator"], s["sensors"], s["truth"], s["estimate"], s["time_us"])
+            gyro_bias_B_radps, accel_bias_B_mps2 = np.empty(3), np.empty(3)
+            sensors.reading_biases(cfg["sensors"], s["sensors"], gyro_bias_B_radps, accel_bias_B_mps2)
+            estimator.reset(cfg["estimator"], s["estimator"], s["sensors"], s["truth"], s["estimate"], s["time_us"],
+                            gyro_bias_B_radps, accel_bias_B_mps2)
 
     def run(self, program: np.ndarray, n_ticks: int) -> int:
         """Up to n_ticks ticks (see run_ticks); returns how many ran."""

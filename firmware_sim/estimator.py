@@ -403,17 +403,17 @@ def start(cfg, est, sen, out, time_us: int) -> None:
 
 
 @njit(cache=True)
-def reset(cfg, est, sen, truth, out, time_us: int) -> None:
+def reset(cfg, est, sen, truth, out, time_us: int, gyro_bias_B_radps, accel_bias_B_mps2) -> None:
     """Restart navigating from the true state (PLANT truth), as if aligned and flown long before:
-    the true pose, velocity and sensor biases, the barometer's reference of its last sample, a
-    history at rest."""
+    the true pose and velocity, the readings' true biases (sensors.reading_biases: (3,), body
+    frame), the barometer's reference of its last sample, a history at rest."""
     est["phase"] = PHASE_NAVIGATING
     for i in range(4):
         est["q_WB"][i] = truth["q_WB"][i]
     for i in range(3):
         est["p_W_m"][i], est["v_W_mps"][i] = truth["p_W_m"][i], truth["v_W_mps"][i]
-        est["gyro_bias_B_radps"][i] = sen["imu"]["gyro_bias_B_radps"][i]
-        est["accel_bias_B_mps2"][i] = sen["imu"]["accel_bias_B_mps2"][i]
+        est["gyro_bias_B_radps"][i] = gyro_bias_B_radps[i]
+        est["accel_bias_B_mps2"][i] = accel_bias_B_mps2[i]
         est["mag_B_gauss"][i] = sen["mag_B_gauss"][i]
         est["corrected_p_W_m"][i] = est["corrected_v_W_mps"][i] = 0.0
     est["baro_ref_m"] = sen["baro"]["pressure_alt_m"] - truth["p_W_m"][2]

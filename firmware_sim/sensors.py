@@ -88,8 +88,8 @@ FAULT = np.dtype([
 IMU_READING = np.dtype([
     ("gyro_B_radps", "f8", (3,)),           # the gyro's reading [rad/s; B]
     ("accel_B_mps2", "f8", (3,)),           # the accelerometer's (specific force) [m/s^2; B]
-    ("gyro_bias_B_radps", "f8", (3,)),      # the sensors' true biases (the estimator does not read them)
-    ("accel_bias_B_mps2", "f8", (3,)),
+    ("gyro_bias_imu_radps", "f8", (3,)),    # the sensors' true biases, IMU frame (the estimator does not read them)
+    ("accel_bias_imu_mps2", "f8", (3,)),
     ("gyro_clips", "i8", (3,)),             # axis samples clipped to the range, per axis
     ("accel_clips", "i8", (3,)),
     ("gyro_vibration_radps", "f8"),         # PX4's vibration metrics (the module docstring)
@@ -339,7 +339,7 @@ def _turned(r: np.ndarray, x0: float, x1: float, x2: float) -> tuple[float, floa
 def _imu(cfg, sen, truth, tick: int, time_us: int) -> None:
     """Gyro and accelerometer, every tick."""
     imu, rng = sen["imu"], sen["rng"]
-    gb, ab = imu["gyro_bias_B_radps"], imu["accel_bias_B_mps2"]
+    gb, ab = imu["gyro_bias_imu_radps"], imu["accel_bias_imu_mps2"]
     if tick % BIAS_STEP_TICKS == 0:
         for i in range(3):
             gb[i] = cfg["gyro_bias_phi"] * gb[i] + cfg["gyro_bias_step_radps"] * normal(rng)
@@ -482,10 +482,22 @@ def start(cfg, sen, time_us: int) -> None:
     """Power on: the turn-on biases drawn, no samples yet (resample takes the first)."""
     imu = sen["imu"]
     for i in range(3):
-        imu["gyro_bias_B_radps"][i] = cfg["gyro_bias0_radps"] * normal(sen["rng"])
-        imu["accel_bias_B_mps2"][i] = cfg["accel_bias0_mps2"] * normal(sen["rng"])
+        imu["gyro_bias_imu_radps"][i] = cfg["gyro_bias0_radps"] * normal(sen["rng"])
+        imu["accel_bias_imu_mps2"][i] = cfg["accel_bias0_mps2"] * normal(sen["rng"])
     for k in range(N_SENSORS):
         sen["sample_us"][k] = time_us - 10 * cfg["health_timeout_us"][k]     # none yet
+
+
+@njit(cache=True)
+def reading_biases(cfg, sen, gyro_bias_B_radps, accel_bias_B_mps2) -> None:
+    """Into the two (3,) arrays: the biases of the gyro [rad/s] and accelerometer [m/s^2] readings
+    the firmware gets, in the body frame: the sensors' true ones, less the gyro's calibrated
+    offset, turned by the board's rotation (as _imu makes the readings)."""
+    imu, off, r = sen["imu"], cfg["gyro_offset_imu_radps"], cfg["R_B_imu"]
+    gb, ab = imu["gyro_bias_imu_radps"], imu["accel_bias_imu_mps2"]
+    gyro_bias_B_radps[0], gyro_bias_B_radps[1], gyro_bias_B_radps[2] = _turned(
+        r, gb[0] - off[0], gb[1] - off[1], gb[2] - off[2])
+    accel_bias_B_mps2[0], accel_bias_B_mps2[1], accel_bias_B_mps2[2] = _turned(r, ab[0], ab[1], ab[2])
 
 
 @njit(cache=True)

@@ -29,7 +29,7 @@ def mean_roll_pitch_deg(v, seconds=2.0):
 def test_the_gyro_calibration_finds_the_turn_on_bias_in_px4s_frame():
     v = Vehicle(ParameterTable(), system_id=5)
     run_lockstep(v, 3.0)
-    bias_frd = v.state["sensors"]["imu"]["gyro_bias_B_radps"] * FLU_TO_FRD
+    bias_frd = v.state["sensors"]["imu"]["gyro_bias_imu_radps"] * FLU_TO_FRD
     assert v.calibrate("gyro").accepted
     assert run_until(v, lambda: not v.calibration.running, 5.0)
     offsets = np.array([v.params[f"CAL_GYRO0_{a}OFF"] for a in "XYZ"])

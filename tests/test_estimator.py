@@ -46,7 +46,7 @@ def test_it_aligns_at_rest_on_the_ground_before_the_law_needs_it():
     assert s["estimator"]["phase"] == PHASE_NAVIGATING and s["estimator"]["status"]["aligned"]
     tilt, heading = tilt_and_heading_errors_rad(s["estimate"]["q_WB"], s["truth"]["q_WB"])
     assert tilt < math.radians(0.3) and heading < math.radians(3.0)      # a second of a 0.02 G magnetometer
-    np.testing.assert_allclose(s["estimator"]["gyro_bias_B_radps"], s["sensors"]["imu"]["gyro_bias_B_radps"],
+    np.testing.assert_allclose(s["estimator"]["gyro_bias_B_radps"], s["sensors"]["imu"]["gyro_bias_imu_radps"],
                                atol=1e-3)
     np.testing.assert_allclose(s["estimate"]["p_W_m"], 0.0, atol=1e-6)      # the origin is where it started
     v.step(3000)
@@ -206,7 +206,24 @@ def test_restarting_in_the_air_resets_the_filter_to_the_true_state():
     s = v.state
     assert np.linalg.norm(s["estimate"]["p_W_m"] - s["truth"]["p_W_m"]) < 1e-12
     assert attitude_error_rad(s["estimate"]["q_WB"], s["truth"]["q_WB"]) < 1e-9
-    np.testing.assert_array_equal(s["estimator"]["accel_bias_B_mps2"], s["sensors"]["imu"]["accel_bias_B_mps2"])
+    np.testing.assert_array_equal(s["estimator"]["accel_bias_B_mps2"], s["sensors"]["imu"]["accel_bias_imu_mps2"])
     v.step(2000)
     assert np.linalg.norm(s["estimate"]["p_W_m"] - s["truth"]["p_W_m"]) < 0.2
     assert s["truth"]["p_W_m"][2] > 6.5            # the barometer's reference is of where it is now
+
+
+def test_restarting_after_a_calibration_seeds_the_biases_the_readings_have():
+    """Calibrated (CAL_GYRO0_*OFF, a board rotation), the readings' biases are no longer the
+    sensors': the restarted filter takes those of the readings, in the body frame (seeded with
+    the sensors' own, it would take rates that are right for biased ones)."""
+    v = Vehicle(ParameterTable({"SENS_BOARD_Z_OFF": 90.0}), system_id=5)
+    gb = v.state["sensors"]["imu"]["gyro_bias_imu_radps"].copy()
+    for axis, value in zip("XYZ", gb * np.array([1.0, -1.0, -1.0])):       # PX4's frame: FRD
+        v.set_parameter(f"CAL_GYRO0_{axis}OFF", float(value) * 0.5)
+    v.fly_trajectory(paper_simulation_2().lifted(7.0))
+    s = v.state
+    off = gb * 0.5
+    R_B_imu = np.array([[0.0, 1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])      # 90 deg about down: -90 about up
+    np.testing.assert_allclose(s["estimator"]["gyro_bias_B_radps"], R_B_imu @ (gb - off), atol=1e-12)
+    np.testing.assert_allclose(s["estimator"]["accel_bias_B_mps2"],
+                               R_B_imu @ s["sensors"]["imu"]["accel_bias_imu_mps2"], atol=1e-12)

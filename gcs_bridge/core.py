@@ -235,7 +235,9 @@ class BridgeCore:
             phase = self._mission_phase_us
             self._next_mission_poll_us = ((time_us - phase) // MISSION_POLL_US + 1) * MISSION_POLL_US + phase
             for link, mission in zip(links, self.missions):
-                self.send_outputs(link, mission.poll(now_link, time_us))
+                outputs = mission.poll(now_link, time_us)
+                if outputs:
+                    self.send_outputs(link, outputs)
         for link in links:
             if time_us >= link.scheduler.next_due_us:
                 self.send_frames(link, self.telemetry.frames(link.codec, link.scheduler.pop_due(time_us)))

@@ -188,10 +188,11 @@ class MissionProtocol:
         """Retries and timeouts (now_us, link clock) and the progress messages (time_us, simulated)."""
         out = self._progress_messages(time_us)
         t = self._t
+        if t.state is Transfer.IDLE:        # the usual poll
+            return out
         if t.state is Transfer.RECEIVING and t.last_sent_us is not None and now_us - t.last_sent_us > RETRY_US:
             out.append(self._request(now_us))
-        elif (t.state is not Transfer.IDLE and t.last_received_us is not None
-              and now_us - t.last_received_us > TIMEOUT_US):
+        elif t.last_received_us is not None and now_us - t.last_received_us > TIMEOUT_US:
             self._refused()
             out.append(self._say("Operation timeout", t.partner))
             self._to_idle()

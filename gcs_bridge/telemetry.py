@@ -257,7 +257,8 @@ class Telemetry:
                 codec.count_sent(len(compiled), len(data))
                 # Frames that fit one datagram stay together (datagrams_of would join them again).
                 out = [data] if len(data) <= TX_DATAGRAM_BYTES else streams.split_frames(data, ends)
-        out.extend(codec.encode(self._build[msg_id]()) for msg_id in built)
+        if built:
+            out.extend(codec.encode(self._build[msg_id]()) for msg_id in built)
         return out
 
     def actuator_output_status(self) -> M.MAVLink_actuator_output_status_message:

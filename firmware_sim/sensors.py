@@ -88,7 +88,8 @@ FAULT = np.dtype([
 IMU_READING = np.dtype([
     ("gyro_B_radps", "f8", (3,)),           # the gyro's reading [rad/s; B]
     ("accel_B_mps2", "f8", (3,)),           # the accelerometer's (specific force) [m/s^2; B]
-    ("gyro_bias_imu_radps", "f8", (3,)),    # the sensors' true biases, IMU frame (the estimator does not read them)
+    ("gyro_bias_imu_radps", "f8", (3,)),    # the sensors' true biases, IMU frame (the estimator reads
+                                            # them only to restart from the truth: reading_biases)
     ("accel_bias_imu_mps2", "f8", (3,)),
     ("gyro_clips", "i8", (3,)),             # axis samples clipped to the range, per axis
     ("accel_clips", "i8", (3,)),

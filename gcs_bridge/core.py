@@ -4,14 +4,16 @@ One BridgeCore serves one vehicle over any number of links (gcs_bridge.links; PX
 the GCS link and the API/offboard link). Telemetry goes to each link's default remote and all
 its peers, replies (ACKs, parameters, requested messages) to the sender only, and the vehicle's
 events to everyone as STATUSTEXT. Nothing here touches a socket or a clock: the UDP adapter
-feeds `receive()` and calls `tick()` from a vehicle task, then sends what `take_outgoing()`
-gives: batches of datagrams, each for a list of destinations. What each message does is in
+feeds `receive()` and calls `tick()` from a vehicle task, and at the end of the loop's step
+sends what `take_outgoing()` gives: batches of datagrams, each for a list of destinations (and
+counts what it sent: tx_datagrams, tx_bytes, tx_errors). What each message does is in
 gcs_bridge.handlers.
 
-The telemetry a link sends on one tick goes out in one datagram (several, past
-TX_DATAGRAM_BYTES), as ArduPilot's SITL sends it; PX4 sends one message per datagram.
-Every MAVLink reader parses a datagram as a stream of frames (pymavlink, MAVProxy, MAVSDK,
-QGroundControl), and a datagram costs the loop about 3 us to send whatever it holds.
+The telemetry a link sends on one tick is joined into one datagram (several, past
+TX_DATAGRAM_BYTES), as ArduPilot's SITL sends it, and the adapter joins a step's batches
+again (PX4 sends one message per datagram). Every MAVLink reader parses a datagram as a stream
+of frames (pymavlink, MAVProxy, MAVSDK, QGroundControl), and a datagram costs the loop about
+3 us to send whatever it holds.
 
 Nothing a peer sends raises out of the core: bad frames are counted by kind, messages for
 other systems are ignored and counted, malformed requests are refused with a COMMAND_ACK
@@ -286,8 +288,6 @@ class BridgeCore:
         """In order, as few datagrams as fit them (see datagrams_of); to one address, or to
         every destination of the link."""
         datagrams = datagrams_of(frames)
-        self._stats["tx_datagrams"] += len(datagrams)
-        self._stats["tx_bytes"] += sum(map(len, datagrams))
         self._outgoing.append((link.index, link.destinations() if to is None else [to], datagrams))
 
     def send_outputs(self, link: Link, outputs: list[Output]) -> None:

@@ -251,6 +251,8 @@ class UdpBridge:
             sock = self.sockets[index]
             for destinations, datagrams in link_runs:
                 datagrams = datagrams_of(datagrams)
+                self.core.count("tx_datagrams", len(datagrams))
+                self.core.count("tx_bytes", sum(map(len, datagrams)))
                 for address in destinations:
                     for datagram in datagrams:
                         try:

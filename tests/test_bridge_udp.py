@@ -283,6 +283,8 @@ def test_stepped_in_runs_it_sends_the_same_frames_in_fewer_datagrams(kernel_call
             calls[poll_hz] = kernel_calls[0]
         listener.close()
         sent[poll_hz] = datagrams
+        assert core.stats["tx_datagrams"] == len(datagrams)         # counted as they went on the wire
+        assert core.stats["tx_bytes"] == sum(map(len, datagrams))
     assert sum(len(Codec(255).decode(d).messages) for d in sent[None]) > 300
     assert b"".join(sent[100]) == b"".join(sent[None]) and len(sent[100]) < len(sent[None]) / 2
     assert all(len(d) <= TX_DATAGRAM_BYTES for d in sent[100])

@@ -390,6 +390,29 @@ def test_a_step_puts_its_samples_at_its_end_and_a_long_one_in_bounded_bursts():
     assert [topic for topic, _tick, _t in sink.puts] == ["events"]
 
 
+class BytesSink(TickSink):
+    """Notes every put's bytes, per topic."""
+
+    def declare(self, key: str, *, event: bool):
+        topic = key.rsplit("/", 1)[1]
+        return lambda payload: self.puts.append((topic, bytes(payload)))
+
+
+def test_the_samples_are_the_same_however_the_run_is_stepped():
+    """A tick at a time (real time) or in runs (lockstep): the same samples, byte for byte, the
+    link topic's count of samples too."""
+    made = []
+    for steps in ([1] * 3000, [3000], [7, 993, 2000]):
+        vehicle = Vehicle(ParameterTable({"ZN_RATE_LINK": 10}))
+        sink = BytesSink(vehicle)
+        StatePublisher(sink, vehicle).attach()
+        vehicle.arm()
+        for n in steps:
+            vehicle.step(n)
+        made.append(sorted(sink.puts))
+    assert len(made[0]) > 600 and made[0] == made[1] == made[2]
+
+
 def test_with_no_subscriber_the_loop_runs_and_every_put_succeeds():
     vehicle = Vehicle()
     with open_session(session_config(listen=[f"tcp/127.0.0.1:{free_port('tcp')}"], vehicle=True)) as session:

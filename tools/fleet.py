@@ -128,7 +128,7 @@ class FleetLinks:
         """Poll the links from the fleet's loop (poll_hz; None: every tick), and publish."""
         self.hub.attach(self.fleet, poll_hz)
         for k, publisher in enumerate(self.publishers):
-            publisher.attach(self.stagger_ticks(k))
+            publisher.attach(self.stagger_ticks(k), self.fleet)
 
     def wait(self, timeout_s: float) -> None:
         """The pacer's sleep: the hub's wait over every link."""

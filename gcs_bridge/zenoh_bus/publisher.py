@@ -107,7 +107,7 @@ class StatePublisher:
         self._sink_errors = sink.errors
         self._event_seq = 0
         self._queued: list[tuple[Callable[[bytes | bytearray], object], bytes | bytearray]] = []
-        self.samples = 0          # puts, all topics
+        self.samples = 0          # samples made, all topics, less the puts that raised
         self.errors = 0           # puts that raised
         self._setpoints_written = (_UNSET, _UNSET, _UNSET, b"")     # status, its setpoints, target R_WD
         self._fills: dict[str, Callable[[np.ndarray, int], None]] = {
@@ -116,10 +116,11 @@ class StatePublisher:
         # publishing tick (milliseconds: overruns in real time).
         encoding.SampleBlock((TOPICS_BY_NAME["truth"],)).stamp(self._state, 0)
 
-    def attach(self, phase_ticks: int = 0) -> dict[str, int]:
+    def attach(self, phase_ticks: int = 0, loop=None) -> dict[str, int]:
         """Register the publishing tasks and the event listener; returns topic -> rate [Hz].
         phase_ticks: each rate's topics go out on the ticks that are phase_ticks modulo its period
-        (a fleet staggers its vehicles' bursts so).
+        (a fleet staggers its vehicles' bursts so). loop: what steps the vehicle (a Fleet; None:
+        the vehicle itself), at the end of whose steps the samples are put.
 
         ValueError if a ZN_RATE_* does not divide the tick rate.
         """
@@ -134,7 +135,7 @@ class StatePublisher:
         for rate in dict.fromkeys(rates.values()):        # one task per rate, topics in RATE_GROUPS order
             self.vehicle.add_task(rate, self._task(tuple(t for t, r in rates.items() if r == rate)), phase_ticks)
         self.vehicle.add_event_listener(self._on_event)
-        self.vehicle.add_step_end(self.send)
+        (self.vehicle if loop is None else loop).add_step_end(self.send)
         return rates
 
     def send(self) -> None:
@@ -147,7 +148,7 @@ class StatePublisher:
                 put(payload)
             except self._sink_errors:
                 failed += 1
-        self.samples += len(queued) - failed
+        self.samples -= failed
         self.errors += failed
 
     def close(self) -> None:
@@ -181,6 +182,7 @@ class StatePublisher:
             if len(self._queued) + len(puts) > MAX_QUEUED_SAMPLES:
                 self.send()
             self._queued.extend([(put, block.payload(name)) for put, name in puts])
+            self.samples += len(puts)       # as made: the link topic's count is the same however stepped
         return publish
 
     def _on_event(self, event: Event) -> None:

@@ -5,10 +5,11 @@ the topics of that rate from the vehicle's typed state (Vehicle.state, by the fi
 schema gives) into one preallocated block and stamps their headers; the topics not in the state
 (setpoint, status, link) are written into the block from the vehicle's properties first. Each
 topic's sample is queued, and the queue is put (one put per sample, in order) at the end of the
-vehicle's step: after every tick in real time, once per run of ticks in lockstep (zenoh wakes its
-transmit thread on the first put after a pause: one wake per run costs less than one per rate's
-tick); sooner when more than MAX_QUEUED_SAMPLES would wait. Events are put as they happen. Rates
-come from the ZN_RATE_* parameters (each a divisor of SYS_LOOP_HZ, 0 = off, read at attach).
+loop's step (the vehicle's, or its fleet's): after every tick in real time, once per run of ticks
+in lockstep (zenoh wakes its transmit thread on the first put after a pause: one wake per run
+costs less than one per rate's tick); sooner when more than MAX_QUEUED_SAMPLES would wait. Events
+are put as they happen. Rates come from the ZN_RATE_* parameters (each a divisor of SYS_LOOP_HZ,
+0 = off, read at attach).
 
 StatePublisher makes the samples; a Sink takes them, one put function per key expression.
 ZenohSink puts them on a zenoh session (ZenohPublisher is the two together); any other sink gets
@@ -140,7 +141,7 @@ class StatePublisher:
 
     def send(self) -> None:
         """Put the periodic samples made since the last call, in the order they were made (at
-        the end of each step of the vehicle)."""
+        the end of each step of the loop attach was given)."""
         queued, self._queued = self._queued, []
         failed = 0
         for put, payload in queued:

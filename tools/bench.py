@@ -12,8 +12,9 @@ each figure ran):
                         subscriber, stepped as `tiltquad sim --lockstep --loop-cpu N` steps;
   tick_us               median and p99 [us]: the board's compiled tick ("tick", in the runs of ticks
                         lockstep makes), and, from the links' flight stepped one tick at a time as
-                        in real time, the whole vehicle tick ("vehicle_tick") and the tasks in it
-                        ("bridge", "publishing"); and each stage of the board's tick alone
+                        in real time, the whole vehicle tick ("vehicle_tick") and the links' and
+                        zenoh's work in it, their sends at the step's end included ("bridge",
+                        "publishing"); and each stage of the board's tick alone
                         (firmware_sim.board.run_stage: "reference", "law_mixer", "actuators",
                         "plant", "sensors", and "estimator", the sensors and estimator less the
                         sensors), on copies of the flying vehicle's state;

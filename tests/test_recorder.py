@@ -156,7 +156,7 @@ def test_a_recording_its_recorder_did_not_finish_reads_up_to_its_last_whole_reco
     os.truncate(path, path.stat().st_size - 10)          # and cut in the middle of its last record
     with pytest.warns(UnfinishedRecording, match="was not finished by its recorder"):
         truth = read_recording(path)[1].topics["truth"]
-    published = sum(key.endswith("/truth") for key, _ in sink.payloads)
+    published = sum(len(encoding.split(payload)) for key, payload in sink.payloads if key.endswith("/truth"))
     assert 0 < len(truth.time_s) < published and np.all(np.diff(truth.time_s) > 0)
     assert np.array_equal(truth.seq, np.arange(len(truth.seq)))          # whole from the start
     (tmp_path / "not.mcap").write_bytes(b"PK\x03\x04 a zip file")

@@ -63,7 +63,7 @@ def test_header_layout_is_the_documented_one():
     block.stamp(enc.state_bytes(state[0]), 2**40 + 5)
     payload = bytes(block.payload("truth"))
     assert payload[:2] == b"TQ"
-    assert payload[2] == schema.SCHEMA_VERSION == 6
+    assert payload[2] == schema.SCHEMA_VERSION == 7
     assert payload[3] == truth.id
     assert struct.unpack_from("<I", payload, 4)[0] == 0
     assert struct.unpack_from("<Q", payload, 8)[0] == 2**40 + 5
@@ -171,6 +171,35 @@ def _payload(name: str = "reference") -> bytes:
 def test_decode_refuses_what_is_not_a_sample_of_this_version(mutate, message):
     with pytest.raises(schema.SchemaError, match=message):
         enc.decode(mutate(_payload()))
+
+
+@LOOSE
+@given(topic=st.sampled_from(PERIODIC), n=st.integers(1, 40), time0=st.integers(0, 2**40))
+def test_a_payload_of_several_samples_splits_into_them_in_order(topic, n, time0):
+    block = SampleBlock([topic])
+    made = []
+    for i in range(n):
+        block.stamp(zeros_state(), time0 + i)
+        made.append(bytes(block.payload(topic.name)))
+    assert enc.split(b"".join(made)) == made
+    decoded = enc.decode_all(b"".join(made))
+    assert [(s.topic, s.seq, s.time_us) for s in decoded] == [(topic, i, time0 + i) for i in range(n)]
+
+
+def test_split_refuses_part_of_a_sample_a_mix_of_topics_and_a_foreign_sample():
+    truth, reference = _payload("truth"), _payload()
+    with pytest.raises(schema.SchemaError, match="not a whole number"):
+        enc.split(truth + truth[:-1])
+    with pytest.raises(schema.SchemaError, match="not a whole number"):
+        enc.split(truth + reference)            # of other sizes: not whole samples of the first's
+    mixed = bytearray(truth * 2)
+    mixed[len(truth) + 3] = reference[3]
+    with pytest.raises(schema.SchemaError, match="mixes topics"):
+        enc.split(bytes(mixed))
+    with pytest.raises(schema.SchemaError, match="magic"):
+        enc.decode_all(truth + b"XX" + truth[2:])
+    event = enc.encode_event(0, 0, Severity.INFO, EventKind.INFO, "one event, whatever its length")
+    assert enc.split(event) == [event]
 
 
 def test_decode_refuses_an_event_with_an_unknown_kind():

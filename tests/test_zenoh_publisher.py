@@ -40,9 +40,9 @@ class Collector:
     def _on_sample(self, key: str, payload: bytes) -> None:
         if self._gate is not None:
             self._gate.wait()
-        decoded = encoding.decode(payload)
+        decoded = encoding.decode_all(payload)
         with self._lock:
-            self.samples.setdefault(key, []).append(decoded)
+            self.samples.setdefault(key, []).extend(decoded)
 
     def count(self, key: str) -> int:
         with self._lock:
@@ -344,18 +344,23 @@ def test_rate_zero_turns_a_topic_off_and_a_rate_must_divide_the_tick():
 
 
 class TickSink:
-    """A sink (publisher.Sink) that notes, for every put, the vehicle's tick then and the sample's."""
+    """A sink (publisher.Sink) that notes, for every sample put, the vehicle's tick then and the
+    sample's time, and the topic of every put."""
 
     errors = ()
 
     def __init__(self, vehicle: Vehicle) -> None:
         self.vehicle = vehicle
         self.puts: list[tuple[str, int, int]] = []       # (topic, tick at the put, sample's time_us)
+        self.payload_topics: list[str] = []              # one per put
 
     def declare(self, key: str, *, event: bool):
         topic = key.rsplit("/", 1)[1]
-        return lambda payload: self.puts.append((topic, self.vehicle.tick_index,
-                                                 encoding.decode_header(bytes(payload))[2]))
+
+        def put(payload) -> None:
+            self.payload_topics.append(topic)
+            self.puts += [(topic, self.vehicle.tick_index, s.time_us) for s in encoding.decode_all(payload)]
+        return put
 
     def close(self) -> None:
         pass
@@ -363,8 +368,8 @@ class TickSink:
 
 def test_a_step_puts_its_samples_at_its_end_and_a_long_one_in_bounded_bursts():
     """Real time steps a tick at a time: each sample is put on the tick it was made. A lockstep
-    run of ticks puts them at its end, in the order made; a long one at high rates in bursts of
-    at most MAX_QUEUED_SAMPLES, none lost. Events do not wait."""
+    run of ticks puts them at its end, each topic's in one payload, in the order made; a long one
+    at high rates in bursts of at most MAX_QUEUED_SAMPLES, none lost. Events do not wait."""
     vehicle = Vehicle(ParameterTable({"ZN_RATE_STATE": 1000}))
     sink = TickSink(vehicle)
     publisher = StatePublisher(sink, vehicle)
@@ -372,11 +377,16 @@ def test_a_step_puts_its_samples_at_its_end_and_a_long_one_in_bounded_bursts():
     for _ in range(10):
         vehicle.step(1)
     assert sink.puts and all(tick * 1000 == time_us for _topic, tick, time_us in sink.puts)
+    assert len(sink.payload_topics) == len(sink.puts)
     sink.puts.clear()
+    sink.payload_topics.clear()
     vehicle.step(50)
     assert {tick for _topic, tick, _t in sink.puts} == {60}
     assert [t for topic, _tick, t in sink.puts if topic == "truth"] == list(range(11_000, 61_000, 1000))
-    assert [time_us for _topic, _tick, time_us in sink.puts] == sorted(time_us for _topic, _tick, time_us in sink.puts)
+    assert sorted(sink.payload_topics) == sorted(set(sink.payload_topics)) and "truth" in sink.payload_topics
+    for topic in set(sink.payload_topics):
+        times = [time_us for name, _tick, time_us in sink.puts if name == topic]
+        assert times == sorted(times)
     sink.puts.clear()
     vehicle.step(2000)
     bursts = {}
@@ -391,11 +401,11 @@ def test_a_step_puts_its_samples_at_its_end_and_a_long_one_in_bounded_bursts():
 
 
 class BytesSink(TickSink):
-    """Notes every put's bytes, per topic."""
+    """Notes the bytes of every sample put, per topic."""
 
     def declare(self, key: str, *, event: bool):
         topic = key.rsplit("/", 1)[1]
-        return lambda payload: self.puts.append((topic, bytes(payload)))
+        return lambda payload: self.puts.extend((topic, sample) for sample in encoding.split(payload))
 
 
 def test_the_samples_are_the_same_however_the_run_is_stepped():
@@ -433,7 +443,7 @@ def test_a_stalled_subscriber_costs_samples_not_ticks():
     config = session_config(listen=[endpoint], vehicle=True)
     sub_config = session_config(connect=[endpoint])
     # Small kernel socket buffers on both ends (loopback autotuning may grow them to 32 MB), so
-    # that what a stalled subscriber leaves in flight is bounded by about 1.2 MB.
+    # that what a stalled subscriber leaves in flight stays well below what the loop makes.
     for conf, key in ((config, "so_sndbuf"), (sub_config, "so_rcvbuf")):
         conf.insert_json5(f"transport/link/tcp/{key}", "65536")
     vehicle, publisher = publishing_vehicle(config, {name: 1000 for name in RATE_GROUPS})
@@ -442,8 +452,8 @@ def test_a_stalled_subscriber_costs_samples_not_ticks():
         collector = Collector(sub_session, gate=gate)
         wait_matched(publisher, sub_session)
         publisher.attach()
-        vehicle.step(5000)          # ~9 MB for a subscriber that takes nothing
-        assert vehicle.counters["ticks"] == 5000
+        vehicle.step(20_000)        # ~36 MB for a subscriber that takes nothing
+        assert vehicle.counters["ticks"] == 20_000
         gate.set()
         key = "tiltquad/1/truth"
         previous = -1
@@ -455,9 +465,9 @@ def test_a_stalled_subscriber_costs_samples_not_ticks():
         stats = ChannelStats(key)
         for s in collector.samples[key]:
             stats.add(s.seq)
-        assert stats.last_seq == 5099            # the newest samples came through ...
+        assert stats.last_seq == 20_099          # the newest samples came through ...
         assert stats.missing > 0                 # ... and what was dropped is visible as a gap
-        assert stats.samples + stats.missing == 5100
+        assert stats.samples + stats.missing == 20_100
         assert publisher.errors == 0
 
 
@@ -519,7 +529,7 @@ def test_publishing_costs_a_few_ms_per_simulated_second(link):
         vehicle.step(60 * vehicle.tick_hz)
         deadline = time.monotonic() + WAIT_S
         received = []
-        while not received or encoding.decode(received[-1][1]).seq != 5999:      # the newest truth sample
+        while not received or encoding.decode_all(received[-1][1])[-1].seq != 5999:      # the newest truth sample
             assert time.monotonic() < deadline
             received += drain(buffered)
             time.sleep(0.01)

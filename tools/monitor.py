@@ -39,8 +39,9 @@ class VehicleView:
     events: deque = field(default_factory=lambda: deque(maxlen=EVENTS_SHOWN))
 
     def sample(self, topic: str) -> encoding.Sample | None:
+        """The newest sample of a topic."""
         payload = self.latest.get(topic)
-        return None if payload is None else encoding.decode(payload)
+        return None if payload is None else encoding.decode_all(payload)[-1]
 
 
 class LiveState:
@@ -54,14 +55,16 @@ class LiveState:
     def add(self, key: str, payload: bytes) -> None:
         try:
             system_id, name = schema.parse_key(key)
-            _topic, seq, _time_us = encoding.decode_header(payload)
-        except schema.SchemaError:          # not a tiltquad sample of this version: not shown
+            samples = encoding.decode_all(payload)
+        except schema.SchemaError:          # not tiltquad samples of this version: not shown
             return
         with self._lock:
             view = self.vehicles.get(system_id)
             if view is None:
                 view = self.vehicles[system_id] = VehicleView(system_id)
-            view.channels.setdefault(name, ChannelStats(key)).add(seq)
+            channel = view.channels.setdefault(name, ChannelStats(key))
+            for sample in samples:
+                channel.add(sample.seq)
             view.latest[name] = payload
             view.received_s[name] = self._clock_s()
             if name == "events":

@@ -108,20 +108,22 @@ class McapFile:
         self.undecodable = 0
 
     def write(self, key: str, payload: bytes | bytearray) -> None:
-        """One sample published on `key`; a payload not of this schema is counted, not written."""
+        """One payload published on `key`, each of its samples a message; a payload not of this
+        schema is counted, not written."""
         try:
             schema.parse_key(key)
-            sample = encoding.decode(payload)
+            samples = encoding.decode_all(payload)
         except schema.SchemaError:
             self.undecodable += 1
             return
         channel_id = self._channel_ids.get(key)
         if channel_id is None:
-            channel_id = self._channel(key, sample.topic)
-        self.channels[key].add(sample.seq)
-        t_ns = sample.time_us * 1000
-        data = json.dumps(encoding.to_json_dict(sample), separators=(",", ":")).encode()
-        self._writer.add_message(channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=sample.seq)
+            channel_id = self._channel(key, samples[0].topic)
+        for sample in samples:
+            self.channels[key].add(sample.seq)
+            t_ns = sample.time_us * 1000
+            data = json.dumps(encoding.to_json_dict(sample), separators=(",", ":")).encode()
+            self._writer.add_message(channel_id, log_time=t_ns, data=data, publish_time=t_ns, sequence=sample.seq)
 
     def flush(self) -> None:
         """What is written so far, to the operating system: a recorder killed now loses only the

@@ -1,7 +1,7 @@
 """The zenoh encoding: the bytes of a sample, how the publisher makes them from the vehicle's state,
 how readers decode them, their JSON form, and the loss accounting by sequence numbers.
 
-No zenoh and no I/O here. Every sample is one payload, little-endian::
+No zenoh and no I/O here. A sample is, little-endian::
 
     offset size  field
     0      2     magic b"TQ"
@@ -14,6 +14,10 @@ No zenoh and no I/O here. Every sample is one payload, little-endian::
 
 The event topic instead carries, after the header: severity (u8, MAV_SEVERITY numbers), kind (u8,
 index in EVENT_KINDS) and the text (UTF-8, the rest of the payload).
+
+A payload carries one event, or one or more samples of one periodic topic back to back, oldest
+first: the publisher puts a step's samples of a topic together, so a lockstep run of
+ticks costs one put per topic instead of one per sample (split, decode_all).
 
 A gap in a topic's sequence numbers is a lost sample: that is how a recorder proves it lost nothing
 (ChannelStats).
@@ -191,6 +195,26 @@ def decode(payload: bytes) -> Sample:
     if len(payload) != payload_size(topic):
         raise SchemaError(f"{topic.name}: {len(payload)} bytes, expected {payload_size(topic)}")
     return Sample(topic, seq, time_us, np.frombuffer(payload, dtype=topic.dtype, count=1, offset=HEADER.size)[0])
+
+
+def split(payload: bytes | bytearray) -> list[bytes]:
+    """The samples of a payload, each as its own payload, oldest first; SchemaError if the first
+    header is not ours or the payload is not whole samples of its topic."""
+    topic, _, _ = decode_header(payload)
+    if topic.is_event:
+        return [bytes(payload)]
+    size = payload_size(topic)
+    if len(payload) % size:
+        raise SchemaError(f"{topic.name}: {len(payload)} bytes, not a whole number of {size}-byte samples")
+    samples = [bytes(payload[at:at + size]) for at in range(0, len(payload), size)]
+    if any(sample[3] != topic.id for sample in samples):
+        raise SchemaError(f"{topic.name}: a payload mixes topics")
+    return samples
+
+
+def decode_all(payload: bytes | bytearray) -> list[Sample]:
+    """Every sample of a payload (split), decoded, oldest first."""
+    return [decode(sample) for sample in split(payload)]
 
 
 def _no_nan(x):

@@ -4,12 +4,13 @@ The firmware knows nothing of this. After a publishing tick, one compiled call p
 the topics of that rate from the vehicle's typed state (Vehicle.state, by the field names the
 schema gives) into one preallocated block and stamps their headers; the topics not in the state
 (setpoint, status, link) are written into the block from the vehicle's properties first. Each
-topic's sample is queued, and the queue is put (one put per sample, in order) at the end of the
-loop's step (the vehicle's, or its fleet's): after every tick in real time, once per run of ticks
-in lockstep (zenoh wakes its transmit thread on the first put after a pause: one wake per run
-costs less than one per rate's tick); sooner when more than MAX_QUEUED_SAMPLES would wait. Events
-are put as they happen. Rates come from the ZN_RATE_* parameters (each a divisor of SYS_LOOP_HZ,
-0 = off, read at attach).
+topic's sample is queued. At the end of the loop's step (the vehicle's, or its fleet's) each
+topic's queued samples go in one put, one payload, oldest first (encoding.split): one sample after
+every tick in real time, a run's samples once per run of ticks in lockstep (a put costs zenoh
+1.5-3 us whatever its size up to about a kilobyte, and the first after a pause wakes its transmit
+thread); sooner when more than MAX_QUEUED_SAMPLES would wait. Events are put as they happen, one
+each. Rates come from the ZN_RATE_* parameters (each a divisor of SYS_LOOP_HZ, 0 = off, read at
+attach).
 
 StatePublisher makes the samples; a Sink takes them, one put function per key expression.
 ZenohSink puts them on a zenoh session (ZenohPublisher is the two together); any other sink gets
@@ -107,7 +108,8 @@ class StatePublisher:
         self._puts = {t.name: sink.declare(key_expr(sid, t.name), event=t.is_event) for t in TOPICS}
         self._sink_errors = sink.errors
         self._event_seq = 0
-        self._queued: list[tuple[Callable[[bytes | bytearray], object], bytes | bytearray]] = []
+        self._queued: dict[Callable[[bytes | bytearray], object], list[bytes | bytearray]] = {}    # put -> samples
+        self._queued_count = 0
         self.samples = 0          # samples made, all topics, less the puts that raised
         self.errors = 0           # puts that raised
         self._setpoints_written = (_UNSET, _UNSET, _UNSET, b"")     # status, its setpoints, target R_WD
@@ -140,15 +142,17 @@ class StatePublisher:
         return rates
 
     def send(self) -> None:
-        """Put the periodic samples made since the last call, in the order they were made (at
-        the end of each step of the loop attach was given)."""
-        queued, self._queued = self._queued, []
+        """Put the periodic samples made since the last call: each topic's in one payload, in the
+        order they were made (at the end of each step of the loop attach was given)."""
+        if not self._queued_count:
+            return
+        queued, self._queued, self._queued_count = self._queued, {}, 0
         failed = 0
-        for put, payload in queued:
+        for put, payloads in queued.items():
             try:
-                put(payload)
+                put(payloads[0] if len(payloads) == 1 else b"".join(payloads))
             except self._sink_errors:
-                failed += 1
+                failed += len(payloads)
         self.samples -= failed
         self.errors += failed
 
@@ -180,9 +184,16 @@ class StatePublisher:
             for fill, values in fills:
                 fill(values, time_us)
             block.stamp(state, time_us)
-            if len(self._queued) + len(puts) > MAX_QUEUED_SAMPLES:
+            if self._queued_count + len(puts) > MAX_QUEUED_SAMPLES:
                 self.send()
-            self._queued.extend([(put, block.payload(name)) for put, name in puts])
+            queued = self._queued
+            for put, name in puts:
+                payload = block.payload(name)
+                if put in queued:
+                    queued[put].append(payload)
+                else:
+                    queued[put] = [payload]
+            self._queued_count += len(puts)
             self.samples += len(puts)       # as made: the link topic's count is the same however stepped
         return publish
 

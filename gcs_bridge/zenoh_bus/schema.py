@@ -18,7 +18,8 @@ the plant's state), topics carry the state's fields by name, type and shape (ref
 allocation's counters on the status topic. Version 5: "estimate" again, with a new id (ids are
 never reused): what the law flies on and the estimator's status, beside "truth", the plant's.
 Version 6: the modes MISSION, RTL, ALTITUDE and ORBIT; the navigator topic (id 11: home, the acting
-failsafe, the battery) with the FAILSAFE_CAUSES and FAILSAFE_ACTIONS codes.
+failsafe, the battery) with the FAILSAFE_CAUSES and FAILSAFE_ACTIONS codes. Version 7: a payload
+of a periodic topic may carry several samples of it, back to back (encoding.decode_all).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from firmware_sim.api import EventKind, FailsafeAction, FailsafeCause, FlightMod
 from firmware_sim.commander import Phase
 from firmware_sim.state import BOARD_STATE
 
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 KEY_ROOT = "tiltquad"
 
 # Enumeration codes (the index is the code). Append only, with a version bump.

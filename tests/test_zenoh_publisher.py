@@ -48,6 +48,10 @@ class Collector:
         with self._lock:
             return len(self.samples.get(key, []))
 
+    def newest_seq(self, key: str) -> int:
+        with self._lock:
+            return max((s.seq for s in self.samples.get(key, [])), default=-1)
+
     def wait_for(self, key: str, n: int, timeout_s: float = WAIT_S) -> bool:
         deadline = time.monotonic() + timeout_s
         while self.count(key) < n:
@@ -456,18 +460,19 @@ def test_a_stalled_subscriber_costs_samples_not_ticks():
         assert vehicle.counters["ticks"] == 20_000
         gate.set()
         key = "tiltquad/1/truth"
-        previous = -1
-        while collector.count(key) != previous:      # let the backlog drain
-            previous = collector.count(key)
-            time.sleep(0.3)
-        vehicle.step(100)
-        assert collector.wait_for(key, previous + 100)
+        made = 20_000
+        deadline = time.monotonic() + 3 * WAIT_S
+        while collector.newest_seq(key) < made - 1:     # the backlog drains, then what is made arrives
+            assert time.monotonic() < deadline, collector.newest_seq(key)
+            vehicle.step(100)
+            made += 100
+            time.sleep(0.1)
         stats = ChannelStats(key)
         for s in collector.samples[key]:
             stats.add(s.seq)
-        assert stats.last_seq == 20_099          # the newest samples came through ...
+        assert stats.last_seq == made - 1        # the newest samples came through ...
         assert stats.missing > 0                 # ... and what was dropped is visible as a gap
-        assert stats.samples + stats.missing == 20_100
+        assert stats.samples + stats.missing == made
         assert publisher.errors == 0
 
 

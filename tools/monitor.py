@@ -41,7 +41,7 @@ class VehicleView:
     def sample(self, topic: str) -> encoding.Sample | None:
         """The newest sample of a topic."""
         payload = self.latest.get(topic)
-        return None if payload is None else encoding.decode_all(payload)[-1]
+        return None if payload is None else encoding.decode(encoding.split(payload)[-1])
 
 
 class LiveState:
@@ -55,7 +55,7 @@ class LiveState:
     def add(self, key: str, payload: bytes) -> None:
         try:
             system_id, name = schema.parse_key(key)
-            samples = encoding.decode_all(payload)
+            seqs = [encoding.decode_header(sample)[1] for sample in encoding.split(payload)]
         except schema.SchemaError:          # not tiltquad samples of this version: not shown
             return
         with self._lock:
@@ -63,8 +63,8 @@ class LiveState:
             if view is None:
                 view = self.vehicles[system_id] = VehicleView(system_id)
             channel = view.channels.setdefault(name, ChannelStats(key))
-            for sample in samples:
-                channel.add(sample.seq)
+            for seq in seqs:
+                channel.add(seq)
             view.latest[name] = payload
             view.received_s[name] = self._clock_s()
             if name == "events":

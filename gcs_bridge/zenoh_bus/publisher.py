@@ -186,13 +186,8 @@ class StatePublisher:
             block.stamp(state, time_us)
             if self._queued_count + len(puts) > MAX_QUEUED_SAMPLES:
                 self.send()
-            queued = self._queued
             for put, name in puts:
-                payload = block.payload(name)
-                if put in queued:
-                    queued[put].append(payload)
-                else:
-                    queued[put] = [payload]
+                self._queued.setdefault(put, []).append(block.payload(name))
             self._queued_count += len(puts)
             self.samples += len(puts)       # as made: the link topic's count is the same however stepped
         return publish
